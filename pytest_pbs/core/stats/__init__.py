@@ -1,0 +1,1 @@
+"""Statistics of METHOD section 3, on cells: LLR, selection, regions, Moran's I, intervals, metrics."""
