@@ -1,4 +1,7 @@
-"""Errors pytest-pbs raises for bad input; each message says what, where it came from, and how to fix it."""
+"""Errors pytest-pbs raises for bad input.
+
+Each message says what was wrong, where it came from, and how to fix it.
+"""
 
 
 class PbsInputError(ValueError):

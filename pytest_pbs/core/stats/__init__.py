@@ -1,1 +1,4 @@
-"""Statistics of METHOD section 3, on cells: LLR, selection, regions, Moran's I, intervals, metrics."""
+"""Statistics of METHOD section 3, on cells.
+
+LLR, selection, regions, Moran's I, Wilson intervals, localisation metrics.
+"""

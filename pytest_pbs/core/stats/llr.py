@@ -30,7 +30,9 @@ def log_likelihood(k: ArrayLike, n: ArrayLike) -> FloatArray:
     return np.asarray(xlogy(k_arr, q) + xlogy(n_arr - k_arr, 1.0 - q), dtype=np.float64)
 
 
-def scan_llr(c_in: ArrayLike, n_in: ArrayLike, c_total: ArrayLike, n_total: ArrayLike) -> FloatArray:
+def scan_llr(
+    c_in: ArrayLike, n_in: ArrayLike, c_total: ArrayLike, n_total: ArrayLike
+) -> FloatArray:
     """One-sided Bernoulli LLR of the sets with ``(c_in, n_in)`` inside, given the totals.
 
     All arguments broadcast; the result has their broadcast shape. The LLR is 0 where the set

@@ -25,7 +25,9 @@ class Localisation:
     iou: float
 
 
-def predicted_fine_cells(selected: npt.ArrayLike, fine_shape: tuple[int, int]) -> npt.NDArray[np.bool_]:
+def predicted_fine_cells(
+    selected: npt.ArrayLike, fine_shape: tuple[int, int]
+) -> npt.NDArray[np.bool_]:
     """Fine cells whose centre lies in a selected coarse cell.
 
     Both grids cover the same workspace; row 0 is the smallest y on both.

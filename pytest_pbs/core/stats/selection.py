@@ -178,7 +178,9 @@ class ScanResult:
     selected: BoolGrid
 
 
-def window_membership(n: int, max_window: int) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+def window_membership(
+    n: int, max_window: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
     """All ``h x w`` windows with ``1 <= h, w <= max_window`` on an ``n x n`` grid.
 
     Returns
@@ -205,7 +207,10 @@ def window_membership(n: int, max_window: int) -> tuple[npt.NDArray[np.int64], n
 
 
 def permuted_cell_failures(
-    cell_index: npt.ArrayLike, n_failures: int, n_cells: int, permutations: int,
+    cell_index: npt.ArrayLike,
+    n_failures: int,
+    n_cells: int,
+    permutations: int,
     rng: np.random.Generator,
 ) -> npt.NDArray[np.float64]:
     """Per-cell failure counts under ``permutations`` random relabellings of the rollouts.
@@ -229,9 +234,11 @@ def permuted_cell_failures(
     keys = rng.random((permutations, n_rollouts))
     failed = np.argpartition(keys, n_failures - 1, axis=1)[:, :n_failures]
     flat = (np.arange(permutations)[:, None] * n_cells + cells[failed]).ravel()
-    return np.bincount(flat, minlength=permutations * n_cells).reshape(
-        permutations, n_cells
-    ).astype(np.float64)
+    return (
+        np.bincount(flat, minlength=permutations * n_cells)
+        .reshape(permutations, n_cells)
+        .astype(np.float64)
+    )
 
 
 def window_scan(

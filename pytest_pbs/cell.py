@@ -1,0 +1,131 @@
+"""``PbsCell``: what a pbs-marked test sees of its grid cell (the ``pbs_cell`` fixture)."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.core.seeding import Position, cell_positions
+from pytest_pbs.core.workspace import Grid
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.options import PbsSettings
+
+
+class PbsCell:
+    """One grid cell of a pbs-marked test: its positions and the outcomes recorded there.
+
+    Attributes
+    ----------
+    row, col : int
+        The cell (row 0 = smallest y).
+    settings : PbsSettings
+        The test's resolved settings (workspace, grid, K, seed, thresholds).
+    test_key : str
+        Id of the pbs test the cell belongs to (the node id without the cell parameter).
+    """
+
+    def __init__(self, row: int, col: int, settings: PbsSettings, test_key: str) -> None:
+        self.row = row
+        self.col = col
+        self.settings = settings
+        self.test_key = test_key
+        self.grid = Grid(settings.workspace, settings.grid)
+        self._positions: list[Position] | None = None
+        self._records: list[RolloutRecord] = []
+
+    def __repr__(self) -> str:
+        return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """World bounds ``(xmin, xmax, ymin, ymax)`` of the cell."""
+        return self.grid.cell_bounds(self.row, self.col)
+
+    @property
+    def positions(self) -> list[Position]:
+        """The cell's K seeded distractor positions (empty if no feasible point exists)."""
+        if self._positions is None:
+            self._positions = cell_positions(
+                self.grid,
+                self.row,
+                self.col,
+                self.settings.k,
+                self.settings.seed,
+                self.settings.feasible,
+            )
+        return list(self._positions)
+
+    @property
+    def feasible(self) -> bool:
+        """False when the scene admits no distractor placement in the cell."""
+        return bool(self.positions)
+
+    @property
+    def records(self) -> list[RolloutRecord]:
+        """Outcomes recorded so far."""
+        return list(self._records)
+
+    def record(self, position: Position | Any, failed: bool, **extra: Any) -> RolloutRecord:
+        """Record the outcome of the rollout run from ``position``.
+
+        Parameters
+        ----------
+        position
+            A :class:`Position` from :attr:`positions` (or any object with ``x`` and ``y``;
+            ``seed`` and ``k`` are taken when present).
+        failed
+            Whether the rollout failed.
+        **extra
+            JSON-serialisable fields stored with the rollout. ``error="message"`` marks an
+            error outcome (excluded from the statistics, listed in the report);
+            ``steps=n`` the control steps run.
+        """
+        x, y = getattr(position, "x", None), getattr(position, "y", None)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (x, y)):
+            raise PbsInputError(
+                f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: position must "
+                f"have finite x and y, got {position!r}"
+            )
+        if not isinstance(failed, bool):
+            if type(failed).__name__ in ("bool_", "bool") or failed in (0, 1):
+                failed = bool(failed)
+            else:
+                raise PbsInputError(
+                    f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: failed must "
+                    f"be a bool, got {failed!r}"
+                )
+        error = extra.pop("error", None)
+        steps = extra.pop("steps", None)
+        try:
+            json.dumps(extra, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise PbsInputError(
+                f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: extra fields "
+                f"must be JSON-serialisable ({exc})"
+            ) from None
+        record = RolloutRecord(
+            x=float(x),  # type: ignore[arg-type]
+            y=float(y),  # type: ignore[arg-type]
+            failed=failed,
+            seed=getattr(position, "seed", None),
+            cell=(self.row, self.col),
+            k=getattr(position, "k", None),
+            error=None if error is None else str(error),
+            steps=None if steps is None else int(steps),
+            extra=extra,
+        )
+        self._records.append(record)
+        return record
+
+    def payload(self) -> dict[str, Any]:
+        """What travels from the worker to the controller in the test report."""
+        return {
+            "key": self.test_key,
+            "row": self.row,
+            "col": self.col,
+            "settings": self.settings.to_json(),
+            "feasible": self.feasible if self._positions is not None else True,
+            "records": [r.to_json() for r in self._records],
+        }

@@ -1,0 +1,103 @@
+"""``pytest-pbs analyze``: a rollout log in, a report out (METHOD section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pytest_pbs.core.analysis import analyze
+from pytest_pbs.core.records import read_rollout_log
+from pytest_pbs.core.workspace import Grid, Workspace
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.options import OPTIONS, parse_option
+from pytest_pbs.report.json_report import report_dict, write_report
+from pytest_pbs.report.terminal import format_summary
+
+HELP = "analyse a JSON Lines rollout log and write a report JSON"
+
+_EPILOG = """\
+Negative bounds: use the --workspace=XMIN,XMAX,YMIN,YMAX form (e.g. --workspace=-0.3,0.3,-0.2,0.2),
+since argparse reads a separate '-0.3' as a flag. Without --workspace, the log's header
+workspace is used, else the bounding box of the points. Settings not given default to the
+log header's (so a log written by the plugin reproduces its report), then to the plugin's
+defaults.
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the command's arguments."""
+    parser.epilog = _EPILOG
+    parser.add_argument("log", metavar="ROLLOUTS.jsonl", help="rollout log, one JSON object a line")
+    parser.add_argument(
+        "--workspace",
+        metavar="XMIN,XMAX,YMIN,YMAX",
+        help="workspace bounds (use the = form for negative values)",
+    )
+    for spec in OPTIONS:
+        if spec.cli:
+            parser.add_argument(spec.cli_flag, dest=spec.name, metavar=spec.metavar, help=spec.help)
+    parser.add_argument("--json", metavar="OUT", help="write the report JSON here")
+    parser.add_argument("--quiet", action="store_true", help="do not print the summary")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the analysis; 0 on success (whatever was found)."""
+    header, records = read_rollout_log(args.log)
+    header_meta = dict(header.meta) if header is not None else {}
+
+    def setting(name: str) -> object:
+        given = getattr(args, name, None)
+        if given is not None:
+            return parse_option(name, given, f"--{name.replace('_', '-')}")
+        if header is not None and name == "grid" and header.grid is not None:
+            return header.grid
+        if header is not None and name == "seed" and header.seed is not None:
+            return header.seed
+        if name in header_meta and header_meta[name] is not None:
+            return parse_option(name, header_meta[name], f"{args.log} header field {name!r}")
+        spec = next(s for s in OPTIONS if s.name == name)
+        return spec.default
+
+    if args.workspace is not None:
+        workspace = Workspace.from_sequence(args.workspace, where="--workspace")
+    elif header is not None and header.workspace is not None:
+        workspace = header.workspace
+    else:
+        xs = [r.x for r in records]
+        ys = [r.y for r in records]
+        try:
+            workspace = Workspace(min(xs), max(xs), min(ys), max(ys))
+        except PbsInputError:
+            raise PbsInputError(
+                f"{args.log}: the points' bounding box is degenerate; pass --workspace=..."
+            ) from None
+    outside = [(i, r) for i, r in enumerate(records) if not workspace.contains(r.x, r.y)]
+    if outside:
+        index, record = outside[0]
+        print(
+            f"pytest-pbs analyze: warning: {len(outside)} rollout(s) lie outside the workspace "
+            f"{list(workspace.as_tuple())} (e.g. line-order rollout {index + 1} at "
+            f"({record.x}, {record.y})); they are counted in the nearest edge cell",
+            file=sys.stderr,
+        )
+    grid = Grid(workspace, int(setting("grid")))  # type: ignore[call-overload]
+    seed = int(setting("seed"))  # type: ignore[call-overload]
+    analysis = analyze(
+        records,
+        grid,
+        select=setting("select"),  # type: ignore[arg-type]
+        max_window=int(setting("max_window")),  # type: ignore[call-overload]
+        alpha=float(setting("alpha")),  # type: ignore[arg-type]
+        permutations=int(setting("permutations")),  # type: ignore[call-overload]
+        seed=seed,
+    )
+    meta = {"source": str(args.log), **{k: v for k, v in header_meta.items() if k == "test"}}
+    report = report_dict(analysis, meta=meta)
+    if args.json:
+        write_report(Path(args.json), report)
+    if not args.quiet:
+        print(format_summary(str(args.log), analysis))
+        if args.json:
+            print(f"  report written to {args.json}")
+    return 0

@@ -1,0 +1,341 @@
+"""Every pytest-pbs option, defined once and shared by the plugin and the CLI.
+
+Each option has a command-line flag (``--pbs-grid``), an ini key (``pbs_grid``), possibly a
+marker argument (``@pytest.mark.pbs(grid=...)``) and a CLI flag of ``pytest-pbs analyze``
+(``--grid``). Values are validated with the place they came from, so an error says e.g.
+"invalid grid '0' from marker argument grid= of test_x: must be an integer >= 1".
+Precedence: marker > command line > ini > default.
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from pytest_pbs.core.seeding import Feasibility
+from pytest_pbs.core.stats.selection import SelectionRule
+from pytest_pbs.core.workspace import Workspace
+from pytest_pbs.errors import PbsInputError
+
+
+def _positive_int(value: object, where: str, name: str) -> int:
+    if isinstance(value, bool):
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 1")
+    try:
+        number = int(str(value).strip()) if not isinstance(value, int) else value
+    except ValueError:
+        raise PbsInputError(
+            f"invalid {name} {value!r} from {where}: must be an integer >= 1"
+        ) from None
+    if number < 1:
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 1")
+    return number
+
+
+def _nonnegative_int(value: object, where: str, name: str) -> int:
+    if isinstance(value, bool):
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 0")
+    try:
+        number = int(str(value).strip()) if not isinstance(value, int) else value
+    except ValueError:
+        raise PbsInputError(
+            f"invalid {name} {value!r} from {where}: must be an integer >= 0"
+        ) from None
+    if number < 0:
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 0")
+    return number
+
+
+def _float(value: object, where: str, name: str) -> float:
+    if isinstance(value, bool):
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be a number")
+    try:
+        number = float(str(value).strip()) if not isinstance(value, (int, float)) else float(value)
+    except ValueError:
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be a number") from None
+    if not math.isfinite(number):
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be a finite number")
+    return number
+
+
+def _probability(value: object, where: str, name: str) -> float:
+    number = _float(value, where, name)
+    if not 0.0 < number < 1.0:
+        raise PbsInputError(
+            f"invalid {name} {value!r} from {where}: must lie strictly between 0 and 1"
+        )
+    return number
+
+
+def _nonnegative_float(value: object, where: str, name: str) -> float:
+    number = _float(value, where, name)
+    if number < 0:
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be >= 0")
+    return number
+
+
+def _bounded_rate(value: object, where: str, name: str) -> float:
+    number = _float(value, where, name)
+    if not 0.0 <= number <= 1.0:
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must lie in [0, 1]")
+    return number
+
+
+def _seed(value: object, where: str, name: str) -> int:
+    if isinstance(value, str) and value.strip().lower() == "random":
+        return secrets.randbits(32)
+    return _nonnegative_int(value, where, name)
+
+
+def _select(value: object, where: str, name: str) -> SelectionRule:
+    return SelectionRule.parse(value, where)
+
+
+def _text(value: object, where: str, name: str) -> str:
+    return str(value)
+
+
+@dataclass(frozen=True)
+class OptionSpec:
+    """One option and every place it can be set.
+
+    Attributes
+    ----------
+    name : str
+        Field name in :class:`PbsSettings` (and marker argument, where ``marker`` is true).
+    help : str
+        Help text shown by ``pytest --help`` and ``pytest-pbs analyze --help``.
+    parse : callable
+        ``parse(value, where, name) -> value`` validating a raw value.
+    default : object
+        Value when set nowhere (already parsed).
+    marker : bool
+        Whether ``@pytest.mark.pbs`` accepts it.
+    cli : bool
+        Whether ``pytest-pbs analyze`` accepts it (as ``--<name with dashes>``).
+    metavar : str
+        Placeholder shown in help.
+    """
+
+    name: str
+    help: str
+    parse: Callable[[object, str, str], Any]
+    default: Any
+    marker: bool = True
+    cli: bool = True
+    metavar: str = "VALUE"
+
+    @property
+    def flag(self) -> str:
+        """The pytest command-line flag, e.g. ``--pbs-max-window``."""
+        return "--pbs-" + self.name.replace("_", "-")
+
+    @property
+    def cli_flag(self) -> str:
+        """The ``pytest-pbs`` flag, e.g. ``--max-window``."""
+        return "--" + self.name.replace("_", "-")
+
+    @property
+    def ini(self) -> str:
+        """The ini key, e.g. ``pbs_max_window``."""
+        return "pbs_" + self.name
+
+
+OPTIONS: tuple[OptionSpec, ...] = (
+    OptionSpec("grid", "grid cells per side N (default 7)", _positive_int, 7, metavar="N"),
+    OptionSpec("k", "rollouts per cell K (default 20)", _positive_int, 20, cli=False, metavar="K"),
+    OptionSpec(
+        "seed",
+        "run seed (default 0; 'random' draws one and prints it); seeds positions, rollouts and "
+        "permutations",
+        _seed,
+        0,
+        metavar="S",
+    ),
+    OptionSpec(
+        "alpha",
+        "family-wise error level of the scan (default 0.05)",
+        _probability,
+        0.05,
+        metavar="A",
+    ),
+    OptionSpec(
+        "permutations",
+        "label permutations of the scan (default 999; 0 skips it)",
+        _nonnegative_int,
+        999,
+        marker=False,
+        metavar="R",
+    ),
+    OptionSpec(
+        "select",
+        "cell selection: significant (default), kneedle or top:M",
+        _select,
+        SelectionRule("significant"),
+        metavar="RULE",
+    ),
+    OptionSpec(
+        "max_window",
+        "largest scan window side W in cells (default 3)",
+        _positive_int,
+        3,
+        metavar="W",
+    ),
+    OptionSpec(
+        "max_fr",
+        "fail when the overall failure rate exceeds this",
+        _bounded_rate,
+        None,
+        cli=False,
+        metavar="FR",
+    ),
+    OptionSpec(
+        "max_llr",
+        "fail when the region LLR exceeds this",
+        _nonnegative_float,
+        None,
+        cli=False,
+        metavar="LLR",
+    ),
+)
+
+
+OPTIONS_BY_NAME: dict[str, OptionSpec] = {spec.name: spec for spec in OPTIONS}
+MARKER_ARGS = ("workspace", "feasible", *[s.name for s in OPTIONS if s.marker])
+
+
+@dataclass(frozen=True)
+class PbsSettings:
+    """Resolved settings of one pbs-marked test.
+
+    Attributes
+    ----------
+    workspace : Workspace
+        Distractor workspace.
+    grid, k, seed, permutations, max_window : int
+        See the options of the same names.
+    alpha : float
+        Family-wise error level.
+    select : SelectionRule
+        Cell selection rule.
+    max_fr, max_llr : float or None
+        Extra thresholds.
+    feasible : callable or None
+        Scene feasibility test for sampling positions.
+    """
+
+    workspace: Workspace
+    grid: int = 7
+    k: int = 20
+    seed: int = 0
+    alpha: float = 0.05
+    permutations: int = 999
+    select: SelectionRule = field(default_factory=lambda: SelectionRule("significant"))
+    max_window: int = 3
+    max_fr: float | None = None
+    max_llr: float | None = None
+    feasible: Feasibility | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-serialisable form (without ``feasible``)."""
+        return {
+            "workspace": list(self.workspace.as_tuple()),
+            "grid": self.grid,
+            "k": self.k,
+            "seed": self.seed,
+            "alpha": self.alpha,
+            "permutations": self.permutations,
+            "select": str(self.select),
+            "max_window": self.max_window,
+            "max_fr": self.max_fr,
+            "max_llr": self.max_llr,
+        }
+
+    @classmethod
+    def from_json(cls, obj: Mapping[str, Any]) -> PbsSettings:
+        """Inverse of :meth:`to_json`."""
+        return cls(
+            workspace=Workspace.from_sequence(obj["workspace"]),
+            grid=obj["grid"],
+            k=obj["k"],
+            seed=obj["seed"],
+            alpha=obj["alpha"],
+            permutations=obj["permutations"],
+            select=SelectionRule.parse(obj["select"]),
+            max_window=obj["max_window"],
+            max_fr=obj["max_fr"],
+            max_llr=obj["max_llr"],
+        )
+
+
+def resolve_settings(
+    marker_kwargs: Mapping[str, Any],
+    command_line: Mapping[str, Any],
+    ini: Mapping[str, Any],
+    test_name: str,
+) -> PbsSettings:
+    """Combine marker, command-line and ini values (in that precedence) and validate them.
+
+    Parameters
+    ----------
+    marker_kwargs
+        Keyword arguments of ``@pytest.mark.pbs``.
+    command_line
+        Raw ``--pbs-*`` values by option name (``None`` = not given). Values already parsed
+        (e.g. a seed drawn by the controller) are accepted too.
+    ini
+        Raw ini values by option name (``None`` or ``""`` = not set).
+    test_name
+        Named in errors about marker arguments.
+
+    Raises
+    ------
+    PbsInputError
+        For an unknown marker argument, a missing workspace, or an invalid value; the message
+        names where the value came from.
+    """
+    unknown = sorted(set(marker_kwargs) - set(MARKER_ARGS))
+    if unknown:
+        raise PbsInputError(
+            f"unknown argument(s) {', '.join(unknown)} in @pytest.mark.pbs of {test_name}; "
+            f"valid: {', '.join(MARKER_ARGS)}"
+        )
+    if "workspace" not in marker_kwargs:
+        raise PbsInputError(
+            f"@pytest.mark.pbs of {test_name} needs workspace=(xmin, xmax, ymin, ymax)"
+        )
+    workspace_value = marker_kwargs["workspace"]
+    workspace_value = getattr(workspace_value, "workspace", workspace_value)
+    workspace = Workspace.from_sequence(
+        workspace_value, where=f"marker argument workspace= of {test_name}"
+    )
+    feasible = marker_kwargs.get("feasible")
+    if feasible is not None and not callable(feasible):
+        feasible = getattr(feasible, "is_feasible", None)
+        if not callable(feasible):
+            raise PbsInputError(
+                f"marker argument feasible= of {test_name} must be a callable (x, y) -> bool "
+                "or an object with is_feasible(x, y)"
+            )
+    values: dict[str, Any] = {}
+    for spec in OPTIONS:
+        if spec.marker and marker_kwargs.get(spec.name) is not None:
+            raw, where = marker_kwargs[spec.name], f"marker argument {spec.name}= of {test_name}"
+        elif command_line.get(spec.name) is not None:
+            raw, where = command_line[spec.name], f"command-line option {spec.flag}"
+        elif ini.get(spec.name) not in (None, ""):
+            raw, where = ini[spec.name], f"ini option {spec.ini}"
+        else:
+            values[spec.name] = spec.default
+            continue
+        values[spec.name] = spec.parse(raw, where, spec.name)
+    return PbsSettings(workspace=workspace, feasible=feasible, **values)
+
+
+def parse_option(name: str, raw: object, where: str) -> Any:
+    """Validate a single option value (used by the CLI and by session-wide options)."""
+    spec = OPTIONS_BY_NAME[name]
+    return spec.parse(raw, where, name)

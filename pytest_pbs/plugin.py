@@ -1,0 +1,219 @@
+"""The pytest plugin: options -> settings, pbs tests -> one item per cell, records -> session.
+
+Only translation between pytest and the core lives here; the statistics run in
+:mod:`pytest_pbs.core` through :class:`pytest_pbs.session.PbsSession`.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from pytest_pbs.cell import PbsCell
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.options import OPTIONS, PbsSettings, resolve_settings
+from pytest_pbs.session import PbsSession
+
+SESSION_KEY = pytest.StashKey[PbsSession]()
+SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
+SETTINGS_KEY = pytest.StashKey[dict[str, PbsSettings]]()
+CELL_KEY = pytest.StashKey[PbsCell]()
+
+_CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?=-|$)")
+_ERROR_PREFIX = "pytest-pbs:"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("pbs", "positional blind spots (pytest-pbs)")
+    for spec in OPTIONS:
+        group.addoption(
+            spec.flag, dest=f"pbs_{spec.name}", default=None, metavar=spec.metavar, help=spec.help
+        )
+        parser.addini(spec.ini, help=spec.help, default=None)
+    group.addoption(
+        "--pbs-report",
+        dest="pbs_report",
+        default=None,
+        metavar="DIR",
+        help="write <stem>.report.json and <stem>.rollouts.jsonl per pbs test into DIR",
+    )
+    parser.addini("pbs_report", help="directory for pbs reports", default=None)
+
+
+def _is_worker(config: pytest.Config) -> bool:
+    return hasattr(config, "workerinput")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "pbs(workspace, feasible=None, k=None, grid=None, seed=None, alpha=None, select=None, "
+        "max_window=None, max_fr=None, max_llr=None): search the distractor workspace for "
+        "positional blind spots; the test runs once per grid cell with the pbs_cell fixture",
+    )
+    values: dict[str, Any] = {}
+    try:
+        for spec in OPTIONS:
+            raw = config.getoption(f"pbs_{spec.name}")
+            where = f"command-line option {spec.flag}"
+            if raw is None:
+                raw, where = config.getini(spec.ini), f"ini option {spec.ini}"
+            values[spec.name] = None if raw in (None, "") else spec.parse(raw, where, spec.name)
+    except PbsInputError as exc:
+        raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
+    if _is_worker(config):
+        values["seed"] = config.workerinput["pbs_seed"]  # type: ignore[attr-defined]
+    elif values["seed"] is None:
+        values["seed"] = next(s.default for s in OPTIONS if s.name == "seed")
+    config.stash[SESSION_VALUES_KEY] = values
+    config.stash[SETTINGS_KEY] = {}
+    config.stash[SESSION_KEY] = PbsSession(run_seed=int(values["seed"]))
+    if not _is_worker(config):
+        config.pluginmanager.register(_Controller(config), "pbs-controller")
+    if config.pluginmanager.hasplugin("xdist"):
+        config.pluginmanager.register(_XdistHooks(), "pbs-xdist")
+
+
+class _XdistHooks:
+    """Hooks that exist only with pytest-xdist: the run seed travels to every worker."""
+
+    @pytest.hookimpl
+    def pytest_configure_node(self, node: Any) -> None:
+        node.workerinput["pbs_seed"] = node.config.stash[SESSION_KEY].run_seed
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    seed = config.stash[SESSION_KEY].run_seed
+    return f"pbs: seed {seed} (reproduce with --pbs-seed={seed})"
+
+
+def _marker_kwargs(marker: pytest.Mark, test_name: str) -> dict[str, Any]:
+    kwargs = dict(marker.kwargs)
+    if marker.args:
+        if len(marker.args) > 1 or "workspace" in kwargs:
+            raise PbsInputError(
+                f"@pytest.mark.pbs of {test_name} takes one positional argument (workspace)"
+            )
+        kwargs["workspace"] = marker.args[0]
+    return kwargs
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    marker = metafunc.definition.get_closest_marker("pbs")
+    if marker is None:
+        return
+    name = metafunc.definition.nodeid
+    config = metafunc.config
+    try:
+        if "pbs_cell" not in metafunc.fixturenames:
+            raise PbsInputError(f"{name} is marked pbs but does not use the pbs_cell fixture")
+        settings = resolve_settings(
+            _marker_kwargs(marker, name), config.stash[SESSION_VALUES_KEY], {}, name
+        )
+    except PbsInputError as exc:
+        raise pytest.Collector.CollectError(f"{_ERROR_PREFIX} {exc}") from None
+    config.stash[SETTINGS_KEY][name] = settings
+    cells = [(r, c) for r in range(settings.grid) for c in range(settings.grid)]
+    metafunc.parametrize(
+        "pbs_cell", cells, ids=[f"r{r}c{c}" for r, c in cells], indirect=True, scope="function"
+    )
+
+
+def _test_key(item: pytest.Item) -> str:
+    definition = f"{item.parent.nodeid}::{getattr(item, 'originalname', item.name)}"  # type: ignore[union-attr]
+    callspec = getattr(item, "callspec", None)
+    rest = _CELL_ID.sub("", callspec.id).strip("-") if callspec is not None else ""
+    return f"{definition}[{rest}]" if rest else definition
+
+
+@pytest.fixture
+def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
+    """The grid cell this item of a pbs-marked test covers (see :class:`pytest_pbs.PbsCell`)."""
+    item = request.node
+    if not hasattr(request, "param"):
+        raise pytest.UsageError(
+            f"{_ERROR_PREFIX} the pbs_cell fixture of {item.nodeid} needs @pytest.mark.pbs(...)"
+        )
+    definition = f"{item.parent.nodeid}::{item.originalname}"
+    settings = request.config.stash[SETTINGS_KEY][definition]
+    row, col = request.param
+    cell = PbsCell(row, col, settings, _test_key(item))
+    item.stash[CELL_KEY] = cell
+    return cell
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Any:
+    report = yield
+    cell = item.stash.get(CELL_KEY, None)
+    if cell is not None and report.when == "call":
+        # A plain attribute survives xdist's report serialisation.
+        report.pbs_cell = cell.payload()
+    return report
+
+
+class _Controller:
+    """Hooks of the process that sees every report: the only process without xdist, else the
+    xdist controller. It gathers the payloads and applies the verdict."""
+
+    def __init__(self, config: pytest.Config) -> None:
+        self.config = config
+        self.state = config.stash[SESSION_KEY]
+
+    @pytest.hookimpl
+    def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
+        payload = getattr(report, "pbs_cell", None)
+        if payload is not None and report.when == "call":
+            self.state.add(payload)
+
+    @pytest.hookimpl
+    def pytest_collectreport(self, report: pytest.CollectReport) -> None:
+        if report.failed and _ERROR_PREFIX in str(report.longrepr):
+            self.state.usage_errors.append(str(report.longrepr))
+
+    @pytest.hookimpl
+    def pytest_sessionfinish(self, session: pytest.Session, exitstatus: int) -> None:
+        config = self.config
+        report_option = config.getoption("pbs_report") or config.getini("pbs_report")
+        report_dir = Path(report_option) if report_option else None
+        command = "pytest " + " ".join(shlex.quote(a) for a in config.invocation_params.args)
+        results = self.state.finish(report_dir, command)
+        if self.state.usage_errors:
+            session.exitstatus = pytest.ExitCode.USAGE_ERROR
+        elif any(not r.verdict.passed for r in results) and session.exitstatus == 0:
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+    @pytest.hookimpl
+    def pytest_terminal_summary(self, terminalreporter: Any) -> None:
+        from pytest_pbs.report.terminal import format_summary
+
+        state = self.state
+        if not state.results and not state.usage_errors:
+            return
+        terminalreporter.write_sep("=", "positional blind spots")
+        for error in state.usage_errors:
+            terminalreporter.write_line(error, red=True)
+        for result in state.results:
+            reproduce = f"pytest {shlex.quote(result.key)} --pbs-seed={result.settings.seed}"
+            text = format_summary(result.key, result.analysis, result.verdict, reproduce)
+            for line in text.splitlines():
+                terminalreporter.write_line(line)
+            for path in result.files:
+                terminalreporter.write_line(f"  wrote {path}")
+        failed = [r for r in state.results if not r.verdict.passed]
+        if failed:
+            terminalreporter.write_line(
+                f"pytest-pbs: {len(failed)} of {len(state.results)} pbs test(s) FAILED the gate "
+                "(exit code 1)",
+                red=True,
+                bold=True,
+            )
+        elif state.results:
+            terminalreporter.write_line(
+                f"pytest-pbs: {len(state.results)} pbs test(s) passed the gate", green=True
+            )

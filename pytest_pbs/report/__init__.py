@@ -1,0 +1,1 @@
+"""Reports: JSON (METHOD section 6 schema) and the terminal summary."""

@@ -1,0 +1,125 @@
+"""The report JSON of METHOD section 6, written by ``analyze``, ``simulate`` and the plugin."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pytest_pbs.core.analysis import Analysis
+from pytest_pbs.core.verdict import Verdict
+
+REPORT_VERSION = 1
+
+
+def _round(value: float | None) -> float | None:
+    if value is None or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+def report_dict(
+    analysis: Analysis,
+    *,
+    verdict: Verdict | None = None,
+    meta: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The report of one run as a JSON-serialisable dict.
+
+    Top-level keys ``grid``, ``workspace``, ``n_rollouts``, ``fr``, ``morans_i``,
+    ``region_llr``, ``scan_p``, ``max_window``, ``selection``, ``cells`` and ``regions`` are the
+    contract of METHOD section 6; the rest extends it.
+
+    Parameters
+    ----------
+    analysis
+        The statistics.
+    verdict
+        The threshold verdict, when the run was gated.
+    meta
+        Extra top-level fields (test id, settings, scene, policy, ...).
+    """
+    scan = analysis.scan
+    report: dict[str, Any] = {
+        "version": REPORT_VERSION,
+        "grid": analysis.grid.n,
+        "workspace": list(analysis.grid.workspace.as_tuple()),
+        "n_rollouts": analysis.n_rollouts,
+        "failures": analysis.failures,
+        "n_errors": analysis.n_errors,
+        "fr": _round(analysis.fr),
+        "morans_i": _round(analysis.morans_i),
+        "region_llr": float(analysis.region_llr),
+        "scan_p": None if scan is None else float(scan.p_value),
+        "max_window": scan.max_window if scan is not None else None,
+        "selection": str(analysis.selection),
+        "seed": analysis.seed,
+        "note": analysis.note,
+        "scan": None
+        if scan is None
+        else {
+            "p_value": scan.p_value,
+            "max_llr": scan.max_llr,
+            "critical_llr": _round(scan.critical_llr),
+            "alpha": scan.alpha,
+            "permutations": scan.permutations,
+            "max_window": scan.max_window,
+            "windows": [
+                {
+                    "row": w.row,
+                    "col": w.col,
+                    "height": w.height,
+                    "width": w.width,
+                    "llr": w.llr,
+                    "p_value": w.p_value,
+                }
+                for w in scan.accepted
+            ],
+        },
+        "cells": [
+            {
+                "row": c.row,
+                "col": c.col,
+                "bounds": list(c.bounds),
+                "n": c.n,
+                "failures": c.failures,
+                "n_errors": c.n_errors,
+                "fr": c.fr,
+                "wilson": None if c.wilson is None else list(c.wilson),
+                "llr": c.llr,
+                "selected": c.selected,
+                "region": c.region,
+                "feasible": c.feasible,
+            }
+            for c in analysis.cells
+        ],
+        "regions": [
+            {
+                "id": r.id,
+                "cells": [[row, col] for row, col in r.cells],
+                "bounds": list(r.bounds),
+                "llr": r.llr,
+                "p_in": r.p_in,
+                "p_out": r.p_out,
+                "n_in": r.n_in,
+                "failures_in": r.failures_in,
+            }
+            for r in analysis.regions
+        ],
+    }
+    if verdict is not None:
+        report["verdict"] = {"passed": verdict.passed, "reasons": list(verdict.reasons)}
+    if meta:
+        report.update(meta)
+    return report
+
+
+def write_report(path: str | Path, report: Mapping[str, Any]) -> None:
+    """Write a report dict as indented JSON, atomically."""
+    file = Path(path)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    temporary = file.with_name(file.name + ".tmp")
+    temporary.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    temporary.replace(file)

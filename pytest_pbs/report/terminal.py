@@ -1,0 +1,88 @@
+"""Plain-text summary of a PBS run: numbers, regions, an ASCII heatmap, the verdict."""
+
+from __future__ import annotations
+
+from pytest_pbs.core.analysis import Analysis
+from pytest_pbs.core.verdict import Verdict
+
+
+def _fmt(value: float | None, spec: str = ".3f") -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def ascii_heatmap(analysis: Analysis) -> list[str]:
+    """Cell failure rates in percent, top row = largest y; selected cells in brackets.
+
+    ``--`` marks a cell without rollouts, ``xx`` a cell with no feasible placement.
+    """
+    n = analysis.grid.n
+    lines = ["      " + "".join(f" c{c:<3d}" for c in range(n))]
+    for row in reversed(range(n)):
+        parts = []
+        for col in range(n):
+            cell = analysis.cell(row, col)
+            if not cell.feasible:
+                text = " xx "
+            elif cell.fr is None:
+                text = " -- "
+            else:
+                pct = min(99, round(100 * cell.fr))
+                text = f"[{pct:2d}]" if cell.selected else f" {pct:2d} "
+            parts.append(text)
+        lines.append(f"  r{row:<2d} " + " ".join(parts))
+    lines.append("  (failure rate %, row 0 = smallest y; [..] = selected cell)")
+    return lines
+
+
+def format_summary(
+    title: str, analysis: Analysis, verdict: Verdict | None = None, reproduce: str | None = None
+) -> str:
+    """Human-readable summary of one run.
+
+    Parameters
+    ----------
+    title
+        Heading (test id or log file).
+    analysis
+        The statistics.
+    verdict
+        The gate's verdict, if any.
+    reproduce
+        A command line that reproduces the run.
+    """
+    scan = analysis.scan
+    lines = [f"{title}"]
+    lines.append(
+        f"  rollouts {analysis.n_rollouts} (failures {analysis.failures}, errors "
+        f"{analysis.n_errors})  FR {_fmt(analysis.fr)}  region LLR {analysis.region_llr:.3f}  "
+        f"Moran's I {_fmt(analysis.morans_i)}  scan p "
+        f"{'n/a' if scan is None else format(scan.p_value, '.4g')}"
+        + (
+            f" (max window {scan.max_window}x{scan.max_window}, {scan.permutations} perms)"
+            if scan is not None
+            else ""
+        )
+    )
+    lines.append(
+        f"  selection {analysis.selection}: {sum(c.selected for c in analysis.cells)} cells"
+    )
+    if analysis.note:
+        lines.append(f"  note: {analysis.note}")
+    for region in analysis.regions:
+        cells = " ".join(f"r{r}c{c}" for r, c in region.cells)
+        x0, x1, y0, y1 = region.bounds
+        lines.append(
+            f"  region {region.id}: cells {cells}  x [{x0:.3f}, {x1:.3f}] y [{y0:.3f}, {y1:.3f}]"
+            f"  LLR {region.llr:.3f}  p_in {region.p_in:.3f} vs p_out {region.p_out:.3f}"
+        )
+    if not analysis.regions:
+        lines.append("  no region selected")
+    lines.extend(ascii_heatmap(analysis))
+    if verdict is not None:
+        if verdict.passed:
+            lines.append("  verdict: PASS (no blind spot above the thresholds)")
+        else:
+            lines.append("  verdict: FAIL")
+            lines.extend(f"    - {reason}" for reason in verdict.reasons)
+    lines.append(f"  seed {analysis.seed}" + (f"; reproduce: {reproduce}" if reproduce else ""))
+    return "\n".join(lines)
