@@ -1,0 +1,76 @@
+"""Scenes: the :class:`Scene` protocol and a registry of backends, imported lazily.
+
+``load_scene("tabletop")`` (the native MuJoCo default) and ``load_scene("robosuite-lift")``
+import mujoco / robosuite only when called.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+from typing import Any
+
+from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
+from pytest_pbs.sim.base import (
+    Observation,
+    PlacementRejected,
+    Scene,
+    SimulationError,
+    image_key,
+    state_key,
+)
+
+__all__ = [
+    "SCENES",
+    "Observation",
+    "PlacementRejected",
+    "Scene",
+    "SimulationError",
+    "image_key",
+    "load_scene",
+    "state_key",
+]
+
+# Offscreen rendering needs a headless GL backend, chosen when mujoco is first imported; set the
+# default here too, so that importing this package before mujoco is enough.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+#: Registry: scene name -> (module, class name, third-party modules it needs).
+SCENES: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "tabletop": ("pytest_pbs.sim.tabletop", "TabletopScene", ("mujoco",)),
+    "robosuite-lift": (
+        "pytest_pbs.sim.robosuite_lift",
+        "RobosuiteLiftScene",
+        ("mujoco", "robosuite"),
+    ),
+}
+
+
+def load_scene(name: str, **kwargs: Any) -> Scene:
+    """Build the scene registered as ``name``.
+
+    Parameters
+    ----------
+    name
+        One of :data:`SCENES` (``"tabletop"``, ``"robosuite-lift"``).
+    **kwargs
+        Passed to the scene's constructor.
+
+    Raises
+    ------
+    PbsInputError
+        If ``name`` is not a registered scene.
+    PbsMissingExtraError
+        If the simulator the scene needs is not installed (extra ``sim``).
+    """
+    if name not in SCENES:
+        valid = ", ".join(sorted(SCENES))
+        raise PbsInputError(f"unknown scene {name!r}; valid scenes: {valid}")
+    module_name, class_name, needs = SCENES[name]
+    for dependency in needs:
+        if importlib.util.find_spec(dependency) is None:
+            raise PbsMissingExtraError(dependency, extra="sim")
+    module = importlib.import_module(module_name)
+    scene: Scene = getattr(module, class_name)(**kwargs)
+    return scene

@@ -1,0 +1,464 @@
+"""The native MuJoCo default scene: "put the red cube in the bowl", with a green look-alike cube.
+
+Layout, units and frames are documented in ``scenes/README.md``; the MJCF is
+``scenes/tabletop.xml``. World frame: z up, table top at ``z = 0``, metres.
+
+Action (4 floats): ``[x, y, z, grip]`` -- the absolute target of the grasp point (the point
+between the fingertips) in the world frame, metres, clipped to the gantry's range, and the
+gripper command in ``[-1, 1]`` (``-1`` fully open, ``+1`` fully closed; in between moves the
+finger targets linearly). Control runs at 20 Hz (25 physics steps of 2 ms).
+
+State (4 floats, ``float32``): grasp point ``x, y, z`` (metres) and the finger gap (metres,
+0 closed .. 0.09 open). Proprioception only: the policy must find the cube in the camera image.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import atexit
+import math
+import time
+import weakref
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Self
+
+import mujoco
+import numpy as np
+
+from pytest_pbs.core.workspace import Workspace
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.policies.base import Observation, Policy
+from pytest_pbs.sim.base import (
+    STATE_KEY,
+    TASK_KEY,
+    PlacementRejected,
+    SimulationError,
+    image_key,
+    top_view_pixels,
+)
+
+__all__ = ["TabletopLayout", "TabletopScene", "default_scene_path"]
+
+#: Environment variable naming a folder that holds ``tabletop.xml`` (overrides the default).
+SCENES_DIR_ENV = "PBS_SCENES_DIR"
+
+
+def default_scene_path() -> Path:
+    """Path of ``tabletop.xml``: ``$PBS_SCENES_DIR`` if set, else the repository's ``scenes/``."""
+    override = os.environ.get(SCENES_DIR_ENV)
+    if override:
+        return Path(override) / "tabletop.xml"
+    return Path(__file__).resolve().parents[2] / "scenes" / "tabletop.xml"
+
+
+@dataclass(frozen=True)
+class TabletopLayout:
+    """Fixed geometry of the tabletop scene (world frame, metres); must match the MJCF.
+
+    Attributes
+    ----------
+    target_xy : tuple of float
+        Nominal centre of the red target cube; each reset jitters it by up to
+        ``target_jitter`` along x and y.
+    bowl_xy : tuple of float
+        Nominal centre of the bowl; jittered by up to ``bowl_jitter``.
+    home_xyz : tuple of float
+        Nominal start of the grasp point; jittered by up to ``home_jitter``.
+    cube_half : float
+        Half edge of the target and distractor cubes.
+    bowl_outer_half, bowl_inner_half : float
+        Half sides of the bowl's outer footprint and of its inner floor.
+    base_xy, base_radius : float
+        Centre and radius of the robot base column.
+    margin : float
+        Clearance added to every exclusion zone.
+    """
+
+    target_xy: tuple[float, float] = (0.0, -0.12)
+    bowl_xy: tuple[float, float] = (0.0, 0.14)
+    home_xyz: tuple[float, float, float] = (-0.12, 0.0, 0.20)
+    target_jitter: float = 0.02
+    bowl_jitter: float = 0.01
+    home_jitter: float = 0.02
+    cube_half: float = 0.02
+    bowl_outer_half: float = 0.063
+    bowl_inner_half: float = 0.055
+    base_xy: tuple[float, float] = (-0.36, 0.0)
+    base_radius: float = 0.06
+    margin: float = 0.005
+
+
+#: Distractor workspace Omega (world frame, metres).
+WORKSPACE = Workspace(xmin=-0.26, xmax=0.20, ymin=-0.26, ymax=0.26)
+
+#: Physics steps per control step (timestep 2 ms -> 20 Hz control).
+SUBSTEPS = 25
+#: Settling time after placing objects, in physics steps (0.1 s).
+SETTLE_STEPS = 50
+#: How far (metres) a settled distractor may drift before the placement is rejected.
+SETTLE_TOLERANCE = 0.003
+#: Finger joint travel (metres): 0 closed, this value fully open (per finger).
+FINGER_OPEN = 0.045
+#: Where a removed distractor is parked (on a plate behind the front camera).
+PARKING_XY = (2.0, 0.0)
+
+
+_LIVE_SCENES: weakref.WeakSet[TabletopScene] = weakref.WeakSet()
+_EXIT_HOOK: list[bool] = []
+
+
+def _close_live_scenes() -> None:
+    # Free GL contexts while EGL still works (otherwise Renderer.__del__ is noisy at exit).
+    for scene in list(_LIVE_SCENES):
+        scene.close()
+
+
+def _new_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    renderer = mujoco.Renderer(model, height, width)
+    if not _EXIT_HOOK:
+        # mujoco's EGL backend registers eglTerminate at its first context; atexit runs hooks
+        # last-in first-out, so ours, registered after it, closes the renderers first.
+        atexit.register(_close_live_scenes)
+        _EXIT_HOOK.append(True)
+    return renderer
+
+
+class TabletopScene:
+    """Native MuJoCo tabletop: pick the red cube and put it in the bowl (see module docstring).
+
+    Parameters
+    ----------
+    cameras
+        Cameras rendered into each observation; ``"front"`` (default) and/or ``"wrist"``.
+    image_size
+        Side of the square camera images in pixels (84 or 96 are typical).
+    horizon
+        Default maximum number of control steps per rollout.
+    layout
+        Scene geometry; the default matches ``scenes/tabletop.xml``.
+    xml_path
+        MJCF file; default :func:`default_scene_path`.
+    """
+
+    name = "tabletop"
+    instruction = "put the red cube in the bowl"
+    workspace = WORKSPACE
+    action_dim = 4
+    control_hz = 20.0
+
+    def __init__(
+        self,
+        cameras: tuple[str, ...] | list[str] = ("front",),
+        image_size: int = 84,
+        horizon: int = 120,
+        layout: TabletopLayout | None = None,
+        xml_path: str | os.PathLike[str] | None = None,
+    ) -> None:
+        self.layout = layout if layout is not None else TabletopLayout()
+        self.horizon = int(horizon)
+        self.camera_names = tuple(cameras)
+        self.image_size = int(image_size)
+        path = Path(xml_path) if xml_path is not None else default_scene_path()
+        if not path.is_file():
+            raise PbsInputError(
+                f"scene file {path} not found; set ${SCENES_DIR_ENV} to the folder holding "
+                "tabletop.xml"
+            )
+        self.model = mujoco.MjModel.from_xml_path(str(path))
+        self.data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)
+        for camera in self.camera_names:
+            if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+                raise PbsInputError(
+                    f"unknown camera {camera!r} for scene 'tabletop'; valid: front, wrist"
+                )
+        self._renderer: mujoco.Renderer | None = None
+        self._top_renderers: dict[int, mujoco.Renderer] = {}
+        self.render_time_total = 0.0
+        self._seed = 0
+
+        m = self.model
+        self._target_qadr = int(m.jnt_qposadr[m.joint("target").id])
+        self._target_vadr = int(m.jnt_dofadr[m.joint("target").id])
+        self._distractor_qadr = int(m.jnt_qposadr[m.joint("distractor").id])
+        self._distractor_vadr = int(m.jnt_dofadr[m.joint("distractor").id])
+        self._hand_qadr = [
+            int(m.jnt_qposadr[m.joint(n).id]) for n in ("hand_x", "hand_y", "hand_z")
+        ]
+        self._finger_qadr = [
+            int(m.jnt_qposadr[m.joint(n).id]) for n in ("finger_left", "finger_right")
+        ]
+        self._hand_ctrl_low = m.actuator_ctrlrange[:3, 0].copy()
+        self._hand_ctrl_high = m.actuator_ctrlrange[:3, 1].copy()
+        self._bowl_mocap = int(m.body_mocapid[m.body("bowl").id])
+        self._finger_geoms = {m.geom("finger_left").id, m.geom("finger_right").id}
+        self._target_geom = m.geom("target").id
+        self._distractor_present = True
+        _LIVE_SCENES.add(self)
+
+    # ------------------------------------------------------------------ placement
+    def is_feasible(self, x: float, y: float) -> bool:
+        """Whether the distractor may be placed at ``(x, y)``.
+
+        Inside the workspace, clear of the target cube's start footprint (jitter included),
+        of the bowl and of the robot base, and it stays put when settled (0.1 s of physics in a
+        scratch state). Deterministic and independent of any seed.
+        """
+        if not (math.isfinite(x) and math.isfinite(y)) or not self.workspace.contains(x, y):
+            return False
+        if not self._clear_of_fixtures(x, y):
+            return False
+        lay = self.layout
+        self._place(
+            self._scratch,
+            target_xy=lay.target_xy,
+            bowl_xy=lay.bowl_xy,
+            home=lay.home_xyz,
+            distractor_xy=(x, y),
+        )
+        return self._settle_error(self._scratch, (x, y)) is None
+
+    def _clear_of_fixtures(self, x: float, y: float) -> bool:
+        lay = self.layout
+        half = lay.cube_half
+        reach = 2 * half + lay.target_jitter + lay.margin
+        tx, ty = lay.target_xy
+        if abs(x - tx) < reach and abs(y - ty) < reach:
+            return False
+        reach = lay.bowl_outer_half + half + lay.bowl_jitter + lay.margin
+        bx, by = lay.bowl_xy
+        if abs(x - bx) < reach and abs(y - by) < reach:
+            return False
+        cx, cy = lay.base_xy
+        return math.hypot(x - cx, y - cy) >= lay.base_radius + half * math.sqrt(2) + lay.margin
+
+    def _place(
+        self,
+        data: mujoco.MjData,
+        target_xy: tuple[float, float],
+        bowl_xy: tuple[float, float],
+        home: tuple[float, float, float],
+        distractor_xy: tuple[float, float] | None,
+    ) -> None:
+        m = self.model
+        mujoco.mj_resetData(m, data)
+        half = self.layout.cube_half
+        z = half + 0.0005
+        data.qpos[self._target_qadr : self._target_qadr + 7] = [*target_xy, z, 1, 0, 0, 0]
+        dxy = PARKING_XY if distractor_xy is None else distractor_xy
+        data.qpos[self._distractor_qadr : self._distractor_qadr + 7] = [*dxy, z, 1, 0, 0, 0]
+        data.mocap_pos[self._bowl_mocap] = [*bowl_xy, 0.0]
+        for adr, value in zip(self._hand_qadr, home, strict=True):
+            data.qpos[adr] = value
+        for adr in self._finger_qadr:
+            data.qpos[adr] = FINGER_OPEN
+        data.ctrl[:3] = home
+        data.ctrl[3:5] = FINGER_OPEN
+        mujoco.mj_forward(m, data)
+        mujoco.mj_step(m, data, nstep=SETTLE_STEPS)
+
+    def _settle_error(self, data: mujoco.MjData, xy: tuple[float, float]) -> str | None:
+        pos = data.qpos[self._distractor_qadr : self._distractor_qadr + 3]
+        drift = math.hypot(pos[0] - xy[0], pos[1] - xy[1])
+        dz = abs(pos[2] - self.layout.cube_half)
+        if drift > SETTLE_TOLERANCE or dz > SETTLE_TOLERANCE:
+            return (
+                f"distractor placed at ({xy[0]:.4f}, {xy[1]:.4f}) did not stay put: "
+                f"it moved {drift * 1000:.1f} mm sideways and {dz * 1000:.1f} mm in height "
+                "while settling"
+            )
+        return None
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, distractor_xy: tuple[float, float] | None, seed: int) -> Observation:
+        """Start an episode with the distractor at ``distractor_xy`` (``None``: removed).
+
+        The seed jitters the target cube (up to ``layout.target_jitter``), the bowl and the
+        gripper's start; the distractor goes exactly where asked.
+
+        Raises
+        ------
+        PlacementRejected
+            If the distractor (or the target) moved while settling.
+        """
+        lay = self.layout
+        self._seed = int(seed)
+        rng = np.random.default_rng(self._seed)
+        target = tuple(
+            np.asarray(lay.target_xy) + rng.uniform(-lay.target_jitter, lay.target_jitter, 2)
+        )
+        bowl = tuple(np.asarray(lay.bowl_xy) + rng.uniform(-lay.bowl_jitter, lay.bowl_jitter, 2))
+        home = tuple(np.asarray(lay.home_xyz) + rng.uniform(-lay.home_jitter, lay.home_jitter, 3))
+        if distractor_xy is not None:
+            dx, dy = float(distractor_xy[0]), float(distractor_xy[1])
+            if not (math.isfinite(dx) and math.isfinite(dy)):
+                raise PbsInputError(f"distractor position {distractor_xy!r} is not finite")
+            distractor: tuple[float, float] | None = (dx, dy)
+        else:
+            distractor = None
+        self._distractor_present = distractor is not None
+        self._place(
+            self.data,
+            target_xy=(float(target[0]), float(target[1])),
+            bowl_xy=(float(bowl[0]), float(bowl[1])),
+            home=(float(home[0]), float(home[1]), float(home[2])),
+            distractor_xy=distractor,
+        )
+        if distractor is not None:
+            problem = self._settle_error(self.data, distractor)
+            if problem is not None:
+                raise PlacementRejected(problem)
+        tpos = self.data.qpos[self._target_qadr : self._target_qadr + 2]
+        if math.hypot(tpos[0] - target[0], tpos[1] - target[1]) > SETTLE_TOLERANCE:
+            raise PlacementRejected(
+                f"target cube was pushed while settling (distractor at {distractor_xy!r})"
+            )
+        self.data.time = 0.0
+        return self._observation()
+
+    def step(self, action: np.ndarray) -> tuple[Observation, bool]:
+        """Apply ``[x, y, z, grip]`` for one control step (50 ms); see the module docstring.
+
+        Returns
+        -------
+        observation, done
+            ``done`` is true once the task succeeded or the target cube fell off the table.
+
+        Raises
+        ------
+        PbsInputError
+            If the action has the wrong shape.
+        SimulationError
+            If the action is not finite or the physics became unstable.
+        """
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (4,):
+            raise PbsInputError(f"tabletop expects a 4-d action [x, y, z, grip], got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise SimulationError(f"non-finite action {a.tolist()}")
+        d = self.data
+        d.ctrl[:3] = np.clip(a[:3], self._hand_ctrl_low, self._hand_ctrl_high)
+        grip = min(max(a[3], -1.0), 1.0)
+        d.ctrl[3:5] = FINGER_OPEN * (1.0 - grip) / 2.0
+        mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
+        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or not np.all(
+            np.isfinite(d.qpos)
+        ):
+            raise SimulationError("physics became unstable (non-finite state)")
+        obs = self._observation()
+        tz = d.qpos[self._target_qadr + 2]
+        done = self.success() or tz < -0.05
+        return obs, bool(done)
+
+    def success(self) -> bool:
+        """Red cube resting inside the bowl's footprint, released (no finger touching it)."""
+        d = self.data
+        pos = d.qpos[self._target_qadr : self._target_qadr + 3]
+        bowl = d.mocap_pos[self._bowl_mocap]
+        limit = self.layout.bowl_inner_half - 0.01
+        if abs(pos[0] - bowl[0]) > limit or abs(pos[1] - bowl[1]) > limit:
+            return False
+        if pos[2] > 0.008 + 2 * self.layout.cube_half:
+            return False
+        if np.linalg.norm(d.qvel[self._target_vadr : self._target_vadr + 3]) > 0.05:
+            return False
+        for i in range(d.ncon):
+            c = d.contact[i]
+            pair = (int(c.geom1), int(c.geom2))
+            if self._target_geom in pair and (
+                pair[0] in self._finger_geoms or pair[1] in self._finger_geoms
+            ):
+                return False
+        return True
+
+    # ------------------------------------------------------------------ observations
+    def _state(self) -> np.ndarray:
+        q = self.data.qpos
+        gap = q[self._finger_qadr[0]] + q[self._finger_qadr[1]]
+        return np.array(
+            [q[self._hand_qadr[0]], q[self._hand_qadr[1]], q[self._hand_qadr[2]], gap],
+            dtype=np.float32,
+        )
+
+    def _observation(self) -> Observation:
+        obs: Observation = {STATE_KEY: self._state(), TASK_KEY: self.instruction}
+        if self.camera_names:
+            t0 = time.perf_counter()
+            if self._renderer is None:
+                self._renderer = _new_renderer(self.model, self.image_size, self.image_size)
+            for camera in self.camera_names:
+                self._renderer.update_scene(self.data, camera=camera)
+                obs[image_key(camera)] = self._renderer.render()
+            self.render_time_total += time.perf_counter() - t0
+        return obs
+
+    def top_view(self, size: int = 512) -> np.ndarray:
+        """Orthographic image from straight above, ``size x size x 3`` ``uint8``.
+
+        Image right is +x, image up is +y; covers :meth:`top_view_extent` (the whole table).
+        """
+        size = int(size)
+        if not 1 <= size <= 1024:
+            raise PbsInputError(f"top view size must be in 1..1024 pixels, got {size}")
+        renderer = self._top_renderers.get(size)
+        if renderer is None:
+            renderer = _new_renderer(self.model, size, size)
+            self._top_renderers[size] = renderer
+        renderer.update_scene(self.data, camera="top")
+        return renderer.render()
+
+    def top_view_extent(self) -> tuple[float, float, float, float]:
+        """World rectangle ``(xmin, xmax, ymin, ymax)`` the top view covers."""
+        cam = self.model.camera("top")
+        half = float(self.model.cam_fovy[cam.id]) / 2.0
+        cx, cy = float(self.model.cam_pos[cam.id][0]), float(self.model.cam_pos[cam.id][1])
+        return (cx - half, cx + half, cy - half, cy + half)
+
+    def world_to_top_view_pixels(self, x: float, y: float, size: int = 512) -> tuple[float, float]:
+        """Pixel ``(column, row)`` of world point ``(x, y)`` in :meth:`top_view` of ``size``."""
+        return top_view_pixels(self.top_view_extent(), x, y, size)
+
+    # ------------------------------------------------------------------ privileged state
+    def target_position(self) -> np.ndarray:
+        """True world position of the target cube's centre (privileged; for the expert)."""
+        return self.data.qpos[self._target_qadr : self._target_qadr + 3].copy()
+
+    def distractor_position(self) -> np.ndarray | None:
+        """True world position of the distractor, ``None`` if removed (for tests, not experts)."""
+        if not self._distractor_present:
+            return None
+        return self.data.qpos[self._distractor_qadr : self._distractor_qadr + 3].copy()
+
+    def bowl_position(self) -> np.ndarray:
+        """World position of the bowl's centre at table height (privileged; for the expert)."""
+        return self.data.mocap_pos[self._bowl_mocap].copy()
+
+    def physics_state(self) -> np.ndarray:
+        """Full physics state (time, qpos, qvel, act) as one array, for determinism checks."""
+        d = self.data
+        return np.concatenate([[d.time], d.qpos, d.qvel, d.act])
+
+    def expert(self) -> Policy:
+        """A fresh scripted expert (reads the true cube position, never the distractor's)."""
+        from pytest_pbs.sim.expert import TabletopExpert
+
+        return TabletopExpert(self)
+
+    def close(self) -> None:
+        """Release the renderers (their GL contexts)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        for renderer in self._top_renderers.values():
+            renderer.close()
+        self._top_renderers.clear()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

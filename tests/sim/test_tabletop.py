@@ -1,0 +1,191 @@
+"""The native tabletop scene: interface, determinism, placement, feasibility, expert."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pytest_pbs.core.seeding import sample_position
+from pytest_pbs.core.workspace import Grid
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.rollout import run_rollout
+from pytest_pbs.sim import PlacementRejected, Scene, load_scene
+
+pytestmark = pytest.mark.sim
+
+#: Distractor placements far from the target, the bowl and the gripper's path.
+CLEAN_SPOTS = [(0.15, 0.22), (0.15, -0.24), (-0.22, -0.22), (-0.22, 0.22), (0.17, 0.0)]
+
+
+def _drive(scene, policy, xy, seed: int, steps: int) -> np.ndarray:
+    obs = scene.reset(xy, seed)
+    policy.reset()
+    for _ in range(steps):
+        obs, _done = scene.step(policy.select_action(obs))
+    return scene.physics_state()
+
+
+def test_scene_satisfies_protocol(tabletop) -> None:
+    assert isinstance(tabletop, Scene)
+    assert tabletop.instruction == "put the red cube in the bowl"
+    obs = tabletop.reset((0.15, 0.2), seed=3)
+    state = obs["observation.state"]
+    assert state.dtype == np.float32 and state.shape == (4,)
+    image = obs["observation.images.front"]
+    assert image.dtype == np.uint8 and image.shape == (84, 84, 3)
+    assert obs["task"] == tabletop.instruction
+    obs, done = tabletop.step(np.array([*state[:3], -1.0]))
+    assert not done
+    assert set(obs) == {"observation.state", "observation.images.front", "task"}
+
+
+def test_unknown_scene_names_the_valid_ones() -> None:
+    with pytest.raises(PbsInputError, match="tabletop"):
+        load_scene("nope")
+
+
+def test_same_seed_same_state_twice(tabletop) -> None:
+    expert = tabletop.expert()
+    first = _drive(tabletop, expert, (0.12, 0.05), seed=11, steps=30)
+    second = _drive(tabletop, expert, (0.12, 0.05), seed=11, steps=30)
+    np.testing.assert_array_equal(first, second)
+    other = _drive(tabletop, expert, (0.12, 0.05), seed=12, steps=30)
+    assert not np.array_equal(first, other)
+
+
+def test_two_scene_instances_agree() -> None:
+    pytest.importorskip("mujoco")  # after pytest_pbs.sim: MUJOCO_GL set
+    a, b = load_scene("tabletop"), load_scene("tabletop")
+    try:
+        sa = _drive(a, a.expert(), (-0.1, 0.2), seed=5, steps=25)
+        sb = _drive(b, b.expert(), (-0.1, 0.2), seed=5, steps=25)
+        np.testing.assert_array_equal(sa, sb)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_feasibility_excludes_fixtures(tabletop) -> None:
+    lay = tabletop.layout
+    assert not tabletop.is_feasible(*lay.target_xy)
+    assert not tabletop.is_feasible(lay.target_xy[0] + 0.05, lay.target_xy[1])
+    assert not tabletop.is_feasible(*lay.bowl_xy)
+    assert not tabletop.is_feasible(9.0, 9.0)
+    assert not tabletop.is_feasible(float("nan"), 0.0)
+    # right next to the target (beyond the jitter margin) is allowed: blind spots live there
+    assert tabletop.is_feasible(lay.target_xy[0] + 0.07, lay.target_xy[1])
+    assert tabletop.is_feasible(0.1, 0.0)
+    # deterministic
+    assert [tabletop.is_feasible(0.1, 0.0) for _ in range(3)] == [True] * 3
+
+
+def test_placement_stays_in_its_cell(tabletop) -> None:
+    grid = Grid(tabletop.workspace, 7)
+    for row, col in [(0, 0), (3, 4), (6, 6), (2, 3), (5, 1)]:
+        for k in range(2):
+            pos = sample_position(grid, row, col, k, run_seed=1, feasible=tabletop.is_feasible)
+            if pos is None:
+                continue
+            tabletop.reset((pos.x, pos.y), pos.seed)
+            settled = tabletop.distractor_position()
+            assert settled is not None
+            assert grid.cell_of(settled[0], settled[1]) == (row, col)
+            assert abs(settled[0] - pos.x) < 0.003 and abs(settled[1] - pos.y) < 0.003
+            assert abs(settled[2] - 0.02) < 0.003
+
+
+def test_only_cells_under_the_bowl_are_infeasible_on_default_grid(tabletop) -> None:
+    grid = Grid(tabletop.workspace, 7)
+    missing = [
+        cell
+        for cell in grid.cells()
+        if sample_position(grid, *cell, 0, run_seed=0, feasible=tabletop.is_feasible) is None
+    ]
+    bx, by = tabletop.layout.bowl_xy
+    assert len(missing) <= 2
+    for cell in missing:
+        x0, x1, y0, y1 = grid.cell_bounds(*cell)
+        assert x0 > bx - 0.1 and x1 < bx + 0.1 and y0 > by - 0.1 and y1 < by + 0.1
+
+
+def test_overlapping_placement_is_rejected(tabletop) -> None:
+    target = tabletop.layout.target_xy
+    with pytest.raises(PlacementRejected):
+        tabletop.reset(target, seed=0)
+
+
+def test_removed_distractor(tabletop) -> None:
+    obs = tabletop.reset(None, seed=1)
+    assert tabletop.distractor_position() is None
+    assert obs["observation.images.front"].shape == (84, 84, 3)
+    result = run_rollout(tabletop, tabletop.expert(), None, seed=1)
+    assert result.success and result.error is None
+
+
+def test_top_view_and_pixel_mapping(tabletop) -> None:
+    tabletop.reset((0.15, 0.2), seed=0)
+    image = tabletop.top_view(256)
+    assert image.shape == (256, 256, 3) and image.dtype == np.uint8
+    xmin, xmax, ymin, ymax = tabletop.top_view_extent()
+    assert tabletop.world_to_top_view_pixels(xmin, ymax, 256) == pytest.approx((0.0, 0.0))
+    assert tabletop.world_to_top_view_pixels(xmax, ymin, 256) == pytest.approx((256.0, 256.0))
+    # the green distractor is where the mapping says it is
+    col, row = tabletop.world_to_top_view_pixels(0.15, 0.2, 256)
+    r, g, b = image[int(row), int(col)].astype(int)
+    assert g > 120 and r < 80 and b < 80
+
+
+def test_wrist_camera_optional() -> None:
+    pytest.importorskip("mujoco")  # after pytest_pbs.sim: MUJOCO_GL set
+    scene = load_scene("tabletop", cameras=("front", "wrist"), image_size=96)
+    try:
+        obs = scene.reset((0.15, 0.2), seed=0)
+        assert obs["observation.images.wrist"].shape == (96, 96, 3)
+        assert obs["observation.images.front"].shape == (96, 96, 3)
+    finally:
+        scene.close()
+
+
+def test_bad_action_is_an_error(tabletop) -> None:
+    tabletop.reset((0.15, 0.2), seed=0)
+    with pytest.raises(PbsInputError):
+        tabletop.step(np.zeros(3))
+
+
+def test_expert_succeeds_on_clean_placements_fast(tabletop) -> None:
+    expert = tabletop.expert()
+    results = [
+        run_rollout(tabletop, expert, CLEAN_SPOTS[seed % len(CLEAN_SPOTS)], seed=seed)
+        for seed in range(20)
+    ]
+    assert all(r.error is None for r in results), [r.error for r in results]
+    assert sum(r.success for r in results) >= 19
+
+
+@pytest.mark.slow
+def test_expert_success_rate_200_seeds(tabletop) -> None:
+    expert = tabletop.expert()
+    rng = np.random.default_rng(0)
+    results = []
+    for seed in range(200):
+        xy = CLEAN_SPOTS[int(rng.integers(len(CLEAN_SPOTS)))]
+        results.append(run_rollout(tabletop, expert, xy, seed=1000 + seed))
+    errors = [r.error for r in results if r.error]
+    assert errors == []
+    rate = sum(r.success for r in results) / len(results)
+    assert rate >= 0.95, rate
+
+
+@pytest.mark.slow
+def test_expert_over_random_feasible_placements_is_recorded(tabletop) -> None:
+    """Over the whole workspace the expert may fail where the distractor blocks it; no errors."""
+    grid = Grid(tabletop.workspace, 7)
+    expert = tabletop.expert()
+    results = []
+    for row, col in grid.cells():
+        pos = sample_position(grid, row, col, 0, run_seed=7, feasible=tabletop.is_feasible)
+        if pos is None:  # the cells under the bowl
+            continue
+        results.append(run_rollout(tabletop, expert, pos))
+    assert all(r.error is None for r in results), [r.error for r in results]
+    assert sum(r.success for r in results) >= 0.8 * len(results)
