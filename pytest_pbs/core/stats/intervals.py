@@ -26,4 +26,5 @@ def wilson_interval(failures: int, n: int, confidence: float = 0.95) -> tuple[fl
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # Rounding must not push the bounds past the estimate: exactly 0 at k = 0, 1 at k = n.
+    return (max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half)))
