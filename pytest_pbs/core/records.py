@@ -90,9 +90,13 @@ class RolloutRecord:
             value = obj[key]
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise PbsInputError(f"{where}: field {key!r} must be a number, got {value!r}")
-            if not math.isfinite(value):
+            try:
+                number = float(value)
+            except OverflowError:  # a JSON integer too large for a float
+                number = math.inf
+            if not math.isfinite(number):
                 raise PbsInputError(f"{where}: field {key!r} is {value!r}, not a finite number")
-            coords.append(float(value))
+            coords.append(number)
         failed = obj["failed"]
         if isinstance(failed, int) and not isinstance(failed, bool) and failed in (0, 1):
             failed = bool(failed)
