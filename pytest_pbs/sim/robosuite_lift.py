@@ -205,6 +205,12 @@ class RobosuiteLiftScene:
             dx, dy = float(distractor_xy[0]), float(distractor_xy[1])
             if not (math.isfinite(dx) and math.isfinite(dy)):
                 raise PbsInputError(f"distractor position {distractor_xy!r} is not finite")
+            reach = float(self.env.cube.size[0]) + DISTRACTOR_HALF
+            if abs(dx - cube_xy[0]) < reach and abs(dy - cube_xy[1]) < reach:
+                raise PlacementRejected(
+                    f"distractor at ({dx:.4f}, {dy:.4f}) overlaps the cube at "
+                    f"({cube_xy[0]:.4f}, {cube_xy[1]:.4f})"
+                )
             place = np.array([dx, dy, TABLE_Z + DISTRACTOR_HALF + 0.0005, 1, 0, 0, 0])
             self._distractor_present = True
         sim.data.set_joint_qpos(self._distractor_joint, place)
@@ -217,6 +223,11 @@ class RobosuiteLiftScene:
             problem = self._settle_error(pos, (place[0], place[1]))
             if problem is not None:
                 raise PlacementRejected(problem)
+        cube_now = sim.data.get_joint_qpos(self.env.cube.joints[0])[:2]
+        if math.hypot(cube_now[0] - cube_xy[0], cube_now[1] - cube_xy[1]) > SETTLE_TOLERANCE:
+            raise PlacementRejected(
+                f"the cube was pushed while settling (distractor at {distractor_xy!r})"
+            )
         return self._observation()
 
     def step(self, action: np.ndarray) -> tuple[Observation, bool]:

@@ -1,4 +1,4 @@
-"""Fixtures for simulator tests; registers the ``sim`` and ``slow`` markers if pyproject lacks them."""
+"""Simulator-test fixtures; registers the ``sim`` and ``slow`` markers (pyproject may not)."""
 
 from __future__ import annotations
 
