@@ -1,0 +1,209 @@
+"""The ``mixture`` selection: a two-class binomial mixture over cells, gated by a scan test.
+
+Beyond the paper. Every cell is either *background* (failure rate ``p0``) or *blind spot*
+(``p1 > p0``), the blind-spot class with prior weight ``pi <= 1/2``. The model is fitted to the
+per-cell counts by EM from several starts (the top 1, 2, 4, ... cells by rate as the initial
+blind spot), keeping the fit of highest marginal likelihood. A cell is selected when its
+posterior probability of the blind-spot class exceeds 1/2, so the number of selected cells
+adapts to the data, unlike ``top:M``.
+
+A mixture always finds *some* second class, so the selection is gated: nothing is selected
+unless the window scan of METHOD section 3 (windows up to ``max_window x max_window`` cells,
+label permutations with positions fixed) finds an elevated window at level ``alpha``. (A gate
+on the largest LLR over *all* cell sets was tried first: its permutation maxima are inflated
+by the noise tail, and it missed a one-cell blind spot at p = 0.8 in 4 of 12 repeats.)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.special import expit
+
+from pytest_pbs.core.stats.llr import scan_llr
+from pytest_pbs.core.stats.selection import window_scan
+
+BoolGrid = npt.NDArray[np.bool_]
+FloatArray = npt.NDArray[np.float64]
+
+_EPS = 1e-6
+_EM_ITERATIONS = 60
+
+
+@dataclass(frozen=True)
+class MixtureFit:
+    """A fitted two-class binomial mixture over cells.
+
+    Attributes
+    ----------
+    posterior : numpy.ndarray
+        Per-cell posterior probability of the blind-spot class (0 for cells without rollouts).
+    p0, p1 : float
+        Background and blind-spot failure rates (``p1 > p0``).
+    weight : float
+        Prior weight ``pi`` of the blind-spot class.
+    log_likelihood : float
+        Marginal log-likelihood of the counts (binomial coefficients omitted).
+    """
+
+    posterior: FloatArray
+    p0: float
+    p1: float
+    weight: float
+    log_likelihood: float
+
+
+@dataclass(frozen=True)
+class MixtureResult:
+    """Outcome of the ``mixture`` selection.
+
+    Attributes
+    ----------
+    selected : numpy.ndarray
+        Boolean ``N x N`` selection (empty when the gate did not pass).
+    fit : MixtureFit or None
+        The mixture; ``None`` without rollouts or without any rate contrast.
+    scan_llr : float
+        Largest window LLR (the gate's statistic).
+    p_value : float
+        The window scan's permutation p-value (1.0 when not computed).
+    """
+
+    selected: BoolGrid
+    fit: MixtureFit | None
+    scan_llr: float
+    p_value: float
+
+
+def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | None:
+    """Fit the two-class mixture by EM from several starts; ``None`` if nothing to fit.
+
+    Starts: the top ``1, 2, 4, ...`` (up to half of the cells with rollouts) cells by observed
+    rate as the initial blind-spot class. All starts run the same fixed number of EM steps
+    side by side, with ``pi`` clipped to ``[1 / (2 m), 1/2]`` (``m`` cells with rollouts); the
+    fit of highest marginal likelihood with ``p1 > p0`` wins (ties: the smaller start).
+    """
+    n_grid = np.asarray(counts, dtype=np.float64)
+    c_grid = np.asarray(failures, dtype=np.float64)
+    n = n_grid.ravel()
+    c = c_grid.ravel()
+    used = n > 0
+    m = int(used.sum())
+    if m < 2 or c[used].sum() == 0 or c[used].sum() == n[used].sum():
+        return None
+    nu, cu = n[used], c[used]
+    order = np.argsort(-(cu / nu), kind="stable")
+    sizes = [1 << i for i in range(max(1, m // 2).bit_length())]
+    member = np.zeros((len(sizes), m))
+    for row, size in enumerate(sizes):
+        member[row, order[:size]] = 1.0
+    resp = member
+    min_weight = 1.0 / (2 * m)
+    loglik = np.full(len(sizes), -np.inf)
+    for step in range(_EM_ITERATIONS + 1):
+        # M step (from the starting memberships on step 0), then E step.
+        weight = np.clip(resp.mean(axis=1), min_weight, 0.5)
+        p1 = np.clip((resp @ cu) / np.maximum(resp @ nu, _EPS), _EPS, 1 - _EPS)
+        p0 = np.clip(((1 - resp) @ cu) / np.maximum((1 - resp) @ nu, _EPS), _EPS, 1 - _EPS)
+        if step == 0:
+            weight = np.asarray(sizes, dtype=np.float64) / m
+        l1 = cu * np.log(p1)[:, None] + (nu - cu) * np.log1p(-p1)[:, None]
+        l1 = l1 + np.log(weight)[:, None]
+        l0 = cu * np.log(p0)[:, None] + (nu - cu) * np.log1p(-p0)[:, None]
+        l0 = l0 + np.log1p(-weight)[:, None]
+        resp = expit(l1 - l0)
+        loglik = np.logaddexp(l1, l0).sum(axis=1)
+    valid = p1 > p0
+    if not valid.any():
+        return None
+    best = int(np.argmax(np.where(valid, loglik, -np.inf)))
+    posterior = np.zeros(n.size)
+    posterior[used] = resp[best]
+    return MixtureFit(
+        posterior.reshape(n_grid.shape),
+        float(p0[best]),
+        float(p1[best]),
+        float(weight[best]),
+        float(loglik[best]),
+    )
+
+
+def max_set_llr(
+    counts: npt.ArrayLike, failures: npt.ArrayLike
+) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+    """Largest scan LLR over all cell sets, for each row of ``(R, m)`` counts and failures.
+
+    For Bernoulli cells the maximising set is a prefix of the cells sorted by rate, so the
+    maximum over the ``m`` prefixes is the maximum over all ``2^m`` sets. Returns the ``(R,)``
+    maxima and the ``(R,)`` prefix lengths attaining them.
+    """
+    n = np.atleast_2d(np.asarray(counts, dtype=np.float64))
+    c = np.atleast_2d(np.asarray(failures, dtype=np.float64))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rates = np.where(n > 0, c / np.where(n > 0, n, 1.0), -1.0)
+    order = np.argsort(-rates, axis=-1, kind="stable")
+    c_cum = np.cumsum(np.take_along_axis(c, order, axis=-1), axis=-1)
+    n_cum = np.cumsum(np.take_along_axis(n, order, axis=-1), axis=-1)
+    llr = scan_llr(c_cum, n_cum, c_cum[:, -1:], n_cum[:, -1:])
+    return llr.max(axis=1), llr.argmax(axis=1) + 1
+
+
+def select_mixture(
+    counts: npt.ArrayLike,
+    failures: npt.ArrayLike,
+    *,
+    permutations: int = 199,
+    alpha: float = 0.05,
+    max_window: int = 3,
+    rng: np.random.Generator | None = None,
+) -> MixtureResult:
+    """The ``mixture`` selection on per-cell counts.
+
+    Parameters
+    ----------
+    counts, failures
+        ``N x N`` rollouts and failures per cell.
+    permutations
+        Label permutations of the window-scan gate; 0 skips the gate.
+    alpha
+        The gate passes when the scan p-value is ``<= alpha``.
+    max_window
+        Largest window side of the gate's scan.
+    rng
+        Source of the permutations (``numpy.random.default_rng(0)`` if ``None``).
+
+    Returns
+    -------
+    MixtureResult
+        Cells with blind-spot posterior > 1/2, if the gate passed.
+    """
+    n_grid = np.asarray(counts, dtype=np.int64)
+    c_grid = np.asarray(failures, dtype=np.int64)
+    empty = np.zeros(n_grid.shape, dtype=bool)
+    fit = fit_mixture(n_grid, c_grid)
+    if fit is None:
+        return MixtureResult(empty, None, 0.0, 1.0)
+    p_value = 1.0
+    observed = 0.0
+    if permutations > 0:
+        flat_n, flat_c = n_grid.ravel(), c_grid.ravel()
+        cells = np.repeat(np.arange(flat_n.size), flat_n)
+        labels = np.concatenate(
+            [np.arange(int(k)) < int(f) for k, f in zip(flat_n, flat_c, strict=True)]
+        )
+        scan = window_scan(
+            cells,
+            labels,
+            n_grid.shape[0],
+            max_window=max_window,
+            permutations=permutations,
+            alpha=alpha,
+            rng=rng if rng is not None else np.random.default_rng(0),
+        )
+        p_value, observed = scan.p_value, scan.max_llr
+        if p_value > alpha:
+            return MixtureResult(empty, fit, observed, p_value)
+    return MixtureResult(np.asarray(fit.posterior > 0.5), fit, observed, p_value)

@@ -1,0 +1,310 @@
+"""Monte-Carlo evaluation of a search strategy against a known truth map (METHOD section 6).
+
+A *truth map* is an ``H x W`` array of true failure probabilities over the workspace (row 0 =
+smallest y). One repeat of the simulation runs the strategy stage by stage through its
+array-level :meth:`~pytest_pbs.core.search.base.SearchStrategy.stage_counts` (the same method
+the plugin's positions come from), draws each rollout's position uniformly inside its search
+cell, looks the position up in the truth map with the grid convention
+(``col = floor((x - xmin) / (width / W))``, clipped; same for rows), draws the outcome as
+``Bernoulli(truth)``, and scores the strategy's selection against the reference region
+``{p >= mean(p) + delta}`` with :func:`~pytest_pbs.core.stats.metrics.localisation`.
+
+Pure numpy: no per-rollout Python objects; each repeat has its own generators derived from
+``(seed, repeat)``, so results do not depend on the number of repeats run before.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from pytest_pbs.core.search.base import BoolGrid, IntGrid, SearchStrategy
+from pytest_pbs.core.stats.metrics import localisation
+from pytest_pbs.core.stats.selection import SelectionRule
+from pytest_pbs.core.workspace import Grid
+from pytest_pbs.errors import PbsInputError
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Second entropy word of the simulation's per-repeat streams.
+SIMULATION_STREAM = 0x51A
+
+
+def validate_truth(values: object, where: str = "truth map") -> FloatArray:
+    """Check a truth map: a non-empty 2-D numeric array of probabilities in ``[0, 1]``.
+
+    Raises
+    ------
+    PbsInputError
+        Naming ``where`` and what is wrong (dimensions, dtype, NaN/inf, range).
+    """
+    array = np.asarray(values)
+    if array.dtype.kind not in "biuf":
+        raise PbsInputError(
+            f"{where}: expected a numeric array of failure probabilities, got dtype {array.dtype}"
+        )
+    if array.ndim != 2:
+        raise PbsInputError(
+            f"{where}: expected a 2-D H x W array (row 0 = smallest y), got shape {array.shape}"
+        )
+    if array.size == 0:
+        raise PbsInputError(f"{where}: the array is empty (shape {array.shape})")
+    truth = array.astype(np.float64)
+    if not np.isfinite(truth).all():
+        bad = int((~np.isfinite(truth)).sum())
+        raise PbsInputError(f"{where}: {bad} value(s) are NaN or infinite")
+    if truth.min() < 0.0 or truth.max() > 1.0:
+        raise PbsInputError(
+            f"{where}: failure probabilities must lie in [0, 1], got values in "
+            f"[{truth.min():g}, {truth.max():g}]"
+        )
+    return truth
+
+
+def load_truth(path: str | Path) -> FloatArray:
+    """Read and validate a truth map ``.npy`` file (no pickles)."""
+    file = Path(path)
+    try:
+        values = np.load(file, allow_pickle=False)
+    except FileNotFoundError:
+        raise PbsInputError(f"{file}: truth map not found") from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise PbsInputError(f"{file}: not a readable .npy array ({exc})") from None
+    if not isinstance(values, np.ndarray):
+        raise PbsInputError(f"{file}: expected one .npy array, got {type(values).__name__}")
+    return validate_truth(values, where=str(file))
+
+
+def reference_region(truth: npt.ArrayLike, delta: float) -> BoolGrid:
+    """The reference blind spot ``{p >= mean(p) + delta}`` on the truth grid.
+
+    Raises
+    ------
+    PbsInputError
+        When ``delta`` is not finite or the region is empty.
+    """
+    p = np.asarray(truth, dtype=np.float64)
+    if not (isinstance(delta, (int, float)) and math.isfinite(delta)):
+        raise PbsInputError(f"invalid delta {delta!r}: must be a finite number")
+    threshold = float(p.mean()) + float(delta)
+    region = p >= threshold - 1e-12
+    if not region.any():
+        raise PbsInputError(
+            f"the reference region {{p >= mean(p) + delta}} = {{p >= {threshold:.4g}}} is empty "
+            f"(max p = {p.max():.4g}); lower --delta"
+        )
+    return region
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """Localisation metrics of one strategy over repeated simulated searches.
+
+    Attributes
+    ----------
+    strategy : str
+        Strategy name.
+    selection : str
+        Selection rule used.
+    budget : int
+        Rollouts per search.
+    grid : int
+        Search grid size N.
+    delta : float
+        Reference threshold offset.
+    reference_cells : int
+        Fine cells in the reference region.
+    precision, recall, f1, iou : numpy.ndarray
+        Per-repeat values.
+    selected_cells : numpy.ndarray
+        Per-repeat number of selected search cells.
+    """
+
+    strategy: str
+    selection: str
+    budget: int
+    grid: int
+    delta: float
+    reference_cells: int
+    precision: FloatArray
+    recall: FloatArray
+    f1: FloatArray
+    iou: FloatArray
+    selected_cells: npt.NDArray[np.int64]
+
+    @property
+    def repeats(self) -> int:
+        """Number of repeats."""
+        return int(self.f1.size)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """``{metric: {"mean": ..., "std": ...}}`` for precision, recall, f1 and iou.
+
+        ``std`` is the population standard deviation over the repeats (``ddof=0``).
+        """
+        return {
+            name: {"mean": float(values.mean()), "std": float(values.std())}
+            for name, values in self.metrics().items()
+        }
+
+    def metrics(self) -> dict[str, FloatArray]:
+        """The per-repeat arrays by metric name."""
+        return {
+            "precision": self.precision,
+            "recall": self.recall,
+            "f1": self.f1,
+            "iou": self.iou,
+        }
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-serialisable summary with per-repeat values."""
+        return {
+            "strategy": self.strategy,
+            "selection": self.selection,
+            "budget": self.budget,
+            "grid": self.grid,
+            "delta": self.delta,
+            "repeats": self.repeats,
+            "reference_cells": self.reference_cells,
+            **self.summary(),
+            "mean_selected_cells": float(self.selected_cells.mean()),
+            "per_repeat": {
+                **{name: values.tolist() for name, values in self.metrics().items()},
+                "selected_cells": self.selected_cells.tolist(),
+            },
+        }
+
+
+def repeat_generators(seed: int, repeat: int) -> tuple[np.random.Generator, ...]:
+    """Independent generators (allocation, positions, outcomes, selection) of one repeat."""
+    sequences = np.random.SeedSequence([seed, SIMULATION_STREAM, repeat]).spawn(4)
+    return tuple(np.random.default_rng(s) for s in sequences)
+
+
+def simulate_search(
+    truth: FloatArray,
+    strategy: SearchStrategy,
+    grid: Grid,
+    budget: int,
+    rngs: tuple[np.random.Generator, ...],
+    feasible: BoolGrid | None = None,
+) -> tuple[IntGrid, IntGrid]:
+    """Run one simulated search; return the final per-cell rollouts and failures.
+
+    Parameters
+    ----------
+    truth
+        Validated ``H x W`` truth map over ``grid.workspace``.
+    strategy
+        The search strategy.
+    grid
+        Search grid.
+    budget
+        Total rollouts.
+    rngs
+        Generators from :func:`repeat_generators`.
+    feasible
+        ``N x N`` feasible cells (all when ``None``).
+    """
+    alloc_rng, position_rng, outcome_rng, _ = rngs
+    n = grid.n
+    h, w = truth.shape
+    mask = np.ones((n, n), dtype=bool) if feasible is None else np.asarray(feasible, dtype=bool)
+    counts = np.zeros((n, n), dtype=np.int64)
+    failures = np.zeros((n, n), dtype=np.int64)
+    ws = grid.workspace
+    for stage in range(strategy.n_stages):
+        new = strategy.stage_counts(stage, budget, counts, failures, mask, alloc_rng)
+        cells = np.repeat(np.arange(n * n), new.ravel())
+        if cells.size == 0:
+            continue
+        rows, cols = np.divmod(cells, n)
+        x = ws.xmin + (cols + position_rng.random(cells.size)) * grid.dx
+        y = ws.ymin + (rows + position_rng.random(cells.size)) * grid.dy
+        fine_col = np.clip(np.floor((x - ws.xmin) / ((ws.xmax - ws.xmin) / w)), 0, w - 1)
+        fine_row = np.clip(np.floor((y - ws.ymin) / ((ws.ymax - ws.ymin) / h)), 0, h - 1)
+        p = truth[fine_row.astype(np.int64), fine_col.astype(np.int64)]
+        failed = outcome_rng.random(cells.size) < p
+        counts += new
+        failures += np.bincount(cells, weights=failed, minlength=n * n).astype(np.int64).reshape(
+            n, n
+        )
+    return counts, failures
+
+
+def simulate(
+    truth: npt.ArrayLike,
+    strategy: SearchStrategy,
+    grid: Grid,
+    *,
+    budget: int,
+    delta: float,
+    repeats: int,
+    seed: int = 0,
+    select: SelectionRule | str | None = None,
+    feasible: BoolGrid | None = None,
+) -> SimulationResult:
+    """Evaluate ``strategy`` on ``truth`` over ``repeats`` independent simulated searches.
+
+    Parameters
+    ----------
+    truth
+        ``H x W`` true failure probabilities (validated here).
+    strategy
+        Search strategy (e.g. from :func:`pytest_pbs.core.search.get_strategy`).
+    grid
+        Search grid over the truth map's workspace.
+    budget
+        Rollouts per search.
+    delta
+        Reference region ``{p >= mean(p) + delta}``.
+    repeats
+        Number of independent searches (>= 1).
+    seed
+        Seed of the whole evaluation; repeat ``r`` uses :func:`repeat_generators` of
+        ``(seed, r)``.
+    select
+        Selection rule (``top:M``, ``kneedle``, ``significant``, ``split``); ``None`` uses the
+        strategy's default.
+    feasible
+        ``N x N`` feasible search cells (all when ``None``).
+
+    Raises
+    ------
+    PbsInputError
+        For an invalid truth map, budget, repeats or delta.
+    """
+    truth_map = validate_truth(truth)
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise PbsInputError(f"repeats must be an integer >= 1, got {repeats!r}")
+    n_feasible = grid.n_cells if feasible is None else int(np.asarray(feasible).sum())
+    strategy.check_budget(n_feasible, budget)
+    reference = reference_region(truth_map, delta)
+    rule_name = str(select) if select is not None else strategy.default_select
+    metrics = np.zeros((4, repeats))
+    n_selected = np.zeros(repeats, dtype=np.int64)
+    for repeat in range(repeats):
+        rngs = repeat_generators(seed, repeat)
+        counts, failures = simulate_search(truth_map, strategy, grid, budget, rngs, feasible)
+        selected = strategy.select(counts, failures, select, rngs[3])
+        score = localisation(selected, reference)
+        metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
+        n_selected[repeat] = int(selected.sum())
+    return SimulationResult(
+        strategy=strategy.name,
+        selection=rule_name,
+        budget=budget,
+        grid=grid.n,
+        delta=float(delta),
+        reference_cells=int(reference.sum()),
+        precision=metrics[0],
+        recall=metrics[1],
+        f1=metrics[2],
+        iou=metrics[3],
+        selected_cells=n_selected,
+    )
