@@ -95,7 +95,10 @@ def run(args: argparse.Namespace) -> int:
     meta = {"source": str(args.log), **{k: v for k, v in header_meta.items() if k == "test"}}
     report = report_dict(analysis, meta=meta)
     if args.json:
-        write_report(Path(args.json), report)
+        try:
+            write_report(Path(args.json), report)
+        except OSError as exc:
+            raise PbsInputError(f"--json {args.json}: cannot write the report ({exc})") from None
     if not args.quiet:
         print(format_summary(str(args.log), analysis))
         if args.json:
