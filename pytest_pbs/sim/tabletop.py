@@ -17,6 +17,9 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa llvmpipe: no render worker threads. For 84x84 images they cost more than they give
+# (1.6 ms vs 2.4 ms per control step on one core); only takes effect before GL starts.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import atexit
 import math
