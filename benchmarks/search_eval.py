@@ -25,11 +25,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from maps import DELTA, SYNTHETIC_MAPS, oracle_f1  # noqa: E402
+from maps import DELTA, SYNTHETIC_MAPS, oracle_f1
 
-from pytest_pbs.core.search import get_strategy  # noqa: E402
-from pytest_pbs.core.simulation import load_truth, reference_region, simulate  # noqa: E402
-from pytest_pbs.core.workspace import Grid, Workspace  # noqa: E402
+from pytest_pbs.core.search import get_strategy
+from pytest_pbs.core.simulation import load_truth, reference_region, simulate
+from pytest_pbs.core.workspace import Grid, Workspace
 
 #: (label, strategy, selection, budget factor): the rows of the table.
 ROWS: tuple[tuple[str, str, str | None, float], ...] = (
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         best, best_m = oracle_f1(ref, args.grid)
         results[name] = {}
         for label, strategy_name, select, factor in ROWS:
-            budget = int(round(args.budget * factor))
+            budget = round(args.budget * factor)
             result = simulate(
                 truth,
                 get_strategy(strategy_name),

@@ -17,9 +17,9 @@ from pytest_pbs.core.search.base import (
     counts_from_records,
     selection_rng,
 )
+from pytest_pbs.core.search.mixture import MixtureFit, MixtureResult, fit_mixture, select_mixture
 from pytest_pbs.core.search.random_sampling import RandomStrategy
 from pytest_pbs.core.search.sequential import SequentialStrategy
-from pytest_pbs.core.search.mixture import MixtureFit, MixtureResult, fit_mixture, select_mixture
 from pytest_pbs.core.search.uniform import UniformStrategy
 from pytest_pbs.errors import PbsInputError
 
@@ -52,17 +52,17 @@ def get_strategy(name: str, where: str = "--strategy") -> StagedStrategy:
 __all__ = [
     "STRATEGIES",
     "AdaptiveStrategy",
+    "MixtureFit",
+    "MixtureResult",
     "RandomStrategy",
     "SearchStrategy",
     "SequentialStrategy",
-    "MixtureFit",
-    "MixtureResult",
     "StagedStrategy",
     "UniformStrategy",
     "allocation_rng",
     "counts_from_records",
-    "get_strategy",
     "fit_mixture",
+    "get_strategy",
     "select_mixture",
     "selection_rng",
 ]

@@ -16,7 +16,6 @@ by the noise tail, and it missed a one-cell blind spot at p = 0.8 in 4 of 12 rep
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

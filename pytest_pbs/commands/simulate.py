@@ -1,0 +1,225 @@
+"""``pytest-pbs simulate``: a search strategy evaluated against a known truth map (METHOD s. 6)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pytest_pbs.core.search import STRATEGIES, get_strategy
+from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid
+from pytest_pbs.core.simulation import (
+    SimulationResult,
+    load_truth,
+    repeat_generators,
+    simulate,
+    simulate_search,
+)
+from pytest_pbs.core.stats.intervals import wilson_interval
+from pytest_pbs.core.stats.llr import cell_llr, set_llr
+from pytest_pbs.core.stats.moran import morans_i
+from pytest_pbs.core.stats.regions import connected_regions
+from pytest_pbs.core.stats.selection import SelectionRule
+from pytest_pbs.core.workspace import Grid, Workspace
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.options import parse_option
+from pytest_pbs.report.json_report import write_report
+
+HELP = "evaluate a search strategy on a truth map of failure probabilities (Monte Carlo)"
+
+_EPILOG = f"""\
+TRUTH.npy is an H x W array of true failure probabilities over the workspace, row 0 = the
+smallest y. Each repeat runs the strategy with the budget, draws every rollout's outcome as
+Bernoulli(truth) at its position (truth cell by the floor/clip convention), selects cells and
+scores them against the reference region {{p >= mean(p) + delta}} on the H x W grid. The JSON
+holds mean and std (over repeats) of precision, recall, f1 and iou, per-repeat values, and
+the report fields of METHOD section 6 (grid, workspace, cells, regions, ...) for repeat 0.
+
+Strategies: {", ".join(STRATEGIES)}. Selections: top:M, kneedle, significant, {MIXTURE_SELECTION}
+(default: the strategy's own, top:7 for the paper's three, mixture for sequential).
+Negative bounds: use the --workspace=XMIN,XMAX,YMIN,YMAX form.
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the command's arguments."""
+    parser.epilog = _EPILOG
+    parser.add_argument("--truth", metavar="TRUTH.npy", required=True, help="truth map (.npy)")
+    parser.add_argument(
+        "--workspace",
+        metavar="XMIN,XMAX,YMIN,YMAX",
+        default="0,1,0,1",
+        help="workspace the truth map covers (default 0,1,0,1; use the = form for negatives)",
+    )
+    parser.add_argument("--grid", metavar="N", default="7", help="search grid size (default 7)")
+    parser.add_argument("--budget", metavar="Q", default="980", help="rollouts (default 980)")
+    parser.add_argument(
+        "--strategy", metavar="NAME", default="uniform", help="search strategy (default uniform)"
+    )
+    parser.add_argument("--select", metavar="RULE", default=None, help="selection rule")
+    parser.add_argument(
+        "--delta", metavar="D", default="0.2", help="reference offset above mean(p) (default 0.2)"
+    )
+    parser.add_argument("--repeats", metavar="R", default="100", help="repeats (default 100)")
+    parser.add_argument("--seed", metavar="S", default="0", help="seed (default 0)")
+    parser.add_argument("--json", metavar="OUT", help="write the results JSON here")
+    parser.add_argument("--quiet", action="store_true", help="do not print the summary")
+
+
+def _positive_int(raw: str, name: str, where: str) -> int:
+    try:
+        value = int(str(raw).strip())
+    except ValueError:
+        raise PbsInputError(
+            f"invalid {name} {raw!r} from {where}: must be an integer >= 1"
+        ) from None
+    if value < 1:
+        raise PbsInputError(f"invalid {name} {raw!r} from {where}: must be an integer >= 1")
+    return value
+
+
+def _parse_select(value: str | None) -> SelectionRule | str | None:
+    if value is None:
+        return None
+    if value.strip().lower() == MIXTURE_SELECTION:
+        return MIXTURE_SELECTION
+    return SelectionRule.parse(value, "--select")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the simulation; 0 on success."""
+    grid_n = parse_option("grid", args.grid, "--grid")
+    workspace = Workspace.from_sequence(args.workspace, where="--workspace")
+    budget = _positive_int(args.budget, "budget", "--budget")
+    repeats = _positive_int(args.repeats, "repeats", "--repeats")
+    seed = parse_option("seed", args.seed, "--seed")
+    try:
+        delta = float(args.delta)
+    except ValueError:
+        raise PbsInputError(f"invalid delta {args.delta!r} from --delta: not a number") from None
+    if not np.isfinite(delta):
+        raise PbsInputError(f"invalid delta {args.delta!r} from --delta: must be finite")
+    strategy = get_strategy(args.strategy, "--strategy")
+    select = _parse_select(args.select)
+    truth = load_truth(args.truth)
+    grid = Grid(workspace, int(grid_n))
+    result = simulate(
+        truth,
+        strategy,
+        grid,
+        budget=int(budget),
+        delta=delta,
+        repeats=int(repeats),
+        seed=int(seed),
+        select=select,
+    )
+    counts, failures = simulate_search(
+        truth, strategy, grid, int(budget), repeat_generators(int(seed), 0)
+    )
+    selected = strategy.select(counts, failures, select, repeat_generators(int(seed), 0)[3])
+    report = {
+        **_run_report(grid, counts, failures, selected, result.selection),
+        "simulate": {
+            "truth": str(args.truth),
+            "truth_shape": list(truth.shape),
+            "seed": int(seed),
+            "report_fields_from_repeat": 0,
+            **result.to_json(),
+        },
+        **result.summary(),
+    }
+    if args.json:
+        write_report(Path(args.json), report)
+    if not args.quiet:
+        print(_format(result, args.truth))
+        if args.json:
+            print(f"  results written to {args.json}")
+    return 0
+
+
+def _format(result: SimulationResult, truth: str) -> str:
+    summary = result.summary()
+    lines = [
+        f"simulate {result.strategy} ({result.selection}) on {truth}: Q = {result.budget}, "
+        f"{result.grid}x{result.grid} grid, {result.repeats} repeats, reference "
+        f"{result.reference_cells} cells",
+    ]
+    for name in ("precision", "recall", "f1", "iou"):
+        lines.append(f"  {name:9s} {summary[name]['mean']:.3f} ± {summary[name]['std']:.3f}")
+    return "\n".join(lines)
+
+
+def _run_report(
+    grid: Grid, counts: IntGrid, failures: IntGrid, selected: BoolGrid, selection: str
+) -> dict[str, Any]:
+    """The METHOD section 6 report fields of one simulated search."""
+    llr = cell_llr(failures, counts)
+    total_n, total_c = int(counts.sum()), int(failures.sum())
+    regions: list[dict[str, Any]] = []
+    region_of: dict[tuple[int, int], int] = {}
+    components = []
+    for cells in connected_regions(selected):
+        mask = np.zeros(counts.shape, dtype=bool)
+        for cell in cells:
+            mask[cell] = True
+        components.append((set_llr(mask, failures, counts), cells, mask))
+    components.sort(key=lambda item: (-item[0], item[1][0]))
+    for index, (value, cells, mask) in enumerate(components, start=1):
+        n_in, c_in = int(counts[mask].sum()), int(failures[mask].sum())
+        bounds = [grid.cell_bounds(r, c) for r, c in cells]
+        regions.append(
+            {
+                "id": index,
+                "cells": [[r, c] for r, c in cells],
+                "bounds": [
+                    min(b[0] for b in bounds),
+                    max(b[1] for b in bounds),
+                    min(b[2] for b in bounds),
+                    max(b[3] for b in bounds),
+                ],
+                "llr": value,
+                "p_in": c_in / n_in if n_in else 0.0,
+                "p_out": (total_c - c_in) / (total_n - n_in) if total_n > n_in else 0.0,
+                "n_in": n_in,
+                "failures_in": c_in,
+            }
+        )
+        region_of.update({cell: index for cell in cells})
+    moran = morans_i(llr)
+    return {
+        "grid": grid.n,
+        "workspace": list(grid.workspace.as_tuple()),
+        "n_rollouts": total_n,
+        "failures": total_c,
+        "n_errors": 0,
+        "fr": total_c / total_n if total_n else None,
+        "morans_i": None if moran is None or not np.isfinite(moran) else float(moran),
+        "region_llr": set_llr(selected, failures, counts),
+        "scan_p": None,
+        "max_window": None,
+        "selection": selection,
+        "cells": [
+            {
+                "row": r,
+                "col": c,
+                "bounds": list(grid.cell_bounds(r, c)),
+                "n": int(counts[r, c]),
+                "failures": int(failures[r, c]),
+                "n_errors": 0,
+                "fr": float(failures[r, c] / counts[r, c]) if counts[r, c] else None,
+                "wilson": _listed(wilson_interval(int(failures[r, c]), int(counts[r, c]))),
+                "llr": float(llr[r, c]),
+                "selected": bool(selected[r, c]),
+                "region": region_of.get((r, c)),
+                "feasible": True,
+            }
+            for r, c in grid.cells()
+        ],
+        "regions": regions,
+    }
+
+
+def _listed(interval: tuple[float, float] | None) -> list[float] | None:
+    return None if interval is None else list(interval)
