@@ -20,8 +20,19 @@ WS = Workspace(-0.3, 0.3, -0.2, 0.2)
 GRID = Grid(WS, 7)
 HOT = [(4, 1), (4, 2), (5, 1), (5, 2)]
 
-TOP_LEVEL = {"grid", "workspace", "n_rollouts", "fr", "morans_i", "region_llr", "scan_p",
-             "max_window", "selection", "cells", "regions"}
+TOP_LEVEL = {
+    "grid",
+    "workspace",
+    "n_rollouts",
+    "fr",
+    "morans_i",
+    "region_llr",
+    "scan_p",
+    "max_window",
+    "selection",
+    "cells",
+    "regions",
+}
 CELL_KEYS = {"row", "col", "n", "failures", "fr", "llr", "selected", "region"}
 REGION_KEYS = {"id", "cells", "bounds", "llr", "p_in", "p_out"}
 
@@ -53,22 +64,31 @@ def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, s
 
 def test_analyze_writes_the_contract_report(tmp_path: Path, log: Path, capsys) -> None:
     out_path = tmp_path / "report.json"
-    code, out, err = run_cli(capsys, "analyze", str(log), "--grid", "7",
-                             "--workspace=-0.3,0.3,-0.2,0.2", "--permutations", "199",
-                             "--json", str(out_path))
+    code, out, err = run_cli(
+        capsys,
+        "analyze",
+        str(log),
+        "--grid",
+        "7",
+        "--workspace=-0.3,0.3,-0.2,0.2",
+        "--permutations",
+        "199",
+        "--json",
+        str(out_path),
+    )
     assert code == 0, err
     assert "Traceback" not in err
     report = json.loads(out_path.read_text())
-    assert TOP_LEVEL <= set(report)
+    assert set(report) >= TOP_LEVEL
     assert report["grid"] == 7 and report["workspace"] == [-0.3, 0.3, -0.2, 0.2]
     assert report["n_rollouts"] == 980 and report["selection"] == "significant"
     assert report["max_window"] == 3 and 0 < report["scan_p"] <= 0.05
     assert len(report["cells"]) == 49
     for cell in report["cells"]:
-        assert CELL_KEYS <= set(cell)
+        assert set(cell) >= CELL_KEYS
     assert report["regions"]
     for region in report["regions"]:
-        assert REGION_KEYS <= set(region)
+        assert set(region) >= REGION_KEYS
         assert len(region["bounds"]) == 4
     assert {tuple(c) for c in report["regions"][0]["cells"]} >= set(HOT)
     assert str(out_path) in out
@@ -76,45 +96,93 @@ def test_analyze_writes_the_contract_report(tmp_path: Path, log: Path, capsys) -
 
 def test_report_equals_the_library_analysis(tmp_path: Path, log: Path, records, capsys) -> None:
     out_path = tmp_path / "report.json"
-    code, _, err = run_cli(capsys, "analyze", str(log), "--grid", "7",
-                           "--workspace=-0.3,0.3,-0.2,0.2", "--select", "top:5",
-                           "--max-window", "2", "--alpha", "0.1", "--permutations", "99",
-                           "--seed", "4", "--json", str(out_path), "--quiet")
+    code, _, err = run_cli(
+        capsys,
+        "analyze",
+        str(log),
+        "--grid",
+        "7",
+        "--workspace=-0.3,0.3,-0.2,0.2",
+        "--select",
+        "top:5",
+        "--max-window",
+        "2",
+        "--alpha",
+        "0.1",
+        "--permutations",
+        "99",
+        "--seed",
+        "4",
+        "--json",
+        str(out_path),
+        "--quiet",
+    )
     assert code == 0, err
-    expected = report_dict(analyze(records, GRID, select="top:5", max_window=2, alpha=0.1,
-                                   permutations=99, seed=4))
+    expected = report_dict(
+        analyze(records, GRID, select="top:5", max_window=2, alpha=0.1, permutations=99, seed=4)
+    )
     report = json.loads(out_path.read_text())
     assert {k: v for k, v in report.items() if k != "source"} == expected
 
 
 def test_header_reproduces_settings(tmp_path: Path, records, capsys) -> None:
-    header = LogHeader(WS, grid=5, seed=17, meta={"select": "top:3", "max_window": 2,
-                                                  "permutations": 49, "alpha": 0.1,
-                                                  "test": "test_x.py::test_policy"})
+    header = LogHeader(
+        WS,
+        grid=5,
+        seed=17,
+        meta={
+            "select": "top:3",
+            "max_window": 2,
+            "permutations": 49,
+            "alpha": 0.1,
+            "test": "test_x.py::test_policy",
+        },
+    )
     path = tmp_path / "with_header.jsonl"
     write_rollout_log(path, records, header)
     out_path = tmp_path / "report.json"
     code, _, err = run_cli(capsys, "analyze", str(path), "--json", str(out_path), "--quiet")
     assert code == 0, err
     report = json.loads(out_path.read_text())
-    expected = report_dict(analyze(records, Grid(WS, 5), select="top:3", max_window=2,
-                                   alpha=0.1, permutations=49, seed=17))
+    expected = report_dict(
+        analyze(
+            records, Grid(WS, 5), select="top:3", max_window=2, alpha=0.1, permutations=49, seed=17
+        )
+    )
     assert report["test"] == "test_x.py::test_policy"
     assert {k: v for k, v in report.items() if k not in ("source", "test")} == expected
     # A flag given on the command line wins over the header.
-    code, _, err = run_cli(capsys, "analyze", str(path), "--grid", "7", "--json",
-                           str(out_path), "--quiet")
+    code, _, err = run_cli(
+        capsys, "analyze", str(path), "--grid", "7", "--json", str(out_path), "--quiet"
+    )
     assert code == 0, err
     assert json.loads(out_path.read_text())["grid"] == 7
 
 
 def test_without_workspace_uses_the_bounding_box(tmp_path: Path, capsys) -> None:
     path = tmp_path / "box.jsonl"
-    write_rollout_log(path, [RolloutRecord(0.0, 1.0, False), RolloutRecord(2.0, 3.0, True),
-                             RolloutRecord(1.0, 2.0, True)])
+    write_rollout_log(
+        path,
+        [
+            RolloutRecord(0.0, 1.0, False),
+            RolloutRecord(2.0, 3.0, True),
+            RolloutRecord(1.0, 2.0, True),
+        ],
+    )
     out_path = tmp_path / "r.json"
-    code, _, err = run_cli(capsys, "analyze", str(path), "--grid", "2", "--permutations", "0",
-                           "--select", "top:1", "--json", str(out_path))
+    code, _, err = run_cli(
+        capsys,
+        "analyze",
+        str(path),
+        "--grid",
+        "2",
+        "--permutations",
+        "0",
+        "--select",
+        "top:1",
+        "--json",
+        str(out_path),
+    )
     assert code == 0, err
     report = json.loads(out_path.read_text())
     assert report["workspace"] == [0.0, 2.0, 1.0, 3.0] and report["scan_p"] is None
@@ -125,9 +193,20 @@ def test_error_outcomes_are_counted_apart(tmp_path: Path, records, capsys) -> No
     extra = [RolloutRecord(0.0, 0.0, failed=True, error="NaN state") for _ in range(2)]
     write_rollout_log(path, records + extra)
     out_path = tmp_path / "r.json"
-    code, _, err = run_cli(capsys, "analyze", str(path), "--grid", "7",
-                           "--workspace=-0.3,0.3,-0.2,0.2", "--permutations", "0",
-                           "--select", "top:7", "--json", str(out_path))
+    code, _, err = run_cli(
+        capsys,
+        "analyze",
+        str(path),
+        "--grid",
+        "7",
+        "--workspace=-0.3,0.3,-0.2,0.2",
+        "--permutations",
+        "0",
+        "--select",
+        "top:7",
+        "--json",
+        str(out_path),
+    )
     assert code == 0, err
     report = json.loads(out_path.read_text())
     assert report["n_rollouts"] == 980 and report["n_errors"] == 2
@@ -136,8 +215,17 @@ def test_error_outcomes_are_counted_apart(tmp_path: Path, records, capsys) -> No
 
 
 def test_points_outside_the_workspace_warn(tmp_path: Path, log: Path, capsys) -> None:
-    code, _, err = run_cli(capsys, "analyze", str(log), "--workspace=-0.1,0.1,-0.1,0.1",
-                           "--permutations", "0", "--select", "top:1", "--quiet")
+    code, _, err = run_cli(
+        capsys,
+        "analyze",
+        str(log),
+        "--workspace=-0.1,0.1,-0.1,0.1",
+        "--permutations",
+        "0",
+        "--select",
+        "top:1",
+        "--quiet",
+    )
     assert code == 0 and "warning" in err and "outside the workspace" in err
 
 
@@ -173,8 +261,7 @@ def test_bad_input_exits_2_with_a_located_message(
     path = tmp_path / "bad.jsonl"
     if content is not None:
         path.write_text(content)
-    code, out, err = run_cli(capsys, "analyze", str(path), *args,
-                             "--json", str(tmp_path / "r.json"))
+    code, _, err = run_cli(capsys, "analyze", str(path), *args, "--json", str(tmp_path / "r.json"))
     assert code == 2
     assert "Traceback" not in err
     assert err.startswith("pytest-pbs analyze: error: ")
@@ -197,16 +284,34 @@ def test_console_script_exit_codes(tmp_path: Path, log: Path) -> None:
         pytest.skip("pytest-pbs console script not installed in this environment")
     out_path = tmp_path / "report.json"
     ok = subprocess.run(
-        [str(script), "analyze", str(log), "--workspace=-0.3,0.3,-0.2,0.2", "--grid", "7",
-         "--permutations", "99", "--json", str(out_path)],
-        capture_output=True, text=True, timeout=120, check=False,
+        [
+            str(script),
+            "analyze",
+            str(log),
+            "--workspace=-0.3,0.3,-0.2,0.2",
+            "--grid",
+            "7",
+            "--permutations",
+            "99",
+            "--json",
+            str(out_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
     )
     assert ok.returncode == 0, ok.stderr
-    assert TOP_LEVEL <= set(json.loads(out_path.read_text()))
+    assert set(json.loads(out_path.read_text())) >= TOP_LEVEL
     bad_log = tmp_path / "bad.jsonl"
     bad_log.write_text(GOOD + '{"x": NaN, "y": 0, "failed": true}\n')
-    bad = subprocess.run([str(script), "analyze", str(bad_log), "--workspace=0,1,0,1"],
-                         capture_output=True, text=True, timeout=120, check=False)
+    bad = subprocess.run(
+        [str(script), "analyze", str(bad_log), "--workspace=0,1,0,1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert bad.returncode == 2, bad.stderr
     assert "Traceback" not in bad.stderr
     assert f"pytest-pbs analyze: error: {bad_log}:2: " in bad.stderr
@@ -215,7 +320,8 @@ def test_console_script_exit_codes(tmp_path: Path, log: Path) -> None:
 def test_unwritable_json_path_exits_2(tmp_path: Path, log: Path, capsys) -> None:
     target = tmp_path / "a_directory"
     target.mkdir()
-    code, _, err = run_cli(capsys, "analyze", str(log), "--permutations", "0",
-                           "--json", str(target))
+    code, _, err = run_cli(
+        capsys, "analyze", str(log), "--permutations", "0", "--json", str(target)
+    )
     assert code == 2 and "Traceback" not in err
     assert f"--json {target}: cannot write the report" in err

@@ -105,8 +105,9 @@ def test_same_seed_reproduces_and_seed_drives_permutations(hot_records) -> None:
     a = analyze(hot_records[:300], GRID, permutations=99, seed=1)
     b = analyze(hot_records[:300], GRID, permutations=99, seed=1)
     assert report_dict(a) == report_dict(b)
-    scans = {analyze(hot_records[:300], GRID, permutations=99, seed=s).scan.max_llr
-             for s in range(3)}
+    scans = {
+        analyze(hot_records[:300], GRID, permutations=99, seed=s).scan.max_llr for s in range(3)
+    }
     assert len(scans) == 1  # observed statistic does not depend on the seed
 
 
@@ -147,8 +148,11 @@ def test_kneedle_without_knee_says_so() -> None:
 
 
 def test_infeasible_cells_are_reported() -> None:
-    records = [RolloutRecord(*GRID.cell_center(r, c), failed=False) for r, c in GRID.cells()
-               if (r, c) != (0, 0)]
+    records = [
+        RolloutRecord(*GRID.cell_center(r, c), failed=False)
+        for r, c in GRID.cells()
+        if (r, c) != (0, 0)
+    ]
     result = analyze(records, GRID, permutations=0, infeasible_cells=[(0, 0)])
     assert not result.cell(0, 0).feasible and result.cell(0, 0).n == 0
     assert result.cell(0, 0).fr is None and result.cell(0, 0).wilson is None

@@ -20,8 +20,15 @@ def gate_rate(field, max_window: int, seed: int) -> float:
     for child in root.spawn(RUNS):
         field_seq, perm_seq = child.spawn(2)
         cells, labels = field(np.full((7, 7), 0.2), 20, np.random.default_rng(field_seq))
-        result = window_scan(cells, labels, 7, max_window=max_window, permutations=PERMUTATIONS,
-                             alpha=ALPHA, rng=np.random.default_rng(perm_seq))
+        result = window_scan(
+            cells,
+            labels,
+            7,
+            max_window=max_window,
+            permutations=PERMUTATIONS,
+            alpha=ALPHA,
+            rng=np.random.default_rng(perm_seq),
+        )
         fired += result.p_value <= ALPHA
     return fired / RUNS
 
@@ -34,7 +41,7 @@ def test_flat_field_gate_fires_at_about_alpha(synthetic_failure_field, max_windo
     # ties); accept the central 99.8% of Binomial(RUNS, alpha).
     low = binom.ppf(0.001, RUNS, ALPHA) / RUNS
     high = binom.ppf(0.999, RUNS, ALPHA) / RUNS
-    assert 0.01 <= low and high <= 0.10
+    assert low >= 0.01 and high <= 0.10
     assert low <= rate <= high, f"gate fired in {rate:.3f} of flat runs (alpha {ALPHA})"
 
 
@@ -44,6 +51,7 @@ def test_gate_is_not_trivially_silent(synthetic_failure_field) -> None:
     rates = np.full((7, 7), 0.15)
     rates[1:3, 1:3] += 0.4
     cells, labels = synthetic_failure_field(rates, 20, np.random.default_rng(0))
-    result = window_scan(cells, labels, 7, permutations=PERMUTATIONS, alpha=ALPHA,
-                         rng=np.random.default_rng(1))
+    result = window_scan(
+        cells, labels, 7, permutations=PERMUTATIONS, alpha=ALPHA, rng=np.random.default_rng(1)
+    )
     assert result.p_value <= ALPHA

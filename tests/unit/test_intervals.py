@@ -7,7 +7,9 @@ from scipy.stats import binomtest
 
 from pytest_pbs.core.stats.intervals import wilson_interval
 
-CASES = [(k, n) for n in (1, 2, 5, 20, 37, 100, 980) for k in sorted({0, 1, n // 3, n // 2, n - 1, n})]
+CASES = [
+    (k, n) for n in (1, 2, 5, 20, 37, 100, 980) for k in sorted({0, 1, n // 3, n // 2, n - 1, n})
+]
 
 
 @pytest.mark.parametrize(("k", "n"), CASES)

@@ -72,7 +72,9 @@ def test_set_llr_matches_brute_force(grid: tuple[np.ndarray, np.ndarray, np.ndar
 
 @settings(max_examples=200, deadline=None)
 @given(count_grids())
-def test_cell_llr_is_llr_of_each_single_cell(grid: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+def test_cell_llr_is_llr_of_each_single_cell(
+    grid: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> None:
     failures, counts, _ = grid
     scores = cell_llr(failures, counts)
     assert scores.shape == failures.shape
@@ -85,12 +87,8 @@ def test_cell_llr_is_llr_of_each_single_cell(grid: tuple[np.ndarray, np.ndarray,
 
 @settings(max_examples=300, deadline=None)
 @given(
-    st.integers(0, 200).flatmap(
-        lambda n_in: st.tuples(st.integers(0, n_in), st.just(n_in))
-    ),
-    st.integers(0, 200).flatmap(
-        lambda n_out: st.tuples(st.integers(0, n_out), st.just(n_out))
-    ),
+    st.integers(0, 200).flatmap(lambda n_in: st.tuples(st.integers(0, n_in), st.just(n_in))),
+    st.integers(0, 200).flatmap(lambda n_out: st.tuples(st.integers(0, n_out), st.just(n_out))),
 )
 def test_llr_nonnegative_and_zero_unless_inside_rate_higher(
     inside: tuple[int, int], outside: tuple[int, int]

@@ -17,7 +17,10 @@ libpysal = pytest.importorskip("libpysal")
 
 
 def esda_i(values: np.ndarray) -> float:
-    """esda's I with ``lat2W(rows, cols, rook=True)``, ``transformation="B"`` (the ``transform="B"`` of the brief) (row-major ids)."""
+    """esda's I with ``lat2W(rows, cols, rook=True)`` and binary weights (row-major ids).
+
+    esda 2.x spells the weights transform ``transformation="B"``.
+    """
     rows, cols = values.shape
     weights = libpysal.weights.lat2W(rows, cols, rook=True)
     with warnings.catch_warnings():

@@ -18,8 +18,9 @@ def test_round_trip_with_header_and_extras(tmp_path: Path) -> None:
         RolloutRecord(x=0.2, y=-0.15, failed=False, error="policy raised RuntimeError"),
         RolloutRecord(x=0.0, y=0.0, failed=False, extra={"reward": 0.5, "tag": "a"}),
     ]
-    header = LogHeader(Workspace(-0.3, 0.3, -0.2, 0.2), grid=7, seed=11,
-                       meta={"test": "t::x", "select": "top:7"})
+    header = LogHeader(
+        Workspace(-0.3, 0.3, -0.2, 0.2), grid=7, seed=11, meta={"test": "t::x", "select": "top:7"}
+    )
     path = tmp_path / "sub" / "log.jsonl"
     write_rollout_log(path, records, header)
     read_header, read_records = read_rollout_log(path)
@@ -27,8 +28,15 @@ def test_round_trip_with_header_and_extras(tmp_path: Path) -> None:
     assert read_records == records
     assert read_records[1].is_error and not read_records[0].is_error
     first_line = json.loads(path.read_text().splitlines()[0])
-    assert first_line == {"header": {"test": "t::x", "select": "top:7",
-                                     "workspace": [-0.3, 0.3, -0.2, 0.2], "grid": 7, "seed": 11}}
+    assert first_line == {
+        "header": {
+            "test": "t::x",
+            "select": "top:7",
+            "workspace": [-0.3, 0.3, -0.2, 0.2],
+            "grid": 7,
+            "seed": 11,
+        }
+    }
     assert not (tmp_path / "sub" / "log.jsonl.tmp").exists()
 
 

@@ -27,8 +27,11 @@ def reference_llr(c_in: int, n_in: int, c_out: int, n_out: int) -> float:
     if n_in == 0 or n_out == 0 or not c_in / n_in > c_out / n_out:
         return 0.0
     p = (c_in + c_out) / (n_in + n_out)
-    return (log_l(c_in, n_in, c_in / n_in) + log_l(c_out, n_out, c_out / n_out)
-            - log_l(c_in + c_out, n_in + n_out, p))
+    return (
+        log_l(c_in, n_in, c_in / n_in)
+        + log_l(c_out, n_out, c_out / n_out)
+        - log_l(c_in + c_out, n_in + n_out, p)
+    )
 
 
 def brute_force_windows(
@@ -69,8 +72,9 @@ def test_window_count_and_membership_are_every_rectangle() -> None:
         for w in (1, 2, 3, 9):
             shapes, membership = window_membership(n, w)
             side = min(w, n)
-            expected = sum((n - h + 1) * (n - v + 1) for h in range(1, side + 1)
-                           for v in range(1, side + 1))
+            expected = sum(
+                (n - h + 1) * (n - v + 1) for h in range(1, side + 1) for v in range(1, side + 1)
+            )
             assert len(shapes) == expected == membership.shape[0]
             assert membership.shape[1] == n * n
             seen = set()
@@ -88,8 +92,9 @@ def scan_inputs(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, int, int]:
     n = draw(st.integers(1, 5))
     per_cell = draw(st.lists(st.integers(0, 6), min_size=n * n, max_size=n * n))
     cells = np.repeat(np.arange(n * n), per_cell)
-    labels = np.array(draw(st.lists(st.booleans(), min_size=cells.size, max_size=cells.size)),
-                      dtype=bool)
+    labels = np.array(
+        draw(st.lists(st.booleans(), min_size=cells.size, max_size=cells.size)), dtype=bool
+    )
     return cells, labels, n, draw(st.integers(1, 4))
 
 
@@ -106,18 +111,27 @@ def test_scan_matches_brute_force_max_and_permutation_p(
 ) -> None:
     cells, labels, n, max_window = inputs
     permutations = 39
-    result = window_scan(cells, labels, n, max_window=max_window, permutations=permutations,
-                         alpha=0.05, rng=np.random.default_rng(seed))
+    result = window_scan(
+        cells,
+        labels,
+        n,
+        max_window=max_window,
+        permutations=permutations,
+        alpha=0.05,
+        rng=np.random.default_rng(seed),
+    )
     counts = np.bincount(cells, minlength=n * n)
     failures = np.bincount(cells, weights=labels, minlength=n * n).astype(int)
     max_obs = brute_force_max_window_llr(failures, counts, n, max_window)
     assert result.max_llr == pytest.approx(max_obs, rel=1e-10, abs=1e-12)
 
     # Same generator, same permuted count matrices; maxima brute-forced window by window.
-    permuted = permuted_cell_failures(cells, int(labels.sum()), n * n, permutations,
-                                      np.random.default_rng(seed))
-    maxima = [brute_force_max_window_llr(row.astype(int), counts, n, max_window)
-              for row in permuted]
+    permuted = permuted_cell_failures(
+        cells, int(labels.sum()), n * n, permutations, np.random.default_rng(seed)
+    )
+    maxima = [
+        brute_force_max_window_llr(row.astype(int), counts, n, max_window) for row in permuted
+    ]
     expected_p = brute_p(max_obs, maxima) if max_obs > 0 else 1.0
     assert result.p_value == pytest.approx(expected_p, abs=1e-12)
     assert 0.0 < result.p_value <= 1.0
@@ -131,14 +145,23 @@ def test_significant_selection_is_kulldorff_non_overlapping_rule(
 ) -> None:
     cells, labels, n, max_window = inputs
     permutations = 39
-    result = window_scan(cells, labels, n, max_window=max_window, permutations=permutations,
-                         alpha=alpha, rng=np.random.default_rng(seed))
+    result = window_scan(
+        cells,
+        labels,
+        n,
+        max_window=max_window,
+        permutations=permutations,
+        alpha=alpha,
+        rng=np.random.default_rng(seed),
+    )
     counts = np.bincount(cells, minlength=n * n)
     failures = np.bincount(cells, weights=labels, minlength=n * n).astype(int)
-    permuted = permuted_cell_failures(cells, int(labels.sum()), n * n, permutations,
-                                      np.random.default_rng(seed))
-    maxima = [brute_force_max_window_llr(row.astype(int), counts, n, max_window)
-              for row in permuted]
+    permuted = permuted_cell_failures(
+        cells, int(labels.sum()), n * n, permutations, np.random.default_rng(seed)
+    )
+    maxima = [
+        brute_force_max_window_llr(row.astype(int), counts, n, max_window) for row in permuted
+    ]
 
     # Properties: accepted windows are disjoint, each has p <= alpha, and their union is the
     # selection; LLRs descend.
@@ -194,16 +217,18 @@ def test_permuted_counts_edges() -> None:
 def test_no_permutations_means_p_one_and_nothing_accepted() -> None:
     cells = np.repeat(np.arange(9), 10)
     labels = cells == 4
-    result = window_scan(cells, labels, 3, max_window=2, permutations=0,
-                         rng=np.random.default_rng(0))
+    result = window_scan(
+        cells, labels, 3, max_window=2, permutations=0, rng=np.random.default_rng(0)
+    )
     assert result.p_value == 1.0 and result.accepted == () and not result.selected.any()
     assert result.max_llr > 0 and math.isinf(result.critical_llr)
 
 
 def test_no_failures_gives_p_one() -> None:
     cells = np.repeat(np.arange(49), 20)
-    result = window_scan(cells, np.zeros(980, bool), 7, permutations=99,
-                         rng=np.random.default_rng(0))
+    result = window_scan(
+        cells, np.zeros(980, bool), 7, permutations=99, rng=np.random.default_rng(0)
+    )
     assert result.p_value == 1.0 and result.max_llr == 0.0 and not result.selected.any()
 
 
@@ -218,5 +243,8 @@ def test_planted_hot_spot_is_found_and_scan_is_reproducible(synthetic_failure_fi
     assert first.accepted[0].llr == first.max_llr
     assert first.selected[2:4, 4:6].all()
     assert (first.p_value, first.max_llr, first.accepted) == (
-        again.p_value, again.max_llr, again.accepted)
+        again.p_value,
+        again.max_llr,
+        again.accepted,
+    )
     assert np.array_equal(first.selected, again.selected)

@@ -86,11 +86,12 @@ def test_positions_lie_inside_their_cell_and_map_back_to_it() -> None:
 
 def test_same_seed_cell_k_gives_same_position_whatever_the_order() -> None:
     grid = Grid(WS, 5)
-    forward = {(r, c, k): sample_position(grid, r, c, k, 7) for r, c in grid.cells()
-               for k in range(4)}
+    forward = {
+        (r, c, k): sample_position(grid, r, c, k, 7) for r, c in grid.cells() for k in range(4)
+    }
     keys = list(forward)
     random.Random(0).shuffle(keys)
-    np.random.seed(99)  # the global RNG must play no part
+    np.random.seed(99)  # noqa: NPY002 - the global RNG must play no part
     shuffled = {key: sample_position(grid, *key, 7) for key in keys}
     assert shuffled == forward
     # Drawing a cell's positions in one call agrees with drawing them one by one.
@@ -102,8 +103,12 @@ def test_positions_and_seeds_differ_across_seeds_cells_and_k() -> None:
     grid = Grid(WS, 7)
     a = sample_position(grid, 1, 1, 0, 0)
     assert a is not None
-    others = [sample_position(grid, 1, 1, 0, 1), sample_position(grid, 1, 1, 1, 0),
-              sample_position(grid, 1, 2, 0, 0), sample_position(grid, 1, 1, 0, 0, sub_run=1)]
+    others = [
+        sample_position(grid, 1, 1, 0, 1),
+        sample_position(grid, 1, 1, 1, 0),
+        sample_position(grid, 1, 2, 0, 0),
+        sample_position(grid, 1, 1, 0, 0, sub_run=1),
+    ]
     for other in others:
         assert other is not None
         assert (other.x, other.y) != (a.x, a.y)
@@ -111,10 +116,11 @@ def test_positions_and_seeds_differ_across_seeds_cells_and_k() -> None:
 
 
 def test_global_rng_state_is_untouched() -> None:
-    np.random.seed(5)
-    state = np.random.get_state()[1].copy()
+    # The legacy global RNG is touched on purpose: seeding must leave it alone.
+    np.random.seed(5)  # noqa: NPY002
+    state = np.random.get_state()[1].copy()  # noqa: NPY002
     cell_positions(Grid(WS, 7), 3, 3, 20, 1)
-    assert np.array_equal(np.random.get_state()[1], state)
+    assert np.array_equal(np.random.get_state()[1], state)  # noqa: NPY002
 
 
 def test_feasibility_rejection_resamples() -> None:
