@@ -24,13 +24,22 @@ class PbsCell:
         The test's resolved settings (workspace, grid, K, seed, thresholds).
     test_key : str
         Id of the pbs test the cell belongs to (the node id without the cell parameter).
+    arm : str
+        ``"distractor"``, or ``"control"`` for the matched control arm of ``--pbs-control``
+        (same positions and seeds, distractor removed: see :attr:`distractor_present`).
+    labels : dict
+        ``scene``, ``policy``, ``instruction``... set with :meth:`label`, shown in reports.
     """
 
-    def __init__(self, row: int, col: int, settings: PbsSettings, test_key: str) -> None:
+    def __init__(
+        self, row: int, col: int, settings: PbsSettings, test_key: str, arm: str = "distractor"
+    ) -> None:
         self.row = row
         self.col = col
         self.settings = settings
         self.test_key = test_key
+        self.arm = arm
+        self.labels: dict[str, str] = {}
         self.grid = Grid(settings.workspace, settings.grid)
         self._positions: list[Position] | None = None
         self._records: list[RolloutRecord] = []
@@ -61,6 +70,15 @@ class PbsCell:
     def feasible(self) -> bool:
         """False when the scene admits no distractor placement in the cell."""
         return bool(self.positions)
+
+    @property
+    def distractor_present(self) -> bool:
+        """False in the control arm: run the rollout with the distractor removed."""
+        return self.arm != "control"
+
+    def label(self, **labels: object) -> None:
+        """Attach ``scene=...``, ``policy=...``, ``instruction=...`` to the test's report."""
+        self.labels.update({key: str(value) for key, value in labels.items()})
 
     @property
     def records(self) -> list[RolloutRecord]:
@@ -126,6 +144,8 @@ class PbsCell:
             "row": self.row,
             "col": self.col,
             "settings": self.settings.to_json(),
+            "arm": self.arm,
+            "labels": dict(self.labels),
             "feasible": self.feasible if self._positions is not None else True,
             "records": [r.to_json() for r in self._records],
         }

@@ -24,7 +24,7 @@ SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
 SETTINGS_KEY = pytest.StashKey[dict[str, PbsSettings]]()
 CELL_KEY = pytest.StashKey[PbsCell]()
 
-_CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?=-|$)")
+_CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
 _ERROR_PREFIX = "pytest-pbs:"
 
 
@@ -43,6 +43,61 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="write <stem>.report.json and <stem>.rollouts.jsonl per pbs test into DIR",
     )
     parser.addini("pbs_report", help="directory for pbs reports", default=None)
+    group.addoption(
+        "--pbs-baseline",
+        dest="pbs_baseline",
+        default=None,
+        metavar="REPORT",
+        help="gate against an earlier report (a .report.json, or a directory of them): fail "
+        "only on a new blind spot or a significant rise inside a known one",
+    )
+    group.addoption(
+        "--pbs-save",
+        dest="pbs_save",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="NAME",
+        help="save this run's reports into the store (.pbs/), optionally named",
+    )
+    group.addoption(
+        "--pbs-autosave",
+        dest="pbs_autosave",
+        action="store_true",
+        help="save every run into the store (.pbs/)",
+    )
+    group.addoption(
+        "--pbs-compare",
+        dest="pbs_compare",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ID",
+        help="gate against a stored run (the latest by default), like --pbs-baseline",
+    )
+    group.addoption(
+        "--pbs-compare-fail",
+        dest="pbs_compare_fail",
+        action="append",
+        default=[],
+        metavar="EXPR",
+        help="fail when a field rose too much against the baseline or stored "
+        "run, e.g. fr:+0.05 or region_llr:+20%% (repeatable)",
+    )
+    group.addoption(
+        "--pbs-store",
+        dest="pbs_store",
+        default=".pbs",
+        metavar="DIR",
+        help="directory of the run store (default .pbs)",
+    )
+    group.addoption(
+        "--pbs-control",
+        dest="pbs_control",
+        action="store_true",
+        help="also run every cell's seeds with the distractor removed (pbs_cell."
+        "distractor_present is False there) and report both arms side by side",
+    )
 
 
 def _is_worker(config: pytest.Config) -> bool:
@@ -118,10 +173,12 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     except PbsInputError as exc:
         raise pytest.Collector.CollectError(f"{_ERROR_PREFIX} {exc}") from None
     config.stash[SETTINGS_KEY][name] = settings
-    cells = [(r, c) for r in range(settings.grid) for c in range(settings.grid)]
-    metafunc.parametrize(
-        "pbs_cell", cells, ids=[f"r{r}c{c}" for r, c in cells], indirect=True, scope="function"
-    )
+    arms = ["distractor", "control"] if config.getoption("pbs_control") else ["distractor"]
+    cells = [
+        (r, c, arm) for arm in arms for r in range(settings.grid) for c in range(settings.grid)
+    ]
+    ids = [f"r{r}c{c}" + ("_control" if arm == "control" else "") for r, c, arm in cells]
+    metafunc.parametrize("pbs_cell", cells, ids=ids, indirect=True, scope="function")
 
 
 def _test_key(item: pytest.Item) -> str:
@@ -141,8 +198,8 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
         )
     definition = f"{item.parent.nodeid}::{item.originalname}"
     settings = request.config.stash[SETTINGS_KEY][definition]
-    row, col = request.param
-    cell = PbsCell(row, col, settings, _test_key(item))
+    row, col, arm = request.param
+    cell = PbsCell(row, col, settings, _test_key(item), arm)
     item.stash[CELL_KEY] = cell
     return cell
 
@@ -164,6 +221,40 @@ class _Controller:
     def __init__(self, config: pytest.Config) -> None:
         self.config = config
         self.state = config.stash[SESSION_KEY]
+        self.saved_id: str | None = None
+        try:
+            self._load_gates()
+        except PbsInputError as exc:
+            raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
+
+    def _load_gates(self) -> None:
+        from pytest_pbs.core.regression import FailExpression
+        from pytest_pbs.report.json_report import read_reports
+        from pytest_pbs.store import RunStore
+
+        config = self.config
+        baseline = config.getoption("pbs_baseline")
+        compare = config.getoption("pbs_compare")
+        if baseline is not None and compare is not None:
+            raise PbsInputError("--pbs-baseline and --pbs-compare are exclusive: give one")
+        if baseline is not None:
+            reports = read_reports(Path(baseline))
+            for key, report in reports.items():
+                self.state.baselines[key] = (report, f"{baseline} ({key})")
+            if len(reports) == 1:
+                self.state.baselines["*"] = next(iter(self.state.baselines.values()))
+        elif compare is not None:
+            run = RunStore(Path(config.getoption("pbs_store"))).find(compare or None)
+            for key, report in run.tests.items():
+                self.state.baselines[key] = (report, f"stored run {run.id}")
+            if len(run.tests) == 1:
+                self.state.baselines["*"] = next(iter(self.state.baselines.values()))
+        expressions = config.getoption("pbs_compare_fail")
+        if expressions and baseline is None and compare is None:
+            raise PbsInputError("--pbs-compare-fail needs --pbs-baseline or --pbs-compare")
+        self.state.compare_fail = [
+            FailExpression.parse(text, "--pbs-compare-fail") for text in expressions
+        ]
 
     @pytest.hookimpl
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
@@ -183,6 +274,14 @@ class _Controller:
         report_dir = Path(report_option) if report_option else None
         command = "pytest " + " ".join(shlex.quote(a) for a in config.invocation_params.args)
         results = self.state.finish(report_dir, command)
+        name = config.getoption("pbs_save")
+        if results and (name is not None or config.getoption("pbs_autosave")):
+            from pytest_pbs.store import RunStore
+
+            saved = RunStore(Path(config.getoption("pbs_store"))).save(
+                {r.key: r.report for r in results}, name or None
+            )
+            self.saved_id = saved.id
         if self.state.usage_errors:
             session.exitstatus = pytest.ExitCode.USAGE_ERROR
         elif any(not r.verdict.passed for r in results) and session.exitstatus == 0:
@@ -200,11 +299,20 @@ class _Controller:
             terminalreporter.write_line(error, red=True)
         for result in state.results:
             reproduce = f"pytest {shlex.quote(result.key)} --pbs-seed={result.settings.seed}"
-            text = format_summary(result.key, result.analysis, result.verdict, reproduce)
+            text = format_summary(
+                result.key,
+                result.analysis,
+                result.verdict,
+                reproduce,
+                gate=result.report.get("baseline"),
+                control=result.control,
+            )
             for line in text.splitlines():
                 terminalreporter.write_line(line)
             for path in result.files:
                 terminalreporter.write_line(f"  wrote {path}")
+        if self.saved_id:
+            terminalreporter.write_line(f"pytest-pbs: saved this run as {self.saved_id}")
         failed = [r for r in state.results if not r.verdict.passed]
         if failed:
             terminalreporter.write_line(

@@ -13,8 +13,21 @@ from typing import Any
 
 from pytest_pbs.core.analysis import Analysis, analyze
 from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
-from pytest_pbs.core.verdict import Thresholds, Verdict, evaluate
+from pytest_pbs.core.regression import (
+    BaselineGate,
+    FailExpression,
+    RunSummary,
+    gate_against_baseline,
+)
+from pytest_pbs.core.verdict import (
+    Thresholds,
+    Verdict,
+    check_fr,
+    check_region_llr,
+    check_scan,
+)
 from pytest_pbs.core.workspace import Grid
+from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.json_report import report_dict, write_report
 
@@ -35,6 +48,12 @@ class PbsTestResult:
         The gate's verdict (it also fails when cells are missing or nothing was recorded).
     missing_cells : tuple of (row, col)
         Cells whose item did not report (not run, setup error, interrupted).
+    report : dict
+        The report JSON (METHOD section 6 schema plus verdict, gate and control arm).
+    gate : BaselineGate or None
+        The comparison with a baseline or stored run, when one was given.
+    control : dict or None
+        Summary of the control arm (distractor removed), when it ran.
     files : tuple of Path
         Report files written.
     """
@@ -44,6 +63,9 @@ class PbsTestResult:
     analysis: Analysis
     verdict: Verdict
     missing_cells: tuple[tuple[int, int], ...]
+    report: dict[str, Any] = field(default_factory=dict)
+    gate: BaselineGate | None = None
+    control: dict[str, Any] | None = None
     files: tuple[Path, ...] = ()
 
     @property
@@ -69,7 +91,13 @@ class PbsSession:
     run_seed : int
         The session's seed (markers may override it per test).
     payloads : dict
-        ``key -> {(row, col): payload}``.
+        ``key -> {(row, col): payload}`` of the distractor arm.
+    control_payloads : dict
+        The same for the control arm (distractor removed, same seeds).
+    baselines : dict
+        ``key -> (report dict, source)`` to gate against; key ``"*"`` applies to a lone test.
+    compare_fail : list of FailExpression
+        Thresholds on the change against the baseline.
     usage_errors : list of str
         pytest-pbs usage errors raised during collection (they make the exit code 4).
     results : list of PbsTestResult
@@ -78,13 +106,24 @@ class PbsSession:
 
     run_seed: int
     payloads: dict[str, dict[tuple[int, int], dict[str, Any]]] = field(default_factory=dict)
+    control_payloads: dict[str, dict[tuple[int, int], dict[str, Any]]] = field(default_factory=dict)
+    baselines: dict[str, tuple[dict[str, Any], str]] = field(default_factory=dict)
+    compare_fail: list[FailExpression] = field(default_factory=list)
     usage_errors: list[str] = field(default_factory=list)
     results: list[PbsTestResult] = field(default_factory=list)
 
     def add(self, payload: dict[str, Any]) -> None:
         """Store one cell payload (the last one wins for a cell reported twice)."""
-        cells = self.payloads.setdefault(payload["key"], {})
+        store = self.control_payloads if payload.get("arm") == "control" else self.payloads
+        cells = store.setdefault(payload["key"], {})
         cells[(int(payload["row"]), int(payload["col"]))] = payload
+
+    def _baseline_for(self, key: str) -> tuple[dict[str, Any], str] | None:
+        if key in self.baselines:
+            return self.baselines[key]
+        if "*" in self.baselines and len(self.payloads) == 1:
+            return self.baselines["*"]
+        return None
 
     def finish(self, report_dir: Path | None, command: str | None = None) -> list[PbsTestResult]:
         """Analyse every pbs test, apply the thresholds, write the reports."""
@@ -127,18 +166,70 @@ class PbsSession:
             seed=settings.seed,
             infeasible_cells=infeasible,
         )
-        verdict = evaluate(analysis, Thresholds(settings.alpha, settings.max_fr, settings.max_llr))
+        thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
         missing = tuple(cell for cell in grid.cells() if cell not in cells)
-        extra_reasons = []
+        meta: dict[str, Any] = {
+            "test": key,
+            "settings": settings.to_json(),
+            "missing_cells": [list(c) for c in missing],
+            "reproduce": command,
+        }
+        meta.update(_scene_meta(cells))
+        control = self._control_summary(key, grid)
+        if control is not None:
+            meta["control"] = control
+        current = report_dict(analysis, meta=meta)
+
+        reasons = [
+            m
+            for m in (
+                check_fr(analysis, thresholds.max_fr),
+                check_region_llr(analysis, thresholds.max_llr),
+            )
+            if m
+        ]
+        gate: BaselineGate | None = None
+        baseline = self._baseline_for(key)
+        if baseline is None:
+            scan_reason = check_scan(analysis, thresholds.alpha)
+            reasons = ([scan_reason] if scan_reason else []) + reasons
+        else:
+            report, source = baseline
+            try:
+                gate = gate_against_baseline(
+                    RunSummary.from_report(current, "this run"),
+                    RunSummary.from_report(report, source),
+                    settings.alpha,
+                )
+            except PbsInputError as exc:
+                self.usage_errors.append(f"pytest-pbs: {exc}")
+                reasons.append(str(exc))
+        if gate is not None:
+            report, source = baseline  # type: ignore[misc]
+            reasons.extend(gate.reasons)
+            reasons.extend(m for e in self.compare_fail if (m := e.fails(report, current)))
+            current["baseline"] = {
+                "source": source,
+                "passed": gate.passed,
+                "regions": [
+                    {
+                        "cells": [list(c) for c in r.cells],
+                        "bounds": list(r.bounds),
+                        "status": r.status,
+                        "p_value": r.p_value,
+                    }
+                    for r in gate.regions
+                ],
+            }
         if missing:
-            extra_reasons.append(
+            reasons.append(
                 f"{len(missing)} of {grid.n_cells} cells did not report (not run, setup error or "
                 "interrupted): the statistics cover only the cells that ran"
             )
         if not records:
-            extra_reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
-        if extra_reasons:
-            verdict = Verdict(False, verdict.reasons + tuple(extra_reasons))
+            reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+        verdict = Verdict(not reasons, tuple(reasons))
+        current["verdict"] = {"passed": verdict.passed, "reasons": list(verdict.reasons)}
 
         files: list[Path] = []
         if report_dir is not None:
@@ -146,15 +237,9 @@ class PbsSession:
             while stem in stems:
                 stem += "_"
             stems.add(stem)
-            meta = {
-                "test": key,
-                "settings": settings.to_json(),
-                "missing_cells": [list(c) for c in missing],
-                "reproduce": command,
-            }
             report_path = report_dir / f"{stem}.report.json"
             log_path = report_dir / f"{stem}.rollouts.jsonl"
-            write_report(report_path, report_dict(analysis, verdict=verdict, meta=meta))
+            write_report(report_path, current)
             header_meta = {
                 k: v
                 for k, v in settings.to_json().items()
@@ -168,4 +253,43 @@ class PbsSession:
                 ),
             )
             files = [report_path, log_path]
-        return PbsTestResult(key, settings, analysis, verdict, missing, tuple(files))
+        return PbsTestResult(
+            key, settings, analysis, verdict, missing, current, gate, control, tuple(files)
+        )
+
+    def _control_summary(self, key: str, grid: Grid) -> dict[str, Any] | None:
+        """Failure rates of the control arm (distractor removed), overall and per cell."""
+        cells = self.control_payloads.get(key)
+        if not cells:
+            return None
+        n = [[0] * grid.n for _ in range(grid.n)]
+        failures = [[0] * grid.n for _ in range(grid.n)]
+        errors = 0
+        for (row, col), payload in cells.items():
+            for obj in payload["records"]:
+                if obj.get("error") is not None:
+                    errors += 1
+                    continue
+                n[row][col] += 1
+                failures[row][col] += int(bool(obj["failed"]))
+        total_n = sum(map(sum, n))
+        total_f = sum(map(sum, failures))
+        return {
+            "n_rollouts": total_n,
+            "failures": total_f,
+            "n_errors": errors,
+            "fr": total_f / total_n if total_n else None,
+            "cells_n": n,
+            "cells_failures": failures,
+        }
+
+
+def _scene_meta(cells: dict[tuple[int, int], dict[str, Any]]) -> dict[str, Any]:
+    """``scene`` / ``policy`` labels that tests attached to their cells, if any."""
+    meta: dict[str, Any] = {}
+    for payload in cells.values():
+        for field_name in ("scene", "policy", "instruction"):
+            value = payload.get("labels", {}).get(field_name)
+            if value is not None and field_name not in meta:
+                meta[field_name] = value
+    return meta

@@ -10,6 +10,7 @@ from typing import Any
 
 from pytest_pbs.core.analysis import Analysis
 from pytest_pbs.core.verdict import Verdict
+from pytest_pbs.errors import PbsInputError
 
 REPORT_VERSION = 1
 
@@ -123,3 +124,32 @@ def write_report(path: str | Path, report: Mapping[str, Any]) -> None:
     temporary = file.with_name(file.name + ".tmp")
     temporary.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     temporary.replace(file)
+
+
+def read_report(path: str | Path) -> dict[str, Any]:
+    """Read one report JSON; :class:`PbsInputError` naming the file if missing or corrupt."""
+    file = Path(path)
+    try:
+        data = json.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PbsInputError(f"{file}: report not found") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise PbsInputError(f"{file}: not a readable report JSON ({exc})") from None
+    if not isinstance(data, dict) or not {"grid", "workspace", "cells", "regions"} <= set(data):
+        raise PbsInputError(
+            f"{file}: not a pytest-pbs report (needs grid, workspace, cells and regions)"
+        )
+    return data
+
+
+def read_reports(path: str | Path) -> dict[str, dict[str, Any]]:
+    """Reports by test key from one ``.report.json`` or a directory of them."""
+    target = Path(path)
+    files = sorted(target.glob("*.report.json")) if target.is_dir() else [target]
+    if not files:
+        raise PbsInputError(f"{target}: directory holds no *.report.json")
+    reports: dict[str, dict[str, Any]] = {}
+    for file in files:
+        report = read_report(file)
+        reports[str(report.get("test") or file.name)] = report
+    return reports

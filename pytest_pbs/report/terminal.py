@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 from pytest_pbs.core.analysis import Analysis
 from pytest_pbs.core.verdict import Verdict
 
@@ -35,7 +38,12 @@ def ascii_heatmap(analysis: Analysis) -> list[str]:
 
 
 def format_summary(
-    title: str, analysis: Analysis, verdict: Verdict | None = None, reproduce: str | None = None
+    title: str,
+    analysis: Analysis,
+    verdict: Verdict | None = None,
+    reproduce: str | None = None,
+    gate: Mapping[str, Any] | None = None,
+    control: Mapping[str, Any] | None = None,
 ) -> str:
     """Human-readable summary of one run.
 
@@ -49,6 +57,10 @@ def format_summary(
         The gate's verdict, if any.
     reproduce
         A command line that reproduces the run.
+    gate
+        The report's ``baseline`` section (regions marked new / known / rise / gone).
+    control
+        The report's ``control`` section (the arm with the distractor removed).
     """
     scan = analysis.scan
     lines = [f"{title}"]
@@ -78,6 +90,26 @@ def format_summary(
     if not analysis.regions:
         lines.append("  no region selected")
     lines.extend(ascii_heatmap(analysis))
+    if control is not None and control.get("fr") is not None:
+        lines.append(
+            f"  control arm (distractor removed, same seeds): FR {control['fr']:.3f} over "
+            f"{control['n_rollouts']} rollouts vs FR {_fmt(analysis.fr)} with the distractor"
+        )
+    if gate is not None:
+        lines.append(f"  compared with {gate['source']}:")
+        for region in gate["regions"]:
+            cells = " ".join(f"r{r}c{c}" for r, c in region["cells"])
+            x0, x1, y0, y1 = region["bounds"]
+            where = f"x [{x0:.3f}, {x1:.3f}] y [{y0:.3f}, {y1:.3f}]"
+            label = {
+                "new": "new blind spot",
+                "known": "known blind spot, still there",
+                "rise": "known blind spot, failure ROSE",
+                "gone": "known blind spot, not found this time",
+            }[region["status"]]
+            lines.append(f"    {label}: cells {cells}  {where}")
+        if not gate["regions"]:
+            lines.append("    no region in either run")
     if verdict is not None:
         if verdict.passed:
             lines.append("  verdict: PASS (no blind spot above the thresholds)")

@@ -1,0 +1,162 @@
+"""The ``.pbs/`` store of earlier runs, keyed by machine and commit (like pytest-benchmark's).
+
+Layout: ``.pbs/<machine>/<NNNN>_<commit>[_<name>].json``, each file one session with every
+pbs test's report: ``{"id", "name", "machine", "commit", "datetime", "tests": {key: report}}``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import platform
+import re
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pytest_pbs.errors import PbsInputError
+
+DEFAULT_STORE = Path(".pbs")
+
+
+def machine_id() -> str:
+    """``<system>-<machine>-<implementation><major.minor>``, e.g. ``Linux-x86_64-CPython3.11``."""
+    impl = platform.python_implementation()
+    major, minor, _ = platform.python_version_tuple()
+    return f"{platform.system()}-{platform.machine()}-{impl}{major}.{minor}"
+
+
+def current_commit(cwd: Path | None = None) -> str:
+    """Short commit of ``cwd`` (``-dirty`` if tracked files changed; ``nocommit`` outside git)."""
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short=10", "HEAD"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "nocommit"
+    return f"{commit}-dirty" if dirty else commit
+
+
+@dataclass(frozen=True)
+class StoredRun:
+    """One saved session.
+
+    Attributes
+    ----------
+    path : Path
+        Its file.
+    number : int
+        Sequence number within its machine folder (``0001`` ...).
+    data : dict
+        The file's content.
+    """
+
+    path: Path
+    number: int
+    data: dict[str, Any]
+
+    @property
+    def id(self) -> str:
+        """``<machine>/<file stem>``, usable with ``--pbs-compare=ID``."""
+        return f"{self.path.parent.name}/{self.path.stem}"
+
+    @property
+    def tests(self) -> dict[str, Any]:
+        """Reports by test key."""
+        return dict(self.data.get("tests", {}))
+
+
+class RunStore:
+    """Save and look up runs under a store directory (default ``.pbs/``)."""
+
+    def __init__(self, root: Path = DEFAULT_STORE) -> None:
+        self.root = Path(root)
+
+    def runs(self, machine: str | None = None) -> list[StoredRun]:
+        """Stored runs, oldest first (of one machine, or of all when ``machine`` is None)."""
+        folders = (
+            [self.root / machine]
+            if machine
+            else sorted(p for p in self.root.glob("*") if p.is_dir())
+        )
+        found: list[StoredRun] = []
+        for folder in folders:
+            for path in sorted(folder.glob("[0-9][0-9][0-9][0-9]_*.json")):
+                found.append(self._load(path))
+        found.sort(key=lambda run: (str(run.data.get("datetime", "")), run.number))
+        return found
+
+    def _load(self, path: Path) -> StoredRun:
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise PbsInputError(f"{path}: corrupt stored run ({exc}); delete or fix it") from None
+        if not isinstance(data, dict) or not isinstance(data.get("tests"), dict):
+            raise PbsInputError(f"{path}: not a pytest-pbs stored run (no 'tests' object)")
+        return StoredRun(path, int(path.name[:4]), data)
+
+    def save(self, tests: dict[str, Any], name: str | None = None) -> StoredRun:
+        """Save one session's reports as the next run of this machine."""
+        machine = machine_id()
+        folder = self.root / machine
+        folder.mkdir(parents=True, exist_ok=True)
+        existing = [int(p.name[:4]) for p in folder.glob("[0-9][0-9][0-9][0-9]_*.json")]
+        number = max(existing, default=0) + 1
+        commit = current_commit()
+        suffix = f"_{re.sub(r'[^A-Za-z0-9_.-]+', '_', name)}" if name else ""
+        path = folder / f"{number:04d}_{commit}{suffix}.json"
+        data = {
+            "id": f"{machine}/{path.stem}",
+            "name": name,
+            "machine": machine,
+            "commit": commit,
+            "datetime": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            "tests": tests,
+        }
+        temporary = path.with_name(path.name + ".tmp")
+        temporary.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        temporary.replace(path)
+        return StoredRun(path, number, data)
+
+    def find(self, spec: str | None) -> StoredRun:
+        """The run named by ``spec``: None/"" = the latest, a number (``3``, ``0003``), a
+        ``<machine>/<stem>`` id, a file stem prefix, a ``--pbs-save`` name, or a path to a
+        stored run file."""
+        if spec and Path(spec).is_file():
+            return self._load(Path(spec))
+        runs = self.runs()
+        if not runs:
+            raise PbsInputError(
+                f"no stored runs under {self.root}/: save one first with --pbs-save or "
+                "--pbs-autosave"
+            )
+        if not spec:
+            return runs[-1]
+        matches = [
+            run
+            for run in runs
+            if run.id == spec
+            or run.path.stem.startswith(spec)
+            or run.data.get("name") == spec
+            or (spec.isdigit() and run.number == int(spec))
+        ]
+        if not matches:
+            known = ", ".join(run.id for run in runs[-5:])
+            raise PbsInputError(
+                f"no stored run matches {spec!r} under {self.root}/ (latest: {known})"
+            )
+        return matches[-1]
