@@ -55,8 +55,19 @@ def test_simulate_writes_metrics(
     for metric in ("precision", "recall", "f1", "iou"):
         assert set(report[metric]) == {"mean", "std"}
         assert 0.0 <= report[metric]["mean"] <= 1.0
-    for key in ("grid", "workspace", "n_rollouts", "fr", "morans_i", "region_llr", "scan_p",
-                "max_window", "selection", "cells", "regions"):
+    for key in (
+        "grid",
+        "workspace",
+        "n_rollouts",
+        "fr",
+        "morans_i",
+        "region_llr",
+        "scan_p",
+        "max_window",
+        "selection",
+        "cells",
+        "regions",
+    ):
         assert key in report
     assert report["grid"] == 7 and report["workspace"] == [-0.3, 0.3, -0.2, 0.2]
     assert report["n_rollouts"] == 490 and len(report["cells"]) == 49
@@ -66,8 +77,19 @@ def test_simulate_writes_metrics(
 
 
 def test_simulate_is_reproducible(truth_file: Path, tmp_path: Path) -> None:
-    args = ["simulate", "--truth", str(truth_file), "--budget", "245", "--repeats", "4",
-            "--strategy", "sequential", "--quiet", "--json"]
+    args = [
+        "simulate",
+        "--truth",
+        str(truth_file),
+        "--budget",
+        "245",
+        "--repeats",
+        "4",
+        "--strategy",
+        "sequential",
+        "--quiet",
+        "--json",
+    ]
     assert main([*args, str(tmp_path / "a.json")]) == 0
     assert main([*args, str(tmp_path / "b.json")]) == 0
     assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()

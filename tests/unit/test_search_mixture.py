@@ -15,7 +15,9 @@ def synthetic_counts(rates: np.ndarray, k: int, rng: np.random.Generator):
     return counts, rng.binomial(k, rates)
 
 
-@pytest.mark.parametrize("cells", [[(6, 6)], [(2, 2), (2, 3), (3, 2), (3, 3)], [(4, c) for c in range(7)]])
+@pytest.mark.parametrize(
+    "cells", [[(6, 6)], [(2, 2), (2, 3), (3, 2), (3, 3)], [(4, c) for c in range(7)]]
+)
 def test_planted_blind_spot_is_selected_with_its_size(cells: list[tuple[int, int]]) -> None:
     rates = np.full((7, 7), 0.15)
     for cell in cells:
@@ -53,7 +55,9 @@ def test_nothing_to_fit() -> None:
     counts = np.full((3, 3), 10)
     assert fit_mixture(counts, np.zeros((3, 3), dtype=int)) is None
     assert fit_mixture(counts, counts) is None
-    assert not select_mixture(np.zeros((3, 3), dtype=int), np.zeros((3, 3), dtype=int)).selected.any()
+    assert not select_mixture(
+        np.zeros((3, 3), dtype=int), np.zeros((3, 3), dtype=int)
+    ).selected.any()
 
 
 def test_max_set_llr_is_the_maximum_over_all_sets() -> None:

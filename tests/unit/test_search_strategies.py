@@ -76,7 +76,7 @@ def test_positions_lie_in_their_cells_and_are_feasible(name: str) -> None:
 
 
 def test_infeasible_cells_get_no_rollouts_and_the_budget_moves_elsewhere() -> None:
-    x0, x1, y0, y1 = GRID.cell_bounds(0, 0)
+    _, x1, _, y1 = GRID.cell_bounds(0, 0)
 
     def feasible(x: float, y: float) -> bool:
         return not (x < x1 and y < y1)  # test double: cell (0, 0) is fully blocked
@@ -130,7 +130,9 @@ def test_adaptive_second_stage_follows_llr_ranking() -> None:
     failures = np.zeros((7, 7), dtype=int)
     failures[6, 6] = 5
     failures[0, 0] = 4
-    out = strategy.stage_counts(1, 980, counts, failures, np.ones((7, 7), bool), allocation_rng(0, 1))
+    out = strategy.stage_counts(
+        1, 980, counts, failures, np.ones((7, 7), bool), allocation_rng(0, 1)
+    )
     # 735 over 10 cells: 73 each, the 5 leftovers to the five highest ranked.
     assert out[6, 6] == 74 and out[0, 0] == 74
     assert out.sum() == 735
@@ -195,7 +197,7 @@ def test_error_records_are_ignored() -> None:
 
 
 def test_bad_stage_is_rejected() -> None:
-    with pytest.raises(PbsInputError, match="stages 0..0"):
+    with pytest.raises(PbsInputError, match=r"stages 0\.\.0"):
         get_strategy("uniform").allocate(GRID, 980, 1, [], 0)
 
 
