@@ -17,6 +17,7 @@ import pytest
 from pytest_pbs.cell import PbsCell
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import OPTIONS, PbsSettings, resolve_settings
+from pytest_pbs.report.progress import Progress
 from pytest_pbs.session import PbsSession
 
 SESSION_KEY = pytest.StashKey[PbsSession]()
@@ -25,6 +26,7 @@ SETTINGS_KEY = pytest.StashKey[dict[str, PbsSettings]]()
 CELL_KEY = pytest.StashKey[PbsCell]()
 
 _CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
+_CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
 _ERROR_PREFIX = "pytest-pbs:"
 
 
@@ -210,7 +212,16 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     cell = item.stash.get(CELL_KEY, None)
     if cell is not None and report.when == "call":
         # A plain attribute survives xdist's report serialisation.
-        report.pbs_cell = cell.payload()
+        report.pbs_cell = payload = cell.payload()
+        valid = [r for r in payload["records"] if r.get("error") is None]
+        # JUnit XML reads the item's user_properties from its teardown report.
+        item.user_properties.extend(
+            [
+                ("pbs_n", len(valid)),
+                ("pbs_failures", sum(bool(r["failed"]) for r in valid)),
+                ("pbs_errors", len(payload["records"]) - len(valid)),
+            ]
+        )
     return report
 
 
@@ -222,6 +233,7 @@ class _Controller:
         self.config = config
         self.state = config.stash[SESSION_KEY]
         self.saved_id: str | None = None
+        self.progress = Progress()
         try:
             self._load_gates()
         except PbsInputError as exc:
@@ -259,15 +271,34 @@ class _Controller:
     @pytest.hookimpl
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         payload = getattr(report, "pbs_cell", None)
-        if payload is not None and report.when == "call":
-            self.state.add(payload)
+        if payload is None or report.when != "call":
+            return
+        self.state.add(payload)
+        self.progress.add(payload["records"])
+        reporter = self.config.pluginmanager.get_plugin("terminalreporter")
+        if reporter is not None and self.config.get_verbosity() >= 0 and self.progress.due():
+            # xdist's controller prints dots without tracking the line, so start a fresh one
+            reporter.ensure_newline()
+            if self.config.pluginmanager.hasplugin("dsession"):
+                reporter.write("\n")
+            reporter.write_line(self.progress.line())
+
+    @pytest.hookimpl
+    def pytest_collection_finish(self, session: pytest.Session) -> None:
+        self.progress.total_cells = sum(bool(_CELL_ITEM.search(i.nodeid)) for i in session.items)
+
+    @pytest.hookimpl(optionalhook=True)
+    def pytest_xdist_node_collection_finished(self, node: Any, ids: list[str]) -> None:
+        # every worker collects the same items; count them once
+        self.progress.total_cells = sum(bool(_CELL_ITEM.search(i)) for i in ids)
 
     @pytest.hookimpl
     def pytest_collectreport(self, report: pytest.CollectReport) -> None:
         if report.failed and _ERROR_PREFIX in str(report.longrepr):
             self.state.usage_errors.append(str(report.longrepr))
 
-    @pytest.hookimpl
+    # tryfirst: the verdicts must reach JUnit's test-suite properties before it writes the file
+    @pytest.hookimpl(tryfirst=True)
     def pytest_sessionfinish(self, session: pytest.Session, exitstatus: int) -> None:
         config = self.config
         report_option = config.getoption("pbs_report") or config.getini("pbs_report")
@@ -282,10 +313,38 @@ class _Controller:
                 {r.key: r.report for r in results}, name or None
             )
             self.saved_id = saved.id
+        self._junit_properties(results)
         if self.state.usage_errors:
             session.exitstatus = pytest.ExitCode.USAGE_ERROR
         elif any(not r.verdict.passed for r in results) and session.exitstatus == 0:
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+    def _junit_properties(self, results: list[Any]) -> None:
+        """Per pbs test: verdict, FR, scan p and every cell's LLR as JUnit suite properties."""
+        junit = next(
+            (
+                p
+                for p in self.config.pluginmanager.get_plugins()
+                if callable(getattr(p, "add_global_property", None))
+            ),
+            None,
+        )
+        if junit is None:
+            return
+        for result in results:
+            key, analysis = result.key, result.analysis
+            junit.add_global_property(
+                f"pbs[{key}].verdict", "PASS" if result.verdict.passed else "FAIL"
+            )
+            junit.add_global_property(f"pbs[{key}].reasons", "; ".join(result.verdict.reasons))
+            junit.add_global_property(f"pbs[{key}].fr", analysis.fr)
+            junit.add_global_property(f"pbs[{key}].scan_p", analysis.scan_p)
+            junit.add_global_property(f"pbs[{key}].region_llr", analysis.region_llr)
+            for cell in analysis.cells:
+                junit.add_global_property(
+                    f"pbs[{key}].r{cell.row}c{cell.col}",
+                    f"n={cell.n} failures={cell.failures} llr={cell.llr:.4f}",
+                )
 
     @pytest.hookimpl
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:

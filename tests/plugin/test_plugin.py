@@ -109,8 +109,17 @@ def test_report_reproduced_by_analyze(pytester: pytest.Pytester, plugin_args: li
     assert cli_main(["analyze", str(log), "--json", str(analysed), "--quiet"]) == 0
     again = json.loads(analysed.read_text())
     for key in (
-        "grid", "workspace", "n_rollouts", "fr", "morans_i", "region_llr", "scan_p",
-        "max_window", "selection", "cells", "regions",
+        "grid",
+        "workspace",
+        "n_rollouts",
+        "fr",
+        "morans_i",
+        "region_llr",
+        "scan_p",
+        "max_window",
+        "selection",
+        "cells",
+        "regions",
     ):
         assert again[key] == plugin_report[key], key
 
@@ -148,7 +157,11 @@ def test_marker(pbs_cell):
     [
         (["--pbs-grid=0"], "", "*invalid grid '0' from command-line option --pbs-grid*"),
         (["--pbs-alpha=2"], "", "*invalid alpha '2' from command-line option --pbs-alpha*"),
-        (["--pbs-select=best"], "", "*invalid selection 'best' from command-line option --pbs-select*"),
+        (
+            ["--pbs-select=best"],
+            "",
+            "*invalid selection 'best' from command-line option --pbs-select*",
+        ),
         ([], ", k=0", "*invalid k 0 from marker argument k= of test_bad.py::test_policy*"),
         ([], ", colour=1", "*unknown argument(s) colour in @pytest.mark.pbs*"),
     ],

@@ -1,15 +1,10 @@
-"""Simulator-test fixtures; registers the ``sim`` and ``slow`` markers (pyproject may not)."""
+"""Simulator-test fixtures (the ``sim`` and ``slow`` markers are registered in pyproject.toml)."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 
 import pytest
-
-
-def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "sim: needs a simulator (pip extra 'sim')")
-    config.addinivalue_line("markers", "slow: takes more than a few seconds")
 
 
 @pytest.fixture
