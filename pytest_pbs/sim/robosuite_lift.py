@@ -189,11 +189,11 @@ class RobosuiteLiftScene:
             If the distractor moved while settling.
         """
         rng = np.random.default_rng(int(seed))
-        saved = np.random.get_state()  # robosuite's sampler draws from the global RNG
+        saved = np.random.get_state()  # noqa: NPY002 (robosuite samples from the global RNG)
         try:
             self.env.reset()
         finally:
-            np.random.set_state(saved)
+            np.random.set_state(saved)  # noqa: NPY002
         sim = self.env.sim
         cube_xy = rng.uniform(-CUBE_JITTER, CUBE_JITTER, 2)
         cube_z = TABLE_Z + float(self.env.cube.size[2]) + 0.001
