@@ -1,0 +1,487 @@
+"""Heatmaps of a report as PNG images (matplotlib, Agg backend, imported lazily).
+
+Three figures share one set of colour conventions (:data:`FR_CMAP` with a fixed 0..1 scale for
+failure rates, :data:`LLR_CMAP` for LLRs, :data:`REGION_COLOR` for the outline of every selected
+region, :data:`OUTCOME_COLORS` for rollout outcomes):
+
+- :func:`failure_rate_heatmap`: cell failure rate, regions outlined;
+- :func:`llr_heatmap`: cell LLR, regions outlined;
+- :func:`top_view_figure`: the scene's top view of the table (or a plain canvas), the workspace
+  grid, every rollout position coloured by outcome and the regions in world coordinates.
+
+Each returns a :class:`Figure` holding the PNG bytes and, per grid cell, its pixel rectangle in
+the PNG, so the HTML report can lay hover titles (Wilson intervals) over the image.
+matplotlib is the ``report`` extra; without it :class:`PbsMissingExtraError` is raised.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.errors import PbsMissingExtraError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure as MplFigure
+
+#: Colormap of failure rates, always on the fixed scale 0..1.
+FR_CMAP = "YlOrRd"
+#: Colormap of cell LLRs, from 0 to the largest LLR (at least the scan's critical value).
+LLR_CMAP = "viridis"
+#: Outline colour of selected regions (drawn with a dark halo so it shows on any background).
+REGION_COLOR = "#00e5ff"
+#: Marker face colours of rollout outcomes.
+OUTCOME_COLORS = {"failure": "#d7191c", "success": "#1a9641", "error": "#222222"}
+#: Colour of cells with no rollout (infeasible, missing, or only errors).
+EMPTY_COLOR = "#d9d9d9"
+
+DPI = 100
+
+
+@dataclass(frozen=True)
+class CellArea:
+    """Pixel rectangle of one grid cell in a figure's PNG (origin top-left).
+
+    Attributes
+    ----------
+    row, col : int
+        The cell.
+    x0, y0, x1, y1 : float
+        Left, top, right and bottom edges in PNG pixels.
+    """
+
+    row: int
+    col: int
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One rendered figure.
+
+    Attributes
+    ----------
+    png : bytes
+        The PNG image.
+    width, height : int
+        Its size in pixels.
+    areas : tuple of CellArea
+        Pixel rectangle of every grid cell (empty when the figure has no grid).
+    alt : str
+        A text alternative for the image.
+    """
+
+    png: bytes
+    width: int
+    height: int
+    areas: tuple[CellArea, ...] = ()
+    alt: str = ""
+
+
+def _matplotlib() -> Any:
+    """Import matplotlib with the Agg backend, or raise :class:`PbsMissingExtraError`."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise PbsMissingExtraError("matplotlib", "report") from None
+    matplotlib.use("Agg", force=False)
+    return matplotlib
+
+
+def _new_figure(width_in: float, height_in: float) -> MplFigure:
+    _matplotlib()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure as MplFigure
+
+    fig = MplFigure(figsize=(width_in, height_in), dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def cmap_hex(name: str, value: float) -> str:
+    """The colour of ``value`` in ``[0, 1]`` on colormap ``name`` as ``#rrggbb``."""
+    mpl = _matplotlib()
+    from matplotlib.colors import to_hex
+
+    cmap = mpl.colormaps[name]
+    return str(to_hex(cmap(min(max(float(value), 0.0), 1.0))))
+
+
+def title_line(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None = None) -> str:
+    """``policy · scene · seed · grid`` for figure titles (unknown parts are left out)."""
+    meta = {**report, **(title_meta or {})}
+    parts = []
+    for key in ("policy", "scene"):
+        value = meta.get(key)
+        if value:
+            parts.append(f"{key} {value}")
+    if meta.get("seed") is not None:
+        parts.append(f"seed {meta['seed']}")
+    grid = meta.get("grid")
+    if grid is not None:
+        parts.append(f"grid {grid}x{grid}")
+    return " · ".join(parts)
+
+
+def _grid_arrays(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(fr, llr, n)`` as ``N x N`` arrays (row 0 = smallest y); NaN where a cell has no data."""
+    n_side = int(report["grid"])
+    fr = np.full((n_side, n_side), np.nan)
+    llr = np.full((n_side, n_side), np.nan)
+    counts = np.zeros((n_side, n_side), dtype=int)
+    for cell in report["cells"]:
+        row, col = int(cell["row"]), int(cell["col"])
+        counts[row, col] = int(cell.get("n") or 0)
+        if cell.get("n"):
+            fr[row, col] = float(cell["fr"]) if cell.get("fr") is not None else np.nan
+            llr[row, col] = float(cell["llr"]) if cell.get("llr") is not None else np.nan
+    return fr, llr, counts
+
+
+def _cell_edges(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
+    n_side = int(report["grid"])
+    return np.linspace(xmin, xmax, n_side + 1), np.linspace(ymin, ymax, n_side + 1)
+
+
+def _draw_regions(
+    ax: Axes, report: Mapping[str, Any], *, label: bool = True, fill: bool = False
+) -> None:
+    from matplotlib import patheffects
+    from matplotlib.patches import Rectangle
+
+    halo: list[patheffects.AbstractPathEffect] = [
+        patheffects.withStroke(linewidth=5.5, foreground="#111111")
+    ]
+    for region in report.get("regions") or []:
+        x0, x1, y0, y1 = (float(v) for v in region["bounds"])
+        rect = Rectangle(
+            (x0, y0),
+            x1 - x0,
+            y1 - y0,
+            fill=False,
+            edgecolor=REGION_COLOR,
+            linewidth=3.0,
+            zorder=5,
+        )
+        rect.set_path_effects(halo)
+        ax.add_patch(rect)
+        if fill:
+            ax.add_patch(
+                Rectangle((x0, y0), x1 - x0, y1 - y0, color=REGION_COLOR, alpha=0.18, zorder=3)
+            )
+        if label:
+            ax.text(
+                x0,
+                y1,
+                f"R{region['id']}",
+                color="#111111",
+                fontsize=9,
+                fontweight="bold",
+                ha="left",
+                va="bottom",
+                zorder=6,
+                bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
+            )
+
+
+def _finish(fig: MplFigure, ax: Axes | None, report: Mapping[str, Any] | None, alt: str) -> Figure:
+    """Render to PNG and compute every cell's pixel rectangle."""
+    fig.canvas.draw()
+    width, height = (round(v) for v in fig.canvas.get_width_height())
+    areas: list[CellArea] = []
+    if ax is not None and report is not None:
+        xs, ys = _cell_edges(report)
+        n_side = int(report["grid"])
+        for row in range(n_side):
+            for col in range(n_side):
+                (px0, py0), (px1, py1) = ax.transData.transform(
+                    [(xs[col], ys[row]), (xs[col + 1], ys[row + 1])]
+                )
+                areas.append(
+                    CellArea(
+                        row,
+                        col,
+                        float(min(px0, px1)),
+                        float(height - max(py0, py1)),
+                        float(max(px0, px1)),
+                        float(height - min(py0, py1)),
+                    )
+                )
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    return Figure(buffer.getvalue(), width, height, tuple(areas), alt)
+
+
+def _cell_axes(ax: Axes, report: Mapping[str, Any]) -> None:
+    """Ticks at cell centres labelled ``c0..``/``r0..``, world extent in the axis labels."""
+    xs, ys = _cell_edges(report)
+    n_side = int(report["grid"])
+    ax.set_xticks((xs[:-1] + xs[1:]) / 2, [f"c{c}" for c in range(n_side)], fontsize=8)
+    ax.set_yticks((ys[:-1] + ys[1:]) / 2, [f"r{r}" for r in range(n_side)], fontsize=8)
+    ax.set_xlim(xs[0], xs[-1])
+    ax.set_ylim(ys[0], ys[-1])
+    ax.set_xlabel(f"x  {xs[0]:.3f} … {xs[-1]:.3f} m", fontsize=9)
+    ax.set_ylabel(f"y  {ys[0]:.3f} … {ys[-1]:.3f} m  (row 0 = smallest y)", fontsize=9)
+    ax.set_aspect("equal")
+    ax.tick_params(length=0)
+
+
+def _value_map(
+    report: Mapping[str, Any],
+    values: np.ndarray,
+    counts: np.ndarray,
+    *,
+    cmap: str,
+    vmax: float,
+    label: str,
+    heading: str,
+    title_meta: Mapping[str, Any] | None,
+    text: Any,
+) -> Figure:
+    mpl = _matplotlib()
+    xs, ys = _cell_edges(report)
+    fig = _new_figure(5.6, 5.0)
+    ax = fig.add_axes((0.14, 0.12, 0.68, 0.74))
+    colormap = mpl.colormaps[cmap].copy()
+    colormap.set_bad(EMPTY_COLOR)
+    mesh = ax.pcolormesh(
+        xs,
+        ys,
+        np.ma.masked_invalid(values),  # type: ignore[no-untyped-call]
+        cmap=colormap,
+        vmin=0.0,
+        vmax=vmax,
+        edgecolors="white",
+        linewidth=0.6,
+    )
+    norm = mesh.norm
+    n_side = int(report["grid"])
+    for row in range(n_side):
+        for col in range(n_side):
+            value = values[row, col]
+            cx, cy = (xs[col] + xs[col + 1]) / 2, (ys[row] + ys[row + 1]) / 2
+            if math.isnan(value):
+                ax.text(cx, cy, "–", ha="center", va="center", fontsize=9, color="#666666")
+                continue
+            r, g, b, _ = colormap(norm(value))
+            dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
+            ax.text(
+                cx,
+                cy,
+                text(value, counts[row, col]),
+                ha="center",
+                va="center",
+                fontsize=8 if n_side <= 9 else 6,
+                color="white" if dark else "#111111",
+            )
+    _draw_regions(ax, report)
+    _cell_axes(ax, report)
+    colorbar_ax = fig.add_axes((0.85, 0.12, 0.03, 0.74))
+    fig.colorbar(mesh, cax=colorbar_ax, label=label)
+    fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
+    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444")
+    return _finish(fig, ax, report, heading)
+
+
+def failure_rate_heatmap(
+    report: Mapping[str, Any], title_meta: Mapping[str, Any] | None = None
+) -> Figure:
+    """Cell failure rate (fixed 0..1 scale of :data:`FR_CMAP`), selected regions outlined.
+
+    Parameters
+    ----------
+    report
+        A report dict (METHOD section 6).
+    title_meta
+        ``policy``, ``scene``, ``seed``, ``grid`` for the title, overriding the report's.
+    """
+    fr, _, counts = _grid_arrays(report)
+    return _value_map(
+        report,
+        fr,
+        counts,
+        cmap=FR_CMAP,
+        vmax=1.0,
+        label="failure rate",
+        heading="Failure rate per cell",
+        title_meta=title_meta,
+        text=lambda value, n: f"{100 * value:.0f}%\nn={n}",
+    )
+
+
+def llr_scale(report: Mapping[str, Any]) -> float:
+    """Upper end of the LLR colour scale: the largest cell LLR or the scan's critical LLR."""
+    _, llr, _ = _grid_arrays(report)
+    finite = llr[np.isfinite(llr)]
+    top = float(finite.max()) if finite.size else 0.0
+    scan = report.get("scan") or {}
+    critical = scan.get("critical_llr")
+    if critical is not None:
+        top = max(top, float(critical))
+    return top if top > 0 else 1.0
+
+
+def llr_heatmap(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None = None) -> Figure:
+    """Cell LLR (:data:`LLR_CMAP`, 0 to :func:`llr_scale`), selected regions outlined.
+
+    Parameters
+    ----------
+    report
+        A report dict (METHOD section 6).
+    title_meta
+        As for :func:`failure_rate_heatmap`.
+    """
+    _, llr, counts = _grid_arrays(report)
+    return _value_map(
+        report,
+        llr,
+        counts,
+        cmap=LLR_CMAP,
+        vmax=llr_scale(report),
+        label="cell LLR",
+        heading="Cell log-likelihood ratio",
+        title_meta=title_meta,
+        text=lambda value, n: f"{value:.1f}",
+    )
+
+
+def draw_top_view(
+    ax: Axes,
+    report: Mapping[str, Any],
+    top_view: np.ndarray | None,
+    extent: Sequence[float] | None,
+) -> None:
+    """Background (the scene's top view or a plain table) and the workspace grid on ``ax``."""
+    xs, ys = _cell_edges(report)
+    if top_view is not None and extent is not None:
+        ex0, ex1, ey0, ey1 = (float(v) for v in extent)
+        ax.imshow(top_view, extent=(ex0, ex1, ey0, ey1), origin="upper", interpolation="bilinear")
+    else:
+        width, height = xs[-1] - xs[0], ys[-1] - ys[0]
+        ex0, ex1 = xs[0] - 0.08 * width, xs[-1] + 0.08 * width
+        ey0, ey1 = ys[0] - 0.08 * height, ys[-1] + 0.08 * height
+        ax.set_facecolor("#f3efe6")
+    line = "white" if top_view is not None else "#a09a8c"
+    for x in xs:
+        ax.plot([x, x], [ys[0], ys[-1]], color=line, linewidth=0.8, alpha=0.9, zorder=2)
+    for y in ys:
+        ax.plot([xs[0], xs[-1]], [y, y], color=line, linewidth=0.8, alpha=0.9, zorder=2)
+    ax.plot(
+        [xs[0], xs[-1], xs[-1], xs[0], xs[0]],
+        [ys[0], ys[0], ys[-1], ys[-1], ys[0]],
+        color="#111111",
+        linewidth=1.4,
+        zorder=3,
+    )
+    ax.set_xlim(ex0, ex1)
+    ax.set_ylim(ey0, ey1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)", fontsize=9)
+    ax.set_ylabel("y (m)", fontsize=9)
+    ax.tick_params(labelsize=8)
+
+
+def top_view_figure(
+    report: Mapping[str, Any],
+    rollouts: Sequence[RolloutRecord] | None = None,
+    *,
+    top_view: np.ndarray | None = None,
+    extent: Sequence[float] | None = None,
+    title_meta: Mapping[str, Any] | None = None,
+) -> Figure:
+    """The table from above: workspace grid, rollouts by outcome, regions in world coordinates.
+
+    Parameters
+    ----------
+    report
+        A report dict (METHOD section 6).
+    rollouts
+        Rollout records to plot (``None`` or empty: only the grid and the regions).
+    top_view
+        The scene's ``top_view()`` image; ``None`` draws a plain canvas around the workspace.
+    extent
+        ``(xmin, xmax, ymin, ymax)`` covered by ``top_view`` (the scene's ``top_view_extent()``).
+    title_meta
+        As for :func:`failure_rate_heatmap`.
+    """
+    _matplotlib()
+    from matplotlib.lines import Line2D
+
+    fig = _new_figure(6.4, 6.2)
+    ax = fig.add_axes((0.11, 0.17, 0.84, 0.72))
+    draw_top_view(ax, report, top_view, extent)
+    records = list(rollouts or [])
+    groups = {
+        "success": [r for r in records if not r.is_error and not r.failed],
+        "failure": [r for r in records if not r.is_error and r.failed],
+        "error": [r for r in records if r.is_error],
+    }
+    styles = {
+        "success": {"marker": "o", "s": 14, "alpha": 0.8, "edgecolors": "white", "linewidths": 0.4},
+        "failure": {
+            "marker": "o",
+            "s": 22,
+            "alpha": 0.95,
+            "edgecolors": "black",
+            "linewidths": 0.5,
+        },
+        "error": {"marker": "x", "s": 26, "alpha": 1.0, "linewidths": 1.4},
+    }
+    for name, group in groups.items():
+        if group:
+            ax.scatter(
+                [r.x for r in group],
+                [r.y for r in group],
+                c=OUTCOME_COLORS[name],
+                zorder=4 if name != "success" else 3.5,
+                **styles[name],  # type: ignore[arg-type]
+            )
+    _draw_regions(ax, report, fill=True)
+    handles = [
+        Line2D(
+            [],
+            [],
+            marker="o",
+            linestyle="",
+            markersize=6,
+            markerfacecolor=OUTCOME_COLORS[name],
+            markeredgecolor="black" if name == "failure" else "white",
+            label=f"{name} ({len(group)})",
+        )
+        for name, group in groups.items()
+        if name != "error" or group
+    ]
+    if groups["error"]:
+        handles[-1] = Line2D(
+            [],
+            [],
+            marker="x",
+            linestyle="",
+            markersize=6,
+            color=OUTCOME_COLORS["error"],
+            label=f"error ({len(groups['error'])})",
+        )
+    handles.append(Line2D([], [], color=REGION_COLOR, linewidth=3, label="blind-spot region"))
+    fig.legend(
+        handles=handles,
+        loc="lower center",
+        ncol=len(handles),
+        fontsize=8.5,
+        frameon=False,
+        bbox_to_anchor=(0.5, 0.01),
+    )
+    heading = "Where the policy fails: the table from above"
+    fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
+    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444")
+    return _finish(fig, ax, report, heading)

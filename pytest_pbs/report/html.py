@@ -1,0 +1,576 @@
+"""The HTML report of one pbs test, and an index page over several.
+
+One self-contained file per test (``<stem>.html``): no external CSS, JavaScript or images; the
+figures of :mod:`pytest_pbs.report.heatmaps` are embedded as base64 PNG data URIs, with an SVG
+overlay whose ``<title>`` elements carry each cell's Wilson interval on hover.
+
+Order of the page: verdict and reasons, with the table seen from above beside them (where the
+blind spot is); the summary numbers; the regions table; the heatmaps; the per-cell table; errors
+(apart from failures); how to reproduce (command line, seed, package versions).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import importlib.metadata
+import math
+import platform
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.report import heatmaps
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.sim.base import Scene
+
+#: Distributions whose versions the reproduce section lists (those installed).
+VERSIONED = (
+    "pytest-pbs",
+    "pytest",
+    "numpy",
+    "scipy",
+    "kneed",
+    "matplotlib",
+    "mujoco",
+    "robosuite",
+    "torch",
+    "lerobot",
+    "peft",
+    "pytest-xdist",
+)
+
+_CSS = """
+:root { --fail: #b2182b; --pass: #1a7f37; --ink: #1f2328; --muted: #59636e; --line: #d1d9e0; }
+* { box-sizing: border-box; }
+body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--ink);
+  margin: 0; background: #f6f8fa; }
+main { max-width: 1280px; margin: 0 auto; padding: 18px 24px 40px; }
+h1 { font-size: 20px; margin: 0 0 2px; word-break: break-all; }
+h2 { font-size: 16px; margin: 26px 0 8px; border-bottom: 1px solid var(--line);
+  padding-bottom: 4px; }
+.sub { color: var(--muted); margin: 0 0 14px; }
+.hero { display: flex; gap: 22px; align-items: flex-start; flex-wrap: wrap; }
+.hero .text { flex: 1 1 420px; min-width: 340px; }
+.hero .where { flex: 0 1 640px; }
+.verdict { border-radius: 8px; padding: 14px 18px; color: white; }
+.verdict.fail { background: var(--fail); }
+.verdict.pass { background: var(--pass); }
+.verdict .word { font-size: 26px; font-weight: 800; letter-spacing: .5px; }
+.verdict ul { margin: 6px 0 0 18px; padding: 0; }
+.headline { font-size: 16px; margin: 12px 0 4px; padding: 10px 14px; background: white;
+  border-left: 6px solid #00b8cc; border-radius: 4px; }
+.cards { display: flex; flex-wrap: wrap; gap: 8px; margin: 12px 0; }
+.card { background: white; border: 1px solid var(--line); border-radius: 6px; padding: 6px 12px;
+  min-width: 92px; }
+.card .v { font-size: 18px; font-weight: 700; }
+.card .k { color: var(--muted); font-size: 12px; }
+table { border-collapse: collapse; background: white; font-variant-numeric: tabular-nums; }
+th, td { border: 1px solid var(--line); padding: 3px 8px; text-align: right; }
+th { background: #eef1f4; }
+td.l, th.l { text-align: left; }
+tr.sel td { font-weight: 700; }
+.figs { display: flex; flex-wrap: wrap; gap: 16px; }
+.fig { position: relative; display: inline-block; max-width: 100%; line-height: 0; margin: 0;
+  background: white; border: 1px solid var(--line); border-radius: 6px; }
+.fig img { display: block; max-width: 100%; height: auto; }
+.fig svg { position: absolute; left: 0; top: 0; width: 100%; height: 100%; }
+.fig svg rect { fill: transparent; }
+.fig svg rect:hover { fill: rgba(0, 0, 0, .12); stroke: #111; stroke-width: 1.5; }
+.swatch { display: inline-block; width: 12px; height: 12px; vertical-align: -1px;
+  border: 1px solid #0003; margin-right: 4px; }
+.muted { color: var(--muted); }
+pre { background: #0d1117; color: #e6edf3; padding: 10px 12px; border-radius: 6px; overflow-x: auto;
+  line-height: 1.4; }
+details > summary { cursor: pointer; color: var(--muted); }
+"""
+
+# Sets data-images-ok on <body> once every image decoded (checked by the browser test).
+_SCRIPT = """
+window.addEventListener("load", function () {
+  var imgs = Array.prototype.slice.call(document.images);
+  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); });
+  document.body.dataset.images = String(imgs.length);
+  document.body.dataset.imagesOk = bad.length === 0 ? "true" : "false";
+});
+"""
+
+
+def _e(value: object) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _num(value: object, digits: int = 3) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "–"
+        return f"{value:.{digits}f}"
+    return _e(value)
+
+
+def _pct(value: object, digits: int = 1) -> str:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        return "–"
+    return f"{100 * value:.{digits}f}%"
+
+
+def _bounds(bounds: Sequence[float]) -> str:
+    x0, x1, y0, y1 = (float(v) for v in bounds)
+    return f"x [{x0:.3f}, {x1:.3f}] · y [{y0:.3f}, {y1:.3f}] m"
+
+
+def _wilson_text(cell: Mapping[str, Any]) -> str:
+    n = int(cell.get("n") or 0)
+    name = f"r{cell['row']}c{cell['col']}"
+    if n == 0:
+        why = "infeasible" if cell.get("feasible") is False else "no rollouts"
+        errors = int(cell.get("n_errors") or 0)
+        return f"{name}: {why}" + (f" ({errors} errors)" if errors else "")
+    text = f"{name}: {cell['failures']}/{n} failed = {_pct(cell.get('fr'))}"
+    wilson = cell.get("wilson")
+    if wilson:
+        text += f", Wilson 95% [{_pct(wilson[0])}, {_pct(wilson[1])}]"
+    text += f"; LLR {_num(cell.get('llr'), 2)}"
+    if cell.get("region") is not None:
+        text += f"; region R{cell['region']}"
+    return text
+
+
+def figure_html(figure: heatmaps.Figure, report: Mapping[str, Any] | None = None) -> str:
+    """An ``<img>`` with the PNG as a data URI, plus a hover overlay of the cells' Wilson intervals.
+
+    Parameters
+    ----------
+    figure
+        A rendered figure.
+    report
+        The report whose cells the figure's areas refer to (``None``: no overlay).
+    """
+    data = base64.b64encode(figure.png).decode("ascii")
+    parts = [
+        '<figure class="fig">',
+        f'<img src="data:image/png;base64,{data}" width="{figure.width}" '
+        f'height="{figure.height}" alt="{_e(figure.alt)}">',
+    ]
+    if report is not None and figure.areas:
+        cells = {(int(c["row"]), int(c["col"])): c for c in report["cells"]}
+        parts.append(
+            f'<svg viewBox="0 0 {figure.width} {figure.height}" preserveAspectRatio="none" '
+            'xmlns="http://www.w3.org/2000/svg">'
+        )
+        for area in figure.areas:
+            cell = cells.get((area.row, area.col))
+            if cell is None:
+                continue
+            parts.append(
+                f'<rect x="{area.x0:.1f}" y="{area.y0:.1f}" width="{area.x1 - area.x0:.1f}" '
+                f'height="{area.y1 - area.y0:.1f}"><title>{_e(_wilson_text(cell))}</title></rect>'
+            )
+        parts.append("</svg>")
+    parts.append("</figure>")
+    return "".join(parts)
+
+
+def _headline(report: Mapping[str, Any]) -> str:
+    regions = report.get("regions") or []
+    if not regions:
+        return (
+            "No blind-spot region was selected: failures are spread over the table "
+            f"(overall failure rate {_pct(report.get('fr'))})."
+        )
+    lines = []
+    for region in regions:
+        lines.append(
+            f"<b>Blind spot R{_e(region['id'])}</b> at {_e(_bounds(region['bounds']))} "
+            f"({len(region['cells'])} cell{'s' if len(region['cells']) != 1 else ''}): "
+            f"the policy fails <b>{_pct(region.get('p_in'))}</b> of the time with the distractor "
+            f"there, vs {_pct(region.get('p_out'))} elsewhere."
+        )
+    return "<br>".join(lines)
+
+
+def _cards(report: Mapping[str, Any]) -> str:
+    scan = report.get("scan") or {}
+    items = [
+        ("rollouts", _num(report.get("n_rollouts"))),
+        ("failures", _num(report.get("failures"))),
+        ("errors", _num(report.get("n_errors"))),
+        ("failure rate FR", _pct(report.get("fr"))),
+        ("region LLR", _num(report.get("region_llr"), 2)),
+        ("scan p-value", _num(report.get("scan_p"), 3)),
+        ("Moran's I", _num(report.get("morans_i"), 3)),
+        ("critical LLR", _num(scan.get("critical_llr"), 2)),
+        ("selection", _e(report.get("selection", "–"))),
+        ("max window", _e(f"{report['max_window']}x{report['max_window']}"))
+        if report.get("max_window")
+        else ("max window", "–"),
+    ]
+    control = report.get("control")
+    if isinstance(control, Mapping):
+        items.append(("control arm FR", _pct(control.get("fr"))))
+    return (
+        '<div class="cards">'
+        + "".join(
+            f'<div class="card"><div class="v">{v}</div><div class="k">{_e(k)}</div></div>'
+            for k, v in items
+        )
+        + "</div>"
+    )
+
+
+def _regions_table(report: Mapping[str, Any]) -> str:
+    regions = report.get("regions") or []
+    if not regions:
+        return '<p class="muted" id="regions">No region selected.</p>'
+    rows = []
+    for region in regions:
+        cells = " ".join(f"r{r}c{c}" for r, c in region["cells"])
+        n_in = region.get("n_in")
+        failures_in = region.get("failures_in")
+        counts = f" ({failures_in}/{n_in})" if n_in is not None else ""
+        rows.append(
+            f'<tr><td class="l"><span class="swatch" style="background:{heatmaps.REGION_COLOR}">'
+            f'</span>R{_e(region["id"])}</td><td class="l">{_e(cells)}</td>'
+            f'<td class="l">{_e(_bounds(region["bounds"]))}</td>'
+            f"<td>{_num(region.get('llr'), 2)}</td>"
+            f"<td>{_pct(region.get('p_in'))}{_e(counts)}</td><td>{_pct(region.get('p_out'))}</td></tr>"
+        )
+    return (
+        '<table id="regions"><thead><tr><th class="l">region</th><th class="l">cells</th>'
+        '<th class="l">world bounds</th><th>LLR</th><th>p_in (failures/n)</th><th>p_out</th>'
+        "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>"
+    )
+
+
+def _cells_table(report: Mapping[str, Any]) -> str:
+    rows = []
+    cells = sorted(
+        report["cells"], key=lambda c: (-(c.get("llr") or 0.0), -(c.get("fr") or 0.0), c["row"])
+    )
+    for cell in cells:
+        wilson = cell.get("wilson")
+        interval = f"[{_pct(wilson[0])}, {_pct(wilson[1])}]" if wilson else "–"
+        fr = cell.get("fr")
+        colour = heatmaps.cmap_hex(heatmaps.FR_CMAP, fr) if cell.get("n") and fr is not None else ""
+        swatch = f'<span class="swatch" style="background:{colour}"></span>' if colour else ""
+        region = cell.get("region")
+        rows.append(
+            f'<tr class="{"sel" if cell.get("selected") else ""}"><td class="l">'
+            f"r{cell['row']}c{cell['col']}</td>"
+            f'<td class="l">{_e(_bounds(cell["bounds"])) if cell.get("bounds") else "–"}</td>'
+            f"<td>{_num(cell.get('n'))}</td><td>{_num(cell.get('failures'))}</td>"
+            f"<td>{swatch}{_pct(fr)}</td><td>{interval}</td><td>{_num(cell.get('llr'), 2)}</td>"
+            f"<td>{_num(cell.get('n_errors', 0))}</td>"
+            f"<td>{'R' + _e(region) if region is not None else ''}</td>"
+            f"<td>{'' if cell.get('feasible', True) else 'no'}</td></tr>"
+        )
+    return (
+        '<table id="cells"><thead><tr><th class="l">cell</th><th class="l">world bounds</th>'
+        "<th>n</th><th>failures</th><th>FR</th><th>Wilson 95%</th><th>LLR</th><th>errors</th>"
+        "<th>region</th><th>infeasible</th></tr></thead><tbody>"
+        + "".join(rows)
+        + "</tbody></table>"
+    )
+
+
+def _cell_name(cell: tuple[int, int] | None) -> str:
+    return f"r{cell[0]}c{cell[1]}" if cell is not None else "–"
+
+
+def _errors_section(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord] | None) -> str:
+    total = int(report.get("n_errors") or 0)
+    if rollouts is not None:
+        errors = [r for r in rollouts if r.is_error]
+        total = max(total, len(errors))
+    else:
+        errors = []
+    if total == 0:
+        return (
+            '<p class="muted" id="errors">No error outcomes (every rollout ran to a verdict).</p>'
+        )
+    parts = [
+        f'<p id="errors">{total} rollout(s) ended in an <b>error</b> (policy or simulator '
+        "exception, rejected placement): they are not failures and are left out of every "
+        "statistic.</p>"
+    ]
+    if errors:
+        by_message = Counter((r.error or "").splitlines()[0][:200] for r in errors)
+        parts.append(
+            '<table><thead><tr><th class="l">error</th><th>count</th></tr></thead><tbody>'
+            + "".join(
+                f'<tr><td class="l">{_e(m)}</td><td>{c}</td></tr>'
+                for m, c in by_message.most_common()
+            )
+            + "</tbody></table>"
+        )
+        rows = "".join(
+            f'<tr><td class="l">{_cell_name(r.cell)}</td><td>{r.x:.4f}</td>'
+            f'<td>{r.y:.4f}</td><td>{_num(r.seed)}</td><td class="l">{_e(r.error)}</td></tr>'
+            for r in errors[:200]
+        )
+        parts.append(
+            f"<details><summary>all {len(errors)} error rollouts</summary><table><thead><tr>"
+            '<th class="l">cell</th><th>x</th><th>y</th><th>seed</th><th class="l">error</th>'
+            f"</tr></thead><tbody>{rows}</tbody></table></details>"
+        )
+    else:
+        by_cell = [
+            f"r{c['row']}c{c['col']}: {c['n_errors']}" for c in report["cells"] if c.get("n_errors")
+        ]
+        parts.append(f'<p class="muted">per cell: {_e(", ".join(by_cell))}</p>')
+    return "".join(parts)
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of :data:`VERSIONED` (and Python), from package metadata only."""
+    versions = {"python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+def _reproduce(report: Mapping[str, Any], log_name: str | None) -> str:
+    settings = report.get("settings") or {}
+    lines = []
+    command = report.get("reproduce")
+    if command:
+        lines.append(f"# re-run the test\n{command}")
+    if log_name:
+        lines.append(
+            f"# re-analyse the rollout log (no rollouts re-run)\npytest-pbs analyze {log_name}"
+        )
+        lines.append(f"# re-render this page\npytest-pbs report {log_name} --html OUT.html")
+    parts = [f"<p>Run seed <b>{_e(report.get('seed'))}</b>"]
+    if report.get("test"):
+        parts.append(f" · test <code>{_e(report['test'])}</code>")
+    if report.get("source"):
+        parts.append(f" · source <code>{_e(report['source'])}</code>")
+    parts.append("</p>")
+    if lines:
+        parts.append("<pre>" + _e("\n\n".join(lines)) + "</pre>")
+    if settings:
+        parts.append(
+            "<p>Settings: <code>"
+            + _e(", ".join(f"{k}={v}" for k, v in settings.items()))
+            + "</code></p>"
+        )
+    versions = package_versions()
+    parts.append(
+        "<p>Packages: <code>"
+        + _e(", ".join(f"{k} {v}" for k, v in versions.items()))
+        + "</code></p>"
+    )
+    return "".join(parts)
+
+
+def _meta(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None) -> dict[str, Any]:
+    meta: dict[str, Any] = {k: report.get(k) for k in ("policy", "scene", "seed", "grid", "test")}
+    meta.update({k: v for k, v in (title_meta or {}).items() if v is not None})
+    return meta
+
+
+def render_html_report(
+    report: Mapping[str, Any],
+    *,
+    rollouts: Sequence[RolloutRecord] | None = None,
+    scene: Scene | None = None,
+    title_meta: Mapping[str, Any] | None = None,
+    log_name: str | None = None,
+    top_view_size: int = 512,
+) -> str:
+    """The HTML report of one pbs test, as a string (see :func:`write_html_report`)."""
+    meta = _meta(report, title_meta)
+    top_view = extent = None
+    if scene is not None:
+        top_view = scene.top_view(top_view_size)
+        extent = scene.top_view_extent()
+    where = heatmaps.top_view_figure(
+        report, rollouts, top_view=top_view, extent=extent, title_meta=meta
+    )
+    fr_map = heatmaps.failure_rate_heatmap(report, meta)
+    llr_map = heatmaps.llr_heatmap(report, meta)
+    verdict = report.get("verdict")
+    if isinstance(verdict, Mapping):
+        passed = bool(verdict.get("passed"))
+        reasons = list(verdict.get("reasons") or [])
+    else:
+        passed = not report.get("regions")
+        reasons = ["no gate was applied (a report from pytest-pbs analyze); shown: regions found"]
+    word = "PASS" if passed else "FAIL"
+    reasons_html = "".join(f"<li>{_e(r)}</li>" for r in reasons) or (
+        "<li>no threshold exceeded</li>"
+    )
+    name = meta.get("test") or report.get("source") or "pbs report"
+    sub = heatmaps.title_line(report, meta)
+    if report.get("instruction"):
+        sub += f" · task “{report['instruction']}”"
+    missing = report.get("missing_cells") or []
+    notes = []
+    if missing:
+        notes.append(
+            f"{len(missing)} cell(s) did not report: " + " ".join(f"r{r}c{c}" for r, c in missing)
+        )
+    if report.get("note"):
+        notes.append(str(report["note"]))
+    if rollouts is None:
+        notes.append("rollout positions not available (no rollout log next to the report)")
+    notes_html = "".join(f'<p class="muted">{_e(n)}</p>' for n in notes)
+    fr_ticks = " ".join(
+        f'<span class="swatch" style="background:{heatmaps.cmap_hex(heatmaps.FR_CMAP, v)}"></span>'
+        f"{int(100 * v)}%"
+        for v in (0.0, 0.25, 0.5, 0.75, 1.0)
+    )
+    generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
+    body = f"""
+<main>
+<h1>{_e(name)}</h1>
+<p class="sub">{_e(sub)} · generated {generated}</p>
+<section class="hero" id="verdict-section">
+ <div class="text">
+  <div class="verdict {word.lower()}" id="verdict"><div class="word">{word}</div>
+   <ul>{reasons_html}</ul></div>
+  <div class="headline" id="headline">{_headline(report)}</div>
+  {notes_html}
+  <h2>Summary</h2>{_cards(report)}
+  <h2>Regions</h2>{_regions_table(report)}
+ </div>
+ <div class="where">{figure_html(where, report)}</div>
+</section>
+<h2>Heatmaps</h2>
+<p class="muted">Failure rate on a fixed 0–100% scale ({fr_ticks}); LLR from 0 to the
+largest cell LLR or the scan's critical LLR. Selected regions are outlined in
+<span class="swatch" style="background:{heatmaps.REGION_COLOR}"></span>cyan everywhere.
+Hover a cell for its counts and Wilson 95% interval.</p>
+<div class="figs" id="heatmaps">{figure_html(fr_map, report)}{figure_html(llr_map, report)}</div>
+<h2>Cells</h2>
+<p class="muted">Sorted by LLR, then failure rate; selected cells in bold.</p>
+{_cells_table(report)}
+<h2>Errors</h2>{_errors_section(report, rollouts)}
+<h2>Reproduce</h2>{_reproduce(report, log_name)}
+</main>"""
+    return (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>{word} · {_e(name)} · pytest-pbs</title><style>{_CSS}</style></head>"
+        f"<body>{body}<script>{_SCRIPT}</script></body></html>\n"
+    )
+
+
+def _write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(text, encoding="utf-8")
+    temporary.replace(path)
+    return path
+
+
+def write_html_report(
+    report: Mapping[str, Any],
+    path: str | Path,
+    *,
+    rollouts: Sequence[RolloutRecord] | None = None,
+    scene: Scene | None = None,
+    title_meta: Mapping[str, Any] | None = None,
+    log_name: str | None = None,
+) -> Path:
+    """Write the self-contained HTML report of one pbs test.
+
+    Parameters
+    ----------
+    report
+        The report dict (METHOD section 6, plus ``verdict``, ``settings``, ``reproduce`` ... when
+        the plugin wrote it).
+    path
+        Output file, conventionally ``<stem>.html``; parent directories are created.
+    rollouts
+        The rollout records, to plot every position by outcome and list errors.
+    scene
+        The scene, to draw its top view of the table under the positions (``None``: a plain
+        canvas).
+    title_meta
+        ``policy``, ``scene``, ``seed``, ``grid``, ``test`` shown in titles, overriding the
+        report's fields of the same name.
+    log_name
+        Name of the rollout log, shown in the reproduce commands.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    PbsMissingExtraError
+        If matplotlib (extra ``report``) is not installed.
+    """
+    text = render_html_report(
+        report, rollouts=rollouts, scene=scene, title_meta=title_meta, log_name=log_name
+    )
+    return _write(Path(path), text)
+
+
+def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: str | Path) -> Path:
+    """Write an index page linking the HTML reports of a session's pbs tests.
+
+    Parameters
+    ----------
+    entries
+        ``(report dict, html path)`` per pbs test; links are made relative to ``path``'s folder.
+    path
+        Output file, e.g. ``<report dir>/index.html``.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    target = Path(path)
+    rows = []
+    n_fail = 0
+    items = list(entries)
+    for report, page in items:
+        verdict = report.get("verdict")
+        passed = bool(verdict.get("passed")) if isinstance(verdict, Mapping) else None
+        n_fail += passed is False
+        word = "–" if passed is None else ("PASS" if passed else "FAIL")
+        colour = "var(--pass)" if passed else ("var(--fail)" if passed is False else "inherit")
+        try:
+            href = Path(page).resolve().relative_to(target.parent.resolve()).as_posix()
+        except ValueError:
+            href = Path(page).resolve().as_uri()
+        regions = report.get("regions") or []
+        where = "; ".join(f"R{r['id']} {_bounds(r['bounds'])}" for r in regions) or "none"
+        name = report.get("test") or Path(page).stem
+        rows.append(
+            f'<tr><td class="l"><a href="{_e(href)}">{_e(name)}</a></td>'
+            f'<td style="color:{colour};font-weight:700">{word}</td>'
+            f"<td>{_num(report.get('n_rollouts'))}</td><td>{_pct(report.get('fr'))}</td>"
+            f"<td>{_num(report.get('region_llr'), 2)}</td><td>{_num(report.get('scan_p'))}</td>"
+            f'<td class="l">{_e(where)}</td></tr>'
+        )
+    body = (
+        f'<main><h1>pytest-pbs session</h1><p class="sub">{len(items)} pbs test(s), '
+        f"{n_fail} failed the gate</p>"
+        '<table id="index"><thead><tr><th class="l">test</th><th>verdict</th><th>rollouts</th>'
+        '<th>FR</th><th>region LLR</th><th>scan p</th><th class="l">blind-spot regions</th>'
+        "</tr></thead><tbody>" + "".join(rows) + "</tbody></table></main>"
+    )
+    text = (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>pytest-pbs session</title><style>{_CSS}</style></head>"
+        f"<body>{body}<script>{_SCRIPT}</script></body></html>\n"
+    )
+    return _write(target, text)
