@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
-from pytest_pbs.core.analysis import analyze
-from pytest_pbs.core.records import read_rollout_log
+from pytest_pbs.core.analysis import Analysis, analyze
+from pytest_pbs.core.records import LogHeader, RolloutRecord, read_rollout_log
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import OPTIONS, parse_option
@@ -29,6 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's arguments."""
     parser.epilog = _EPILOG
     parser.add_argument("log", metavar="ROLLOUTS.jsonl", help="rollout log, one JSON object a line")
+    add_setting_arguments(parser)
+    parser.add_argument("--json", metavar="OUT", help="write the report JSON here")
+    parser.add_argument("--quiet", action="store_true", help="do not print the summary")
+
+
+def add_setting_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register ``--workspace`` and the analysis settings (shared with ``pytest-pbs report``)."""
     parser.add_argument(
         "--workspace",
         metavar="XMIN,XMAX,YMIN,YMAX",
@@ -37,12 +45,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     for spec in OPTIONS:
         if spec.cli:
             parser.add_argument(spec.cli_flag, dest=spec.name, metavar=spec.metavar, help=spec.help)
-    parser.add_argument("--json", metavar="OUT", help="write the report JSON here")
-    parser.add_argument("--quiet", action="store_true", help="do not print the summary")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the analysis; 0 on success (whatever was found)."""
+def analyze_log(
+    args: argparse.Namespace,
+) -> tuple[dict[str, Any], Analysis, LogHeader | None, list[RolloutRecord]]:
+    """Analyse the rollout log ``args.log`` with the settings of ``args`` or the log's header.
+
+    Parameters
+    ----------
+    args
+        Parsed arguments of :func:`add_setting_arguments` plus ``log``.
+
+    Returns
+    -------
+    tuple
+        ``(report dict, analysis, header, records)``.
+    """
     header, records = read_rollout_log(args.log)
     header_meta = dict(header.meta) if header is not None else {}
 
@@ -93,7 +112,12 @@ def run(args: argparse.Namespace) -> int:
         seed=seed,
     )
     meta = {"source": str(args.log), **{k: v for k, v in header_meta.items() if k == "test"}}
-    report = report_dict(analysis, meta=meta)
+    return report_dict(analysis, meta=meta), analysis, header, records
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the analysis; 0 on success (whatever was found)."""
+    report, analysis, _, _ = analyze_log(args)
     if args.json:
         try:
             write_report(Path(args.json), report)

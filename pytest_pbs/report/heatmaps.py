@@ -88,7 +88,7 @@ class Figure:
     alt: str = ""
 
 
-def _matplotlib() -> Any:
+def matplotlib_module() -> Any:
     """Import matplotlib with the Agg backend, or raise :class:`PbsMissingExtraError`."""
     try:
         import matplotlib
@@ -98,8 +98,9 @@ def _matplotlib() -> Any:
     return matplotlib
 
 
-def _new_figure(width_in: float, height_in: float) -> MplFigure:
-    _matplotlib()
+def new_figure(width_in: float, height_in: float) -> MplFigure:
+    """A matplotlib figure on an Agg canvas (no pyplot, no global state)."""
+    matplotlib_module()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure as MplFigure
 
@@ -110,7 +111,7 @@ def _new_figure(width_in: float, height_in: float) -> MplFigure:
 
 def cmap_hex(name: str, value: float) -> str:
     """The colour of ``value`` in ``[0, 1]`` on colormap ``name`` as ``#rrggbb``."""
-    mpl = _matplotlib()
+    mpl = matplotlib_module()
     from matplotlib.colors import to_hex
 
     cmap = mpl.colormaps[name]
@@ -154,9 +155,10 @@ def _cell_edges(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return np.linspace(xmin, xmax, n_side + 1), np.linspace(ymin, ymax, n_side + 1)
 
 
-def _draw_regions(
+def draw_regions(
     ax: Axes, report: Mapping[str, Any], *, label: bool = True, fill: bool = False
 ) -> None:
+    """Outline every region of ``report`` (world bounds) and label it ``R<id>``."""
     from matplotlib import patheffects
     from matplotlib.patches import Rectangle
 
@@ -189,7 +191,7 @@ def _draw_regions(
                 fontsize=9,
                 fontweight="bold",
                 ha="left",
-                va="bottom",
+                va="top",
                 zorder=6,
                 bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
             )
@@ -249,9 +251,9 @@ def _value_map(
     title_meta: Mapping[str, Any] | None,
     text: Any,
 ) -> Figure:
-    mpl = _matplotlib()
+    mpl = matplotlib_module()
     xs, ys = _cell_edges(report)
-    fig = _new_figure(5.6, 5.0)
+    fig = new_figure(5.6, 5.0)
     ax = fig.add_axes((0.14, 0.12, 0.68, 0.74))
     colormap = mpl.colormaps[cmap].copy()
     colormap.set_bad(EMPTY_COLOR)
@@ -285,7 +287,7 @@ def _value_map(
                 fontsize=8 if n_side <= 9 else 6,
                 color="white" if dark else "#111111",
             )
-    _draw_regions(ax, report)
+    draw_regions(ax, report)
     _cell_axes(ax, report)
     colorbar_ax = fig.add_axes((0.85, 0.12, 0.03, 0.74))
     fig.colorbar(mesh, cax=colorbar_ax, label=label)
@@ -415,10 +417,10 @@ def top_view_figure(
     title_meta
         As for :func:`failure_rate_heatmap`.
     """
-    _matplotlib()
+    matplotlib_module()
     from matplotlib.lines import Line2D
 
-    fig = _new_figure(6.4, 6.2)
+    fig = new_figure(6.4, 6.2)
     ax = fig.add_axes((0.11, 0.17, 0.84, 0.72))
     draw_top_view(ax, report, top_view, extent)
     records = list(rollouts or [])
@@ -447,7 +449,7 @@ def top_view_figure(
                 zorder=4 if name != "success" else 3.5,
                 **styles[name],  # type: ignore[arg-type]
             )
-    _draw_regions(ax, report, fill=True)
+    draw_regions(ax, report, fill=True)
     handles = [
         Line2D(
             [],
@@ -485,3 +487,26 @@ def top_view_figure(
     fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
     ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444")
     return _finish(fig, ax, report, heading)
+
+
+def scene_top_view(
+    scene: Any, size: int = 512
+) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """``(image, extent)`` of a scene's top view of the table, distractor removed if need be.
+
+    A scene that was never reset renders an all-black top view (its state was never forwarded);
+    it is then reset with the distractor removed (``reset(None, seed=0)``) and rendered again.
+
+    Parameters
+    ----------
+    scene
+        A :class:`pytest_pbs.sim.base.Scene`.
+    size
+        Image side in pixels.
+    """
+    image = np.asarray(scene.top_view(size))
+    if image.size == 0 or int(image.max()) == 0:
+        scene.reset(None, 0)
+        image = np.asarray(scene.top_view(size))
+    x0, x1, y0, y1 = (float(v) for v in scene.top_view_extent())
+    return image, (x0, x1, y0, y1)

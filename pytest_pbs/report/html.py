@@ -395,8 +395,7 @@ def render_html_report(
     meta = _meta(report, title_meta)
     top_view = extent = None
     if scene is not None:
-        top_view = scene.top_view(top_view_size)
-        extent = scene.top_view_extent()
+        top_view, extent = heatmaps.scene_top_view(scene, top_view_size)
     where = heatmaps.top_view_figure(
         report, rollouts, top_view=top_view, extent=extent, title_meta=meta
     )

@@ -1,0 +1,156 @@
+"""``pytest-pbs report``: re-render the HTML report (and manifest) without re-running anything."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log
+from pytest_pbs.core.records import RolloutRecord, read_rollout_log
+from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
+from pytest_pbs.report.json_report import read_report
+
+HELP = "re-render a report (HTML, demo manifest, placement guide) from a rollout log or report JSON"
+
+_EPILOG = """\
+INPUT is a rollout log (*.jsonl: analysed first with its header's settings, as
+'pytest-pbs analyze' does; the analysis options below override them) or a report JSON
+(*.report.json: rendered as it is; rollout positions come from the sibling *.rollouts.jsonl
+when it exists). Negative bounds need the --workspace=XMIN,XMAX,YMIN,YMAX form.
+--scene NAME draws that scene's top view of the table under the positions (default: the
+report's 'scene' field when it names a registered scene and the simulator is installed;
+'none' draws a plain canvas).
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the command's arguments."""
+    parser.epilog = _EPILOG
+    parser.add_argument("input", metavar="ROLLOUTS.jsonl|REPORT.json", help="what to render")
+    parser.add_argument("--html", metavar="OUT.html", help="write the HTML report here")
+    parser.add_argument("--manifest", metavar="OUT.json", help="write a demo-collection manifest")
+    parser.add_argument(
+        "--placement", metavar="OUT.png", help="write the printable placement guide"
+    )
+    parser.add_argument(
+        "--demos", type=int, default=None, metavar="N", help="demos in the manifest (default 40)"
+    )
+    parser.add_argument("--scene", metavar="NAME|none", help="scene for the top view")
+    parser.add_argument("--policy", metavar="CHECKPOINT", help="policy named in titles/manifest")
+    add_setting_arguments(parser)
+
+
+def _is_log(path: Path) -> bool:
+    if path.suffix == ".jsonl":
+        return True
+    try:
+        with path.open(encoding="utf-8") as stream:
+            first = stream.readline()
+    except FileNotFoundError:
+        raise PbsInputError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PbsInputError(f"{path}: cannot read ({exc})") from None
+    return first.lstrip().startswith("{") and first.rstrip().endswith("}")
+
+
+def sibling_log(report_path: Path) -> Path | None:
+    """``<stem>.rollouts.jsonl`` next to ``<stem>.report.json``, if it exists."""
+    name = report_path.name
+    stem = name.removesuffix(".report.json") if name.endswith(".report.json") else report_path.stem
+    log = report_path.with_name(f"{stem}.rollouts.jsonl")
+    return log if log.is_file() else None
+
+
+def load_input(
+    args: argparse.Namespace,
+) -> tuple[dict[str, Any], list[RolloutRecord] | None, Path | None]:
+    """``(report, rollouts or None, rollout log path or None)`` from ``args.input``."""
+    path = Path(args.input)
+    if not path.exists():
+        raise PbsInputError(f"{path}: file not found")
+    if _is_log(path):
+        args.log = str(path)
+        report, _, _, records = analyze_log(args)
+        return report, records, path
+    report = read_report(path)
+    log = sibling_log(path)
+    if log is None:
+        return report, None, None
+    _, records = read_rollout_log(log)
+    return report, records, log
+
+
+def _scene(name: str | None, report: dict[str, Any]) -> Any:
+    from pytest_pbs.sim import SCENES, load_scene
+
+    if name is not None and name.lower() == "none":
+        return None
+    wanted = name or report.get("scene")
+    if not isinstance(wanted, str) or wanted not in SCENES:
+        if name is not None:
+            raise PbsInputError(
+                f"--scene {name!r}: unknown scene; valid: {', '.join(sorted(SCENES))}, none"
+            )
+        return None
+    try:
+        return load_scene(wanted)
+    except PbsMissingExtraError as exc:
+        if name is not None:
+            raise
+        print(f"pytest-pbs report: no top view of {wanted!r} ({exc})", file=sys.stderr)
+        return None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Render what was asked; 0 on success."""
+    if not (args.html or args.manifest or args.placement):
+        raise PbsInputError("nothing to write: pass --html OUT.html, --manifest or --placement")
+    report, records, log = load_input(args)
+    scene = _scene(args.scene, report)
+    title_meta = {"policy": args.policy} if args.policy else {}
+    written: list[str] = []
+    try:
+        if args.html:
+            from pytest_pbs.report.html import write_html_report
+
+            write_html_report(
+                report,
+                Path(args.html),
+                rollouts=records,
+                scene=scene,
+                title_meta=title_meta,
+                log_name=str(log) if log is not None else None,
+            )
+            written.append(args.html)
+        if args.manifest or args.placement:
+            from pytest_pbs.report.manifest import (
+                DEFAULT_DEMOS,
+                build_manifest,
+                write_manifest,
+                write_placement_guide,
+            )
+
+            manifest = build_manifest(
+                report,
+                scene_name=getattr(scene, "name", None) or report.get("scene"),
+                instruction=getattr(scene, "instruction", None) or report.get("instruction"),
+                policy=args.policy or report.get("policy"),
+                feasible=scene.is_feasible if scene is not None else None,
+                n_demos=DEFAULT_DEMOS if args.demos is None else args.demos,
+            )
+            if args.manifest:
+                write_manifest(manifest, Path(args.manifest))
+                written.append(args.manifest)
+            if args.placement:
+                write_placement_guide(manifest, scene, Path(args.placement))
+                written.append(args.placement)
+    except OSError as exc:
+        raise PbsInputError(f"cannot write the output ({exc})") from None
+    finally:
+        if scene is not None:
+            scene.close()
+    for item in written:
+        print(f"pytest-pbs report: wrote {item}")
+    return 0

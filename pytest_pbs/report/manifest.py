@@ -1,0 +1,361 @@
+"""The demo-collection manifest (METHOD section 5) and its printable placement guide.
+
+:func:`build_manifest` turns a report's selected regions into ``N_demo`` feasible distractor
+positions, drawn with the core's seeded sampler (:func:`pytest_pbs.core.seeding.sample_position`)
+inside the region cells, on a sub-run of their own (:data:`DEMO_SUB_RUN`) so that they differ from
+the test's positions yet are reproducible from ``(seed, row, col, k)``. Demos are split evenly
+over the region cells (the first cells in canonical order take the remainder); a cell with no
+feasible point gets none and its share goes to the others.
+
+The manifest is pure data (no simulator, no matplotlib); :func:`write_placement_guide` draws the
+table's top view with the numbered positions, for a person placing the distractor by hand.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Collection, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pytest_pbs.core.seeding import sample_position
+from pytest_pbs.core.workspace import Grid, Workspace
+from pytest_pbs.errors import PbsInputError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.sim.base import Scene
+
+#: Default number of demonstrations over all selected regions (the mitigation round's need).
+DEFAULT_DEMOS = 40
+#: ``sub_run`` of :func:`sample_position` reserved for demo positions ("DEMO" in ASCII).
+DEMO_SUB_RUN = 0x44454D4F
+#: Extra draw indices a cell may use when a draw finds no feasible point.
+_SPARE_DRAWS = 20
+MANIFEST_VERSION = 1
+
+
+def _region_cells(report: Mapping[str, Any]) -> list[tuple[int, int, int]]:
+    """``(region id, row, col)`` of every region cell, in canonical order, each cell once."""
+    seen: set[tuple[int, int]] = set()
+    cells: list[tuple[int, int, int]] = []
+    for region in sorted(report.get("regions") or [], key=lambda r: int(r["id"])):
+        for row, col in sorted((int(r), int(c)) for r, c in region["cells"]):
+            if (row, col) not in seen:
+                seen.add((row, col))
+                cells.append((int(region["id"]), row, col))
+    return cells
+
+
+def build_manifest(
+    report: Mapping[str, Any],
+    *,
+    scene_name: str | None,
+    instruction: str | None,
+    policy: str | None,
+    feasible: Callable[[float, float], bool] | None,
+    n_demos: int = DEFAULT_DEMOS,
+    seed: int | None = None,
+) -> dict[str, Any]:
+    """The demo-collection manifest of a report's selected regions.
+
+    Parameters
+    ----------
+    report
+        A report dict (METHOD section 6) with ``grid``, ``workspace`` and ``regions``.
+    scene_name
+        The scene's registry name (``"tabletop"``), recorded for the collector.
+    instruction
+        The task instruction.
+    policy
+        The policy checkpoint (path or hub id) the report is about.
+    feasible
+        The scene's feasibility test ``(x, y) -> bool``; ``None`` accepts every point.
+    n_demos
+        Number of demonstrations to collect over all regions (``>= 0``).
+    seed
+        Seed of the draws; default the report's run seed (0 if it has none).
+
+    Returns
+    -------
+    dict
+        JSON-serialisable: ``scene``, ``instruction``, ``policy``, ``seed``, ``n_demos``,
+        ``workspace``, ``grid``, ``regions`` (id, cells, world bounds, LLR, p_in, p_out),
+        ``cells`` (row, col, region, bounds, ``quota``, ``collected``, ``missing``),
+        ``positions`` (``id`` from 1, ``x``, ``y``, ``seed``, ``cell``, ``region``, ``k``,
+        ``collected``), ``infeasible_cells`` and ``missing`` (demos still to collect).
+
+    Raises
+    ------
+    PbsInputError
+        If ``n_demos`` is negative or not an integer.
+    """
+    if isinstance(n_demos, bool) or not isinstance(n_demos, int) or n_demos < 0:
+        raise PbsInputError(f"number of demos must be an integer >= 0, got {n_demos!r}")
+    grid = Grid(
+        Workspace.from_sequence(report["workspace"], where="report workspace"), int(report["grid"])
+    )
+    run_seed = int(seed if seed is not None else (report.get("seed") or 0))
+    candidates = _region_cells(report)
+    # a cell whose first draws find no feasible point is left out and its share moves on
+    usable = [
+        (region, row, col)
+        for region, row, col in candidates
+        if _draw(grid, row, col, 0, run_seed, feasible) is not None
+    ]
+    infeasible = [[row, col] for region, row, col in candidates if (region, row, col) not in usable]
+    quotas = {(row, col): 0 for _, row, col in usable}
+    for index in range(n_demos if usable else 0):
+        _, row, col = usable[index % len(usable)]
+        quotas[(row, col)] += 1
+    positions: list[dict[str, Any]] = []
+    cells: list[dict[str, Any]] = []
+    for region, row, col in usable:
+        quota = quotas[(row, col)]
+        drawn = 0
+        k = 0
+        while drawn < quota and k < quota + _SPARE_DRAWS:
+            position = _draw(grid, row, col, k, run_seed, feasible)
+            if position is not None:
+                positions.append(
+                    {
+                        "id": len(positions) + 1,
+                        "x": position.x,
+                        "y": position.y,
+                        "seed": position.seed,
+                        "cell": [row, col],
+                        "region": region,
+                        "k": k,
+                        "collected": False,
+                    }
+                )
+                drawn += 1
+            k += 1
+        cells.append(
+            {
+                "row": row,
+                "col": col,
+                "region": region,
+                "bounds": list(grid.cell_bounds(row, col)),
+                "quota": drawn,
+                "collected": 0,
+                "missing": drawn,
+            }
+        )
+    regions = [
+        {
+            "id": int(r["id"]),
+            "cells": [[int(a), int(b)] for a, b in r["cells"]],
+            "bounds": [float(v) for v in r["bounds"]],
+            "llr": r.get("llr"),
+            "p_in": r.get("p_in"),
+            "p_out": r.get("p_out"),
+        }
+        for r in report.get("regions") or []
+    ]
+    manifest: dict[str, Any] = {
+        "kind": "pytest-pbs demo-collection manifest",
+        "version": MANIFEST_VERSION,
+        "scene": scene_name,
+        "instruction": instruction,
+        "policy": policy,
+        "test": report.get("test"),
+        "seed": run_seed,
+        "sub_run": DEMO_SUB_RUN,
+        "n_demos": len(positions),
+        "n_demos_requested": n_demos,
+        "workspace": list(grid.workspace.as_tuple()),
+        "grid": grid.n,
+        "regions": regions,
+        "cells": cells,
+        "positions": positions,
+        "infeasible_cells": infeasible,
+        "missing": len(positions),
+    }
+    if not regions:
+        manifest["note"] = "the report selected no region: no demonstrations are needed"
+    return manifest
+
+
+def _draw(
+    grid: Grid,
+    row: int,
+    col: int,
+    k: int,
+    run_seed: int,
+    feasible: Callable[[float, float], bool] | None,
+) -> Any:
+    return sample_position(grid, row, col, k, run_seed, feasible, sub_run=DEMO_SUB_RUN)
+
+
+def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -> dict[str, Any]:
+    """A copy of ``manifest`` with positions ``position_ids`` collected and the counts updated.
+
+    Parameters
+    ----------
+    manifest
+        A manifest from :func:`build_manifest` (or read back from its JSON).
+    position_ids
+        ``id`` of every position whose successful demo is now stored (earlier ones are kept).
+    """
+    done = set(position_ids)
+    positions = [
+        {**p, "collected": bool(p.get("collected")) or int(p["id"]) in done}
+        for p in manifest["positions"]
+    ]
+    per_cell: dict[tuple[int, int], int] = {}
+    for p in positions:
+        if p["collected"]:
+            key = (int(p["cell"][0]), int(p["cell"][1]))
+            per_cell[key] = per_cell.get(key, 0) + 1
+    cells = []
+    for cell in manifest["cells"]:
+        collected = per_cell.get((int(cell["row"]), int(cell["col"])), 0)
+        cells.append(
+            {**cell, "collected": collected, "missing": max(int(cell["quota"]) - collected, 0)}
+        )
+    return {
+        **manifest,
+        "positions": positions,
+        "cells": cells,
+        "missing": sum(c["missing"] for c in cells),
+    }
+
+
+def write_manifest(manifest: Mapping[str, Any], path: str | Path) -> Path:
+    """Write a manifest as indented JSON (``<stem>.manifest.json``), atomically."""
+    file = Path(path)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    temporary = file.with_name(file.name + ".tmp")
+    temporary.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    temporary.replace(file)
+    return file
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """Read a manifest JSON; :class:`PbsInputError` naming the file if missing or corrupt."""
+    file = Path(path)
+    try:
+        data = json.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PbsInputError(f"{file}: manifest not found") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise PbsInputError(f"{file}: not a readable manifest JSON ({exc})") from None
+    if not isinstance(data, dict) or not {"positions", "cells", "workspace"} <= set(data):
+        raise PbsInputError(f"{file}: not a pytest-pbs demo-collection manifest")
+    return data
+
+
+def _zoom_to_regions(ax: Any, manifest: Mapping[str, Any], extent: Any) -> None:
+    """Limit the view to the regions, padded by one cell (at least 5 cm) on every side."""
+    regions = manifest.get("regions") or []
+    if not regions:
+        return
+    x0 = min(float(r["bounds"][0]) for r in regions)
+    x1 = max(float(r["bounds"][1]) for r in regions)
+    y0 = min(float(r["bounds"][2]) for r in regions)
+    y1 = max(float(r["bounds"][3]) for r in regions)
+    xmin, xmax, ymin, ymax = (float(v) for v in manifest["workspace"])
+    n = int(manifest["grid"])
+    pad = max(0.05, (xmax - xmin) / n, (ymax - ymin) / n)
+    half = max(x1 - x0, y1 - y0) / 2 + pad
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    ax.set_xlim(cx - half, cx + half)
+    ax.set_ylim(cy - half, cy + half)
+    ax.grid(True, color="#00000030", linewidth=0.5)
+
+
+def write_placement_guide(
+    manifest: Mapping[str, Any], scene: Scene | None, path: str | Path, *, size: int = 768
+) -> Path:
+    """Draw the printable placement guide (``<stem>.placement.png``).
+
+    The table's top view (``scene.top_view``; a plain canvas when ``scene`` is ``None``) with
+    the workspace grid, the regions, and every manifest position as a numbered marker, beside a
+    list of the numbers with their world coordinates and seeds.
+
+    Parameters
+    ----------
+    manifest
+        A manifest from :func:`build_manifest`.
+    scene
+        The scene the demos are collected in, for its top view.
+    path
+        Output PNG file.
+    size
+        Pixel side of the top view rendered from the scene.
+
+    Raises
+    ------
+    PbsMissingExtraError
+        If matplotlib (extra ``report``) is not installed.
+    """
+    from pytest_pbs.report import heatmaps
+
+    heatmaps.matplotlib_module()
+    from matplotlib import patheffects
+
+    report_like = {
+        "grid": manifest["grid"],
+        "workspace": manifest["workspace"],
+        "regions": manifest["regions"],
+    }
+    top_view = extent = None
+    if scene is not None:
+        top_view, extent = heatmaps.scene_top_view(scene, size)
+    positions = list(manifest["positions"])
+    fig = heatmaps.new_figure(11.0, 8.0)
+    ax = fig.add_axes((0.06, 0.08, 0.62, 0.82))
+    heatmaps.draw_top_view(ax, report_like, top_view, extent)
+    heatmaps.draw_regions(ax, report_like, fill=True)
+    _zoom_to_regions(ax, manifest, extent)
+    halo = [patheffects.withStroke(linewidth=2.5, foreground="white")]
+    for p in positions:
+        ax.scatter([p["x"]], [p["y"]], s=36, marker="o", c="#ffdd00", edgecolors="black", zorder=7)
+        ax.annotate(
+            str(p["id"]),
+            (p["x"], p["y"]),
+            xytext=(4, 4),
+            textcoords="offset points",
+            fontsize=8,
+            fontweight="bold",
+            color="black",
+            zorder=8,
+            path_effects=halo,
+        )
+    title = "Distractor placement guide"
+    who = " · ".join(
+        str(v)
+        for v in (manifest.get("scene"), manifest.get("policy"), f"seed {manifest.get('seed')}")
+        if v
+    )
+    fig.suptitle(title, fontsize=14, fontweight="bold", x=0.37, y=0.97)
+    ax.set_title(
+        f"{who}\n“{manifest.get('instruction') or ''}” — place the distractor's centre on the "
+        "numbered dot, then record one successful demo (view zoomed on the regions)",
+        fontsize=8.5,
+        color="#333333",
+    )
+    listing = fig.add_axes((0.71, 0.04, 0.28, 0.90))
+    listing.axis("off")
+    lines = ["  #      x (m)     y (m)   cell   seed"]
+    lines += [
+        f"{p['id']:>3}  {p['x']:+.4f}  {p['y']:+.4f}  r{p['cell'][0]}c{p['cell'][1]}  {p['seed']}"
+        for p in positions
+    ]
+    if not positions:
+        lines.append("(no positions: no region selected)")
+    per_column = 58
+    listing.text(
+        0.0,
+        1.0,
+        "\n".join(lines[:per_column]) + ("\n…" if len(lines) > per_column else ""),
+        family="monospace",
+        fontsize=7.5 if len(lines) <= 45 else 6.2,
+        va="top",
+        ha="left",
+        transform=listing.transAxes,
+    )
+    file = Path(path)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(file, format="png", dpi=heatmaps.DPI * 1.5)
+    return file
