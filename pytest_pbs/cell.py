@@ -24,6 +24,8 @@ class PbsCell:
         The test's resolved settings (workspace, grid, K, seed, thresholds).
     test_key : str
         Id of the pbs test the cell belongs to (the node id without the cell parameter).
+    stage : int
+        Stage of a multi-stage search strategy (0 for ``uniform``).
     arm : str
         ``"distractor"``, or ``"control"`` for the matched control arm of ``--pbs-control``
         (same positions and seeds, distractor removed: see :attr:`distractor_present`).
@@ -32,16 +34,28 @@ class PbsCell:
     """
 
     def __init__(
-        self, row: int, col: int, settings: PbsSettings, test_key: str, arm: str = "distractor"
+        self,
+        row: int,
+        col: int,
+        settings: PbsSettings,
+        test_key: str,
+        arm: str = "distractor",
+        *,
+        stage: int = 0,
+        positions: list[Position] | None = None,
+        feasible_cell: bool = True,
     ) -> None:
         self.row = row
         self.col = col
         self.settings = settings
         self.test_key = test_key
         self.arm = arm
+        self.stage = stage
         self.labels: dict[str, str] = {}
         self.grid = Grid(settings.workspace, settings.grid)
-        self._positions: list[Position] | None = None
+        # A search strategy other than uniform hands the cell its positions for this stage.
+        self._positions: list[Position] | None = positions
+        self._feasible_cell = feasible_cell
         self._records: list[RolloutRecord] = []
 
     def __repr__(self) -> str:
@@ -69,6 +83,8 @@ class PbsCell:
     @property
     def feasible(self) -> bool:
         """False when the scene admits no distractor placement in the cell."""
+        if self.settings.strategy != "uniform":
+            return self._feasible_cell
         return bool(self.positions)
 
     @property
@@ -132,7 +148,7 @@ class PbsCell:
             k=getattr(position, "k", None),
             error=None if error is None else str(error),
             steps=None if steps is None else int(steps),
-            extra=extra,
+            extra={**extra, "stage": self.stage} if self.stage else extra,
         )
         self._records.append(record)
         return record
@@ -145,7 +161,10 @@ class PbsCell:
             "col": self.col,
             "settings": self.settings.to_json(),
             "arm": self.arm,
+            "stage": self.stage,
             "labels": dict(self.labels),
-            "feasible": self.feasible if self._positions is not None else True,
+            "feasible": self.feasible
+            if (self._positions is not None or self.settings.strategy != "uniform")
+            else True,
             "records": [r.to_json() for r in self._records],
         }

@@ -98,6 +98,12 @@ def _text(value: object, where: str, name: str) -> str:
     return str(value)
 
 
+def _strategy(value: object, where: str, name: str) -> str:
+    from pytest_pbs.core.search import get_strategy
+
+    return get_strategy(str(value), where).name
+
+
 @dataclass(frozen=True)
 class OptionSpec:
     """One option and every place it can be set.
@@ -172,7 +178,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
     ),
     OptionSpec(
         "select",
-        "cell selection: significant (default), kneedle or top:M",
+        "cell selection: significant (default), mixture, kneedle or top:M",
         _select,
         SelectionRule("significant"),
         metavar="RULE",
@@ -183,6 +189,15 @@ OPTIONS: tuple[OptionSpec, ...] = (
         _positive_int,
         3,
         metavar="W",
+    ),
+    OptionSpec(
+        "strategy",
+        "search strategy: uniform (default; the paper's), random, adaptive or sequential; "
+        "multi-stage strategies run one stage per pytest run and need --pbs-report",
+        _strategy,
+        "uniform",
+        cli=False,
+        metavar="NAME",
     ),
     OptionSpec(
         "max_fr",
@@ -223,6 +238,8 @@ class PbsSettings:
         Cell selection rule.
     max_fr, max_llr : float or None
         Extra thresholds.
+    strategy : str
+        Search strategy (budget ``Q = grid**2 * k``).
     feasible : callable or None
         Scene feasibility test for sampling positions.
     """
@@ -237,6 +254,7 @@ class PbsSettings:
     max_window: int = 3
     max_fr: float | None = None
     max_llr: float | None = None
+    strategy: str = "uniform"
     feasible: Feasibility | None = None
 
     def to_json(self) -> dict[str, Any]:
@@ -252,6 +270,7 @@ class PbsSettings:
             "max_window": self.max_window,
             "max_fr": self.max_fr,
             "max_llr": self.max_llr,
+            "strategy": self.strategy,
         }
 
     @classmethod
@@ -268,6 +287,7 @@ class PbsSettings:
             max_window=obj["max_window"],
             max_fr=obj["max_fr"],
             max_llr=obj["max_llr"],
+            strategy=obj.get("strategy", "uniform"),
         )
 
 

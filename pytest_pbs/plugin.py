@@ -24,6 +24,7 @@ SESSION_KEY = pytest.StashKey[PbsSession]()
 SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
 SETTINGS_KEY = pytest.StashKey[dict[str, PbsSettings]]()
 CELL_KEY = pytest.StashKey[PbsCell]()
+PLANS_KEY = pytest.StashKey[dict[str, Any]]()
 
 _CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
@@ -172,6 +173,14 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         settings = resolve_settings(
             _marker_kwargs(marker, name), config.stash[SESSION_VALUES_KEY], {}, name
         )
+        if settings.strategy != "uniform" and _report_dir(config) is None:
+            from pytest_pbs.core.search import get_strategy
+
+            if get_strategy(settings.strategy).n_stages > 1:
+                raise PbsInputError(
+                    f"strategy {settings.strategy!r} of {name} runs in stages, one per pytest "
+                    "run; give --pbs-report=DIR so the stages' rollouts are kept between runs"
+                )
     except PbsInputError as exc:
         raise pytest.Collector.CollectError(f"{_ERROR_PREFIX} {exc}") from None
     config.stash[SETTINGS_KEY][name] = settings
@@ -201,9 +210,39 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
     definition = f"{item.parent.nodeid}::{item.originalname}"
     settings = request.config.stash[SETTINGS_KEY][definition]
     row, col, arm = request.param
-    cell = PbsCell(row, col, settings, _test_key(item), arm)
+    key = _test_key(item)
+    if settings.strategy == "uniform":
+        cell = PbsCell(row, col, settings, key, arm)
+    else:
+        plan = _stage_plan(request.config, key, settings)
+        cell = PbsCell(
+            row,
+            col,
+            settings,
+            key,
+            arm,
+            stage=plan.stage,
+            positions=plan.positions.get((row, col), []),
+            feasible_cell=bool(plan.feasible[row, col]),
+        )
     item.stash[CELL_KEY] = cell
     return cell
+
+
+def _report_dir(config: pytest.Config) -> Path | None:
+    option = config.getoption("pbs_report") or config.getini("pbs_report")
+    return Path(option) if option else None
+
+
+def _stage_plan(config: pytest.Config, key: str, settings: PbsSettings) -> Any:
+    """The (cached) plan of this run's stage of a search strategy for test ``key``."""
+    from pytest_pbs.session import report_stem
+    from pytest_pbs.stages import plan_stage
+
+    plans = config.stash.setdefault(PLANS_KEY, {})
+    if key not in plans:
+        plans[key] = plan_stage(settings, report_stem(key), _report_dir(config))
+    return plans[key]
 
 
 @pytest.hookimpl(wrapper=True)
@@ -301,8 +340,7 @@ class _Controller:
     @pytest.hookimpl(tryfirst=True)
     def pytest_sessionfinish(self, session: pytest.Session, exitstatus: int) -> None:
         config = self.config
-        report_option = config.getoption("pbs_report") or config.getini("pbs_report")
-        report_dir = Path(report_option) if report_option else None
+        report_dir = _report_dir(config)
         command = "pytest " + " ".join(shlex.quote(a) for a in config.invocation_params.args)
         results = self.state.finish(report_dir, command)
         name = config.getoption("pbs_save")
@@ -368,6 +406,8 @@ class _Controller:
             )
             for line in text.splitlines():
                 terminalreporter.write_line(line)
+            if result.stage_note:
+                terminalreporter.write_line(f"  {result.stage_note}", yellow=True)
             for path in result.files:
                 terminalreporter.write_line(f"  wrote {path}")
         if self.saved_id:

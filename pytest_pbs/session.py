@@ -19,6 +19,7 @@ from pytest_pbs.core.regression import (
     RunSummary,
     gate_against_baseline,
 )
+from pytest_pbs.core.search import get_strategy
 from pytest_pbs.core.verdict import (
     Thresholds,
     Verdict,
@@ -30,6 +31,7 @@ from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.json_report import report_dict, write_report
+from pytest_pbs.stages import completed_stages, stage_log_path
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,8 @@ class PbsTestResult:
         Summary of the control arm (distractor removed), when it ran.
     files : tuple of Path
         Report files written.
+    stage_note : str or None
+        Set while a multi-stage search strategy has stages left (the run is not gated then).
     """
 
     key: str
@@ -67,6 +71,7 @@ class PbsTestResult:
     gate: BaselineGate | None = None
     control: dict[str, Any] | None = None
     files: tuple[Path, ...] = ()
+    stage_note: str | None = None
 
     @property
     def stem(self) -> str:
@@ -155,7 +160,22 @@ class PbsSession:
                 RolloutRecord.from_json(obj, f"{key} cell r{cell[0]}c{cell[1]}")
                 for obj in payload["records"]
             )
-        records.sort(key=lambda r: (r.cell or (-1, -1), r.k if r.k is not None else -1, r.x, r.y))
+        stage_note: str | None = None
+        if settings.strategy != "uniform" and report_dir is not None:
+            staged = self._staged(key, settings, cells, records, report_dir)
+            if isinstance(staged, str):
+                stage_note = staged
+            else:
+                records = staged
+        records.sort(
+            key=lambda r: (
+                r.extra.get("stage", 0),
+                r.cell or (-1, -1),
+                r.k if r.k is not None else -1,
+                r.x,
+                r.y,
+            )
+        )
         analysis = analyze(
             records,
             grid,
@@ -228,6 +248,8 @@ class PbsSession:
             )
         if not records:
             reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+        if stage_note is not None:
+            reasons = []  # an unfinished search is not gated
         verdict = Verdict(not reasons, tuple(reasons))
         current["verdict"] = {"passed": verdict.passed, "reasons": list(verdict.reasons)}
 
@@ -253,9 +275,59 @@ class PbsSession:
                 ),
             )
             files = [report_path, log_path]
+            if stage_note is None and settings.strategy != "uniform":
+                for stage in range(get_strategy(settings.strategy).n_stages - 1):
+                    stage_log_path(report_dir, report_stem(key), stage).unlink(missing_ok=True)
+        if stage_note is not None:
+            current["stage_note"] = stage_note
         return PbsTestResult(
-            key, settings, analysis, verdict, missing, current, gate, control, tuple(files)
+            key,
+            settings,
+            analysis,
+            verdict,
+            missing,
+            current,
+            gate,
+            control,
+            tuple(files),
+            stage_note,
         )
+
+    def _staged(
+        self,
+        key: str,
+        settings: PbsSettings,
+        cells: dict[tuple[int, int], dict[str, Any]],
+        records: list[RolloutRecord],
+        report_dir: Path,
+    ) -> list[RolloutRecord] | str:
+        """Keep an intermediate stage's rollouts (returns a note), or merge all stages."""
+        n_stages = get_strategy(settings.strategy).n_stages
+        stage = max(int(payload.get("stage", 0)) for payload in cells.values())
+        stem = report_stem(key)
+        if stage < n_stages - 1:
+            header_meta = {
+                k: v
+                for k, v in settings.to_json().items()
+                if k not in ("workspace", "grid", "seed")
+            }
+            path = stage_log_path(report_dir, stem, stage)
+            write_rollout_log(
+                path,
+                records,
+                LogHeader(
+                    settings.workspace,
+                    settings.grid,
+                    settings.seed,
+                    {"test": key, "stage": stage, **header_meta},
+                ),
+            )
+            return (
+                f"stage {stage + 1} of {n_stages} of strategy {settings.strategy!r} done "
+                f"({len(records)} rollouts kept in {path}); run the same command again for "
+                f"stage {stage + 2}"
+            )
+        return completed_stages(report_dir, stem, settings) + records
 
     def _control_summary(self, key: str, grid: Grid) -> dict[str, Any] | None:
         """Failure rates of the control arm (distractor removed), overall and per cell."""

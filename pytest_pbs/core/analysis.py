@@ -184,7 +184,7 @@ def analyze(
     grid
         Search grid.
     select
-        Selection rule (``top:M``, ``kneedle``, ``significant``).
+        Selection rule (``top:M``, ``kneedle``, ``significant``, ``mixture``).
     max_window
         Largest window side of the scan.
     alpha
@@ -250,8 +250,18 @@ def analyze(
                 alpha=alpha,
                 rng=permutation_rng(seed),
             )
-            note = "selection 'significant' without permutations selects nothing"
-        selected = scan.selected
+            note = f"selection '{rule}' without permutations selects nothing"
+        if rule.kind == "significant":
+            selected = scan.selected
+        else:
+            from pytest_pbs.core.search.mixture import fit_mixture
+
+            fit = fit_mixture(counts.reshape(n, n), fails.reshape(n, n))
+            gated = scan.permutations > 0 and scan.p_value <= alpha
+            if fit is not None and gated:
+                selected = np.asarray(fit.posterior > 0.5)
+            else:
+                selected = np.zeros((n, n), dtype=bool)
 
     counts_grid = counts.reshape(n, n)
     fails_grid = fails.reshape(n, n)

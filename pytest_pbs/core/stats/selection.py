@@ -26,7 +26,9 @@ class SelectionRule:
     Attributes
     ----------
     kind : str
-        ``"top"``, ``"kneedle"`` or ``"significant"``.
+        ``"top"``, ``"kneedle"``, ``"significant"`` or ``"mixture"`` (cells whose posterior of
+        the blind-spot class of a two-class binomial mixture exceeds 1/2, when the window scan
+        is significant; see :mod:`pytest_pbs.core.search.mixture`).
     m : int or None
         Number of cells for ``top``; ``None`` otherwise.
     """
@@ -40,14 +42,14 @@ class SelectionRule:
         if isinstance(text, SelectionRule):
             return text
         value = str(text).strip().lower()
-        if value in ("kneedle", "significant"):
+        if value in ("kneedle", "significant", "mixture"):
             return cls(value)
         match = re.fullmatch(r"top:(\d+)", value)
         if match and int(match.group(1)) >= 1:
             return cls("top", int(match.group(1)))
         raise PbsInputError(
-            f"invalid selection {text!r} from {where}: expected top:M (M >= 1), kneedle or "
-            "significant"
+            f"invalid selection {text!r} from {where}: expected top:M (M >= 1), kneedle, "
+            "significant or mixture"
         )
 
     def __str__(self) -> str:
