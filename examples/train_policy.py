@@ -1,0 +1,487 @@
+"""Train the bundled policy: LeRobot's ACT (vision + state) on scripted-expert demonstrations.
+
+Three stages, each reproducible from a seed:
+
+1. ``collect`` -- scripted-expert demonstrations in the bundled scene, written as a
+   LeRobotDataset (``examples/collect_demos.py``: the green look-alike cube is in every demo, but
+   always out of the way of the task).
+2. ``export`` -- the dataset read back through ``LeRobotDataset(repo_id, root=...)`` and saved
+   as plain arrays (uint8 images, states, actions, episode index) plus the dataset's own
+   normalisation stats in one compressed ``.npz``: a machine without lerobot's data stack (a
+   bare GPU box) can train from it.
+3. ``train`` -- ``lerobot.policies.act.ACTPolicy`` with lerobot's ACT pre-processor (the same
+   normaliser the checkpoint ships), L1 loss on action chunks, AdamW; CPU or CUDA. Writes a
+   ``save_pretrained`` directory (fp16 weights, config, pre/post-processor with stats) loadable
+   offline with ``ACTPolicy.from_pretrained(path)``.
+
+Usage (CPU, everything)::
+
+    MUJOCO_GL=egl python examples/train_policy.py all --work .pbs/train \\
+        --out examples/checkpoints/act_tabletop
+
+``train --device cuda`` runs stage 3 on a GPU; ``package`` turns a raw training output into the
+shipped directory (fp16, processors) on a machine that has lerobot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+
+IMAGE_KEY = "observation.images.front"
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+REPO_ID = "pytest-pbs/tabletop-demos"
+
+#: Model and optimisation settings of the bundled checkpoint (see examples/README.md).
+DEFAULTS: dict[str, Any] = {
+    "chunk_size": 20,
+    "n_action_steps": 10,
+    "dim_model": 128,
+    "n_heads": 8,
+    "dim_feedforward": 512,
+    "n_encoder_layers": 2,
+    "n_decoder_layers": 1,
+    "use_vae": False,
+    "dropout": 0.1,
+    "lr": 1e-4,
+    "weight_decay": 1e-4,
+    "batch_size": 64,
+    "steps": 12000,
+    "grad_clip": 10.0,
+}
+
+
+# ---------------------------------------------------------------------------------- export
+def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, Any]:
+    """Read the LeRobotDataset at ``root`` and save its frames and stats to ``npz``.
+
+    Parameters
+    ----------
+    root
+        Dataset folder written by ``examples/collect_demos.py``.
+    npz
+        Output file (compressed).
+    repo_id
+        The dataset's repo id.
+
+    Returns
+    -------
+    dict
+        Frame and episode counts.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(repo_id, root=root)
+    hf = dataset.hf_dataset.with_format(None)
+    n = len(hf)
+    first = np.asarray(dataset[0][IMAGE_KEY])
+    _, height, width = first.shape
+    images = np.empty((n, height, width, 3), dtype=np.uint8)
+    for i in range(n):
+        # dataset[i] decodes the stored PNG to float CHW in [0, 1]; store uint8 HWC compactly.
+        img = np.asarray(dataset[i][IMAGE_KEY])
+        images[i] = np.round(np.transpose(img, (1, 2, 0)) * 255.0).astype(np.uint8)
+    states = np.stack([np.asarray(s, dtype=np.float32) for s in hf[STATE_KEY]])
+    actions = np.stack([np.asarray(a, dtype=np.float32) for a in hf[ACTION_KEY]])
+    episodes = np.asarray(hf["episode_index"], dtype=np.int64)
+    frames = np.asarray(hf["frame_index"], dtype=np.int64)
+    stats: dict[str, np.ndarray] = {}
+    for key in (IMAGE_KEY, STATE_KEY, ACTION_KEY):
+        for name in ("mean", "std", "min", "max"):
+            stats[f"stats::{key}::{name}"] = np.asarray(dataset.meta.stats[key][name], np.float32)
+    npz.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        npz,
+        images=images,
+        states=states,
+        actions=actions,
+        episodes=episodes,
+        frames=frames,
+        fps=np.int64(dataset.fps),
+        **stats,
+    )
+    return {"frames": n, "episodes": int(episodes.max()) + 1, "image": [height, width]}
+
+
+# ---------------------------------------------------------------------------------- train
+def stub_missing_modules() -> list[str]:
+    """Let ``lerobot.policies.act`` import on a machine without lerobot's optional data stack.
+
+    Importing ACT drags in every policy config of lerobot's package (transformers, diffusers,
+    datasets, av, pandas, ...), none of which ACT training from arrays uses. On a bare GPU box
+    this installs a last-resort import hook that hands out an empty placeholder module for any
+    top-level package that is *not installed*; installed packages are imported as usual. Call it
+    after importing torch and before importing lerobot. Returns the list it stubbed (filled in
+    as imports happen). Not used on a machine with the full environment.
+    """
+    import importlib.abc
+    import importlib.machinery
+    import types
+
+    import torch  # noqa: F401  (torch's own optional imports must see the real world first)
+
+    stubbed: list[str] = []
+
+    class _Meta(type):
+        def __getattr__(cls, name: str) -> Any:
+            if name.startswith("__"):
+                raise AttributeError(name)
+            return _Placeholder
+
+    class _Placeholder(metaclass=_Meta):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            pass
+
+        def __call__(self, *args: Any, **kwargs: Any) -> Any:
+            return _Placeholder()
+
+        def __getattr__(self, name: str) -> Any:
+            if name.startswith("__"):
+                raise AttributeError(name)
+            return _Placeholder()
+
+    class _Module(types.ModuleType):
+        def __getattr__(self, name: str) -> Any:
+            if name.startswith("__"):
+                raise AttributeError(name)
+            value = _Meta(name, (_Placeholder,), {})
+            setattr(self, name, value)
+            return value
+
+    class _Finder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+        def find_spec(self, fullname: str, path: Any, target: Any = None) -> Any:
+            top = fullname.split(".")[0]
+            if top in ("lerobot", "torch", "numpy", "draccus", "safetensors"):
+                return None
+            if fullname == top:
+                stubbed.append(top)
+            return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
+
+        def create_module(self, spec: Any) -> Any:
+            module = _Module(spec.name)
+            module.__path__ = []
+            return module
+
+        def exec_module(self, module: Any) -> None:
+            pass
+
+    sys.meta_path.append(_Finder())
+    return stubbed
+
+
+def _stats_from(data: Any) -> dict[str, dict[str, Any]]:
+    import torch
+
+    stats: dict[str, dict[str, Any]] = {}
+    for name in data.files:
+        if name.startswith("stats::"):
+            _, key, stat = name.split("::")
+            stats.setdefault(key, {})[stat] = torch.as_tensor(data[name])
+    return stats
+
+
+def make_config(image_hw: tuple[int, int], device: str, settings: dict[str, Any]) -> Any:
+    """The ACT configuration of the bundled policy (no pretrained backbone: offline).
+
+    Parameters
+    ----------
+    image_hw
+        Camera image ``(height, width)``.
+    device
+        ``"cpu"`` or ``"cuda"``.
+    settings
+        Values of :data:`DEFAULTS`, possibly overridden.
+    """
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    return ACTConfig(
+        input_features={
+            IMAGE_KEY: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw)),
+            STATE_KEY: PolicyFeature(type=FeatureType.STATE, shape=(4,)),
+        },
+        output_features={ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+        chunk_size=settings["chunk_size"],
+        n_action_steps=settings["n_action_steps"],
+        dim_model=settings["dim_model"],
+        n_heads=settings["n_heads"],
+        dim_feedforward=settings["dim_feedforward"],
+        n_encoder_layers=settings["n_encoder_layers"],
+        n_decoder_layers=settings["n_decoder_layers"],
+        use_vae=settings["use_vae"],
+        dropout=settings["dropout"],
+        pretrained_backbone_weights=None,
+        optimizer_lr=settings["lr"],
+        optimizer_lr_backbone=settings["lr"],
+        optimizer_weight_decay=settings["weight_decay"],
+        device=device,
+        push_to_hub=False,
+    )
+
+
+def train(
+    npz: Path,
+    out: Path,
+    device: str = "cpu",
+    seed: int = 0,
+    settings: dict[str, Any] | None = None,
+    log_every: int = 250,
+    threads: int | None = None,
+    shard: bool = False,
+    max_seconds: float | None = None,
+) -> dict[str, Any]:
+    """Train ACT from the arrays in ``npz``; write the raw policy to ``out`` (``save_pretrained``).
+
+    Parameters
+    ----------
+    npz
+        Output of :func:`export_arrays`.
+    out
+        Folder for ``policy.save_pretrained`` (fp32, no processors; see :func:`package`).
+    device
+        ``"cpu"`` or ``"cuda"``.
+    seed
+        Seeds torch and the batch sampler.
+    settings
+        Overrides of :data:`DEFAULTS`.
+    log_every
+        Print the loss every this many steps.
+    threads
+        ``torch.set_num_threads`` on CPU.
+    shard
+        Also write the weights as fp16 shards of at most 12 MB and drop the fp32 file (for
+        machines that return files of limited size); :func:`package` reads either form.
+    max_seconds
+        Safety stop: end training early after this many seconds (the summary says so).
+
+    Returns
+    -------
+    dict
+        Training summary (steps, wall time, final loss, parameters).
+    """
+    import torch
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.act.processor_act import make_act_pre_post_processors
+
+    cfg = dict(DEFAULTS, **(settings or {}))
+    torch.manual_seed(seed)
+    if threads:
+        torch.set_num_threads(threads)
+    rng = np.random.default_rng(seed)
+    data = np.load(npz)
+    images = torch.as_tensor(data["images"]).to(device)  # N H W 3 uint8
+    states = torch.as_tensor(data["states"]).to(device)
+    actions = torch.as_tensor(data["actions"]).to(device)
+    episodes = data["episodes"]
+    n, height, width, _ = images.shape
+    stats = _stats_from(data)
+
+    # Index of each frame's chunk: frames t .. t+chunk-1 of the same episode, padded at the end.
+    chunk = cfg["chunk_size"]
+    ends = np.zeros(n, dtype=np.int64)
+    for ep in np.unique(episodes):
+        idx = np.flatnonzero(episodes == ep)
+        ends[idx] = idx[-1]
+    offsets = np.arange(chunk)[None, :]
+    raw = np.arange(n)[:, None] + offsets
+    pad = raw > ends[:, None]
+    chunk_index = torch.as_tensor(np.minimum(raw, ends[:, None])).to(device)
+    chunk_pad = torch.as_tensor(pad).to(device)
+
+    config = make_config((int(height), int(width)), device, cfg)
+    policy = ACTPolicy(config)
+    policy.to(device)
+    policy.train()
+    preprocessor, _ = make_act_pre_post_processors(config, dataset_stats=stats)
+    optimizer = torch.optim.AdamW(
+        policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"]
+    )
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=cfg["steps"], eta_min=cfg["lr"] * 0.1
+    )
+    params = sum(p.numel() for p in policy.parameters())
+    print(f"ACT: {params / 1e6:.2f} M parameters, {n} frames, device {device}", flush=True)
+
+    start = time.perf_counter()
+    losses: list[float] = []
+    batch_size = cfg["batch_size"]
+    for step in range(1, cfg["steps"] + 1):
+        idx = torch.as_tensor(rng.integers(0, n, batch_size)).to(device)
+        batch = {
+            IMAGE_KEY: images[idx].permute(0, 3, 1, 2).float() / 255.0,
+            STATE_KEY: states[idx],
+            ACTION_KEY: actions[chunk_index[idx]],
+            "action_is_pad": chunk_pad[idx],
+        }
+        batch = preprocessor(batch)
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg["grad_clip"])
+        optimizer.step()
+        scheduler.step()
+        losses.append(float(loss.detach()))
+        if step % log_every == 0 or step == cfg["steps"]:
+            rate = step / (time.perf_counter() - start)
+            recent = float(np.mean(losses[-log_every:]))
+            print(f"step {step:6d}  loss {recent:.4f}  {rate:.1f} steps/s", flush=True)
+        if max_seconds is not None and time.perf_counter() - start > max_seconds:
+            print(f"stopping early at step {step} (--max-seconds {max_seconds})", flush=True)
+            break
+    wall = time.perf_counter() - start
+    out.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(out)
+    if shard:
+        _write_shards(policy, out)
+    summary = {
+        "steps": step,
+        "planned_steps": cfg["steps"],
+        "batch_size": batch_size,
+        "seed": seed,
+        "device": device,
+        "wall_time_s": round(wall, 1),
+        "final_loss": float(np.mean(losses[-log_every:])),
+        "parameters": params,
+        "frames": int(n),
+        "episodes": len(np.unique(episodes)),
+        "settings": cfg,
+    }
+    (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _write_shards(policy: Any, out: Path, limit_bytes: int = 12_000_000) -> None:
+    from safetensors.torch import save_file
+
+    shards: list[dict[str, Any]] = [{}]
+    size = 0
+    for name, tensor in policy.state_dict().items():
+        t = tensor.detach().to("cpu").half().contiguous()
+        nbytes = t.numel() * 2
+        if size + nbytes > limit_bytes and shards[-1]:
+            shards.append({})
+            size = 0
+        shards[-1][name] = t
+        size += nbytes
+    for i, shard in enumerate(shards):
+        save_file(shard, str(out / f"shard-{i:02d}.safetensors"))
+    (out / "model.safetensors").unlink()
+
+
+# ---------------------------------------------------------------------------------- package
+def package(raw: Path, npz: Path, out: Path) -> Path:
+    """Turn a raw training output into the shipped checkpoint: fp16 weights plus processors.
+
+    Parameters
+    ----------
+    raw
+        A ``save_pretrained`` folder written by :func:`train` (or fp16 shards of one).
+    npz
+        The training arrays (for the dataset stats the processors normalise with).
+    out
+        The checkpoint folder to write (``examples/checkpoints/<name>``).
+    """
+    import torch
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.act.processor_act import make_act_pre_post_processors
+    from safetensors.torch import load_file
+
+    shards = sorted(raw.glob("shard-*.safetensors"))
+    if shards:
+        # Weights that came back from the GPU machine in fp16 shards (its file-size limit).
+        state: dict[str, torch.Tensor] = {}
+        for shard in shards:
+            state.update(load_file(str(shard)))
+        from lerobot.configs.policies import PreTrainedConfig
+
+        config = PreTrainedConfig.from_pretrained(raw)
+        config.device = "cpu"
+        policy = ACTPolicy(config)
+        policy.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
+    else:
+        policy = ACTPolicy.from_pretrained(raw)
+    policy.config.device = "cpu"
+    policy.to("cpu")
+    policy.half()
+    data = np.load(npz)
+    preprocessor, postprocessor = make_act_pre_post_processors(
+        policy.config, dataset_stats=_stats_from(data)
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(out)
+    preprocessor.save_pretrained(out)
+    postprocessor.save_pretrained(out)
+    summary = raw / "train_summary.json"
+    if summary.is_file():
+        (out / "train_summary.json").write_text(summary.read_text())
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("stage", choices=["collect", "export", "train", "package", "all"])
+    parser.add_argument("--work", type=Path, default=Path(".pbs/train"))
+    parser.add_argument("--episodes", type=int, default=400)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--steps", type=int, default=DEFAULTS["steps"])
+    parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--shard", action="store_true", help="fp16 shards (GPU machine)")
+    parser.add_argument("--max-seconds", type=float, default=None)
+    parser.add_argument(
+        "--stub-missing",
+        action="store_true",
+        help="placeholder modules for lerobot's uninstalled optional deps (bare GPU machine)",
+    )
+    parser.add_argument("--raw", type=Path, default=None, help="raw training output folder")
+    parser.add_argument("--npz", type=Path, default=None)
+    parser.add_argument("--out", type=Path, default=Path("examples/checkpoints/act_tabletop"))
+    args = parser.parse_args(argv)
+    root = args.work / "demos"
+    npz = args.npz or args.work / "demos.npz"
+    raw = args.raw or args.work / "raw"
+    if args.stub_missing:
+        stubbed = stub_missing_modules()
+    if args.stage in ("collect", "all"):
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from collect_demos import collect
+
+        s = collect(root, args.episodes, seed=args.seed)
+        print(f"collected {s.episodes_kept} episodes, {s.frames} frames in {s.wall_time:.0f} s")
+    if args.stage in ("export", "all"):
+        print(export_arrays(root, npz))
+    if args.stage in ("train", "all"):
+        settings = {"steps": args.steps, "batch_size": args.batch_size}
+        summary = train(
+            npz,
+            raw,
+            args.device,
+            args.seed,
+            settings,
+            threads=args.threads,
+            shard=args.shard,
+            max_seconds=args.max_seconds,
+        )
+        print(summary)
+        if args.stub_missing:
+            print(f"placeholder modules (not installed here): {sorted(set(stubbed))}")
+    if args.stage in ("package", "all"):
+        print(package(raw, npz, args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

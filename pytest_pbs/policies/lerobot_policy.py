@@ -1,0 +1,327 @@
+"""Adapter: any LeRobot ``PreTrainedPolicy`` checkpoint behind the runner's policy interface.
+
+A checkpoint is a ``save_pretrained`` directory (``config.json`` with the policy ``type``,
+``model.safetensors``, and the ``policy_preprocessor.json`` / ``policy_postprocessor.json``
+pipelines with their normalisation stats). :func:`load_policy` loads it offline, on CPU by
+default, and returns a :class:`LeRobotPolicy` with ``reset()`` and
+``select_action(observation) -> np.ndarray``.
+
+Observations come from a scene as numpy arrays with LeRobot keys (``observation.state``,
+``observation.images.<camera>`` as ``H x W x 3`` ``uint8``, ``task``); the adapter turns them
+into the batch the policy's pre-processor expects (images as ``float32`` ``C x H x W`` in
+``[0, 1]``) and returns the post-processed action as ``float64``.
+
+For chunking policies (``n_action_steps > 1``, no temporal ensembling) the adapter keeps the
+action queue itself and runs the pre/post-processors once per chunk rather than every step;
+the actions are the same ones ``policy.select_action`` would return.
+
+torch and lerobot are imported lazily; without them :class:`PbsMissingExtraError` names the
+pip extra (``lerobot``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
+from pytest_pbs.policies.base import Observation, Policy
+
+__all__ = ["LeRobotPolicy", "load_policy"]
+
+PREPROCESSOR_FILE = "policy_preprocessor.json"
+POSTPROCESSOR_FILE = "policy_postprocessor.json"
+
+
+def _require_lerobot() -> None:
+    for module in ("torch", "lerobot"):
+        if importlib.util.find_spec(module) is None:
+            raise PbsMissingExtraError(module, extra="lerobot")
+
+
+def _checkpoint_dir(path: str | os.PathLike[str]) -> Path:
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise PbsInputError(f"policy checkpoint {str(p)!r} does not exist")
+    if not p.is_dir():
+        raise PbsInputError(
+            f"policy checkpoint {str(p)!r} is not a directory; expected a LeRobot "
+            "save_pretrained folder (config.json, model.safetensors, policy_preprocessor.json)"
+        )
+    config = p / "config.json"
+    if not config.is_file():
+        raise PbsInputError(
+            f"{str(p)!r} is not a LeRobot checkpoint: it has no config.json "
+            "(expected a save_pretrained folder: config.json, model.safetensors, "
+            "policy_preprocessor.json, policy_postprocessor.json)"
+        )
+    try:
+        kind = json.loads(config.read_text()).get("type")
+    except (OSError, ValueError, AttributeError) as exc:
+        raise PbsInputError(f"{config} is not a readable LeRobot config ({exc})") from None
+    if not isinstance(kind, str):
+        raise PbsInputError(
+            f"{config} is not a LeRobot policy config: it has no 'type' (e.g. \"act\")"
+        )
+    if not (p / "model.safetensors").is_file():
+        raise PbsInputError(f"LeRobot checkpoint {str(p)!r} has no model.safetensors")
+    missing = [f for f in (PREPROCESSOR_FILE, POSTPROCESSOR_FILE) if not (p / f).is_file()]
+    if missing:
+        raise PbsInputError(
+            f"LeRobot checkpoint {str(p)!r} has no {' / '.join(missing)}: pytest-pbs needs the "
+            "policy's pre/post-processors (saved by lerobot >= 0.4 training) to normalise "
+            "observations and actions as in training"
+        )
+    return p
+
+
+class LeRobotPolicy:
+    """A LeRobot policy with its processors, as a :class:`~pytest_pbs.policies.Policy`.
+
+    Parameters
+    ----------
+    policy
+        A ``lerobot.policies.pretrained.PreTrainedPolicy`` (in eval mode).
+    preprocessor, postprocessor
+        The policy's processor pipelines (``make_pre_post_processors``).
+    path
+        Where the checkpoint came from (for messages).
+    device
+        Torch device the policy runs on.
+
+    Attributes
+    ----------
+    input_shapes : dict of str to tuple of int
+        Observation keys the policy reads and their shapes (images ``(C, H, W)``).
+    action_dim : int
+        Length of the action vector.
+    inference_calls : int
+        How many times the network ran (chunks predicted), since construction.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        preprocessor: Any,
+        postprocessor: Any,
+        path: str | os.PathLike[str] = "<policy>",
+        device: str = "cpu",
+    ) -> None:
+        import torch
+
+        self._torch = torch
+        self.policy = policy
+        self.preprocessor = preprocessor
+        self.postprocessor = postprocessor
+        self.path = str(path)
+        self.device = device
+        config = policy.config
+        self.input_shapes: dict[str, tuple[int, ...]] = {
+            key: tuple(int(s) for s in feature.shape)
+            for key, feature in config.input_features.items()
+        }
+        self._visual = {
+            key for key, feature in config.input_features.items() if _is_visual(feature)
+        }
+        action = config.output_features.get("action")
+        self.action_dim = int(action.shape[0]) if action is not None else -1
+        steps = getattr(config, "n_action_steps", 1)
+        ensembling = getattr(config, "temporal_ensemble_coeff", None) is not None
+        self._chunked = (
+            isinstance(steps, int)
+            and steps > 1
+            and not ensembling
+            and hasattr(policy, "predict_action_chunk")
+        )
+        self._n_action_steps = int(steps) if self._chunked else 1
+        self._queue: deque[np.ndarray] = deque()
+        self.inference_calls = 0
+
+    def __repr__(self) -> str:
+        kind = getattr(self.policy.config, "type", type(self.policy).__name__)
+        return f"LeRobotPolicy({kind!r} from {self.path!r} on {self.device})"
+
+    # ------------------------------------------------------------------ checks
+    def check_observation(self, observation: Observation, where: str = "the scene") -> None:
+        """Raise :class:`PbsInputError` unless ``observation`` has every key and shape needed.
+
+        Parameters
+        ----------
+        observation
+            One observation (numpy arrays; images ``H x W x 3``).
+        where
+            Name of the observation's source, used in the message.
+        """
+        problems: list[str] = []
+        for key, shape in self.input_shapes.items():
+            if key not in observation:
+                problems.append(f"{key} {shape}: missing")
+                continue
+            got = tuple(np.asarray(observation[key]).shape)
+            if key in self._visual:
+                got = (got[2], got[0], got[1]) if len(got) == 3 else got
+            if got != shape:
+                problems.append(f"{key}: policy expects {shape}, {where} gives {got}")
+        if problems:
+            provided = {
+                k: tuple(np.asarray(v).shape) for k, v in sorted(observation.items()) if k != "task"
+            }
+            raise PbsInputError(
+                f"policy {self.path!r} does not fit {where}: "
+                + "; ".join(problems)
+                + f". The policy reads {self.input_shapes} (images as C, H, W); "
+                + f"{where} provides {provided} (images as H, W, C)"
+            )
+
+    def check_scene(self, scene: Any, seed: int = 0) -> None:
+        """Check the policy against one observation of ``scene`` (distractor removed).
+
+        Also checks the action length against ``scene.action_dim``.
+
+        Raises
+        ------
+        PbsInputError
+            Naming the policy's and the scene's keys and shapes when they differ.
+        """
+        name = f"scene {getattr(scene, 'name', type(scene).__name__)!r}"
+        observation = scene.reset(None, seed)
+        self.check_observation(observation, where=name)
+        scene_dim = getattr(scene, "action_dim", None)
+        if scene_dim is not None and self.action_dim not in (-1, int(scene_dim)):
+            raise PbsInputError(
+                f"policy {self.path!r} outputs {self.action_dim}-d actions, {name} expects "
+                f"{int(scene_dim)}-d actions"
+            )
+
+    # ------------------------------------------------------------------ policy interface
+    def reset(self) -> None:
+        """Clear the action queue (and the wrapped policy's state) before an episode."""
+        self._queue.clear()
+        self.policy.reset()
+
+    def _batch(self, observation: Observation) -> dict[str, Any]:
+        torch = self._torch
+        batch: dict[str, Any] = {}
+        for key in self.input_shapes:
+            if key not in observation:
+                self.check_observation(observation)
+            value = np.asarray(observation[key])
+            if key in self._visual:
+                tensor = torch.from_numpy(np.ascontiguousarray(value))
+                if value.ndim == 3 and value.shape[-1] in (1, 3, 4):
+                    tensor = tensor.permute(2, 0, 1)
+                tensor = tensor.to(torch.float32)
+                if value.dtype == np.uint8:
+                    tensor = tensor / 255.0
+                batch[key] = tensor
+            else:
+                batch[key] = torch.from_numpy(np.asarray(value, dtype=np.float32).copy())
+        if "task" in observation:
+            batch["task"] = str(observation["task"])
+        return batch
+
+    def select_action(self, observation: Observation) -> np.ndarray:
+        """The next action for ``observation`` as a 1-D ``float64`` array.
+
+        Raises
+        ------
+        PbsInputError
+            If the observation lacks a key the policy reads or a shape differs.
+        """
+        if self._queue:
+            return self._queue.popleft()
+        torch = self._torch
+        batch = self.preprocessor(self._batch(observation))
+        with torch.inference_mode():
+            if self._chunked:
+                chunk = self.policy.predict_action_chunk(batch)[:, : self._n_action_steps]
+            else:
+                chunk = self.policy.select_action(batch)[:, None]
+            self.inference_calls += 1
+            actions = self.postprocessor(chunk)
+        array = np.asarray(actions.to("cpu", torch.float64).numpy()).reshape(-1, actions.shape[-1])
+        self._queue.extend(array[1:])
+        return array[0]
+
+
+def _is_visual(feature: Any) -> bool:
+    kind = getattr(feature, "type", None)
+    return getattr(kind, "name", str(kind)).upper() == "VISUAL"
+
+
+def load_policy(
+    path_or_spec: str | os.PathLike[str],
+    device: str = "cpu",
+    scene: Any = None,
+    num_threads: int | None = None,
+) -> Policy:
+    """Load a policy for rollouts from a LeRobot checkpoint directory.
+
+    Parameters
+    ----------
+    path_or_spec
+        A local ``save_pretrained`` directory of any LeRobot policy (``lerobot:PATH`` is
+        accepted too). Loaded offline; nothing is fetched from the hub.
+    device
+        Torch device (``"cpu"`` default; ``"cuda"`` where one exists).
+    scene
+        If given, the policy's observation keys/shapes and action length are checked against
+        one observation of this scene.
+    num_threads
+        If given, ``torch.set_num_threads`` (1 is best with one pytest-xdist worker per core).
+
+    Returns
+    -------
+    LeRobotPolicy
+        Ready to use: ``reset()`` then ``select_action(observation)``.
+
+    Raises
+    ------
+    PbsInputError
+        If the path is not a LeRobot checkpoint, or its inputs do not match the scene's
+        observations (both sides are named).
+    PbsMissingExtraError
+        If torch or lerobot is not installed (extra ``lerobot``).
+    """
+    spec = os.fspath(path_or_spec)
+    if spec.startswith("lerobot:"):
+        spec = spec[len("lerobot:") :]
+    directory = _checkpoint_dir(spec)
+    _require_lerobot()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    if num_threads is not None:
+        torch.set_num_threads(int(num_threads))
+    try:
+        config = PreTrainedConfig.from_pretrained(str(directory))
+    except Exception as exc:
+        raise PbsInputError(
+            f"{str(directory)!r} is not a loadable LeRobot checkpoint: config.json could not be "
+            f"parsed ({type(exc).__name__}: {exc})"
+        ) from None
+    config.device = device
+    if hasattr(config, "pretrained_backbone_weights"):
+        config.pretrained_backbone_weights = None  # weights come from the checkpoint, offline
+    policy_cls = get_policy_class(config.type)
+    policy = policy_cls.from_pretrained(str(directory), config=config)
+    policy.to(device)
+    policy.to(torch.float32)
+    policy.eval()
+    preprocessor, postprocessor = make_pre_post_processors(
+        config,
+        pretrained_path=str(directory),
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
+    adapter = LeRobotPolicy(policy, preprocessor, postprocessor, path=directory, device=device)
+    if scene is not None:
+        adapter.check_scene(scene)
+    return adapter
