@@ -255,8 +255,7 @@ def _value_map(
     xs, ys = _cell_edges(report)
     fig = new_figure(5.6, 5.0)
     ax = fig.add_axes((0.14, 0.12, 0.68, 0.74))
-    colormap = mpl.colormaps[cmap].copy()
-    colormap.set_bad(EMPTY_COLOR)
+    colormap = mpl.colormaps[cmap].with_extremes(bad=EMPTY_COLOR)
     mesh = ax.pcolormesh(
         xs,
         ys,
