@@ -366,8 +366,12 @@ def draw_top_view(
     """Background (the scene's top view or a plain table) and the workspace grid on ``ax``."""
     xs, ys = _cell_edges(report)
     if top_view is not None and extent is not None:
-        ex0, ex1, ey0, ey1 = (float(v) for v in extent)
-        ax.imshow(top_view, extent=(ex0, ex1, ey0, ey1), origin="upper", interpolation="bilinear")
+        fx0, fx1, fy0, fy1 = (float(v) for v in extent)
+        ax.imshow(top_view, extent=(fx0, fx1, fy0, fy1), origin="upper", interpolation="bilinear")
+        # the workspace with a quarter of its size around it: big enough to read, with context
+        padx, pady = 0.25 * (xs[-1] - xs[0]), 0.25 * (ys[-1] - ys[0])
+        ex0, ex1 = max(fx0, xs[0] - padx), min(fx1, xs[-1] + padx)
+        ey0, ey1 = max(fy0, ys[0] - pady), min(fy1, ys[-1] + pady)
     else:
         width, height = xs[-1] - xs[0], ys[-1] - ys[0]
         ex0, ex1 = xs[0] - 0.08 * width, xs[-1] + 0.08 * width
