@@ -355,6 +355,11 @@ def resolve_settings(
     return PbsSettings(workspace=workspace, feasible=feasible, **values)
 
 
+def parse_positive_int(value: object, where: str, name: str) -> int:
+    """Validate an integer >= 1 (for session-wide options outside :data:`OPTIONS`)."""
+    return _positive_int(value, where, name)
+
+
 def parse_option(name: str, raw: object, where: str) -> Any:
     """Validate a single option value (used by the CLI and by session-wide options)."""
     spec = OPTIONS_BY_NAME[name]

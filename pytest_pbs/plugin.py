@@ -16,7 +16,7 @@ import pytest
 
 from pytest_pbs.cell import PbsCell
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.options import OPTIONS, PbsSettings, resolve_settings
+from pytest_pbs.options import OPTIONS, PbsSettings, parse_positive_int, resolve_settings
 from pytest_pbs.report.progress import Progress
 from pytest_pbs.session import PbsSession
 
@@ -93,6 +93,13 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         default=".pbs",
         metavar="DIR",
         help="directory of the run store (default .pbs)",
+    )
+    group.addoption(
+        "--pbs-demos",
+        dest="pbs_demos",
+        default=None,
+        metavar="N",
+        help="demonstrations the demo-collection manifest asks for (default 40)",
     )
     group.addoption(
         "--pbs-control",
@@ -300,6 +307,11 @@ class _Controller:
                 self.state.baselines[key] = (report, f"stored run {run.id}")
             if len(run.tests) == 1:
                 self.state.baselines["*"] = next(iter(self.state.baselines.values()))
+        demos = config.getoption("pbs_demos")
+        if demos is not None:
+            self.state.n_demos = parse_positive_int(
+                demos, "command-line option --pbs-demos", "demos"
+            )
         expressions = config.getoption("pbs_compare_fail")
         if expressions and baseline is None and compare is None:
             raise PbsInputError("--pbs-compare-fail needs --pbs-baseline or --pbs-compare")
@@ -410,6 +422,10 @@ class _Controller:
                 terminalreporter.write_line(f"  {result.stage_note}", yellow=True)
             for path in result.files:
                 terminalreporter.write_line(f"  wrote {path}")
+        for warning in state.warnings:
+            terminalreporter.write_line(warning, yellow=True)
+        if state.index is not None:
+            terminalreporter.write_line(f"  wrote {state.index}")
         if self.saved_id:
             terminalreporter.write_line(f"pytest-pbs: saved this run as {self.saved_id}")
         failed = [r for r in state.results if not r.verdict.passed]

@@ -28,7 +28,7 @@ from pytest_pbs.core.verdict import (
     check_scan,
 )
 from pytest_pbs.core.workspace import Grid
-from pytest_pbs.errors import PbsInputError
+from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.json_report import report_dict, write_report
 from pytest_pbs.stages import completed_stages, stage_log_path
@@ -105,6 +105,12 @@ class PbsSession:
         Thresholds on the change against the baseline.
     usage_errors : list of str
         pytest-pbs usage errors raised during collection (they make the exit code 4).
+    n_demos : int
+        Demonstrations the manifest asks for (``--pbs-demos``).
+    warnings : list of str
+        Problems that did not stop the run (e.g. no matplotlib for the HTML report).
+    index : Path or None
+        The index page, when several pbs tests wrote HTML reports.
     results : list of PbsTestResult
         Filled by :meth:`finish`.
     """
@@ -116,6 +122,9 @@ class PbsSession:
     compare_fail: list[FailExpression] = field(default_factory=list)
     usage_errors: list[str] = field(default_factory=list)
     results: list[PbsTestResult] = field(default_factory=list)
+    n_demos: int = 40
+    warnings: list[str] = field(default_factory=list)
+    index: Path | None = None
 
     def add(self, payload: dict[str, Any]) -> None:
         """Store one cell payload (the last one wins for a cell reported twice)."""
@@ -137,6 +146,8 @@ class PbsSession:
         for key in sorted(self.payloads):
             result = self._finish_one(key, self.payloads[key], report_dir, stems, command)
             self.results.append(result)
+        if report_dir is not None:
+            self.index = self.write_index(report_dir)
         return self.results
 
     def _finish_one(
@@ -275,6 +286,10 @@ class PbsSession:
                 ),
             )
             files = [report_path, log_path]
+            if stage_note is None:
+                files.extend(
+                    self._visual_reports(current, records, report_dir, stem, settings, log_path)
+                )
             if stage_note is None and settings.strategy != "uniform":
                 for stage in range(get_strategy(settings.strategy).n_stages - 1):
                     stage_log_path(report_dir, report_stem(key), stage).unlink(missing_ok=True)
@@ -292,6 +307,67 @@ class PbsSession:
             tuple(files),
             stage_note,
         )
+
+    def _visual_reports(
+        self,
+        report: dict[str, Any],
+        records: list[RolloutRecord],
+        report_dir: Path,
+        stem: str,
+        settings: PbsSettings,
+        log_path: Path,
+    ) -> list[Path]:
+        """HTML report, demo-collection manifest and placement guide (needs matplotlib)."""
+        from pytest_pbs.report.html import write_html_report
+        from pytest_pbs.report.manifest import (
+            build_manifest,
+            write_manifest,
+            write_placement_guide,
+        )
+
+        scene = _scene_for(report.get("scene"))
+        feasible = scene.is_feasible if scene is not None else None
+        try:
+            html = write_html_report(
+                report,
+                report_dir / f"{stem}.html",
+                rollouts=records,
+                scene=scene,
+                title_meta={"policy": report.get("policy"), "scene": report.get("scene")},
+                log_name=log_path.name,
+            )
+            manifest = build_manifest(
+                report,
+                scene_name=report.get("scene"),
+                instruction=report.get("instruction"),
+                policy=report.get("policy"),
+                feasible=feasible,
+                n_demos=self.n_demos,
+                seed=settings.seed,
+            )
+            manifest_path = report_dir / f"{stem}.manifest.json"
+            write_manifest(manifest, manifest_path)
+            guide = write_placement_guide(manifest, scene, report_dir / f"{stem}.placement.png")
+        except PbsMissingExtraError as exc:
+            self.warnings.append(f"pytest-pbs: no HTML report or manifest: {exc}")
+            return []
+        finally:
+            if scene is not None:
+                scene.close()
+        return [html, manifest_path, guide]
+
+    def write_index(self, report_dir: Path) -> Path | None:
+        """``index.html`` linking every pbs test's HTML report, when there are several."""
+        pages = [
+            (r.report, report_dir / f"{r.stem}.html")
+            for r in self.results
+            if (report_dir / f"{r.stem}.html").is_file()
+        ]
+        if len(pages) < 2:
+            return None
+        from pytest_pbs.report.html import write_index
+
+        return write_index(pages, report_dir / "index.html")
 
     def _staged(
         self,
@@ -365,3 +441,16 @@ def _scene_meta(cells: dict[tuple[int, int], dict[str, Any]]) -> dict[str, Any]:
             if value is not None and field_name not in meta:
                 meta[field_name] = value
     return meta
+
+
+def _scene_for(name: object) -> Any:
+    """The scene a test labelled its cells with (``pbs_cell.label(scene=...)``), for the top
+    view and feasibility of the reports; None when unlabelled or not loadable here."""
+    if not isinstance(name, str) or not name:
+        return None
+    from pytest_pbs.sim import load_scene
+
+    try:
+        return load_scene(name)
+    except (PbsInputError, PbsMissingExtraError, OSError):
+        return None

@@ -31,5 +31,7 @@ if [ ! -f "$LOCK" ]; then
   $PIP freeze --exclude-editable | grep -v '^-e' > "$LOCK"
   echo "[setup] wrote $LOCK"
 fi
+echo "[setup] headless Chromium for the HTML report tests (Debian packages)"
+bash scripts/install_browser.sh || echo "[setup] no browser: the browser tests will skip"
 touch "$stamp"
 echo "[setup] done: .venv ready"

@@ -201,6 +201,9 @@ class TabletopScene:
         self._finger_geoms = {m.geom("finger_left").id, m.geom("finger_right").id}
         self._target_geom = m.geom("target").id
         self._distractor_present = True
+        # Derived quantities (body poses) are computed only by a forward pass: without it the
+        # top view of a scene that was never reset renders black.
+        mujoco.mj_forward(self.model, self.data)
         _LIVE_SCENES.add(self)
 
     # ------------------------------------------------------------------ placement
