@@ -1,7 +1,8 @@
 """Scenes: the :class:`Scene` protocol and a registry of backends, imported lazily.
 
-``load_scene("tabletop")`` (the native MuJoCo default) and ``load_scene("robosuite-lift")``
-import mujoco / robosuite only when called.
+``load_scene("tabletop")`` (the native MuJoCo default), ``load_scene("robosuite-lift")`` and
+``load_scene("libero", suite=..., task_id=..., distractor=...)`` import mujoco / robosuite /
+LIBERO only when called.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ SCENES: dict[str, tuple[str, str, tuple[str, ...]]] = {
         "RobosuiteLiftScene",
         ("mujoco", "robosuite"),
     ),
+    # LIBERO (robosuite 1.4.0) lives in its own venv (`make setup-libero`); the backend itself
+    # raises the error that says so.
+    "libero": ("pytest_pbs.sim.libero", "LiberoScene", ()),
 }
 
 
