@@ -276,13 +276,15 @@ class RemotePolicy:
         deadline = time.monotonic() + self.connect_timeout
         while True:
             try:
+                # Entered as a context manager (websockets >= 17 warns otherwise); closed in
+                # close().
                 conn = connect(
                     self.uri,
                     compression=None,
                     max_size=None,
                     additional_headers=headers,
                     open_timeout=max(1.0, self.connect_timeout),
-                )
+                ).__enter__()
                 break
             except (ConnectionRefusedError, OSError) as exc:
                 if time.monotonic() >= deadline:
