@@ -47,7 +47,7 @@ def test_mixing_needs_the_original_data(
 ) -> None:
     from pytest_pbs.mitigation.finetune import FinetuneSettings, finetune
 
-    with pytest.raises(PbsInputError, match="--mix 0.3 needs --original"):
+    with pytest.raises(PbsInputError, match=r"--mix 0\.3 needs --original"):
         finetune(tiny_base, [tiny_dataset], tmp_path / "a", FinetuneSettings(mix=0.3))
     with pytest.raises(PbsInputError, match="not a LeRobot checkpoint"):
         finetune(tmp_path, [tiny_dataset], tmp_path / "b", FinetuneSettings(mix=0.0))
