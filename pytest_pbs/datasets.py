@@ -144,6 +144,7 @@ def record_episodes(
     max_episodes: int | None = None,
     fps: int | None = None,
     progress: Callable[[int, int, int], None] | None = None,
+    resume: bool = False,
 ) -> RecordSummary:
     """Run ``policy`` in ``scene`` from each placement; write the successful episodes.
 
@@ -170,6 +171,9 @@ def record_episodes(
         Dataset frame rate; default the scene's control rate.
     progress
         Called as ``progress(kept, failed, rejected)`` after every episode.
+    resume
+        Append to the dataset at ``root`` if it exists (as ``lerobot-record --resume`` does)
+        instead of refusing it.
 
     Returns
     -------
@@ -189,8 +193,13 @@ def record_episodes(
     from pytest_pbs.sim.base import PlacementRejected, SimulationError
 
     root_path = Path(root)
+    dataset: Any = None
     if root_path.exists():
-        raise PbsInputError(f"dataset root {root_path} exists already; choose a new folder")
+        if not resume:
+            raise PbsInputError(f"dataset root {root_path} exists already; choose a new folder")
+        if not (root_path / "meta" / "info.json").is_file():
+            raise PbsInputError(f"{root_path} exists but is not a LeRobotDataset; cannot resume")
+        dataset = LeRobotDataset(repo_id, root=root_path)
     if policy is None:
         demonstrator: Policy = scene.expert()
     elif callable(policy) and not hasattr(policy, "select_action"):
@@ -200,7 +209,6 @@ def record_episodes(
     limit = int(scene.horizon if horizon is None else horizon)
     rate = round(scene.control_hz) if fps is None else int(fps)
 
-    dataset: Any = None
     kept = failed = rejected = frames = 0
     kept_placements: list[tuple[float | None, float | None, int]] = []
     start = time.perf_counter()

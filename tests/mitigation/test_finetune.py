@@ -51,3 +51,87 @@ def test_mixing_needs_the_original_data(
         finetune(tiny_base, [tiny_dataset], tmp_path / "a", FinetuneSettings(mix=0.3))
     with pytest.raises(PbsInputError, match="not a LeRobot checkpoint"):
         finetune(tmp_path, [tiny_dataset], tmp_path / "b", FinetuneSettings(mix=0.0))
+
+
+def test_collect_from_a_manifest_resumes(tmp_path: Path) -> None:
+    from pytest_pbs.mitigation.collect import collect_from_manifest
+    from pytest_pbs.report.manifest import read_manifest, write_manifest
+
+    cells = [
+        {
+            "row": 6,
+            "col": 0,
+            "region": 1,
+            "bounds": [-0.26, -0.19, 0.19, 0.26],
+            "quota": 3,
+            "collected": 0,
+            "missing": 3,
+        }
+    ]
+    positions = [
+        {
+            "id": i + 1,
+            "x": -0.22 + 0.01 * i,
+            "y": 0.22,
+            "seed": 10 + i,
+            "cell": [6, 0],
+            "region": 1,
+            "k": i,
+            "collected": False,
+        }
+        for i in range(3)
+    ]
+    manifest = {
+        "kind": "pytest-pbs demo-collection manifest",
+        "workspace": [-0.26, 0.2, -0.26, 0.26],
+        "grid": 7,
+        "version": 1,
+        "scene": "tabletop",
+        "instruction": "put the red cube in the bowl",
+        "policy": None,
+        "regions": [],
+        "cells": cells,
+        "positions": positions,
+        "missing": 3,
+        "n_demos": 3,
+    }
+    path = tmp_path / "m.manifest.json"
+    write_manifest(manifest, path)
+    out = tmp_path / "demos"
+    # collect one position, as if the run had been interrupted after it
+    partial = dict(manifest, positions=positions[:1])
+    write_manifest(partial, tmp_path / "first.manifest.json")
+    first = collect_from_manifest(tmp_path / "first.manifest.json", out, log=lambda s: None)
+    assert first.collected == 1
+    positions[0]["collected"] = True
+    write_manifest(dict(manifest, positions=positions), path)
+    second = collect_from_manifest(path, out, log=lambda s: None)
+    assert second.already == 1 and second.collected == 2 and not second.unsuccessful
+    assert read_manifest(path)["missing"] == 0
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    assert LeRobotDataset("pytest-pbs/demos", root=out).num_episodes == 3
+
+
+def test_collect_without_a_scene_points_to_lerobot_record(tmp_path: Path) -> None:
+    from pytest_pbs.mitigation.collect import collect_from_manifest
+    from pytest_pbs.report.manifest import write_manifest
+
+    path = tmp_path / "real.manifest.json"
+    write_manifest(
+        {
+            "kind": "pytest-pbs demo-collection manifest",
+            "workspace": [-0.26, 0.2, -0.26, 0.26],
+            "grid": 7,
+            "version": 1,
+            "scene": None,
+            "positions": [],
+            "cells": [],
+            "regions": [],
+            "missing": 0,
+        },
+        path,
+    )
+    with pytest.raises(PbsInputError, match="lerobot-record"):
+        collect_from_manifest(path, tmp_path / "d")
