@@ -130,10 +130,15 @@ def ensure_libero_config() -> Path:
     PbsMissingExtraError
         If LIBERO is not installed.
     """
-    spec = importlib.util.find_spec("libero")
+    # ``libero.libero``, not ``libero``: a folder named libero on sys.path (examples/libero)
+    # would pass for the top-level namespace.
+    try:
+        spec = importlib.util.find_spec("libero.libero")
+    except ModuleNotFoundError:
+        spec = None
     if spec is None or not spec.submodule_search_locations:
         raise _missing("libero")
-    root = Path(next(iter(spec.submodule_search_locations))) / "libero"
+    root = Path(next(iter(spec.submodule_search_locations)))
     directory = _config_dir()
     os.environ["LIBERO_CONFIG_PATH"] = str(directory)
     config = directory / "config.yaml"
@@ -410,6 +415,8 @@ class LiberoScene:
             float(centre[1] + half[1]),
         )
         self._raw: dict[str, Any] = {}
+        self._owner: dict[int, str] | None = None
+        self._mine: set[int] = set()
         self._start_episode(self._state_index(0))
         self._reference = self._footprints()
         self._rest_height, self._half_extent = self._distractor_rest()
@@ -594,7 +601,30 @@ class LiberoScene:
             moved = float(np.linalg.norm(self._object_xy(name) - start))
             if moved > PUSH_TOLERANCE:
                 return f"{where} pushed {name} by {moved * 1000:.0f} mm while settling"
+        touching = self._touching()
+        if touching:
+            return f"{where} landed on something: it touches {', '.join(sorted(touching))}"
         return None
+
+    def _touching(self) -> set[str]:
+        """Objects and fixtures the distractor is in contact with (the table does not count)."""
+        if self._owner is None:
+            owner: dict[int, str] = {}
+            for name in self._reference:
+                for body in self._body_ids(name):
+                    owner[body] = name
+            self._owner = owner
+            self._mine = set(self._body_ids(self.distractor))
+        model, data = self._model, self._data
+        found: set[str] = set()
+        for contact in data.contact[: data.ncon]:
+            b1 = int(model.geom_bodyid[contact.geom1])
+            b2 = int(model.geom_bodyid[contact.geom2])
+            if b1 in self._mine and b2 in self._owner:
+                found.add(self._owner[b2])
+            elif b2 in self._mine and b1 in self._owner:
+                found.add(self._owner[b1])
+        return found
 
     # ------------------------------------------------------------------ episode
     def step(self, action: np.ndarray) -> tuple[Observation, bool]:

@@ -1,0 +1,74 @@
+"""Fixtures of the LIBERO example: a LIBERO task as the scene, a policy behind openpi's protocol.
+
+Runs from the LIBERO venv (``make setup-libero``; LIBERO pins robosuite 1.4.0, the main
+``.venv`` has 1.5.1). Scene settings come from environment variables, so that the workspace
+is known when the test module is imported (and every xdist worker sees the same):
+
+``PBS_LIBERO_SUITE`` (``libero_spatial``), ``PBS_LIBERO_TASK`` (0), ``PBS_LIBERO_DISTRACTOR``
+(the task's first non-target object), ``PBS_LIBERO_HORIZON`` (40 here; LIBERO's own is 220 for
+spatial), ``PBS_LIBERO_IMAGE_SIZE`` (128; openpi renders 256), ``PBS_LIBERO_CAMERAS``
+(``agentview``; pi0 wants ``agentview,robot0_eye_in_hand``), ``PBS_LIBERO_REPLAN`` (5).
+
+``--pbs-policy=ws://HOST:PORT`` sends the observations to that openpi server (pi0 / pi0.5).
+Without it, a LIBERO-shaped stand-in (``libero_example.py``) is served on loopback by
+``pytest_pbs.policies.serve`` and reached the same way, so the whole path runs on CPU.
+The option is shared with ``examples/conftest.py`` (which uses it for LeRobot checkpoints).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+from libero_example import ReachDownPolicy, settings  # type: ignore[import-not-found]
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    # examples/conftest.py (loaded first) defines --pbs-policy; define it only when run alone.
+    with contextlib.suppress(ValueError):
+        parser.getgroup("pbs").addoption(
+            "--pbs-policy",
+            default=None,
+            metavar="ws://HOST:PORT",
+            help="openpi policy server to test (default: a loopback stand-in)",
+        )
+
+
+@pytest.fixture(scope="session")
+def scene() -> Iterator[Any]:
+    """The LIBERO task, one per worker process."""
+    from pytest_pbs.sim import load_scene
+
+    libero = load_scene("libero", **settings())
+    yield libero
+    libero.close()
+
+
+@pytest.fixture(scope="session")
+def policy(request: pytest.FixtureRequest) -> Iterator[Any]:
+    """An openpi client: to ``--pbs-policy`` if given, else to a loopback stand-in server."""
+    from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
+
+    uri = request.config.getoption("--pbs-policy")
+    replan = int(os.environ.get("PBS_LIBERO_REPLAN", "5"))
+    if uri is not None and not str(uri).startswith(("ws://", "wss://")):
+        raise pytest.UsageError(
+            f"examples/libero needs --pbs-policy=ws://HOST:PORT (an openpi server), got {uri!r}"
+        )
+    server = None
+    if uri is None:
+        from pytest_pbs.policies.serve import OpenpiPolicyServer
+
+        server = OpenpiPolicyServer(ReachDownPolicy(), metadata={"policy": "reach-down toy"})
+        server.start()
+        uri = server.uri
+    client = RemotePolicy(str(uri), mapping=LiberoObservationMapping(), replan_steps=replan)
+    yield client
+    client.close()
+    if server is not None:
+        server.stop()

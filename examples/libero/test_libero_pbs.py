@@ -1,0 +1,52 @@
+"""Where on the table does moving one of the task's own objects make the policy fail? (LIBERO)
+
+CPU (here): ``.venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2``.
+GPU with an openpi server: see README.md. Written with pytest-pbs's public API only.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import cache
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+
+pytest.importorskip(
+    "libero.libero", reason="LIBERO lives in its own venv: make setup-libero, then use .venv-libero"
+)
+
+from libero_example import settings  # type: ignore[import-not-found]
+
+from pytest_pbs.rollout import run_rollout
+from pytest_pbs.sim import load_scene
+
+
+@cache
+def _feasibility_scene() -> Any:
+    # A camera-less copy of the task: placement checks need the init state only.
+    return load_scene("libero", **{**settings(), "cameras": ()})
+
+
+def libero_feasible(x: float, y: float) -> bool:
+    """Whether the task admits the distractor at ``(x, y)``."""
+    return bool(_feasibility_scene().is_feasible(x, y))
+
+
+WORKSPACE = _feasibility_scene().workspace
+
+
+@pytest.mark.pbs(
+    workspace=(WORKSPACE.xmin, WORKSPACE.xmax, WORKSPACE.ymin, WORKSPACE.ymax),
+    feasible=libero_feasible,
+)
+def test_libero_policy_has_no_blind_spot(pbs_cell: Any, scene: Any, policy: Any) -> None:
+    """One rollout per seeded distractor position of this cell; the task's own success check."""
+    for position in pbs_cell.positions:
+        result = run_rollout(scene, policy, position)
+        if result.error is not None:
+            pbs_cell.record(position, failed=False, error=result.error, steps=result.steps)
+        else:
+            pbs_cell.record(position, failed=result.failed, steps=result.steps)

@@ -1,0 +1,170 @@
+"""The LIBERO backend (runs from .venv-libero; skips, saying why, from the main .venv)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.sim, pytest.mark.slow]
+
+pytest.importorskip(
+    "libero.libero",
+    reason="LIBERO lives in its own venv (it pins robosuite 1.4.0): run `make setup-libero` "
+    "and `.venv-libero/bin/python -m pytest tests/libero`",
+)
+
+from pytest_pbs.errors import PbsInputError  # noqa: E402
+from pytest_pbs.rollout import run_rollout  # noqa: E402
+from pytest_pbs.sim import PlacementRejected, Scene, load_scene  # noqa: E402
+from pytest_pbs.sim.libero import (  # noqa: E402
+    SUITE_MAX_STEPS,
+    ensure_libero_config,
+    libero_tasks,
+    load_init_states,
+)
+
+#: A free spot of libero_spatial task 0 (front right of the table, clear of every object).
+FREE = (0.10, 0.35)
+
+
+@pytest.fixture(scope="module")
+def scene() -> Iterator[Any]:
+    libero = load_scene(
+        "libero", suite="libero_spatial", task_id=0, cameras=("agentview",), image_size=64
+    )
+    yield libero
+    libero.close()
+
+
+def test_config_written_without_a_prompt() -> None:
+    config = ensure_libero_config()
+    assert config.exists()
+    assert os.environ["LIBERO_CONFIG_PATH"] == str(config.parent)
+    assert "bddl_files" in config.read_text()
+
+
+def test_suites_and_tasks() -> None:
+    for suite in SUITE_MAX_STEPS:
+        tasks = libero_tasks(suite)
+        assert len(tasks) == (90 if suite == "libero_90" else 10)
+    name, instruction = libero_tasks("libero_10")[0]
+    assert name.startswith("LIVING_ROOM_SCENE") and not instruction[0].isupper()
+    with pytest.raises(PbsInputError, match="unknown LIBERO suite"):
+        libero_tasks("libero_nope")
+
+
+def test_init_states_load_without_torch() -> None:
+    assert importlib.util.find_spec("torch") is None  # the LIBERO venv has no torch at all
+    import libero.libero as libero_pkg
+
+    root = libero_pkg.get_libero_path("init_states")
+    name, _ = libero_tasks("libero_object")[3]
+    states = load_init_states(os.path.join(root, "libero_object", f"{name}.pruned_init"))
+    assert states.ndim == 2 and states.shape[0] == 50 and np.all(np.isfinite(states))
+
+
+def test_interface_and_observation(scene) -> None:
+    assert isinstance(scene, Scene)
+    assert scene.instruction.startswith("pick up the black bowl between the plate")
+    assert scene.horizon == 220
+    obs = scene.reset(FREE, seed=0)
+    assert obs["observation.state"].shape == (8,)
+    assert obs["observation.state"].dtype == np.float32
+    image = obs["observation.images.agentview"]
+    assert image.shape == (64, 64, 3) and image.dtype == np.uint8 and image.std() > 5
+    assert obs["task"] == scene.instruction
+    pos = scene.distractor_position()
+    assert pos is not None and np.hypot(pos[0] - FREE[0], pos[1] - FREE[1]) < 0.01
+    assert not scene.success()
+
+
+def test_distractor_is_a_non_target_object(scene) -> None:
+    assert scene.distractor == "akita_black_bowl_2"
+    assert "akita_black_bowl_1" not in scene.distractor_candidates  # the bowl to pick
+    assert "plate_1" not in scene.distractor_candidates  # where it goes
+    with pytest.raises(PbsInputError, match="object of interest"):
+        load_scene("libero", suite="libero_spatial", task_id=0, distractor="plate_1", cameras=())
+    with pytest.raises(PbsInputError, match="not a movable object"):
+        load_scene("libero", suite="libero_spatial", task_id=0, distractor="sofa", cameras=())
+
+
+def test_default_workspace_is_free_table(scene) -> None:
+    ws = scene.workspace
+    assert -0.5 < ws.xmin < ws.xmax < 0.5 and -0.6 < ws.ymin < ws.ymax < 0.6
+    assert scene.is_feasible(*FREE)
+    cookies = scene.object_position("cookies_1")
+    assert not scene.is_feasible(float(cookies[0]), float(cookies[1]))
+    assert not scene.is_feasible(ws.xmax + 0.05, FREE[1])
+
+
+def test_landing_on_an_object_is_rejected(scene) -> None:
+    cookies = scene.object_position("cookies_1")
+    plate = scene.object_position("plate_1")
+    for spot in ((0.0, 0.0), (float(cookies[0]), float(cookies[1])), tuple(plate[:2])):
+        assert not scene.is_feasible(*spot)
+        with pytest.raises(PlacementRejected, match="landed on something"):
+            scene.reset(spot, seed=0)
+    scene.reset(FREE, seed=0)  # and a free spot is still accepted
+
+
+def test_same_seed_same_state(scene) -> None:
+    def run() -> np.ndarray:
+        scene.reset(FREE, seed=5)
+        for _ in range(5):
+            scene.step(np.array([0.3, -0.2, -0.3, 0.0, 0.0, 0.0, -1.0]))
+        return scene.physics_state()
+
+    np.testing.assert_array_equal(run(), run())
+
+
+def test_rollout_and_removed_distractor(scene) -> None:
+    result = run_rollout(scene, _Still(), FREE, seed=1, horizon=5)
+    assert result.error is None and result.failed and result.steps == 5
+    scene.reset(None, seed=0)
+    assert scene.distractor_position() is None
+
+
+def test_top_view(scene) -> None:
+    image = scene.top_view(128)
+    assert image.shape == (128, 128, 3) and image.std() > 5
+    col, row = scene.world_to_top_view_pixels(0.0, 0.0, 128)
+    assert abs(col - 64) < 2 and abs(row - 64) < 2
+
+
+def test_remote_policy_in_libero(scene) -> None:
+    """openpi's LIBERO observation from the real scene, through the server, chunks back."""
+    from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
+    from pytest_pbs.policies.serve import OpenpiPolicyServer
+
+    seen: list[dict[str, Any]] = []
+
+    class Recorder:
+        def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+            seen.append(obs)
+            return {"actions": np.tile([0.0, 0.0, -0.5, 0.0, 0.0, 0.0, -1.0], (10, 1))}
+
+    with (
+        OpenpiPolicyServer(Recorder()) as server,
+        RemotePolicy(server.uri, mapping=LiberoObservationMapping()) as client,
+    ):
+        result = run_rollout(scene, client, FREE, seed=0, horizon=7)
+    assert result.error is None and result.steps == 7
+    assert len(seen) == 2  # replans every 5 steps
+    first = seen[0]
+    assert first["observation/image"].shape == (224, 224, 3)
+    assert first["observation/wrist_image"].max() == 0  # no wrist camera in this scene
+    assert first["observation/state"].shape == (8,)
+    assert first["prompt"] == scene.instruction
+
+
+class _Still:
+    def reset(self) -> None:
+        pass
+
+    def select_action(self, observation: Any) -> np.ndarray:
+        return np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
