@@ -428,10 +428,45 @@ def package(raw: Path, npz: Path, out: Path) -> Path:
     return out
 
 
+# ---------------------------------------------------------------------------------- evaluate
+def evaluate(checkpoint: Path, episodes: int = 50, seed: int = 12345) -> dict[str, Any]:
+    """Success rate with the distractor where the demos had it (held-out draws) and removed.
+
+    Parameters
+    ----------
+    checkpoint
+        The packaged checkpoint folder.
+    episodes
+        Rollouts per condition.
+    seed
+        Seed of the held-out placement stream (the demos used ``--seed``, default 0).
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from collect_demos import IMAGE_SIZE, demo_placements
+
+    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.sim import load_scene
+
+    scene = load_scene("tabletop", image_size=IMAGE_SIZE)
+    policy = load_policy(checkpoint, scene=scene, num_threads=1)
+    draws = demo_placements(scene, seed)  # type: ignore[arg-type]
+    far = [run_rollout(scene, policy, next(draws)[:2], seed=seed + i) for i in range(episodes)]
+    removed = [run_rollout(scene, policy, None, seed=seed + i) for i in range(episodes)]
+    scene.close()
+    return {
+        "success_distractor_out_of_the_way": sum(r.success for r in far) / episodes,
+        "success_distractor_removed": sum(r.success for r in removed) / episodes,
+        "errors": sum(r.error is not None for r in far + removed),
+        "episodes_per_condition": episodes,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("stage", choices=["collect", "export", "train", "package", "all"])
+    stages = ["collect", "export", "train", "package", "evaluate", "all"]
+    parser.add_argument("stage", choices=stages)
     parser.add_argument("--work", type=Path, default=Path(".pbs/train"))
     parser.add_argument("--episodes", type=int, default=400)
     parser.add_argument("--seed", type=int, default=0)
@@ -480,6 +515,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"placeholder modules (not installed here): {sorted(set(stubbed))}")
     if args.stage in ("package", "all"):
         print(package(raw, npz, args.out))
+    if args.stage in ("evaluate", "all"):
+        print(evaluate(args.out))
     return 0
 
 
