@@ -5,16 +5,28 @@ STAMP := $(VENV)/.pbs-setup-done
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test test-fast demo lint clean
+.PHONY: setup test test-fast demo lint clean setup-libero test-libero
+LIBERO_STAMP := .venv-libero/.pbs-libero-setup-done
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml requirements/runtime.txt requirements/dev.txt requirements/lock.txt scripts/setup_venv.sh
 	bash scripts/setup_venv.sh
 
-# The whole suite, simulator and slow tests included (CI runs this).
-test: setup
-	$(PY) -m pytest -n 2 --dist loadgroup -q
+# The whole suite, simulator, slow, browser and LIBERO tests included (CI runs this).
+test: setup setup-libero
+	$(PY) -m pytest -n 2 -q
+	$(MAKE) test-libero
+
+# LIBERO pins robosuite 1.4.0, the main venv has 1.5.1: it gets its own venv (docs/libero.md).
+setup-libero: $(LIBERO_STAMP)
+
+$(LIBERO_STAMP): pyproject.toml requirements/libero.txt scripts/setup_libero.sh
+	bash scripts/setup_libero.sh
+
+test-libero: setup-libero
+	.venv-libero/bin/python -m pytest tests/libero -q
+	.venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2 -q -p no:cacheprovider
 
 # Pure and plugin tests only (seconds).
 test-fast: setup
