@@ -231,8 +231,8 @@ def simulate_search(
         p = truth[fine_row.astype(np.int64), fine_col.astype(np.int64)]
         failed = outcome_rng.random(cells.size) < p
         counts += new
-        failures += np.bincount(cells, weights=failed, minlength=n * n).astype(np.int64).reshape(
-            n, n
+        failures += (
+            np.bincount(cells, weights=failed, minlength=n * n).astype(np.int64).reshape(n, n)
         )
     return counts, failures
 

@@ -179,9 +179,7 @@ def spread_proportional(total: int, weights: npt.ArrayLike) -> IntGrid:
     return out.reshape(w.shape)
 
 
-def counts_from_records(
-    records: Sequence[RolloutRecord], grid: Grid
-) -> tuple[IntGrid, IntGrid]:
+def counts_from_records(records: Sequence[RolloutRecord], grid: Grid) -> tuple[IntGrid, IntGrid]:
     """Per-cell rollouts and failures of ``records`` (error outcomes excluded).
 
     Cells come from each record's ``(x, y)`` with the grid's cell convention, so the result does
@@ -232,15 +230,10 @@ def apply_rule(
     flat_fail = failures.ravel()
     cells = np.repeat(np.arange(flat_counts.size), flat_counts)
     labels = np.concatenate(
-        [
-            np.arange(int(c)) < int(f)
-            for c, f in zip(flat_counts, flat_fail, strict=True)
-        ]
+        [np.arange(int(c)) < int(f) for c, f in zip(flat_counts, flat_fail, strict=True)]
         or [np.zeros(0, dtype=bool)]
     )
-    scan = window_scan(
-        cells, labels, n, rng=rng if rng is not None else np.random.default_rng(0)
-    )
+    scan = window_scan(cells, labels, n, rng=rng if rng is not None else np.random.default_rng(0))
     return scan.selected
 
 
