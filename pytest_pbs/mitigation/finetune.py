@@ -286,3 +286,40 @@ def adapter_base_path(path: str | os.PathLike[str]) -> Path:
             "or edit base_model_name_or_path"
         )
     return candidate
+
+
+def load_adapter_for_inference(
+    path: str | os.PathLike[str], device: str = "cpu"
+) -> tuple[Any, Any, Any]:
+    """Base policy + LoRA adapter (merged, eval mode) and the adapter folder's processors.
+
+    Follows lerobot's own loading of a PEFT policy (``PeftConfig`` -> base checkpoint ->
+    ``PeftModel.from_pretrained``), then merges the adapter into the weights so rollouts run at
+    the base policy's speed.
+    """
+    _require()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from peft import PeftModel
+
+    directory = Path(path)
+    base = adapter_base_path(directory)
+    config = PreTrainedConfig.from_pretrained(str(base))
+    config.device = device
+    if hasattr(config, "pretrained_backbone_weights"):
+        config.pretrained_backbone_weights = None
+    policy = get_policy_class(config.type).from_pretrained(str(base), config=config)
+    policy.to(device)
+    import torch
+
+    policy.to(torch.float32)
+    merged = PeftModel.from_pretrained(policy, str(directory)).merge_and_unload()
+    merged.eval()
+    processors_from = directory if (directory / "policy_preprocessor.json").is_file() else base
+    preprocessor, postprocessor = make_pre_post_processors(
+        config,
+        pretrained_path=str(processors_from),
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
+    return merged, preprocessor, postprocessor

@@ -135,3 +135,46 @@ def test_collect_without_a_scene_points_to_lerobot_record(tmp_path: Path) -> Non
     )
     with pytest.raises(PbsInputError, match="lerobot-record"):
         collect_from_manifest(path, tmp_path / "d")
+
+
+def test_a_loaded_adapter_is_really_applied(
+    tiny_base: Path, tiny_dataset: Path, tmp_path: Path
+) -> None:
+    import torch
+
+    from pytest_pbs.mitigation.finetune import (
+        FinetuneSettings,
+        finetune,
+        load_adapter_for_inference,
+        load_base_for_training,
+    )
+    from pytest_pbs.sim import load_scene
+
+    out = tmp_path / "adapter"
+    finetune(
+        tiny_base,
+        [tiny_dataset],
+        out,
+        FinetuneSettings(steps=40, batch_size=8, mix=0.0, lr=1e-2),
+        log=lambda line: None,
+    )
+    scene = load_scene("tabletop")
+    observation = scene.reset((0.15, 0.2), 3)
+    scene.close()
+    batch = {
+        "observation.images.front": torch.as_tensor(observation["observation.images.front"])
+        .permute(2, 0, 1)[None]
+        .float()
+        / 255.0,
+        "observation.state": torch.as_tensor(observation["observation.state"])[None],
+    }
+    actions = []
+    for policy, pre, _post in (
+        load_base_for_training(tiny_base),
+        load_adapter_for_inference(out),
+    ):
+        policy.eval()
+        with torch.no_grad():
+            actions.append(policy.predict_action_chunk(pre(dict(batch))).numpy())
+    assert actions[0].shape == actions[1].shape
+    assert not np.allclose(actions[0], actions[1], atol=1e-4), "the adapter changed nothing"
