@@ -5,7 +5,7 @@ STAMP := $(VENV)/.pbs-setup-done
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test test-fast demo lint clean setup-libero test-libero
+.PHONY: setup test test-fast demo mitigate lint clean setup-libero test-libero
 LIBERO_STAMP := .venv-libero/.pbs-libero-setup-done
 
 setup: $(STAMP)
@@ -35,6 +35,10 @@ test-fast: setup
 # The main job: pytest --pbs-grid=7 on the bundled example scene and policy.
 demo: setup
 	bash scripts/demo.sh
+
+# Uncover -> manifest -> collect -> LoRA fine-tune -> re-evaluate on fresh seeds (docs/mitigation.md).
+mitigate: setup
+	$(PY) scripts/mitigate.py $(MITIGATE_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check pytest_pbs tests benchmarks examples

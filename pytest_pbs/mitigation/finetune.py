@@ -194,6 +194,14 @@ def finetune(
             f"the policy reads cameras {sorted(expected)} but the datasets hold "
             f"{sorted(frames.images)}"
         )
+    for key in sorted(expected):
+        want = tuple(int(v) for v in policy.config.input_features[key].shape)  # (C, H, W)
+        have = (3, *frames.images[key].shape[1:3])
+        if want != have:
+            raise PbsInputError(
+                f"the policy reads {key} of shape {want} but the datasets hold {have}: record "
+                "the demonstrations with the policy's image size"
+            )
     chunk = int(getattr(policy.config, "chunk_size", 1))
     sampler = ChunkSampler(frames, chunk, weights)
 
@@ -323,3 +331,16 @@ def load_adapter_for_inference(
         preprocessor_overrides={"device_processor": {"device": device}},
     )
     return merged, preprocessor, postprocessor
+
+
+def save_merged(adapter: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
+    """Save base + adapter merged as a plain checkpoint (the base of a next mitigation round)."""
+    policy, preprocessor, postprocessor = load_adapter_for_inference(adapter)
+    policy.config.use_peft = False
+    policy.config.pretrained_path = None
+    target = Path(out)
+    target.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(target)
+    preprocessor.save_pretrained(target)
+    postprocessor.save_pretrained(target)
+    return target
