@@ -69,7 +69,8 @@ def _checkpoint_dir(path: str | os.PathLike[str]) -> Path:
         raise PbsInputError(
             f"{config} is not a LeRobot policy config: it has no 'type' (e.g. \"act\")"
         )
-    if not (p / "model.safetensors").is_file():
+    adapter = (p / "adapter_config.json").is_file()
+    if not adapter and not (p / "model.safetensors").is_file():
         raise PbsInputError(f"LeRobot checkpoint {str(p)!r} has no model.safetensors")
     missing = [f for f in (PREPROCESSOR_FILE, POSTPROCESSOR_FILE) if not (p / f).is_file()]
     if missing:
@@ -267,7 +268,9 @@ def load_policy(
     ----------
     path_or_spec
         A local ``save_pretrained`` directory of any LeRobot policy (``lerobot:PATH`` is
-        accepted too). Loaded offline; nothing is fetched from the hub.
+        accepted too), or a LoRA adapter folder written by ``pytest-pbs finetune`` (its base
+        checkpoint is found through ``adapter_config.json``). Loaded offline; nothing is fetched
+        from the hub.
     device
         Torch device (``"cpu"`` default; ``"cuda"`` where one exists).
     scene
@@ -311,16 +314,22 @@ def load_policy(
     config.device = device
     if hasattr(config, "pretrained_backbone_weights"):
         config.pretrained_backbone_weights = None  # weights come from the checkpoint, offline
-    policy_cls = get_policy_class(config.type)
-    policy = policy_cls.from_pretrained(str(directory), config=config)
-    policy.to(device)
-    policy.to(torch.float32)
-    policy.eval()
-    preprocessor, postprocessor = make_pre_post_processors(
-        config,
-        pretrained_path=str(directory),
-        preprocessor_overrides={"device_processor": {"device": device}},
-    )
+    if (directory / "adapter_config.json").is_file():
+        # A LoRA adapter from `pytest-pbs finetune`: base checkpoint + adapter, merged.
+        from pytest_pbs.mitigation.finetune import load_adapter_for_inference
+
+        policy, preprocessor, postprocessor = load_adapter_for_inference(directory, device)
+    else:
+        policy_cls = get_policy_class(config.type)
+        policy = policy_cls.from_pretrained(str(directory), config=config)
+        policy.to(device)
+        policy.to(torch.float32)
+        policy.eval()
+        preprocessor, postprocessor = make_pre_post_processors(
+            config,
+            pretrained_path=str(directory),
+            preprocessor_overrides={"device_processor": {"device": device}},
+        )
     adapter = LeRobotPolicy(policy, preprocessor, postprocessor, path=directory, device=device)
     if scene is not None:
         adapter.check_scene(scene)

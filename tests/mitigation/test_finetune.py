@@ -178,3 +178,28 @@ def test_a_loaded_adapter_is_really_applied(
             actions.append(policy.predict_action_chunk(pre(dict(batch))).numpy())
     assert actions[0].shape == actions[1].shape
     assert not np.allclose(actions[0], actions[1], atol=1e-4), "the adapter changed nothing"
+
+
+def test_load_policy_accepts_an_adapter_folder(
+    tiny_base: Path, tiny_dataset: Path, tmp_path: Path
+) -> None:
+    from pytest_pbs.mitigation.finetune import FinetuneSettings, finetune
+    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.sim import load_scene
+
+    out = tmp_path / "adapter"
+    finetune(
+        tiny_base,
+        [tiny_dataset],
+        out,
+        FinetuneSettings(steps=5, batch_size=4, mix=0.0),
+        log=lambda line: None,
+    )
+    scene = load_scene("tabletop")
+    try:
+        policy = load_policy(out, scene=scene)
+        result = run_rollout(scene, policy, (0.15, 0.2), seed=1, horizon=15)
+    finally:
+        scene.close()
+    assert result.error is None and result.steps == 15
