@@ -112,26 +112,13 @@ def load_base_for_training(
 ) -> tuple[Any, Any, Any]:
     """A LeRobot checkpoint's policy (float32, train mode) and its pre/post-processors."""
     _require()
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    import torch
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from pytest_pbs.policies.lerobot_policy import load_checkpoint
 
     directory = Path(path)
     if not (directory / "config.json").is_file():
         raise PbsInputError(f"--policy {directory}: not a LeRobot checkpoint (no config.json)")
-    config = PreTrainedConfig.from_pretrained(str(directory))
-    config.device = device
-    if hasattr(config, "pretrained_backbone_weights"):
-        config.pretrained_backbone_weights = None
-    policy = get_policy_class(config.type).from_pretrained(str(directory), config=config)
-    policy.to(device)
-    policy.to(torch.float32)
-    preprocessor, postprocessor = make_pre_post_processors(
-        config,
-        pretrained_path=str(directory),
-        preprocessor_overrides={"device_processor": {"device": device}},
-    )
+    policy, preprocessor, postprocessor = load_checkpoint(directory, device)
+    policy.train()
     return policy, preprocessor, postprocessor
 
 
@@ -299,37 +286,22 @@ def adapter_base_path(path: str | os.PathLike[str]) -> Path:
 def load_adapter_for_inference(
     path: str | os.PathLike[str], device: str = "cpu"
 ) -> tuple[Any, Any, Any]:
-    """Base policy + LoRA adapter (merged, eval mode) and the adapter folder's processors.
+    """Base policy + LoRA adapter (merged, eval mode) and the processors.
 
     Follows lerobot's own loading of a PEFT policy (``PeftConfig`` -> base checkpoint ->
     ``PeftModel.from_pretrained``), then merges the adapter into the weights so rollouts run at
-    the base policy's speed.
+    the base policy's speed. The processors are the base checkpoint's (the adapter folder holds
+    copies of them).
     """
     _require()
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from peft import PeftModel
 
-    directory = Path(path)
-    base = adapter_base_path(directory)
-    config = PreTrainedConfig.from_pretrained(str(base))
-    config.device = device
-    if hasattr(config, "pretrained_backbone_weights"):
-        config.pretrained_backbone_weights = None
-    policy = get_policy_class(config.type).from_pretrained(str(base), config=config)
-    policy.to(device)
-    import torch
+    from pytest_pbs.policies.lerobot_policy import load_checkpoint
 
-    policy.to(torch.float32)
+    directory = Path(path)
+    policy, preprocessor, postprocessor = load_checkpoint(adapter_base_path(directory), device)
     merged = PeftModel.from_pretrained(policy, str(directory)).merge_and_unload()
     merged.eval()
-    processors_from = directory if (directory / "policy_preprocessor.json").is_file() else base
-    preprocessor, postprocessor = make_pre_post_processors(
-        config,
-        pretrained_path=str(processors_from),
-        preprocessor_overrides={"device_processor": {"device": device}},
-    )
     return merged, preprocessor, postprocessor
 
 

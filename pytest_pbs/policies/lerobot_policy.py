@@ -256,6 +256,45 @@ def _is_visual(feature: Any) -> bool:
     return getattr(kind, "name", str(kind)).upper() == "VISUAL"
 
 
+def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> tuple[Any, Any, Any]:
+    """A LeRobot ``save_pretrained`` folder as ``(policy, preprocessor, postprocessor)``.
+
+    The policy is float32 and in eval mode; everything is loaded offline.
+
+    Raises
+    ------
+    PbsInputError
+        If the folder's config cannot be parsed.
+    """
+    _require_lerobot()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    path = str(directory)
+    try:
+        config = PreTrainedConfig.from_pretrained(path)
+    except Exception as exc:
+        raise PbsInputError(
+            f"{path!r} is not a loadable LeRobot checkpoint: config.json could not be "
+            f"parsed ({type(exc).__name__}: {exc})"
+        ) from None
+    config.device = device
+    if hasattr(config, "pretrained_backbone_weights"):
+        config.pretrained_backbone_weights = None  # weights come from the checkpoint, offline
+    policy = get_policy_class(config.type).from_pretrained(path, config=config)
+    policy.to(device)
+    policy.to(torch.float32)
+    policy.eval()
+    preprocessor, postprocessor = make_pre_post_processors(
+        config,
+        pretrained_path=path,
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
+    return policy, preprocessor, postprocessor
+
+
 def load_policy(
     path_or_spec: str | os.PathLike[str],
     device: str = "cpu",
@@ -296,40 +335,18 @@ def load_policy(
     if spec.startswith("lerobot:"):
         spec = spec[len("lerobot:") :]
     directory = _checkpoint_dir(spec)
-    _require_lerobot()
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    import torch
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
     if num_threads is not None:
+        _require_lerobot()
+        import torch
+
         torch.set_num_threads(int(num_threads))
-    try:
-        config = PreTrainedConfig.from_pretrained(str(directory))
-    except Exception as exc:
-        raise PbsInputError(
-            f"{str(directory)!r} is not a loadable LeRobot checkpoint: config.json could not be "
-            f"parsed ({type(exc).__name__}: {exc})"
-        ) from None
-    config.device = device
-    if hasattr(config, "pretrained_backbone_weights"):
-        config.pretrained_backbone_weights = None  # weights come from the checkpoint, offline
     if (directory / "adapter_config.json").is_file():
         # A LoRA adapter from `pytest-pbs finetune`: base checkpoint + adapter, merged.
         from pytest_pbs.mitigation.finetune import load_adapter_for_inference
 
         policy, preprocessor, postprocessor = load_adapter_for_inference(directory, device)
     else:
-        policy_cls = get_policy_class(config.type)
-        policy = policy_cls.from_pretrained(str(directory), config=config)
-        policy.to(device)
-        policy.to(torch.float32)
-        policy.eval()
-        preprocessor, postprocessor = make_pre_post_processors(
-            config,
-            pretrained_path=str(directory),
-            preprocessor_overrides={"device_processor": {"device": device}},
-        )
+        policy, preprocessor, postprocessor = load_checkpoint(directory, device)
     adapter = LeRobotPolicy(policy, preprocessor, postprocessor, path=directory, device=device)
     if scene is not None:
         adapter.check_scene(scene)
