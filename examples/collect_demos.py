@@ -36,6 +36,8 @@ IMAGE_SIZE = 64
 #: Defaults of the demonstration placement rule (metres).
 MIN_TARGET_DISTANCE = 0.20
 MIN_PATH_DISTANCE = 0.10
+#: The demonstrations keep the distractor behind this x (the strip by the robot's base).
+MAX_X = -0.16
 
 
 def _segment_distance(
@@ -55,6 +57,7 @@ def out_of_the_way(
     layout: TabletopLayout | None = None,
     min_target_distance: float = MIN_TARGET_DISTANCE,
     min_path_distance: float = MIN_PATH_DISTANCE,
+    max_x: float | None = MAX_X,
 ) -> bool:
     """Whether a distractor at ``(x, y)`` is where the demonstrations put it (away from the task).
 
@@ -66,8 +69,13 @@ def out_of_the_way(
         Scene geometry (nominal cube, bowl and gripper start); default the bundled scene's.
     min_target_distance, min_path_distance
         Clearance from the cube's nominal centre and from the two straight gripper paths.
+    max_x
+        If not ``None``, the distractor also stays at ``x <= max_x`` (behind the task, by the
+        robot's base; seen from the front camera, never in front of the cube).
     """
     lay = layout if layout is not None else TabletopLayout()
+    if max_x is not None and x > max_x:
+        return False
     target = lay.target_xy
     home = (lay.home_xyz[0], lay.home_xyz[1])
     if math.hypot(x - target[0], y - target[1]) < min_target_distance:
@@ -82,6 +90,7 @@ def demo_placements(
     seed: int,
     min_target_distance: float = MIN_TARGET_DISTANCE,
     min_path_distance: float = MIN_PATH_DISTANCE,
+    max_x: float | None = MAX_X,
 ) -> Iterator[tuple[float, float, int]]:
     """Endless ``(x, y, episode seed)`` draws: feasible and out of the way, uniform otherwise.
 
@@ -91,7 +100,7 @@ def demo_placements(
         The scene (workspace and feasibility).
     seed
         Seed of the placement stream (``numpy.random.default_rng``).
-    min_target_distance, min_path_distance
+    min_target_distance, min_path_distance, max_x
         See :func:`out_of_the_way`.
     """
     rng = np.random.default_rng(seed)
@@ -99,7 +108,7 @@ def demo_placements(
     while True:
         x = float(rng.uniform(ws.xmin, ws.xmax))
         y = float(rng.uniform(ws.ymin, ws.ymax))
-        if not out_of_the_way(x, y, scene.layout, min_target_distance, min_path_distance):
+        if not out_of_the_way(x, y, scene.layout, min_target_distance, min_path_distance, max_x):
             continue
         if not scene.is_feasible(x, y):
             continue
@@ -114,6 +123,7 @@ def collect(
     min_target_distance: float = MIN_TARGET_DISTANCE,
     min_path_distance: float = MIN_PATH_DISTANCE,
     repo_id: str = "pytest-pbs/tabletop-demos",
+    max_x: float | None = MAX_X,
 ) -> RecordSummary:
     """Record ``episodes`` successful expert demonstrations into a LeRobotDataset at ``root``.
 
@@ -127,7 +137,7 @@ def collect(
         Seed of the placements and of every episode's scene seed.
     image_size
         Camera image side in pixels.
-    min_target_distance, min_path_distance
+    min_target_distance, min_path_distance, max_x
         The placement rule (see :func:`out_of_the_way`).
     repo_id
         Local dataset name.
@@ -137,7 +147,7 @@ def collect(
     try:
         summary = record_episodes(
             scene,
-            demo_placements(scene, seed, min_target_distance, min_path_distance),
+            demo_placements(scene, seed, min_target_distance, min_path_distance, max_x),
             root=root,
             repo_id=repo_id,
             max_episodes=episodes,
@@ -154,6 +164,7 @@ def collect(
         "image_size": image_size,
         "min_target_distance": min_target_distance,
         "min_path_distance": min_path_distance,
+        "max_x": max_x,
         "wall_time_s": round(summary.wall_time, 1),
         "placements": summary.placements,
     }
@@ -170,7 +181,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=IMAGE_SIZE)
     parser.add_argument("--min-target-distance", type=float, default=MIN_TARGET_DISTANCE)
     parser.add_argument("--min-path-distance", type=float, default=MIN_PATH_DISTANCE)
+    parser.add_argument(
+        "--max-x", type=float, default=MAX_X, help="keep the distractor at x <= this (nan: off)"
+    )
     args = parser.parse_args(argv)
+    max_x = None if math.isnan(args.max_x) else args.max_x
     summary = collect(
         args.root,
         args.episodes,
@@ -178,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         args.image_size,
         args.min_target_distance,
         args.min_path_distance,
+        max_x=max_x,
     )
     print(
         f"kept {summary.episodes_kept} episodes ({summary.frames} frames), "
