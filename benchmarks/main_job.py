@@ -155,6 +155,7 @@ def run_pytest(grid_n: int, k: int, seed: int, workers: int, policy: Path) -> di
         "n_rollouts": report.get("n_rollouts"),
         "fr": report.get("fr"),
         "scan_p": report.get("scan_p"),
+        "timings": report.get("timings", {}),
         "regions": [
             {"cells": r["cells"], "bounds": r["bounds"], "p_in": r["p_in"], "p_out": r["p_out"]}
             for r in report.get("regions", [])
@@ -229,6 +230,15 @@ def main(argv: list[str] | None = None) -> int:
         same = sorted(map(tuple, raw_res["outcomes"])) == sorted(map(tuple, n0["outcomes"]))
         results["same_outcomes_raw_vs_pytest"] = same
         print(f"plugin overhead (pytest -n 0 vs raw loop): {overhead:+.1%}; same outcomes: {same}")
+        visual = float(n0.get("timings", {}).get("visual_reports_s", 0.0))
+        if visual:
+            # The raw loop writes no HTML / heatmaps / manifest / placement guide.
+            bare = (n0["wall_s"] - visual - raw_res["wall_s"]) / raw_res["wall_s"]
+            results["plugin_overhead_without_visual_reports"] = round(bare, 4)
+            print(
+                f"  of which HTML, heatmaps, manifest and placement guide: {visual:.1f} s; "
+                f"overhead without them: {bare:+.1%}"
+            )
     if n0 and nw and args.workers:
         speedup = n0["wall_s"] / nw["wall_s"]
         results["speedup"] = round(speedup, 3)

@@ -7,6 +7,7 @@ a cell reported twice (a rerun) keeps its last payload, so nothing is doubled.
 from __future__ import annotations
 
 import re
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -187,6 +188,7 @@ class PbsSession:
                 r.y,
             )
         )
+        started = time.perf_counter()
         analysis = analyze(
             records,
             grid,
@@ -272,7 +274,6 @@ class PbsSession:
             stems.add(stem)
             report_path = report_dir / f"{stem}.report.json"
             log_path = report_dir / f"{stem}.rollouts.jsonl"
-            write_report(report_path, current)
             header_meta = {
                 k: v
                 for k, v in settings.to_json().items()
@@ -286,10 +287,16 @@ class PbsSession:
                 ),
             )
             files = [report_path, log_path]
+            analysed = time.perf_counter()
             if stage_note is None:
                 files.extend(
                     self._visual_reports(current, records, report_dir, stem, settings, log_path)
                 )
+            current["timings"] = {
+                "analysis_s": round(analysed - started, 3),
+                "visual_reports_s": round(time.perf_counter() - analysed, 3),
+            }
+            write_report(report_path, current)
             if stage_note is None and settings.strategy != "uniform":
                 for stage in range(get_strategy(settings.strategy).n_stages - 1):
                     stage_log_path(report_dir, report_stem(key), stage).unlink(missing_ok=True)
