@@ -147,3 +147,42 @@ def test_tabletop_report_with_top_view_renders(tmp_path: Path) -> None:
     finally:
         scene.close()
     _assert_rendered(page, tmp_path)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_bundled_example_report_renders_in_chromium(tmp_path: Path) -> None:
+    """The plugin's own HTML of the bundled policy on the bundled scene (a small grid)."""
+    pytest.importorskip("lerobot")
+    import sys
+
+    repo = Path(__file__).resolve().parents[2]
+    out = tmp_path / "rep"
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            str(repo / "examples" / "test_bundled_policy.py"),
+            "--pbs-grid=3",
+            "--pbs-k=2",
+            "--pbs-permutations=99",
+            f"--pbs-report={out}",
+            "-p",
+            "no:cacheprovider",
+            "-q",
+        ],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert run.returncode in (0, 1), run.stdout[-3000:] + run.stderr[-3000:]
+    (page,) = out.glob("*.html")
+    dom = _chromium(tmp_path, "--virtual-time-budget=3000", "--dump-dom", page.as_uri())
+    assert 'data-images-ok="true"' in dom, "an image did not decode in Chromium"
+    assert 'data-images="3"' in dom
+    assert '<table id="cells">' in dom
+    assert "act_tabletop" in dom and "tabletop" in dom
+    assert (out / page.name.replace(".html", ".manifest.json")).is_file()
