@@ -84,7 +84,7 @@ class TabletopLayout:
     target_xy: tuple[float, float] = (0.0, -0.12)
     bowl_xy: tuple[float, float] = (0.0, 0.14)
     home_xyz: tuple[float, float, float] = (-0.12, 0.0, 0.20)
-    target_jitter: float = 0.035
+    target_jitter: float = 0.02
     bowl_jitter: float = 0.01
     home_jitter: float = 0.02
     cube_half: float = 0.02

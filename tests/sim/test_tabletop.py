@@ -73,8 +73,7 @@ def test_feasibility_excludes_fixtures(tabletop) -> None:
     assert not tabletop.is_feasible(9.0, 9.0)
     assert not tabletop.is_feasible(float("nan"), 0.0)
     # right next to the target (beyond the jitter margin) is allowed: blind spots live there
-    reach = 2 * lay.cube_half + lay.target_jitter + lay.margin
-    assert tabletop.is_feasible(lay.target_xy[0] + reach + 0.005, lay.target_xy[1])
+    assert tabletop.is_feasible(lay.target_xy[0] + 0.07, lay.target_xy[1])
     assert tabletop.is_feasible(0.1, 0.0)
     # deterministic
     assert [tabletop.is_feasible(0.1, 0.0) for _ in range(3)] == [True] * 3
@@ -95,22 +94,18 @@ def test_placement_stays_in_its_cell(tabletop) -> None:
             assert abs(settled[2] - 0.02) < 0.003
 
 
-def test_only_cells_under_the_bowl_or_the_target_are_infeasible_on_default_grid(tabletop) -> None:
+def test_only_cells_under_the_bowl_are_infeasible_on_default_grid(tabletop) -> None:
     grid = Grid(tabletop.workspace, 7)
     missing = [
         cell
         for cell in grid.cells()
         if sample_position(grid, *cell, 0, run_seed=0, feasible=tabletop.is_feasible) is None
     ]
-    lay = tabletop.layout
-    assert len(missing) <= 4
+    bx, by = tabletop.layout.bowl_xy
+    assert len(missing) <= 2
     for cell in missing:
         x0, x1, y0, y1 = grid.cell_bounds(*cell)
-        inside = [
-            x0 > cx - 0.1 and x1 < cx + 0.1 and y0 > cy - 0.1 and y1 < cy + 0.1
-            for cx, cy in (lay.bowl_xy, lay.target_xy)
-        ]
-        assert any(inside), f"cell {cell} is infeasible but under neither fixture"
+        assert x0 > bx - 0.1 and x1 < bx + 0.1 and y0 > by - 0.1 and y1 < by + 0.1
 
 
 def test_overlapping_placement_is_rejected(tabletop) -> None:
