@@ -52,7 +52,9 @@ def plugin_args(request: pytest.FixtureRequest) -> list[str]:
 def _report(directory: Path) -> dict:
     (path,) = directory.glob("*.report.json")
     report = json.loads(path.read_text())
+    # the command line and the wall-clock timings are not part of the reproducible content
     report.pop("reproduce")
+    report.pop("timings", None)
     return report
 
 
