@@ -237,23 +237,10 @@ class PbsSession:
             except PbsInputError as exc:
                 self.usage_errors.append(f"pytest-pbs: {exc}")
                 reasons.append(str(exc))
-        if gate is not None:
-            report, source = baseline  # type: ignore[misc]
-            reasons.extend(gate.reasons)
-            reasons.extend(m for e in self.compare_fail if (m := e.fails(report, current)))
-            current["baseline"] = {
-                "source": source,
-                "passed": gate.passed,
-                "regions": [
-                    {
-                        "cells": [list(c) for c in r.cells],
-                        "bounds": list(r.bounds),
-                        "status": r.status,
-                        "p_value": r.p_value,
-                    }
-                    for r in gate.regions
-                ],
-            }
+            else:
+                reasons.extend(gate.reasons)
+                reasons.extend(m for e in self.compare_fail if (m := e.fails(report, current)))
+                current["baseline"] = _gate_json(gate, source)
         if missing:
             reasons.append(
                 f"{len(missing)} of {grid.n_cells} cells did not report (not run, setup error or "
@@ -437,6 +424,23 @@ class PbsSession:
             "cells_n": n,
             "cells_failures": failures,
         }
+
+
+def _gate_json(gate: BaselineGate, source: str) -> dict[str, Any]:
+    """The report's ``baseline`` section: each region marked new / known / rise / gone."""
+    return {
+        "source": source,
+        "passed": gate.passed,
+        "regions": [
+            {
+                "cells": [list(c) for c in r.cells],
+                "bounds": list(r.bounds),
+                "status": r.status,
+                "p_value": r.p_value,
+            }
+            for r in gate.regions
+        ],
+    }
 
 
 def _scene_meta(cells: dict[tuple[int, int], dict[str, Any]]) -> dict[str, Any]:
