@@ -163,8 +163,7 @@ class PbsCell:
             "arm": self.arm,
             "stage": self.stage,
             "labels": dict(self.labels),
-            "feasible": self.feasible
-            if (self._positions is not None or self.settings.strategy != "uniform")
-            else True,
+            # a test that never drew its positions says nothing about feasibility
+            "feasible": self.feasible if self._positions is not None else True,
             "records": [r.to_json() for r in self._records],
         }
