@@ -82,20 +82,15 @@ def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, An
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from pytest_pbs.mitigation.data import read_frames
+
     dataset = LeRobotDataset(repo_id, root=root)
-    hf = dataset.hf_dataset.with_format(None)
-    n = len(hf)
-    first = np.asarray(dataset[0][IMAGE_KEY])
-    _, height, width = first.shape
-    images = np.empty((n, height, width, 3), dtype=np.uint8)
-    for i in range(n):
-        # dataset[i] decodes the stored PNG to float CHW in [0, 1]; store uint8 HWC compactly.
-        img = np.asarray(dataset[i][IMAGE_KEY])
-        images[i] = np.round(np.transpose(img, (1, 2, 0)) * 255.0).astype(np.uint8)
-    states = np.stack([np.asarray(s, dtype=np.float32) for s in hf[STATE_KEY]])
-    actions = np.stack([np.asarray(a, dtype=np.float32) for a in hf[ACTION_KEY]])
-    episodes = np.asarray(hf["episode_index"], dtype=np.int64)
-    frames = np.asarray(hf["frame_index"], dtype=np.int64)
+    arrays = read_frames(root, repo_id)  # the same reader the LoRA fine-tune uses
+    n = arrays.n
+    images = arrays.images[IMAGE_KEY]
+    _, height, width, _ = images.shape
+    states, actions, episodes = arrays.states, arrays.actions, arrays.episodes
+    frames = np.asarray(dataset.hf_dataset.with_format(None)["frame_index"], dtype=np.int64)
     stats: dict[str, np.ndarray] = {}
     for key in (IMAGE_KEY, STATE_KEY, ACTION_KEY):
         for name in ("mean", "std", "min", "max"):
