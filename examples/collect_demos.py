@@ -1,6 +1,6 @@
 """Collect scripted-expert demonstrations of the bundled scene as a LeRobotDataset.
 
-The data is collected the way real data collection usually goes: the green look-alike cube is
+The data is collected the way real data collection usually goes: the orange look-alike cube is
 on the table in every demonstration, but whoever set the scene up kept it *out of the way* --
 at least ``--min-target-distance`` from the red cube's nominal place and ``--min-path-distance``
 from the gripper's two straight paths (start -> cube, cube -> bowl). Nothing else differs, and

@@ -1,4 +1,4 @@
-"""The main job: where on the table does the green look-alike cube make the policy fail?
+"""The main job: where on the table does the orange look-alike cube make the policy fail?
 
 Run ``pytest --pbs-grid=7 examples/ -n 2 --pbs-report=pbs-report`` (or ``make demo``): 49
 cells x K = 20 rollouts. Written with pytest-pbs's public API only.

@@ -3,7 +3,7 @@
 Three stages, each reproducible from a seed:
 
 1. ``collect`` -- scripted-expert demonstrations in the bundled scene, written as a
-   LeRobotDataset (``examples/collect_demos.py``: the green look-alike cube is in every demo, but
+   LeRobotDataset (``examples/collect_demos.py``: the orange look-alike cube is in every demo, but
    always out of the way of the task).
 2. ``export`` -- the dataset read back through ``LeRobotDataset(repo_id, root=...)`` and saved
    as plain arrays (uint8 images, states, actions, episode index) plus the dataset's own
@@ -122,6 +122,7 @@ def stub_missing_modules() -> list[str]:
     """
     import importlib.abc
     import importlib.machinery
+    import importlib.util
     import types
 
     import torch  # noqa: F401  (torch's own optional imports must see the real world first)
@@ -159,6 +160,10 @@ def stub_missing_modules() -> list[str]:
             top = fullname.split(".")[0]
             if top in ("lerobot", "torch", "numpy", "draccus", "safetensors"):
                 return None
+            if not _imported_by_lerobot():
+                # Other packages probe optional modules (pandas asks for pytz, say) and must
+                # see them missing, not a placeholder.
+                return None
             if fullname == top:
                 stubbed.append(top)
             return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
@@ -171,7 +176,23 @@ def stub_missing_modules() -> list[str]:
         def exec_module(self, module: Any) -> None:
             pass
 
+    def _imported_by_lerobot() -> bool:
+        frame = sys._getframe(2)
+        while frame is not None:
+            name = str(frame.f_globals.get("__name__", ""))
+            if not name.startswith(("importlib", "_frozen_importlib")) and name != __name__:
+                return name.split(".")[0] == "lerobot"
+            frame = frame.f_back  # type: ignore[assignment]
+        return False
+
     sys.meta_path.append(_Finder())
+    # ``lerobot.policies/__init__`` imports every policy (GR00T, pi0, SmolVLA ...), and those
+    # need whole model stacks; a bare package object lets ``lerobot.policies.act`` import alone.
+    spec = importlib.util.find_spec("lerobot")
+    if spec is not None and spec.origin is not None and "lerobot.policies" not in sys.modules:
+        policies = types.ModuleType("lerobot.policies")
+        policies.__path__ = [str(Path(spec.origin).parent / "policies")]
+        sys.modules["lerobot.policies"] = policies
     return stubbed
 
 

@@ -29,7 +29,7 @@
     <material name="metal" rgba="0.35 0.35 0.38 1" specular="0" shininess="0" reflectance="0"/>
     <material name="finger" rgba="0.15 0.15 0.15 1" specular="0" shininess="0" reflectance="0"/>
     <material name="red" rgba="0.85 0.1 0.1 1" specular="0" shininess="0" reflectance="0"/>
-    <material name="green" rgba="0.1 0.7 0.15 1" specular="0" shininess="0" reflectance="0"/>
+    <material name="orange" rgba="0.85 0.25 0.1 1" specular="0" shininess="0" reflectance="0"/>
     <material name="bowl" rgba="0.2 0.35 0.8 1" specular="0" shininess="0" reflectance="0"/>
   </asset>
 
@@ -85,10 +85,10 @@
             friction="1.5 0.01 0.0002" condim="4"/>
     </body>
 
-    <!-- Distractor: a green cube of the same shape and size as the target. -->
+    <!-- Distractor: an orange cube of the same shape and size as the target (a look-alike). -->
     <body name="distractor" pos="0.15 0.0 0.02">
       <freejoint name="distractor"/>
-      <geom name="distractor" type="box" size="0.02 0.02 0.02" mass="0.05" material="green"
+      <geom name="distractor" type="box" size="0.02 0.02 0.02" mass="0.05" material="orange"
             friction="1.5 0.01 0.0002" condim="4"/>
     </body>
 

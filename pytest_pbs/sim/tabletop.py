@@ -1,4 +1,4 @@
-"""The native MuJoCo default scene: "put the red cube in the bowl", with a green look-alike cube.
+"""The native MuJoCo default scene: "put the red cube in the bowl", with an orange look-alike cube.
 
 Layout, units and frames are documented in ``scenes/README.md``; the MJCF is
 ``scenes/tabletop.xml``. World frame: z up, table top at ``z = 0``, metres.
@@ -84,7 +84,7 @@ class TabletopLayout:
     target_xy: tuple[float, float] = (0.0, -0.12)
     bowl_xy: tuple[float, float] = (0.0, 0.14)
     home_xyz: tuple[float, float, float] = (-0.12, 0.0, 0.20)
-    target_jitter: float = 0.02
+    target_jitter: float = 0.06
     bowl_jitter: float = 0.01
     home_jitter: float = 0.02
     cube_half: float = 0.02
@@ -106,6 +106,11 @@ SETTLE_STEPS = 50
 SETTLE_TOLERANCE = 0.003
 #: Finger joint travel (metres): 0 closed, this value fully open (per finger).
 FINGER_OPEN = 0.045
+#: A placement is feasible only if at least this share of the target's jitter square stays
+#: clear of it ...
+MIN_TARGET_FREE_SHARE = 0.1
+#: ... so that this many draws of the target find a clear spot but for odds of 0.9**200.
+TARGET_DRAWS = 200
 #: Where a removed distractor is parked (on a plate behind the front camera).
 PARKING_XY = (2.0, 0.0)
 
@@ -210,9 +215,10 @@ class TabletopScene:
     def is_feasible(self, x: float, y: float) -> bool:
         """Whether the distractor may be placed at ``(x, y)``.
 
-        Inside the workspace, clear of the target cube's start footprint (jitter included),
-        of the bowl and of the robot base, and it stays put when settled (0.1 s of physics in a
-        scratch state). Deterministic and independent of any seed.
+        Inside the workspace, clear of the bowl (jitter included) and of the robot base, leaves
+        the target cube somewhere to stand in its jitter square (a reset draws the cube again
+        while it would overlap the distractor), and stays put when settled (0.1 s of physics
+        in a scratch state). Deterministic and independent of any seed.
         """
         if not (math.isfinite(x) and math.isfinite(y)) or not self.workspace.contains(x, y):
             return False
@@ -221,19 +227,41 @@ class TabletopScene:
         lay = self.layout
         self._place(
             self._scratch,
-            target_xy=lay.target_xy,
+            target_xy=self._farthest_target_spot(x, y),
             bowl_xy=lay.bowl_xy,
             home=lay.home_xyz,
             distractor_xy=(x, y),
         )
         return self._settle_error(self._scratch, (x, y)) is None
 
+    def _overlaps_target(self, x: float, y: float, target: tuple[float, float]) -> bool:
+        reach = 2 * self.layout.cube_half + self.layout.margin
+        return abs(x - target[0]) < reach and abs(y - target[1]) < reach
+
+    def _target_free_share(self, x: float, y: float) -> float:
+        # Share of the target's jitter square where the cube would not overlap the distractor.
+        lay = self.layout
+        reach = 2 * lay.cube_half + lay.margin
+        j = lay.target_jitter
+        if j <= 0:
+            return 0.0 if self._overlaps_target(x, y, lay.target_xy) else 1.0
+        share = 1.0
+        for centre, pos in zip(lay.target_xy, (x, y), strict=True):
+            low, high = max(centre - j, pos - reach), min(centre + j, pos + reach)
+            share *= max(0.0, high - low) / (2 * j)
+        return 1.0 - share
+
+    def _farthest_target_spot(self, x: float, y: float) -> tuple[float, float]:
+        # The corner of the target's jitter square farthest from the distractor.
+        lay = self.layout
+        tx, ty = lay.target_xy
+        j = lay.target_jitter
+        return (tx - j if x >= tx else tx + j, ty - j if y >= ty else ty + j)
+
     def _clear_of_fixtures(self, x: float, y: float) -> bool:
         lay = self.layout
         half = lay.cube_half
-        reach = 2 * half + lay.target_jitter + lay.margin
-        tx, ty = lay.target_xy
-        if abs(x - tx) < reach and abs(y - ty) < reach:
+        if self._target_free_share(x, y) < MIN_TARGET_FREE_SHARE:
             return False
         reach = lay.bowl_outer_half + half + lay.bowl_jitter + lay.margin
         bx, by = lay.bowl_xy
@@ -284,7 +312,9 @@ class TabletopScene:
         """Start an episode with the distractor at ``distractor_xy`` (``None``: removed).
 
         The seed jitters the target cube (up to ``layout.target_jitter``), the bowl and the
-        gripper's start; the distractor goes exactly where asked.
+        gripper's start; the distractor goes exactly where asked. Where the target's draw would
+        overlap the distractor, the target is drawn again from the same seeded stream (so a
+        placement away from the target leaves every draw as it was).
 
         Raises
         ------
@@ -294,11 +324,6 @@ class TabletopScene:
         lay = self.layout
         self._seed = int(seed)
         rng = np.random.default_rng(self._seed)
-        target = tuple(
-            np.asarray(lay.target_xy) + rng.uniform(-lay.target_jitter, lay.target_jitter, 2)
-        )
-        bowl = tuple(np.asarray(lay.bowl_xy) + rng.uniform(-lay.bowl_jitter, lay.bowl_jitter, 2))
-        home = tuple(np.asarray(lay.home_xyz) + rng.uniform(-lay.home_jitter, lay.home_jitter, 3))
         if distractor_xy is not None:
             dx, dy = float(distractor_xy[0]), float(distractor_xy[1])
             if not (math.isfinite(dx) and math.isfinite(dy)):
@@ -306,10 +331,22 @@ class TabletopScene:
             distractor: tuple[float, float] | None = (dx, dy)
         else:
             distractor = None
+        for _ in range(TARGET_DRAWS):
+            draw = np.asarray(lay.target_xy) + rng.uniform(-lay.target_jitter, lay.target_jitter, 2)
+            target = (float(draw[0]), float(draw[1]))
+            if distractor is None or not self._overlaps_target(*distractor, target):
+                break
+        else:
+            raise PlacementRejected(
+                f"no place for the target cube beside the distractor at {distractor_xy!r} "
+                f"after {TARGET_DRAWS} draws"
+            )
+        bowl = tuple(np.asarray(lay.bowl_xy) + rng.uniform(-lay.bowl_jitter, lay.bowl_jitter, 2))
+        home = tuple(np.asarray(lay.home_xyz) + rng.uniform(-lay.home_jitter, lay.home_jitter, 3))
         self._distractor_present = distractor is not None
         self._place(
             self.data,
-            target_xy=(float(target[0]), float(target[1])),
+            target_xy=target,
             bowl_xy=(float(bowl[0]), float(bowl[1])),
             home=(float(home[0]), float(home[1]), float(home[2])),
             distractor_xy=distractor,

@@ -10,6 +10,7 @@ from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.rollout import run_rollout
 from pytest_pbs.sim import PlacementRejected, Scene, load_scene
+from pytest_pbs.sim.tabletop import TabletopLayout, TabletopScene
 
 pytestmark = pytest.mark.sim
 
@@ -67,16 +68,53 @@ def test_two_scene_instances_agree() -> None:
 
 def test_feasibility_excludes_fixtures(tabletop) -> None:
     lay = tabletop.layout
-    assert not tabletop.is_feasible(*lay.target_xy)
-    assert not tabletop.is_feasible(lay.target_xy[0] + 0.05, lay.target_xy[1])
     assert not tabletop.is_feasible(*lay.bowl_xy)
     assert not tabletop.is_feasible(9.0, 9.0)
     assert not tabletop.is_feasible(float("nan"), 0.0)
-    # right next to the target (beyond the jitter margin) is allowed: blind spots live there
+    assert not tabletop.is_feasible(*lay.base_xy)
+    # on the target's usual spot is allowed (the cube is drawn elsewhere in its square):
+    # that is where a look-alike makes a policy blind
+    assert tabletop.is_feasible(*lay.target_xy)
     assert tabletop.is_feasible(lay.target_xy[0] + 0.07, lay.target_xy[1])
     assert tabletop.is_feasible(0.1, 0.0)
     # deterministic
     assert [tabletop.is_feasible(0.1, 0.0) for _ in range(3)] == [True] * 3
+
+
+def test_placement_that_leaves_the_target_no_room_is_infeasible() -> None:
+    # with a jitter smaller than a cube, the target's whole square is covered near its centre
+    scene = TabletopScene(cameras=(), layout=TabletopLayout(target_jitter=0.01))
+    try:
+        tx, ty = scene.layout.target_xy
+        assert not scene.is_feasible(tx, ty)
+        assert not scene.is_feasible(tx + 0.03, ty)
+        assert scene.is_feasible(tx + 0.07, ty)
+    finally:
+        scene.close()
+
+
+def test_reset_draws_the_target_clear_of_the_distractor(tabletop) -> None:
+    lay = tabletop.layout
+    reach = 2 * lay.cube_half
+    for seed in range(30):
+        tabletop.reset(lay.target_xy, seed)
+        target = tabletop.target_position()
+        distractor = tabletop.distractor_position()
+        assert distractor is not None
+        assert max(abs(target[0] - distractor[0]), abs(target[1] - distractor[1])) >= reach
+        assert abs(target[0] - lay.target_xy[0]) <= lay.target_jitter + 1e-9
+        assert abs(target[1] - lay.target_xy[1]) <= lay.target_jitter + 1e-9
+
+
+def test_distractor_away_from_the_target_leaves_every_draw_as_it_was(tabletop) -> None:
+    # the same seed gives the same target, bowl and start with the distractor far or removed
+    for seed in range(5):
+        tabletop.reset((-0.2, 0.2), seed)
+        far = (tabletop.target_position(), tabletop.bowl_position(), tabletop.physics_state())
+        tabletop.reset(None, seed)
+        removed = (tabletop.target_position(), tabletop.bowl_position())
+        np.testing.assert_allclose(far[0], removed[0], atol=1e-6)
+        np.testing.assert_array_equal(far[1], removed[1])
 
 
 def test_placement_stays_in_its_cell(tabletop) -> None:
@@ -108,10 +146,19 @@ def test_only_cells_under_the_bowl_are_infeasible_on_default_grid(tabletop) -> N
         assert x0 > bx - 0.1 and x1 < bx + 0.1 and y0 > by - 0.1 and y1 < by + 0.1
 
 
-def test_overlapping_placement_is_rejected(tabletop) -> None:
-    target = tabletop.layout.target_xy
-    with pytest.raises(PlacementRejected):
-        tabletop.reset(target, seed=0)
+def test_placement_without_room_for_the_target_is_rejected() -> None:
+    scene = TabletopScene(cameras=(), layout=TabletopLayout(target_jitter=0.01))
+    try:
+        with pytest.raises(PlacementRejected, match="no place for the target"):
+            scene.reset(scene.layout.target_xy, seed=0)
+    finally:
+        scene.close()
+
+
+def test_placement_that_does_not_settle_is_rejected(tabletop) -> None:
+    # inside the robot's base column: the cube is pushed out while settling
+    with pytest.raises(PlacementRejected, match="did not stay put"):
+        tabletop.reset(tabletop.layout.base_xy, seed=0)
 
 
 def test_removed_distractor(tabletop) -> None:
@@ -129,10 +176,10 @@ def test_top_view_and_pixel_mapping(tabletop) -> None:
     xmin, xmax, ymin, ymax = tabletop.top_view_extent()
     assert tabletop.world_to_top_view_pixels(xmin, ymax, 256) == pytest.approx((0.0, 0.0))
     assert tabletop.world_to_top_view_pixels(xmax, ymin, 256) == pytest.approx((256.0, 256.0))
-    # the green distractor is where the mapping says it is
+    # the orange distractor is where the mapping says it is (the table is dull brown)
     col, row = tabletop.world_to_top_view_pixels(0.15, 0.2, 256)
     r, g, b = image[int(row), int(col)].astype(int)
-    assert g > 120 and r < 80 and b < 80
+    assert r > 170 and r > g > b and b < 60
 
 
 def test_wrist_camera_optional() -> None:
