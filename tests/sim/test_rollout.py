@@ -76,7 +76,7 @@ def test_nan_action_is_an_error_outcome(tabletop) -> None:
 
 
 def test_rejected_placement_is_an_error_outcome(tabletop) -> None:
-    result = run_rollout(tabletop, tabletop.expert(), tabletop.layout.target_xy, seed=0)
+    result = run_rollout(tabletop, tabletop.expert(), tabletop.layout.base_xy, seed=0)
     assert result.error is not None and result.error.startswith("PlacementRejected")
     assert not result.failed
 

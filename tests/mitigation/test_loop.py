@@ -1,0 +1,61 @@
+"""The whole mitigation loop (``scripts/mitigate.py``) on a 3 x 3 grid: real runs, few steps.
+
+Uncover with the bundled policy, build the manifest, collect expert demos at its positions,
+LoRA fine-tune for a handful of steps, re-evaluate on fresh seeds, and write
+``mitigation.json`` + ``mitigation.html``. The numbers are not checked for improvement (ten
+optimisation steps cannot fix anything); the files and their contract are.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.sim, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[2]
+SIDE_KEYS = {"fr", "region_llr", "morans_i", "fr_in_region", "fr_out_region", "n_rollouts"}
+
+
+def test_mitigation_loop_on_a_3x3_grid(tmp_path: Path) -> None:
+    pytest.importorskip("lerobot")
+    pytest.importorskip("peft")
+    out = tmp_path / "report"
+    command = [
+        sys.executable,
+        str(ROOT / "scripts" / "mitigate.py"),
+        f"--out={out}",
+        "--grid=3",
+        "--k=8",
+        "--demos=6",
+        "--original-episodes=4",
+        "--steps=10",
+        "--batch-size=8",
+        "--workers=2",
+    ]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+
+    summary = json.loads((out / "mitigation.json").read_text())
+    assert summary["region"], "the 3 x 3 uncover run found no blind spot to mitigate"
+    for side in ("before", "after"):
+        assert set(summary[side]) >= SIDE_KEYS, side
+        assert summary[side]["n_rollouts"] > 0
+    assert summary["seeds"]["after"] != summary["seeds"]["before"]
+    assert summary["n_demos"] > 0
+    adapter = Path(summary["adapter"])
+    adapter = adapter if adapter.is_absolute() else ROOT / adapter
+    assert (adapter / "adapter_config.json").is_file()
+    assert (adapter / "adapter_model.safetensors").is_file()
+    html = (out / "mitigation.html").read_text()
+    assert "before" in html.lower() and "after" in html.lower()
+    assert set(summary["stage_seconds"]) >= {
+        "uncover round 1",
+        "collect demos round 1",
+        "finetune round 1",
+        "re-evaluate round 1",
+    }
