@@ -25,6 +25,18 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ROOT / "examples" / "checkpoints" / "act_tabletop"
+#: LoRA targets of the loop: ACT's transformer feed-forward and attention outputs *and* its
+#: ResNet's convolutions plus the image projection. The blind spot is visual (the look-alike
+#: is taken for the cube), and adapters on the transformer alone cut the in-region failure
+#: rate by only a quarter (measured: 0.64 -> 0.48 with 120 demos, r = 8).
+LOOP_TARGET_MODULES = (
+    "linear1",
+    "linear2",
+    "out_proj",
+    "encoder_img_feat_input_proj",
+    "conv1",
+    "conv2",
+)
 
 
 def _examples_module(name: str) -> Any:
@@ -70,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grid", type=int, default=7)
     parser.add_argument("--k", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first uncover run")
-    parser.add_argument("--demos", type=int, default=120, help="demonstrations per round")
+    parser.add_argument("--demos", type=int, default=240, help="demonstrations per round")
     parser.add_argument(
         "--original-episodes",
         type=int,
@@ -80,7 +92,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mix", type=float, default=0.3)
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--rank", type=int, default=8)
+    parser.add_argument("--rank", type=int, default=16)
+    parser.add_argument(
+        "--target-modules",
+        default=",".join(LOOP_TARGET_MODULES),
+        help="comma-separated module names that get LoRA adapters",
+    )
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
@@ -136,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         settings = FinetuneSettings(
             rank=args.rank,
             alpha=2 * args.rank,
+            target_modules=tuple(m for m in args.target_modules.split(",") if m),
             steps=args.steps,
             lr=args.lr,
             batch_size=args.batch_size,
