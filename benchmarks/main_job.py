@@ -16,6 +16,7 @@ Usage::
 
     MUJOCO_GL=egl python benchmarks/main_job.py                # everything (about 3 jobs)
     python benchmarks/main_job.py --k 4 --modes raw,n0         # a quick look
+    python benchmarks/main_job.py --repeats 3                  # interleaved, medians
 """
 
 from __future__ import annotations
@@ -164,6 +165,28 @@ def run_pytest(grid_n: int, k: int, seed: int, workers: int, policy: Path) -> di
     }
 
 
+def _raw_run(args: argparse.Namespace) -> dict[str, Any]:
+    """The raw loop in a fresh process (interpreter start and imports included)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "raw.json"
+        command = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            f"--grid={args.grid}",
+            f"--k={args.k}",
+            f"--seed={args.seed}",
+            f"--policy={args.policy}",
+            f"--raw-only={out}",
+        ]
+        wall, code, output = _timed(command)
+        if code != 0:
+            raise RuntimeError(f"raw loop failed:\n{output[-3000:]}")
+        raw: dict[str, Any] = json.loads(out.read_text())
+    raw["wall_s"] = round(wall, 2)
+    raw["rollouts_per_s"] = round(raw["rollouts"] / wall, 2)
+    return raw
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -174,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--policy", type=Path, default=CHECKPOINT)
     parser.add_argument("--modes", default="raw,n0,nW", help="comma list of raw, n0, nW")
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="interleaved runs of every mode; medians compared"
+    )
     parser.add_argument("--raw-only", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
@@ -184,42 +210,42 @@ def main(argv: list[str] | None = None) -> int:
 
     modes = set(args.modes.split(","))
     results: dict[str, Any] = {"grid": args.grid, "k": args.k, "seed": args.seed}
-    if "raw" in modes:
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "raw.json"
-            command = [
-                sys.executable,
-                str(Path(__file__).resolve()),
-                f"--grid={args.grid}",
-                f"--k={args.k}",
-                f"--seed={args.seed}",
-                f"--policy={args.policy}",
-                f"--raw-only={out}",
-            ]
-            wall, code, output = _timed(command)
-            if code != 0:
-                raise RuntimeError(f"raw loop failed:\n{output[-3000:]}")
-            raw = json.loads(out.read_text())
-        raw["wall_s"] = round(wall, 2)
-        raw["rollouts_per_s"] = round(raw["rollouts"] / wall, 2)
-        results["raw"] = raw
+    runs: dict[str, list[dict[str, Any]]] = {}
+    # Alternate the modes repeat by repeat: this machine's speed drifts by 10-20% over minutes
+    # (other tenants), so each mode's median over interleaved runs is compared.
+    for repeat in range(1, args.repeats + 1):
+        if "raw" in modes:
+            raw = _raw_run(args)
+            runs.setdefault("raw", []).append(raw)
+            print(
+                f"[{repeat}] raw loop : {raw['wall_s']:7.1f} s  {raw['rollouts']} rollouts  "
+                f"{raw['rollouts_per_s']:.2f} rollouts/s  FR {raw['fr']:.3f}  "
+                f"split {raw['split_fraction']}",
+                flush=True,
+            )
+        for mode, workers in (("n0", 0), ("nW", args.workers)):
+            if mode not in modes:
+                continue
+            res = run_pytest(args.grid, args.k, args.seed, workers, args.policy)
+            res["rollouts_per_s"] = round((res["n_rollouts"] or 0) / res["wall_s"], 2)
+            runs.setdefault(f"pytest_n{workers}", []).append(res)
+            print(
+                f"[{repeat}] pytest -n {workers}: {res['wall_s']:7.1f} s  {res['n_rollouts']} "
+                f"rollouts  {res['rollouts_per_s']:.2f} rollouts/s  FR {res['fr']}  "
+                f"scan p {res['scan_p']}  exit {res['exit_code']}",
+                flush=True,
+            )
+    for key, measured in runs.items():
+        ordered = sorted(measured, key=lambda r: float(r["wall_s"]))
+        median = dict(ordered[(len(ordered) - 1) // 2])
+        median["wall_s_all"] = [r["wall_s"] for r in measured]
+        results[key] = median
+    if args.repeats > 1:
         print(
-            f"raw loop : {wall:7.1f} s  {raw['rollouts']} rollouts  "
-            f"{raw['rollouts_per_s']:.2f} rollouts/s  FR {raw['fr']:.3f}  "
-            f"split {raw['split_fraction']}",
-            flush=True,
-        )
-    for mode, workers in (("n0", 0), ("nW", args.workers)):
-        if mode not in modes:
-            continue
-        res = run_pytest(args.grid, args.k, args.seed, workers, args.policy)
-        res["rollouts_per_s"] = round((res["n_rollouts"] or 0) / res["wall_s"], 2)
-        results[f"pytest_n{workers}"] = res
-        print(
-            f"pytest -n {workers}: {res['wall_s']:7.1f} s  {res['n_rollouts']} rollouts  "
-            f"{res['rollouts_per_s']:.2f} rollouts/s  FR {res['fr']}  scan p {res['scan_p']}  "
-            f"exit {res['exit_code']}",
-            flush=True,
+            "medians: "
+            + ", ".join(
+                f"{k} {v['wall_s']:.1f} s" for k, v in results.items() if isinstance(v, dict)
+            )
         )
     raw_res = results.get("raw")
     n0 = results.get("pytest_n0")
@@ -249,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         for key in ("raw", "pytest_n0", f"pytest_n{args.workers}"):
             if key in results:
                 results[key].pop("outcomes", None)
+        results["repeats"] = args.repeats
         args.json.write_text(json.dumps(results, indent=1))
     return 0
 

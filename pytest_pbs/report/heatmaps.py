@@ -220,8 +220,11 @@ def _finish(fig: MplFigure, ax: Axes | None, report: Mapping[str, Any] | None, a
                         float(height - min(py0, py1)),
                     )
                 )
+    # Encode the canvas drawn above: ``savefig`` would draw the whole figure a second time.
+    from PIL import Image
+
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=DPI)
+    Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).save(buffer, format="png")
     return Figure(buffer.getvalue(), width, height, tuple(areas), alt)
 
 
