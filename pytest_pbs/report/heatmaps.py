@@ -221,10 +221,14 @@ def _finish(fig: MplFigure, ax: Axes | None, report: Mapping[str, Any] | None, a
                     )
                 )
     # Encode the canvas drawn above: ``savefig`` would draw the whole figure a second time.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from PIL import Image
 
+    canvas = fig.canvas
+    assert isinstance(canvas, FigureCanvasAgg)  # new_figure() attaches one
     buffer = io.BytesIO()
-    Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).save(buffer, format="png")
+    pixels = np.asarray(canvas.buffer_rgba())  # type: ignore[no-untyped-call]
+    Image.fromarray(pixels).save(buffer, format="png")
     return Figure(buffer.getvalue(), width, height, tuple(areas), alt)
 
 
