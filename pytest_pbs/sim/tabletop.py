@@ -1,4 +1,4 @@
-"""The native MuJoCo default scene: "put the red cube in the bowl", with an orange look-alike cube.
+"""The native MuJoCo default scene: "put the red cube in the bowl", beside an orange-red look-alike.
 
 Layout, units and frames are documented in ``scenes/README.md``; the MJCF is
 ``scenes/tabletop.xml``. World frame: z up, table top at ``z = 0``, metres.
@@ -234,14 +234,19 @@ class TabletopScene:
         )
         return self._settle_error(self._scratch, (x, y)) is None
 
+    @property
+    def _overlap_reach(self) -> float:
+        # Centre distance (per axis) below which the two cubes' footprints overlap.
+        return 2 * self.layout.cube_half + self.layout.margin
+
     def _overlaps_target(self, x: float, y: float, target: tuple[float, float]) -> bool:
-        reach = 2 * self.layout.cube_half + self.layout.margin
+        reach = self._overlap_reach
         return abs(x - target[0]) < reach and abs(y - target[1]) < reach
 
     def _target_free_share(self, x: float, y: float) -> float:
         # Share of the target's jitter square where the cube would not overlap the distractor.
         lay = self.layout
-        reach = 2 * lay.cube_half + lay.margin
+        reach = self._overlap_reach
         j = lay.target_jitter
         if j <= 0:
             return 0.0 if self._overlaps_target(x, y, lay.target_xy) else 1.0
