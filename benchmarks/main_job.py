@@ -237,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     for key, measured in runs.items():
         ordered = sorted(measured, key=lambda r: float(r["wall_s"]))
-        median = dict(ordered[(len(ordered) - 1) // 2])
+        median = dict(ordered[(len(ordered) - 1) // 2])  # the lower one for an even count
         median["wall_s_all"] = [r["wall_s"] for r in measured]
         results[key] = median
     if args.repeats > 1:
