@@ -38,7 +38,7 @@ WORKSPACE = _feasibility_scene().workspace
 )
 def test_policy_has_no_blind_spot(pbs_cell: Any, scene: Any, policy: Any) -> None:
     """Run one rollout per seeded distractor position of this cell and record the outcome."""
-    pbs_cell.label(scene="tabletop", policy=policy.path, instruction=scene.instruction)
+    pbs_cell.label(scene=scene, policy=policy.path)
     for position in pbs_cell.positions:
         result = run_rollout(scene, policy, position)
         if result.error is not None:

@@ -4,13 +4,60 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any
+from typing import Any, TypedDict
 
+from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.seeding import Position, cell_positions
+from pytest_pbs.core.topview import TopView, TopViewJson
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
+from pytest_pbs.report.manifest import demo_draws
+
+__all__ = ["CellPayload", "PbsCell"]
+
+
+class CellPayload(TypedDict):
+    """What one cell item sends from the worker to the controller (a plain, serialisable dict).
+
+    Attributes
+    ----------
+    key : str
+        Test id without the cell parameter.
+    row, col : int
+        The cell.
+    settings : dict
+        :meth:`PbsSettings.to_json` of the test.
+    arm : str
+        ``"distractor"`` or ``"control"``.
+    stage : int
+        Stage of a multi-stage search strategy.
+    labels : dict
+        ``scene``, ``policy``, ``instruction`` labels.
+    feasible : bool
+        False when the scene admits no distractor placement in the cell.
+    records : list of dict
+        :meth:`RolloutRecord.to_json` of every rollout.
+    top_view : TopViewJson or None
+        The scene's top view, rendered by the worker from the scene the test used (sent once
+        per worker and test).
+    demo_draws : list or None
+        The cell's demo-position draws for the manifest (``[x, y, seed]`` or ``None`` per draw
+        index), checked with the test's own ``feasible=`` on the worker.
+    """
+
+    key: str
+    row: int
+    col: int
+    settings: dict[str, Any]
+    arm: str
+    stage: int
+    labels: dict[str, str]
+    feasible: bool
+    records: list[dict[str, Any]]
+    top_view: TopViewJson | None
+    demo_draws: list[list[float] | None] | None
 
 
 class PbsCell:
@@ -52,6 +99,7 @@ class PbsCell:
         self.arm = arm
         self.stage = stage
         self.labels: dict[str, str] = {}
+        self._scene: Any = None
         self.grid = Grid(settings.workspace, settings.grid)
         # A search strategy other than uniform hands the cell its positions for this stage.
         self._positions: list[Position] | None = positions
@@ -93,7 +141,19 @@ class PbsCell:
         return self.arm != "control"
 
     def label(self, **labels: object) -> None:
-        """Attach ``scene=...``, ``policy=...``, ``instruction=...`` to the test's report."""
+        """Attach ``scene=...``, ``policy=...``, ``instruction=...`` to the test's report.
+
+        ``scene`` may be the scene object itself (anything with ``top_view`` and
+        ``top_view_extent``): the reports then draw that very scene's top view, rendered here on
+        the worker, and its ``name`` is the label.
+        """
+        scene = labels.get("scene")
+        if scene is not None and not isinstance(scene, str) and hasattr(scene, "top_view"):
+            self._scene = scene
+            labels["scene"] = getattr(scene, "name", type(scene).__name__)
+            instruction = getattr(scene, "instruction", None)
+            if "instruction" not in labels and instruction:
+                labels["instruction"] = instruction
         self.labels.update({key: str(value) for key, value in labels.items()})
 
     @property
@@ -153,8 +213,33 @@ class PbsCell:
         self._records.append(record)
         return record
 
-    def payload(self) -> dict[str, Any]:
-        """What travels from the worker to the controller in the test report."""
+    def payload(self, *, with_top_view: bool = False, n_demos: int = DEFAULT_DEMOS) -> CellPayload:
+        """What travels from the worker to the controller in the test report.
+
+        Parameters
+        ----------
+        with_top_view
+            Render and include the labelled scene's top view (the plugin asks once per worker
+            and test).
+        n_demos
+            Demos the manifest may ask for: the cell's demo draws cover that many.
+        """
+        top_view: TopViewJson | None = None
+        if with_top_view and self._scene is not None:
+            top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE).to_json()
+        draws: list[list[float] | None] | None = None
+        if self.arm == "distractor":
+            draws = [
+                None if p is None else [p.x, p.y, float(p.seed)]
+                for p in demo_draws(
+                    self.grid,
+                    self.row,
+                    self.col,
+                    self.settings.seed,
+                    self.settings.feasible,
+                    n_demos,
+                )
+            ]
         return {
             "key": self.test_key,
             "row": self.row,
@@ -166,4 +251,6 @@ class PbsCell:
             # a test that never drew its positions says nothing about feasibility
             "feasible": self.feasible if self._positions is not None else True,
             "records": [r.to_json() for r in self._records],
+            "top_view": top_view,
+            "demo_draws": draws,
         }

@@ -15,6 +15,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from pytest_pbs.core.defaults import DEFAULT_DEMOS, DEFAULT_STORE
 from pytest_pbs.core.seeding import Feasibility
 from pytest_pbs.core.stats.selection import SelectionRule
 from pytest_pbs.core.workspace import Workspace
@@ -92,10 +93,6 @@ def _seed(value: object, where: str, name: str) -> int:
 
 def _select(value: object, where: str, name: str) -> SelectionRule:
     return SelectionRule.parse(value, where)
-
-
-def _text(value: object, where: str, name: str) -> str:
-    return str(value)
 
 
 def _strategy(value: object, where: str, name: str) -> str:
@@ -220,6 +217,151 @@ OPTIONS: tuple[OptionSpec, ...] = (
 
 OPTIONS_BY_NAME: dict[str, OptionSpec] = {spec.name: spec for spec in OPTIONS}
 MARKER_ARGS = ("workspace", "feasible", *[s.name for s in OPTIONS if s.marker])
+#: The marker's signature, as ``pytest --markers`` shows it (generated, so it cannot drift).
+MARKER_HELP = (
+    "pbs(workspace, feasible=None, "
+    + ", ".join(f"{name}=None" for name in MARKER_ARGS[2:])
+    + "): search the distractor workspace for positional blind spots; the test runs once per "
+    "grid cell with the pbs_cell fixture"
+)
+
+
+@dataclass(frozen=True)
+class SessionOptionSpec:
+    """A session-wide option (one value for the whole pytest run, not per test).
+
+    Attributes
+    ----------
+    name : str
+        ``config.getoption`` destination without the ``pbs_`` prefix, e.g. ``"report"``.
+    help : str
+        Help text.
+    kind : str
+        ``"value"`` (takes an argument), ``"optional"`` (argument optional, ``""`` when bare),
+        ``"flag"`` (no argument) or ``"append"`` (repeatable).
+    default : object
+        Value when not given.
+    metavar : str
+        Placeholder shown in help.
+    ini : bool
+        Whether an ini key ``pbs_<name>`` may set it (command line wins).
+    """
+
+    name: str
+    help: str
+    kind: str = "value"
+    default: Any = None
+    metavar: str = "VALUE"
+    ini: bool = False
+
+    @property
+    def flag(self) -> str:
+        """The pytest command-line flag, e.g. ``--pbs-compare-fail``."""
+        return "--pbs-" + self.name.replace("_", "-")
+
+
+SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
+    SessionOptionSpec(
+        "report",
+        "write <stem>.report.json, <stem>.rollouts.jsonl, HTML and manifest per pbs test into DIR",
+        metavar="DIR",
+        ini=True,
+    ),
+    SessionOptionSpec(
+        "baseline",
+        "gate against an earlier report (a .report.json, or a directory of them): fail only on "
+        "a new blind spot or a significant rise inside a known one",
+        metavar="REPORT",
+    ),
+    SessionOptionSpec(
+        "save",
+        f"save this run's reports into the store ({DEFAULT_STORE}/), optionally named",
+        kind="optional",
+        metavar="NAME",
+    ),
+    SessionOptionSpec("autosave", f"save every run into the store ({DEFAULT_STORE}/)", kind="flag"),
+    SessionOptionSpec(
+        "compare",
+        "gate against a stored run (the latest by default), like --pbs-baseline",
+        kind="optional",
+        metavar="ID",
+    ),
+    SessionOptionSpec(
+        "compare_fail",
+        "fail when a field rose too much against the baseline or stored run, e.g. fr:+0.05 or "
+        "region_llr:+20%% (repeatable)",
+        kind="append",
+        default=[],
+        metavar="EXPR",
+    ),
+    SessionOptionSpec(
+        "store",
+        f"directory of the run store (default {DEFAULT_STORE})",
+        default=DEFAULT_STORE,
+        metavar="DIR",
+    ),
+    SessionOptionSpec(
+        "demos",
+        f"demonstrations the demo-collection manifest asks for (default {DEFAULT_DEMOS})",
+        metavar="N",
+    ),
+    SessionOptionSpec(
+        "control",
+        "also run every cell's seeds with the distractor removed (pbs_cell.distractor_present is "
+        "False there) and report both arms side by side",
+        kind="flag",
+    ),
+)
+
+
+def register_options(addoption: Callable[..., Any], addini: Callable[..., Any]) -> None:
+    """Declare every ``--pbs-*`` flag and ini key, per-test and session-wide, in one place.
+
+    Parameters
+    ----------
+    addoption
+        ``parser.getgroup("pbs").addoption`` (pytest's argparse-like signature).
+    addini
+        ``parser.addini``.
+    """
+    for spec in OPTIONS:
+        addoption(
+            spec.flag, dest=f"pbs_{spec.name}", default=None, metavar=spec.metavar, help=spec.help
+        )
+        addini(spec.ini, help=spec.help, default=None)
+    for session_spec in SESSION_OPTIONS:
+        dest = f"pbs_{session_spec.name}"
+        if session_spec.kind == "flag":
+            addoption(session_spec.flag, dest=dest, action="store_true", help=session_spec.help)
+        elif session_spec.kind == "append":
+            addoption(
+                session_spec.flag,
+                dest=dest,
+                action="append",
+                default=[],
+                metavar=session_spec.metavar,
+                help=session_spec.help,
+            )
+        elif session_spec.kind == "optional":
+            addoption(
+                session_spec.flag,
+                dest=dest,
+                nargs="?",
+                const="",
+                default=None,
+                metavar=session_spec.metavar,
+                help=session_spec.help,
+            )
+        else:
+            addoption(
+                session_spec.flag,
+                dest=dest,
+                default=session_spec.default,
+                metavar=session_spec.metavar,
+                help=session_spec.help,
+            )
+        if session_spec.ini:
+            addini(f"pbs_{session_spec.name}", help=session_spec.help, default=None)
 
 
 @dataclass(frozen=True)

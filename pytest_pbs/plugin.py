@@ -15,8 +15,16 @@ from typing import Any
 import pytest
 
 from pytest_pbs.cell import PbsCell
+from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.options import OPTIONS, PbsSettings, parse_positive_int, resolve_settings
+from pytest_pbs.options import (
+    MARKER_HELP,
+    OPTIONS,
+    PbsSettings,
+    parse_positive_int,
+    register_options,
+    resolve_settings,
+)
 from pytest_pbs.report.progress import Progress
 from pytest_pbs.session import PbsSession
 
@@ -25,6 +33,8 @@ SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
 SETTINGS_KEY = pytest.StashKey[dict[str, PbsSettings]]()
 CELL_KEY = pytest.StashKey[PbsCell]()
 PLANS_KEY = pytest.StashKey[dict[str, Any]]()
+#: Test keys whose scene top view this process has already sent to the controller.
+TOP_VIEWS_SENT_KEY = pytest.StashKey[set[str]]()
 
 _CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
@@ -33,81 +43,7 @@ _ERROR_PREFIX = "pytest-pbs:"
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("pbs", "positional blind spots (pytest-pbs)")
-    for spec in OPTIONS:
-        group.addoption(
-            spec.flag, dest=f"pbs_{spec.name}", default=None, metavar=spec.metavar, help=spec.help
-        )
-        parser.addini(spec.ini, help=spec.help, default=None)
-    group.addoption(
-        "--pbs-report",
-        dest="pbs_report",
-        default=None,
-        metavar="DIR",
-        help="write <stem>.report.json and <stem>.rollouts.jsonl per pbs test into DIR",
-    )
-    parser.addini("pbs_report", help="directory for pbs reports", default=None)
-    group.addoption(
-        "--pbs-baseline",
-        dest="pbs_baseline",
-        default=None,
-        metavar="REPORT",
-        help="gate against an earlier report (a .report.json, or a directory of them): fail "
-        "only on a new blind spot or a significant rise inside a known one",
-    )
-    group.addoption(
-        "--pbs-save",
-        dest="pbs_save",
-        nargs="?",
-        const="",
-        default=None,
-        metavar="NAME",
-        help="save this run's reports into the store (.pbs/), optionally named",
-    )
-    group.addoption(
-        "--pbs-autosave",
-        dest="pbs_autosave",
-        action="store_true",
-        help="save every run into the store (.pbs/)",
-    )
-    group.addoption(
-        "--pbs-compare",
-        dest="pbs_compare",
-        nargs="?",
-        const="",
-        default=None,
-        metavar="ID",
-        help="gate against a stored run (the latest by default), like --pbs-baseline",
-    )
-    group.addoption(
-        "--pbs-compare-fail",
-        dest="pbs_compare_fail",
-        action="append",
-        default=[],
-        metavar="EXPR",
-        help="fail when a field rose too much against the baseline or stored "
-        "run, e.g. fr:+0.05 or region_llr:+20%% (repeatable)",
-    )
-    group.addoption(
-        "--pbs-store",
-        dest="pbs_store",
-        default=".pbs",
-        metavar="DIR",
-        help="directory of the run store (default .pbs)",
-    )
-    group.addoption(
-        "--pbs-demos",
-        dest="pbs_demos",
-        default=None,
-        metavar="N",
-        help="demonstrations the demo-collection manifest asks for (default 40)",
-    )
-    group.addoption(
-        "--pbs-control",
-        dest="pbs_control",
-        action="store_true",
-        help="also run every cell's seeds with the distractor removed (pbs_cell."
-        "distractor_present is False there) and report both arms side by side",
-    )
+    register_options(group.addoption, parser.addini)
 
 
 def _is_worker(config: pytest.Config) -> bool:
@@ -115,12 +51,7 @@ def _is_worker(config: pytest.Config) -> bool:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line(
-        "markers",
-        "pbs(workspace, feasible=None, k=None, grid=None, seed=None, alpha=None, select=None, "
-        "max_window=None, max_fr=None, max_llr=None): search the distractor workspace for "
-        "positional blind spots; the test runs once per grid cell with the pbs_cell fixture",
-    )
+    config.addinivalue_line("markers", MARKER_HELP)
     values: dict[str, Any] = {}
     try:
         for spec in OPTIONS:
@@ -131,13 +62,23 @@ def pytest_configure(config: pytest.Config) -> None:
             values[spec.name] = None if raw in (None, "") else spec.parse(raw, where, spec.name)
     except PbsInputError as exc:
         raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
+    n_demos = DEFAULT_DEMOS
+    try:
+        demos = config.getoption("pbs_demos")
+        if demos is not None:
+            n_demos = parse_positive_int(demos, "command-line option --pbs-demos", "demos")
+    except PbsInputError as exc:
+        raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
     if _is_worker(config):
-        values["seed"] = config.workerinput["pbs_seed"]  # type: ignore[attr-defined]
+        workerinput = config.workerinput  # type: ignore[attr-defined]
+        values["seed"] = workerinput["pbs_seed"]
+        n_demos = int(workerinput.get("pbs_demos", n_demos))
     elif values["seed"] is None:
         values["seed"] = next(s.default for s in OPTIONS if s.name == "seed")
     config.stash[SESSION_VALUES_KEY] = values
     config.stash[SETTINGS_KEY] = {}
-    config.stash[SESSION_KEY] = PbsSession(run_seed=int(values["seed"]))
+    config.stash[SESSION_KEY] = PbsSession(run_seed=int(values["seed"]), n_demos=n_demos)
+    config.stash[TOP_VIEWS_SENT_KEY] = set()
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
     if config.pluginmanager.hasplugin("xdist"):
@@ -149,7 +90,9 @@ class _XdistHooks:
 
     @pytest.hookimpl
     def pytest_configure_node(self, node: Any) -> None:
-        node.workerinput["pbs_seed"] = node.config.stash[SESSION_KEY].run_seed
+        session = node.config.stash[SESSION_KEY]
+        node.workerinput["pbs_seed"] = session.run_seed
+        node.workerinput["pbs_demos"] = session.n_demos
 
 
 def pytest_report_header(config: pytest.Config) -> str:
@@ -243,7 +186,7 @@ def _report_dir(config: pytest.Config) -> Path | None:
 
 def _stage_plan(config: pytest.Config, key: str, settings: PbsSettings) -> Any:
     """The (cached) plan of this run's stage of a search strategy for test ``key``."""
-    from pytest_pbs.session import report_stem
+    from pytest_pbs.emit import report_stem
     from pytest_pbs.stages import plan_stage
 
     plans = config.stash.setdefault(PLANS_KEY, {})
@@ -258,7 +201,14 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     cell = item.stash.get(CELL_KEY, None)
     if cell is not None and report.when == "call":
         # A plain attribute survives xdist's report serialisation.
-        report.pbs_cell = payload = cell.payload()
+        sent = item.config.stash[TOP_VIEWS_SENT_KEY]
+        payload = cell.payload(
+            with_top_view=cell.test_key not in sent,
+            n_demos=item.config.stash[SESSION_KEY].n_demos,
+        )
+        if payload["top_view"] is not None:
+            sent.add(cell.test_key)
+        report.pbs_cell = payload
         valid = [r for r in payload["records"] if r.get("error") is None]
         # JUnit XML reads the item's user_properties from its teardown report.
         item.user_properties.extend(
@@ -287,6 +237,7 @@ class _Controller:
 
     def _load_gates(self) -> None:
         from pytest_pbs.core.regression import FailExpression
+        from pytest_pbs.evaluation import Baseline
         from pytest_pbs.report.json_report import read_reports
         from pytest_pbs.store import RunStore
 
@@ -298,20 +249,15 @@ class _Controller:
         if baseline is not None:
             reports = read_reports(Path(baseline))
             for key, report in reports.items():
-                self.state.baselines[key] = (report, f"{baseline} ({key})")
+                self.state.baselines[key] = Baseline(report, f"{baseline} ({key})")
             if len(reports) == 1:
                 self.state.baselines["*"] = next(iter(self.state.baselines.values()))
         elif compare is not None:
             run = RunStore(Path(config.getoption("pbs_store"))).find(compare or None)
             for key, report in run.tests.items():
-                self.state.baselines[key] = (report, f"stored run {run.id}")
+                self.state.baselines[key] = Baseline(report, f"stored run {run.id}")
             if len(run.tests) == 1:
                 self.state.baselines["*"] = next(iter(self.state.baselines.values()))
-        demos = config.getoption("pbs_demos")
-        if demos is not None:
-            self.state.n_demos = parse_positive_int(
-                demos, "command-line option --pbs-demos", "demos"
-            )
         expressions = config.getoption("pbs_compare_fail")
         if expressions and baseline is None and compare is None:
             raise PbsInputError("--pbs-compare-fail needs --pbs-baseline or --pbs-compare")
@@ -360,16 +306,17 @@ class _Controller:
             from pytest_pbs.store import RunStore
 
             saved = RunStore(Path(config.getoption("pbs_store"))).save(
-                {r.key: r.report for r in results}, name or None
+                {r.evaluation.key: r.evaluation.report for r in results}, name or None
             )
             self.saved_id = saved.id
         self._junit_properties(results)
         if self.state.usage_errors:
             session.exitstatus = pytest.ExitCode.USAGE_ERROR
-        elif any(not r.verdict.passed for r in results) and session.exitstatus == 0:
+        elif any(not r.evaluation.verdict.passed for r in results) and session.exitstatus == 0:
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
     def _junit_properties(self, results: list[Any]) -> None:
+        results = [r.evaluation for r in results]
         """Per pbs test: verdict, FR, scan p and every cell's LLR as JUnit suite properties."""
         junit = next(
             (
@@ -382,11 +329,9 @@ class _Controller:
         if junit is None:
             return
         for result in results:
-            key, analysis = result.key, result.analysis
-            junit.add_global_property(
-                f"pbs[{key}].verdict", "PASS" if result.verdict.passed else "FAIL"
-            )
-            junit.add_global_property(f"pbs[{key}].reasons", "; ".join(result.verdict.reasons))
+            key, analysis, verdict = result.key, result.analysis, result.verdict
+            junit.add_global_property(f"pbs[{key}].verdict", "PASS" if verdict.passed else "FAIL")
+            junit.add_global_property(f"pbs[{key}].reasons", "; ".join(verdict.reasons))
             junit.add_global_property(f"pbs[{key}].fr", analysis.fr)
             junit.add_global_property(f"pbs[{key}].scan_p", analysis.scan_p)
             junit.add_global_property(f"pbs[{key}].region_llr", analysis.region_llr)
@@ -406,7 +351,8 @@ class _Controller:
         terminalreporter.write_sep("=", "positional blind spots")
         for error in state.usage_errors:
             terminalreporter.write_line(error, red=True)
-        for result in state.results:
+        for done in state.results:
+            result = done.evaluation
             reproduce = f"pytest {shlex.quote(result.key)} --pbs-seed={result.settings.seed}"
             text = format_summary(
                 result.key,
@@ -420,7 +366,7 @@ class _Controller:
                 terminalreporter.write_line(line)
             if result.stage_note:
                 terminalreporter.write_line(f"  {result.stage_note}", yellow=True)
-            for path in result.files:
+            for path in done.files:
                 terminalreporter.write_line(f"  wrote {path}")
         for warning in state.warnings:
             terminalreporter.write_line(warning, yellow=True)
@@ -428,7 +374,7 @@ class _Controller:
             terminalreporter.write_line(f"  wrote {state.index}")
         if self.saved_id:
             terminalreporter.write_line(f"pytest-pbs: saved this run as {self.saved_id}")
-        failed = [r for r in state.results if not r.verdict.passed]
+        failed = [r for r in state.results if not r.evaluation.verdict.passed]
         if failed:
             terminalreporter.write_line(
                 f"pytest-pbs: {len(failed)} of {len(state.results)} pbs test(s) FAILED the gate "

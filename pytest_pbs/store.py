@@ -15,9 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core import defaults
 from pytest_pbs.errors import PbsInputError
 
-DEFAULT_STORE = Path(".pbs")
+DEFAULT_STORE = Path(defaults.DEFAULT_STORE)
 
 
 def machine_id() -> str:

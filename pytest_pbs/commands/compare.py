@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.defaults import DEFAULT_STORE
 from pytest_pbs.core.regression import (
     FailExpression,
     RunSummary,
@@ -28,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("before", metavar="A", help="report JSON, report directory or stored id")
     parser.add_argument("after", metavar="B", help="report JSON, report directory or stored id")
     parser.add_argument("--alpha", default=None, help="family-wise error level (default 0.05)")
-    parser.add_argument("--store", default=".pbs", help="store directory (default .pbs)")
+    parser.add_argument(
+        "--store", default=DEFAULT_STORE, help=f"store directory (default {DEFAULT_STORE})"
+    )
     parser.add_argument(
         "--fail",
         action="append",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pytest_pbs.core.defaults import DEFAULT_STORE
 from pytest_pbs.store import RunStore
 
 HELP = "list the runs saved with --pbs-save / --pbs-autosave"
@@ -12,7 +13,9 @@ HELP = "list the runs saved with --pbs-save / --pbs-autosave"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's arguments."""
-    parser.add_argument("--store", default=".pbs", help="store directory (default .pbs)")
+    parser.add_argument(
+        "--store", default=DEFAULT_STORE, help=f"store directory (default {DEFAULT_STORE})"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,7 +9,7 @@ from typing import Any
 
 from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log
 from pytest_pbs.core.records import RolloutRecord, read_rollout_log
-from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
+from pytest_pbs.errors import PbsInputError
 from pytest_pbs.report.json_report import read_report
 
 HELP = "re-render a report (HTML, demo manifest, placement guide) from a rollout log or report JSON"
@@ -19,9 +19,9 @@ INPUT is a rollout log (*.jsonl: analysed first with its header's settings, as
 'pytest-pbs analyze' does; the analysis options below override them) or a report JSON
 (*.report.json: rendered as it is; rollout positions come from the sibling *.rollouts.jsonl
 when it exists). Negative bounds need the --workspace=XMIN,XMAX,YMIN,YMAX form.
---scene NAME draws that scene's top view of the table under the positions (default: the
-report's 'scene' field when it names a registered scene and the simulator is installed;
-'none' draws a plain canvas).
+--scene NAME draws that scene's top view (built with its default arguments) under the
+positions and checks demo positions in it; by default the top view the run stored beside the
+report (<stem>.topview.png) is used, or a plain canvas; 'none' draws a plain canvas.
 """
 
 
@@ -82,56 +82,45 @@ def load_input(
     return report, records, log
 
 
-def _scene(name: str | None, report: dict[str, Any]) -> Any:
+def _scene(name: str | None) -> Any:
+    """The scene named by ``--scene`` (None for ``none`` or when not given)."""
     from pytest_pbs.sim import SCENES, load_scene
 
-    if name is not None and name.lower() == "none":
+    if name is None or name.lower() == "none":
         return None
-    wanted = name or report.get("scene")
-    if not isinstance(wanted, str) or wanted not in SCENES:
-        if name is not None:
-            raise PbsInputError(
-                f"--scene {name!r}: unknown scene; valid: {', '.join(sorted(SCENES))}, none"
-            )
-        return None
-    try:
-        return load_scene(wanted)
-    except PbsMissingExtraError as exc:
-        if name is not None:
-            raise
-        print(f"pytest-pbs report: no top view of {wanted!r} ({exc})", file=sys.stderr)
-        return None
+    if name not in SCENES:
+        raise PbsInputError(
+            f"--scene {name!r}: unknown scene; valid: {', '.join(sorted(SCENES))}, none"
+        )
+    return load_scene(name)
 
 
 def run(args: argparse.Namespace) -> int:
     """Render what was asked; 0 on success."""
+    from pytest_pbs.core.defaults import DEFAULT_DEMOS
+    from pytest_pbs.core.topview import TopView
+    from pytest_pbs.emit import VisualInputs, read_top_view, write_visuals
+    from pytest_pbs.report.manifest import build_manifest
+
     if not (args.html or args.manifest or args.placement):
         raise PbsInputError("nothing to write: pass --html OUT.html, --manifest or --placement")
     report, records, log = load_input(args)
-    scene = _scene(args.scene, report)
-    title_meta = {"policy": args.policy} if args.policy else {}
-    written: list[str] = []
+    scene = _scene(args.scene)
     try:
-        if args.html:
-            from pytest_pbs.report.html import write_html_report
-
-            write_html_report(
-                report,
-                Path(args.html),
-                rollouts=records,
-                scene=scene,
-                title_meta=title_meta,
-                log_name=str(log) if log is not None else None,
-            )
-            written.append(args.html)
+        if scene is not None:
+            view: TopView | None = TopView.from_scene(scene)
+        elif args.scene is None and not str(args.input).endswith(".jsonl"):
+            view = read_top_view(report, Path(args.input))
+        else:
+            view = None
+        manifest = None
         if args.manifest or args.placement:
-            from pytest_pbs.report.manifest import (
-                DEFAULT_DEMOS,
-                build_manifest,
-                write_manifest,
-                write_placement_guide,
-            )
-
+            if scene is None:
+                print(
+                    "pytest-pbs report: demo positions are not checked for feasibility "
+                    "(pass --scene NAME to check them in that scene)",
+                    file=sys.stderr,
+                )
             manifest = build_manifest(
                 report,
                 scene_name=getattr(scene, "name", None) or report.get("scene"),
@@ -140,12 +129,16 @@ def run(args: argparse.Namespace) -> int:
                 feasible=scene.is_feasible if scene is not None else None,
                 n_demos=DEFAULT_DEMOS if args.demos is None else args.demos,
             )
-            if args.manifest:
-                write_manifest(manifest, Path(args.manifest))
-                written.append(args.manifest)
-            if args.placement:
-                write_placement_guide(manifest, scene, Path(args.placement))
-                written.append(args.placement)
+        inputs = VisualInputs(
+            report, records, view, manifest, str(log) if log is not None else None
+        )
+        written = write_visuals(
+            inputs,
+            html=Path(args.html) if args.html else None,
+            manifest=Path(args.manifest) if args.manifest else None,
+            placement=Path(args.placement) if args.placement else None,
+            title_meta={"policy": args.policy} if args.policy else None,
+        )
     except OSError as exc:
         raise PbsInputError(f"cannot write the output ({exc})") from None
     finally:

@@ -45,11 +45,6 @@ class Position:
     col: int = 0
 
 
-def rollout_seed_sequence(run_seed: int, row: int, col: int, k: int) -> np.random.SeedSequence:
-    """The seed sequence of rollout ``k`` in cell ``(row, col)`` of a run seeded ``run_seed``."""
-    return np.random.SeedSequence([run_seed, row, col, k])
-
-
 def sample_position(
     grid: Grid,
     row: int,

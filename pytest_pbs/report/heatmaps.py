@@ -502,7 +502,7 @@ def top_view_figure(
 def scene_top_view(
     scene: Any, size: int = 512
 ) -> tuple[np.ndarray, tuple[float, float, float, float]]:
-    """``(image, extent)`` of a scene's top view of the table, distractor removed if need be.
+    """``(image, extent)`` of a scene's top view of the table (or of a shipped :class:`TopView`).
 
     A scene that was never reset renders an all-black top view (its state was never forwarded);
     it is then reset with the distractor removed (``reset(None, seed=0)``) and rendered again.
@@ -514,9 +514,7 @@ def scene_top_view(
     size
         Image side in pixels.
     """
-    image = np.asarray(scene.top_view(size))
-    if image.size == 0 or int(image.max()) == 0:
-        scene.reset(None, 0)
-        image = np.asarray(scene.top_view(size))
-    x0, x1, y0, y1 = (float(v) for v in scene.top_view_extent())
-    return image, (x0, x1, y0, y1)
+    from pytest_pbs.core.topview import TopView
+
+    view = scene if isinstance(scene, TopView) else TopView.from_scene(scene, size)
+    return view.image, view.extent

@@ -26,6 +26,7 @@ from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.report import heatmaps
 
 if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.core.topview import TopView
     from pytest_pbs.sim.base import Scene
 
 #: Distributions whose versions the reproduce section lists (those installed).
@@ -386,7 +387,7 @@ def render_html_report(
     report: Mapping[str, Any],
     *,
     rollouts: Sequence[RolloutRecord] | None = None,
-    scene: Scene | None = None,
+    scene: Scene | TopView | None = None,
     title_meta: Mapping[str, Any] | None = None,
     log_name: str | None = None,
     top_view_size: int = 512,
@@ -481,7 +482,7 @@ def write_html_report(
     path: str | Path,
     *,
     rollouts: Sequence[RolloutRecord] | None = None,
-    scene: Scene | None = None,
+    scene: Scene | TopView | None = None,
     title_meta: Mapping[str, Any] | None = None,
     log_name: str | None = None,
 ) -> Path:

@@ -14,19 +14,19 @@ table's top view with the numbered positions, for a person placing the distracto
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pytest_pbs.core.seeding import sample_position
+from pytest_pbs.core.defaults import DEFAULT_DEMOS
+from pytest_pbs.core.seeding import Position, sample_position
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 
 if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.core.topview import TopView
     from pytest_pbs.sim.base import Scene
 
-#: Default number of demonstrations over all selected regions (the mitigation round's need).
-DEFAULT_DEMOS = 40
 #: ``sub_run`` of :func:`sample_position` reserved for demo positions ("DEMO" in ASCII).
 DEMO_SUB_RUN = 0x44454D4F
 #: Extra draw indices a cell may use when a draw finds no feasible point.
@@ -55,6 +55,7 @@ def build_manifest(
     feasible: Callable[[float, float], bool] | None,
     n_demos: int = DEFAULT_DEMOS,
     seed: int | None = None,
+    draws: Mapping[tuple[int, int], Sequence[Position | None]] | None = None,
 ) -> dict[str, Any]:
     """The demo-collection manifest of a report's selected regions.
 
@@ -74,6 +75,10 @@ def build_manifest(
         Number of demonstrations to collect over all regions (``>= 0``).
     seed
         Seed of the draws; default the report's run seed (0 if it has none).
+    draws
+        The cells' demo draws already checked for feasibility where the test ran (see
+        :func:`demo_draws`); when given, ``feasible`` is not called and a cell without draws
+        counts as infeasible.
 
     Returns
     -------
@@ -100,7 +105,7 @@ def build_manifest(
     usable = [
         (region, row, col)
         for region, row, col in candidates
-        if _draw(grid, row, col, 0, run_seed, feasible) is not None
+        if _draw(grid, row, col, 0, run_seed, feasible, draws) is not None
     ]
     infeasible = [[row, col] for region, row, col in candidates if (region, row, col) not in usable]
     quotas = {(row, col): 0 for _, row, col in usable}
@@ -114,7 +119,7 @@ def build_manifest(
         drawn = 0
         k = 0
         while drawn < quota and k < quota + _SPARE_DRAWS:
-            position = _draw(grid, row, col, k, run_seed, feasible)
+            position = _draw(grid, row, col, k, run_seed, feasible, draws)
             if position is not None:
                 positions.append(
                     {
@@ -183,8 +188,45 @@ def _draw(
     k: int,
     run_seed: int,
     feasible: Callable[[float, float], bool] | None,
-) -> Any:
+    draws: Mapping[tuple[int, int], Sequence[Position | None]] | None = None,
+) -> Position | None:
+    if draws is not None:
+        cell = draws.get((row, col), ())
+        return cell[k] if k < len(cell) else None
     return sample_position(grid, row, col, k, run_seed, feasible, sub_run=DEMO_SUB_RUN)
+
+
+def demo_draws(
+    grid: Grid,
+    row: int,
+    col: int,
+    run_seed: int,
+    feasible: Callable[[float, float], bool] | None,
+    n_demos: int = DEFAULT_DEMOS,
+) -> list[Position | None]:
+    """Every demo draw :func:`build_manifest` may use in cell ``(row, col)``.
+
+    The worker that ran the cell computes them with the test's own feasibility, so the
+    controller builds the manifest without the scene. A cell whose first draw is infeasible
+    is left out of a manifest, so only that draw is returned then.
+
+    Parameters
+    ----------
+    grid, row, col
+        The cell.
+    run_seed
+        The test's run seed.
+    feasible
+        The test's feasibility ``(x, y) -> bool`` (``None`` accepts every point).
+    n_demos
+        The most demos a manifest asks for (one cell may get all of them).
+    """
+    first = _draw(grid, row, col, 0, run_seed, feasible)
+    if first is None:
+        return [None]
+    return [first] + [
+        _draw(grid, row, col, k, run_seed, feasible) for k in range(1, n_demos + _SPARE_DRAWS)
+    ]
 
 
 def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -> dict[str, Any]:
@@ -265,7 +307,7 @@ def _zoom_to_regions(ax: Any, manifest: Mapping[str, Any], extent: Any) -> None:
 
 
 def write_placement_guide(
-    manifest: Mapping[str, Any], scene: Scene | None, path: str | Path, *, size: int = 768
+    manifest: Mapping[str, Any], scene: Scene | TopView | None, path: str | Path, *, size: int = 768
 ) -> Path:
     """Draw the printable placement guide (``<stem>.placement.png``).
 

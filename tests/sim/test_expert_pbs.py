@@ -25,7 +25,7 @@ def scene():
 
 @pytest.mark.pbs(workspace=SCENE.workspace, feasible=SCENE.is_feasible, k=4)
 def test_expert(pbs_cell, scene):
-    pbs_cell.label(scene="tabletop", policy="scripted expert", instruction=scene.instruction)
+    pbs_cell.label(scene=scene, policy="scripted expert")
     expert = scene.expert()
     for position in pbs_cell.positions:
         result = run_rollout(scene, expert, position)

@@ -1,0 +1,228 @@
+"""Write one evaluated pbs test's files: rollout log, report JSON, HTML, manifest, placement guide.
+
+:func:`emit` is the only place the plugin and ``pytest-pbs report`` turn an
+:class:`~pytest_pbs.evaluation.Evaluation` into files, so both write the same set the same way.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
+from pytest_pbs.core.topview import TopView
+from pytest_pbs.errors import PbsMissingExtraError
+from pytest_pbs.evaluation import Evaluation
+from pytest_pbs.report.json_report import write_report
+from pytest_pbs.stages import stage_log_path
+
+__all__ = ["Emitted", "VisualInputs", "emit", "read_top_view", "report_stem", "write_visuals"]
+
+
+def report_stem(key: str) -> str:
+    """File stem for a test id: ``dir/test_mod.py::test_fn[x]`` -> ``test_mod__test_fn_x``."""
+    path, _, name = key.partition("::")
+    module = Path(path).name.removesuffix(".py")
+    stem = f"{module}__{name.replace('::', '__')}" if name else module
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("_")
+
+
+@dataclass(frozen=True)
+class Emitted:
+    """What :func:`emit` wrote.
+
+    Attributes
+    ----------
+    files : tuple of Path
+        Every file written, the report JSON first.
+    warnings : tuple of str
+        Problems that did not stop the writing (e.g. no matplotlib for the HTML report).
+    """
+
+    files: tuple[Path, ...]
+    warnings: tuple[str, ...] = ()
+
+
+def _header(result: Evaluation, **extra: Any) -> LogHeader:
+    settings = result.settings
+    meta = {k: v for k, v in settings.to_json().items() if k not in ("workspace", "grid", "seed")}
+    return LogHeader(
+        settings.workspace, settings.grid, settings.seed, {"test": result.key, **extra, **meta}
+    )
+
+
+def emit(
+    result: Evaluation,
+    report_dir: Path,
+    stem: str | None = None,
+    *,
+    visual: bool = True,
+) -> Emitted:
+    """Write the files of one evaluated pbs test into ``report_dir``.
+
+    Parameters
+    ----------
+    result
+        What :func:`pytest_pbs.evaluation.evaluate` returned.
+    report_dir
+        Output folder (created).
+    stem
+        File stem; default :func:`report_stem` of the test id.
+    visual
+        Also write the HTML report, the demo-collection manifest and the placement guide
+        (needs matplotlib for the pictures).
+
+    Returns
+    -------
+    Emitted
+        The files written and any warnings.
+
+    Raises
+    ------
+    OSError
+        When the folder or a file cannot be written.
+    """
+    stem = stem or report_stem(result.key)
+    report_path = report_dir / f"{stem}.report.json"
+    log_path = report_dir / f"{stem}.rollouts.jsonl"
+    report = dict(result.report)
+    files: list[Path] = [report_path]
+    warnings: list[str] = []
+    if not result.finished:
+        stage_path = stage_log_path(report_dir, stem, result.stage)
+        write_rollout_log(stage_path, result.stage_records, _header(result, stage=result.stage))
+        report["stage_note"] = f"{result.stage_note} (kept in {stage_path})"
+        files.append(stage_path)
+    write_rollout_log(log_path, result.records, _header(result))
+    files.append(log_path)
+    started = time.perf_counter()
+    if visual and result.finished:
+        try:
+            files.extend(_visual(result, report, report_dir, stem, log_path))
+        except PbsMissingExtraError as exc:
+            warnings.append(f"pytest-pbs: no HTML report or manifest: {exc}")
+    report["timings"] = {
+        "analysis_s": round(result.analysis_s, 3),
+        "visual_reports_s": round(time.perf_counter() - started, 3),
+    }
+    write_report(report_path, report)
+    return Emitted(tuple(files), tuple(warnings))
+
+
+@dataclass(frozen=True)
+class VisualInputs:
+    """What the HTML report, the manifest and the placement guide are drawn from.
+
+    Attributes
+    ----------
+    report : dict
+        The report JSON.
+    records : list of RolloutRecord or None
+        The rollouts, to plot every position by outcome (None: not available).
+    top_view : TopView or None
+        The scene's top view (None: a plain canvas).
+    manifest : dict or None
+        The demo-collection manifest (None: not written).
+    log_name : str or None
+        Name of the rollout log, shown in the reproduce commands.
+    """
+
+    report: dict[str, Any]
+    records: list[RolloutRecord] | None
+    top_view: TopView | None
+    manifest: dict[str, Any] | None
+    log_name: str | None = None
+
+
+def write_visuals(
+    inputs: VisualInputs,
+    *,
+    html: Path | None = None,
+    manifest: Path | None = None,
+    placement: Path | None = None,
+    top_view: Path | None = None,
+    title_meta: dict[str, Any] | None = None,
+) -> list[Path]:
+    """Write whichever of the HTML report, manifest, placement guide and top-view PNG is asked.
+
+    Raises
+    ------
+    PbsMissingExtraError
+        If matplotlib (extra ``report``) is needed and missing.
+    OSError
+        When a file cannot be written.
+    """
+    from pytest_pbs.report.html import write_html_report
+    from pytest_pbs.report.manifest import write_manifest, write_placement_guide
+
+    report = inputs.report
+    written: list[Path] = []
+    if top_view is not None and inputs.top_view is not None:
+        from pytest_pbs.report import heatmaps
+
+        heatmaps.matplotlib_module()
+        import matplotlib.image
+
+        top_view.parent.mkdir(parents=True, exist_ok=True)
+        matplotlib.image.imsave(top_view, inputs.top_view.image)
+        written.append(top_view)
+    if html is not None:
+        meta = {"policy": report.get("policy"), "scene": report.get("scene")}
+        meta.update(title_meta or {})
+        written.append(
+            write_html_report(
+                report,
+                html,
+                rollouts=inputs.records,
+                scene=inputs.top_view,
+                title_meta=meta,
+                log_name=inputs.log_name,
+            )
+        )
+    if inputs.manifest is not None and manifest is not None:
+        written.append(write_manifest(inputs.manifest, manifest))
+    if inputs.manifest is not None and placement is not None:
+        written.append(write_placement_guide(inputs.manifest, inputs.top_view, placement))
+    return written
+
+
+def read_top_view(report: dict[str, Any], report_path: Path) -> TopView | None:
+    """The top view :func:`emit` stored beside ``report_path`` (None when there is none)."""
+    entry = report.get("top_view")
+    if not isinstance(entry, dict) or not entry.get("file"):
+        return None
+    path = report_path.parent / str(entry["file"])
+    if not path.is_file():
+        return None
+    from pytest_pbs.report import heatmaps
+
+    heatmaps.matplotlib_module()
+    import matplotlib.image
+    import numpy as np
+
+    image = matplotlib.image.imread(path)
+    if image.dtype != np.uint8:
+        image = np.clip(np.round(image * 255), 0, 255).astype(np.uint8)
+    x0, x1, y0, y1 = (float(v) for v in entry["extent"])
+    return TopView(image[..., :3], (x0, x1, y0, y1))
+
+
+def _visual(
+    result: Evaluation, report: dict[str, Any], report_dir: Path, stem: str, log_path: Path
+) -> list[Path]:
+    view_path = report_dir / f"{stem}.topview.png"
+    if result.top_view is not None:
+        report["top_view"] = {"file": view_path.name, "extent": list(result.top_view.extent)}
+    inputs = VisualInputs(
+        report, list(result.records), result.top_view, result.manifest, log_path.name
+    )
+    return write_visuals(
+        inputs,
+        html=report_dir / f"{stem}.html",
+        manifest=report_dir / f"{stem}.manifest.json",
+        placement=report_dir / f"{stem}.placement.png",
+        top_view=view_path,
+    )

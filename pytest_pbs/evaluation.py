@@ -1,0 +1,387 @@
+"""Evaluate one pbs test: cell payloads in, a typed result out (statistics, gate, verdict, report).
+
+Pure: no file is read or written and no simulator is touched. The session gathers the payloads
+(and, for a multi-stage strategy's last stage, the rollouts of the earlier stages); :mod:`emit
+<pytest_pbs.report.emit>` writes what :func:`evaluate` returns.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from pytest_pbs.cell import CellPayload
+from pytest_pbs.core.analysis import Analysis, analyze
+from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.core.regression import (
+    BaselineGate,
+    FailExpression,
+    RunSummary,
+    gate_against_baseline,
+)
+from pytest_pbs.core.search import get_strategy
+from pytest_pbs.core.seeding import Position
+from pytest_pbs.core.topview import TopView
+from pytest_pbs.core.verdict import Thresholds, Verdict, check_fr, check_region_llr, check_scan
+from pytest_pbs.core.workspace import Grid
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.options import PbsSettings
+from pytest_pbs.report.json_report import report_dict
+from pytest_pbs.report.manifest import build_manifest
+
+__all__ = ["Baseline", "CellPayloads", "Evaluation", "evaluate", "stage_of"]
+
+Cell = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A report to gate against and where it came from (named in messages)."""
+
+    report: Mapping[str, Any]
+    source: str
+
+
+@dataclass(frozen=True)
+class CellPayloads:
+    """Everything the workers sent for one pbs test.
+
+    Attributes
+    ----------
+    key : str
+        Test id without the cell parameter.
+    cells : mapping
+        ``(row, col) -> CellPayload`` of the distractor arm.
+    control : mapping
+        The same for the control arm (distractor removed), possibly empty.
+    """
+
+    key: str
+    cells: Mapping[Cell, CellPayload]
+    control: Mapping[Cell, CellPayload] = field(default_factory=dict)
+
+    @property
+    def settings(self) -> PbsSettings:
+        """The test's settings (every cell carries the same)."""
+        return PbsSettings.from_json(self.cells[min(self.cells)]["settings"])
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """The outcome of one pbs test after all its cells ran (nothing written yet).
+
+    Attributes
+    ----------
+    key : str
+        Test id without the cell parameter.
+    settings : PbsSettings
+        Its resolved settings.
+    analysis : Analysis
+        The statistics.
+    verdict : Verdict
+        The gate's verdict (it also fails when cells are missing or nothing was recorded).
+    missing_cells : tuple of (row, col)
+        Cells whose item did not report (not run, setup error, interrupted).
+    report : dict
+        The report JSON (method contract plus verdict, gate and control arm).
+    records : tuple of RolloutRecord
+        Every rollout analysed, in canonical order (the rollout log's body).
+    stage_records : tuple of RolloutRecord
+        This run's rollouts only (what a multi-stage strategy keeps for its next stage).
+    gate : BaselineGate or None
+        The comparison with a baseline or stored run, when one was given.
+    control : dict or None
+        Summary of the control arm (distractor removed), when it ran.
+    manifest : dict or None
+        The demo-collection manifest (None for an unfinished multi-stage search).
+    top_view : TopView or None
+        The scene's top view the worker shipped, for the HTML report and placement guide.
+    stage : int
+        The stage this run was of a multi-stage strategy (0 for ``uniform``).
+    stage_note : str or None
+        Set while a multi-stage strategy has stages left (the run is not gated then).
+    usage_errors : tuple of str
+        Usage errors found while evaluating (e.g. a baseline from another grid).
+    analysis_s : float
+        Seconds the statistics took.
+    """
+
+    key: str
+    settings: PbsSettings
+    analysis: Analysis
+    verdict: Verdict
+    missing_cells: tuple[Cell, ...]
+    report: dict[str, Any]
+    records: tuple[RolloutRecord, ...]
+    stage_records: tuple[RolloutRecord, ...] = ()
+    gate: BaselineGate | None = None
+    control: dict[str, Any] | None = None
+    manifest: dict[str, Any] | None = None
+    top_view: TopView | None = None
+    stage: int = 0
+    stage_note: str | None = None
+    usage_errors: tuple[str, ...] = ()
+    analysis_s: float = 0.0
+
+    @property
+    def finished(self) -> bool:
+        """False while a multi-stage strategy has stages left."""
+        return self.stage_note is None
+
+
+def stage_of(payloads: CellPayloads) -> tuple[int, int]:
+    """``(stage, n_stages)`` of the run the payloads came from (``(0, 1)`` for ``uniform``)."""
+    settings = payloads.settings
+    n_stages = get_strategy(settings.strategy).n_stages if settings.strategy != "uniform" else 1
+    stage = max(int(p.get("stage", 0)) for p in payloads.cells.values())
+    return stage, n_stages
+
+
+def _canonical(records: list[RolloutRecord]) -> list[RolloutRecord]:
+    # the permutation test must not depend on worker count or test order
+    return sorted(
+        records,
+        key=lambda r: (
+            r.extra.get("stage", 0),
+            r.cell or (-1, -1),
+            r.k if r.k is not None else -1,
+            r.x,
+            r.y,
+        ),
+    )
+
+
+def _records(payloads: CellPayloads) -> tuple[list[RolloutRecord], list[Cell]]:
+    records: list[RolloutRecord] = []
+    infeasible: list[Cell] = []
+    for cell in sorted(payloads.cells):
+        payload = payloads.cells[cell]
+        if not payload.get("feasible", True):
+            infeasible.append(cell)
+        records.extend(
+            RolloutRecord.from_json(obj, f"{payloads.key} cell r{cell[0]}c{cell[1]}")
+            for obj in payload["records"]
+        )
+    return records, infeasible
+
+
+def _scene_meta(cells: Mapping[Cell, CellPayload]) -> dict[str, Any]:
+    """``scene`` / ``policy`` / ``instruction`` labels that the test attached to its cells."""
+    meta: dict[str, Any] = {}
+    for payload in cells.values():
+        for name in ("scene", "policy", "instruction"):
+            value = payload.get("labels", {}).get(name)
+            if value is not None and name not in meta:
+                meta[name] = value
+    return meta
+
+
+def _top_view(cells: Mapping[Cell, CellPayload]) -> TopView | None:
+    for cell in sorted(cells):
+        encoded = cells[cell].get("top_view")
+        if encoded:
+            return TopView.from_json(encoded)
+    return None
+
+
+def _demo_draws(cells: Mapping[Cell, CellPayload]) -> dict[Cell, list[Position | None]] | None:
+    draws: dict[Cell, list[Position | None]] = {}
+    for cell, payload in cells.items():
+        shipped = payload.get("demo_draws")
+        if shipped is None:
+            return None  # a payload from a worker that did not draw: let the manifest sample
+        draws[cell] = [
+            None if d is None else Position(float(d[0]), float(d[1]), int(d[2]), k, *cell)
+            for k, d in enumerate(shipped)
+        ]
+    return draws
+
+
+def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str, Any] | None:
+    """Failure rates of the control arm (distractor removed), overall and per cell."""
+    if not control:
+        return None
+    n = [[0] * grid.n for _ in range(grid.n)]
+    failures = [[0] * grid.n for _ in range(grid.n)]
+    errors = 0
+    for (row, col), payload in control.items():
+        for obj in payload["records"]:
+            if obj.get("error") is not None:
+                errors += 1
+                continue
+            n[row][col] += 1
+            failures[row][col] += int(bool(obj["failed"]))
+    total_n = sum(map(sum, n))
+    total_f = sum(map(sum, failures))
+    return {
+        "n_rollouts": total_n,
+        "failures": total_f,
+        "n_errors": errors,
+        "fr": total_f / total_n if total_n else None,
+        "cells_n": n,
+        "cells_failures": failures,
+    }
+
+
+def _gate_json(gate: BaselineGate, source: str) -> dict[str, Any]:
+    """The report's ``baseline`` section: each region marked new / known / rise / gone."""
+    return {
+        "source": source,
+        "passed": gate.passed,
+        "regions": [
+            {
+                "cells": [list(c) for c in r.cells],
+                "bounds": list(r.bounds),
+                "status": r.status,
+                "p_value": r.p_value,
+            }
+            for r in gate.regions
+        ],
+    }
+
+
+def evaluate(
+    payloads: CellPayloads,
+    *,
+    baseline: Baseline | None = None,
+    compare_fail: Sequence[FailExpression] = (),
+    earlier_stages: Sequence[RolloutRecord] = (),
+    n_demos: int = 40,
+    command: str | None = None,
+) -> Evaluation:
+    """Analyse one pbs test, gate it and build its report and manifest (no I/O).
+
+    Parameters
+    ----------
+    payloads
+        The cells' payloads.
+    baseline
+        Report to gate against (``--pbs-baseline`` / ``--pbs-compare``), if any.
+    compare_fail
+        Thresholds on the change against the baseline.
+    earlier_stages
+        Rollouts of the earlier stages of a multi-stage strategy (its last stage only).
+    n_demos
+        Demonstrations the manifest asks for.
+    command
+        The invocation, recorded as the report's ``reproduce``.
+
+    Returns
+    -------
+    Evaluation
+        Never raises for a bad baseline: that becomes a usage error in the result.
+    """
+    key = payloads.key
+    settings = payloads.settings
+    grid = Grid(settings.workspace, settings.grid)
+    own, infeasible = _records(payloads)
+    stage, n_stages = stage_of(payloads)
+    stage_note: str | None = None
+    if stage < n_stages - 1:
+        stage_note = (
+            f"stage {stage + 1} of {n_stages} of strategy {settings.strategy!r} done "
+            f"({len(own)} rollouts kept); run the same command again for stage {stage + 2}"
+        )
+        records = _canonical(list(own))
+    else:
+        records = _canonical(list(earlier_stages) + own)
+    started = time.perf_counter()
+    analysis = analyze(
+        records,
+        grid,
+        select=settings.select,
+        max_window=settings.max_window,
+        alpha=settings.alpha,
+        permutations=settings.permutations,
+        seed=settings.seed,
+        infeasible_cells=infeasible,
+    )
+    analysis_s = time.perf_counter() - started
+    missing = tuple(cell for cell in grid.cells() if cell not in payloads.cells)
+    meta: dict[str, Any] = {
+        "test": key,
+        "settings": settings.to_json(),
+        "missing_cells": [list(c) for c in missing],
+        "reproduce": command,
+    }
+    meta.update(_scene_meta(payloads.cells))
+    control = control_summary(payloads.control, grid)
+    if control is not None:
+        meta["control"] = control
+    current = report_dict(analysis, meta=meta)
+
+    thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
+    reasons = [
+        m
+        for m in (
+            check_fr(analysis, thresholds.max_fr),
+            check_region_llr(analysis, thresholds.max_llr),
+        )
+        if m
+    ]
+    usage_errors: list[str] = []
+    gate: BaselineGate | None = None
+    if baseline is None:
+        scan_reason = check_scan(analysis, thresholds.alpha)
+        reasons = ([scan_reason] if scan_reason else []) + reasons
+    else:
+        try:
+            gate = gate_against_baseline(
+                RunSummary.from_report(current, "this run"),
+                RunSummary.from_report(dict(baseline.report), baseline.source),
+                settings.alpha,
+            )
+        except PbsInputError as exc:
+            usage_errors.append(f"pytest-pbs: {exc}")
+            reasons.append(str(exc))
+        else:
+            reasons.extend(gate.reasons)
+            reasons.extend(
+                m for e in compare_fail if (m := e.fails(dict(baseline.report), current))
+            )
+            current["baseline"] = _gate_json(gate, baseline.source)
+    if missing:
+        reasons.append(
+            f"{len(missing)} of {grid.n_cells} cells did not report (not run, setup error or "
+            "interrupted): the statistics cover only the cells that ran"
+        )
+    if not records:
+        reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+    if stage_note is not None:
+        reasons = []  # an unfinished search is not gated
+        current["stage_note"] = stage_note
+    verdict = Verdict(not reasons, tuple(reasons))
+    current["verdict"] = {"passed": verdict.passed, "reasons": list(verdict.reasons)}
+
+    manifest: dict[str, Any] | None = None
+    if stage_note is None:
+        manifest = build_manifest(
+            current,
+            scene_name=current.get("scene"),
+            instruction=current.get("instruction"),
+            policy=current.get("policy"),
+            feasible=settings.feasible,
+            n_demos=n_demos,
+            seed=settings.seed,
+            draws=_demo_draws(payloads.cells),
+        )
+    return Evaluation(
+        key=key,
+        settings=settings,
+        analysis=analysis,
+        verdict=verdict,
+        missing_cells=missing,
+        report=current,
+        records=tuple(records),
+        stage_records=tuple(_canonical(list(own))),
+        gate=gate,
+        control=control,
+        manifest=manifest,
+        top_view=_top_view(payloads.cells),
+        stage=stage,
+        stage_note=stage_note,
+        usage_errors=tuple(usage_errors),
+        analysis_s=analysis_s,
+    )
