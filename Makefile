@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml requirements/runtime.txt requirements/dev.txt requireme
 
 # The whole suite, simulator, slow, browser and LIBERO tests included (CI runs this).
 test: setup setup-libero
+	$(VENV)/bin/lint-imports
 	$(PY) -m pytest -n 2 -q
 	$(MAKE) test-libero
 
@@ -41,6 +42,7 @@ mitigate: setup
 	$(PY) scripts/mitigate.py $(MITIGATE_ARGS)
 
 lint: setup
+	$(VENV)/bin/lint-imports
 	$(VENV)/bin/ruff check pytest_pbs tests benchmarks examples
 	$(VENV)/bin/ruff format --check pytest_pbs
 	$(VENV)/bin/mypy

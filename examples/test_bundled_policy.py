@@ -14,6 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 
+from pytest_pbs import PbsCell
 from pytest_pbs.rollout import run_rollout
 from pytest_pbs.sim import load_scene
 
@@ -36,7 +37,7 @@ WORKSPACE = _feasibility_scene().workspace
     workspace=(WORKSPACE.xmin, WORKSPACE.xmax, WORKSPACE.ymin, WORKSPACE.ymax),
     feasible=tabletop_feasible,
 )
-def test_policy_has_no_blind_spot(pbs_cell: Any, scene: Any, policy: Any) -> None:
+def test_policy_has_no_blind_spot(pbs_cell: PbsCell, scene: Any, policy: Any) -> None:
     """Run one rollout per seeded distractor position of this cell and record the outcome."""
     pbs_cell.label(scene=scene, policy=policy.path)
     for position in pbs_cell.positions:

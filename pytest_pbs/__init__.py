@@ -1,3 +1,50 @@
-"""pytest-pbs: find and fix positional blind spots of robot manipulation policies."""
+"""pytest-pbs: find and fix positional blind spots of robot manipulation policies.
+
+The public API. What a pbs test touches is imported eagerly (it is light); the simulator and
+policy entry points resolve on first use, so ``import pytest_pbs`` never loads mujoco or torch.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from pytest_pbs.cell import PbsCell
+from pytest_pbs.core.seeding import Position
+from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
+from pytest_pbs.options import PbsSettings
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.rollout import RolloutResult, run_rollout
+    from pytest_pbs.sim import load_scene
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "PbsCell",
+    "PbsInputError",
+    "PbsMissingExtraError",
+    "PbsSettings",
+    "Position",
+    "RolloutResult",
+    "__version__",
+    "load_policy",
+    "load_scene",
+    "run_rollout",
+]
+
+_LAZY = {
+    "RolloutResult": "pytest_pbs.rollout",
+    "run_rollout": "pytest_pbs.rollout",
+    "load_scene": "pytest_pbs.sim",
+    "load_policy": "pytest_pbs.policies.lerobot_policy",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'pytest_pbs' has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(module), name)

@@ -20,6 +20,7 @@ pytest.importorskip(
 
 from libero_example import settings  # type: ignore[import-not-found]
 
+from pytest_pbs import PbsCell
 from pytest_pbs.rollout import run_rollout
 from pytest_pbs.sim import load_scene
 
@@ -42,7 +43,7 @@ WORKSPACE = _feasibility_scene().workspace
     workspace=(WORKSPACE.xmin, WORKSPACE.xmax, WORKSPACE.ymin, WORKSPACE.ymax),
     feasible=libero_feasible,
 )
-def test_libero_policy_has_no_blind_spot(pbs_cell: Any, scene: Any, policy: Any) -> None:
+def test_libero_policy_has_no_blind_spot(pbs_cell: PbsCell, scene: Any, policy: Any) -> None:
     """One rollout per seeded distractor position of this cell; the task's own success check."""
     for position in pbs_cell.positions:
         result = run_rollout(scene, policy, position)
