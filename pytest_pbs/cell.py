@@ -12,6 +12,7 @@ from pytest_pbs.core.seeding import Position, cell_positions
 from pytest_pbs.core.topview import TopView, TopViewJson
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
+from pytest_pbs.journal import CellJournal
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
 
@@ -105,6 +106,10 @@ class PbsCell:
         self._positions: list[Position] | None = positions
         self._feasible_cell = feasible_cell
         self._records: list[RolloutRecord] = []
+        # the rollout journal (--pbs-report / xdist) and what --pbs-resume reuses from it
+        self._journal: CellJournal | None = None
+        self._planned = False
+        self._reused: dict[int, RolloutRecord] = {}
 
     def __repr__(self) -> str:
         return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
@@ -114,9 +119,11 @@ class PbsCell:
         """World bounds ``(xmin, xmax, ymin, ymax)`` of the cell."""
         return self.grid.cell_bounds(self.row, self.col)
 
-    @property
-    def positions(self) -> list[Position]:
-        """The cell's K seeded distractor positions (empty if no feasible point exists)."""
+    def attach_journal(self, journal: CellJournal | None) -> None:
+        """Journal this cell's plan and rollouts as they finish (the plugin calls it)."""
+        self._journal = journal
+
+    def _drawn(self) -> list[Position]:
         if self._positions is None:
             self._positions = cell_positions(
                 self.grid,
@@ -126,14 +133,28 @@ class PbsCell:
                 self.settings.seed,
                 self.settings.feasible,
             )
-        return list(self._positions)
+        if self._journal is not None and not self._planned:
+            self._planned = True
+            self._journal.check_scene(self.labels.get("scene"))
+            self._journal.plan(self.row, self.col, self._positions)
+            self._reused = self._journal.reusable(self.row, self.col, self._positions)
+        return self._positions
+
+    @property
+    def positions(self) -> list[Position]:
+        """The cell's K seeded distractor positions (empty if no feasible point exists).
+
+        With ``--pbs-resume``, only the positions whose rollout is not journaled yet: the
+        journaled ones are merged into the cell's records.
+        """
+        return [p for p in self._drawn() if p.k not in self._reused]
 
     @property
     def feasible(self) -> bool:
         """False when the scene admits no distractor placement in the cell."""
         if self.settings.strategy != "uniform":
             return self._feasible_cell
-        return bool(self.positions)
+        return bool(self._drawn())
 
     @property
     def distractor_present(self) -> bool:
@@ -158,8 +179,13 @@ class PbsCell:
 
     @property
     def records(self) -> list[RolloutRecord]:
-        """Outcomes recorded so far."""
-        return list(self._records)
+        """Outcomes recorded so far (with ``--pbs-resume``, the reused journaled ones first)."""
+        return self._merged()
+
+    def _merged(self) -> list[RolloutRecord]:
+        fresh = {r.k for r in self._records}
+        reused = [r for k, r in sorted(self._reused.items()) if k not in fresh]
+        return reused + self._records
 
     def record(self, position: Position | Any, failed: bool, **extra: Any) -> RolloutRecord:
         """Record the outcome of the rollout run from ``position``.
@@ -211,6 +237,10 @@ class PbsCell:
             extra={**extra, "stage": self.stage} if self.stage else extra,
         )
         self._records.append(record)
+        if self._journal is not None:
+            scene = self.labels.get("scene")
+            self._journal.check_scene(scene)
+            self._journal.append(record, scene)
         return record
 
     def payload(self, *, with_top_view: bool = False, n_demos: int = DEFAULT_DEMOS) -> CellPayload:
@@ -250,7 +280,7 @@ class PbsCell:
             "labels": dict(self.labels),
             # a test that never drew its positions says nothing about feasibility
             "feasible": self.feasible if self._positions is not None else True,
-            "records": [r.to_json() for r in self._records],
+            "records": [r.to_json() for r in self._merged()],
             "top_view": top_view,
             "demo_draws": draws,
         }

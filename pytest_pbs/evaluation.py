@@ -24,7 +24,14 @@ from pytest_pbs.core.regression import (
 from pytest_pbs.core.search import get_strategy
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.core.topview import TopView
-from pytest_pbs.core.verdict import Thresholds, Verdict, check_fr, check_region_llr, check_scan
+from pytest_pbs.core.verdict import (
+    Thresholds,
+    Verdict,
+    check_error_rate,
+    check_fr,
+    check_region_llr,
+    check_scan,
+)
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
@@ -242,6 +249,16 @@ def _gate_json(gate: BaselineGate, source: str) -> dict[str, Any]:
     }
 
 
+def _error_rate_reason(
+    analysis: Analysis, control: Mapping[str, Any] | None, max_error_rate: float | None
+) -> str | None:
+    n_errors, n_rollouts = analysis.n_errors, analysis.n_rollouts
+    if control is not None:
+        n_errors += int(control["n_errors"])
+        n_rollouts += int(control["n_rollouts"])
+    return check_error_rate(n_errors, n_rollouts, max_error_rate)
+
+
 def evaluate(
     payloads: CellPayloads,
     *,
@@ -250,6 +267,7 @@ def evaluate(
     earlier_stages: Sequence[RolloutRecord] = (),
     n_demos: int = 40,
     command: str | None = None,
+    max_error_rate: float | None = None,
 ) -> Evaluation:
     """Analyse one pbs test, gate it and build its report and manifest (no I/O).
 
@@ -267,6 +285,9 @@ def evaluate(
         Demonstrations the manifest asks for.
     command
         The invocation, recorded as the report's ``reproduce``.
+    max_error_rate
+        Fail when more than this share of the rollouts (both arms) errored
+        (``--pbs-max-error-rate``; None: not checked).
 
     Returns
     -------
@@ -349,6 +370,9 @@ def evaluate(
         )
     if not records:
         reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+    error_reason = _error_rate_reason(analysis, control, max_error_rate)
+    if error_reason:
+        reasons.insert(0, error_reason)
     if stage_note is not None:
         reasons = []  # an unfinished search is not gated
         current["stage_note"] = stage_note

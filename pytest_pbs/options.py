@@ -311,7 +311,45 @@ SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
         "False there) and report both arms side by side",
         kind="flag",
     ),
+    SessionOptionSpec(
+        "resume",
+        "reuse every rollout journaled in the --pbs-report directory by an interrupted run with "
+        "the same settings, and run only the missing ones",
+        kind="flag",
+    ),
+    SessionOptionSpec(
+        "rollout_timeout",
+        "a rollout run with run_rollout that takes longer than S seconds becomes an error "
+        "outcome (SIGALRM in the worker's main thread; see pytest_pbs.deadline for the limits)",
+        metavar="S",
+        ini=True,
+    ),
+    SessionOptionSpec(
+        "max_error_rate",
+        "fail the session when more than this share of a test's rollouts ended in an error "
+        "(default 0.1), whatever the blind-spot verdict",
+        default=None,
+        metavar="RATE",
+        ini=True,
+    ),
+    SessionOptionSpec(
+        "allow_pickle",
+        "let load_policy load pickle-based weight files (.bin, .pt, .pth, .ckpt): only for "
+        "checkpoints you trust, since unpickling runs code",
+        kind="flag",
+    ),
 )
+
+#: Default of --pbs-max-error-rate: more errored rollouts than this share fail the session.
+DEFAULT_MAX_ERROR_RATE = 0.1
+
+
+def parse_session_float(value: object, where: str, name: str, *, rate: bool) -> float:
+    """Validate a session-wide number: a rate in [0, 1], or a positive number of seconds."""
+    number = _bounded_rate(value, where, name) if rate else _float(value, where, name)
+    if not rate and number <= 0:
+        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be > 0 seconds")
+    return number
 
 
 def register_options(addoption: Callable[..., Any], addini: Callable[..., Any]) -> None:

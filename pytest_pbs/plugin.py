@@ -17,6 +17,7 @@ import pytest
 from pytest_pbs.cell import PbsCell
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.errors import PbsInputError
+from pytest_pbs.journal import JournalContext, JournalError, JournalMismatch
 from pytest_pbs.options import (
     MARKER_HELP,
     OPTIONS,
@@ -35,6 +36,10 @@ CELL_KEY = pytest.StashKey[PbsCell]()
 PLANS_KEY = pytest.StashKey[dict[str, Any]]()
 #: Test keys whose scene top view this process has already sent to the controller.
 TOP_VIEWS_SENT_KEY = pytest.StashKey[set[str]]()
+#: This process's rollout journal (None: not journaling).
+JOURNAL_KEY = pytest.StashKey[JournalContext | None]()
+#: A session temporary journal folder the controller made (removed at the end).
+JOURNAL_TEMP_KEY = pytest.StashKey[Path | None]()
 
 _CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
@@ -79,6 +84,10 @@ def pytest_configure(config: pytest.Config) -> None:
     config.stash[SETTINGS_KEY] = {}
     config.stash[SESSION_KEY] = PbsSession(run_seed=int(values["seed"]), n_demos=n_demos)
     config.stash[TOP_VIEWS_SENT_KEY] = set()
+    try:
+        _configure_reliability(config)
+    except PbsInputError as exc:
+        raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
     if config.pluginmanager.hasplugin("xdist"):
@@ -93,6 +102,10 @@ class _XdistHooks:
         session = node.config.stash[SESSION_KEY]
         node.workerinput["pbs_seed"] = session.run_seed
         node.workerinput["pbs_demos"] = session.n_demos
+        journal = node.config.stash.get(JOURNAL_KEY, None)
+        node.workerinput["pbs_journal"] = (
+            None if journal is None else [str(journal.root), journal.run]
+        )
 
 
 def pytest_report_header(config: pytest.Config) -> str:
@@ -117,6 +130,7 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         return
     name = metafunc.definition.nodeid
     config = metafunc.config
+    journal = config.stash.get(JOURNAL_KEY, None)
     try:
         if "pbs_cell" not in metafunc.fixturenames:
             raise PbsInputError(f"{name} is marked pbs but does not use the pbs_cell fixture")
@@ -131,6 +145,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
                     f"strategy {settings.strategy!r} of {name} runs in stages, one per pytest "
                     "run; give --pbs-report=DIR so the stages' rollouts are kept between runs"
                 )
+        if journal is not None and journal.resume:
+            _check_journal_headers(journal, name, settings)
     except PbsInputError as exc:
         raise pytest.Collector.CollectError(f"{_ERROR_PREFIX} {exc}") from None
     config.stash[SETTINGS_KEY][name] = settings
@@ -175,6 +191,9 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
             positions=plan.positions.get((row, col), []),
             feasible_cell=bool(plan.feasible[row, col]),
         )
+    journal = request.config.stash.get(JOURNAL_KEY, None)
+    if journal is not None:
+        cell.attach_journal(journal.cell(key, settings.to_json(), arm, cell.stage))
     item.stash[CELL_KEY] = cell
     return cell
 
@@ -198,6 +217,10 @@ def _stage_plan(config: pytest.Config, key: str, settings: PbsSettings) -> Any:
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Any:
     report = yield
+    excinfo = call.excinfo if report.when == "call" else None
+    if excinfo is not None and excinfo.errisinstance((JournalMismatch, JournalError)):
+        # the controller makes these a usage error of the session (exit code 4)
+        report.pbs_usage_error = f"{_ERROR_PREFIX} {excinfo.value}"
     cell = item.stash.get(CELL_KEY, None)
     if cell is not None and report.when == "call":
         # A plain attribute survives xdist's report serialisation.
@@ -267,6 +290,9 @@ class _Controller:
 
     @pytest.hookimpl
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
+        error = getattr(report, "pbs_usage_error", None)
+        if error and error not in self.state.usage_errors:
+            self.state.usage_errors.append(error)
         payload = getattr(report, "pbs_cell", None)
         if payload is None or report.when != "call":
             return
@@ -279,6 +305,17 @@ class _Controller:
             if self.config.pluginmanager.hasplugin("dsession"):
                 reporter.write("\n")
             reporter.write_line(self.progress.line())
+
+    @pytest.hookimpl(optionalhook=True)
+    def pytest_handlecrashitem(self, crashitem: str, report: Any, sched: Any) -> None:
+        """xdist lost a worker while it ran ``crashitem``: that cell's unfinished rollouts
+        become "worker crashed" error outcomes, its finished ones come from the journal."""
+        payload, warning = _crash_payload(self.config, self.state, crashitem, report)
+        if warning:
+            self.state.warnings.append(warning)
+        if payload is not None:
+            self.state.add(payload)
+            self.progress.add(payload["records"])
 
     @pytest.hookimpl
     def pytest_collection_finish(self, session: pytest.Session) -> None:
@@ -386,3 +423,163 @@ class _Controller:
             terminalreporter.write_line(
                 f"pytest-pbs: {len(state.results)} pbs test(s) passed the gate", green=True
             )
+
+
+# ---------------------------------------------------------------- journal, resume, crashes
+def _configure_reliability(config: pytest.Config) -> None:
+    """The journal of this process, ``--pbs-rollout-timeout``, ``--pbs-max-error-rate`` and
+    ``--pbs-allow-pickle`` (see :mod:`pytest_pbs.journal` and :mod:`pytest_pbs.deadline`)."""
+    import os
+    import uuid
+
+    from pytest_pbs.deadline import set_default_timeout
+    from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE, parse_session_float
+    from pytest_pbs.policies.weights import ALLOW_PICKLE_ENV
+
+    def raw(name: str) -> tuple[Any, str]:
+        value = config.getoption(f"pbs_{name}")
+        flag = "--pbs-" + name.replace("_", "-")
+        if value is not None:
+            return value, f"command-line option {flag}"
+        return config.getini(f"pbs_{name}"), f"ini option pbs_{name}"
+
+    timeout, where = raw("rollout_timeout")
+    set_default_timeout(
+        None
+        if timeout in (None, "")
+        else parse_session_float(timeout, where, "rollout_timeout", rate=False)
+    )
+    rate, where = raw("max_error_rate")
+    config.stash[SESSION_KEY].max_error_rate = (
+        DEFAULT_MAX_ERROR_RATE
+        if rate in (None, "")
+        else parse_session_float(rate, where, "max_error_rate", rate=True)
+    )
+    if config.getoption("pbs_allow_pickle"):
+        os.environ[ALLOW_PICKLE_ENV] = "1"
+    resume = bool(config.getoption("pbs_resume"))
+    config.stash[JOURNAL_TEMP_KEY] = None
+    context: JournalContext | None = None
+    if _is_worker(config):
+        shipped = config.workerinput.get("pbs_journal")  # type: ignore[attr-defined]
+        if shipped is not None:
+            worker = str(config.workerinput["workerid"])  # type: ignore[attr-defined]
+            context = JournalContext(Path(shipped[0]), str(shipped[1]), worker, resume)
+    else:
+        report_dir = _report_dir(config)
+        if resume and report_dir is None:
+            raise PbsInputError(
+                "--pbs-resume needs --pbs-report=DIR: the journal of the interrupted run lives "
+                "in that directory"
+            )
+        run = uuid.uuid4().hex
+        if report_dir is not None:
+            _check_writable(report_dir)
+            context = JournalContext(report_dir, run, "main", resume)
+        elif getattr(config.option, "dist", "no") != "no":
+            # under xdist a crashed worker's finished rollouts are read back from a journal
+            import tempfile
+
+            temp = Path(tempfile.mkdtemp(prefix="pytest-pbs-journal-"))
+            config.stash[JOURNAL_TEMP_KEY] = temp
+            context = JournalContext(temp, run, "main", False)
+    config.stash[JOURNAL_KEY] = context
+
+
+def _check_writable(report_dir: Path) -> None:
+    """Refuse an unwritable ``--pbs-report`` directory before any rollout runs."""
+    import tempfile
+
+    try:
+        report_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=report_dir, prefix=".pbs-write-check-"):
+            pass
+    except OSError as exc:
+        raise PbsInputError(
+            f"report directory {str(report_dir)!r} from --pbs-report is not writable "
+            f"({type(exc).__name__}: {exc.strerror or exc}); give a directory you can write to"
+        ) from None
+
+
+def _check_journal_headers(journal: JournalContext, name: str, settings: PbsSettings) -> None:
+    from pytest_pbs.journal import check_settings, journal_headers
+
+    for path, header in journal_headers(journal.root, name):
+        if header.get("run") != journal.run:
+            check_settings(path, header, settings.to_json())
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    journal = config.stash.get(JOURNAL_KEY, None)
+    if journal is not None:
+        journal.close()
+    temp = config.stash.get(JOURNAL_TEMP_KEY, None)
+    if temp is not None:
+        import shutil
+
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+_CELL_PARAM = re.compile(r"(?:^|-)r(\d+)c(\d+)(_control)?(?=-|$)")
+
+
+def _exit_reason(node: Any) -> str:
+    """ "worker gw1 crashed (signal SIGSEGV)": the worker process's fate, as far as known."""
+    import signal
+
+    name = getattr(getattr(node, "gateway", None), "id", "?")
+    popen = getattr(getattr(getattr(node, "gateway", None), "_io", None), "popen", None)
+    code: int | None = None
+    if popen is not None:
+        try:
+            code = popen.wait(timeout=5)
+        except Exception:
+            code = None
+    if code is None:
+        return f"worker {name} crashed (exit status unknown)"
+    if code < 0:
+        try:
+            return f"worker {name} crashed (signal {signal.Signals(-code).name})"
+        except ValueError:
+            return f"worker {name} crashed (signal {-code})"
+    return f"worker {name} crashed (exit code {code})"
+
+
+def _crash_payload(
+    config: pytest.Config, state: PbsSession, nodeid: str, report: Any
+) -> tuple[Any, str | None]:
+    """The payload of a crashed cell item (or None) and a warning when it cannot be built."""
+    from pytest_pbs.journal import crash_payload, journal_dir, read_journal
+
+    definition, _, params = nodeid.partition("[")
+    params = params.removesuffix("]")
+    found = _CELL_PARAM.search(params)
+    journal = config.stash.get(JOURNAL_KEY, None)
+    if found is None or journal is None:
+        return None, None
+    rest = _CELL_PARAM.sub("", params).strip("-")
+    key = f"{definition}[{rest}]" if rest else definition
+    row, col = int(found.group(1)), int(found.group(2))
+    arm = "control" if found.group(3) else "distractor"
+    node = getattr(report, "node", None)
+    reason = _exit_reason(node)
+    others = state.payloads.get(key) or state.control_payloads.get(key) or {}
+    known = next(iter(others.values()), None)
+    payload = crash_payload(
+        read_journal(journal_dir(journal.root, key)),
+        key=key,
+        row=row,
+        col=col,
+        arm=arm,
+        run=journal.run,
+        worker=str(getattr(getattr(node, "gateway", None), "id", "")),
+        reason=f"{reason} while running this cell",
+        settings=None if known is None else known["settings"],
+        labels=None if known is None else known["labels"],
+    )
+    if payload is None:
+        return None, (
+            f"pytest-pbs: {reason} in {nodeid} before it journaled anything; that cell is "
+            "reported missing"
+        )
+    return payload, f"pytest-pbs: {reason} in {nodeid}; its unfinished rollouts are errors"

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from pytest_pbs.core.seeding import Position
+from pytest_pbs.deadline import RolloutDeadline, RolloutTimeout
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.policies.base import Policy
 from pytest_pbs.sim.base import STATE_KEY, Scene
@@ -145,7 +146,9 @@ def run_rollout(
     success = False
     error: str | None = None
     start = time.perf_counter()
+    deadline = RolloutDeadline()  # --pbs-rollout-timeout: a hung call raises RolloutTimeout
     try:
+        deadline.start()
         t0 = time.perf_counter()
         observation = scene.reset(xy, resolved_seed)
         t1 = time.perf_counter()
@@ -170,9 +173,13 @@ def run_rollout(
             if done:
                 break
         success = bool(scene.success())
-    except Exception as exc:
+        deadline.cancel()
+    except (Exception, RolloutTimeout) as exc:
+        deadline.cancel()
         error = _describe(exc)
         success = False
+    finally:
+        deadline.cancel()
     wall = time.perf_counter() - start
     render_after = getattr(scene, "render_time_total", None)
     render_time: float | None = None

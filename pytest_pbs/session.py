@@ -17,6 +17,7 @@ from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.core.regression import FailExpression
 from pytest_pbs.emit import emit, report_stem
 from pytest_pbs.evaluation import Baseline, CellPayloads, Evaluation, evaluate, stage_of
+from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE
 from pytest_pbs.stages import completed_stages, stage_log_path
 
 __all__ = ["PbsSession", "PbsTestResult", "report_stem"]
@@ -67,6 +68,8 @@ class PbsSession:
         Problems that did not stop the run (e.g. no matplotlib for the HTML report).
     index : Path or None
         The index page, when several pbs tests wrote HTML reports.
+    max_error_rate : float or None
+        ``--pbs-max-error-rate``: more errored rollouts than this share fail a test.
     results : list of PbsTestResult
         Filled by :meth:`finish`.
     """
@@ -81,6 +84,7 @@ class PbsSession:
     n_demos: int = DEFAULT_DEMOS
     warnings: list[str] = field(default_factory=list)
     index: Path | None = None
+    max_error_rate: float | None = DEFAULT_MAX_ERROR_RATE
 
     def add(self, payload: CellPayload) -> None:
         """Store one cell payload (the last one wins for a cell reported twice)."""
@@ -116,6 +120,7 @@ class PbsSession:
                 earlier_stages=earlier,
                 n_demos=self.n_demos,
                 command=command,
+                max_error_rate=self.max_error_rate,
             )
             self.usage_errors.extend(result.usage_errors)
             files: tuple[Path, ...] = ()

@@ -76,3 +76,28 @@ def evaluate(analysis: Analysis, thresholds: Thresholds) -> Verdict:
         if message is not None
     ]
     return Verdict(passed=not reasons, reasons=tuple(reasons))
+
+
+def check_error_rate(n_errors: int, n_rollouts: int, max_error_rate: float | None) -> str | None:
+    """More than ``max_error_rate`` of the rollouts ended in an error: the set-up is broken.
+
+    Parameters
+    ----------
+    n_errors
+        Error outcomes (policy or simulator exceptions, timeouts, crashed workers).
+    n_rollouts
+        Rollouts with an outcome (errors not included).
+    max_error_rate
+        Largest share of errors ``n_errors / (n_rollouts + n_errors)`` that passes (None: off).
+    """
+    total = n_errors + n_rollouts
+    if max_error_rate is None or total == 0:
+        return None
+    rate = n_errors / total
+    if rate > max_error_rate:
+        return (
+            f"error rate {rate:.4f} ({n_errors} of {total} rollouts ended in an error) > "
+            f"max_error_rate = {max_error_rate:g}: the set-up is broken (see the report's "
+            "errors), so no blind-spot verdict is given"
+        )
+    return None

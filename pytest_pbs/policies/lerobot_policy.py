@@ -300,6 +300,7 @@ def load_policy(
     device: str = "cpu",
     scene: Any = None,
     num_threads: int | None = None,
+    allow_pickle: bool | None = None,
 ) -> Policy:
     """Load a policy for rollouts from a LeRobot checkpoint directory.
 
@@ -317,6 +318,9 @@ def load_policy(
         one observation of this scene.
     num_threads
         If given, ``torch.set_num_threads`` (1 is best with one pytest-xdist worker per core).
+    allow_pickle
+        Load pickle-based weights (``.bin``, ``.pt``, ``.pth``, ``.ckpt``) too; default no
+        (``--pbs-allow-pickle`` sets it for a pytest run): unpickling can run code.
 
     Returns
     -------
@@ -326,14 +330,18 @@ def load_policy(
     Raises
     ------
     PbsInputError
-        If the path is not a LeRobot checkpoint, or its inputs do not match the scene's
-        observations (both sides are named).
+        If the path is not a LeRobot checkpoint, its weights are pickle files only and pickle
+        is not allowed, or its inputs do not match the scene's observations (both sides are
+        named).
     PbsMissingExtraError
         If torch or lerobot is not installed (extra ``lerobot``).
     """
     spec = os.fspath(path_or_spec)
     if spec.startswith("lerobot:"):
         spec = spec[len("lerobot:") :]
+    from pytest_pbs.policies.weights import check_weight_files
+
+    check_weight_files(Path(spec).expanduser(), allow_pickle)
     directory = _checkpoint_dir(spec)
     if num_threads is not None:
         _require_lerobot()
