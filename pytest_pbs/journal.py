@@ -27,6 +27,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,10 +71,13 @@ class JournalError(OSError):
 
 
 def journal_dir(root: Path, key: str) -> Path:
-    """The journal folder of test ``key`` under ``root`` (the report directory)."""
-    from pytest_pbs.emit import report_stem  # emit imports this module's users; import late
-
-    return root / f"{report_stem(key)}{SUFFIX}"
+    """The journal folder of test ``key`` under ``root`` (the report directory): named after
+    the report files' stem (:func:`pytest_pbs.emit.report_stem`, which sits above this room,
+    hence the same rule spelled here; a unit test keeps the two equal)."""
+    path, _, name = key.partition("::")
+    module = Path(path).name.removesuffix(".py")
+    stem = f"{module}__{name.replace('::', '__')}" if name else module
+    return root / (re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("_") + SUFFIX)
 
 
 @dataclass(frozen=True)

@@ -125,7 +125,13 @@ class PbsSession:
             self.usage_errors.extend(result.usage_errors)
             files: tuple[Path, ...] = ()
             if report_dir is not None:
-                emitted = emit(result, report_dir, stem)
+                try:
+                    emitted = emit(result, report_dir, stem)
+                except OSError as exc:
+                    # a full disk or a directory gone read-only: say so, keep the journal
+                    self.usage_errors.append(_write_error(report_dir, stem, exc))
+                    self.results.append(PbsTestResult(result, (), stem))
+                    continue
                 files = emitted.files
                 self.warnings.extend(emitted.warnings)
                 if result.finished and n_stages > 1:
@@ -133,7 +139,10 @@ class PbsSession:
                         stage_log_path(report_dir, stem, done).unlink(missing_ok=True)
             self.results.append(PbsTestResult(result, files, stem))
         if report_dir is not None:
-            self.index = self.write_index(report_dir)
+            try:
+                self.index = self.write_index(report_dir)
+            except OSError as exc:
+                self.usage_errors.append(_write_error(report_dir, "index", exc))
         return self.results
 
     def write_index(self, report_dir: Path) -> Path | None:
@@ -148,3 +157,12 @@ class PbsSession:
         from pytest_pbs.report.html import write_index
 
         return write_index(pages, report_dir / "index.html")
+
+
+def _write_error(report_dir: Path, stem: str, exc: OSError) -> str:
+    return (
+        f"pytest-pbs: could not write the report files {stem}.* into {report_dir} "
+        f"({type(exc).__name__}: {exc.strerror or exc}); the rollout journal written so far is "
+        "intact: free space or make the directory writable, then rerun the same command with "
+        "--pbs-resume (no finished rollout runs again)"
+    )
