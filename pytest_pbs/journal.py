@@ -371,8 +371,11 @@ class JournalContext:
             directory = journal_dir(self.root, key)
             if not self.resume:
                 for path in directory.glob("*.jsonl") if directory.is_dir() else ():
-                    if read_journal_file(path).run != self.run:
-                        path.unlink(missing_ok=True)  # a fresh run starts a fresh journal
+                    # a fresh run starts a fresh journal; a file without a header yet may be
+                    # another worker's of this run, just created: it is left alone
+                    old = read_journal_file(path).run
+                    if old is not None and old != self.run:
+                        path.unlink(missing_ok=True)
             header = {
                 "test": key,
                 "run": self.run,
