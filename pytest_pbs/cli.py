@@ -11,7 +11,9 @@ import argparse
 import importlib
 import pkgutil
 import sys
+import warnings
 from collections.abc import Sequence
+from typing import Any
 
 import pytest_pbs.commands
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
@@ -46,8 +48,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from pytest_pbs.store import PbsStoreWarning
+
+    def show(message: Any, category: Any, *rest: Any, **options: Any) -> None:
+        if issubclass(category, PbsStoreWarning):
+            print(f"pytest-pbs {args.command}: warning: {message}", file=sys.stderr)
+        else:
+            default_show(message, category, *rest, **options)
+
+    default_show = warnings.showwarning
     try:
-        return int(args.run(args))
+        with warnings.catch_warnings():
+            warnings.showwarning = show
+            return int(args.run(args))
     except (PbsInputError, PbsMissingExtraError) as exc:
         print(f"pytest-pbs {args.command}: error: {exc}", file=sys.stderr)
         return 2

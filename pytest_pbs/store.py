@@ -1,23 +1,62 @@
 """The ``.pbs/`` store of earlier runs, keyed by machine and commit (like pytest-benchmark's).
 
 Layout: ``.pbs/<machine>/<NNNN>_<commit>[_<name>].json``, each file one session with every
-pbs test's report: ``{"id", "name", "machine", "commit", "datetime", "tests": {key: report}}``.
+pbs test's report: ``{"id", "name", "machine", "commit", "datetime", "tests": {key: report}}``
+(``schemas/stored-run.schema.json``).
+
+Saving is safe under concurrency: the entry is written completely to a unique temporary file,
+then given its number by exclusive creation (a hard link that fails when the name exists),
+under an advisory lock on the machine folder, so concurrent saves get distinct numbers and
+none overwrites another. Listing skips an unreadable or invalid entry with a warning naming
+the file, so one corrupt entry does not hide the others.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
+import os
 import platform
 import re
 import subprocess
+import tempfile
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.files import read_json_document
 from pytest_pbs.errors import PbsInputError
 
 DEFAULT_STORE = Path(".pbs")
+_ENTRY = "[0-9][0-9][0-9][0-9]_*.json"
+
+
+class PbsStoreWarning(UserWarning):
+    """A stored run was skipped because its file is unreadable or not a valid stored run."""
+
+
+def _warn(message: str) -> None:
+    warnings.warn(message, PbsStoreWarning, stacklevel=3)
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """An advisory exclusive lock on ``folder`` (POSIX ``flock``; none where unavailable)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover
+        # not POSIX: the exclusive creation of entries alone keeps concurrent saves apart
+        yield
+        return
+    with open(folder / ".lock", "a") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 def machine_id() -> str:
@@ -81,13 +120,27 @@ class StoredRun:
 
 
 class RunStore:
-    """Save and look up runs under a store directory (default ``.pbs/``)."""
+    """Save and look up runs under a store directory (default ``.pbs/``).
 
-    def __init__(self, root: Path = DEFAULT_STORE) -> None:
+    Parameters
+    ----------
+    root
+        The store directory.
+    warn
+        Called with a message for every entry skipped as unreadable; default
+        :func:`warnings.warn` with :class:`PbsStoreWarning`.
+    """
+
+    def __init__(self, root: Path = DEFAULT_STORE, warn: Callable[[str], None] = _warn) -> None:
         self.root = Path(root)
+        self.warn = warn
 
     def runs(self, machine: str | None = None) -> list[StoredRun]:
-        """Stored runs, oldest first (of one machine, or of all when ``machine`` is None)."""
+        """Stored runs, oldest first (of one machine, or of all when ``machine`` is None).
+
+        An entry that cannot be read or is not a valid stored run is skipped, and
+        :attr:`warn` is called with a message naming its file.
+        """
         folders = (
             [self.root / machine]
             if machine
@@ -95,41 +148,63 @@ class RunStore:
         )
         found: list[StoredRun] = []
         for folder in folders:
-            for path in sorted(folder.glob("[0-9][0-9][0-9][0-9]_*.json")):
-                found.append(self._load(path))
+            for path in sorted(folder.glob(_ENTRY)):
+                try:
+                    found.append(self._load(path))
+                except PbsInputError as exc:
+                    self.warn(f"skipped a stored run: {exc}")
         found.sort(key=lambda run: (str(run.data.get("datetime", "")), run.number))
         return found
 
     def _load(self, path: Path) -> StoredRun:
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise PbsInputError(f"{path}: corrupt stored run ({exc}); delete or fix it") from None
-        if not isinstance(data, dict) or not isinstance(data.get("tests"), dict):
-            raise PbsInputError(f"{path}: not a pytest-pbs stored run (no 'tests' object)")
-        return StoredRun(path, int(path.name[:4]), data)
+        data = read_json_document(path, "stored-run")
+        number = int(path.name[:4]) if path.name[:4].isdigit() else 0
+        return StoredRun(path, number, data)
 
     def save(self, tests: dict[str, Any], name: str | None = None) -> StoredRun:
-        """Save one session's reports as the next run of this machine."""
+        """Save one session's reports as the next run of this machine.
+
+        Concurrent saves (threads or processes) each get their own number; none overwrites
+        another.
+
+        Raises
+        ------
+        OSError
+            If the store cannot be written.
+        """
         machine = machine_id()
         folder = self.root / machine
         folder.mkdir(parents=True, exist_ok=True)
-        existing = [int(p.name[:4]) for p in folder.glob("[0-9][0-9][0-9][0-9]_*.json")]
-        number = max(existing, default=0) + 1
         commit = current_commit()
         suffix = f"_{re.sub(r'[^A-Za-z0-9_.-]+', '_', name)}" if name else ""
-        path = folder / f"{number:04d}_{commit}{suffix}.json"
-        data = {
-            "id": f"{machine}/{path.stem}",
-            "name": name,
-            "machine": machine,
-            "commit": commit,
-            "datetime": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-            "tests": tests,
-        }
-        temporary = path.with_name(path.name + ".tmp")
-        temporary.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
-        temporary.replace(path)
+        descriptor, temporary_name = tempfile.mkstemp(dir=folder, prefix=".save.", suffix=".tmp")
+        temporary = Path(temporary_name)
+        try:
+            os.close(descriptor)
+            with _folder_lock(folder):
+                number = max((int(p.name[:4]) for p in folder.glob(_ENTRY)), default=0) + 1
+                while True:
+                    path = folder / f"{number:04d}_{commit}{suffix}.json"
+                    data = {
+                        "id": f"{machine}/{path.stem}",
+                        "name": name,
+                        "machine": machine,
+                        "commit": commit,
+                        "datetime": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+                        "tests": tests,
+                    }
+                    with temporary.open("w", encoding="utf-8") as stream:
+                        stream.write(json.dumps(data, indent=1, allow_nan=False) + "\n")
+                        stream.flush()
+                        os.fsync(stream.fileno())
+                    try:
+                        os.link(temporary, path)  # exclusive: fails if the name exists
+                    except FileExistsError:
+                        number += 1
+                        continue
+                    break
+        finally:
+            temporary.unlink(missing_ok=True)
         return StoredRun(path, number, data)
 
     def find(self, spec: str | None) -> StoredRun:
@@ -140,6 +215,11 @@ class RunStore:
             return self._load(Path(spec))
         runs = self.runs()
         if not runs:
+            if spec:
+                raise PbsInputError(
+                    f"{spec}: file not found, and no stored runs under {self.root}/ to look it "
+                    "up in (save one with --pbs-save or --pbs-autosave)"
+                )
             raise PbsInputError(
                 f"no stored runs under {self.root}/: save one first with --pbs-save or "
                 "--pbs-autosave"
@@ -156,6 +236,11 @@ class RunStore:
         ]
         if not matches:
             known = ", ".join(run.id for run in runs[-5:])
+            if spec.endswith((".json", ".jsonl")):
+                raise PbsInputError(
+                    f"{spec}: file not found, and no stored run under {self.root}/ matches it "
+                    f"(latest: {known})"
+                )
             raise PbsInputError(
                 f"no stored run matches {spec!r} under {self.root}/ (latest: {known})"
             )

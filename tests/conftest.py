@@ -6,7 +6,11 @@ not outcomes of any policy.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
+from importlib import resources
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -74,3 +78,87 @@ def hot_spot_rates(n: int, base: float, cells: list[tuple[int, int]], lift: floa
 def planted_rates() -> Callable[..., np.ndarray]:
     """Factory of rate grids with a planted blind spot (see :func:`hot_spot_rates`)."""
     return hot_spot_rates
+
+
+# --- JSON Schemas of the files pytest-pbs writes -------------------------------------------
+
+
+def _schema(name: str) -> dict[str, Any]:
+    folder = resources.files("pytest_pbs") / "schemas"
+    loaded: dict[str, Any] = json.loads((folder / f"{name}.schema.json").read_text("utf-8"))
+    return loaded
+
+
+def _validator(name: str) -> Any:
+    import jsonschema
+    import referencing
+
+    report = referencing.Resource.from_contents(_schema("report"))
+    registry = referencing.Registry().with_resource(report.id() or "", report)
+    schema = _schema(name)
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema, registry=registry)
+
+
+def schema_kind(path: Path) -> str:
+    """The schema of a file pytest-pbs writes, chosen by its name."""
+    name = path.name
+    if name.endswith(".rollouts.jsonl") or name.endswith(".jsonl"):
+        return "rollout-log"
+    if name.endswith(".manifest.json"):
+        return "manifest"
+    if path.parent.parent.name == ".pbs" or (path.parent.name == ".pbs"):
+        return "stored-run"
+    return "report"
+
+
+def assert_valid(path: str | Path, kind: str | None = None) -> None:
+    """Assert that a written file validates against its JSON Schema in ``pytest_pbs/schemas``.
+
+    ``kind`` (``report``, ``manifest``, ``rollout-log``, ``stored-run``) defaults to the one its
+    name says: ``*.report.json`` or any other ``.json`` a report, ``*.manifest.json`` a manifest,
+    ``*.jsonl`` a rollout log (every line: a header line first, then record lines), a file
+    under ``.pbs/<machine>/`` a stored run.
+    """
+    file = Path(path)
+    chosen = kind or schema_kind(file)
+    validator = _validator(chosen)
+    if chosen == "rollout-log":
+        lines = [line for line in file.read_text("utf-8").splitlines() if line.strip()]
+        assert lines, f"{file}: empty rollout log"
+        for number, line in enumerate(lines, start=1):
+            obj = json.loads(line)
+            errors = [e.message for e in validator.iter_errors(obj)]
+            assert not errors, f"{file}:{number}: {errors}"
+            if number > 1:
+                assert "header" not in obj or "x" in obj, f"{file}:{number}: header not first"
+        return
+    document = json.loads(file.read_text("utf-8"))
+    errors = [f"{list(e.absolute_path)}: {e.message}" for e in validator.iter_errors(document)]
+    assert not errors, f"{file} breaks the {chosen} schema: {errors}"
+
+
+def assert_all_valid(directory: str | Path) -> list[Path]:
+    """:func:`assert_valid` on every report, manifest and rollout log under ``directory``."""
+    root = Path(directory)
+    files = sorted(
+        [*root.rglob("*.report.json"), *root.rglob("*.manifest.json"), *root.rglob("*.jsonl")]
+    )
+    for file in files:
+        assert_valid(file)
+    return files
+
+
+SchemaCheck = Callable[..., None]
+
+
+@pytest.fixture
+def assert_schema_valid() -> SchemaCheck:
+    """:func:`assert_valid`: check a written report, manifest, rollout log or stored run."""
+    return assert_valid
+
+
+@pytest.fixture
+def assert_dir_valid() -> Callable[[str | Path], list[Path]]:
+    """:func:`assert_all_valid`: check every pytest-pbs file under a directory."""
+    return assert_all_valid

@@ -1,4 +1,4 @@
-"""``pytest-pbs analyze``: a rollout log in, a report out (METHOD section 6)."""
+"""``pytest-pbs analyze``: a rollout log in, a report out (``docs/method.md``, section 6)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.core.analysis import Analysis, analyze
 from pytest_pbs.core.records import LogHeader, RolloutRecord, read_rollout_log
 from pytest_pbs.core.workspace import Grid, Workspace
@@ -117,6 +118,7 @@ def analyze_log(
 
 def run(args: argparse.Namespace) -> int:
     """Run the analysis; 0 on success (whatever was found)."""
+    refuse_output_onto_input([("ROLLOUTS.jsonl", args.log)], [("--json", args.json)])
     report, analysis, _, _ = analyze_log(args)
     if args.json:
         try:

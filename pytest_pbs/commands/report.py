@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log
 from pytest_pbs.core.records import RolloutRecord, read_rollout_log
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
@@ -43,16 +45,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _is_log(path: Path) -> bool:
-    if path.suffix == ".jsonl":
-        return True
+    """Whether ``path`` is a rollout log rather than a report JSON, decided by its keys.
+
+    A file that parses as one JSON object is a report unless it has a rollout's ``x`` or a log
+    ``header`` (a one-line log); one that does not parse as a whole but whose first line is a
+    JSON object is a multi-line log. The file name does not decide.
+    """
     try:
-        with path.open(encoding="utf-8") as stream:
-            first = stream.readline()
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise PbsInputError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise PbsInputError(f"{path}: is a directory, expected a file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise PbsInputError(f"{path}: cannot read ({exc})") from None
-    return first.lstrip().startswith("{") and first.rstrip().endswith("}")
+    try:
+        whole = json.loads(text)
+    except ValueError:
+        first = next((line for line in text.splitlines() if line.strip()), "")
+        try:
+            return isinstance(json.loads(first), dict)
+        except ValueError:
+            return False  # neither: the report reader says what is wrong
+    return isinstance(whole, dict) and ("x" in whole or "header" in whole)
 
 
 def sibling_log(report_path: Path) -> Path | None:
@@ -76,6 +91,7 @@ def load_input(
         return report, records, path
     report = read_report(path)
     log = sibling_log(path)
+    refuse_output_onto_input([("sibling rollout log", log)], _outputs(args))
     if log is None:
         return report, None, None
     _, records = read_rollout_log(log)
@@ -103,10 +119,19 @@ def _scene(name: str | None, report: dict[str, Any]) -> Any:
         return None
 
 
+def _outputs(args: argparse.Namespace) -> list[tuple[str, str | None]]:
+    return [
+        ("--html", args.html),
+        ("--manifest", args.manifest),
+        ("--placement", args.placement),
+    ]
+
+
 def run(args: argparse.Namespace) -> int:
     """Render what was asked; 0 on success."""
     if not (args.html or args.manifest or args.placement):
         raise PbsInputError("nothing to write: pass --html OUT.html, --manifest or --placement")
+    refuse_output_onto_input([("ROLLOUTS.jsonl|REPORT.json", args.input)], _outputs(args))
     report, records, log = load_input(args)
     scene = _scene(args.scene, report)
     title_meta = {"policy": args.policy} if args.policy else {}

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.core.search import STRATEGIES, get_strategy
 from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid
 from pytest_pbs.core.simulation import (
@@ -90,6 +91,7 @@ def _parse_select(value: str | None) -> SelectionRule | str | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the simulation; 0 on success."""
+    refuse_output_onto_input([("--truth", args.truth)], [("--json", args.json)])
     grid_n = parse_option("grid", args.grid, "--grid")
     workspace = Workspace.from_sequence(args.workspace, where="--workspace")
     budget = _positive_int(args.budget, "budget", "--budget")

@@ -1,4 +1,4 @@
-"""Rollout records and the JSON Lines rollout log (METHOD section 6).
+"""Rollout records and the JSON Lines rollout log (schema: ``schemas/rollout-log.schema.json``).
 
 A log is one JSON object per line, each with at least ``{"x": float, "y": float, "failed":
 bool}`` and optionally ``seed``, ``cell`` (``[row, col]``), ``k``, ``error``, ``steps`` and any
@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.files import atomic_writer
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
 
@@ -229,13 +230,17 @@ def _parse_header(body: object, where: str) -> LogHeader:
 def write_rollout_log(
     path: str | Path, records: Iterable[RolloutRecord], header: LogHeader | None = None
 ) -> None:
-    """Write records (and an optional header line) as JSON Lines, atomically."""
-    file = Path(path)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    temporary = file.with_name(file.name + ".tmp")
-    with temporary.open("w", encoding="utf-8") as stream:
+    """Write records (and an optional header line) as JSON Lines, atomically.
+
+    Raises
+    ------
+    ValueError
+        If a record holds a NaN or infinite number (nothing is written then).
+    OSError
+        If the file cannot be written (no temporary file is left behind).
+    """
+    with atomic_writer(path, "w") as stream:
         if header is not None:
-            stream.write(json.dumps(header.to_json()) + "\n")
+            stream.write(json.dumps(header.to_json(), allow_nan=False) + "\n")
         for record in records:
             stream.write(json.dumps(record.to_json(), allow_nan=False) + "\n")
-    temporary.replace(file)

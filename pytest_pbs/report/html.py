@@ -22,6 +22,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.report import heatmaps
 
@@ -469,11 +470,7 @@ Hover a cell for its counts and Wilson 95% interval.</p>
 
 
 def _write(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text, encoding="utf-8")
-    temporary.replace(path)
-    return path
+    return atomic_write_text(path, text)
 
 
 def write_html_report(

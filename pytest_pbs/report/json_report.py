@@ -1,14 +1,15 @@
-"""The report JSON of METHOD section 6, written by ``analyze``, ``simulate`` and the plugin."""
+"""The report JSON (``schemas/report.schema.json``), written by ``analyze``, ``simulate`` and the
+plugin, and read back by ``report``, ``compare`` and ``--pbs-baseline``."""
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from pytest_pbs.core.analysis import Analysis
+from pytest_pbs.core.files import read_json_document, write_json_document
 from pytest_pbs.core.verdict import Verdict
 from pytest_pbs.errors import PbsInputError
 
@@ -31,7 +32,7 @@ def report_dict(
 
     Top-level keys ``grid``, ``workspace``, ``n_rollouts``, ``fr``, ``morans_i``,
     ``region_llr``, ``scan_p``, ``max_window``, ``selection``, ``cells`` and ``regions`` are the
-    contract of METHOD section 6; the rest extends it.
+    stable contract (``docs/method.md``); the rest extends it.
 
     Parameters
     ----------
@@ -118,28 +119,29 @@ def report_dict(
 
 
 def write_report(path: str | Path, report: Mapping[str, Any]) -> None:
-    """Write a report dict as indented JSON, atomically."""
-    file = Path(path)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    temporary = file.with_name(file.name + ".tmp")
-    temporary.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    temporary.replace(file)
+    """Write a report dict as indented JSON, atomically.
+
+    Raises
+    ------
+    ValueError
+        If the report holds a NaN or infinite number.
+    OSError
+        If the file cannot be written (the previous file, if any, is left as it was).
+    """
+    write_json_document(path, report)
 
 
 def read_report(path: str | Path) -> dict[str, Any]:
-    """Read one report JSON; :class:`PbsInputError` naming the file if missing or corrupt."""
-    file = Path(path)
-    try:
-        data = json.loads(file.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PbsInputError(f"{file}: report not found") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise PbsInputError(f"{file}: not a readable report JSON ({exc})") from None
-    if not isinstance(data, dict) or not {"grid", "workspace", "cells", "regions"} <= set(data):
-        raise PbsInputError(
-            f"{file}: not a pytest-pbs report (needs grid, workspace, cells and regions)"
-        )
-    return data
+    """Read and validate one report JSON.
+
+    Raises
+    ------
+    PbsInputError
+        If the file is missing, not JSON, or breaks the report schema (e.g. a cell outside the
+        grid, a bound that is not a number, a cell without ``n``); the message names the file
+        and the field.
+    """
+    return read_json_document(path, "report")
 
 
 def read_reports(path: str | Path) -> dict[str, dict[str, Any]]:

@@ -1,4 +1,4 @@
-"""The demo-collection manifest (METHOD section 5) and its printable placement guide.
+"""The demo-collection manifest (``docs/method.md``, mitigation) and its printable placement guide.
 
 :func:`build_manifest` turns a report's selected regions into ``N_demo`` feasible distractor
 positions, drawn with the core's seeded sampler (:func:`pytest_pbs.core.seeding.sample_position`)
@@ -13,11 +13,11 @@ table's top view with the numbered positions, for a person placing the distracto
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pytest_pbs.core.files import atomic_writer, read_json_document, write_json_document
 from pytest_pbs.core.seeding import sample_position
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
@@ -61,7 +61,7 @@ def build_manifest(
     Parameters
     ----------
     report
-        A report dict (METHOD section 6) with ``grid``, ``workspace`` and ``regions``.
+        A report dict (``schemas/report.schema.json``) with ``grid``, ``workspace`` and ``regions``.
     scene_name
         The scene's registry name (``"tabletop"``), recorded for the collector.
     instruction
@@ -223,26 +223,19 @@ def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -
 
 def write_manifest(manifest: Mapping[str, Any], path: str | Path) -> Path:
     """Write a manifest as indented JSON (``<stem>.manifest.json``), atomically."""
-    file = Path(path)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    temporary = file.with_name(file.name + ".tmp")
-    temporary.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    temporary.replace(file)
-    return file
+    return write_json_document(path, manifest)
 
 
 def read_manifest(path: str | Path) -> dict[str, Any]:
-    """Read a manifest JSON; :class:`PbsInputError` naming the file if missing or corrupt."""
-    file = Path(path)
-    try:
-        data = json.loads(file.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PbsInputError(f"{file}: manifest not found") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise PbsInputError(f"{file}: not a readable manifest JSON ({exc})") from None
-    if not isinstance(data, dict) or not {"positions", "cells", "workspace"} <= set(data):
-        raise PbsInputError(f"{file}: not a pytest-pbs demo-collection manifest")
-    return data
+    """Read and validate a manifest JSON (``schemas/manifest.schema.json``).
+
+    Raises
+    ------
+    PbsInputError
+        If the file is missing, not JSON or breaks the manifest schema; the message names the
+        file and the field.
+    """
+    return read_json_document(path, "manifest")
 
 
 def _zoom_to_regions(ax: Any, manifest: Mapping[str, Any], extent: Any) -> None:
@@ -355,7 +348,6 @@ def write_placement_guide(
         ha="left",
         transform=listing.transAxes,
     )
-    file = Path(path)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(file, format="png", dpi=heatmaps.DPI * 1.5)
-    return file
+    with atomic_writer(path, "wb") as stream:
+        fig.savefig(stream, format="png", dpi=heatmaps.DPI * 1.5)
+    return Path(path)

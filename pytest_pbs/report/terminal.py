@@ -13,24 +13,30 @@ def _fmt(value: float | None, spec: str = ".3f") -> str:
     return "n/a" if value is None else format(value, spec)
 
 
+def _window(asked: int, n: int) -> str:
+    """The largest window the scan used: ``W x W`` cells, at most the grid's ``N x N``."""
+    side = min(asked, n)
+    return f"{side}x{side}"
+
+
 def ascii_heatmap(analysis: Analysis) -> list[str]:
     """Cell failure rates in percent, top row = largest y; selected cells in brackets.
 
     ``--`` marks a cell without rollouts, ``xx`` a cell with no feasible placement.
     """
     n = analysis.grid.n
-    lines = ["      " + "".join(f" c{c:<3d}" for c in range(n))]
+    lines = ["      " + "".join(f"  c{c:<3d}" for c in range(n))]
     for row in reversed(range(n)):
         parts = []
         for col in range(n):
             cell = analysis.cell(row, col)
             if not cell.feasible:
-                text = " xx "
+                text = "  xx "
             elif cell.fr is None:
-                text = " -- "
+                text = "  -- "
             else:
-                pct = min(99, round(100 * cell.fr))
-                text = f"[{pct:2d}]" if cell.selected else f" {pct:2d} "
+                pct = round(100 * cell.fr)
+                text = f"[{pct:3d}]" if cell.selected else f" {pct:3d} "
             parts.append(text)
         lines.append(f"  r{row:<2d} " + " ".join(parts))
     lines.append("  (failure rate %, row 0 = smallest y; [..] = selected cell)")
@@ -70,7 +76,7 @@ def format_summary(
         f"Moran's I {_fmt(analysis.morans_i)}  scan p "
         f"{'n/a' if scan is None else format(scan.p_value, '.4g')}"
         + (
-            f" (max window {scan.max_window}x{scan.max_window}, {scan.permutations} perms)"
+            f" (max window {_window(scan.max_window, analysis.grid.n)}, {scan.permutations} perms)"
             if scan is not None
             else ""
         )

@@ -1,0 +1,289 @@
+"""Writing files atomically and reading pytest-pbs JSON documents with validation.
+
+Every file pytest-pbs writes goes through :func:`atomic_write_text` or
+:func:`atomic_write_bytes`: the content goes to a uniquely named temporary file in the target's
+own directory, is flushed to disk, then replaces the target in one ``os.replace``. A reader
+sees either the old file or the new one, two writers never share a temporary file, and a
+failed write removes its temporary file and leaves the target as it was.
+
+:func:`read_json_document` reads one report, demo-collection manifest or stored run, checks it
+against its JSON Schema (``pytest_pbs/schemas/<kind>.schema.json``, draft 2020-12) and against
+what a schema cannot say (cells inside the grid, no cell twice), and raises
+:class:`~pytest_pbs.errors.PbsInputError` naming the file, the field and what was wrong.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from importlib import resources
+from pathlib import Path
+from typing import IO, Any, Literal
+
+from pytest_pbs.errors import PbsInputError
+
+#: Kinds of document with a schema in ``pytest_pbs/schemas/``.
+DocumentKind = Literal["report", "manifest", "stored-run", "rollout-header", "rollout-record"]
+
+
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: The process's umask, read once at import (``os.umask`` can only be read by setting it).
+_UMASK = _read_umask()
+
+_NOUN: dict[str, str] = {
+    "report": "report JSON",
+    "manifest": "demo-collection manifest",
+    "stored-run": "stored run",
+    "rollout-header": "rollout log header",
+    "rollout-record": "rollout log line",
+}
+
+
+@contextlib.contextmanager
+def atomic_writer(path: str | Path, mode: Literal["w", "wb"] = "w") -> Iterator[IO[Any]]:
+    """Open a unique temporary file beside ``path``; on success it replaces ``path``.
+
+    Parameters
+    ----------
+    path
+        The file to (re)place. Its parent directories are created.
+    mode
+        ``"w"`` for UTF-8 text, ``"wb"`` for bytes.
+
+    Yields
+    ------
+    file object
+        The open temporary file. When the ``with`` block raises, the temporary file is
+        removed and ``path`` is left untouched.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    temporary = Path(name)
+    try:
+        encoding = "utf-8" if mode == "w" else None
+        with os.fdopen(descriptor, mode, encoding=encoding) as stream:
+            yield stream
+            stream.flush()
+            os.fsync(stream.fileno())
+        # mkstemp creates the file 0600; give it the mode a plain open() would have.
+        os.chmod(temporary, 0o666 & ~_UMASK)
+        os.replace(temporary, target)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; see :func:`atomic_writer`.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    OSError
+        If the directory cannot be created or written; no temporary file is left behind.
+    """
+    with atomic_writer(path, "w") as stream:
+        stream.write(text)
+    return Path(path)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; see :func:`atomic_writer`.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    with atomic_writer(path, "wb") as stream:
+        stream.write(data)
+    return Path(path)
+
+
+def write_json_document(path: str | Path, data: Mapping[str, Any], *, indent: int = 2) -> Path:
+    """Write ``data`` as indented JSON (no NaN or infinity) atomically.
+
+    Raises
+    ------
+    ValueError
+        If ``data`` holds a NaN or an infinite float (JSON has neither).
+    """
+    return atomic_write_text(path, json.dumps(data, indent=indent, allow_nan=False) + "\n")
+
+
+@functools.cache
+def schema(kind: DocumentKind) -> dict[str, Any]:
+    """The JSON Schema of one document kind, read from the installed package."""
+    name = {
+        "rollout-header": "rollout-log",
+        "rollout-record": "rollout-log",
+    }.get(kind, kind)
+    folder = resources.files("pytest_pbs") / "schemas"
+    text = (folder / f"{name}.schema.json").read_text(encoding="utf-8")
+    loaded: dict[str, Any] = json.loads(text)
+    if kind == "rollout-header":
+        return {**loaded["$defs"]["header_line"], "$defs": loaded["$defs"]}
+    if kind == "rollout-record":
+        return {**loaded["$defs"]["record_line"], "$defs": loaded["$defs"]}
+    return loaded
+
+
+@functools.cache
+def _validator(kind: DocumentKind) -> Any:
+    import jsonschema  # type: ignore[import-untyped]
+    import referencing
+
+    # the stored-run schema refers to the report schema by its id
+    report = referencing.Resource.from_contents(schema("report"))
+    registry = referencing.Registry().with_resource(report.id() or "", report)
+    return jsonschema.Draft202012Validator(schema(kind), registry=registry)
+
+
+def _field(path: Any) -> str:
+    """``cells[3].row`` from a jsonschema error path."""
+    text = ""
+    for part in path:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
+    return text or "(top level)"
+
+
+def validate_document(data: object, kind: DocumentKind, where: str) -> None:
+    """Check one parsed document against its schema and the grid.
+
+    Parameters
+    ----------
+    data
+        The parsed JSON value.
+    kind
+        Which schema applies.
+    where
+        The file (or ``file:line``) the value came from, for the message.
+
+    Raises
+    ------
+    PbsInputError
+        Naming ``where``, the first offending field and what was wrong with it.
+    """
+    errors = sorted(
+        _validator(kind).iter_errors(data),
+        key=lambda e: (list(map(str, e.absolute_path)), e.message),
+    )
+    if errors:
+        error = errors[0]
+        what = error.message
+        same = [e for e in errors if list(e.absolute_path) == list(error.absolute_path)]
+        missing = [repr(e.message.split("'")[1]) for e in same if e.validator == "required"]
+        if error.validator == "required" and len(missing) > 1:
+            what = f"missing required keys {', '.join(missing)}"
+        shown = len(missing) if error.validator == "required" else 1
+        more = f" (and {len(errors) - shown} more problem(s))" if len(errors) > shown else ""
+        raise PbsInputError(
+            f"{where}: not a valid pytest-pbs {_NOUN[kind]}: field {_field(error.absolute_path)}: "
+            f"{what}{more}"
+        )
+    prefix = f"{where}: not a valid pytest-pbs {_NOUN[kind]}"
+    if kind == "report":
+        _check_report_cells(data, prefix)  # type: ignore[arg-type]
+    elif kind == "stored-run":
+        for key, report in data["tests"].items():  # type: ignore[index]
+            _check_report_cells(report, f"{prefix}: test {key!r}")
+    elif kind == "manifest":
+        _check_cells_in_grid(data, "cells", prefix)  # type: ignore[arg-type]
+
+
+def _check_cells_in_grid(data: Mapping[str, Any], key: str, where: str) -> None:
+    n = int(data["grid"])
+    seen: set[tuple[int, int]] = set()
+    for index, cell in enumerate(data[key]):
+        for axis in ("row", "col"):
+            if cell[axis] >= n:
+                raise PbsInputError(
+                    f"{where}: field {key}[{index}].{axis}: {cell[axis]} is outside the "
+                    f"{n} x {n} grid (valid 0 .. {n - 1})"
+                )
+        pair = (cell["row"], cell["col"])
+        if pair in seen:
+            raise PbsInputError(
+                f"{where}: field {key}[{index}]: cell r{pair[0]}c{pair[1]} is listed twice"
+            )
+        seen.add(pair)
+
+
+def _check_report_cells(report: Mapping[str, Any], where: str) -> None:
+    _check_cells_in_grid(report, "cells", where)
+    n = int(report["grid"])
+    for index, cell in enumerate(report["cells"]):
+        if cell["failures"] > cell["n"]:
+            raise PbsInputError(
+                f"{where}: field cells[{index}].failures: {cell['failures']} failures in "
+                f"{cell['n']} rollouts"
+            )
+    for index, region in enumerate(report["regions"]):
+        for position, (row, col) in enumerate(region["cells"]):
+            if row >= n or col >= n:
+                raise PbsInputError(
+                    f"{where}: field regions[{index}].cells[{position}]: [{row}, {col}] is "
+                    f"outside the {n} x {n} grid"
+                )
+
+
+def _reject_constant(token: str) -> float:
+    raise ValueError(f"{token} is not valid JSON")
+
+
+def load_json(path: str | Path, noun: str) -> object:
+    """Parse one JSON file; :class:`PbsInputError` naming it if missing or unreadable."""
+    file = Path(path)
+    try:
+        text = file.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise PbsInputError(f"{file}: {noun} not found") from None
+    except IsADirectoryError:
+        raise PbsInputError(f"{file}: is a directory, expected a {noun} file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PbsInputError(f"{file}: cannot read the {noun} ({exc})") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except ValueError as exc:
+        raise PbsInputError(f"{file}: not a readable {noun}: malformed JSON ({exc})") from None
+
+
+def read_json_document(path: str | Path, kind: DocumentKind) -> dict[str, Any]:
+    """Read and validate one pytest-pbs JSON document.
+
+    Parameters
+    ----------
+    path
+        The file.
+    kind
+        ``"report"`` (``*.report.json``, the output of ``analyze`` and ``simulate``),
+        ``"manifest"`` (``*.manifest.json``) or ``"stored-run"`` (a ``.pbs/`` entry).
+
+    Returns
+    -------
+    dict
+        The document as parsed.
+
+    Raises
+    ------
+    PbsInputError
+        If the file is missing, unreadable, not JSON, or breaks its schema; the message names
+        the file, the field and what was wrong.
+    """
+    data = load_json(path, _NOUN[kind])
+    validate_document(data, kind, str(path))
+    return data  # type: ignore[return-value]
