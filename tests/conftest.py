@@ -151,14 +151,59 @@ def assert_all_valid(directory: str | Path) -> list[Path]:
 
 SchemaCheck = Callable[..., None]
 
+_EXEMPT = pytest.StashKey[set[Path]]()
 
-@pytest.fixture
+
+def written_files(root: Path) -> list[Path]:
+    """Every report, manifest, rollout log and stored run under ``root``, by file name."""
+    found = [*root.rglob("*.report.json"), *root.rglob("*.manifest.json")]
+    found += root.rglob("*.rollouts.jsonl")
+    found += [
+        p for p in root.rglob("*.json") if p.parent.parent.name == ".pbs" and p.name[:4].isdigit()
+    ]
+    return sorted(set(found))
+
+
+@pytest.fixture(scope="session")
 def assert_schema_valid() -> SchemaCheck:
     """:func:`assert_valid`: check a written report, manifest, rollout log or stored run."""
     return assert_valid
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def assert_dir_valid() -> Callable[[str | Path], list[Path]]:
     """:func:`assert_all_valid`: check every pytest-pbs file under a directory."""
     return assert_all_valid
+
+
+@pytest.fixture
+def schema_exempt(request: pytest.FixtureRequest) -> Callable[[Path], Path]:
+    """Mark a deliberately malformed file so :func:`_written_files_match_the_schemas` skips it."""
+    exempt = request.node.stash.setdefault(_EXEMPT, set())
+
+    def mark(path: Path) -> Path:
+        exempt.add(Path(path).resolve())
+        return path
+
+    return mark
+
+
+@pytest.fixture(autouse=True)
+def _written_files_match_the_schemas(request: pytest.FixtureRequest) -> Any:
+    """After every test: each report, manifest, rollout log and stored run it wrote (under its
+    ``tmp_path`` or its ``pytester`` folder) validates against ``pytest_pbs/schemas``.
+
+    A test that writes a malformed file on purpose names it with the ``schema_exempt`` fixture.
+    """
+    # requested before the test runs, so they are torn down after this check
+    roots = [
+        request.getfixturevalue(name).path if name == "pytester" else request.getfixturevalue(name)
+        for name in ("tmp_path", "pytester")
+        if name in request.fixturenames
+    ]
+    yield
+    exempt = request.node.stash.get(_EXEMPT, set())
+    for root in roots:
+        for file in written_files(Path(root)):
+            if file.resolve() not in exempt:
+                assert_valid(file)

@@ -62,7 +62,9 @@ def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, s
     return code, out, err
 
 
-def test_analyze_writes_the_contract_report(tmp_path: Path, log: Path, capsys) -> None:
+def test_analyze_writes_the_contract_report(
+    tmp_path: Path, log: Path, capsys, assert_schema_valid
+) -> None:
     out_path = tmp_path / "report.json"
     code, out, err = run_cli(
         capsys,
@@ -78,6 +80,8 @@ def test_analyze_writes_the_contract_report(tmp_path: Path, log: Path, capsys) -
     )
     assert code == 0, err
     assert "Traceback" not in err
+    assert_schema_valid(out_path)
+    assert_schema_valid(log)
     report = json.loads(out_path.read_text())
     assert set(report) >= TOP_LEVEL
     assert report["grid"] == 7 and report["workspace"] == [-0.3, 0.3, -0.2, 0.2]
@@ -94,7 +98,9 @@ def test_analyze_writes_the_contract_report(tmp_path: Path, log: Path, capsys) -
     assert str(out_path) in out
 
 
-def test_report_equals_the_library_analysis(tmp_path: Path, log: Path, records, capsys) -> None:
+def test_report_equals_the_library_analysis(
+    tmp_path: Path, log: Path, records, capsys, assert_schema_valid
+) -> None:
     out_path = tmp_path / "report.json"
     code, _, err = run_cli(
         capsys,
@@ -121,11 +127,12 @@ def test_report_equals_the_library_analysis(tmp_path: Path, log: Path, records, 
     expected = report_dict(
         analyze(records, GRID, select="top:5", max_window=2, alpha=0.1, permutations=99, seed=4)
     )
+    assert_schema_valid(out_path)
     report = json.loads(out_path.read_text())
     assert {k: v for k, v in report.items() if k != "source"} == expected
 
 
-def test_header_reproduces_settings(tmp_path: Path, records, capsys) -> None:
+def test_header_reproduces_settings(tmp_path: Path, records, capsys, assert_schema_valid) -> None:
     header = LogHeader(
         WS,
         grid=5,
@@ -143,6 +150,7 @@ def test_header_reproduces_settings(tmp_path: Path, records, capsys) -> None:
     out_path = tmp_path / "report.json"
     code, _, err = run_cli(capsys, "analyze", str(path), "--json", str(out_path), "--quiet")
     assert code == 0, err
+    assert_schema_valid(out_path)
     report = json.loads(out_path.read_text())
     expected = report_dict(
         analyze(
@@ -159,7 +167,9 @@ def test_header_reproduces_settings(tmp_path: Path, records, capsys) -> None:
     assert json.loads(out_path.read_text())["grid"] == 7
 
 
-def test_without_workspace_uses_the_bounding_box(tmp_path: Path, capsys) -> None:
+def test_without_workspace_uses_the_bounding_box(
+    tmp_path: Path, capsys, assert_schema_valid
+) -> None:
     path = tmp_path / "box.jsonl"
     write_rollout_log(
         path,
@@ -184,11 +194,14 @@ def test_without_workspace_uses_the_bounding_box(tmp_path: Path, capsys) -> None
         str(out_path),
     )
     assert code == 0, err
+    assert_schema_valid(out_path)
     report = json.loads(out_path.read_text())
     assert report["workspace"] == [0.0, 2.0, 1.0, 3.0] and report["scan_p"] is None
 
 
-def test_error_outcomes_are_counted_apart(tmp_path: Path, records, capsys) -> None:
+def test_error_outcomes_are_counted_apart(
+    tmp_path: Path, records, capsys, assert_schema_valid
+) -> None:
     path = tmp_path / "errors.jsonl"
     extra = [RolloutRecord(0.0, 0.0, failed=True, error="NaN state") for _ in range(2)]
     write_rollout_log(path, records + extra)
@@ -208,6 +221,7 @@ def test_error_outcomes_are_counted_apart(tmp_path: Path, records, capsys) -> No
         str(out_path),
     )
     assert code == 0, err
+    assert_schema_valid(out_path)
     report = json.loads(out_path.read_text())
     assert report["n_rollouts"] == 980 and report["n_errors"] == 2
     assert sum(c["n"] for c in report["cells"]) == 980
@@ -278,7 +292,7 @@ def test_help_explains_negative_bounds(capsys) -> None:
     assert code == 0 and "--workspace=-0.3,0.3,-0.2,0.2" in out
 
 
-def test_console_script_exit_codes(tmp_path: Path, log: Path) -> None:
+def test_console_script_exit_codes(tmp_path: Path, log: Path, assert_schema_valid) -> None:
     script = Path(sys.executable).parent / "pytest-pbs"
     if not script.exists():
         pytest.skip("pytest-pbs console script not installed in this environment")
@@ -302,6 +316,7 @@ def test_console_script_exit_codes(tmp_path: Path, log: Path) -> None:
         check=False,
     )
     assert ok.returncode == 0, ok.stderr
+    assert_schema_valid(out_path)
     assert set(json.loads(out_path.read_text())) >= TOP_LEVEL
     bad_log = tmp_path / "bad.jsonl"
     bad_log.write_text(GOOD + '{"x": NaN, "y": 0, "failed": true}\n')

@@ -173,12 +173,12 @@ MALFORMED_CELLS: dict[str, tuple[Any, str]] = {
 
 @pytest.mark.parametrize("case", list(MALFORMED_CELLS), ids=list(MALFORMED_CELLS))
 def test_malformed_report_cells_are_rejected_on_read(
-    case: str, report_file: Path, tmp_path: Path, capsys
+    case: str, report_file: Path, tmp_path: Path, capsys, schema_exempt
 ) -> None:
     edit, message = MALFORMED_CELLS[case]
     report = json.loads(report_file.read_text())
     edit(report["cells"][0])
-    bad = tmp_path / "bad.report.json"
+    bad = schema_exempt(tmp_path / "bad.report.json")
     bad.write_text(json.dumps(report))
     with pytest.raises(PbsInputError) as info:
         read_report(bad)
@@ -193,10 +193,10 @@ def test_malformed_report_cells_are_rejected_on_read(
         assert "Traceback" not in err
 
 
-def test_a_manifest_is_validated_on_read(tmp_path: Path) -> None:
+def test_a_manifest_is_validated_on_read(tmp_path: Path, schema_exempt) -> None:
     from pytest_pbs.report.manifest import read_manifest
 
-    bad = tmp_path / "x.manifest.json"
+    bad = schema_exempt(tmp_path / "x.manifest.json")
     bad.write_text(json.dumps({"kind": "pytest-pbs demo-collection manifest", "version": 1}))
     with pytest.raises(
         PbsInputError, match=r"x\.manifest\.json.*missing required keys 'cells'.*'workspace'"
@@ -266,12 +266,12 @@ def _stored_report(report_file: Path) -> dict[str, Any]:
 
 
 def test_list_skips_a_corrupt_entry_with_a_warning(
-    report_file: Path, tmp_path: Path, capsys, assert_schema_valid
+    report_file: Path, tmp_path: Path, capsys, assert_schema_valid, schema_exempt
 ) -> None:
     store = RunStore(tmp_path / ".pbs")
     first = store.save(_stored_report(report_file), name="good")
     assert_schema_valid(first.path, "stored-run")
-    corrupt = first.path.with_name("0002_abc.json")
+    corrupt = schema_exempt(first.path.with_name("0002_abc.json"))
     corrupt.write_text('{"tests": {"t": ')
     third = store.save(_stored_report(report_file), name="later")
     code, out, err = run_cli(capsys, "list", "--store", str(tmp_path / ".pbs"))
@@ -283,13 +283,13 @@ def test_list_skips_a_corrupt_entry_with_a_warning(
 
 
 def test_invalid_stored_report_is_skipped_naming_file_and_field(
-    report_file: Path, tmp_path: Path
+    report_file: Path, tmp_path: Path, schema_exempt
 ) -> None:
     store = RunStore(tmp_path / ".pbs")
     good = store.save(_stored_report(report_file))
     data = json.loads(good.path.read_text())
     data["tests"]["t.py::test_policy"]["cells"][0]["row"] = 10
-    bad = good.path.with_name("0002_bad.json")
+    bad = schema_exempt(good.path.with_name("0002_bad.json"))
     bad.write_text(json.dumps(data))
     warned: list[str] = []
     runs = RunStore(tmp_path / ".pbs", warn=warned.append).runs()

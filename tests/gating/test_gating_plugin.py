@@ -64,9 +64,9 @@ def test_same_policy_against_its_own_earlier_report_passes(project: pytest.Pytes
 
 @pytest.mark.parametrize("content", [None, "{not json", '{"grid": 7}'])
 def test_missing_or_corrupt_baseline_is_a_usage_error(
-    project: pytest.Pytester, content: str | None
+    project: pytest.Pytester, content: str | None, schema_exempt
 ) -> None:
-    path = project.path / "base.report.json"
+    path = schema_exempt(project.path / "base.report.json")
     if content is not None:
         path.write_text(content)
     result = _run(project, True, f"--pbs-baseline={path}")

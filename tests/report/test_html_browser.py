@@ -86,13 +86,16 @@ def _assert_rendered(page: Path, tmp_path: Path) -> None:
     assert shot.stat().st_size > 10_000
 
 
-def test_plugin_report_renders_in_chromium(pytester: pytest.Pytester, tmp_path: Path) -> None:
+def test_plugin_report_renders_in_chromium(
+    pytester: pytest.Pytester, tmp_path: Path, assert_dir_valid
+) -> None:
     pytester.makepyfile(test_hot=HOT_SPOT_TEST)
     out = pytester.path / "rep"
     result = pytester.runpytest_subprocess(
         "-p", "no:xdist", "--pbs-permutations=199", f"--pbs-report={out}"
     )
     assert result.ret == 1, result.stdout.str()
+    assert_dir_valid(out)
     (report_json,) = out.glob("*.report.json")
     page = out / "hot.html"
     assert main(["report", str(report_json), "--html", str(page), "--scene", "none"]) == 0
@@ -151,7 +154,7 @@ def test_tabletop_report_with_top_view_renders(tmp_path: Path) -> None:
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_bundled_example_report_renders_in_chromium(tmp_path: Path) -> None:
+def test_bundled_example_report_renders_in_chromium(tmp_path: Path, assert_dir_valid) -> None:
     """The plugin's own HTML of the bundled policy on the bundled scene (a small grid)."""
     pytest.importorskip("lerobot")
     import sys
@@ -186,3 +189,4 @@ def test_bundled_example_report_renders_in_chromium(tmp_path: Path) -> None:
     assert '<table id="cells">' in dom
     assert "act_tabletop" in dom and "tabletop" in dom
     assert (out / page.name.replace(".html", ".manifest.json")).is_file()
+    assert_dir_valid(out)

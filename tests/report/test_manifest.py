@@ -103,13 +103,14 @@ def test_bad_demo_count() -> None:
         )
 
 
-def test_mark_collected_counts_down(synthetic: tuple, tmp_path: Path) -> None:
+def test_mark_collected_counts_down(synthetic: tuple, tmp_path: Path, assert_schema_valid) -> None:
     _, _, report = synthetic
     manifest = _build(report, n_demos=8)
     done = mark_collected(manifest, [1, 2, 3])
     assert done["missing"] == 5
     assert sum(c["collected"] for c in done["cells"]) == 3
     path = write_manifest(done, tmp_path / "x.manifest.json")
+    assert_schema_valid(path)
     assert read_manifest(path) == done
 
 

@@ -115,12 +115,14 @@ def test_simulate_output_matches_the_report_schema(tmp_path: Path, assert_schema
     assert_schema_valid(out, "report")
 
 
-def test_pbs_compare_skips_a_corrupt_stored_run_with_a_warning(pytester: pytest.Pytester) -> None:
+def test_pbs_compare_skips_a_corrupt_stored_run_with_a_warning(
+    pytester: pytest.Pytester, schema_exempt
+) -> None:
     pytester.makepyfile(test_policy=FLAT_TEST)
     first = pytester.runpytest("-p", "no:xdist", "--pbs-grid=3", "--pbs-save=flat")
     assert first.ret == 0, first.stdout.str()
     (entry,) = (pytester.path / ".pbs").rglob("0001_*.json")
-    corrupt = entry.with_name("0002_deadbeef.json")
+    corrupt = schema_exempt(entry.with_name("0002_deadbeef.json"))
     corrupt.write_text('{"tests": {"x": {"grid": ')
     # in a subprocess: the warning goes to that pytest's stderr, as in a user's run
     result = pytester.runpytest_subprocess("-p", "no:xdist", "--pbs-grid=3", "--pbs-compare=0001")

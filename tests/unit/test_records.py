@@ -12,7 +12,7 @@ from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
 
 
-def test_round_trip_with_header_and_extras(tmp_path: Path) -> None:
+def test_round_trip_with_header_and_extras(tmp_path: Path, assert_schema_valid) -> None:
     records = [
         RolloutRecord(x=-0.1, y=0.05, failed=True, seed=4, cell=(3, 2), k=0, steps=120),
         RolloutRecord(x=0.2, y=-0.15, failed=False, error="policy raised RuntimeError"),
@@ -37,7 +37,8 @@ def test_round_trip_with_header_and_extras(tmp_path: Path) -> None:
             "seed": 11,
         }
     }
-    assert not (tmp_path / "sub" / "log.jsonl.tmp").exists()
+    assert [p.name for p in (tmp_path / "sub").iterdir()] == ["log.jsonl"]  # no temporary left
+    assert_schema_valid(path)
 
 
 def test_minimal_log_without_header(tmp_path: Path) -> None:
