@@ -1,4 +1,4 @@
-"""``pytest-pbs simulate``: a search strategy evaluated against a known truth map (METHOD s. 6)."""
+"""``pytest-pbs simulate``: a search strategy evaluated on a known truth map (docs/method.md §6)."""
 
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ smallest y. Each repeat runs the strategy with the budget, draws every rollout's
 Bernoulli(truth) at its position (truth cell by the floor/clip convention), selects cells and
 scores them against the reference region {{p >= mean(p) + delta}} on the H x W grid. The JSON
 holds mean and std (over repeats) of precision, recall, f1 and iou, per-repeat values, and
-the report fields of METHOD section 6 (grid, workspace, cells, regions, ...) for repeat 0.
+the report fields of docs/method.md §6 (grid, workspace, cells, regions, ...) for repeat 0.
 
 Strategies: {", ".join(STRATEGIES)}. Selections: top:M, kneedle, significant, {MIXTURE_SELECTION}
 (default: the strategy's own, top:7 for the paper's three, mixture for sequential).
@@ -156,7 +156,7 @@ def _format(result: SimulationResult, truth: str) -> str:
 def _run_report(
     grid: Grid, counts: IntGrid, failures: IntGrid, selected: BoolGrid, selection: str
 ) -> dict[str, Any]:
-    """The METHOD section 6 report fields of one simulated search."""
+    """The docs/method.md §6 report fields of one simulated search."""
     llr = cell_llr(failures, counts)
     total_n, total_c = int(counts.sum()), int(failures.sum())
     regions: list[dict[str, Any]] = []

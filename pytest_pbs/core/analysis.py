@@ -1,4 +1,4 @@
-"""From rollout records to the statistics of one PBS run (METHOD section 3)."""
+"""From rollout records to the statistics of one PBS run (docs/method.md §3)."""
 
 from __future__ import annotations
 
@@ -174,7 +174,7 @@ def analyze(
     seed: int = 0,
     infeasible_cells: Sequence[tuple[int, int]] = (),
 ) -> Analysis:
-    """Compute every statistic of METHOD section 3 for one run.
+    """Compute every statistic of docs/method.md §3 for one run.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Seeded distractor positions (METHOD section 2).
+"""Seeded distractor positions (docs/method.md §2).
 
 Every rollout's seed and position derive from ``(run seed, row, col, k)`` through
 :class:`numpy.random.SeedSequence`, never from a process-global RNG, so the positions a cell

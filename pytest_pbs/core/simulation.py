@@ -1,4 +1,4 @@
-"""Monte-Carlo evaluation of a search strategy against a known truth map (METHOD section 6).
+"""Monte-Carlo evaluation of a search strategy against a known truth map (docs/method.md §6).
 
 A *truth map* is an ``H x W`` array of true failure probabilities over the workspace (row 0 =
 smallest y). One repeat of the simulation runs the strategy stage by stage through its

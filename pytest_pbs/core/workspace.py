@@ -1,4 +1,4 @@
-"""The distractor workspace Omega and its N x N grid of cells (METHOD section 2)."""
+"""The distractor workspace Omega and its N x N grid of cells (docs/method.md §2)."""
 
 from __future__ import annotations
 
@@ -82,7 +82,7 @@ class Workspace:
 class Grid:
     """``N x N`` grid of equal cells over a workspace.
 
-    Cell convention (METHOD section 2): ``col = floor((x - xmin) / dx)``,
+    Cell convention (docs/method.md §2): ``col = floor((x - xmin) / dx)``,
     ``row = floor((y - ymin) / dy)``, clipped to ``[0, N - 1]``; row 0 is the smallest y.
 
     Attributes

@@ -1,4 +1,4 @@
-"""Collect demonstrations at the positions of a demo-collection manifest (METHOD section 5).
+"""Collect demonstrations at the positions of a demo-collection manifest (docs/method.md §5).
 
 In simulation the scene's scripted expert stands in for the teleoperator. Only successful
 episodes are kept, as a LeRobotDataset; the manifest on disk is updated after every success,

@@ -1,4 +1,4 @@
-"""Before/after numbers of a mitigation round (METHOD section 5, step 4)."""
+"""Before/after numbers of a mitigation round (docs/method.md §5, step 4)."""
 
 from __future__ import annotations
 

@@ -1,1 +1,1 @@
-"""Reports: JSON (METHOD section 6 schema) and the terminal summary."""
+"""Reports: JSON (schemas/report.schema.json), HTML, manifest and the terminal summary."""

@@ -310,7 +310,7 @@ def failure_rate_heatmap(
     Parameters
     ----------
     report
-        A report dict (METHOD section 6).
+        A report dict (docs/method.md §6).
     title_meta
         ``policy``, ``scene``, ``seed``, ``grid`` for the title, overriding the report's.
     """
@@ -346,7 +346,7 @@ def llr_heatmap(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None 
     Parameters
     ----------
     report
-        A report dict (METHOD section 6).
+        A report dict (docs/method.md §6).
     title_meta
         As for :func:`failure_rate_heatmap`.
     """
@@ -417,7 +417,7 @@ def top_view_figure(
     Parameters
     ----------
     report
-        A report dict (METHOD section 6).
+        A report dict (docs/method.md §6).
     rollouts
         Rollout records to plot (``None`` or empty: only the grid and the regions).
     top_view

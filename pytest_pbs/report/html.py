@@ -487,7 +487,7 @@ def write_html_report(
     Parameters
     ----------
     report
-        The report dict (METHOD section 6, plus ``verdict``, ``settings``, ``reproduce`` ... when
+        The report dict (docs/method.md §6, plus ``verdict``, ``settings``, ``reproduce`` ... when
         the plugin wrote it).
     path
         Output file, conventionally ``<stem>.html``; parent directories are created.

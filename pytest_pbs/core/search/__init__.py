@@ -1,4 +1,4 @@
-"""Search strategies: how a rollout budget is spent over the grid (METHOD section 4).
+"""Search strategies: how a rollout budget is spent over the grid (docs/method.md §4).
 
 One module per strategy behind the :class:`~pytest_pbs.core.search.base.SearchStrategy`
 protocol; :func:`get_strategy` is the registry the plugin (``--pbs-strategy``) and

@@ -1,4 +1,4 @@
-"""The search-strategy protocol and the machinery every strategy shares (METHOD section 4).
+"""The search-strategy protocol and the machinery every strategy shares (docs/method.md §4).
 
 A strategy spends a rollout budget ``Q`` on the cells of an ``N x N`` grid in a fixed number of
 *stages*. Stage ``s`` sees the per-cell rollout and failure counts of stages ``0 .. s-1`` and

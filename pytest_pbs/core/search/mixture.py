@@ -8,7 +8,7 @@ posterior probability of the blind-spot class exceeds 1/2, so the number of sele
 adapts to the data, unlike ``top:M``.
 
 A mixture always finds *some* second class, so the selection is gated: nothing is selected
-unless the window scan of METHOD section 3 (windows up to ``max_window x max_window`` cells,
+unless the window scan of docs/method.md §3 (windows up to ``max_window x max_window`` cells,
 label permutations with positions fixed) finds an elevated window at level ``alpha``. (A gate
 on the largest LLR over *all* cell sets was tried first: its permutation maxima are inflated
 by the noise tail, and it missed a one-cell blind spot at p = 0.8 in 4 of 12 repeats.)

@@ -1,6 +1,6 @@
 """``sequential``: spend the budget where a cell's class is ambiguous, select by ``mixture``.
 
-Beyond the paper (METHOD section 4, "anything better"). Stage 0 is a uniform search with half
+Beyond the paper (docs/method.md §4, "anything better"). Stage 0 is a uniform search with half
 the budget. Each later stage refits the two-class binomial mixture of
 :func:`~pytest_pbs.core.search.mixture.fit_mixture` (background ``p0``, blind spot ``p1``) on
 everything seen so far and gives its rollouts to the cells in proportion to how unsure the
