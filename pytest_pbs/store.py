@@ -16,18 +16,16 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
-import os
 import platform
 import re
 import subprocess
-import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pytest_pbs.core.files import read_json_document
+from pytest_pbs.core.files import create_text_exclusively, read_json_document
 from pytest_pbs.errors import PbsInputError
 
 DEFAULT_STORE = Path(".pbs")
@@ -177,34 +175,25 @@ class RunStore:
         folder.mkdir(parents=True, exist_ok=True)
         commit = current_commit()
         suffix = f"_{re.sub(r'[^A-Za-z0-9_.-]+', '_', name)}" if name else ""
-        descriptor, temporary_name = tempfile.mkstemp(dir=folder, prefix=".save.", suffix=".tmp")
-        temporary = Path(temporary_name)
-        try:
-            os.close(descriptor)
-            with _folder_lock(folder):
-                number = max((int(p.name[:4]) for p in folder.glob(_ENTRY)), default=0) + 1
-                while True:
-                    path = folder / f"{number:04d}_{commit}{suffix}.json"
-                    data = {
-                        "id": f"{machine}/{path.stem}",
-                        "name": name,
-                        "machine": machine,
-                        "commit": commit,
-                        "datetime": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-                        "tests": tests,
-                    }
-                    with temporary.open("w", encoding="utf-8") as stream:
-                        stream.write(json.dumps(data, indent=1, allow_nan=False) + "\n")
-                        stream.flush()
-                        os.fsync(stream.fileno())
-                    try:
-                        os.link(temporary, path)  # exclusive: fails if the name exists
-                    except FileExistsError:
-                        number += 1
-                        continue
-                    break
-        finally:
-            temporary.unlink(missing_ok=True)
+        with _folder_lock(folder):
+            number = max((int(p.name[:4]) for p in folder.glob(_ENTRY)), default=0) + 1
+            while True:
+                path = folder / f"{number:04d}_{commit}{suffix}.json"
+                data = {
+                    "id": f"{machine}/{path.stem}",
+                    "name": name,
+                    "machine": machine,
+                    "commit": commit,
+                    "datetime": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+                    "tests": tests,
+                }
+                text = json.dumps(data, indent=1, allow_nan=False) + "\n"
+                try:
+                    create_text_exclusively(path, text)
+                except FileExistsError:  # taken by a writer outside the lock: the next number
+                    number += 1
+                    continue
+                break
         return StoredRun(path, number, data)
 
     def find(self, spec: str | None) -> StoredRun:

@@ -1,7 +1,8 @@
 """Writing files atomically and reading pytest-pbs JSON documents with validation.
 
-Every file pytest-pbs writes goes through :func:`atomic_write_text` or
-:func:`atomic_write_bytes`: the content goes to a uniquely named temporary file in the target's
+Every file pytest-pbs writes goes through :func:`atomic_write_text`,
+:func:`atomic_write_bytes` or (for names that must not be taken twice)
+:func:`create_text_exclusively`: the content goes to a uniquely named temporary file in the target's
 own directory, is flushed to disk, then replaces the target in one ``os.replace``. A reader
 sees either the old file or the new one, two writers never share a temporary file, and a
 failed write removes its temporary file and leaves the target as it was.
@@ -112,6 +113,36 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     with atomic_writer(path, "wb") as stream:
         stream.write(data)
     return Path(path)
+
+
+def create_text_exclusively(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` only if ``path`` does not exist yet, atomically.
+
+    The content is written completely to a unique temporary file beside ``path`` first, then
+    given its name by a hard link, which fails when the name exists: of two writers racing for
+    one name exactly one succeeds, and a reader never sees a partial file.
+
+    Raises
+    ------
+    FileExistsError
+        If ``path`` exists (it is left untouched).
+    OSError
+        If the directory cannot be written; no temporary file is left behind.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    temporary = Path(name)
+    try:
+        with os.fdopen(descriptor, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.chmod(temporary, 0o666 & ~_UMASK)
+        os.link(temporary, target)
+    finally:
+        temporary.unlink(missing_ok=True)
+    return target
 
 
 def write_json_document(path: str | Path, data: Mapping[str, Any], *, indent: int = 2) -> Path:

@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.report.heatmaps import failure_rate_heatmap
 
 
@@ -78,7 +79,4 @@ adapter <code>{html.escape(str(summary["adapter"]))}</code>. The after run uses 
 <div class="figs">{"".join(images)}</div>
 </body></html>
 """
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(page, encoding="utf-8")
-    return out
+    return atomic_write_text(Path(path), page)

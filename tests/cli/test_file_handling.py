@@ -363,3 +363,13 @@ def test_heatmap_prints_100_percent_and_the_effective_window() -> None:
     assert "max window 3x3" in text and "50x50" not in text
     top_row = next(line for line in text.splitlines() if line.startswith("  r2"))
     assert "100" in top_row and " 99" not in top_row
+
+
+def test_exclusive_creation_never_replaces_an_existing_file(tmp_path: Path) -> None:
+    from pytest_pbs.core.files import create_text_exclusively
+
+    path = create_text_exclusively(tmp_path / "0001_a.json", "first")
+    with pytest.raises(FileExistsError):
+        create_text_exclusively(path, "second")
+    assert path.read_text() == "first"
+    assert [p.name for p in tmp_path.iterdir()] == ["0001_a.json"]
