@@ -25,10 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core import defaults
 from pytest_pbs.core.files import create_text_exclusively, read_json_document
 from pytest_pbs.errors import PbsInputError
 
-DEFAULT_STORE = Path(".pbs")
+DEFAULT_STORE = Path(defaults.DEFAULT_STORE)
 _ENTRY = "[0-9][0-9][0-9][0-9]_*.json"
 
 
