@@ -1,22 +1,96 @@
 """Policies: the minimal interface every rollout talks to, and adapters.
 
-``load_policy`` (any LeRobot checkpoint or LoRA adapter folder) and ``RemotePolicy`` (an openpi
-websocket server) are imported on first use, so ``import pytest_pbs.policies`` stays light.
+``open_policy(spec)`` is the one entry point the examples' ``--pbs-policy`` uses: a LeRobot
+checkpoint folder, or the address of a policy server (openpi ``ws://``, ``vla-eval://``,
+OpenVLA-OFT ``http://.../act``). ``load_policy`` (any LeRobot checkpoint or LoRA adapter
+folder) and ``RemotePolicy`` are imported on first use, so ``import pytest_pbs.policies``
+stays light.
 """
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
-from pytest_pbs.policies.base import Observation, Policy
+from pytest_pbs.policies.base import EpisodeHooks, EpisodeOutcome, Observation, Policy
 
-__all__ = ["LeRobotPolicy", "Observation", "Policy", "RemotePolicy", "load_policy"]
+__all__ = [
+    "EpisodeHooks",
+    "EpisodeOutcome",
+    "LeRobotPolicy",
+    "Observation",
+    "Policy",
+    "RemotePolicy",
+    "load_policy",
+    "open_policy",
+]
 
 _LAZY = {
     "load_policy": "pytest_pbs.policies.lerobot_policy",
     "LeRobotPolicy": "pytest_pbs.policies.lerobot_policy",
     "RemotePolicy": "pytest_pbs.policies.remote",
 }
+
+#: Address prefixes that name a policy server rather than a checkpoint folder.
+SERVER_SCHEMES = ("ws://", "wss://", "vla-eval://", "http://", "https://")
+
+
+def open_policy(
+    spec: str | os.PathLike[str],
+    scene: Any = None,
+    device: str = "cpu",
+    num_threads: int | None = None,
+    **remote: Any,
+) -> Any:
+    """The policy ``spec`` names, ready for rollouts in ``scene``.
+
+    Parameters
+    ----------
+    spec
+        ``PATH`` (a LeRobot checkpoint or LoRA adapter folder, loaded here),
+        ``ws://HOST:PORT`` (an openpi server: pi0, pi0.5, ``pytest-pbs serve``),
+        ``vla-eval://HOST:PORT`` (a vla-eval model server) or ``http://HOST:PORT/act``
+        (an OpenVLA-OFT server).
+    scene
+        The scene the policy will act in: a checkpoint is checked against it; for openpi the
+        observation mapping takes its cameras (:meth:`LiberoObservationMapping.for_scene`)
+        and the action length its ``action_dim``.
+    device, num_threads
+        For a checkpoint: torch device and threads.
+    **remote
+        For a server: keyword arguments of :class:`~pytest_pbs.policies.remote.RemotePolicy`
+        (``mapping``, ``replan_steps``, ``timeout``, ...).
+
+    Returns
+    -------
+    Policy
+        A ``LeRobotPolicy`` or a ``RemotePolicy`` (close the latter when done).
+
+    Raises
+    ------
+    PbsInputError
+        If ``spec`` is a malformed address or not a checkpoint folder.
+    """
+    text = os.fspath(spec)
+    if "://" in text and not text.startswith(SERVER_SCHEMES) and not os.path.exists(text):
+        from pytest_pbs.errors import PbsInputError
+
+        raise PbsInputError(
+            f"--pbs-policy {text!r}: unknown scheme; expected a LeRobot checkpoint folder, "
+            "ws://HOST:PORT (openpi), vla-eval://HOST:PORT or http://HOST:PORT/act (OpenVLA-OFT)"
+        )
+    if text.startswith(SERVER_SCHEMES):
+        from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
+
+        if scene is not None:
+            if text.startswith(("ws://", "wss://")):
+                remote.setdefault("mapping", LiberoObservationMapping.for_scene(scene))
+            if getattr(scene, "action_dim", None) is not None:
+                remote.setdefault("action_dim", int(scene.action_dim))
+        return RemotePolicy(text, **remote)
+    from pytest_pbs.policies.lerobot_policy import load_policy
+
+    return load_policy(text, device=device, scene=scene, num_threads=num_threads)
 
 
 def __getattr__(name: str) -> Any:

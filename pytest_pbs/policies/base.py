@@ -6,6 +6,7 @@ Any LeRobot ``PreTrainedPolicy`` fits through a thin adapter (``reset()`` and
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -32,4 +33,37 @@ class Policy(Protocol):
 
     def select_action(self, observation: Observation) -> np.ndarray:
         """Return the next action for ``observation``."""
+        ...
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    """How one episode ended, as the rollout runner tells a policy that asks (see
+    :class:`EpisodeHooks`).
+
+    Attributes
+    ----------
+    success : bool
+        The scene reported success.
+    steps : int
+        Control steps taken.
+    error : str or None
+        ``"<ExceptionType>: <message>"`` for an error outcome, else ``None``.
+    """
+
+    success: bool
+    steps: int
+    error: str | None = None
+
+
+@runtime_checkable
+class EpisodeHooks(Protocol):
+    """Optional on any policy: told how each episode ended.
+
+    Remote protocols that keep an episode on the server (vla-eval's ``episode_end``) implement
+    it; the rollout runner calls it after the last step when the policy has it.
+    """
+
+    def end_episode(self, outcome: EpisodeOutcome) -> None:
+        """The episode started by the last ``reset()`` ended with ``outcome``."""
         ...

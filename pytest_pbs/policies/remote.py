@@ -1,45 +1,66 @@
-"""A policy served over openpi's websocket protocol (pi0, pi0.5 or anything ``serve`` serves).
+"""A policy behind a server: openpi (pi0, pi0.5), vla-eval, or OpenVLA-OFT's HTTP server.
 
-``--pbs-policy=ws://host:port`` in a pbs test means: this scene's observations go to an openpi
-policy server, its action chunks come back. The protocol is openpi-client 0.1.2's:
+``--pbs-policy`` in the examples (through :func:`pytest_pbs.policies.open_policy`) takes
 
-1. the client opens ``ws://host:port`` (no compression, no size limit); the server's first
-   frame is a binary msgpack **metadata** map;
-2. per inference the client sends one binary msgpack observation, the server answers one binary
-   msgpack map with ``"actions"`` (``H x action_dim``, an action chunk) and optional timing;
-3. a server-side exception arrives as a **text** frame (the traceback), after which the server
-   closes the connection: :class:`RemotePolicyError` here, an error outcome in a rollout.
+- ``ws://HOST:PORT`` (or ``wss://``): **openpi**'s websocket protocol (openpi-client 0.1.2):
+  the server's first frame is a binary msgpack metadata map; per inference one binary msgpack
+  observation goes out and one map with ``"actions"`` (``H x action_dim``) comes back; a
+  server-side exception arrives as a *text* frame (the traceback) and the server closes that
+  connection. Arrays travel in openpi's msgpack encoding (:mod:`.openpi_io`), never pickle.
+  Replanning as openpi's LIBERO client: the first ``replan_steps`` (5) actions of each chunk,
+  then a new inference. ``pytest-pbs serve`` speaks this protocol too, and batches.
+- ``vla-eval://HOST:PORT``: the **vla-eval** harness's websocket protocol (:mod:`.vla_eval`):
+  ``hello`` handshake, ``episode_start`` / ``observation`` -> ``action`` / ``episode_end``;
+  the server chunks, so one observation gets one action.
+- ``http://HOST:PORT/act``: **OpenVLA-OFT**'s deployment server (:mod:`.oft`): ``POST /act``
+  with json-numpy arrays, a whole chunk back, all of it executed before the next request.
 
-Numpy arrays travel in openpi's msgpack encoding (:mod:`pytest_pbs.policies.openpi_io`); no
-pickle anywhere. The client replans as openpi's LIBERO client does: it executes the first
-``replan_steps`` actions of each chunk, then asks again.
+:class:`RemotePolicy` is also a *batched* policy: ``reset_slot`` / ``select_actions`` keep one
+episode per slot, each with its own connection and action queue; requests of several slots are
+in flight at once (one batched request where the server is ``pytest-pbs serve``, which says so
+in its metadata). Connections that break are reopened with backoff (``retries`` times, then a
+:class:`RemotePolicyError` naming the address); each request waits at most ``timeout`` seconds.
 
-The observation a server expects depends on the model: :class:`LiberoObservationMapping` builds
-what openpi's LIBERO clients send (``observation/image``, ``observation/wrist_image`` 224 x 224
-``uint8``, ``observation/state`` 8 floats, ``prompt``).
+What the server receives depends on the model; :class:`LiberoObservationMapping` builds what
+openpi's LIBERO clients send (``observation/image``, ``observation/wrist_image`` 224 x 224
+``uint8``, ``observation/state`` 8 float64 values, ``prompt``).
 """
 
 from __future__ import annotations
 
-import importlib.util
+import functools
 import time
+import warnings
 from collections import deque
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import urlsplit
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
-from pytest_pbs.policies.base import Observation
-from pytest_pbs.policies.openpi_io import packb, unpackb
+from pytest_pbs.policies import oft, vla_eval
+from pytest_pbs.policies.base import EpisodeOutcome, Observation
+from pytest_pbs.policies.openpi_io import WireFormatError, packb, unpackb
+from pytest_pbs.policies.transport import (
+    ConnectionLost,
+    RemotePolicyError,
+    Transport,
+    resize_with_pad,
+    scene_image,
+)
 
 __all__ = [
     "LiberoObservationMapping",
+    "OpenpiTransport",
+    "RemoteBatchError",
+    "RemoteChunkWarning",
     "RemotePolicy",
     "RemotePolicyError",
     "RemoteStats",
+    "parse_policy_address",
     "parse_ws_uri",
     "resize_with_pad",
     "to_openpi_observation",
@@ -50,10 +71,80 @@ _STATE = "observation.state"
 _TASK = "task"
 
 ObservationMapping = Callable[[Observation], dict[str, Any]]
+ActionTransform = Callable[[np.ndarray], np.ndarray]
+Protocol = Literal["openpi", "vla-eval", "oft"]
+
+#: The key of a batched request / answer to ``pytest-pbs serve`` (an extension of openpi's
+#: protocol, used only when the server's metadata says ``capabilities.batch``).
+BATCH_KEY = "__pbs_batch__"
 
 
-class RemotePolicyError(RuntimeError):
-    """The policy server failed (its traceback is the message) or answered out of protocol."""
+class RemoteChunkWarning(UserWarning):
+    """A server's action chunk is shorter than the replanning horizon."""
+
+
+class RemoteBatchError(RemotePolicyError):
+    """Some slots of a :meth:`RemotePolicy.select_actions` call failed.
+
+    Attributes
+    ----------
+    errors : dict of int to str
+        The failed slots and their messages.
+    actions : dict of int to numpy.ndarray
+        The actions of the slots that did not fail.
+    """
+
+    def __init__(self, errors: dict[int, str], actions: dict[int, np.ndarray]) -> None:
+        super().__init__("; ".join(f"slot {s}: {m}" for s, m in sorted(errors.items())))
+        self.errors = errors
+        self.actions = actions
+
+
+_FORMS = (
+    "ws://HOST:PORT (openpi), vla-eval://HOST:PORT (vla-eval), http://HOST:PORT/act (OpenVLA-OFT)"
+)
+
+
+def parse_policy_address(uri: str) -> tuple[Protocol, str]:
+    """The protocol of a policy-server address, and the address to connect to.
+
+    ``ws://`` / ``wss://`` -> openpi (unchanged); ``vla-eval://H:P`` -> vla-eval at
+    ``ws://H:P``; ``http(s)://H:P[/act]`` -> OpenVLA-OFT at ``http(s)://H:P/act``.
+
+    Raises
+    ------
+    PbsInputError
+        If ``uri`` is none of these or has no host or port.
+    """
+    parts = urlsplit(uri)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if (
+        not parts.hostname
+        or port is None
+        or parts.scheme
+        not in (
+            "ws",
+            "wss",
+            "vla-eval",
+            "http",
+            "https",
+        )
+    ):
+        raise PbsInputError(
+            f"policy address {uri!r} is not a policy-server address: expected {_FORMS}"
+        )
+    netloc = (
+        f"{parts.hostname}:{port}" if ":" not in parts.hostname else f"[{parts.hostname}]:{port}"
+    )
+    if parts.scheme in ("ws", "wss"):
+        return "openpi", uri
+    if parts.scheme == "vla-eval":
+        return "vla-eval", f"ws://{netloc}{parts.path}"
+    path = parts.path if parts.path not in ("", "/") else "/act"
+    return "oft", f"{parts.scheme}://{netloc}{path}"
 
 
 def parse_ws_uri(uri: str) -> str:
@@ -77,51 +168,6 @@ def parse_ws_uri(uri: str) -> str:
     return uri
 
 
-def resize_with_pad(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Resize keeping the aspect ratio, then pad with black to ``height x width`` (``uint8``).
-
-    The geometry of ``openpi_client.image_tools.resize_with_pad`` (PIL bilinear, sizes
-    truncated, the image centred in the padding); with PIL absent, a numpy bilinear resize.
-    """
-    img = np.asarray(image)
-    if img.ndim != 3:
-        raise PbsInputError(f"expected an H x W x C image, got shape {img.shape}")
-    if img.dtype != np.uint8:
-        img = np.clip(np.asarray(img, dtype=np.float64) * 255.0, 0, 255).astype(np.uint8)
-    h, w = img.shape[:2]
-    if (h, w) == (height, width):
-        return np.ascontiguousarray(img)
-    ratio = max(w / width, h / height)
-    new_h, new_w = max(1, int(h / ratio)), max(1, int(w / ratio))
-    resized = _resize_bilinear(np.ascontiguousarray(img), new_h, new_w)
-    out = np.zeros((height, width, img.shape[2]), dtype=np.uint8)
-    top_pad = max(0, (height - new_h) // 2)
-    left_pad = max(0, (width - new_w) // 2)
-    out[top_pad : top_pad + new_h, left_pad : left_pad + new_w] = resized
-    return out
-
-
-def _resize_bilinear(img: np.ndarray, new_h: int, new_w: int) -> np.ndarray:
-    if img.shape[2] in (3, 4) and importlib.util.find_spec("PIL") is not None:
-        from PIL import Image
-
-        pil = Image.fromarray(img)
-        return np.asarray(pil.resize((new_w, new_h), resample=Image.Resampling.BILINEAR))
-    h, w = img.shape[:2]
-    ys = (np.arange(new_h) + 0.5) * (h / new_h) - 0.5
-    xs = (np.arange(new_w) + 0.5) * (w / new_w) - 0.5
-    y0 = np.clip(np.floor(ys).astype(int), 0, h - 1)
-    x0 = np.clip(np.floor(xs).astype(int), 0, w - 1)
-    y1 = np.clip(y0 + 1, 0, h - 1)
-    x1 = np.clip(x0 + 1, 0, w - 1)
-    wy = np.clip(ys - y0, 0.0, 1.0)[:, None, None]
-    wx = np.clip(xs - x0, 0.0, 1.0)[None, :, None]
-    src = img.astype(np.float32)
-    top = src[y0][:, x0] * (1 - wx) + src[y0][:, x1] * wx
-    bottom = src[y1][:, x0] * (1 - wx) + src[y1][:, x1] * wx
-    return np.clip(np.rint(top * (1 - wy) + bottom * wy), 0, 255).astype(np.uint8)
-
-
 @dataclass(frozen=True)
 class LiberoObservationMapping:
     """Scene observation -> what openpi's LIBERO clients send.
@@ -139,7 +185,8 @@ class LiberoObservationMapping:
         left-right (openpi's client does ``img[::-1, ::-1]`` on the raw frame).
     state_dim : int or None
         Required length of ``observation.state`` (8 for LIBERO: eef position, axis-angle, two
-        finger joints); ``None`` sends whatever the scene gives.
+        finger joints); ``None`` sends whatever the scene gives. Sent as ``float64``, as
+        openpi's LIBERO client does.
     """
 
     image_camera: str = "agentview"
@@ -148,21 +195,27 @@ class LiberoObservationMapping:
     mirror: bool = True
     state_dim: int | None = 8
 
+    @classmethod
+    def for_scene(cls, scene: Any) -> LiberoObservationMapping:
+        """The mapping for ``scene``: its first camera as the image, its second (if any) as
+        the wrist image, the state as the scene gives it (8-d required for LIBERO)."""
+        cameras = tuple(getattr(scene, "camera_names", ()) or getattr(scene, "cameras", ()))
+        if not cameras or "agentview" in cameras:
+            return cls()
+        wrist = cameras[1] if len(cameras) > 1 else "robot0_eye_in_hand"
+        return cls(image_camera=cameras[0], wrist_camera=wrist, state_dim=None)
+
     def _image(self, observation: Observation, camera: str, required: bool) -> np.ndarray:
-        key = f"observation.images.{camera}"
-        if key not in observation:
-            if required:
-                cams = sorted(k for k in observation if k.startswith("observation.images."))
-                raise PbsInputError(f"observation has no {key!r} (cameras: {cams})")
+        img = scene_image(observation, camera, required)
+        if img is None:
             return np.zeros((self.size, self.size, 3), dtype=np.uint8)
-        img = np.asarray(observation[key])
         if self.mirror:
             img = img[:, ::-1]
         return resize_with_pad(img, self.size, self.size)
 
     def __call__(self, observation: Observation) -> dict[str, Any]:
         """The openpi LIBERO observation for one scene observation."""
-        state = np.asarray(observation[_STATE], dtype=np.float32).reshape(-1)
+        state = np.asarray(observation[_STATE], dtype=np.float64).reshape(-1)
         if self.state_dim is not None and state.shape != (self.state_dim,):
             raise PbsInputError(
                 f"openpi's LIBERO clients send a {self.state_dim}-d state, the scene gives "
@@ -196,6 +249,161 @@ def to_openpi_observation(observation: Observation) -> dict[str, Any]:
     return out
 
 
+# ---------------------------------------------------------------------- openpi transport
+def _websockets_connect() -> Any:
+    try:
+        from websockets.sync.client import connect
+    except ModuleNotFoundError as exc:
+        raise PbsMissingExtraError("websockets", extra="remote") from exc
+    return connect
+
+
+class OpenpiTransport:
+    """One openpi websocket connection (openpi-client 0.1.2's protocol).
+
+    Parameters
+    ----------
+    address
+        ``ws://host:port``.
+    timeout
+        Seconds to wait for the first frame and for each answer.
+    api_key
+        Sent as ``Authorization: Api-Key <key>``, as openpi's client does.
+    """
+
+    def __init__(self, address: str, timeout: float = 120.0, api_key: str | None = None) -> None:
+        self.address = address
+        self.timeout = float(timeout)
+        self.api_key = api_key
+        self._conn: Any = None
+        self.metadata: dict[str, Any] = {}
+
+    def open(self) -> dict[str, Any]:
+        """Connect; the server's first frame is its metadata."""
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+
+        connect = _websockets_connect()
+        headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
+        try:
+            conn = connect(
+                self.address,
+                compression=None,
+                max_size=None,
+                additional_headers=headers,
+                open_timeout=self.timeout,
+                ping_interval=None,
+            ).__enter__()  # websockets >= 17 wants the context manager; closed in close()
+        except (InvalidHandshake, InvalidURI) as exc:
+            raise RemotePolicyError(
+                f"policy server at {self.address} refused the websocket handshake: {exc}"
+            ) from exc
+        except OSError as exc:  # refused, unreachable, open timeout
+            raise ConnectionLost(str(exc) or type(exc).__name__) from exc
+        try:
+            first = conn.recv(timeout=self.timeout)
+        except TimeoutError:
+            conn.close()
+            raise RemotePolicyError(
+                f"policy server at {self.address} accepted the connection but sent no metadata "
+                f"frame within {self.timeout:g} s (openpi servers send one first; is this an "
+                "openpi server?)"
+            ) from None
+        except ConnectionClosed as exc:
+            raise RemotePolicyError(
+                f"policy server at {self.address} closed the connection before its metadata "
+                f"frame: {exc}"
+            ) from exc
+        if isinstance(first, str):
+            conn.close()
+            raise RemotePolicyError(f"policy server at {self.address} failed on connect:\n{first}")
+        try:
+            metadata = unpackb(first)
+        except WireFormatError as exc:
+            conn.close()
+            raise RemotePolicyError(
+                f"policy server at {self.address} sent an unreadable metadata frame: {exc}"
+            ) from exc
+        if not isinstance(metadata, dict):
+            conn.close()
+            raise RemotePolicyError(
+                f"policy server at {self.address} sent {type(metadata).__name__} as its metadata "
+                "frame; openpi servers send a map first"
+            )
+        self._conn = conn
+        self.metadata = metadata
+        return metadata
+
+    def _round_trip(self, message: Mapping[str, Any]) -> dict[str, Any]:
+        from websockets.exceptions import ConnectionClosed
+
+        if self._conn is None:
+            raise ConnectionLost("not connected")
+        payload = packb(dict(message))
+        try:
+            self._conn.send(payload)
+            answer = self._conn.recv(timeout=self.timeout)
+        except TimeoutError as exc:
+            self.close()
+            raise RemotePolicyError(
+                f"policy server at {self.address} gave no answer within {self.timeout:g} s"
+            ) from exc
+        except (ConnectionClosed, OSError) as exc:
+            self.close()
+            raise ConnectionLost(f"connection closed: {exc}") from exc
+        if isinstance(answer, str):
+            self.close()  # openpi's server closes after the traceback
+            raise RemotePolicyError(f"error in the policy server at {self.address}:\n{answer}")
+        try:
+            response = unpackb(answer)
+        except WireFormatError as exc:
+            raise RemotePolicyError(f"policy server at {self.address}: {exc}") from exc
+        if not isinstance(response, dict):
+            raise RemotePolicyError(
+                f"policy server at {self.address} answered a {type(response).__name__}, "
+                "expected a map with 'actions'"
+            )
+        return response
+
+    def request(self, observation: Mapping[str, Any]) -> dict[str, Any]:
+        """One openpi inference."""
+        return self._round_trip(observation)
+
+    def request_batch(self, observations: list[Mapping[str, Any]]) -> list[dict[str, Any] | str]:
+        """Several inferences in one request (``pytest-pbs serve`` only): an answer map or an
+        error message per observation."""
+        response = self._round_trip({BATCH_KEY: [dict(o) for o in observations]})
+        answers = response.get(BATCH_KEY)
+        if not isinstance(answers, list) or len(answers) != len(observations):
+            raise RemotePolicyError(
+                f"policy server at {self.address} answered a batch of {len(observations)} "
+                f"without {len(observations)} answers"
+            )
+        out: list[dict[str, Any] | str] = []
+        for answer in answers:
+            if isinstance(answer, dict) and "error" in answer and "actions" not in answer:
+                out.append(f"error in the policy server at {self.address}:\n{answer['error']}")
+            elif isinstance(answer, dict):
+                out.append(answer)
+            else:
+                out.append(f"policy server at {self.address} answered {type(answer).__name__}")
+        return out
+
+    def start_episode(self, task: str) -> None:
+        """openpi has no episode messages."""
+
+    def end_episode(self, outcome: EpisodeOutcome) -> None:
+        """openpi has no episode messages."""
+
+    def close(self) -> None:
+        """Close the websocket."""
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            finally:
+                self._conn = None
+
+
+# ---------------------------------------------------------------------- the policy
 @dataclass
 class RemoteStats:
     """Timings of a :class:`RemotePolicy`, seconds.
@@ -203,124 +411,201 @@ class RemoteStats:
     Attributes
     ----------
     inferences : int
-        Round trips made (one per action chunk).
+        Round trips made (one per action chunk; a batched request counts once per slot).
     round_trip : float
         Wall time of all round trips (encode, send, server time, receive, decode).
     server : float
         Inference time the server reported (openpi's ``server_timing.infer_ms``), if it did.
     actions : int
         Actions handed to the rollout.
+    reconnects : int
+        Connections reopened after one broke.
+    per_call : list of float
+        Wall time of each round trip.
     """
 
     inferences: int = 0
     round_trip: float = 0.0
     server: float = 0.0
     actions: int = 0
+    reconnects: int = 0
     per_call: list[float] = field(default_factory=list)
 
 
+@dataclass
+class _Slot:
+    """One episode stream: its connection, its action queue, its episode state."""
+
+    transport: Transport
+    queue: deque[np.ndarray] = field(default_factory=deque)
+    open: bool = False
+    episode_started: bool = False
+
+
 class RemotePolicy:
-    """A :class:`~pytest_pbs.policies.base.Policy` that asks an openpi websocket server.
+    """A :class:`~pytest_pbs.policies.base.Policy` (and batched policy) asking a server.
 
     Parameters
     ----------
     uri
-        ``ws://host:port`` of the server.
+        ``ws://host:port`` (openpi), ``vla-eval://host:port`` or ``http://host:port/act``
+        (OpenVLA-OFT); see :func:`parse_policy_address`.
     mapping
-        Scene observation -> server observation; default :class:`LiberoObservationMapping`.
+        Scene observation -> server observation; default per protocol
+        (:class:`LiberoObservationMapping`, :class:`~.vla_eval.VlaEvalObservationMapping`,
+        :class:`~.oft.OftObservationMapping`).
     replan_steps
-        Actions executed from each chunk before the next inference (openpi's LIBERO client: 5).
+        Actions executed from each chunk before the next inference; ``"chunk"`` executes all
+        of it. Default per protocol: openpi 5 (its LIBERO client), vla-eval and OFT ``"chunk"``.
     action_dim
-        Expected action length (the chunk's last axis); ``None`` accepts any.
+        Expected action length (the chunk's last axis); ``None`` accepts any. A wider chunk is
+        an error, never silently cut.
     connect_timeout
         Seconds to keep retrying while the server is not up yet.
     timeout
-        Seconds to wait for one answer.
+        Seconds to wait for the handshake and for each answer.
     api_key
-        Sent as ``Authorization: Api-Key <key>`` (as openpi's client does), if given.
+        openpi only: sent as ``Authorization: Api-Key <key>``.
+    retries, backoff
+        After a broken connection: reopen up to ``retries`` times, waiting ``backoff``,
+        ``2 * backoff``, ... seconds, before a :class:`RemotePolicyError` naming the address.
+    action_transform
+        Applied to each chunk after the checks; default per protocol (OFT: its LIBERO gripper
+        mapping, :func:`~.oft.oft_libero_gripper`).
     """
 
     def __init__(
         self,
         uri: str,
         mapping: ObservationMapping | None = None,
-        replan_steps: int = 5,
+        replan_steps: int | Literal["chunk"] | None = None,
         action_dim: int | None = 7,
         connect_timeout: float = 30.0,
         timeout: float = 120.0,
         api_key: str | None = None,
+        retries: int = 3,
+        backoff: float = 0.2,
+        action_transform: ActionTransform | None = None,
     ) -> None:
-        if isinstance(replan_steps, bool) or not isinstance(replan_steps, int) or replan_steps < 1:
-            raise PbsInputError(f"replan_steps must be an integer >= 1, got {replan_steps!r}")
-        self.uri = parse_ws_uri(uri)
-        self.mapping: ObservationMapping = mapping or LiberoObservationMapping()
-        self.replan_steps = replan_steps
+        self.protocol, self.address = parse_policy_address(uri)
+        self.uri = uri
+        if replan_steps is None:
+            replan_steps = 5 if self.protocol == "openpi" else "chunk"
+        if replan_steps != "chunk" and (
+            isinstance(replan_steps, bool) or not isinstance(replan_steps, int) or replan_steps < 1
+        ):
+            raise PbsInputError(
+                f"replan_steps must be an integer >= 1 or 'chunk', got {replan_steps!r}"
+            )
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise PbsInputError(f"retries must be an integer >= 0, got {retries!r}")
+        self.replan_steps: int | None = None if replan_steps == "chunk" else int(replan_steps)
         self.action_dim = action_dim
         self.connect_timeout = float(connect_timeout)
         self.timeout = float(timeout)
         self.api_key = api_key
+        self.retries = retries
+        self.backoff = float(backoff)
+        default_mapping: ObservationMapping
+        if self.protocol == "openpi":
+            default_mapping = LiberoObservationMapping()
+            self._make: Callable[[], Transport] = lambda: OpenpiTransport(
+                self.address, self.timeout, self.api_key
+            )
+        elif self.protocol == "vla-eval":
+            default_mapping = vla_eval.VlaEvalObservationMapping()
+            self._make = lambda: vla_eval.VlaEvalTransport(self.address, self.timeout)
+        else:
+            default_mapping = oft.OftObservationMapping()
+            self._make = lambda: oft.OftTransport(self.address, self.timeout)
+            if action_transform is None:
+                action_transform = oft.oft_libero_gripper
+        self.mapping: ObservationMapping = mapping or default_mapping
+        self.action_transform = action_transform
         self.stats = RemoteStats()
-        self._queue: deque[np.ndarray] = deque()
-        self._conn: Any = None
+        self._slots: dict[int, _Slot] = {}
+        self._batch_transport: OpenpiTransport | None = None
         self._metadata: dict[str, Any] | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._warned_short = False
 
-    # ------------------------------------------------------------------ connection
-    def _connect(self) -> Any:
-        if self._conn is not None:
-            return self._conn
-        try:
-            from websockets.sync.client import connect
-        except ModuleNotFoundError as exc:
-            raise PbsMissingExtraError("websockets", extra="remote") from exc
-        headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
+    @property
+    def path(self) -> str:
+        """The server address (what a report names as the policy)."""
+        return self.uri
+
+    def __repr__(self) -> str:
+        return f"RemotePolicy({self.protocol} at {self.address!r})"
+
+    # ------------------------------------------------------------------ connections
+    def _slot(self, slot: int) -> _Slot:
+        if slot not in self._slots:
+            self._slots[slot] = _Slot(self._make())
+        return self._slots[slot]
+
+    def _open(self, transport: Transport) -> dict[str, Any]:
+        """Open ``transport``, retrying for ``connect_timeout`` while nothing listens."""
         deadline = time.monotonic() + self.connect_timeout
+        wait = self.backoff
         while True:
             try:
-                # Entered as a context manager (websockets >= 17 warns otherwise); closed in
-                # close().
-                conn = connect(
-                    self.uri,
-                    compression=None,
-                    max_size=None,
-                    additional_headers=headers,
-                    open_timeout=max(1.0, self.connect_timeout),
-                ).__enter__()
-                break
-            except (ConnectionRefusedError, OSError) as exc:
+                metadata = transport.open()
+            except ConnectionLost as exc:
                 if time.monotonic() >= deadline:
                     raise RemotePolicyError(
-                        f"no policy server at {self.uri} after {self.connect_timeout:.0f} s: {exc}"
+                        f"no policy server at {self.address} after "
+                        f"{self.connect_timeout:g} s: {exc}"
                     ) from exc
-                time.sleep(0.2)
-        first = conn.recv(timeout=self.timeout)
-        if isinstance(first, str):
-            conn.close()
-            raise RemotePolicyError(f"policy server at {self.uri} failed on connect:\n{first}")
-        metadata = unpackb(first)
-        if not isinstance(metadata, dict):
-            conn.close()
-            raise RemotePolicyError(
-                f"policy server at {self.uri} sent {type(metadata).__name__} as its metadata "
-                "frame; openpi servers send a map first"
-            )
-        self._metadata = metadata
-        self._conn = conn
-        return conn
+                time.sleep(min(wait, max(0.0, deadline - time.monotonic()) + 0.01))
+                wait = min(wait * 2, 2.0)
+                continue
+            if self._metadata is None:
+                self._metadata = metadata
+            return metadata
+
+    def _ensure_open(self, state: _Slot) -> None:
+        if not state.open:
+            self._open(state.transport)
+            state.open = True
+
+    def _with_retries(self, state: _Slot, call: Callable[[], Any]) -> Any:
+        """``call()`` on an open connection; reopen and repeat after a broken one."""
+        attempt = 0
+        while True:
+            self._ensure_open(state)
+            try:
+                return call()
+            except ConnectionLost as exc:
+                state.open = False
+                state.transport.close()
+                if attempt >= self.retries:
+                    raise RemotePolicyError(
+                        f"policy server at {self.address}: connection lost {attempt + 1} times "
+                        f"in a row, last: {exc}"
+                    ) from exc
+                time.sleep(self.backoff * 2**attempt)
+                attempt += 1
+                self.stats.reconnects += 1
 
     @property
     def metadata(self) -> dict[str, Any]:
-        """The server's metadata frame (connects if needed)."""
-        self._connect()
-        assert self._metadata is not None  # set by _connect
+        """The server's metadata (openpi's first frame, vla-eval's ``hello``); connects."""
+        if self._metadata is None:
+            self._ensure_open(self._slot(0))
+        assert self._metadata is not None  # set by _open
         return self._metadata
 
     def close(self) -> None:
-        """Close the connection (a later call reconnects)."""
-        if self._conn is not None:
-            try:
-                self._conn.close()
-            finally:
-                self._conn = None
+        """Close every connection (a later call reconnects)."""
+        for state in self._slots.values():
+            state.transport.close()
+            state.open = False
+        if self._batch_transport is not None:
+            self._batch_transport.close()
+            self._batch_transport = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
 
     def __enter__(self) -> RemotePolicy:
         return self
@@ -329,75 +614,201 @@ class RemotePolicy:
         self.close()
 
     # ------------------------------------------------------------------ inference
-    def infer(self, request: Mapping[str, Any]) -> dict[str, Any]:
-        """One round trip: send an observation in the server's format, return its answer.
+    def infer(self, request: Mapping[str, Any], slot: int = 0) -> dict[str, Any]:
+        """One round trip on ``slot``'s connection: an observation in the server's format in,
+        its answer out.
 
         Raises
         ------
         RemotePolicyError
-            If the server answers with an error (a text frame) or closes the connection.
+            If the server answers with an error, out of protocol, not within ``timeout``, or
+            stays unreachable after ``retries`` reconnects.
         """
-        conn = self._connect()
-        payload = packb(dict(request))
+        state = self._slot(slot)
         start = time.perf_counter()
-        try:
-            conn.send(payload)
-            answer = conn.recv(timeout=self.timeout)
-        except TimeoutError as exc:
-            self.close()
-            raise RemotePolicyError(
-                f"policy server at {self.uri} gave no answer within {self.timeout:.0f} s"
-            ) from exc
-        except Exception as exc:
-            self.close()
-            raise RemotePolicyError(
-                f"policy server at {self.uri} closed the connection: {exc}"
-            ) from exc
-        elapsed = time.perf_counter() - start
-        if isinstance(answer, str):
-            self.close()
-            raise RemotePolicyError(f"error in the policy server at {self.uri}:\n{answer}")
-        response = unpackb(answer)
-        if not isinstance(response, dict):
-            raise RemotePolicyError(
-                f"policy server answered a {type(response).__name__}, expected a map with 'actions'"
-            )
+        response: dict[str, Any] = self._with_retries(
+            state, lambda: state.transport.request(request)
+        )
+        self._count(response, time.perf_counter() - start)
+        return response
+
+    def _count(self, response: Mapping[str, Any], elapsed: float) -> None:
         self.stats.inferences += 1
         self.stats.round_trip += elapsed
         self.stats.per_call.append(elapsed)
         timing = response.get("server_timing")
         if isinstance(timing, dict) and "infer_ms" in timing:
             self.stats.server += float(timing["infer_ms"]) / 1000.0
-        return response
 
-    def _chunk(self, response: dict[str, Any]) -> np.ndarray:
+    def _chunk(self, response: Mapping[str, Any]) -> np.ndarray:
         if "actions" not in response:
             raise RemotePolicyError(
-                f"policy server answer has no 'actions' (keys: {sorted(map(str, response))})"
+                f"policy server at {self.address} answered without 'actions' "
+                f"(keys: {sorted(map(str, response))})"
             )
         chunk = np.asarray(response["actions"], dtype=np.float64)
         if chunk.ndim == 1:
             chunk = chunk[None, :]
         if chunk.ndim != 2 or chunk.shape[0] == 0:
-            raise RemotePolicyError(f"expected an H x action_dim chunk, got shape {chunk.shape}")
-        if self.action_dim is not None and chunk.shape[1] < self.action_dim:
             raise RemotePolicyError(
-                f"the server's actions have {chunk.shape[1]} values, the scene needs "
-                f"{self.action_dim}"
+                f"policy server at {self.address}: expected an H x action_dim chunk, got shape "
+                f"{chunk.shape}"
             )
-        if self.action_dim is not None:
-            chunk = chunk[:, : self.action_dim]
+        if self.action_dim is not None and chunk.shape[1] != self.action_dim:
+            raise RemotePolicyError(
+                f"policy server at {self.address} answered {chunk.shape[1]}-d actions, the "
+                f"scene takes {self.action_dim}-d ones (check the served model, or pass "
+                "action_dim=None and an action_transform that selects the dimensions)"
+            )
+        short = self.replan_steps is not None and chunk.shape[0] < self.replan_steps
+        if short and not self._warned_short:
+            warnings.warn(
+                f"policy server at {self.address} answered a chunk of {chunk.shape[0]} "
+                f"actions, shorter than replan_steps={self.replan_steps}: all of it is "
+                "executed and the next step asks again",
+                RemoteChunkWarning,
+                stacklevel=3,
+            )
+            self._warned_short = True
+        if self.action_transform is not None:
+            chunk = np.asarray(self.action_transform(chunk), dtype=np.float64)
         return chunk
 
+    def _queue(self, state: _Slot, chunk: np.ndarray) -> None:
+        state.queue.extend(chunk if self.replan_steps is None else chunk[: self.replan_steps])
+
+    def _start_episode(self, state: _Slot, observation: Observation) -> None:
+        if not state.episode_started:
+            task = str(observation.get(_TASK, ""))
+            self._with_retries(state, lambda: state.transport.start_episode(task))
+            state.episode_started = True
+
+    # ------------------------------------------------------------------ Policy
     def reset(self) -> None:
-        """Drop the remaining actions of the last chunk (the protocol has no reset message)."""
-        self._queue.clear()
+        """A new episode: drop the rest of the last chunk (vla-eval: a new ``episode_start``)."""
+        self.reset_slot(0)
 
     def select_action(self, observation: Observation) -> np.ndarray:
         """The next action: from the current chunk, or from a new inference every
         ``replan_steps`` steps."""
-        if not self._queue:
-            chunk = self._chunk(self.infer(self.mapping(observation)))
-            self._queue.extend(chunk[: self.replan_steps])
+        state = self._slot(0)
+        if not state.queue:
+            self._start_episode(state, observation)
+            self._queue(state, self._chunk(self.infer(self.mapping(observation), slot=0)))
         self.stats.actions += 1
-        return self._queue.popleft()
+        return state.queue.popleft()
+
+    def end_episode(self, outcome: EpisodeOutcome) -> None:
+        """Tell the server how the episode ended (vla-eval's ``episode_end``)."""
+        self.end_slot(0, outcome)
+
+    # ------------------------------------------------------------------ BatchedPolicy
+    def reset_slot(self, slot: int) -> None:
+        """A new episode starts in ``slot`` (its own connection and action queue)."""
+        state = self._slot(slot)
+        state.queue.clear()
+        state.episode_started = False
+
+    def end_slot(self, slot: int, outcome: EpisodeOutcome) -> None:
+        """The episode in ``slot`` ended with ``outcome``."""
+        state = self._slots.get(slot)
+        if state is None or not state.episode_started:
+            return
+        state.episode_started = False
+        if state.open:
+            try:
+                state.transport.end_episode(outcome)
+            except ConnectionLost:
+                state.open = False
+                state.transport.close()
+
+    def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
+        """The next action of every slot in ``observations``; the slots whose chunk ran out
+        are asked for together (one batched request where the server batches, else one
+        request per slot, all in flight at once).
+
+        Raises
+        ------
+        RemoteBatchError
+            If some slots failed: ``errors`` names them, ``actions`` holds the others'.
+        """
+        need = [s for s in observations if not self._slot(s).queue]
+        errors: dict[int, str] = {}
+        if need:
+            requests: dict[int, dict[str, Any]] = {}
+            for s in need:
+                try:
+                    requests[s] = self.mapping(observations[s])
+                except Exception as exc:
+                    errors[s] = f"{type(exc).__name__}: {exc}"
+            for s, outcome in self._infer_many(requests, observations).items():
+                if isinstance(outcome, str):
+                    errors[s] = outcome
+                else:
+                    try:
+                        self._queue(self._slots[s], self._chunk(outcome))
+                    except RemotePolicyError as exc:
+                        errors[s] = f"RemotePolicyError: {exc}"
+        actions: dict[int, np.ndarray] = {}
+        for s in observations:
+            if s not in errors:
+                actions[s] = self._slots[s].queue.popleft()
+                self.stats.actions += 1
+        if errors:
+            raise RemoteBatchError(errors, actions)
+        return actions
+
+    def _infer_many(
+        self, requests: dict[int, dict[str, Any]], observations: Mapping[int, Observation]
+    ) -> dict[int, dict[str, Any] | str]:
+        if not requests:
+            return {}
+        batch = self._batch_size()
+        if batch > 1 and len(requests) > 1:
+            return self._infer_batched(requests, batch)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=32, thread_name_prefix="pbs-remote")
+
+        def one(s: int) -> dict[str, Any] | str:
+            try:
+                self._start_episode(self._slot(s), observations[s])
+                return self.infer(requests[s], slot=s)
+            except RemotePolicyError as exc:
+                return f"RemotePolicyError: {exc}"
+
+        futures = {s: self._pool.submit(one, s) for s in requests}
+        return {s: f.result() for s, f in futures.items()}
+
+    def _batch_size(self) -> int:
+        if self.protocol != "openpi":
+            return 1
+        caps = self.metadata.get("capabilities")
+        if isinstance(caps, dict) and caps.get("batch"):
+            return max(1, int(caps.get("max_batch", 1)))
+        return 1
+
+    def _infer_batched(
+        self, requests: dict[int, dict[str, Any]], batch: int
+    ) -> dict[int, dict[str, Any] | str]:
+        if self._batch_transport is None:
+            self._batch_transport = OpenpiTransport(self.address, self.timeout, self.api_key)
+        state = _Slot(self._batch_transport, open=self._batch_transport._conn is not None)
+        slots = sorted(requests)
+        out: dict[int, dict[str, Any] | str] = {}
+        for i in range(0, len(slots), batch):
+            part = slots[i : i + batch]
+            start = time.perf_counter()
+            call = functools.partial(
+                self._batch_transport.request_batch, [requests[s] for s in part]
+            )
+            try:
+                answers = self._with_retries(state, call)
+            except RemotePolicyError as exc:
+                out.update({s: f"RemotePolicyError: {exc}" for s in part})
+                continue
+            elapsed = time.perf_counter() - start
+            for s, answer in zip(part, answers, strict=True):
+                if isinstance(answer, dict):
+                    self._count(answer, elapsed / len(part))
+                out[s] = answer
+        return out

@@ -128,7 +128,12 @@ def test_metadata_frame_comes_first(served) -> None:
     with connect(srv.uri, compression=None, max_size=None) as raw:
         first = raw.recv(timeout=5)
         assert isinstance(first, bytes)
-        assert unpackb(first) == {"model": "toy", "action_horizon": CHUNK}
+        metadata = unpackb(first)
+        assert {k: metadata[k] for k in ("model", "action_horizon")} == {
+            "model": "toy",
+            "action_horizon": CHUNK,
+        }
+        assert metadata["capabilities"]["batch"] is True
     with RemotePolicy(srv.uri) as client:
         assert client.metadata["model"] == "toy"
 
@@ -167,7 +172,7 @@ def test_libero_observation_mapping() -> None:
     }
     assert mapped["observation/image"].shape == (224, 224, 3)
     assert mapped["observation/image"].dtype == np.uint8
-    assert mapped["observation/state"].dtype == np.float32
+    assert mapped["observation/state"].dtype == np.float64  # as openpi's LIBERO client sends it
     assert mapped["prompt"] == "open the drawer"
     # Mirrored left-right (openpi's 180-degree turn of robosuite's bottom-up raw frame).
     marker = np.zeros((128, 128, 3), np.uint8)
