@@ -1,7 +1,10 @@
-"""Fixtures of the example PBS test: the bundled scene and a LeRobot policy checkpoint.
+"""Fixtures of the example PBS test: the bundled scene and the policy under test.
 
-``--pbs-policy=PATH`` tests another LeRobot checkpoint (a ``save_pretrained`` folder) in the
-same scene; the default is the bundled one, ``examples/checkpoints/act_tabletop``.
+``--pbs-policy`` names the policy (default: the bundled ``examples/checkpoints/act_tabletop``):
+``PATH`` (a LeRobot ``save_pretrained`` folder), ``ws://HOST:PORT`` (an openpi server, e.g.
+``pytest-pbs serve``), ``vla-eval://HOST:PORT`` (a vla-eval model server) or
+``http://HOST:PORT/act`` (an OpenVLA-OFT server); see
+:func:`pytest_pbs.policies.open_policy`.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.getgroup("pbs").addoption(
         "--pbs-policy",
         default=None,
-        metavar="PATH",
-        help=f"LeRobot checkpoint folder to test (default: the bundled {BUNDLED_POLICY.name})",
+        metavar="PATH|ws://H:P|vla-eval://H:P|http://H:P/act",
+        help="policy to test: a LeRobot checkpoint folder or a policy server's address "
+        f"(default: the bundled {BUNDLED_POLICY.name})",
     )
 
 
@@ -42,10 +46,15 @@ def scene() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="session")
-def policy(request: pytest.FixtureRequest, scene: Any) -> Any:
-    """The policy under test, loaded once per worker and checked against the scene."""
-    from pytest_pbs.policies.lerobot_policy import load_policy
+def policy(request: pytest.FixtureRequest, scene: Any) -> Iterator[Any]:
+    """The policy under test, opened once per worker (a checkpoint is checked against the
+    scene; a server is connected to on the first rollout)."""
+    from pytest_pbs.policies import open_policy
 
-    path = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
+    spec = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
     # One torch thread per process: pytest-xdist runs one worker per core.
-    return load_policy(path, scene=scene, num_threads=1)
+    opened = open_policy(spec, scene=scene, num_threads=1)
+    yield opened
+    close = getattr(opened, "close", None)
+    if callable(close):
+        close()

@@ -9,10 +9,12 @@ is known when the test module is imported (and every xdist worker sees the same)
 spatial), ``PBS_LIBERO_IMAGE_SIZE`` (128; openpi renders 256), ``PBS_LIBERO_CAMERAS``
 (``agentview``; pi0 wants ``agentview,robot0_eye_in_hand``), ``PBS_LIBERO_REPLAN`` (5).
 
-``--pbs-policy=ws://HOST:PORT`` sends the observations to that openpi server (pi0 / pi0.5).
-Without it, a LIBERO-shaped stand-in (``libero_example.py``) is served on loopback by
-``pytest_pbs.policies.serve`` and reached the same way, so the whole path runs on CPU.
-The option is shared with ``examples/conftest.py`` (which uses it for LeRobot checkpoints).
+``--pbs-policy=ws://HOST:PORT`` sends the observations to that openpi server (pi0 / pi0.5),
+``vla-eval://HOST:PORT`` to a vla-eval model server, ``http://HOST:PORT/act`` to an
+OpenVLA-OFT server (a LeRobot checkpoint ``PATH`` works too). Without it, a LIBERO-shaped
+stand-in (``libero_example.py``) is served on loopback by ``pytest_pbs.policies.serve`` and
+reached over openpi's protocol, so the whole path runs on CPU. The option is shared with
+``examples/conftest.py``.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         parser.getgroup("pbs").addoption(
             "--pbs-policy",
             default=None,
-            metavar="ws://HOST:PORT",
-            help="openpi policy server to test (default: a loopback stand-in)",
+            metavar="PATH|ws://H:P|vla-eval://H:P|http://H:P/act",
+            help="policy or policy server to test (default: a loopback openpi stand-in)",
         )
 
 
@@ -50,25 +52,26 @@ def scene() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="session")
-def policy(request: pytest.FixtureRequest) -> Iterator[Any]:
-    """An openpi client: to ``--pbs-policy`` if given, else to a loopback stand-in server."""
-    from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
+def policy(request: pytest.FixtureRequest, scene: Any) -> Iterator[Any]:
+    """The policy: ``--pbs-policy`` if given, else an openpi client to a loopback stand-in."""
+    from pytest_pbs.policies import open_policy
 
-    uri = request.config.getoption("--pbs-policy")
+    spec = request.config.getoption("--pbs-policy")
     replan = int(os.environ.get("PBS_LIBERO_REPLAN", "5"))
-    if uri is not None and not str(uri).startswith(("ws://", "wss://")):
-        raise pytest.UsageError(
-            f"examples/libero needs --pbs-policy=ws://HOST:PORT (an openpi server), got {uri!r}"
-        )
     server = None
-    if uri is None:
+    if spec is None:
         from pytest_pbs.policies.serve import OpenpiPolicyServer
 
         server = OpenpiPolicyServer(ReachDownPolicy(), metadata={"policy": "reach-down toy"})
         server.start()
-        uri = server.uri
-    client = RemotePolicy(str(uri), mapping=LiberoObservationMapping(), replan_steps=replan)
+        spec = server.uri
+    options: dict[str, Any] = {}
+    if str(spec).startswith(("ws://", "wss://")):
+        options["replan_steps"] = replan  # openpi's LIBERO client replans every 5 steps
+    client = open_policy(str(spec), scene=scene, **options)
     yield client
-    client.close()
+    close = getattr(client, "close", None)
+    if callable(close):
+        close()
     if server is not None:
         server.stop()

@@ -197,13 +197,16 @@ class LiberoObservationMapping:
 
     @classmethod
     def for_scene(cls, scene: Any) -> LiberoObservationMapping:
-        """The mapping for ``scene``: its first camera as the image, its second (if any) as
-        the wrist image, the state as the scene gives it (8-d required for LIBERO)."""
-        cameras = tuple(getattr(scene, "camera_names", ()) or getattr(scene, "cameras", ()))
+        """The mapping for ``scene``: LIBERO's cameras where it has them, else its first camera
+        as the image and its second (if any) as the wrist image; the state as the scene gives
+        it (8-d required for LIBERO scenes)."""
+        cameras = tuple(getattr(scene, "camera_names", ()) or ())
+        libero = str(getattr(scene, "name", "")).startswith("libero")
+        state_dim = 8 if libero else None
         if not cameras or "agentview" in cameras:
-            return cls()
+            return cls(state_dim=state_dim)
         wrist = cameras[1] if len(cameras) > 1 else "robot0_eye_in_hand"
-        return cls(image_camera=cameras[0], wrist_camera=wrist, state_dim=None)
+        return cls(image_camera=cameras[0], wrist_camera=wrist, state_dim=state_dim)
 
     def _image(self, observation: Observation, camera: str, required: bool) -> np.ndarray:
         img = scene_image(observation, camera, required)
