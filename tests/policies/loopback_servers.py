@@ -99,7 +99,7 @@ def _vla_hook(obj: dict[Any, Any]) -> Any:
         image = np.array(Image.open(io.BytesIO(obj["data"])))
         return image if image.ndim == 3 else image[:, :, None]
     if "__ndarray__" in obj:
-        return np.frombuffer(obj["data"], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"])
+        return np.frombuffer(obj["data"], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"]).copy()
     return obj
 
 
