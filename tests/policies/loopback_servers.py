@@ -17,7 +17,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Any
+from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
@@ -27,7 +27,7 @@ Model = Callable[[dict[str, Any]], np.ndarray]
 
 
 # ---------------------------------------------------------------------- policies to serve
-class loopback_counting_model:  # noqa: N801 - named as a test double
+class loopback_counting_model:
     """Action ``i`` of chunk ``r`` is ``[r, i, state[0], 0, ...]`` (``dim`` values), so a test
     can tell which chunk and which step an action came from; ``fail_on`` as the instruction
     raises inside the server."""
@@ -74,7 +74,7 @@ def _resize(image: np.ndarray, size: int) -> np.ndarray:
     if image.shape[:2] == (size, size):
         return image
     pil = Image.fromarray(np.ascontiguousarray(image))
-    return np.asarray(pil.resize((size, size), resample=Image.Resampling.BILINEAR))
+    return np.array(pil.resize((size, size), resample=Image.Resampling.BILINEAR))
 
 
 # ---------------------------------------------------------------------- vla-eval
@@ -118,7 +118,7 @@ def read_vla_frame(data: bytes) -> dict[str, Any]:
     return frame
 
 
-class loopback_vla_eval_server:  # noqa: N801 - named as a test double
+class loopback_vla_eval_server:
     """A vla-eval model server on 127.0.0.1: ``hello`` reply with capabilities and specs, a
     per-session action-chunk buffer emptied on ``episode_start``, one ``action`` per
     ``observation`` with its seq, ``error`` frames for model failures (connection kept).
@@ -167,8 +167,9 @@ class loopback_vla_eval_server:  # noqa: N801 - named as a test double
                         "protocol_version": self.protocol_version,
                         "model_server": "loopback_vla_eval_server",
                         "capabilities": {},
-                        "observation_spec": {"image": {"name": "image", "dims": 0,
-                                                       "format": "rgb_hwc_uint8"}},
+                        "observation_spec": {
+                            "image": {"name": "image", "dims": 0, "format": "rgb_hwc_uint8"}
+                        },
                     }
                     conn.send(vla_frame("hello", reply, seq))
                 elif kind == "episode_start":
@@ -206,7 +207,7 @@ class loopback_vla_eval_server:  # noqa: N801 - named as a test double
 
 
 # ---------------------------------------------------------------------- OpenVLA-OFT
-class loopback_oft_server:  # noqa: N801 - named as a test double
+class loopback_oft_server:
     """An OpenVLA-OFT ``/act`` server on 127.0.0.1 (HTTP/1.1 keep-alive): json-numpy request
     in, the chunk out as a list of json-numpy arrays (what FastAPI's ``JSONResponse`` of
     ``get_action``'s list gives under ``json_numpy.patch()``), ``"error"`` on a failure.
@@ -228,7 +229,7 @@ class loopback_oft_server:  # noqa: N801 - named as a test double
             def log_message(self, *args: Any) -> None:
                 pass
 
-            def do_POST(self) -> None:  # noqa: N802 - http.server's name
+            def do_POST(self) -> None:
                 if self.path != "/act":
                     self._send(404, b'{"detail":"Not Found"}')
                     return
@@ -310,11 +311,11 @@ def tabletop_oft_model(
     return model
 
 
-class loopback_openpi_infer:  # noqa: N801 - named as a test double
+class loopback_openpi_infer:
     """An openpi-style policy (``infer``, ``metadata``) for ``pytest-pbs serve MODULE:CALLABLE``:
     a 4 x 7 chunk whose first value counts requests."""
 
-    metadata = {"reset_pose": [0.0, 0.1, 0.2]}
+    metadata: ClassVar = {"reset_pose": [0.0, 0.1, 0.2]}
 
     def __init__(self) -> None:
         self.requests = 0

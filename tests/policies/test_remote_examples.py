@@ -20,7 +20,7 @@ pytest.importorskip("json_numpy")
 pytest.importorskip("lerobot")
 pytest.importorskip("mujoco")
 
-from loopback_servers import (  # noqa: E402
+from loopback_servers import (
     loopback_oft_server,
     loopback_vla_eval_server,
     scene_policy_model,
@@ -60,14 +60,31 @@ def served(request: pytest.FixtureRequest, bundled_chunks: Any) -> Iterator[tupl
 
 
 def test_bundled_example_runs_against_the_server(served: tuple[str, Any], tmp_path: Path) -> None:
-    uri, server = served
+    uri, _ = served
     report = tmp_path / "report"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
     run = subprocess.run(
-        [sys.executable, "-m", "pytest", str(EXAMPLE), f"--pbs-policy={uri}", "--pbs-grid=2",
-         "--pbs-k=1", "--pbs-permutations=99", f"--pbs-report={report}", "-p", "no:cacheprovider",
-         "-p", "no:xdist", "-q"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            str(EXAMPLE),
+            f"--pbs-policy={uri}",
+            "--pbs-grid=2",
+            "--pbs-k=1",
+            "--pbs-permutations=99",
+            f"--pbs-report={report}",
+            "-p",
+            "no:cacheprovider",
+            "-p",
+            "no:xdist",
+            "-q",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert "4 passed" in run.stdout, run.stdout[-3000:] + run.stderr[-3000:]
     (log,) = report.glob("*.rollouts.jsonl")

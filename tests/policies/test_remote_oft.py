@@ -108,10 +108,12 @@ def test_every_action_of_a_chunk_runs_before_the_next_request() -> None:
 
 
 def test_error_body_is_an_error_outcome_and_the_next_rollout_goes_on() -> None:
-    with loopback_oft_server(loopback_counting_model()) as server:
-        with RemotePolicy(server.uri) as client:
-            bad = run_rollout(_Scene("explode"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
-            good = run_rollout(_Scene("fine"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
+    with (
+        loopback_oft_server(loopback_counting_model()) as server,
+        RemotePolicy(server.uri) as client,
+    ):
+        bad = run_rollout(_Scene("explode"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
+        good = run_rollout(_Scene("fine"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
     assert bad.error is not None and 'answered "error"' in bad.error and not bad.failed
     assert good.error is None and good.success and good.steps == 12
 
@@ -120,10 +122,17 @@ def test_double_encoded_requests_are_answered_in_kind() -> None:
     import http.client
 
     with loopback_oft_server(loopback_counting_model(chunk=2)) as server:
-        body = json_numpy.dumps({"encoded": json_numpy.dumps({
-            "full_image": np.zeros((224, 224, 3), np.uint8), "state": np.zeros(8),
-            "instruction": "x",
-        })})
+        body = json_numpy.dumps(
+            {
+                "encoded": json_numpy.dumps(
+                    {
+                        "full_image": np.zeros((224, 224, 3), np.uint8),
+                        "state": np.zeros(8),
+                        "instruction": "x",
+                    }
+                )
+            }
+        )
         conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=5)
         conn.request("POST", "/act", body=body, headers={"Content-Type": "application/json"})
         text = conn.getresponse().read()
@@ -134,9 +143,11 @@ def test_double_encoded_requests_are_answered_in_kind() -> None:
 
 
 def test_a_chunk_wider_than_the_action_is_an_error() -> None:
-    with loopback_oft_server(loopback_counting_model(dim=8)) as server:
-        with pytest.raises(RemotePolicyError, match="8-d actions, the scene takes 7-d"):
-            RemotePolicy(server.uri).select_action(observation())
+    with (
+        loopback_oft_server(loopback_counting_model(dim=8)) as server,
+        pytest.raises(RemotePolicyError, match="8-d actions, the scene takes 7-d"),
+    ):
+        RemotePolicy(server.uri).select_action(observation())
 
 
 def test_no_server_is_a_clear_error() -> None:

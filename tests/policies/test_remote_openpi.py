@@ -11,7 +11,7 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -19,10 +19,10 @@ import pytest
 pytest.importorskip("msgpack")
 pytest.importorskip("websockets")
 
-from pytest_pbs.errors import PbsInputError  # noqa: E402
-from pytest_pbs.policies import EpisodeOutcome, open_policy  # noqa: E402
-from pytest_pbs.policies.openpi_io import packb, unpackb  # noqa: E402
-from pytest_pbs.policies.remote import (  # noqa: E402
+from pytest_pbs.errors import PbsInputError
+from pytest_pbs.policies import EpisodeOutcome, open_policy
+from pytest_pbs.policies.openpi_io import packb, unpackb
+from pytest_pbs.policies.remote import (
     LiberoObservationMapping,
     RemoteBatchError,
     RemoteChunkWarning,
@@ -30,7 +30,7 @@ from pytest_pbs.policies.remote import (  # noqa: E402
     RemotePolicyError,
     parse_policy_address,
 )
-from pytest_pbs.policies.serve import (  # noqa: E402
+from pytest_pbs.policies.serve import (
     LocalPolicyInfer,
     OpenpiPolicyServer,
     fit_observation,
@@ -145,7 +145,7 @@ class SceneKeyPolicy:
     """Test double: a plain policy trained on the tabletop's own keys (as a LeRobot checkpoint
     declares them in ``input_shapes``); keeps the observations it got."""
 
-    input_shapes = {"observation.images.front": (3, 64, 64), "observation.state": (4,)}
+    input_shapes: ClassVar = {"observation.images.front": (3, 64, 64), "observation.state": (4,)}
 
     def __init__(self) -> None:
         self.seen: list[dict[str, Any]] = []
@@ -166,9 +166,10 @@ def test_libero_format_reaches_a_scene_key_policy_upright() -> None:
     mapping = LiberoObservationMapping(image_camera="front", state_dim=None)
     sent = mapping(obs)
     assert sent["observation/image"][:, -5:].mean() > 200  # mirrored on the wire, as openpi
-    with OpenpiPolicyServer(policy) as server, RemotePolicy(
-        server.uri, mapping=mapping, action_dim=4, replan_steps=1
-    ) as client:
+    with (
+        OpenpiPolicyServer(policy) as server,
+        RemotePolicy(server.uri, mapping=mapping, action_dim=4, replan_steps=1) as client,
+    ):
         client.select_action(obs)
     got = policy.seen[0]
     assert set(got) >= {"observation.images.front", "observation.state"}
@@ -179,12 +180,17 @@ def test_libero_format_reaches_a_scene_key_policy_upright() -> None:
 
 def test_keys_that_do_not_fit_name_both_sides() -> None:
     policy = SceneKeyPolicy()
-    with OpenpiPolicyServer(policy) as server, RemotePolicy(server.uri, action_dim=4) as client:
-        with pytest.raises(RemotePolicyError) as info:
-            client.select_action(libero_like_observation())  # 8-d state, 128 px agentview
+    with (
+        OpenpiPolicyServer(policy) as server,
+        RemotePolicy(server.uri, action_dim=4) as client,
+        pytest.raises(RemotePolicyError) as info,
+    ):
+        client.select_action(libero_like_observation())  # 8-d state, 128 px agentview
     message = str(info.value)
     assert "observation.state is (8,), expected (4,)" in message
-    assert "It expects" in message and "arrived" in message and "observation.images.front" in message
+    assert (
+        "It expects" in message and "arrived" in message and "observation.images.front" in message
+    )
 
 
 def test_fit_observation_keeps_keys_that_already_fit() -> None:
@@ -202,7 +208,11 @@ class _RawServer:
         from websockets.sync.server import serve
 
         self._server = serve(
-            handler, "127.0.0.1", 0, compression=None, max_size=None,
+            handler,
+            "127.0.0.1",
+            0,
+            compression=None,
+            max_size=None,
             process_request=process_request,
         )
         self.port = int(self._server.socket.getsockname()[1])
@@ -241,16 +251,22 @@ def test_a_refused_handshake_is_a_remote_policy_error() -> None:
 
 
 def test_a_chunk_wider_than_the_action_is_an_error() -> None:
-    with OpenpiPolicyServer(ChunkPolicy(dim=8)) as server, RemotePolicy(server.uri) as client:
-        with pytest.raises(RemotePolicyError, match="8-d actions, the scene takes 7-d"):
-            client.select_action(libero_like_observation())
+    with (
+        OpenpiPolicyServer(ChunkPolicy(dim=8)) as server,
+        RemotePolicy(server.uri) as client,
+        pytest.raises(RemotePolicyError, match="8-d actions, the scene takes 7-d"),
+    ):
+        client.select_action(libero_like_observation())
 
 
 def test_a_chunk_shorter_than_the_horizon_warns_and_is_executed_whole() -> None:
     policy = ChunkPolicy(chunk=3)
-    with OpenpiPolicyServer(policy) as server, RemotePolicy(server.uri, replan_steps=5) as client:
-        with pytest.warns(RemoteChunkWarning, match="chunk of 3 actions, shorter than"):
-            actions = [client.select_action(libero_like_observation(s)) for s in range(5)]
+    with (
+        OpenpiPolicyServer(policy) as server,
+        RemotePolicy(server.uri, replan_steps=5) as client,
+        pytest.warns(RemoteChunkWarning, match="chunk of 3 actions, shorter than"),
+    ):
+        actions = [client.select_action(libero_like_observation(s)) for s in range(5)]
     assert [a[1] for a in actions] == [0, 1, 2, 0, 1]
     assert policy.requests == 2
 
@@ -260,17 +276,19 @@ def test_a_dropped_connection_is_reopened_with_backoff() -> None:
 
     def flaky(conn: Any) -> None:
         conn.send(packb({"model": "flaky"}))
-        for message in conn:
+        for _message in conn:
             calls["n"] += 1
             if calls["n"] == 2:
                 conn.close()  # the second request loses its connection
                 return
             conn.send(packb({"actions": np.zeros((5, 7), np.float32)}))
 
-    with _RawServer(flaky) as server:
-        with RemotePolicy(server.uri, replan_steps=5, backoff=0.01) as client:
-            for step in range(10):
-                client.select_action(libero_like_observation(step))
+    with (
+        _RawServer(flaky) as server,
+        RemotePolicy(server.uri, replan_steps=5, backoff=0.01) as client,
+    ):
+        for step in range(10):
+            client.select_action(libero_like_observation(step))
     assert client.stats.reconnects == 1 and client.stats.inferences == 2 and calls["n"] == 3
 
 
@@ -330,9 +348,10 @@ def _lockstep(client: RemotePolicy, slots: int, steps: int) -> dict[int, list[np
 
 def test_batched_client_sends_one_request_per_round_with_per_slot_replanning() -> None:
     policy = BatchingChunkPolicy(chunk=10)
-    with OpenpiPolicyServer(policy, max_batch=8) as server, RemotePolicy(
-        server.uri, replan_steps=5
-    ) as client:
+    with (
+        OpenpiPolicyServer(policy, max_batch=8) as server,
+        RemotePolicy(server.uri, replan_steps=5) as client,
+    ):
         actions = _lockstep(client, slots=3, steps=7)
     assert policy.batch_sizes == [3, 3]  # steps 0 and 5, all three slots in one request
     for s in range(3):
@@ -345,7 +364,7 @@ def test_server_batches_requests_of_separate_clients() -> None:
     with OpenpiPolicyServer(policy, max_batch=4, max_wait_ms=300) as server:
         clients = [RemotePolicy(server.uri, replan_steps=1) for _ in range(4)]
         for c in clients:
-            c.metadata  # connect first, so the four requests arrive together
+            assert c.metadata["capabilities"]["max_batch"] == 4  # connect first
         threads = [
             threading.Thread(target=c.select_action, args=(libero_like_observation(i),))
             for i, c in enumerate(clients)
@@ -367,9 +386,10 @@ def test_one_failing_slot_of_a_batch_leaves_the_others() -> None:
                 raise ValueError("synthetic failure for a negative state")
             return super().infer(obs)
 
-    with OpenpiPolicyServer(FailsOnNegative(), max_batch=4) as server, RemotePolicy(
-        server.uri
-    ) as client:
+    with (
+        OpenpiPolicyServer(FailsOnNegative(), max_batch=4) as server,
+        RemotePolicy(server.uri) as client,
+    ):
         obs = {0: libero_like_observation(1), 1: libero_like_observation(-1)}
         with pytest.raises(RemoteBatchError) as info:
             client.select_actions(obs)
@@ -379,7 +399,7 @@ def test_one_failing_slot_of_a_batch_leaves_the_others() -> None:
 
 def test_local_policy_metadata_is_forwarded_too() -> None:
     class WithMetadata(SceneKeyPolicy):
-        metadata = {"reset_pose": [1.0]}
+        metadata: ClassVar = {"reset_pose": [1.0]}
 
     wrapped = LocalPolicyInfer(WithMetadata())
     with OpenpiPolicyServer(wrapped) as server, RemotePolicy(server.uri) as client:
@@ -419,9 +439,22 @@ def test_served_checkpoint_batches_to_the_same_chunks() -> None:
 def test_serve_command_serves_a_factory_on_loopback(tmp_path: Path) -> None:
     env = {"PYTHONPATH": f"{ROOT}{':' + str(HERE)}", "PATH": "/usr/bin:/bin"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pytest_pbs.cli", "serve", "loopback_servers:loopback_openpi_infer",
-         "--port", "0", "--max-batch", "4"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env,
+        [
+            sys.executable,
+            "-m",
+            "pytest_pbs.cli",
+            "serve",
+            "loopback_servers:loopback_openpi_infer",
+            "--port",
+            "0",
+            "--max-batch",
+            "4",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        env=env,
     )
     try:
         assert proc.stdout is not None

@@ -69,7 +69,10 @@ def test_frames_are_what_the_protocol_says() -> None:
     assert raw["payload"]["images"]["agentview"]["format"] == "png"
     assert raw["payload"]["images"]["agentview"]["data"][:8] == b"\x89PNG\r\n\x1a\n"
     assert raw["payload"]["states"] == {
-        "__ndarray__": True, "data": state.tobytes(), "dtype": "<f4", "shape": [2],
+        "__ndarray__": True,
+        "data": state.tobytes(),
+        "dtype": "<f4",
+        "shape": [2],
     }
     kind, payload, seq = unpack_frame(vla_frame("action", {"actions": state}, 3))
     assert (kind, seq) == ("action", 3)
@@ -78,8 +81,12 @@ def test_frames_are_what_the_protocol_says() -> None:
 
 def test_frames_refuse_what_could_carry_code() -> None:
     forged = msgpack.packb(
-        {"type": "action", "seq": 1, "timestamp": 0.0,
-         "payload": {"actions": {"__ndarray__": True, "data": b"", "dtype": "|O", "shape": [0]}}},
+        {
+            "type": "action",
+            "seq": 1,
+            "timestamp": 0.0,
+            "payload": {"actions": {"__ndarray__": True, "data": b"", "dtype": "|O", "shape": [0]}},
+        },
         use_bin_type=True,
     )
     with pytest.raises(WireFormatError, match="refusing"):
@@ -105,9 +112,11 @@ def test_observation_mapping_names_libero_cameras_as_vla_eval_does() -> None:
 
 # ---------------------------------------------------------------------- protocol
 def test_hello_handshake_and_server_metadata() -> None:
-    with loopback_vla_eval_server(loopback_counting_model()) as server:
-        with RemotePolicy(server.uri) as client:
-            metadata = client.metadata
+    with (
+        loopback_vla_eval_server(loopback_counting_model()) as server,
+        RemotePolicy(server.uri) as client,
+    ):
+        metadata = client.metadata
     assert metadata["model_server"] == "loopback_vla_eval_server"
     assert metadata["capabilities"] == {} and "observation_spec" in metadata
     kind, hello = server.frames[0]
@@ -117,12 +126,11 @@ def test_hello_handshake_and_server_metadata() -> None:
 
 def test_a_rollout_is_one_episode_with_one_observation_per_step() -> None:
     model = loopback_counting_model(chunk=8)
-    with loopback_vla_eval_server(model) as server:
-        with RemotePolicy(server.uri) as client:
-            client.reset()
-            actions = [client.select_action(observation(step)) for step in range(10)]
-            client.end_episode(EpisodeOutcome(success=True, steps=10))
-            assert client.replan_steps is None  # the server chunks, one action per answer
+    with loopback_vla_eval_server(model) as server, RemotePolicy(server.uri) as client:
+        client.reset()
+        actions = [client.select_action(observation(step)) for step in range(10)]
+        client.end_episode(EpisodeOutcome(success=True, steps=10))
+        assert client.replan_steps is None  # the server chunks, one action per answer
     kinds = [k for k, _ in server.frames]
     assert kinds == ["hello", "episode_start"] + ["observation"] * 10 + ["episode_end"]
     assert server.frames[1][1] == {"task": {"name": "pick up the bowl"}}
@@ -134,10 +142,12 @@ def test_a_rollout_is_one_episode_with_one_observation_per_step() -> None:
 
 
 def test_an_error_frame_is_an_error_outcome_and_the_connection_stays() -> None:
-    with loopback_vla_eval_server(loopback_counting_model()) as server:
-        with RemotePolicy(server.uri) as client:
-            bad = run_rollout(_Scene("explode"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
-            good = run_rollout(_Scene("fine"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
+    with (
+        loopback_vla_eval_server(loopback_counting_model()) as server,
+        RemotePolicy(server.uri) as client,
+    ):
+        bad = run_rollout(_Scene("explode"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
+        good = run_rollout(_Scene("fine"), client, (0.0, 0.0), seed=1)  # type: ignore[arg-type]
     assert bad.error is not None and "synthetic model failure" in bad.error
     assert "observation_failed" in bad.error and not bad.failed
     assert good.error is None and good.success and good.steps == 12
@@ -152,10 +162,12 @@ def test_another_protocol_version_is_refused() -> None:
 
 
 def test_a_dropped_connection_is_reopened_with_a_new_hello() -> None:
-    with loopback_vla_eval_server(loopback_counting_model(chunk=2), drop_after=3) as server:
-        with RemotePolicy(server.uri, backoff=0.01) as client:
-            client.reset()
-            actions = [client.select_action(observation(step)) for step in range(5)]
+    with (
+        loopback_vla_eval_server(loopback_counting_model(chunk=2), drop_after=3) as server,
+        RemotePolicy(server.uri, backoff=0.01) as client,
+    ):
+        client.reset()
+        actions = [client.select_action(observation(step)) for step in range(5)]
     assert len(actions) == 5 and client.stats.reconnects == 1
     assert [k for k, _ in server.frames].count("hello") == 2
 
@@ -163,7 +175,7 @@ def test_a_dropped_connection_is_reopened_with_a_new_hello() -> None:
 def test_no_server_is_a_clear_error() -> None:
     with loopback_vla_eval_server(loopback_counting_model()) as server:
         uri = server.uri
-    with pytest.raises(RemotePolicyError, match="no policy server at ws://127.0.0.1"):
+    with pytest.raises(RemotePolicyError, match=r"no policy server at ws://127\.0\.0\.1"):
         RemotePolicy(uri, connect_timeout=0.3).select_action(observation())
 
 
@@ -173,9 +185,7 @@ def test_lockstep_slots_keep_their_own_episodes_and_connections() -> None:
         client = open_policy(server.uri)
         for slot in range(3):
             client.reset_slot(slot)
-        firsts = client.select_actions(
-            {s: observation(10 * s, task=f"task {s}") for s in range(3)}
-        )
+        firsts = client.select_actions({s: observation(10 * s, task=f"task {s}") for s in range(3)})
         for _ in range(3):
             client.select_actions({s: observation(10 * s, task=f"task {s}") for s in range(3)})
         client.reset_slot(1)  # a new episode in slot 1: the server drops its chunk
