@@ -284,7 +284,8 @@ class _Request:
 
 class _Batcher:
     """One thread that runs the policy: up to ``max_batch`` queued requests, gathered for at
-    most ``max_wait_ms`` after the first, in one ``infer_batch`` call where the policy has it."""
+    most ``max_wait_ms`` after the first, in one ``infer_batch`` call where the policy has it
+    (with ``max_batch`` 1, each request runs in its caller's thread, one at a time)."""
 
     def __init__(self, policy: InferPolicy, max_batch: int, max_wait_ms: float) -> None:
         self.policy = policy
@@ -292,12 +293,25 @@ class _Batcher:
         self.max_wait = max_wait_ms / 1000.0
         self.batches = 0
         self.batched_requests = 0
+        self._inline = threading.Lock()
         self._queue: queue.Queue[_Request | None] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="pbs-serve-batcher", daemon=True)
         self._thread.start()
 
     def submit(self, observations: list[dict[str, Any]]) -> list[Future[dict[str, Any]]]:
         requests = [_Request(o) for o in observations]
+        if self.max_batch == 1:
+            # Nothing to gather: run in the caller's thread (one thread hand-off less per
+            # request), one request at a time.
+            with self._inline:
+                self.batches += len(requests)
+                self.batched_requests += len(requests)
+                for request in requests:
+                    try:
+                        request.future.set_result(dict(self.policy.infer(request.obs)))
+                    except Exception as exc:
+                        request.future.set_exception(exc)
+            return [r.future for r in requests]
         for request in requests:
             self._queue.put(request)
         return [r.future for r in requests]
