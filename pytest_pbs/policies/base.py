@@ -38,8 +38,7 @@ class Policy(Protocol):
 
 @dataclass(frozen=True)
 class EpisodeOutcome:
-    """How one episode ended, as the rollout runner tells a policy that asks (see
-    :class:`EpisodeHooks`).
+    """How an episode ended, as handed to ``end_episode`` / ``end_slot`` hooks.
 
     Attributes
     ----------

@@ -29,6 +29,7 @@ openpi's LIBERO clients send (``observation/image``, ``observation/wrist_image``
 from __future__ import annotations
 
 import functools
+import threading
 import time
 import warnings
 from collections import deque
@@ -84,20 +85,26 @@ class RemoteChunkWarning(UserWarning):
 
 
 class RemoteBatchError(RemotePolicyError):
-    """Some slots of a :meth:`RemotePolicy.select_actions` call failed.
+    """Some slots of a :meth:`RemotePolicy.select_actions` call failed; the others have their
+    actions (the shape of the batched runner's ``SlotErrors``).
 
     Attributes
     ----------
-    errors : dict of int to str
-        The failed slots and their messages.
+    errors : dict of int to Exception
+        The failed slots and what each raised.
     actions : dict of int to numpy.ndarray
         The actions of the slots that did not fail.
     """
 
-    def __init__(self, errors: dict[int, str], actions: dict[int, np.ndarray]) -> None:
-        super().__init__("; ".join(f"slot {s}: {m}" for s, m in sorted(errors.items())))
-        self.errors = errors
-        self.actions = actions
+    def __init__(
+        self, errors: Mapping[int, BaseException], actions: Mapping[int, np.ndarray]
+    ) -> None:
+        self.errors = dict(errors)
+        self.actions = dict(actions)
+        super().__init__(
+            f"{len(self.errors)} slot(s) failed: "
+            + "; ".join(f"slot {s}: {e}" for s, e in sorted(self.errors.items()))
+        )
 
 
 _FORMS = (
@@ -526,6 +533,7 @@ class RemotePolicy:
         self.mapping: ObservationMapping = mapping or default_mapping
         self.action_transform = action_transform
         self.stats = RemoteStats()
+        self._stats_lock = threading.Lock()
         self._slots: dict[int, _Slot] = {}
         self._batch_transport: OpenpiTransport | None = None
         self._metadata: dict[str, Any] | None = None
@@ -636,6 +644,10 @@ class RemotePolicy:
         return response
 
     def _count(self, response: Mapping[str, Any], elapsed: float) -> None:
+        with self._stats_lock:  # slots answer from several threads
+            self._count_locked(response, elapsed)
+
+    def _count_locked(self, response: Mapping[str, Any], elapsed: float) -> None:
         self.stats.inferences += 1
         self.stats.round_trip += elapsed
         self.stats.per_call.append(elapsed)
@@ -736,22 +748,22 @@ class RemotePolicy:
             If some slots failed: ``errors`` names them, ``actions`` holds the others'.
         """
         need = [s for s in observations if not self._slot(s).queue]
-        errors: dict[int, str] = {}
+        errors: dict[int, BaseException] = {}
         if need:
             requests: dict[int, dict[str, Any]] = {}
             for s in need:
                 try:
                     requests[s] = self.mapping(observations[s])
                 except Exception as exc:
-                    errors[s] = f"{type(exc).__name__}: {exc}"
+                    errors[s] = exc
             for s, outcome in self._infer_many(requests, observations).items():
-                if isinstance(outcome, str):
+                if isinstance(outcome, BaseException):
                     errors[s] = outcome
                 else:
                     try:
                         self._queue(self._slots[s], self._chunk(outcome))
                     except RemotePolicyError as exc:
-                        errors[s] = f"RemotePolicyError: {exc}"
+                        errors[s] = exc
         actions: dict[int, np.ndarray] = {}
         for s in observations:
             if s not in errors:
@@ -763,7 +775,7 @@ class RemotePolicy:
 
     def _infer_many(
         self, requests: dict[int, dict[str, Any]], observations: Mapping[int, Observation]
-    ) -> dict[int, dict[str, Any] | str]:
+    ) -> dict[int, dict[str, Any] | RemotePolicyError]:
         if not requests:
             return {}
         batch = self._batch_size()
@@ -772,12 +784,12 @@ class RemotePolicy:
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=32, thread_name_prefix="pbs-remote")
 
-        def one(s: int) -> dict[str, Any] | str:
+        def one(s: int) -> dict[str, Any] | RemotePolicyError:
             try:
                 self._start_episode(self._slot(s), observations[s])
                 return self.infer(requests[s], slot=s)
             except RemotePolicyError as exc:
-                return f"RemotePolicyError: {exc}"
+                return exc
 
         futures = {s: self._pool.submit(one, s) for s in requests}
         return {s: f.result() for s, f in futures.items()}
@@ -792,12 +804,12 @@ class RemotePolicy:
 
     def _infer_batched(
         self, requests: dict[int, dict[str, Any]], batch: int
-    ) -> dict[int, dict[str, Any] | str]:
+    ) -> dict[int, dict[str, Any] | RemotePolicyError]:
         if self._batch_transport is None:
             self._batch_transport = OpenpiTransport(self.address, self.timeout, self.api_key)
         state = _Slot(self._batch_transport, open=self._batch_transport._conn is not None)
         slots = sorted(requests)
-        out: dict[int, dict[str, Any] | str] = {}
+        out: dict[int, dict[str, Any] | RemotePolicyError] = {}
         for i in range(0, len(slots), batch):
             part = slots[i : i + batch]
             start = time.perf_counter()
@@ -807,11 +819,13 @@ class RemotePolicy:
             try:
                 answers = self._with_retries(state, call)
             except RemotePolicyError as exc:
-                out.update({s: f"RemotePolicyError: {exc}" for s in part})
+                out.update(dict.fromkeys(part, exc))
                 continue
             elapsed = time.perf_counter() - start
             for s, answer in zip(part, answers, strict=True):
                 if isinstance(answer, dict):
                     self._count(answer, elapsed / len(part))
-                out[s] = answer
+                    out[s] = answer
+                else:
+                    out[s] = RemotePolicyError(answer)
         return out

@@ -393,7 +393,8 @@ def test_one_failing_slot_of_a_batch_leaves_the_others() -> None:
         obs = {0: libero_like_observation(1), 1: libero_like_observation(-1)}
         with pytest.raises(RemoteBatchError) as info:
             client.select_actions(obs)
-    assert set(info.value.errors) == {1} and "synthetic failure" in info.value.errors[1]
+    assert set(info.value.errors) == {1} and "synthetic failure" in str(info.value.errors[1])
+    assert isinstance(info.value.errors[1], RemotePolicyError)
     assert set(info.value.actions) == {0}
 
 
