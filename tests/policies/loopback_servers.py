@@ -213,14 +213,22 @@ class loopback_oft_server:
     ``get_action``'s list gives under ``json_numpy.patch()``), ``"error"`` on a failure.
 
     ``model(obs, state, task)`` gets the decoded request, its state and instruction.
-    ``double_encode`` answers the ``{"encoded": ...}`` form as OFT does (a JSON string).
+    A ``{"encoded": ...}`` request is answered double-encoded, as OFT does (a JSON string).
+    ``drop_every`` closes the connection, unannounced, after every that many answers (to test
+    reconnects).
     """
 
-    def __init__(self, model: Callable[[dict[str, Any], np.ndarray, str], np.ndarray]) -> None:
+    def __init__(
+        self,
+        model: Callable[[dict[str, Any], np.ndarray, str], np.ndarray],
+        drop_every: int | None = None,
+    ) -> None:
         import json_numpy
 
         self.model = model
+        self.drop_every = drop_every
         self.requests: list[dict[str, Any]] = []
+        self.connections = 0
         outer = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -228,6 +236,10 @@ class loopback_oft_server:
 
             def log_message(self, *args: Any) -> None:
                 pass
+
+            def setup(self) -> None:
+                super().setup()
+                outer.connections += 1
 
             def do_POST(self) -> None:
                 if self.path != "/act":
@@ -248,6 +260,8 @@ class loopback_oft_server:
                 except Exception:
                     text = json.dumps("error")
                 self._send(200, text.encode())
+                if outer.drop_every and len(outer.requests) % outer.drop_every == 0:
+                    self.close_connection = True  # no "Connection: close": the client finds out
 
             def _send(self, status: int, data: bytes) -> None:
                 self.send_response(status)

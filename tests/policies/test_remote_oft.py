@@ -150,6 +150,18 @@ def test_a_chunk_wider_than_the_action_is_an_error() -> None:
         RemotePolicy(server.uri).select_action(observation())
 
 
+def test_a_dropped_keep_alive_connection_is_reopened() -> None:
+    model = loopback_counting_model(chunk=2)
+    with (
+        loopback_oft_server(model, drop_every=2) as server,
+        RemotePolicy(server.uri, backoff=0.01) as client,
+    ):
+        actions = [client.select_action(observation(step)) for step in range(12)]
+    assert model.requests == 6 and len(actions) == 12
+    assert [a[0] for a in actions] == [r for r in range(6) for _ in range(2)]
+    assert client.stats.reconnects == 2 and server.connections == 3
+
+
 def test_no_server_is_a_clear_error() -> None:
     with loopback_oft_server(loopback_counting_model()) as server:
         uri = server.uri
