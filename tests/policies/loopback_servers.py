@@ -339,3 +339,30 @@ class loopback_openpi_infer:
         actions[:, 0] = self.requests
         self.requests += 1
         return {"actions": actions}
+
+
+def _serve_bundled(kind: str, checkpoint: str) -> None:
+    """``python loopback_servers.py vla-eval|oft CHECKPOINT``: serve a LeRobot checkpoint of the
+    tabletop behind a stand-in, in a process of its own (torch stays out of the test process:
+    importing torchvision after MuJoCo's EGL renderer has crashed a process), until killed."""
+    import signal
+
+    from pytest_pbs.policies.lerobot_policy import load_policy
+
+    chunks = scene_policy_model(load_policy(checkpoint, num_threads=1), chunk=10)
+    server: loopback_vla_eval_server | loopback_oft_server
+    if kind == "vla-eval":
+        server = loopback_vla_eval_server(tabletop_vla_eval_model(chunks))
+    else:
+        server = loopback_oft_server(tabletop_oft_model(chunks, image_size=64))
+    print(f"serving at {server.uri}", flush=True)
+    signal.sigwait({signal.SIGTERM, signal.SIGINT})
+    server.stop()
+
+
+if __name__ == "__main__":
+    import signal
+    import sys
+
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    _serve_bundled(sys.argv[1], sys.argv[2])

@@ -1,6 +1,10 @@
 """The bundled example (``examples/test_bundled_policy.py``) against each protocol: its ACT
-checkpoint behind ``pytest-pbs serve``'s openpi server, the loopback vla-eval stand-in and the
-loopback OpenVLA-OFT stand-in, ``--pbs-policy=<address>`` on a 2 x 2 grid, K = 1."""
+checkpoint behind ``pytest-pbs serve`` (openpi), the loopback vla-eval stand-in and the loopback
+OpenVLA-OFT stand-in, ``--pbs-policy=<address>`` on a 2 x 2 grid, K = 1.
+
+The servers run in processes of their own: the checkpoint needs torch, and importing
+torchvision into a process that has already rendered with MuJoCo's EGL backend crashes it.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,6 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -20,56 +23,61 @@ pytest.importorskip("json_numpy")
 pytest.importorskip("lerobot")
 pytest.importorskip("mujoco")
 
-from loopback_servers import (
-    loopback_oft_server,
-    loopback_vla_eval_server,
-    scene_policy_model,
-    tabletop_oft_model,
-    tabletop_vla_eval_model,
-)
-
-ROOT = Path(__file__).resolve().parents[2]
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
 EXAMPLE = ROOT / "examples" / "test_bundled_policy.py"
 BUNDLED = ROOT / "examples" / "checkpoints" / "act_tabletop"
-IMAGE_SIZE = 64  # examples/conftest.py's
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 
 
-@pytest.fixture(scope="module")
-def bundled_chunks() -> Any:
-    """The bundled ACT as a chunk model (its own 10-action chunk per observation)."""
-    from pytest_pbs.policies.lerobot_policy import load_policy
-
-    return scene_policy_model(load_policy(BUNDLED, num_threads=1), chunk=10)
+def _environment() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
 
 
 @pytest.fixture(params=["openpi", "vla-eval", "oft"])
-def served(request: pytest.FixtureRequest, bundled_chunks: Any) -> Iterator[tuple[str, Any]]:
+def server_uri(request: pytest.FixtureRequest) -> Iterator[str]:
+    """The bundled ACT served over ``request.param``'s protocol, in a subprocess."""
     if request.param == "openpi":
-        from pytest_pbs.policies.serve import OpenpiPolicyServer, load_served_policy
-
-        with OpenpiPolicyServer(load_served_policy(str(BUNDLED), num_threads=1)) as server:
-            yield server.uri, server
-    elif request.param == "vla-eval":
-        with loopback_vla_eval_server(tabletop_vla_eval_model(bundled_chunks)) as server:
-            yield server.uri, server
+        command = [
+            sys.executable,
+            "-m",
+            "pytest_pbs.cli",
+            "serve",
+            str(BUNDLED),
+            "--port",
+            "0",
+            "--num-threads",
+            "1",
+        ]
     else:
-        with loopback_oft_server(tabletop_oft_model(bundled_chunks, IMAGE_SIZE)) as server:
-            yield server.uri, server
+        command = [sys.executable, str(HERE / "loopback_servers.py"), request.param, str(BUNDLED)]
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=_environment()
+    )
+    try:
+        assert proc.stdout is not None
+        uri = None
+        for line in proc.stdout:  # lerobot may print before the server's own line
+            if line.startswith("serving ") and " at " in line:
+                uri = line.split(" at ")[1].split()[0]
+                break
+        assert uri is not None, f"{request.param} server exited with {proc.wait()}"
+        yield uri
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
 
 
-def test_bundled_example_runs_against_the_server(served: tuple[str, Any], tmp_path: Path) -> None:
-    uri, _ = served
+def test_bundled_example_runs_against_the_server(server_uri: str, tmp_path: Path) -> None:
     report = tmp_path / "report"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
     run = subprocess.run(
         [
             sys.executable,
             "-m",
             "pytest",
             str(EXAMPLE),
-            f"--pbs-policy={uri}",
+            f"--pbs-policy={server_uri}",
             "--pbs-grid=2",
             "--pbs-k=1",
             "--pbs-permutations=99",
@@ -81,7 +89,7 @@ def test_bundled_example_runs_against_the_server(served: tuple[str, Any], tmp_pa
             "-q",
         ],
         cwd=tmp_path,
-        env=env,
+        env=_environment(),
         capture_output=True,
         text=True,
         timeout=600,
@@ -94,4 +102,4 @@ def test_bundled_example_runs_against_the_server(served: tuple[str, Any], tmp_pa
     assert all(r.get("error") is None for r in rollouts), rollouts
     assert all(r["steps"] > 0 for r in rollouts)
     (summary,) = report.glob("*.report.json")
-    assert json.loads(summary.read_text())["policy"] == uri  # the report names the server
+    assert json.loads(summary.read_text())["policy"] == server_uri  # the report names the server

@@ -409,31 +409,50 @@ def test_local_policy_metadata_is_forwarded_too() -> None:
 
 
 # ---------------------------------------------------------------------- the bundled checkpoint
+_BATCH_CHECK = """
+import numpy as np
+from pytest_pbs.policies.lerobot_policy import load_policy
+from pytest_pbs.policies.remote import to_openpi_observation
+from pytest_pbs.policies.serve import load_served_policy
+
+rng = np.random.default_rng(0)
+scene_obs = [
+    {"observation.images.front": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+     "observation.state": np.full(4, s / 10, dtype=np.float32), "task": "put the cube in"}
+    for s in range(3)
+]
+served = load_served_policy("%s", num_threads=1)
+batched = served.infer_batch([to_openpi_observation(o) for o in scene_obs])
+local = load_policy("%s", num_threads=1)
+worst_single = worst_local = 0.0
+for obs, answer in zip(scene_obs, batched):
+    assert answer["actions"].shape == (10, 4), answer["actions"].shape
+    alone = served.infer(to_openpi_observation(obs))["actions"]
+    local.reset()
+    direct = np.stack([local.select_action(obs) for _ in range(10)])
+    worst_single = max(worst_single, float(np.abs(answer["actions"] - alone).max()))
+    worst_local = max(worst_local, float(np.abs(answer["actions"] - direct).max()))
+print(f"max diff batch-vs-single {worst_single:.2e} batch-vs-local {worst_local:.2e}")
+assert worst_single < 1e-4 and worst_local < 1e-4
+"""
+
+
 @pytest.mark.slow
 def test_served_checkpoint_batches_to_the_same_chunks() -> None:
-    """The bundled ACT served by ``pytest-pbs serve``'s policy: a batch of three observations
-    gives the chunks each gives alone, and those are the local policy's own actions."""
+    """The bundled ACT as ``pytest-pbs serve`` serves it: a batch of three observations gives
+    the chunks each gives alone, and those are the local policy's own actions. (In a process
+    of its own: importing torchvision after a MuJoCo EGL render in this one can crash it.)"""
     pytest.importorskip("lerobot")
-    from pytest_pbs.policies.lerobot_policy import load_policy
-    from pytest_pbs.policies.remote import to_openpi_observation
-    from pytest_pbs.policies.serve import load_served_policy
-
-    served = load_served_policy(str(BUNDLED), num_threads=1)
-    observations = [to_openpi_observation(tabletop_observation(s)) for s in range(3)]
-    batched = served.infer_batch(observations)  # type: ignore[union-attr]
-    local = load_policy(BUNDLED)
-    for obs, answer in zip(observations, batched, strict=True):
-        alone = served.infer(obs)["actions"]
-        assert answer["actions"].shape == (10, 4)
-        np.testing.assert_allclose(answer["actions"], alone, atol=1e-4)
-        local.reset()
-        scene_obs = {
-            "observation.images.front": obs["observation/front"],
-            "observation.state": obs["observation/state"],
-            "task": obs["prompt"],
-        }
-        direct = np.stack([local.select_action(scene_obs) for _ in range(10)])
-        np.testing.assert_allclose(answer["actions"], direct, atol=1e-4)
+    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "HF_HUB_OFFLINE": "1"}
+    run = subprocess.run(
+        [sys.executable, "-c", _BATCH_CHECK % (BUNDLED, BUNDLED)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "max diff batch-vs-single" in run.stdout
 
 
 # ---------------------------------------------------------------------- the CLI
