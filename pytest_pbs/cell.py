@@ -45,6 +45,8 @@ class CellPayload(TypedDict):
     demo_draws : list or None
         The cell's demo-position draws for the manifest (``[x, y, seed]`` or ``None`` per draw
         index), checked with the test's own ``feasible=`` on the worker.
+    rejected_by_feasible : bool
+        The test's ``feasible=`` rejected every draw of the cell.
     """
 
     key: str
@@ -58,6 +60,7 @@ class CellPayload(TypedDict):
     records: list[dict[str, Any]]
     top_view: TopViewJson | None
     demo_draws: list[list[float] | None] | None
+    rejected_by_feasible: bool
 
 
 class PbsCell:
@@ -100,6 +103,9 @@ class PbsCell:
         self.stage = stage
         self.labels: dict[str, str] = {}
         self._scene: Any = None
+        #: Set when the test's ``feasible=`` rejected every draw of the cell.
+        self.rejected_by_feasible = False
+        self._closed = False
         self.grid = Grid(settings.workspace, settings.grid)
         # A search strategy other than uniform hands the cell its positions for this stage.
         self._positions: list[Position] | None = positions
@@ -118,15 +124,32 @@ class PbsCell:
     def positions(self) -> list[Position]:
         """The cell's K seeded distractor positions (empty if no feasible point exists)."""
         if self._positions is None:
+            feasible = self.settings.feasible
             self._positions = cell_positions(
                 self.grid,
                 self.row,
                 self.col,
                 self.settings.k,
                 self.settings.seed,
-                self.settings.feasible,
+                None if feasible is None else self._checked(feasible),
             )
+            if not self._positions and feasible is not None:
+                self.rejected_by_feasible = True
         return list(self._positions)
+
+    def _checked(self, feasible: Any) -> Any:
+        """``feasible`` that must answer a bool (``"no"`` or NaN would count as feasible)."""
+
+        def check(x: float, y: float) -> bool:
+            answer = feasible(x, y)
+            if isinstance(answer, bool) or type(answer).__name__ == "bool_":
+                return bool(answer)
+            raise PbsInputError(
+                f"feasible= of {self.test_key} returned {answer!r} for ({x:.4f}, {y:.4f}) in "
+                f"cell r{self.row}c{self.col}: it must return True or False"
+            )
+
+        return check
 
     @property
     def feasible(self) -> bool:
@@ -190,8 +213,19 @@ class PbsCell:
                     f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: failed must "
                     f"be a bool, got {failed!r}"
                 )
+        where = f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]"
+        if self._closed:
+            raise PbsInputError(
+                f"{where}: called after the test ended (in a fixture teardown?): the cell's "
+                "outcomes were already sent; record inside the test body"
+            )
         error = extra.pop("error", None)
         steps = extra.pop("steps", None)
+        if steps is not None and (
+            isinstance(steps, bool) or not hasattr(steps, "__index__") or int(steps) < 0
+        ):
+            raise PbsInputError(f"{where}: steps must be an integer >= 0, got {steps!r}")
+        self._check_position(position, float(x), float(y), where)  # type: ignore[arg-type]
         try:
             json.dumps(extra, allow_nan=False)
         except (TypeError, ValueError) as exc:
@@ -213,6 +247,36 @@ class PbsCell:
         self._records.append(record)
         return record
 
+    def _check_position(self, position: Any, x: float, y: float, where: str) -> None:
+        """Refuse a position from another cell, outside this one, or recorded twice."""
+        row, col = getattr(position, "row", None), getattr(position, "col", None)
+        if isinstance(position, Position) and (row, col) != (self.row, self.col):
+            raise PbsInputError(
+                f"{where}: position {position.k} of cell r{row}c{col} recorded in cell "
+                f"r{self.row}c{self.col}; record the positions of this cell's pbs_cell.positions"
+            )
+        x0, x1, y0, y1 = self.bounds
+        slack = 1e-9 * max(1.0, abs(x1 - x0), abs(y1 - y0))
+        if not (x0 - slack <= x <= x1 + slack and y0 - slack <= y <= y1 + slack):
+            raise PbsInputError(
+                f"{where}: position ({x:.4f}, {y:.4f}) lies outside the cell "
+                f"[{x0:.4f}, {x1:.4f}] x [{y0:.4f}, {y1:.4f}]"
+            )
+        k = getattr(position, "k", None)
+        if k is not None and any(r.k == k for r in self._records):
+            raise PbsInputError(f"{where}: position {k} recorded twice")
+        if any(r.x == x and r.y == y for r in self._records):
+            raise PbsInputError(f"{where}: position ({x}, {y}) recorded twice")
+        limit = max(self.settings.k, len(self._positions or ()))
+        if len(self._records) >= limit:
+            raise PbsInputError(
+                f"{where}: more than {limit} rollouts recorded in one cell (K = {self.settings.k})"
+            )
+
+    def close(self) -> None:
+        """No more records: the payload was sent (a later :meth:`record` raises)."""
+        self._closed = True
+
     def payload(self, *, with_top_view: bool = False, n_demos: int = DEFAULT_DEMOS) -> CellPayload:
         """What travels from the worker to the controller in the test report.
 
@@ -226,20 +290,27 @@ class PbsCell:
         """
         top_view: TopViewJson | None = None
         if with_top_view and self._scene is not None:
-            top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE).to_json()
+            try:
+                top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE).to_json()
+            except Exception:  # a scene that cannot render: the report draws a plain canvas
+                top_view = None
         draws: list[list[float] | None] | None = None
-        if self.arm == "distractor":
-            draws = [
-                None if p is None else [p.x, p.y, float(p.seed)]
-                for p in demo_draws(
-                    self.grid,
-                    self.row,
-                    self.col,
-                    self.settings.seed,
-                    self.settings.feasible,
-                    n_demos,
-                )
-            ]
+        if self.arm == "distractor" and not self.rejected_by_feasible:
+            feasible = self.settings.feasible
+            try:
+                draws = [
+                    None if p is None else [p.x, p.y, float(p.seed)]
+                    for p in demo_draws(
+                        self.grid,
+                        self.row,
+                        self.col,
+                        self.settings.seed,
+                        None if feasible is None else self._checked(feasible),
+                        n_demos,
+                    )
+                ]
+            except Exception:  # feasible= raised: the manifest leaves the cell out
+                draws = [None]
         return {
             "key": self.test_key,
             "row": self.row,
@@ -250,6 +321,7 @@ class PbsCell:
             "labels": dict(self.labels),
             # a test that never drew its positions says nothing about feasibility
             "feasible": self.feasible if self._positions is not None else True,
+            "rejected_by_feasible": self.rejected_by_feasible,
             "records": [r.to_json() for r in self._records],
             "top_view": top_view,
             "demo_draws": draws,

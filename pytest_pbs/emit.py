@@ -104,6 +104,13 @@ def emit(
             files.extend(_visual(result, report, report_dir, stem, log_path))
         except PbsMissingExtraError as exc:
             warnings.append(f"pytest-pbs: no HTML report or manifest: {exc}")
+        except OSError:
+            raise
+        except Exception as exc:  # a drawing failure must not cost the report JSON
+            warnings.append(
+                f"pytest-pbs: the HTML report or manifest of {result.key} failed "
+                f"({type(exc).__name__}: {exc}); the report JSON and rollout log are written"
+            )
     report["timings"] = {
         "analysis_s": round(result.analysis_s, 3),
         "visual_reports_s": round(time.perf_counter() - started, 3),

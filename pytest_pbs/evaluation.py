@@ -31,7 +31,7 @@ from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.json_report import report_dict
 from pytest_pbs.report.manifest import build_manifest
 
-__all__ = ["Baseline", "CellPayloads", "Evaluation", "evaluate", "stage_of"]
+__all__ = ["Baseline", "CellPayloads", "Evaluation", "check_baseline_fits", "evaluate", "stage_of"]
 
 Cell = tuple[int, int]
 
@@ -129,6 +129,31 @@ class Evaluation:
     def finished(self) -> bool:
         """False while a multi-stage strategy has stages left."""
         return self.stage_note is None
+
+
+def check_baseline_fits(baseline: Baseline, settings: PbsSettings, test_name: str) -> None:
+    """Refuse, before any rollout runs, a baseline that is malformed or from another grid or
+    workspace than the test's settings (the message names the baseline's source).
+
+    Raises
+    ------
+    PbsInputError
+        If the baseline cannot gate this test.
+    """
+    summary = RunSummary.from_report(dict(baseline.report), baseline.source)
+    if summary.grid != settings.grid:
+        raise PbsInputError(
+            f"baseline {baseline.source} has a {summary.grid}x{summary.grid} grid, {test_name} "
+            f"runs {settings.grid}x{settings.grid}: compare runs on the same grid"
+        )
+    ours = settings.workspace.as_tuple()
+    if any(
+        abs(a - b) > 1e-9 * max(1.0, abs(a)) for a, b in zip(summary.workspace, ours, strict=True)
+    ):
+        raise PbsInputError(
+            f"baseline {baseline.source} covers workspace {list(summary.workspace)}, {test_name} "
+            f"{list(ours)}: compare runs on the same workspace"
+        )
 
 
 def stage_of(payloads: CellPayloads) -> tuple[int, int]:
@@ -300,10 +325,23 @@ def evaluate(
     )
     analysis_s = time.perf_counter() - started
     missing = tuple(cell for cell in grid.cells() if cell not in payloads.cells)
+    # a cell that ran but recorded nothing (returned early, skipped, feasible= raised) is as
+    # good as missing; a cell the scene admits no placement in is not
+    empty = tuple(
+        cell
+        for cell in sorted(payloads.cells)
+        if not payloads.cells[cell]["records"]
+        and payloads.cells[cell].get("feasible", True)
+        and not payloads.cells[cell].get("rejected_by_feasible", False)
+    )
+    all_rejected = bool(payloads.cells) and all(
+        p.get("rejected_by_feasible", False) for p in payloads.cells.values()
+    )
     meta: dict[str, Any] = {
         "test": key,
         "settings": settings.to_json(),
         "missing_cells": [list(c) for c in missing],
+        "empty_cells": [list(c) for c in empty],
         "reproduce": command,
     }
     meta.update(_scene_meta(payloads.cells))
@@ -347,7 +385,18 @@ def evaluate(
             f"{len(missing)} of {grid.n_cells} cells did not report (not run, setup error or "
             "interrupted): the statistics cover only the cells that ran"
         )
-    if not records:
+    if empty:
+        names = ", ".join(f"r{r}c{c}" for r, c in empty[:8]) + (" ..." if len(empty) > 8 else "")
+        reasons.append(
+            f"{len(empty)} of {grid.n_cells} cells recorded no rollout ({names}: the test "
+            "returned early, was skipped or feasible= raised): the map is incomplete"
+        )
+    if all_rejected:
+        reasons.append(
+            "feasible= rejected every draw of every cell: check the workspace and the "
+            "feasibility test (nothing could be placed)"
+        )
+    elif not records:
         reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
     if stage_note is not None:
         reasons = []  # an unfinished search is not gated

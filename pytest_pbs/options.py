@@ -21,6 +21,11 @@ from pytest_pbs.core.stats.selection import SelectionRule
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
 
+#: Default ceiling on one test's budget grid^2 x K (a guard against typos such as grid=10000).
+DEFAULT_MAX_ROLLOUTS = 200_000
+#: The most cells per side; far above any useful grid, below what exhausts memory in collection.
+MAX_GRID = 200
+
 
 def _positive_int(value: object, where: str, name: str) -> int:
     if isinstance(value, bool):
@@ -121,6 +126,8 @@ class OptionSpec:
         Whether ``pytest-pbs analyze`` accepts it (as ``--<name with dashes>``).
     metavar : str
         Placeholder shown in help.
+    ini_type : type
+        The plain type a TOML config may give besides a string (``int`` for ``pbs_grid = 3``).
     """
 
     name: str
@@ -130,6 +137,7 @@ class OptionSpec:
     marker: bool = True
     cli: bool = True
     metavar: str = "VALUE"
+    ini_type: type = str
 
     @property
     def flag(self) -> str:
@@ -148,8 +156,18 @@ class OptionSpec:
 
 
 OPTIONS: tuple[OptionSpec, ...] = (
-    OptionSpec("grid", "grid cells per side N (default 7)", _positive_int, 7, metavar="N"),
-    OptionSpec("k", "rollouts per cell K (default 20)", _positive_int, 20, cli=False, metavar="K"),
+    OptionSpec(
+        "grid", "grid cells per side N (default 7)", _positive_int, 7, metavar="N", ini_type=int
+    ),
+    OptionSpec(
+        "k",
+        "rollouts per cell K (default 20)",
+        _positive_int,
+        20,
+        cli=False,
+        metavar="K",
+        ini_type=int,
+    ),
     OptionSpec(
         "seed",
         "run seed (default 0; 'random' draws one and prints it); seeds positions, rollouts and "
@@ -157,6 +175,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         _seed,
         0,
         metavar="S",
+        ini_type=int,
     ),
     OptionSpec(
         "alpha",
@@ -164,6 +183,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         _probability,
         0.05,
         metavar="A",
+        ini_type=float,
     ),
     OptionSpec(
         "permutations",
@@ -172,6 +192,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         999,
         marker=False,
         metavar="R",
+        ini_type=int,
     ),
     OptionSpec(
         "select",
@@ -186,6 +207,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         _positive_int,
         3,
         metavar="W",
+        ini_type=int,
     ),
     OptionSpec(
         "strategy",
@@ -203,6 +225,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         None,
         cli=False,
         metavar="FR",
+        ini_type=float,
     ),
     OptionSpec(
         "max_llr",
@@ -211,6 +234,17 @@ OPTIONS: tuple[OptionSpec, ...] = (
         None,
         cli=False,
         metavar="LLR",
+        ini_type=float,
+    ),
+    OptionSpec(
+        "max_rollouts",
+        f"refuse a test whose budget grid^2 x K exceeds this many rollouts (default "
+        f"{DEFAULT_MAX_ROLLOUTS:,}); raise it when you mean it",
+        _positive_int,
+        DEFAULT_MAX_ROLLOUTS,
+        cli=False,
+        metavar="Q",
+        ini_type=int,
     ),
 )
 
@@ -314,7 +348,9 @@ SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
 )
 
 
-def register_options(addoption: Callable[..., Any], addini: Callable[..., Any]) -> None:
+def register_options(
+    addoption: Callable[..., Any], addini: Callable[..., Any], *, typed_ini: bool = False
+) -> None:
     """Declare every ``--pbs-*`` flag and ini key, per-test and session-wide, in one place.
 
     Parameters
@@ -323,12 +359,18 @@ def register_options(addoption: Callable[..., Any], addini: Callable[..., Any]) 
         ``parser.getgroup("pbs").addoption`` (pytest's argparse-like signature).
     addini
         ``parser.addini``.
+    typed_ini
+        Declare ini keys as ``int | str`` etc. (pytest >= 9.2), so that a TOML config may give
+        ``pbs_grid = 3`` as a number; the value is then validated as from the command line.
     """
     for spec in OPTIONS:
         addoption(
             spec.flag, dest=f"pbs_{spec.name}", default=None, metavar=spec.metavar, help=spec.help
         )
-        addini(spec.ini, help=spec.help, default=None)
+        if typed_ini and spec.ini_type is not str:
+            addini(spec.ini, help=spec.help, type=spec.ini_type | str, default=None)
+        else:
+            addini(spec.ini, help=spec.help, default=None)
     for session_spec in SESSION_OPTIONS:
         dest = f"pbs_{session_spec.name}"
         if session_spec.kind == "flag":
@@ -382,6 +424,8 @@ class PbsSettings:
         Extra thresholds.
     strategy : str
         Search strategy (budget ``Q = grid**2 * k``).
+    max_rollouts : int
+        Ceiling on the budget (a guard against typos).
     feasible : callable or None
         Scene feasibility test for sampling positions.
     """
@@ -397,6 +441,7 @@ class PbsSettings:
     max_fr: float | None = None
     max_llr: float | None = None
     strategy: str = "uniform"
+    max_rollouts: int = DEFAULT_MAX_ROLLOUTS
     feasible: Feasibility | None = None
 
     def to_json(self) -> dict[str, Any]:
@@ -413,6 +458,7 @@ class PbsSettings:
             "max_fr": self.max_fr,
             "max_llr": self.max_llr,
             "strategy": self.strategy,
+            "max_rollouts": self.max_rollouts,
         }
 
     @classmethod
@@ -430,7 +476,12 @@ class PbsSettings:
             max_fr=obj["max_fr"],
             max_llr=obj["max_llr"],
             strategy=obj.get("strategy", "uniform"),
+            max_rollouts=obj.get("max_rollouts", DEFAULT_MAX_ROLLOUTS),
         )
+
+
+def _is_random(raw: object) -> bool:
+    return isinstance(raw, str) and raw.strip().lower() == "random"
 
 
 def resolve_settings(
@@ -438,6 +489,9 @@ def resolve_settings(
     command_line: Mapping[str, Any],
     ini: Mapping[str, Any],
     test_name: str,
+    *,
+    session_random_seed: int | None = None,
+    seed_was_random: bool = False,
 ) -> PbsSettings:
     """Combine marker, command-line and ini values (in that precedence) and validate them.
 
@@ -452,6 +506,11 @@ def resolve_settings(
         Raw ini values by option name (``None`` or ``""`` = not set).
     test_name
         Named in errors about marker arguments.
+    session_random_seed
+        The one seed this session drew for ``seed="random"`` (the controller's, so every
+        xdist worker uses the same); ``None`` refuses ``"random"`` here.
+    seed_was_random
+        Whether the command-line / ini seed was ``random`` (already drawn into an integer).
 
     Raises
     ------
@@ -483,6 +542,8 @@ def resolve_settings(
                 "or an object with is_feasible(x, y)"
             )
     values: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    random_seed = seed_was_random
     for spec in OPTIONS:
         if spec.marker and marker_kwargs.get(spec.name) is not None:
             raw, where = marker_kwargs[spec.name], f"marker argument {spec.name}= of {test_name}"
@@ -492,9 +553,58 @@ def resolve_settings(
             raw, where = ini[spec.name], f"ini option {spec.ini}"
         else:
             values[spec.name] = spec.default
+            sources[spec.name] = "the default"
+            continue
+        sources[spec.name] = where
+        if spec.name == "seed" and _is_random(raw):
+            if session_random_seed is None:
+                raise PbsInputError(
+                    f"seed 'random' from {where} cannot be drawn here: give an integer seed"
+                )
+            # one draw per session, shared by every worker, so the run can be reproduced
+            values["seed"] = session_random_seed
+            random_seed = True
             continue
         values[spec.name] = spec.parse(raw, where, spec.name)
+    _check_combination(values, sources, test_name, random_seed)
     return PbsSettings(workspace=workspace, feasible=feasible, **values)
+
+
+def _check_combination(
+    values: Mapping[str, Any], sources: Mapping[str, str], test_name: str, random_seed: bool
+) -> None:
+    """Settings that are valid alone but not together (each message names both sources)."""
+    permutations, alpha = values["permutations"], values["alpha"]
+    if permutations > 0 and 1.0 / (permutations + 1) > alpha:
+        raise PbsInputError(
+            f"{permutations} permutations (from {sources['permutations']}) cannot reach alpha "
+            f"{alpha} (from {sources['alpha']}) in {test_name}: the smallest scan p-value is "
+            f"1/(R+1) = {1.0 / (permutations + 1):.3g}; use at least "
+            f"{math.ceil(1.0 / alpha - 1)} permutations, or 0 to skip the scan"
+        )
+    grid, k = values["grid"], values["k"]
+    if grid > MAX_GRID:
+        raise PbsInputError(
+            f"grid {grid} (from {sources['grid']}) of {test_name} is above the limit of "
+            f"{MAX_GRID} cells per side ({grid * grid:,} test items)"
+        )
+    budget = grid * grid * k
+    if budget > values["max_rollouts"]:
+        raise PbsInputError(
+            f"{test_name} would run grid^2 x K = {grid}^2 x {k} = {budget:,} rollouts (grid from "
+            f"{sources['grid']}, K from {sources['k']}), more than max_rollouts "
+            f"{values['max_rollouts']:,}; pass --pbs-max-rollouts={budget} if you mean it"
+        )
+    if random_seed and values["strategy"] != "uniform":
+        from pytest_pbs.core.search import get_strategy
+
+        if get_strategy(values["strategy"]).n_stages > 1:
+            raise PbsInputError(
+                f"strategy {values['strategy']!r} (from {sources['strategy']}) of {test_name} "
+                "runs in stages, one per pytest run, and every stage must use the same seed: "
+                f"a 'random' seed (from {sources['seed']}) would restart it at stage 1 every run; "
+                "give a fixed --pbs-seed"
+            )
 
 
 def parse_positive_int(value: object, where: str, name: str) -> int:

@@ -6,7 +6,9 @@ Only translation between pytest and the core lives here; the statistics run in
 
 from __future__ import annotations
 
+import os
 import re
+import secrets
 import shlex
 from collections.abc import Mapping
 from pathlib import Path
@@ -33,51 +35,89 @@ SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
 SETTINGS_KEY = pytest.StashKey[dict[str, PbsSettings]]()
 CELL_KEY = pytest.StashKey[PbsCell]()
 PLANS_KEY = pytest.StashKey[dict[str, Any]]()
+BASELINES_KEY = pytest.StashKey[dict[str, Any]]()
 #: Test keys whose scene top view this process has already sent to the controller.
 TOP_VIEWS_SENT_KEY = pytest.StashKey[set[str]]()
 
-_CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
-_CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
+# The plugin parametrizes last (trylast), so its cell id is the last part of an item's id.
+_CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?\]$")
 _ERROR_PREFIX = "pytest-pbs:"
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("pbs", "positional blind spots (pytest-pbs)")
-    register_options(group.addoption, parser.addini)
+    # pytest >= 9.2 lets a TOML config give numbers for typed ini keys (pbs_grid = 3)
+    typed_ini = tuple(int(p) for p in pytest.__version__.split(".")[:2]) >= (9, 2)
+    register_options(group.addoption, parser.addini, typed_ini=typed_ini)
 
 
 def _is_worker(config: pytest.Config) -> bool:
     return hasattr(config, "workerinput")
 
 
+def _option_values(config: pytest.Config) -> tuple[dict[str, Any], bool]:
+    """Command-line / ini values of the per-test options, and whether the seed was 'random'."""
+    values: dict[str, Any] = {}
+    seed_was_random = False
+    for spec in OPTIONS:
+        raw = config.getoption(f"pbs_{spec.name}")
+        where = f"command-line option {spec.flag}"
+        if raw == "":
+            raise PbsInputError(f"empty value from {where}: give a value or leave the option out")
+        if raw is None:
+            raw, where = config.getini(spec.ini), f"ini option {spec.ini}"
+        if spec.name == "seed" and isinstance(raw, str) and raw.strip().lower() == "random":
+            seed_was_random = True
+        values[spec.name] = None if raw in (None, "") else spec.parse(raw, where, spec.name)
+    return values, seed_was_random
+
+
+def _check_writable_dir(path: Path, where: str) -> None:
+    """Refuse, before any rollout runs, an output folder that cannot be created or written."""
+    if path.exists() and not path.is_dir():
+        raise PbsInputError(f"{where} {str(path)!r} is a file, not a directory")
+    probe = path
+    while not probe.exists():
+        probe = probe.parent
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise PbsInputError(f"{where} {str(path)!r} is not writable (checked {str(probe)!r})")
+
+
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", MARKER_HELP)
-    values: dict[str, Any] = {}
     try:
-        for spec in OPTIONS:
-            raw = config.getoption(f"pbs_{spec.name}")
-            where = f"command-line option {spec.flag}"
-            if raw is None:
-                raw, where = config.getini(spec.ini), f"ini option {spec.ini}"
-            values[spec.name] = None if raw in (None, "") else spec.parse(raw, where, spec.name)
-    except PbsInputError as exc:
-        raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
-    n_demos = DEFAULT_DEMOS
-    try:
+        values, seed_was_random = _option_values(config)
         demos = config.getoption("pbs_demos")
+        n_demos = DEFAULT_DEMOS
         if demos is not None:
             n_demos = parse_positive_int(demos, "command-line option --pbs-demos", "demos")
+        if not _is_worker(config):
+            report_dir = _report_dir(config)
+            if report_dir is not None:
+                _check_writable_dir(report_dir, "report directory --pbs-report")
+            if config.getoption("pbs_save") is not None or config.getoption("pbs_autosave"):
+                _check_writable_dir(Path(config.getoption("pbs_store")), "run store --pbs-store")
     except PbsInputError as exc:
         raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
     if _is_worker(config):
         workerinput = config.workerinput  # type: ignore[attr-defined]
         values["seed"] = workerinput["pbs_seed"]
         n_demos = int(workerinput.get("pbs_demos", n_demos))
-    elif values["seed"] is None:
-        values["seed"] = next(s.default for s in OPTIONS if s.name == "seed")
+        random_seed = int(workerinput["pbs_random_seed"])
+        seed_was_random = bool(workerinput.get("pbs_seed_was_random", seed_was_random))
+    else:
+        if values["seed"] is None:
+            values["seed"] = next(s.default for s in OPTIONS if s.name == "seed")
+        # the one draw behind every seed="random" of this session (markers included)
+        random_seed = int(values["seed"]) if seed_was_random else secrets.randbits(32)
     config.stash[SESSION_VALUES_KEY] = values
     config.stash[SETTINGS_KEY] = {}
-    config.stash[SESSION_KEY] = PbsSession(run_seed=int(values["seed"]), n_demos=n_demos)
+    config.stash[SESSION_KEY] = PbsSession(
+        run_seed=int(values["seed"]),
+        n_demos=n_demos,
+        random_seed=random_seed,
+        seed_was_random=seed_was_random,
+    )
     config.stash[TOP_VIEWS_SENT_KEY] = set()
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
@@ -93,6 +133,8 @@ class _XdistHooks:
         session = node.config.stash[SESSION_KEY]
         node.workerinput["pbs_seed"] = session.run_seed
         node.workerinput["pbs_demos"] = session.n_demos
+        node.workerinput["pbs_random_seed"] = session.random_seed
+        node.workerinput["pbs_seed_was_random"] = session.seed_was_random
 
 
 def pytest_report_header(config: pytest.Config) -> str:
@@ -111,6 +153,13 @@ def _marker_kwargs(marker: pytest.Mark, test_name: str) -> dict[str, Any]:
     return kwargs
 
 
+def cell_id(row: int, col: int, arm: str) -> str:
+    """The plugin's part of an item id: ``r2c3`` (``r2c3_control`` in the control arm)."""
+    return f"r{row}c{col}" + ("_control" if arm == "control" else "")
+
+
+# trylast: after @pytest.mark.parametrize, so the cell id is the last part of every item id
+@pytest.hookimpl(trylast=True)
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     marker = metafunc.definition.get_closest_marker("pbs")
     if marker is None:
@@ -120,9 +169,18 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     try:
         if "pbs_cell" not in metafunc.fixturenames:
             raise PbsInputError(f"{name} is marked pbs but does not use the pbs_cell fixture")
+        session = config.stash[SESSION_KEY]
         settings = resolve_settings(
-            _marker_kwargs(marker, name), config.stash[SESSION_VALUES_KEY], {}, name
+            _marker_kwargs(marker, name),
+            config.stash[SESSION_VALUES_KEY],
+            {},
+            name,
+            session_random_seed=session.random_seed,
+            seed_was_random=session.seed_was_random,
         )
+        gated = config.getoption("pbs_baseline") is not None
+        if gated or config.getoption("pbs_compare") is not None:
+            _check_baselines(config, name, settings)
         if settings.strategy != "uniform" and _report_dir(config) is None:
             from pytest_pbs.core.search import get_strategy
 
@@ -138,14 +196,19 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     cells = [
         (r, c, arm) for arm in arms for r in range(settings.grid) for c in range(settings.grid)
     ]
-    ids = [f"r{r}c{c}" + ("_control" if arm == "control" else "") for r, c, arm in cells]
+    ids = [cell_id(r, c, arm) for r, c, arm in cells]
     metafunc.parametrize("pbs_cell", cells, ids=ids, indirect=True, scope="function")
 
 
 def _test_key(item: pytest.Item) -> str:
     definition = f"{item.parent.nodeid}::{getattr(item, 'originalname', item.name)}"  # type: ignore[union-attr]
     callspec = getattr(item, "callspec", None)
-    rest = _CELL_ID.sub("", callspec.id).strip("-") if callspec is not None else ""
+    if callspec is None:
+        return definition
+    full = callspec.id
+    own = cell_id(*callspec.params["pbs_cell"]) if "pbs_cell" in callspec.params else ""
+    # strip only the plugin's own (last) id part: a user's id may look like "r0c0" too
+    rest = full[: -len(own)].removesuffix("-") if own and full.endswith(own) else full
     return f"{definition}[{rest}]" if rest else definition
 
 
@@ -206,6 +269,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
             with_top_view=cell.test_key not in sent,
             n_demos=item.config.stash[SESSION_KEY].n_demos,
         )
+        cell.close()
         if payload["top_view"] is not None:
             sent.add(cell.test_key)
         report.pbs_cell = payload
@@ -221,6 +285,67 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     return report
 
 
+def _load_baselines(config: pytest.Config) -> dict[str, Any]:
+    """``key -> Baseline`` from ``--pbs-baseline`` or ``--pbs-compare`` (read once per process;
+    workers read them too, to refuse a baseline that cannot gate a test at collection)."""
+    cached = config.stash.get(BASELINES_KEY, None)
+    if cached is not None:
+        return cached
+    from pytest_pbs.evaluation import Baseline
+    from pytest_pbs.report.json_report import read_reports
+    from pytest_pbs.store import RunStore
+
+    baselines: dict[str, Any] = {}
+    baseline = config.getoption("pbs_baseline")
+    compare = config.getoption("pbs_compare")
+    if baseline is not None and compare is not None:
+        raise PbsInputError("--pbs-baseline and --pbs-compare are exclusive: give one")
+    if baseline is not None:
+        reports = read_reports(Path(baseline))
+        for key, report in reports.items():
+            baselines[key] = Baseline(report, f"{baseline} ({key})")
+    elif compare is not None:
+        run = RunStore(Path(config.getoption("pbs_store"))).find(compare or None)
+        for key, report in run.tests.items():
+            baselines[key] = Baseline(report, f"stored run {run.id}")
+    if len(baselines) == 1:
+        baselines["*"] = next(iter(baselines.values()))
+    config.stash[BASELINES_KEY] = baselines
+    return baselines
+
+
+def _check_baselines(config: pytest.Config, definition: str, settings: PbsSettings) -> None:
+    """Refuse at collection a baseline from another grid or workspace, or a malformed one."""
+    from pytest_pbs.evaluation import check_baseline_fits
+
+    baselines = _load_baselines(config)
+    matching = [
+        b for key, b in baselines.items() if key == definition or key.startswith(definition + "[")
+    ]
+    if not matching and "*" in baselines:
+        matching = [baselines["*"]]
+    for baseline in matching:
+        check_baseline_fits(baseline, settings, definition)
+
+
+def _reproduce(config: pytest.Config, seed: int) -> str:
+    """The invocation with its seed made explicit (every other option kept as given)."""
+    args = list(config.invocation_params.args)
+    kept: list[str] = []
+    skip = False
+    for arg in args:
+        if skip:
+            skip = False
+            continue
+        if arg == "--pbs-seed":
+            skip = True
+            continue
+        if arg.startswith("--pbs-seed="):
+            continue
+        kept.append(arg)
+    return "pytest " + " ".join(shlex.quote(a) for a in [*kept, f"--pbs-seed={seed}"])
+
+
 class _Controller:
     """Hooks of the process that sees every report: the only process without xdist, else the
     xdist controller. It gathers the payloads and applies the verdict."""
@@ -229,6 +354,7 @@ class _Controller:
         self.config = config
         self.state = config.stash[SESSION_KEY]
         self.saved_id: str | None = None
+        self.exit_code = 0
         self.progress = Progress()
         try:
             self._load_gates()
@@ -237,29 +363,12 @@ class _Controller:
 
     def _load_gates(self) -> None:
         from pytest_pbs.core.regression import FailExpression
-        from pytest_pbs.evaluation import Baseline
-        from pytest_pbs.report.json_report import read_reports
-        from pytest_pbs.store import RunStore
 
         config = self.config
-        baseline = config.getoption("pbs_baseline")
-        compare = config.getoption("pbs_compare")
-        if baseline is not None and compare is not None:
-            raise PbsInputError("--pbs-baseline and --pbs-compare are exclusive: give one")
-        if baseline is not None:
-            reports = read_reports(Path(baseline))
-            for key, report in reports.items():
-                self.state.baselines[key] = Baseline(report, f"{baseline} ({key})")
-            if len(reports) == 1:
-                self.state.baselines["*"] = next(iter(self.state.baselines.values()))
-        elif compare is not None:
-            run = RunStore(Path(config.getoption("pbs_store"))).find(compare or None)
-            for key, report in run.tests.items():
-                self.state.baselines[key] = Baseline(report, f"stored run {run.id}")
-            if len(run.tests) == 1:
-                self.state.baselines["*"] = next(iter(self.state.baselines.values()))
+        self.state.baselines.update(_load_baselines(config))
         expressions = config.getoption("pbs_compare_fail")
-        if expressions and baseline is None and compare is None:
+        gated = config.getoption("pbs_baseline") is not None
+        if expressions and not gated and config.getoption("pbs_compare") is None:
             raise PbsInputError("--pbs-compare-fail needs --pbs-baseline or --pbs-compare")
         self.state.compare_fail = [
             FailExpression.parse(text, "--pbs-compare-fail") for text in expressions
@@ -305,19 +414,26 @@ class _Controller:
         if results and (name is not None or config.getoption("pbs_autosave")):
             from pytest_pbs.store import RunStore
 
-            saved = RunStore(Path(config.getoption("pbs_store"))).save(
-                {r.evaluation.key: r.evaluation.report for r in results}, name or None
-            )
-            self.saved_id = saved.id
+            try:
+                saved = RunStore(Path(config.getoption("pbs_store"))).save(
+                    {r.evaluation.key: r.evaluation.report for r in results}, name or None
+                )
+            except OSError as exc:
+                self.state.write_errors.append(f"pytest-pbs: cannot save this run ({exc})")
+            else:
+                self.saved_id = saved.id
         self._junit_properties(results)
         if self.state.usage_errors:
             session.exitstatus = pytest.ExitCode.USAGE_ERROR
-        elif any(not r.evaluation.verdict.passed for r in results) and session.exitstatus == 0:
+        elif session.exitstatus == 0 and (
+            self.state.write_errors or any(not r.evaluation.verdict.passed for r in results)
+        ):
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
+        self.exit_code = int(session.exitstatus)
 
     def _junit_properties(self, results: list[Any]) -> None:
-        results = [r.evaluation for r in results]
         """Per pbs test: verdict, FR, scan p and every cell's LLR as JUnit suite properties."""
+        results = [r.evaluation for r in results]
         junit = next(
             (
                 p
@@ -346,14 +462,14 @@ class _Controller:
         from pytest_pbs.report.terminal import format_summary
 
         state = self.state
-        if not state.results and not state.usage_errors:
+        if not state.results and not state.usage_errors and not state.write_errors:
             return
         terminalreporter.write_sep("=", "positional blind spots")
-        for error in state.usage_errors:
+        for error in [*state.usage_errors, *state.write_errors]:
             terminalreporter.write_line(error, red=True)
         for done in state.results:
             result = done.evaluation
-            reproduce = f"pytest {shlex.quote(result.key)} --pbs-seed={result.settings.seed}"
+            reproduce = _reproduce(self.config, result.settings.seed)
             text = format_summary(
                 result.key,
                 result.analysis,
@@ -378,7 +494,7 @@ class _Controller:
         if failed:
             terminalreporter.write_line(
                 f"pytest-pbs: {len(failed)} of {len(state.results)} pbs test(s) FAILED the gate "
-                "(exit code 1)",
+                f"(exit code {self.exit_code})",
                 red=True,
                 bold=True,
             )

@@ -69,6 +69,13 @@ class PbsSession:
         The index page, when several pbs tests wrote HTML reports.
     results : list of PbsTestResult
         Filled by :meth:`finish`.
+    random_seed : int
+        The session's one draw for every ``seed="random"`` (the controller's, sent to workers).
+    seed_was_random : bool
+        Whether ``--pbs-seed`` / ``pbs_seed`` was ``random``.
+    write_errors : list of str
+        Tests whose evaluation or files failed (each isolated from the others; they fail the
+        session).
     """
 
     run_seed: int
@@ -81,6 +88,9 @@ class PbsSession:
     n_demos: int = DEFAULT_DEMOS
     warnings: list[str] = field(default_factory=list)
     index: Path | None = None
+    random_seed: int = 0
+    seed_was_random: bool = False
+    write_errors: list[str] = field(default_factory=list)
 
     def add(self, payload: CellPayload) -> None:
         """Store one cell payload (the last one wins for a cell reported twice)."""
@@ -105,31 +115,51 @@ class PbsSession:
             while stem in stems:
                 stem += "_"
             stems.add(stem)
-            earlier = []
-            stage, n_stages = stage_of(payloads)
-            if report_dir is not None and n_stages > 1 and stage == n_stages - 1:
-                earlier = completed_stages(report_dir, stem, payloads.settings)
-            result = evaluate(
-                payloads,
-                baseline=self._baseline_for(key),
-                compare_fail=self.compare_fail,
-                earlier_stages=earlier,
-                n_demos=self.n_demos,
-                command=command,
-            )
-            self.usage_errors.extend(result.usage_errors)
-            files: tuple[Path, ...] = ()
-            if report_dir is not None:
-                emitted = emit(result, report_dir, stem)
-                files = emitted.files
-                self.warnings.extend(emitted.warnings)
-                if result.finished and n_stages > 1:
-                    for done in range(n_stages - 1):
-                        stage_log_path(report_dir, stem, done).unlink(missing_ok=True)
+            try:
+                result, files = self._finish_test(payloads, report_dir, stem, command)
+            except OSError as exc:
+                self.write_errors.append(
+                    f"pytest-pbs: cannot write the reports of {key} into {report_dir} ({exc})"
+                )
+                continue
+            except Exception as exc:  # one test's failure must not take the others with it
+                self.write_errors.append(
+                    f"pytest-pbs: evaluating {key} failed ({type(exc).__name__}: {exc})"
+                )
+                continue
             self.results.append(PbsTestResult(result, files, stem))
         if report_dir is not None:
-            self.index = self.write_index(report_dir)
+            try:
+                self.index = self.write_index(report_dir)
+            except OSError as exc:
+                self.write_errors.append(f"pytest-pbs: cannot write the index page ({exc})")
         return self.results
+
+    def _finish_test(
+        self, payloads: CellPayloads, report_dir: Path | None, stem: str, command: str | None
+    ) -> tuple[Evaluation, tuple[Path, ...]]:
+        earlier = []
+        stage, n_stages = stage_of(payloads)
+        if report_dir is not None and n_stages > 1 and stage == n_stages - 1:
+            earlier = completed_stages(report_dir, stem, payloads.settings)
+        result = evaluate(
+            payloads,
+            baseline=self._baseline_for(payloads.key),
+            compare_fail=self.compare_fail,
+            earlier_stages=earlier,
+            n_demos=self.n_demos,
+            command=command,
+        )
+        self.usage_errors.extend(result.usage_errors)
+        files: tuple[Path, ...] = ()
+        if report_dir is not None:
+            emitted = emit(result, report_dir, stem)
+            files = emitted.files
+            self.warnings.extend(emitted.warnings)
+            if result.finished and n_stages > 1:
+                for done in range(n_stages - 1):
+                    stage_log_path(report_dir, stem, done).unlink(missing_ok=True)
+        return result, files
 
     def write_index(self, report_dir: Path) -> Path | None:
         """``index.html`` linking every pbs test's HTML report, when there are several."""

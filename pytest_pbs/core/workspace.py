@@ -31,6 +31,11 @@ class Workspace:
             raise PbsInputError(
                 f"workspace {values} is empty or inverted: need xmin < xmax and ymin < ymax"
             )
+        widths = (self.xmax - self.xmin, self.ymax - self.ymin)
+        if not all(math.isfinite(w) for w in widths):
+            raise PbsInputError(
+                f"workspace {values} is too large: its width or depth overflows to infinity"
+            )
 
     @classmethod
     def from_sequence(cls, values: object, where: str = "workspace") -> Workspace:
