@@ -267,6 +267,92 @@ def _gate_json(gate: BaselineGate, source: str) -> dict[str, Any]:
     }
 
 
+@dataclass(frozen=True)
+class _Coverage:
+    """Which cells the statistics lack: not run at all, or run without a single record."""
+
+    missing: tuple[Cell, ...]
+    empty: tuple[Cell, ...]
+    all_rejected: bool
+
+
+def _coverage(payloads: CellPayloads, grid: Grid) -> _Coverage:
+    cells = payloads.cells
+    # a cell that ran but recorded nothing (returned early, skipped, feasible= raised) is as
+    # good as missing; a cell the scene admits no placement in is not
+    empty = tuple(
+        cell
+        for cell in sorted(cells)
+        if not cells[cell]["records"]
+        and cells[cell].get("feasible", True)
+        and not cells[cell].get("rejected_by_feasible", False)
+    )
+    return _Coverage(
+        missing=tuple(cell for cell in grid.cells() if cell not in cells),
+        empty=empty,
+        all_rejected=bool(cells)
+        and all(p.get("rejected_by_feasible", False) for p in cells.values()),
+    )
+
+
+def _coverage_reasons(coverage: _Coverage, grid: Grid, any_records: bool) -> list[str]:
+    reasons = []
+    if coverage.missing:
+        reasons.append(
+            f"{len(coverage.missing)} of {grid.n_cells} cells did not report (not run, setup "
+            "error or interrupted): the statistics cover only the cells that ran"
+        )
+    if coverage.empty:
+        empty = coverage.empty
+        names = ", ".join(f"r{r}c{c}" for r, c in empty[:8]) + (" ..." if len(empty) > 8 else "")
+        reasons.append(
+            f"{len(empty)} of {grid.n_cells} cells recorded no rollout ({names}: the test "
+            "returned early, was skipped or feasible= raised): the map is incomplete"
+        )
+    if coverage.all_rejected:
+        reasons.append(
+            "feasible= rejected every draw of every cell: check the workspace and the "
+            "feasibility test (nothing could be placed)"
+        )
+    elif not any_records:
+        reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+    return reasons
+
+
+def _gate(
+    analysis: Analysis,
+    settings: PbsSettings,
+    current: dict[str, Any],
+    baseline: Baseline | None,
+    compare_fail: Sequence[FailExpression],
+) -> tuple[list[str], BaselineGate | None, list[str]]:
+    """``(reasons, gate, usage errors)``: the thresholds, then the scan or the baseline gate."""
+    thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
+    reasons = [
+        m
+        for m in (
+            check_fr(analysis, thresholds.max_fr),
+            check_region_llr(analysis, thresholds.max_llr),
+        )
+        if m
+    ]
+    if baseline is None:
+        scan_reason = check_scan(analysis, thresholds.alpha)
+        return ([scan_reason] if scan_reason else []) + reasons, None, []
+    try:
+        gate = gate_against_baseline(
+            RunSummary.from_report(current, "this run"),
+            RunSummary.from_report(dict(baseline.report), baseline.source),
+            settings.alpha,
+        )
+    except PbsInputError as exc:
+        return [*reasons, str(exc)], None, [f"pytest-pbs: {exc}"]
+    reasons.extend(gate.reasons)
+    reasons.extend(m for e in compare_fail if (m := e.fails(dict(baseline.report), current)))
+    current["baseline"] = _gate_json(gate, baseline.source)
+    return reasons, gate, []
+
+
 def evaluate(
     payloads: CellPayloads,
     *,
@@ -324,19 +410,8 @@ def evaluate(
         infeasible_cells=infeasible,
     )
     analysis_s = time.perf_counter() - started
-    missing = tuple(cell for cell in grid.cells() if cell not in payloads.cells)
-    # a cell that ran but recorded nothing (returned early, skipped, feasible= raised) is as
-    # good as missing; a cell the scene admits no placement in is not
-    empty = tuple(
-        cell
-        for cell in sorted(payloads.cells)
-        if not payloads.cells[cell]["records"]
-        and payloads.cells[cell].get("feasible", True)
-        and not payloads.cells[cell].get("rejected_by_feasible", False)
-    )
-    all_rejected = bool(payloads.cells) and all(
-        p.get("rejected_by_feasible", False) for p in payloads.cells.values()
-    )
+    coverage = _coverage(payloads, grid)
+    missing, empty = coverage.missing, coverage.empty
     meta: dict[str, Any] = {
         "test": key,
         "settings": settings.to_json(),
@@ -350,54 +425,8 @@ def evaluate(
         meta["control"] = control
     current = report_dict(analysis, meta=meta)
 
-    thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
-    reasons = [
-        m
-        for m in (
-            check_fr(analysis, thresholds.max_fr),
-            check_region_llr(analysis, thresholds.max_llr),
-        )
-        if m
-    ]
-    usage_errors: list[str] = []
-    gate: BaselineGate | None = None
-    if baseline is None:
-        scan_reason = check_scan(analysis, thresholds.alpha)
-        reasons = ([scan_reason] if scan_reason else []) + reasons
-    else:
-        try:
-            gate = gate_against_baseline(
-                RunSummary.from_report(current, "this run"),
-                RunSummary.from_report(dict(baseline.report), baseline.source),
-                settings.alpha,
-            )
-        except PbsInputError as exc:
-            usage_errors.append(f"pytest-pbs: {exc}")
-            reasons.append(str(exc))
-        else:
-            reasons.extend(gate.reasons)
-            reasons.extend(
-                m for e in compare_fail if (m := e.fails(dict(baseline.report), current))
-            )
-            current["baseline"] = _gate_json(gate, baseline.source)
-    if missing:
-        reasons.append(
-            f"{len(missing)} of {grid.n_cells} cells did not report (not run, setup error or "
-            "interrupted): the statistics cover only the cells that ran"
-        )
-    if empty:
-        names = ", ".join(f"r{r}c{c}" for r, c in empty[:8]) + (" ..." if len(empty) > 8 else "")
-        reasons.append(
-            f"{len(empty)} of {grid.n_cells} cells recorded no rollout ({names}: the test "
-            "returned early, was skipped or feasible= raised): the map is incomplete"
-        )
-    if all_rejected:
-        reasons.append(
-            "feasible= rejected every draw of every cell: check the workspace and the "
-            "feasibility test (nothing could be placed)"
-        )
-    elif not records:
-        reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+    reasons, gate, usage_errors = _gate(analysis, settings, current, baseline, compare_fail)
+    reasons += _coverage_reasons(coverage, grid, bool(records))
     if stage_note is not None:
         reasons = []  # an unfinished search is not gated
         current["stage_note"] = stage_note
