@@ -6,8 +6,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -86,6 +88,29 @@ def emit(
         When the folder or a file cannot be written.
     """
     stem = stem or report_stem(result.key)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    # two runs writing into one folder at once: each test's files are written as one set
+    with _locked(report_dir / f".{stem}.lock"):
+        return _emit(result, report_dir, stem, visual)
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive advisory lock on ``path`` (POSIX ``flock``; a no-op where unsupported)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with path.open("a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emitted:
     report_path = report_dir / f"{stem}.report.json"
     log_path = report_dir / f"{stem}.rollouts.jsonl"
     report = dict(result.report)

@@ -128,3 +128,28 @@ def test_top_view_round_trips_through_its_payload_encoding() -> None:
     view = TopView(image, (0.0, 1.0, -1.0, 1.0))
     back = TopView.from_json(json.loads(json.dumps(view.to_json())))
     assert np.array_equal(back.image, image) and back.extent == view.extent
+
+
+def test_concurrent_emits_into_one_folder_leave_one_consistent_set(tmp_path: Path) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    def evaluation(seed: int):
+        settings = PbsSettings(Workspace(0.0, 1.0, 0.0, 1.0), grid=2, k=2, seed=seed)
+        cells = {}
+        for row in range(2):
+            for col in range(2):
+                cell = PbsCell(row, col, settings, "t.py::test_x")
+                for position in cell.positions:
+                    cell.record(position, failed=bool(position.seed % 2))
+                cells[(row, col)] = cell.payload(n_demos=4)
+        return evaluate(CellPayloads("t.py::test_x", cells), n_demos=4)
+
+    runs = [evaluation(seed) for seed in (1, 2)]
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda i: emit(runs[i % 2], tmp_path, visual=False), range(16)))
+    report = json.loads((tmp_path / "t__test_x.report.json").read_text())
+    header = json.loads((tmp_path / "t__test_x.rollouts.jsonl").read_text().splitlines()[0])[
+        "header"
+    ]
+    assert report["settings"]["seed"] == header["seed"]
+    assert not list(tmp_path.glob("*.tmp"))
