@@ -14,6 +14,7 @@ from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.options import PbsSettings
 
 if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.policies import open_policy
     from pytest_pbs.policies.lerobot_policy import load_policy
     from pytest_pbs.rollout import RolloutResult, run_rollout
     from pytest_pbs.sim import load_scene
@@ -30,6 +31,7 @@ __all__ = [
     "__version__",
     "load_policy",
     "load_scene",
+    "open_policy",
     "run_rollout",
 ]
 
@@ -38,6 +40,7 @@ _LAZY = {
     "run_rollout": "pytest_pbs.rollout",
     "load_scene": "pytest_pbs.sim",
     "load_policy": "pytest_pbs.policies.lerobot_policy",
+    "open_policy": "pytest_pbs.policies",
 }
 
 
