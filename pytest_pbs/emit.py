@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pytest_pbs.core.files import atomic_write_bytes
+from pytest_pbs.core.files import atomic_write_bytes, exclusive_lock
 from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
 from pytest_pbs.core.topview import TopView
 from pytest_pbs.errors import PbsMissingExtraError
@@ -88,6 +88,13 @@ def emit(
         When the folder or a file cannot be written.
     """
     stem = stem or report_stem(result.key)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    # two runs writing into one folder at once: each test's files are written as one set
+    with exclusive_lock(report_dir / f".{stem}.lock"):
+        return _emit(result, report_dir, stem, visual)
+
+
+def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emitted:
     report_path = report_dir / f"{stem}.report.json"
     log_path = report_dir / f"{stem}.rollouts.jsonl"
     report = dict(result.report)
@@ -106,6 +113,13 @@ def emit(
             files.extend(_visual(result, report, report_dir, stem, log_path))
         except PbsMissingExtraError as exc:
             warnings.append(f"pytest-pbs: no HTML report or manifest: {exc}")
+        except OSError:
+            raise
+        except Exception as exc:  # a drawing failure must not cost the report JSON
+            warnings.append(
+                f"pytest-pbs: the HTML report or manifest of {result.key} failed "
+                f"({type(exc).__name__}: {exc}); the report JSON and rollout log are written"
+            )
     report["timings"] = {
         "analysis_s": round(result.analysis_s, 3),
         "visual_reports_s": round(time.perf_counter() - started, 3),

@@ -13,20 +13,19 @@ the file, so one corrupt entry does not hide the others.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import json
 import platform
 import re
 import subprocess
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pytest_pbs.core import defaults
-from pytest_pbs.core.files import create_text_exclusively, read_json_document
+from pytest_pbs.core.files import create_text_exclusively, exclusive_lock, read_json_document
 from pytest_pbs.errors import PbsInputError
 
 DEFAULT_STORE = Path(defaults.DEFAULT_STORE)
@@ -39,23 +38,6 @@ class PbsStoreWarning(UserWarning):
 
 def _warn(message: str) -> None:
     warnings.warn(message, PbsStoreWarning, stacklevel=3)
-
-
-@contextlib.contextmanager
-def _folder_lock(folder: Path) -> Iterator[None]:
-    """An advisory exclusive lock on ``folder`` (POSIX ``flock``; none where unavailable)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover
-        # not POSIX: the exclusive creation of entries alone keeps concurrent saves apart
-        yield
-        return
-    with open(folder / ".lock", "a") as handle:
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 def machine_id() -> str:
@@ -176,7 +158,7 @@ class RunStore:
         folder.mkdir(parents=True, exist_ok=True)
         commit = current_commit()
         suffix = f"_{re.sub(r'[^A-Za-z0-9_.-]+', '_', name)}" if name else ""
-        with _folder_lock(folder):
+        with exclusive_lock(folder / ".lock"):  # the numbering is not raced
             number = max((int(p.name[:4]) for p in folder.glob(_ENTRY)), default=0) + 1
             while True:
                 path = folder / f"{number:04d}_{commit}{suffix}.json"

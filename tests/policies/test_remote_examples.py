@@ -1,0 +1,105 @@
+"""The bundled example (``examples/test_bundled_policy.py``) against each protocol: its ACT
+checkpoint behind ``pytest-pbs serve`` (openpi), the loopback vla-eval stand-in and the loopback
+OpenVLA-OFT stand-in, ``--pbs-policy=<address>`` on a 2 x 2 grid, K = 1.
+
+The servers run in processes of their own: the checkpoint needs torch, and importing
+torchvision into a process that has already rendered with MuJoCo's EGL backend crashes it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("msgpack")
+pytest.importorskip("websockets")
+pytest.importorskip("json_numpy")
+pytest.importorskip("lerobot")
+pytest.importorskip("mujoco")
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+EXAMPLE = ROOT / "examples" / "test_bundled_policy.py"
+BUNDLED = ROOT / "examples" / "checkpoints" / "act_tabletop"
+
+pytestmark = [pytest.mark.slow, pytest.mark.sim]
+
+
+def _environment() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
+
+
+@pytest.fixture(params=["openpi", "vla-eval", "oft"])
+def server_uri(request: pytest.FixtureRequest) -> Iterator[str]:
+    """The bundled ACT served over ``request.param``'s protocol, in a subprocess."""
+    if request.param == "openpi":
+        command = [
+            sys.executable,
+            "-m",
+            "pytest_pbs.cli",
+            "serve",
+            str(BUNDLED),
+            "--port",
+            "0",
+            "--num-threads",
+            "1",
+        ]
+    else:
+        command = [sys.executable, str(HERE / "loopback_servers.py"), request.param, str(BUNDLED)]
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=_environment()
+    )
+    try:
+        assert proc.stdout is not None
+        uri = None
+        for line in proc.stdout:  # lerobot may print before the server's own line
+            if line.startswith("serving ") and " at " in line:
+                uri = line.split(" at ")[1].split()[0]
+                break
+        assert uri is not None, f"{request.param} server exited with {proc.wait()}"
+        yield uri
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_bundled_example_runs_against_the_server(server_uri: str, tmp_path: Path) -> None:
+    report = tmp_path / "report"
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            str(EXAMPLE),
+            f"--pbs-policy={server_uri}",
+            "--pbs-grid=2",
+            "--pbs-k=1",
+            "--pbs-permutations=99",
+            f"--pbs-report={report}",
+            "-p",
+            "no:cacheprovider",
+            "-p",
+            "no:xdist",
+            "-q",
+        ],
+        cwd=tmp_path,
+        env=_environment(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert "4 passed" in run.stdout, run.stdout[-3000:] + run.stderr[-3000:]
+    (log,) = report.glob("*.rollouts.jsonl")
+    lines = [json.loads(line) for line in log.read_text().splitlines()]
+    rollouts = [r for r in lines[1:] if "failed" in r]
+    assert len(rollouts) == 4
+    assert all(r.get("error") is None for r in rollouts), rollouts
+    assert all(r["steps"] > 0 for r in rollouts)
+    (summary,) = report.glob("*.report.json")
+    assert json.loads(summary.read_text())["policy"] == server_uri  # the report names the server
