@@ -38,7 +38,7 @@ from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.json_report import report_dict
 from pytest_pbs.report.manifest import build_manifest
 
-__all__ = ["Baseline", "CellPayloads", "Evaluation", "evaluate", "stage_of"]
+__all__ = ["Baseline", "CellPayloads", "Evaluation", "check_baseline_fits", "evaluate", "stage_of"]
 
 Cell = tuple[int, int]
 
@@ -136,6 +136,31 @@ class Evaluation:
     def finished(self) -> bool:
         """False while a multi-stage strategy has stages left."""
         return self.stage_note is None
+
+
+def check_baseline_fits(baseline: Baseline, settings: PbsSettings, test_name: str) -> None:
+    """Refuse, before any rollout runs, a baseline that is malformed or from another grid or
+    workspace than the test's settings (the message names the baseline's source).
+
+    Raises
+    ------
+    PbsInputError
+        If the baseline cannot gate this test.
+    """
+    summary = RunSummary.from_report(dict(baseline.report), baseline.source)
+    if summary.grid != settings.grid:
+        raise PbsInputError(
+            f"baseline {baseline.source} has a {summary.grid}x{summary.grid} grid, {test_name} "
+            f"runs {settings.grid}x{settings.grid}: compare runs on the same grid"
+        )
+    ours = settings.workspace.as_tuple()
+    if any(
+        abs(a - b) > 1e-9 * max(1.0, abs(a)) for a, b in zip(summary.workspace, ours, strict=True)
+    ):
+        raise PbsInputError(
+            f"baseline {baseline.source} covers workspace {list(summary.workspace)}, {test_name} "
+            f"{list(ours)}: compare runs on the same workspace"
+        )
 
 
 def stage_of(payloads: CellPayloads) -> tuple[int, int]:
@@ -249,6 +274,92 @@ def _gate_json(gate: BaselineGate, source: str) -> dict[str, Any]:
     }
 
 
+@dataclass(frozen=True)
+class _Coverage:
+    """Which cells the statistics lack: not run at all, or run without a single record."""
+
+    missing: tuple[Cell, ...]
+    empty: tuple[Cell, ...]
+    all_rejected: bool
+
+
+def _coverage(payloads: CellPayloads, grid: Grid) -> _Coverage:
+    cells = payloads.cells
+    # a cell that ran but recorded nothing (returned early, skipped, feasible= raised) is as
+    # good as missing; a cell the scene admits no placement in is not
+    empty = tuple(
+        cell
+        for cell in sorted(cells)
+        if not cells[cell]["records"]
+        and cells[cell].get("feasible", True)
+        and not cells[cell].get("rejected_by_feasible", False)
+    )
+    return _Coverage(
+        missing=tuple(cell for cell in grid.cells() if cell not in cells),
+        empty=empty,
+        all_rejected=bool(cells)
+        and all(p.get("rejected_by_feasible", False) for p in cells.values()),
+    )
+
+
+def _coverage_reasons(coverage: _Coverage, grid: Grid, any_records: bool) -> list[str]:
+    reasons = []
+    if coverage.missing:
+        reasons.append(
+            f"{len(coverage.missing)} of {grid.n_cells} cells did not report (not run, setup "
+            "error or interrupted): the statistics cover only the cells that ran"
+        )
+    if coverage.empty:
+        empty = coverage.empty
+        names = ", ".join(f"r{r}c{c}" for r, c in empty[:8]) + (" ..." if len(empty) > 8 else "")
+        reasons.append(
+            f"{len(empty)} of {grid.n_cells} cells recorded no rollout ({names}: the test "
+            "returned early, was skipped or feasible= raised): the map is incomplete"
+        )
+    if coverage.all_rejected:
+        reasons.append(
+            "feasible= rejected every draw of every cell: check the workspace and the "
+            "feasibility test (nothing could be placed)"
+        )
+    elif not any_records:
+        reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+    return reasons
+
+
+def _gate(
+    analysis: Analysis,
+    settings: PbsSettings,
+    current: dict[str, Any],
+    baseline: Baseline | None,
+    compare_fail: Sequence[FailExpression],
+) -> tuple[list[str], BaselineGate | None, list[str]]:
+    """``(reasons, gate, usage errors)``: the thresholds, then the scan or the baseline gate."""
+    thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
+    reasons = [
+        m
+        for m in (
+            check_fr(analysis, thresholds.max_fr),
+            check_region_llr(analysis, thresholds.max_llr),
+        )
+        if m
+    ]
+    if baseline is None:
+        scan_reason = check_scan(analysis, thresholds.alpha)
+        return ([scan_reason] if scan_reason else []) + reasons, None, []
+    try:
+        gate = gate_against_baseline(
+            RunSummary.from_report(current, "this run"),
+            RunSummary.from_report(dict(baseline.report), baseline.source),
+            settings.alpha,
+        )
+    except PbsInputError as exc:
+        return [*reasons, str(exc)], None, [f"pytest-pbs: {exc}"]
+    reasons.extend(gate.reasons)
+    reasons.extend(m for e in compare_fail if (m := e.fails(dict(baseline.report), current)))
+    current["baseline"] = _gate_json(gate, baseline.source)
+    return reasons, gate, []
+
+
 def _error_rate_reason(
     analysis: Analysis, control: Mapping[str, Any] | None, max_error_rate: float | None
 ) -> str | None:
@@ -320,11 +431,13 @@ def evaluate(
         infeasible_cells=infeasible,
     )
     analysis_s = time.perf_counter() - started
-    missing = tuple(cell for cell in grid.cells() if cell not in payloads.cells)
+    coverage = _coverage(payloads, grid)
+    missing, empty = coverage.missing, coverage.empty
     meta: dict[str, Any] = {
         "test": key,
         "settings": settings.to_json(),
         "missing_cells": [list(c) for c in missing],
+        "empty_cells": [list(c) for c in empty],
         "reproduce": command,
     }
     meta.update(_scene_meta(payloads.cells))
@@ -333,43 +446,8 @@ def evaluate(
         meta["control"] = control
     current = report_dict(analysis, meta=meta)
 
-    thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
-    reasons = [
-        m
-        for m in (
-            check_fr(analysis, thresholds.max_fr),
-            check_region_llr(analysis, thresholds.max_llr),
-        )
-        if m
-    ]
-    usage_errors: list[str] = []
-    gate: BaselineGate | None = None
-    if baseline is None:
-        scan_reason = check_scan(analysis, thresholds.alpha)
-        reasons = ([scan_reason] if scan_reason else []) + reasons
-    else:
-        try:
-            gate = gate_against_baseline(
-                RunSummary.from_report(current, "this run"),
-                RunSummary.from_report(dict(baseline.report), baseline.source),
-                settings.alpha,
-            )
-        except PbsInputError as exc:
-            usage_errors.append(f"pytest-pbs: {exc}")
-            reasons.append(str(exc))
-        else:
-            reasons.extend(gate.reasons)
-            reasons.extend(
-                m for e in compare_fail if (m := e.fails(dict(baseline.report), current))
-            )
-            current["baseline"] = _gate_json(gate, baseline.source)
-    if missing:
-        reasons.append(
-            f"{len(missing)} of {grid.n_cells} cells did not report (not run, setup error or "
-            "interrupted): the statistics cover only the cells that ran"
-        )
-    if not records:
-        reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+    reasons, gate, usage_errors = _gate(analysis, settings, current, baseline, compare_fail)
+    reasons += _coverage_reasons(coverage, grid, bool(records))
     error_reason = _error_rate_reason(analysis, control, max_error_rate)
     if error_reason:
         reasons.insert(0, error_reason)
