@@ -592,6 +592,8 @@ def _configure_reliability(config: pytest.Config) -> None:
         if report_dir is not None:
             _check_writable(report_dir)
             context = JournalContext(report_dir, run, "main", resume)
+            if resume:
+                config.stash[SESSION_KEY].warnings.append(_resume_note(report_dir))
         elif getattr(config.option, "dist", "no") != "no":
             # under xdist a crashed worker's finished rollouts are read back from a journal
             import tempfile
@@ -600,6 +602,19 @@ def _configure_reliability(config: pytest.Config) -> None:
             config.stash[JOURNAL_TEMP_KEY] = temp
             context = JournalContext(temp, run, "main", False)
     config.stash[JOURNAL_KEY] = context
+
+
+def _resume_note(report_dir: Path) -> str:
+    """What ``--pbs-resume`` found in the report directory's journals."""
+    from pytest_pbs.journal import read_journal_file
+
+    files = [read_journal_file(p) for p in sorted(report_dir.glob("*.journal/*.jsonl"))]
+    done = sum(not e.record.is_error for f in files for e in f.entries)
+    torn = sum(f.torn for f in files)
+    return (
+        f"pytest-pbs: --pbs-resume found {done} finished rollout(s) in {len(files)} journal "
+        f"file(s) under {report_dir}" + (f" ({torn} torn line(s) dropped)" if torn else "")
+    )
 
 
 def _check_writable(report_dir: Path) -> None:
