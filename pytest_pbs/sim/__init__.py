@@ -19,7 +19,6 @@ from pytest_pbs.sim.base import (
     Scene,
     SimulationError,
     image_key,
-    state_key,
 )
 
 __all__ = [
@@ -30,7 +29,6 @@ __all__ = [
     "SimulationError",
     "image_key",
     "load_scene",
-    "state_key",
 ]
 
 # Offscreen rendering needs a headless GL backend, chosen when mujoco is first imported; set the

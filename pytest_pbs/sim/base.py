@@ -28,7 +28,6 @@ __all__ = [
     "Scene",
     "SimulationError",
     "image_key",
-    "state_key",
     "top_view_pixels",
 ]
 
@@ -36,11 +35,6 @@ __all__ = [
 STATE_KEY = "observation.state"
 #: Key of the task instruction in an observation.
 TASK_KEY = "task"
-
-
-def state_key() -> str:
-    """The observation key of the proprioceptive state, ``"observation.state"``."""
-    return STATE_KEY
 
 
 def image_key(camera: str) -> str:

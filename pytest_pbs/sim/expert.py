@@ -8,17 +8,31 @@ failure is recorded like any other.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from pytest_pbs.policies.base import Observation
 from pytest_pbs.sim.base import STATE_KEY
 
-if TYPE_CHECKING:
-    from pytest_pbs.sim.tabletop import TabletopScene
+__all__ = ["PrivilegedTabletop", "TabletopExpert"]
 
-__all__ = ["TabletopExpert"]
+
+class PrivilegedTabletop(Protocol):
+    """What the expert reads from its scene: the true target and bowl positions.
+
+    :class:`~pytest_pbs.sim.tabletop.TabletopScene` provides both; the expert never imports the
+    scene module (the scene imports the expert), so the two modules form no import cycle.
+    """
+
+    def target_position(self) -> np.ndarray:
+        """World position of the target cube's centre (metres)."""
+        ...
+
+    def bowl_position(self) -> np.ndarray:
+        """World position of the bowl's centre at table height (metres)."""
+        ...
+
 
 #: Height of the grasp point while travelling (metres).
 HOVER_Z = 0.11
@@ -51,7 +65,7 @@ class TabletopExpert:
         The scene whose privileged state (target cube and bowl position) the expert reads.
     """
 
-    def __init__(self, scene: TabletopScene) -> None:
+    def __init__(self, scene: PrivilegedTabletop) -> None:
         self.scene = scene
         self.reset()
 

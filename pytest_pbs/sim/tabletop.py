@@ -1,7 +1,8 @@
 """The native MuJoCo default scene: "put the red cube in the bowl", beside an orange-red look-alike.
 
-Layout, units and frames are documented in ``scenes/README.md``; the MJCF is
-``scenes/tabletop.xml``. World frame: z up, table top at ``z = 0``, metres.
+Layout, units and frames are documented in ``pytest_pbs/scenes/README.md``; the MJCF is
+``pytest_pbs/scenes/tabletop.xml``, package data read through :mod:`importlib.resources`, so an
+installed wheel finds it wherever it lives. World frame: z up, table top at ``z = 0``, metres.
 
 Action (4 floats): ``[x, y, z, grip]`` -- the absolute target of the grasp point (the point
 between the fingertips) in the world frame, metres, clipped to the gantry's range, and the
@@ -22,10 +23,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import atexit
+import importlib.resources
 import math
 import time
 import weakref
 from dataclasses import dataclass
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Self
 
@@ -43,6 +46,7 @@ from pytest_pbs.sim.base import (
     image_key,
     top_view_pixels,
 )
+from pytest_pbs.sim.expert import TabletopExpert
 
 __all__ = ["TabletopLayout", "TabletopScene", "default_scene_path"]
 
@@ -50,12 +54,16 @@ __all__ = ["TabletopLayout", "TabletopScene", "default_scene_path"]
 SCENES_DIR_ENV = "PBS_SCENES_DIR"
 
 
-def default_scene_path() -> Path:
-    """Path of ``tabletop.xml``: ``$PBS_SCENES_DIR`` if set, else the repository's ``scenes/``."""
+def default_scene_path() -> Traversable:
+    """The MJCF of the scene: ``$PBS_SCENES_DIR/tabletop.xml`` if set, else the bundled one.
+
+    The bundled file is package data of :mod:`pytest_pbs` (``pytest_pbs/scenes/tabletop.xml``),
+    found through :mod:`importlib.resources` in a source checkout and in an installed wheel alike.
+    """
     override = os.environ.get(SCENES_DIR_ENV)
     if override:
         return Path(override) / "tabletop.xml"
-    return Path(__file__).resolve().parents[2] / "scenes" / "tabletop.xml"
+    return importlib.resources.files("pytest_pbs").joinpath("scenes", "tabletop.xml")
 
 
 @dataclass(frozen=True)
@@ -147,7 +155,7 @@ class TabletopScene:
     horizon
         Default maximum number of control steps per rollout.
     layout
-        Scene geometry; the default matches ``scenes/tabletop.xml``.
+        Scene geometry; the default matches ``pytest_pbs/scenes/tabletop.xml``.
     xml_path
         MJCF file; default :func:`default_scene_path`.
     """
@@ -170,13 +178,20 @@ class TabletopScene:
         self.horizon = int(horizon)
         self.camera_names = tuple(cameras)
         self.image_size = int(image_size)
-        path = Path(xml_path) if xml_path is not None else default_scene_path()
-        if not path.is_file():
+        resource = Path(xml_path) if xml_path is not None else default_scene_path()
+        if not resource.is_file():
+            if xml_path is not None:
+                where = "xml_path="
+            elif os.environ.get(SCENES_DIR_ENV):
+                where = f"${SCENES_DIR_ENV}"
+            else:
+                where = "the pytest_pbs package data; reinstall pytest-pbs"
             raise PbsInputError(
-                f"scene file {path} not found; set ${SCENES_DIR_ENV} to the folder holding "
-                "tabletop.xml"
+                f"scene file {resource} not found (from {where}); pass xml_path= or set "
+                f"${SCENES_DIR_ENV} to a folder holding tabletop.xml"
             )
-        self.model = mujoco.MjModel.from_xml_path(str(path))
+        with importlib.resources.as_file(resource) as path:
+            self.model = mujoco.MjModel.from_xml_path(str(path))
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)
         for camera in self.camera_names:
@@ -492,8 +507,6 @@ class TabletopScene:
 
     def expert(self) -> Policy:
         """A fresh scripted expert (reads the true cube position, never the distractor's)."""
-        from pytest_pbs.sim.expert import TabletopExpert
-
         return TabletopExpert(self)
 
     def close(self) -> None:
