@@ -1,12 +1,20 @@
-"""Shared test doubles for the pure-core and CLI tests.
+"""Shared test doubles for the pure-core and CLI tests, and the strict switch of ``make test``.
 
 Every double is named as such: ``synthetic_*`` values are generated Bernoulli failure fields,
 not outcomes of any policy.
+
+``PBS_REQUIRE_ALL=1`` (set by ``make test``) turns every skip into a failure: a test that skips
+because the browser, the bundled checkpoint or an optional dependency the set-up installs is
+missing then fails, naming the skip's reason, so that CI never passes on a half-built
+environment. ``pytest.importorskip``, ``pytest.skip`` and ``skipif`` markers are all caught,
+at collection and at run time; expected failures (``xfail``) are left alone.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Generator
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -74,3 +82,50 @@ def hot_spot_rates(n: int, base: float, cells: list[tuple[int, int]], lift: floa
 def planted_rates() -> Callable[..., np.ndarray]:
     """Factory of rate grids with a planted blind spot (see :func:`hot_spot_rates`)."""
     return hot_spot_rates
+
+
+#: Environment switch: when set (not empty, not ``0``), a skipped test is a failed one.
+REQUIRE_ALL_ENV = "PBS_REQUIRE_ALL"
+
+
+def require_all() -> bool:
+    """Whether ``$PBS_REQUIRE_ALL`` asks for every test to run (``make test`` sets it)."""
+    return os.environ.get(REQUIRE_ALL_ENV, "") not in ("", "0")
+
+
+def _skip_reason(report: pytest.CollectReport | pytest.TestReport) -> str:
+    longrepr = report.longrepr
+    if isinstance(longrepr, tuple) and len(longrepr) == 3:
+        return str(longrepr[2]).removeprefix("Skipped: ")
+    return str(longrepr)
+
+
+def _fail_skip(report: pytest.CollectReport | pytest.TestReport) -> None:
+    """Turn a skip (not an xfail) into a failure that names the skip's reason."""
+    if not report.skipped or hasattr(report, "wasxfail") or not require_all():
+        return
+    reason = _skip_reason(report)
+    report.outcome = "failed"
+    report.longrepr = (
+        f"skipped under {REQUIRE_ALL_ENV}=1, which requires every test to run: {reason}\n"
+        f"Install what is missing (make setup / make setup-libero), or unset {REQUIRE_ALL_ENV} "
+        "to let it skip."
+    )
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, Any, None]:
+    """Under ``$PBS_REQUIRE_ALL``, a test that skips (setup or call) fails instead."""
+    outcome = yield
+    _fail_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(
+    collector: pytest.Collector,
+) -> Generator[None, Any, None]:
+    """Under ``$PBS_REQUIRE_ALL``, a module that skips at import (``importorskip``) fails."""
+    outcome = yield
+    _fail_skip(outcome.get_result())

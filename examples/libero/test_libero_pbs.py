@@ -13,15 +13,21 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
-
-pytest.importorskip(
-    "libero.libero", reason="LIBERO lives in its own venv: make setup-libero, then use .venv-libero"
-)
-
 from libero_example import settings  # type: ignore[import-not-found]
 
+from pytest_pbs.errors import PbsMissingExtraError
 from pytest_pbs.rollout import run_rollout
 from pytest_pbs.sim import load_scene
+from pytest_pbs.sim.libero import ensure_libero_config
+
+# Before anything imports LIBERO (not ``pytest.importorskip("libero.libero")``): LIBERO reads
+# its config when imported, and this keeps it in the venv instead of ~/.libero.
+try:
+    ensure_libero_config()
+except PbsMissingExtraError as exc:
+    if os.environ.get("PBS_REQUIRE_ALL", "") not in ("", "0"):
+        raise  # make test-libero: a missing LIBERO is a failure, not a skip
+    pytest.skip(f"LIBERO lives in its own venv: make setup-libero ({exc})", allow_module_level=True)
 
 
 @cache

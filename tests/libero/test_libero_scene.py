@@ -12,13 +12,9 @@ import pytest
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
-pytest.importorskip(
-    "libero.libero",
-    reason="LIBERO lives in its own venv (it pins robosuite 1.4.0): run `make setup-libero` "
-    "and `.venv-libero/bin/python -m pytest tests/libero`",
-)
-
-from pytest_pbs.errors import PbsInputError  # noqa: E402
+# Not ``pytest.importorskip("libero.libero")``: importing LIBERO before pytest_pbs.sim.libero
+# has pointed LIBERO_CONFIG_PATH at this venv reads (or prompts for) ~/.libero/config.yaml.
+from pytest_pbs.errors import PbsInputError, PbsMissingExtraError  # noqa: E402
 from pytest_pbs.rollout import run_rollout  # noqa: E402
 from pytest_pbs.sim import PlacementRejected, Scene, load_scene  # noqa: E402
 from pytest_pbs.sim.libero import (  # noqa: E402
@@ -27,6 +23,15 @@ from pytest_pbs.sim.libero import (  # noqa: E402
     libero_tasks,
     load_init_states,
 )
+
+try:
+    ensure_libero_config()
+except PbsMissingExtraError as exc:
+    pytest.skip(
+        f"LIBERO lives in its own venv (it pins robosuite 1.4.0): run `make setup-libero` and "
+        f"`.venv-libero/bin/python -m pytest tests/libero` ({exc})",
+        allow_module_level=True,
+    )
 
 #: A free spot of libero_spatial task 0 (front right of the table, clear of every object).
 FREE = (0.10, 0.35)
