@@ -7,7 +7,9 @@ process, a LIBERO-shaped request (two 224 x 224 images, 8-d state, prompt; two 1
 images resized on the client) and a stand-in policy that sleeps ``policy-ms``. Printed side by
 side, medians over the calls: the policy's own time (as the server measured it), the full
 ``select_action`` time, and the difference; the difference split into observation mapping
-(resize, mirror) and the wire (msgpack + websocket round trip).
+(resize, mirror) and the wire (msgpack + websocket round trip). The target is a wire time
+below 5 ms per inference beside the fastest policy (a timed assert in the tests until it moved
+here: a loaded CI machine must not fail a test on speed); the last line says whether it was met.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ import numpy as np
 
 from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
 from pytest_pbs.policies.serve import OpenpiPolicyServer
+
+#: The wire time per inference the adapter aims below (milliseconds, LIBERO-sized request).
+WIRE_TARGET_MS = 5.0
 
 
 class _SleepPolicy:
@@ -83,12 +88,22 @@ def main() -> None:
     print(
         f"{'policy ms':>10} {'total ms':>9} {'overhead ms':>12} {'mapping ms':>11} {'wire ms':>8}"
     )
+    wires = []
     for ms in args.policy_ms:
         m = measure(ms, args.calls)
+        wires.append(m["wire"])
         print(
             f"{m['policy']:10.2f} {m['total']:9.2f} {m['overhead']:12.2f} "
             f"{m['mapping']:11.2f} {m['wire']:8.2f}"
         )
+    # As the test measured it: beside the fastest policy (a busy-waiting one competes for the
+    # machine's cores with the server's event loop, which shows in its wire time).
+    wire = wires[args.policy_ms.index(min(args.policy_ms))]
+    met = "met" if wire < WIRE_TARGET_MS else "NOT met"
+    print(
+        f"target wire < {WIRE_TARGET_MS:.0f} ms per inference beside the "
+        f"{min(args.policy_ms):g} ms policy: {met} ({wire:.2f} ms)"
+    )
 
 
 if __name__ == "__main__":

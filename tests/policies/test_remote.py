@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import pickle
-import statistics
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -300,20 +298,3 @@ def test_tabletop_expert_served_matches_direct() -> None:
     assert remote.error is None, remote.error
     assert (remote.success, remote.steps) == (direct.success, direct.steps)
     assert client.stats.inferences == remote.steps
-
-
-# ---------------------------------------------------------------------- overhead
-def test_loopback_overhead_is_small(served) -> None:
-    """Round trip minus the server's own inference time, LIBERO-sized payload (2 x 224 px)."""
-    srv, _ = served
-    request = LiberoObservationMapping()(libero_observation())
-    with RemotePolicy(srv.uri) as client:
-        client.infer(request)  # warm up
-        overheads = []
-        for _ in range(40):
-            before = client.stats.server
-            start = time.perf_counter()
-            client.infer(request)
-            total = time.perf_counter() - start
-            overheads.append(total - (client.stats.server - before))
-    assert statistics.median(overheads) < 0.005, f"median overhead {statistics.median(overheads)}"

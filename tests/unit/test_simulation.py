@@ -170,14 +170,6 @@ def test_summary_and_json() -> None:
     assert len(result.to_json()["per_repeat"]["f1"]) == 5
 
 
-def test_simulation_is_fast() -> None:
-    import time
-
-    start = time.perf_counter()
-    simulate(synthetic_truth(), get_strategy("uniform"), GRID, budget=980, delta=0.2, repeats=100)
-    assert time.perf_counter() - start < 5.0
-
-
 @pytest.mark.parametrize(
     ("values", "match"),
     [
