@@ -14,6 +14,8 @@ table's top view with the numbered positions, for a person placing the distracto
 from __future__ import annotations
 
 import json
+import os
+import textwrap
 from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -221,10 +223,31 @@ def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -
     }
 
 
+def portable_policy(policy: str | None, folder: str | Path) -> str | None:
+    """``policy`` as a manifest in ``folder`` stores it: an absolute local path relative to it.
+
+    A checkpoint folder given as an absolute path (``/home/me/repo/ckpt``) becomes relative to
+    the folder the manifest is written to (``../ckpt``), so that the manifest names no machine
+    path and still finds the checkpoint from its own place; a relative path, a hub id or a
+    ``ws://`` address is kept as given. Paths on another drive (no relative form) are kept too.
+    """
+    if not policy or not os.path.isabs(policy) or not os.path.exists(policy):
+        return policy
+    try:
+        return os.path.relpath(policy, Path(folder).resolve())
+    except ValueError:
+        return policy
+
+
 def write_manifest(manifest: Mapping[str, Any], path: str | Path) -> Path:
-    """Write a manifest as indented JSON (``<stem>.manifest.json``), atomically."""
+    """Write a manifest as indented JSON (``<stem>.manifest.json``), atomically.
+
+    The ``policy`` entry is stored by :func:`portable_policy` (relative to the manifest's
+    folder when it is an absolute local path).
+    """
     file = Path(path)
     file.parent.mkdir(parents=True, exist_ok=True)
+    manifest = {**manifest, "policy": portable_policy(manifest.get("policy"), file.parent)}
     temporary = file.with_name(file.name + ".tmp")
     temporary.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     temporary.replace(file)
@@ -304,7 +327,7 @@ def write_placement_guide(
         top_view, extent = heatmaps.scene_top_view(scene, size)
     positions = list(manifest["positions"])
     fig = heatmaps.new_figure(11.0, 8.0)
-    ax = fig.add_axes((0.06, 0.08, 0.62, 0.82))
+    ax = fig.add_axes((0.06, 0.08, 0.62, 0.78))  # room above for a title of up to 4 lines
     heatmaps.draw_top_view(ax, report_like, top_view, extent)
     heatmaps.draw_regions(ax, report_like, fill=True)
     _zoom_to_regions(ax, manifest, extent)
@@ -323,15 +346,21 @@ def write_placement_guide(
             path_effects=halo,
         )
     title = "Distractor placement guide"
+    policy = manifest.get("policy")
+    if policy and ("/" in str(policy) or os.sep in str(policy)):
+        policy = Path(str(policy)).name  # a checkpoint folder: its name, not a machine path
     who = " · ".join(
-        str(v)
-        for v in (manifest.get("scene"), manifest.get("policy"), f"seed {manifest.get('seed')}")
-        if v
+        str(v) for v in (manifest.get("scene"), policy, f"seed {manifest.get('seed')}") if v
+    )
+    how = (
+        f"“{manifest.get('instruction') or ''}” — place the distractor's centre on the "
+        "numbered dot, then record one successful demo (view zoomed on the regions)"
     )
     fig.suptitle(title, fontsize=14, fontweight="bold", x=0.37, y=0.97)
+    # Wrapped to the axes' width (about 105 characters of 8.5 pt on its 6.8 in): a centred
+    # one-line title wider than the axes was clipped at the figure's left edge.
     ax.set_title(
-        f"{who}\n“{manifest.get('instruction') or ''}” — place the distractor's centre on the "
-        "numbered dot, then record one successful demo (view zoomed on the regions)",
+        "\n".join([*textwrap.wrap(who, 105), *textwrap.wrap(how, 105)]),
         fontsize=8.5,
         color="#333333",
     )
