@@ -4,8 +4,10 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.pbs-setup-done
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
+# matplotlib's config and font cache stay in the venv, not in ~/.config and ~/.cache.
+export MPLCONFIGDIR ?= $(CURDIR)/$(VENV)/.config/matplotlib
 
-.PHONY: setup test test-fast demo mitigate lint clean setup-libero test-libero
+.PHONY: setup test test-fast demo mitigate lint clean setup-libero test-libero check-install check-install-lerobot
 LIBERO_STAMP := .venv-libero/.pbs-libero-setup-done
 
 setup: $(STAMP)
@@ -14,9 +16,12 @@ $(STAMP): pyproject.toml requirements/runtime.txt requirements/dev.txt requireme
 	bash scripts/setup_venv.sh
 
 # The whole suite, simulator, slow, browser and LIBERO tests included (CI runs this).
+# PBS_REQUIRE_ALL=1: a test that would skip (no browser, no checkpoint, a missing extra) fails.
+# tests/libero runs in its own venv (test-libero); check-install tries the built wheel.
 test: setup setup-libero
 	$(VENV)/bin/lint-imports
-	$(PY) -m pytest -n 2 -q
+	PBS_REQUIRE_ALL=1 $(PY) -m pytest -n 2 -q --ignore=tests/libero
+	$(MAKE) check-install
 	$(MAKE) test-libero
 
 # LIBERO pins robosuite 1.4.0, the main venv has 1.5.1: it gets its own venv (docs/libero.md).
@@ -26,8 +31,18 @@ $(LIBERO_STAMP): pyproject.toml requirements/libero.txt scripts/setup_libero.sh
 	bash scripts/setup_libero.sh
 
 test-libero: setup-libero
-	.venv-libero/bin/python -m pytest tests/libero -q
-	.venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2 -q -p no:cacheprovider
+	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest tests/libero -q
+	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2 -q -p no:cacheprovider
+
+# The built wheel, installed (not editable) into a throwaway venv with [sim], runs a user's
+# 3x3 PBS test from a temp folder under -n 2 (about 40 s; scripts/check_install.sh).
+check-install: setup
+	bash scripts/check_install.sh
+
+# The same, then README "Use it in your project" with the LeRobot stack in a second venv and
+# the main job from the sdist's examples/ (about 8 min, 7.8 GB while it runs).
+check-install-lerobot: setup
+	bash scripts/check_install.sh --lerobot
 
 # Pure and plugin tests only (seconds).
 test-fast: setup

@@ -74,9 +74,10 @@ echo "[check-install] fresh venv + $installer install '[sim]' pytest-xdist: $(se
   "($(du -sm "$work/venv" | cut -f1) MB)"
 
 # The user's project: a folder with one test file, nowhere near this checkout.
+# The test file is README "Use it in your project"'s, at the path it suggests.
 project=$work/project
-mkdir -p "$project"
-cat >"$project/test_user_pbs.py" <<'EOF'
+mkdir -p "$project/tests/pbs"
+cat >"$project/tests/pbs/test_expert_pbs.py" <<'EOF'
 """A user's own PBS test: the bundled tabletop scene with its scripted expert as the policy."""
 
 from functools import cache
@@ -112,11 +113,11 @@ case $where in
   "$work/venv/"*) ;;
   *) fail "pytest_pbs imported from $where, not from the throwaway venv" ;;
 esac
-"$VPY" -m pytest -n 2 --pbs-grid=3 --pbs-k=2 --pbs-report=report -p no:cacheprovider -q \
+"$VPY" -m pytest tests/pbs -n 2 --pbs-grid=3 --pbs-k=2 --pbs-report=pbs-report -p no:cacheprovider -q \
   >"$work/user.log" 2>&1 || { tail -30 "$work/user.log"; fail "the user's 3x3 PBS test (log above)"; }
 "$VPY" - <<'EOF' || fail "the report of the user's PBS test"
 import json
-report = json.load(open("report/test_user_pbs__test_expert_has_no_blind_spot.report.json"))
+report = json.load(open("pbs-report/test_expert_pbs__test_expert_has_no_blind_spot.report.json"))
 assert report["grid"] == 3, report["grid"]
 assert report["n_rollouts"] == 18, report["n_rollouts"]
 EOF

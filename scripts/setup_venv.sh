@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Creates .venv/ at the repo root with everything pytest-pbs uses, pinned by requirements/lock.txt.
-# The order matters (see ../shared/docs/ENVIRONMENT.md): lerobot 0.4.4 pins torch<2.11, which
-# excludes the torch builds on this machine's disk, so torch/torchvision go in first and lerobot
-# goes in without its dependency metadata; the rest is resolved under the lock file.
+# The order matters: lerobot 0.4.4 pins torch<2.11, which excludes the torch 2.14.1 this project
+# is tested with, so torch/torchvision go in first and lerobot goes in without its dependency
+# metadata; the rest is resolved under the lock file (README "Use it in your project").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}

@@ -4,7 +4,9 @@
 # Copy to .github/workflows/pbs.yml in your project. It assumes:
 #   - your PBS tests live in tests/pbs/ and use @pytest.mark.pbs;
 #   - a baseline report is committed at pbs-baseline/ (from `pytest tests/pbs --pbs-report=pbs-baseline`);
-#   - the policy checkpoint is available to the runner (a path in the repo, or a cache/artifact).
+#   - the policy checkpoint is available to the runner (a path in the repo, or a cache/artifact);
+#     pytest-pbs's own bundled policy comes with its sdist (README "Use it in your project").
+# Only the LeRobot part needs the `lerobot` extra; a remote policy (openpi server) needs `remote`.
 name: positional blind spots
 on: [push, pull_request]
 jobs:
@@ -16,8 +18,16 @@ jobs:
       - uses: actions/setup-python@v5
         with:
           python-version: "3.11"
+      - name: Headless OpenGL for MuJoCo's offscreen rendering (Mesa's EGL, CPU)
+        run: sudo apt-get update && sudo apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri
+      # In this order (README "Use it in your project"): lerobot 0.4.4's metadata pins torch<2.11,
+      # which excludes the torch 2.14.1 it runs with; the `lerobot` extra brings that torch and
+      # what lerobot imports, then lerobot itself goes in without its dependency metadata.
       - name: Install
-        run: pip install "pytest-pbs[sim,lerobot,report]" pytest-xdist
+        run: |
+          python -m pip install -U pip
+          pip install "pytest-pbs[sim,lerobot,report]" pytest-xdist
+          pip install --no-deps lerobot==0.4.4
       - name: PBS gate against the committed baseline
         env:
           MUJOCO_GL: egl
