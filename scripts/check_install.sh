@@ -34,8 +34,13 @@ fail() { echo "[check-install] FAIL: $*" >&2; exit 1; }
 
 t0=$(now)
 rm -rf "$work/dist" "$work/venv" "$work/venv-lerobot" "$work/project" "$work/fetch" "$work/elsewhere"
+# setuptools leaves build/ and pytest_pbs.egg-info/ in the checkout; remove them unless they
+# were there before (an egg-info beside the editable install would list the plugin twice).
+leftovers=()
+for d in build pytest_pbs.egg-info; do [ -e "$d" ] || leftovers+=("$REPO/$d"); done
 "$BUILD_PY" -m build --no-isolation --outdir "$work/dist" . >"$work/build.log" 2>&1 \
   || { tail -20 "$work/build.log"; fail "building the wheel and sdist (log above)"; }
+[ ${#leftovers[@]} -eq 0 ] || rm -rf "${leftovers[@]}"
 wheel=$(ls "$work"/dist/pytest_pbs-*.whl)
 sdist=$(ls "$work"/dist/pytest_pbs-*.tar.gz)
 t1=$(now)
