@@ -44,7 +44,8 @@ for d in build pytest_pbs.egg-info; do [ -e "$d" ] || leftovers+=("$REPO/$d"); d
 wheel=$(ls "$work"/dist/pytest_pbs-*.whl)
 sdist=$(ls "$work"/dist/pytest_pbs-*.tar.gz)
 t1=$(now)
-unzip -l "$wheel" | grep -q "pytest_pbs/scenes/tabletop.xml" || fail "the wheel lacks the scene MJCF"
+"$BUILD_PY" -c 'import sys, zipfile; sys.exit("pytest_pbs/scenes/tabletop.xml" not in zipfile.ZipFile(sys.argv[1]).namelist())' \
+  "$wheel" || fail "the wheel lacks the scene MJCF"
 echo "[check-install] built in $(secs "$t0" "$t1") s: $(basename "$wheel") $(du -k "$wheel" | cut -f1) KiB," \
   "$(basename "$sdist") $(du -k "$sdist" | cut -f1) KiB"
 
