@@ -90,8 +90,7 @@ from functools import cache
 
 import pytest
 
-from pytest_pbs.rollout import run_rollout
-from pytest_pbs.sim import load_scene
+from pytest_pbs import PbsCell, load_scene, run_rollout
 
 
 @cache
@@ -106,9 +105,9 @@ WS = _scene().workspace
     workspace=(WS.xmin, WS.xmax, WS.ymin, WS.ymax),
     feasible=lambda x, y: bool(_scene().is_feasible(x, y)),
 )
-def test_expert_has_no_blind_spot(pbs_cell):
+def test_expert_has_no_blind_spot(pbs_cell: PbsCell) -> None:
     scene = _scene()
-    pbs_cell.label(scene="tabletop", policy="scripted expert", instruction=scene.instruction)
+    pbs_cell.label(scene=scene, policy="scripted expert")  # the reports draw its top view
     for position in pbs_cell.positions:
         result = run_rollout(scene, scene.expert(), position)
         pbs_cell.record(position, failed=result.failed, error=result.error, steps=result.steps)
