@@ -75,6 +75,19 @@ def load_scene(name: str, **kwargs: Any) -> Scene:
     for dependency in needs:
         if importlib.util.find_spec(dependency) is None:
             raise PbsMissingExtraError(dependency, extra="sim")
+    preload_llvm_users()
     module = importlib.import_module(module_name)
     scene: Scene = getattr(module, class_name)(**kwargs)
     return scene
+
+
+def preload_llvm_users() -> None:
+    """Import triton (when installed) before the first offscreen GL context exists.
+
+    Mesa's software EGL renderer and triton each bring an LLVM; once EGL has rendered, importing
+    triton (which ``torchvision.ops``, hence LeRobot's ACT, imports) crashes the process with a
+    segmentation fault. Loaded in this order both work. About 0.4 s, paid once per process and
+    only where torch's triton is installed.
+    """
+    if os.environ.get("MUJOCO_GL", "egl") == "egl" and importlib.util.find_spec("triton"):
+        importlib.import_module("triton")
