@@ -6,14 +6,14 @@
 
 from __future__ import annotations
 
-import contextlib
+import io
 import re
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.files import atomic_write_bytes, exclusive_lock
 from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
 from pytest_pbs.core.topview import TopView
 from pytest_pbs.errors import PbsMissingExtraError
@@ -90,24 +90,8 @@ def emit(
     stem = stem or report_stem(result.key)
     report_dir.mkdir(parents=True, exist_ok=True)
     # two runs writing into one folder at once: each test's files are written as one set
-    with _locked(report_dir / f".{stem}.lock"):
+    with exclusive_lock(report_dir / f".{stem}.lock"):
         return _emit(result, report_dir, stem, visual)
-
-
-@contextlib.contextmanager
-def _locked(path: Path) -> Iterator[None]:
-    """An exclusive advisory lock on ``path`` (POSIX ``flock``; a no-op where unsupported)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        yield
-        return
-    with path.open("a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emitted:
@@ -198,8 +182,9 @@ def write_visuals(
         heatmaps.matplotlib_module()
         import matplotlib.image
 
-        top_view.parent.mkdir(parents=True, exist_ok=True)
-        matplotlib.image.imsave(top_view, inputs.top_view.image)
+        png = io.BytesIO()
+        matplotlib.image.imsave(png, inputs.top_view.image, format="png")
+        atomic_write_bytes(top_view, png.getvalue())
         written.append(top_view)
     if html is not None:
         meta = {"policy": report.get("policy"), "scene": report.get("scene")}

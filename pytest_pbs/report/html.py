@@ -22,6 +22,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.report import heatmaps
 
@@ -470,11 +471,7 @@ Hover a cell for its counts and Wilson 95% interval.</p>
 
 
 def _write(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text, encoding="utf-8")
-    temporary.replace(path)
-    return path
+    return atomic_write_text(path, text)
 
 
 def write_html_report(
@@ -491,7 +488,7 @@ def write_html_report(
     Parameters
     ----------
     report
-        The report dict (METHOD section 6, plus ``verdict``, ``settings``, ``reproduce`` ... when
+        The report dict (docs/method.md §6, plus ``verdict``, ``settings``, ``reproduce`` ... when
         the plugin wrote it).
     path
         Output file, conventionally ``<stem>.html``; parent directories are created.
