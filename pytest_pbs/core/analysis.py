@@ -10,20 +10,25 @@ import numpy as np
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.stats.intervals import wilson_interval
 from pytest_pbs.core.stats.llr import cell_llr, set_llr
-from pytest_pbs.core.stats.moran import morans_i
+from pytest_pbs.core.stats.moran import moran_test, morans_i
+from pytest_pbs.core.stats.power import PowerFigures, power_figures
 from pytest_pbs.core.stats.regions import connected_regions
 from pytest_pbs.core.stats.selection import (
     ScanResult,
     SelectionRule,
+    scan_counts,
     select_kneedle,
     select_top_m,
-    window_scan,
 )
 from pytest_pbs.core.workspace import Grid
 
 #: Second entropy word of the permutation stream, so permutations never share a stream with
 #: the positions (whose seed sequences have four words).
 PERMUTATION_STREAM = 0x5CA7
+#: Second entropy word of the Moran's I permutation stream.
+MORAN_STREAM = 0x303A
+#: Runs with more rollouts than this carry no per-rollout outcomes in the report (pairing).
+MAX_PAIRED_ROLLOUTS = 200_000
 
 
 def permutation_rng(seed: int) -> np.random.Generator:
@@ -59,6 +64,10 @@ class CellStats:
         Id of the region holding the cell, if selected.
     feasible : bool
         False when the scene admits no distractor placement in the cell.
+    outcomes : tuple of (int, bool)
+        ``(rollout seed, failed)`` of every rollout of the cell, by seed, when every rollout
+        of the run has a seed (and the run has at most ``MAX_PAIRED_ROLLOUTS``); empty
+        otherwise. Two runs with the same run seed pair their rollouts by it.
     """
 
     row: int
@@ -73,6 +82,7 @@ class CellStats:
     selected: bool
     region: int | None
     feasible: bool
+    outcomes: tuple[tuple[int, bool], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -122,7 +132,8 @@ class Analysis:
     fr : float or None
         Overall failure rate; ``None`` without rollouts.
     morans_i : float or None
-        Global Moran's I of the cell LLRs (binary rook weights); ``None`` when undefined.
+        Global Moran's I of the cell LLRs (binary rook weights among the cells with rollouts
+        and a feasible placement); ``None`` when undefined.
     region_llr : float
         ``LLR(union of selected cells)``.
     selection : SelectionRule
@@ -137,6 +148,11 @@ class Analysis:
         Run seed (it seeds the permutations).
     note : str or None
         Anything the reader must know (e.g. Kneedle found no knee).
+    morans_p : float or None
+        Permutation p-value of Moran's I (esda's ``p_sim`` convention), when computed.
+    power : PowerFigures or None
+        Smallest detectable rises and the run's status (``ok``, ``underpowered``,
+        ``inconclusive``); ``None`` without rollouts.
     """
 
     grid: Grid
@@ -152,6 +168,8 @@ class Analysis:
     regions: tuple[Region, ...]
     seed: int
     note: str | None
+    morans_p: float | None = None
+    power: PowerFigures | None = None
 
     @property
     def scan_p(self) -> float | None:
@@ -202,32 +220,25 @@ def analyze(
     valid = [r for r in all_records if not r.is_error]
     errors = [r for r in all_records if r.is_error]
 
-    flat_index = np.array([_flat(grid, r) for r in valid], dtype=np.int64).reshape(-1)
-    labels = np.array([r.failed for r in valid], dtype=bool).reshape(-1)
-    # Canonical order, so the permutations (hence p-values) do not depend on record order.
-    if valid:
-        xs = np.array([r.x for r in valid])
-        ys = np.array([r.y for r in valid])
-        order = np.lexsort((labels, ys, xs, flat_index))
-        flat_index, labels = flat_index[order], labels[order]
-
+    # Per-cell counts are all the statistics need, so record order cannot matter.
+    flat_index = _flat_cells(grid, [r.x for r in valid], [r.y for r in valid])
+    labels = np.fromiter((r.failed for r in valid), dtype=bool, count=len(valid))
     counts = np.bincount(flat_index, minlength=n * n).astype(np.int64)
-    fails = np.bincount(flat_index, weights=labels.astype(np.float64), minlength=n * n).astype(
-        np.int64
-    )
+    fails = np.bincount(flat_index[labels], minlength=n * n).astype(np.int64)
     error_counts = np.bincount(
-        np.array([_flat(grid, r) for r in errors], dtype=np.int64).reshape(-1), minlength=n * n
+        _flat_cells(grid, [r.x for r in errors], [r.y for r in errors]), minlength=n * n
     )
     llr = cell_llr(fails, counts).reshape(n, n)
+    counts_grid = counts.reshape(n, n)
+    fails_grid = fails.reshape(n, n)
 
     scan: ScanResult | None = None
-    if permutations > 0:
-        scan = window_scan(
-            flat_index,
-            labels,
-            n,
+    if permutations > 0 or rule.kind in ("significant", "mixture"):
+        scan = scan_counts(
+            counts_grid,
+            fails_grid,
             max_window=max_window,
-            permutations=permutations,
+            permutations=max(permutations, 0),
             alpha=alpha,
             rng=permutation_rng(seed),
         )
@@ -240,31 +251,17 @@ def analyze(
         kneedle = select_kneedle(llr)
         selected, note = kneedle.selected, kneedle.note
     else:
-        if scan is None:
-            scan = window_scan(
-                flat_index,
-                labels,
-                n,
-                max_window=max_window,
-                permutations=0,
-                alpha=alpha,
-                rng=permutation_rng(seed),
-            )
+        assert scan is not None
+        if scan.permutations == 0:
             note = f"selection '{rule}' without permutations selects nothing"
         if rule.kind == "significant":
             selected = scan.selected
         else:
-            from pytest_pbs.core.search.mixture import fit_mixture
+            from pytest_pbs.core.search.mixture import mixture_selection
 
-            fit = fit_mixture(counts.reshape(n, n), fails.reshape(n, n))
-            gated = scan.permutations > 0 and scan.p_value <= alpha
-            if fit is not None and gated:
-                selected = np.asarray(fit.posterior > 0.5)
-            else:
-                selected = np.zeros((n, n), dtype=bool)
+            selected, mixture_note = mixture_selection(counts_grid, fails_grid, scan)
+            note = note or mixture_note
 
-    counts_grid = counts.reshape(n, n)
-    fails_grid = fails.reshape(n, n)
     total_n, total_c = int(counts.sum()), int(fails.sum())
     regions: list[Region] = []
     for cells in connected_regions(selected):
@@ -299,6 +296,7 @@ def analyze(
     region_of = {cell: region.id for region in regions for cell in region.cells}
 
     infeasible = set(infeasible_cells)
+    outcomes = _outcomes_by_cell(valid, flat_index, n)
     cell_stats = tuple(
         CellStats(
             row=r,
@@ -313,8 +311,19 @@ def analyze(
             selected=bool(selected[r, c]),
             region=region_of.get((r, c)),
             feasible=(r, c) not in infeasible,
+            outcomes=outcomes.get(r * n + c, ()),
         )
         for r, c in grid.cells()
+    )
+    used = counts_grid > 0
+    for r, c in infeasible:
+        if 0 <= r < n and 0 <= c < n:
+            used[r, c] = False
+    moran = moran_test(
+        llr,
+        used,
+        permutations=permutations,
+        rng=np.random.default_rng(np.random.SeedSequence([seed, MORAN_STREAM])),
     )
     return Analysis(
         grid=grid,
@@ -322,7 +331,7 @@ def analyze(
         failures=total_c,
         n_errors=len(errors),
         fr=total_c / total_n if total_n else None,
-        morans_i=morans_i(llr),
+        morans_i=moran.i if moran is not None else morans_i(llr, used),
         region_llr=set_llr(selected, fails_grid, counts_grid),
         selection=rule,
         scan=scan,
@@ -330,9 +339,31 @@ def analyze(
         regions=tuple(regions),
         seed=seed,
         note=note,
+        morans_p=None if moran is None else moran.p_value,
+        power=power_figures(
+            counts_grid, fails_grid, scan.critical_llr if scan is not None else float("inf")
+        ),
     )
 
 
-def _flat(grid: Grid, record: RolloutRecord) -> int:
-    row, col = grid.cell_of(record.x, record.y)
-    return row * grid.n + col
+def _flat_cells(grid: Grid, xs: Sequence[float], ys: Sequence[float]) -> np.ndarray:
+    """Flat cell index ``row * n + col`` of each point, with :meth:`Grid.cell_of`'s convention."""
+    ws = grid.workspace
+    x = np.asarray(xs, dtype=np.float64)
+    y = np.asarray(ys, dtype=np.float64)
+    col = np.clip(np.floor((x - ws.xmin) / grid.dx), 0, grid.n - 1).astype(np.int64)
+    row = np.clip(np.floor((y - ws.ymin) / grid.dy), 0, grid.n - 1).astype(np.int64)
+    return np.asarray(row * grid.n + col, dtype=np.int64).reshape(-1)
+
+
+def _outcomes_by_cell(
+    valid: Sequence[RolloutRecord], flat_index: np.ndarray, n: int
+) -> dict[int, tuple[tuple[int, bool], ...]]:
+    """``(seed, failed)`` per cell, by seed, when every record has a seed (else nothing)."""
+    if not valid or len(valid) > MAX_PAIRED_ROLLOUTS or any(r.seed is None for r in valid):
+        return {}
+    by_cell: dict[int, list[tuple[int, bool]]] = {}
+    for record, cell in zip(valid, flat_index.tolist(), strict=True):
+        assert record.seed is not None
+        by_cell.setdefault(cell, []).append((int(record.seed), bool(record.failed)))
+    return {cell: tuple(sorted(items)) for cell, items in by_cell.items()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -87,3 +88,65 @@ def test_constant_after_rounding_and_single_cell_are_none() -> None:
 def test_rejects_non_grid_input() -> None:
     with pytest.raises(ValueError, match="2-D"):
         morans_i(np.arange(5.0))
+
+
+def esda_masked(values: np.ndarray, mask: np.ndarray, permutations: int = 0) -> tuple[float, float]:
+    """esda's I (and p_sim) on the included cells only, rook neighbours among them."""
+    keep = np.flatnonzero(mask.ravel())
+    position = {int(flat): i for i, flat in enumerate(keep)}
+    rows, cols = values.shape
+    neighbours: dict[int, list[int]] = {}
+    for flat, i in position.items():
+        r, c = divmod(flat, cols)
+        near = [(r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)]
+        neighbours[i] = [
+            position[rr * cols + cc]
+            for rr, cc in near
+            if 0 <= rr < rows and 0 <= cc < cols and (rr * cols + cc) in position
+        ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        weights = libpysal.weights.W(neighbours)
+        result = esda.Moran(
+            values.ravel()[keep], weights, transformation="B", permutations=permutations
+        )
+    return float(result.I), float(result.p_sim) if permutations else float("nan")
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_masked_cells_leave_the_weights_as_in_esda(seed: int) -> None:
+    from pytest_pbs.core.stats.moran import morans_i as masked_i
+
+    rng = np.random.default_rng(seed)
+    values = rng.gamma(0.5, 2.0, size=(7, 7))
+    mask = rng.random((7, 7)) > 0.25
+    values[~mask] = 0.0  # what an empty cell's LLR is: it must not count
+    assert masked_i(values, mask) == pytest.approx(esda_masked(values, mask)[0], abs=1e-10)
+    # Dropping a cell is not the same as keeping it at 0.
+    assert masked_i(values, mask) != pytest.approx(masked_i(values), abs=1e-6)
+
+
+def test_permutation_p_value_agrees_with_esda_in_distribution() -> None:
+    from pytest_pbs.core.stats.moran import moran_test
+
+    rng = np.random.default_rng(7)
+    values = rng.gamma(0.5, 2.0, size=(7, 7))
+    values[2:4, 2:4] += 3.0  # a clustered blob: positive autocorrelation
+    mask = np.ones((7, 7), dtype=bool)
+    mask[0, 0] = mask[6, 3] = False
+    np.random.seed(11)  # esda draws from numpy's global generator
+    esda_i_value, esda_p = esda_masked(values, mask, permutations=4999)
+    ours = moran_test(values, mask, permutations=4999, rng=np.random.default_rng(3))
+    assert ours is not None
+    assert ours.i == pytest.approx(esda_i_value, abs=1e-10)
+    # Two Monte Carlo estimates of the same tail probability: within a few of their SEs.
+    se = math.sqrt(max(esda_p, 1e-3) * (1 - esda_p) / 4999)
+    assert abs(ours.p_value - esda_p) <= 5 * se + 2 / 5000
+
+
+def test_moran_test_is_none_when_undefined() -> None:
+    from pytest_pbs.core.stats.moran import moran_test
+
+    rng = np.random.default_rng(0)
+    assert moran_test(np.full((3, 3), 2.0), rng=rng) is None
+    assert moran_test(np.arange(9.0).reshape(3, 3), permutations=0, rng=rng) is None

@@ -9,9 +9,13 @@ adapts to the data, unlike ``top:M``.
 
 A mixture always finds *some* second class, so the selection is gated: nothing is selected
 unless the window scan of METHOD section 3 (windows up to ``max_window x max_window`` cells,
-label permutations with positions fixed) finds an elevated window at level ``alpha``. (A gate
-on the largest LLR over *all* cell sets was tried first: its permutation maxima are inflated
-by the noise tail, and it missed a one-cell blind spot at p = 0.8 in 4 of 12 repeats.)
+label permutations with positions fixed) finds an elevated window at level ``alpha``, and
+only cells inside the scan's accepted windows are kept. The fit itself must be usable: EM
+must converge (log-likelihood change below ``1e-9`` within ``_EM_MAX_ITERATIONS`` steps) and
+the two rates must differ by at least ``MIN_GAP``; otherwise nothing is selected and the note
+says why. (A gate on the largest LLR over *all* cell sets was tried first: its permutation
+maxima are inflated by the noise tail, and it missed a one-cell blind spot at p = 0.8 in 4 of
+12 repeats.)
 """
 
 from __future__ import annotations
@@ -23,13 +27,16 @@ import numpy.typing as npt
 from scipy.special import expit
 
 from pytest_pbs.core.stats.llr import scan_llr
-from pytest_pbs.core.stats.selection import window_scan
+from pytest_pbs.core.stats.selection import ScanResult, scan_counts
 
 BoolGrid = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float64]
 
 _EPS = 1e-6
-_EM_ITERATIONS = 60
+_EM_MAX_ITERATIONS = 500
+_EM_TOLERANCE = 1e-9
+#: Smallest gap ``p1 - p0`` between the two rates for the fit to mean two classes.
+MIN_GAP = 0.1
 
 
 @dataclass(frozen=True)
@@ -46,6 +53,10 @@ class MixtureFit:
         Prior weight ``pi`` of the blind-spot class.
     log_likelihood : float
         Marginal log-likelihood of the counts (binomial coefficients omitted).
+    converged : bool
+        Whether the winning start's EM converged (log-likelihood change below tolerance).
+    iterations : int
+        EM steps run.
     """
 
     posterior: FloatArray
@@ -53,6 +64,8 @@ class MixtureFit:
     p1: float
     weight: float
     log_likelihood: float
+    converged: bool = True
+    iterations: int = 0
 
 
 @dataclass(frozen=True)
@@ -81,9 +94,11 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
     """Fit the two-class mixture by EM from several starts; ``None`` if nothing to fit.
 
     Starts: the top ``1, 2, 4, ...`` (up to half of the cells with rollouts) cells by observed
-    rate as the initial blind-spot class. All starts run the same fixed number of EM steps
-    side by side, with ``pi`` clipped to ``[1 / (2 m), 1/2]`` (``m`` cells with rollouts); the
-    fit of highest marginal likelihood with ``p1 > p0`` wins (ties: the smaller start).
+    rate as the initial blind-spot class. All starts run EM side by side, with ``pi`` clipped
+    to ``[1 / (2 m), 1/2]`` (``m`` cells with rollouts), until every start's log-likelihood
+    changes by less than ``1e-9`` or ``_EM_MAX_ITERATIONS`` steps; the fit of highest marginal
+    likelihood with ``p1 > p0`` wins (ties: the smaller start), and ``converged`` says whether
+    its EM converged.
     """
     n_grid = np.asarray(counts, dtype=np.float64)
     c_grid = np.asarray(failures, dtype=np.float64)
@@ -102,7 +117,10 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
     resp = member
     min_weight = 1.0 / (2 * m)
     loglik = np.full(len(sizes), -np.inf)
-    for step in range(_EM_ITERATIONS + 1):
+    previous = np.full(len(sizes), -np.inf)
+    change = np.full(len(sizes), np.inf)
+    step = 0
+    for step in range(_EM_MAX_ITERATIONS + 1):
         # M step (from the starting memberships on step 0), then E step.
         weight = np.clip(resp.mean(axis=1), min_weight, 0.5)
         p1 = np.clip((resp @ cu) / np.maximum(resp @ nu, _EPS), _EPS, 1 - _EPS)
@@ -115,6 +133,11 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
         l0 = l0 + np.log1p(-weight)[:, None]
         resp = expit(l1 - l0)
         loglik = np.logaddexp(l1, l0).sum(axis=1)
+        if step > 0:
+            change = np.abs(loglik - previous)
+            if (change < _EM_TOLERANCE * np.maximum(1.0, np.abs(loglik))).all():
+                break
+        previous = loglik
     valid = p1 > p0
     if not valid.any():
         return None
@@ -127,7 +150,35 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
         float(p1[best]),
         float(weight[best]),
         float(loglik[best]),
+        converged=bool(change[best] < _EM_TOLERANCE * max(1.0, abs(float(loglik[best])))),
+        iterations=step,
     )
+
+
+def mixture_selection(
+    counts: npt.ArrayLike, failures: npt.ArrayLike, scan: ScanResult
+) -> tuple[BoolGrid, str | None]:
+    """Cells of blind-spot posterior > 1/2, gated by ``scan``; a note when nothing is kept.
+
+    Kept: cells with posterior > 1/2 that lie in one of the scan's accepted windows, when the
+    scan is significant (``p_value <= alpha`` with permutations), the fit converged and
+    ``p1 - p0 >= MIN_GAP``.
+    """
+    n_grid = np.asarray(counts, dtype=np.int64)
+    empty = np.zeros(n_grid.shape, dtype=bool)
+    if scan.permutations == 0 or scan.p_value > scan.alpha:
+        return empty, None
+    fit = fit_mixture(n_grid, failures)
+    if fit is None:
+        return empty, "mixture: no rate contrast to fit"
+    if not fit.converged:
+        return empty, f"mixture: EM did not converge in {fit.iterations} steps; nothing selected"
+    if fit.p1 - fit.p0 < MIN_GAP:
+        return empty, (
+            f"mixture: the two rates {fit.p0:.3f} and {fit.p1:.3f} differ by less than "
+            f"{MIN_GAP:g}; nothing selected"
+        )
+    return np.asarray(fit.posterior > 0.5) & scan.selected, None
 
 
 def max_set_llr(
@@ -166,7 +217,7 @@ def select_mixture(
     counts, failures
         ``N x N`` rollouts and failures per cell.
     permutations
-        Label permutations of the window-scan gate; 0 skips the gate.
+        Label permutations of the window-scan gate; 0 selects nothing (no evidence).
     alpha
         The gate passes when the scan p-value is ``<= alpha``.
     max_window
@@ -177,32 +228,21 @@ def select_mixture(
     Returns
     -------
     MixtureResult
-        Cells with blind-spot posterior > 1/2, if the gate passed.
+        Cells with blind-spot posterior > 1/2 inside the scan's accepted windows, if the gate
+        passed (see :func:`mixture_selection`).
     """
     n_grid = np.asarray(counts, dtype=np.int64)
     c_grid = np.asarray(failures, dtype=np.int64)
-    empty = np.zeros(n_grid.shape, dtype=bool)
     fit = fit_mixture(n_grid, c_grid)
     if fit is None:
-        return MixtureResult(empty, None, 0.0, 1.0)
-    p_value = 1.0
-    observed = 0.0
-    if permutations > 0:
-        flat_n, flat_c = n_grid.ravel(), c_grid.ravel()
-        cells = np.repeat(np.arange(flat_n.size), flat_n)
-        labels = np.concatenate(
-            [np.arange(int(k)) < int(f) for k, f in zip(flat_n, flat_c, strict=True)]
-        )
-        scan = window_scan(
-            cells,
-            labels,
-            n_grid.shape[0],
-            max_window=max_window,
-            permutations=permutations,
-            alpha=alpha,
-            rng=rng if rng is not None else np.random.default_rng(0),
-        )
-        p_value, observed = scan.p_value, scan.max_llr
-        if p_value > alpha:
-            return MixtureResult(empty, fit, observed, p_value)
-    return MixtureResult(np.asarray(fit.posterior > 0.5), fit, observed, p_value)
+        return MixtureResult(np.zeros(n_grid.shape, dtype=bool), None, 0.0, 1.0)
+    scan = scan_counts(
+        n_grid,
+        c_grid,
+        max_window=max_window,
+        permutations=permutations,
+        alpha=alpha,
+        rng=rng if rng is not None else np.random.default_rng(0),
+    )
+    selected, _ = mixture_selection(n_grid, c_grid, scan)
+    return MixtureResult(selected, fit, scan.max_llr, scan.p_value)

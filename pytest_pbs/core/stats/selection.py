@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 import warnings
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ class SelectionRule:
 
     @classmethod
     def parse(cls, text: object, where: str = "--select") -> SelectionRule:
-        """Parse ``top:M``, ``kneedle`` or ``significant``; ``where`` is named in errors."""
+        """Parse ``top:M``, ``kneedle``, ``significant`` or ``mixture``; ``where`` is named in errors."""
         if isinstance(text, SelectionRule):
             return text
         value = str(text).strip().lower()
@@ -156,18 +157,22 @@ class ScanResult:
     max_llr : float
         Largest observed window LLR.
     critical_llr : float
-        The ``(1 - alpha)`` quantile of the permutation maxima (informational; acceptance uses
-        each window's own p-value, which is equivalent up to ties).
+        The acceptance threshold of the first scan: ``sorted_max[R - floor(alpha (R + 1))]``
+        of the ascending permutation maxima. A window is accepted when its LLR exceeds it,
+        which is the same as its Monte Carlo p-value being ``<= alpha``; ``inf`` when no
+        permutations ran or ``1 / (R + 1) > alpha``.
     alpha : float
-        Family-wise error level.
+        Family-wise error level of each scan step.
     permutations : int
-        Number of label permutations ``R``.
+        Number of label permutations ``R`` per scan step.
     max_window : int
         Largest window side ``W`` in cells.
     accepted : tuple of Window
-        Windows accepted by Kulldorff's secondary-cluster rule, in descending LLR.
+        Accepted windows in the order found: the primary window, then each secondary window
+        found by rescanning with the earlier windows' cells removed (its ``p_value`` is
+        against that rescan's own permutation maxima).
     selected : numpy.ndarray
-        Boolean grid: cells of the accepted windows.
+        Boolean grid: cells of the accepted windows that hold rollouts.
     """
 
     p_value: float
@@ -180,66 +185,267 @@ class ScanResult:
     selected: BoolGrid
 
 
-def window_membership(
-    n: int, max_window: int
+def check_permutations(permutations: int, alpha: float) -> str | None:
+    """Why ``R`` permutations cannot give a significant scan at ``alpha``; ``None`` if they can.
+
+    The smallest Monte Carlo p-value is ``1 / (R + 1)``, so with ``1 / (R + 1) > alpha`` no
+    blind spot can ever be significant. ``R = 0`` (no scan) is allowed.
+    """
+    if permutations <= 0 or 1.0 / (permutations + 1) <= alpha * (1 + 1e-12):
+        return None
+    least = math.ceil(1.0 / alpha - 1 - 1e-9)
+    return (
+        f"permutations R = {permutations} with alpha = {alpha:g}: the smallest scan p-value "
+        f"1/(R+1) = {1.0 / (permutations + 1):.4g} is above alpha, so no blind spot could ever "
+        f"be significant; use R >= {least} (default 999) or R = 0 to skip the scan"
+    )
+
+
+def critical_index(permutations: int, alpha: float) -> int | None:
+    """Index ``R - floor(alpha (R + 1))`` of the critical value in the ascending maxima."""
+    exceed = math.floor(alpha * (permutations + 1) + 1e-9)
+    if permutations <= 0 or exceed < 1:
+        return None
+    return permutations - exceed
+
+
+def window_shapes(n: int, max_window: int) -> list[tuple[int, int]]:
+    """Window sizes ``(h, w)``, ``1 <= h, w <= min(W, n)``, in the scan's order (h, then w)."""
+    side = min(max_window, n)
+    return [(h, w) for h in range(1, side + 1) for w in range(1, side + 1)]
+
+
+def summed_area(grid: npt.ArrayLike) -> npt.NDArray[np.int64]:
+    """Summed-area table ``S`` of ``(..., n, n)`` integers: ``S[..., i, j] = sum grid[..., :i, :j]``."""
+    values = np.asarray(grid, dtype=np.int64)
+    shape = values.shape[:-2] + (values.shape[-2] + 1, values.shape[-1] + 1)
+    table = np.zeros(shape, dtype=np.int64)
+    table[..., 1:, 1:] = values.cumsum(axis=-1).cumsum(axis=-2)
+    return table
+
+
+def block_sums(table: npt.NDArray[np.int64], h: int, w: int) -> npt.NDArray[np.int64]:
+    """Sums of every ``h x w`` window from a summed-area table: ``(..., n-h+1, n-w+1)``,
+    indexed by the window's lower-left cell ``[row, col]``."""
+    rows = table.shape[-2] - h
+    cols = table.shape[-1] - w
+    return (
+        table[..., h:, w:]
+        - table[..., :rows, w:]
+        - table[..., h:, :cols]
+        + table[..., :rows, :cols]
+    )
+
+
+def window_llrs(
+    counts: npt.ArrayLike,
+    failures: npt.ArrayLike,
+    max_window: int,
+    removed: BoolGrid | None = None,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """All ``h x w`` windows with ``1 <= h, w <= max_window`` on an ``n x n`` grid.
+    """LLR of every window from per-cell counts (summed-area tables, no window matrix).
+
+    Parameters
+    ----------
+    counts, failures
+        ``N x N`` rollouts and failures per cell.
+    max_window
+        Largest window side ``W``.
+    removed
+        Cells left out of the data (their rollouts are not counted in the totals, and no
+        window holding one is scored: its LLR is 0).
 
     Returns
     -------
     shapes : numpy.ndarray
-        ``(n_windows, 4)`` integer array of ``(row, col, height, width)``.
-    membership : numpy.ndarray
-        ``(n_windows, n * n)`` 0/1 matrix: window j holds flat cell i.
+        ``(n_windows, 4)`` integer array of ``(row, col, height, width)`` in the scan's order
+        (h, w, then row-major lower-left cell).
+    llr : numpy.ndarray
+        ``(n_windows,)`` window LLRs.
     """
-    side = min(max_window, n)
-    shapes = [
-        (r, c, h, w)
-        for h in range(1, side + 1)
-        for w in range(1, side + 1)
-        for r in range(n - h + 1)
-        for c in range(n - w + 1)
-    ]
-    membership = np.zeros((len(shapes), n * n), dtype=np.float64)
-    for j, (r, c, h, w) in enumerate(shapes):
-        block = np.zeros((n, n), dtype=np.float64)
-        block[r : r + h, c : c + w] = 1.0
-        membership[j] = block.ravel()
-    return np.asarray(shapes, dtype=np.int64), membership
+    n_grid = np.asarray(counts, dtype=np.int64)
+    c_grid = np.asarray(failures, dtype=np.int64)
+    n = n_grid.shape[0]
+    gone = np.zeros((n, n), dtype=bool) if removed is None else np.asarray(removed, dtype=bool)
+    n_grid = np.where(gone, 0, n_grid)
+    c_grid = np.where(gone, 0, c_grid)
+    n_total, c_total = float(n_grid.sum()), float(c_grid.sum())
+    tn, tc, tg = summed_area(n_grid), summed_area(c_grid), summed_area(gone.astype(np.int64))
+    shapes: list[npt.NDArray[np.int64]] = []
+    values: list[npt.NDArray[np.float64]] = []
+    for h, w in window_shapes(n, max_window):
+        rows, cols = np.meshgrid(np.arange(n - h + 1), np.arange(n - w + 1), indexing="ij")
+        shapes.append(
+            np.stack(
+                [rows.ravel(), cols.ravel(), np.full(rows.size, h), np.full(rows.size, w)], axis=1
+            )
+        )
+        llr = scan_llr(block_sums(tc, h, w), block_sums(tn, h, w), c_total, n_total)
+        values.append(np.where(block_sums(tg, h, w) > 0, 0.0, llr).ravel())
+    return np.concatenate(shapes).astype(np.int64), np.concatenate(values)
 
 
 def permuted_cell_failures(
-    cell_index: npt.ArrayLike,
-    n_failures: int,
-    n_cells: int,
-    permutations: int,
-    rng: np.random.Generator,
-) -> npt.NDArray[np.float64]:
+    counts: npt.ArrayLike, n_failures: int, permutations: int, rng: np.random.Generator
+) -> npt.NDArray[np.int64]:
     """Per-cell failure counts under ``permutations`` random relabellings of the rollouts.
 
-    Each permutation places the ``n_failures`` failure labels on a uniformly random subset of
-    the rollouts (positions fixed), which is a permutation of the labels.
+    Permuting the failure labels over the rollouts (positions fixed) puts the ``n_failures``
+    labels on a uniformly random subset of the rollouts, so the per-cell failure counts are
+    multivariate hypergeometric with the cells' rollout counts as colours; they are drawn as
+    such (``Generator.multivariate_hypergeometric``, ``method="marginals"``), without any
+    ``R x n`` array of labels.
 
     Returns
     -------
     numpy.ndarray
-        ``(permutations, n_cells)`` failure counts.
+        ``(permutations, n_cells)`` failure counts (cells flattened row-major).
     """
-    cells = np.asarray(cell_index, dtype=np.int64)
-    n_rollouts = cells.size
-    counts = np.zeros((permutations, n_cells), dtype=np.float64)
-    if n_failures == 0 or permutations == 0:
-        return counts
-    if n_failures >= n_rollouts:
-        counts[:] = np.bincount(cells, minlength=n_cells)
-        return counts
-    keys = rng.random((permutations, n_rollouts))
-    failed = np.argpartition(keys, n_failures - 1, axis=1)[:, :n_failures]
-    flat = (np.arange(permutations)[:, None] * n_cells + cells[failed]).ravel()
-    return (
-        np.bincount(flat, minlength=permutations * n_cells)
-        .reshape(permutations, n_cells)
-        .astype(np.float64)
+    colours = np.asarray(counts, dtype=np.int64).ravel()
+    if permutations <= 0:
+        return np.zeros((0, colours.size), dtype=np.int64)
+    if n_failures <= 0:
+        return np.zeros((permutations, colours.size), dtype=np.int64)
+    if n_failures >= int(colours.sum()):
+        return np.tile(colours, (permutations, 1))
+    return np.asarray(
+        rng.multivariate_hypergeometric(colours, n_failures, size=permutations, method="marginals"),
+        dtype=np.int64,
+    )
+
+
+#: Upper bound on the integers held per chunk of permutations (about 64 MB of int64).
+_CHUNK_ELEMENTS = 8_000_000
+
+
+def permutation_maxima(
+    counts: npt.ArrayLike,
+    failures: npt.ArrayLike,
+    max_window: int,
+    permutations: int,
+    rng: np.random.Generator,
+    removed: BoolGrid | None = None,
+) -> npt.NDArray[np.float64]:
+    """Ascending maxima of the window LLR over ``permutations`` label permutations.
+
+    Only the rollouts of cells not ``removed`` are permuted, and only windows free of removed
+    cells are scored (the same windows :func:`window_llrs` scores). Works in chunks of
+    permutations, so memory stays bounded whatever ``R`` and ``N``.
+    """
+    n_grid = np.asarray(counts, dtype=np.int64)
+    n = n_grid.shape[0]
+    gone = np.zeros((n, n), dtype=bool) if removed is None else np.asarray(removed, dtype=bool)
+    n_grid = np.where(gone, 0, n_grid)
+    c_total = int(np.where(gone, 0, np.asarray(failures, dtype=np.int64)).sum())
+    n_total = float(n_grid.sum())
+    tn, tg = summed_area(n_grid), summed_area(gone.astype(np.int64))
+    shapes = window_shapes(n, max_window)
+    window_n = [block_sums(tn, h, w).astype(np.float64) for h, w in shapes]
+    blocked = [block_sums(tg, h, w) > 0 for h, w in shapes]
+    maxima = np.zeros(max(permutations, 0))
+    chunk = max(1, _CHUNK_ELEMENTS // ((n + 1) * (n + 1) * 4))
+    for start in range(0, max(permutations, 0), chunk):
+        size = min(chunk, permutations - start)
+        perm = permuted_cell_failures(n_grid, c_total, size, rng).reshape(size, n, n)
+        table = summed_area(perm)
+        best = np.zeros(size)
+        for (h, w), n_in, block in zip(shapes, window_n, blocked, strict=True):
+            llr = scan_llr(block_sums(table, h, w), n_in[None], float(c_total), n_total)
+            llr = np.where(block[None], 0.0, llr)
+            best = np.maximum(best, llr.reshape(size, -1).max(axis=1))
+        maxima[start : start + size] = best
+    return np.sort(maxima)
+
+
+def monte_carlo_p(maxima: npt.NDArray[np.float64], value: float) -> float:
+    """``(1 + #{maxima >= value}) / (R + 1)`` with a relative tie tolerance; 1 when ``R = 0``."""
+    if maxima.size == 0:
+        return 1.0
+    threshold = value - _TIE_TOLERANCE * max(1.0, abs(value))
+    exceed = maxima.size - np.searchsorted(maxima, threshold, side="left")
+    return float((1 + exceed) / (maxima.size + 1))
+
+
+def scan_counts(
+    counts: npt.ArrayLike,
+    failures: npt.ArrayLike,
+    *,
+    max_window: int = 3,
+    permutations: int = 999,
+    alpha: float = 0.05,
+    rng: np.random.Generator,
+    removed: BoolGrid | None = None,
+    max_steps: int | None = None,
+) -> ScanResult:
+    """Window scan on per-cell counts, secondary blind spots by iterative rescanning.
+
+    Step 1 scores every window (:func:`window_llrs`), draws the permutation maxima
+    (:func:`permutation_maxima`) and accepts the best window if its Monte Carlo p-value is
+    ``<= alpha``. Each later step removes the cells of the windows accepted so far (their
+    rollouts leave the data: the rescan tests the rest of the table against its own null),
+    rescans with fresh permutations and accepts its best window at ``alpha`` again; the scan
+    stops at the first step whose best window is not significant.
+
+    Parameters
+    ----------
+    counts, failures
+        ``N x N`` rollouts and failures per cell.
+    max_window
+        Largest window side ``W``.
+    permutations
+        Label permutations ``R`` per step (0: no inference, nothing accepted, p-value 1).
+    alpha
+        Level of each step.
+    rng
+        Source of the permutations (consumed step by step, so the result is deterministic).
+    removed
+        Cells left out from the start (e.g. a baseline's known blind spots).
+    max_steps
+        Stop after this many accepted windows (``None``: until a step is not significant).
+    """
+    n_grid = np.asarray(counts, dtype=np.int64)
+    c_grid = np.asarray(failures, dtype=np.int64)
+    n = n_grid.shape[0]
+    gone = np.zeros((n, n), dtype=bool) if removed is None else np.asarray(removed, dtype=bool)
+    gone = gone.copy()
+    accepted: list[Window] = []
+    scan_p, max_obs, critical = 1.0, 0.0, float("inf")
+    step = 0
+    while True:
+        shapes, observed = window_llrs(n_grid, c_grid, max_window, gone)
+        best = int(np.argmax(observed)) if observed.size else 0
+        value = float(observed[best]) if observed.size else 0.0
+        if permutations > 0 and value > 0:
+            maxima = permutation_maxima(n_grid, c_grid, max_window, permutations, rng, gone)
+        else:
+            maxima = np.zeros(0)
+        p_value = monte_carlo_p(maxima, value) if value > 0 else 1.0
+        if step == 0:
+            scan_p, max_obs = p_value, value
+            index = critical_index(permutations, alpha) if maxima.size else None
+            critical = float(maxima[index]) if index is not None else float("inf")
+        if value <= 0 or maxima.size == 0 or p_value > alpha:
+            break
+        r, c, h, w = (int(v) for v in shapes[best])
+        accepted.append(Window(row=r, col=c, height=h, width=w, llr=value, p_value=p_value))
+        gone[r : r + h, c : c + w] = True
+        step += 1
+        if max_steps is not None and step >= max_steps:
+            break
+    selected = np.zeros((n, n), dtype=bool)
+    for window in accepted:
+        selected[window.row : window.row + window.height, window.col : window.col + window.width] = (
+            True
+        )
+    return ScanResult(
+        p_value=scan_p,
+        max_llr=max_obs,
+        critical_llr=critical,
+        alpha=alpha,
+        permutations=permutations,
+        max_window=max_window,
+        accepted=tuple(accepted),
+        selected=selected & (n_grid > 0),
     )
 
 
@@ -253,7 +459,7 @@ def window_scan(
     alpha: float = 0.05,
     rng: np.random.Generator,
 ) -> ScanResult:
-    """Kulldorff-style scan over windows up to ``max_window x max_window`` cells.
+    """:func:`scan_counts` on per-rollout cells and labels.
 
     Parameters
     ----------
@@ -266,65 +472,22 @@ def window_scan(
     max_window
         Largest window side ``W``; 1 is the plain per-cell scan.
     permutations
-        Number of label permutations ``R`` (0 skips inference: p-value 1, nothing accepted).
+        Number of label permutations ``R`` per step (0 skips inference: p-value 1, nothing
+        accepted).
     alpha
-        Family-wise error level for accepting windows.
+        Level of each scan step.
     rng
         Source of the permutations.
     """
     cells = np.asarray(cell_index, dtype=np.int64)
     labels = np.asarray(failed, dtype=bool)
-    n_cells = n * n
-    counts = np.bincount(cells, minlength=n_cells).astype(np.float64)
-    failures = np.bincount(cells, weights=labels.astype(np.float64), minlength=n_cells)
-    n_total = float(cells.size)
-    c_total = float(labels.sum())
-
-    shapes, membership = window_membership(n, max_window)
-    window_n = membership @ counts
-    observed = scan_llr(membership @ failures, window_n, c_total, n_total)
-    max_obs = float(observed.max()) if observed.size else 0.0
-
-    if permutations > 0:
-        perm_failures = permuted_cell_failures(cells, int(c_total), n_cells, permutations, rng)
-        perm_llr = scan_llr(perm_failures @ membership.T, window_n[None, :], c_total, n_total)
-        maxima = np.sort(perm_llr.max(axis=1))
-    else:
-        maxima = np.zeros(0)
-
-    def p_of(value: float) -> float:
-        if maxima.size == 0:
-            return 1.0
-        threshold = value - _TIE_TOLERANCE * max(1.0, abs(value))
-        exceed = maxima.size - np.searchsorted(maxima, threshold, side="left")
-        return float((1 + exceed) / (maxima.size + 1))
-
-    scan_p = p_of(max_obs) if max_obs > 0 else 1.0
-    critical = float(np.quantile(maxima, 1 - alpha)) if maxima.size else float("inf")
-
-    accepted: list[Window] = []
-    taken = np.zeros(n_cells, dtype=bool)
-    for j in np.argsort(-observed, kind="stable"):
-        value = float(observed[j])
-        if value <= 0:
-            break
-        p_value = p_of(value)
-        if p_value > alpha:
-            break  # windows are visited in descending LLR, so no later one can pass
-        member = membership[j] > 0
-        if (taken & member).any():
-            continue
-        taken |= member
-        r, c, h, w = (int(v) for v in shapes[j])
-        accepted.append(Window(row=r, col=c, height=h, width=w, llr=value, p_value=p_value))
-
-    return ScanResult(
-        p_value=scan_p,
-        max_llr=max_obs,
-        critical_llr=critical,
-        alpha=alpha,
-        permutations=permutations,
+    counts = np.bincount(cells, minlength=n * n).reshape(n, n)
+    failures = np.bincount(cells[labels], minlength=n * n).reshape(n, n)
+    return scan_counts(
+        counts,
+        failures,
         max_window=max_window,
-        accepted=tuple(accepted),
-        selected=taken.reshape(n, n),
+        permutations=permutations,
+        alpha=alpha,
+        rng=rng,
     )

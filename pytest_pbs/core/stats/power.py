@@ -1,0 +1,165 @@
+"""Honest power: the smallest blind spot a run's budget could have detected.
+
+For a planted blind spot of ``m`` cells at failure rate ``p + delta`` on a background at the
+run's FR ``p``, with the run's rollouts per cell, the scan detects it when the LLR of its own
+window exceeds the critical LLR of the run's scan (the threshold its acceptance rule implies).
+The detection probability of that event is computed exactly from the two binomial
+distributions (``C_in ~ Bin(n_in, p + delta)``, ``C_out ~ Bin(n_out, p)``, the rare tails cut
+off at ``1e-12`` and, for very large budgets, neighbouring outside counts pooled), and the
+smallest ``delta`` with probability ``>= power`` is found by bisection. Other windows can only
+add detections, so the figure is an upper bound of the true smallest detectable rise (a
+conservative claim of power).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.stats import binom
+
+from pytest_pbs.core.stats.llr import scan_llr
+
+#: The rise a run must be able to see in a 2x2 blind spot not to be called underpowered.
+REFERENCE_RISE = 0.25
+#: Target detection probability of the smallest detectable rise.
+TARGET_POWER = 0.8
+#: A run whose FR is within this of 0 or 1 cannot show a positional blind spot.
+ALMOST_EVERYWHERE = 0.02
+#: Most support points kept per binomial (neighbouring outside counts are pooled beyond it).
+_MAX_SUPPORT = 400
+
+
+def _support(n: int, q: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Values and probabilities of ``Bin(n, q)`` without the tails below ``1e-12``."""
+    lo = int(binom.ppf(1e-12, n, q)) if 0 < q < 1 else int(round(n * q))
+    hi = int(binom.isf(1e-12, n, q)) + 1 if 0 < q < 1 else int(round(n * q))
+    values = np.arange(max(lo - 1, 0), min(hi, n) + 1)
+    probs = binom.pmf(values, n, q)
+    if values.size > _MAX_SUPPORT:
+        edges = np.linspace(0, values.size, _MAX_SUPPORT + 1).astype(int)
+        pooled_p = np.add.reduceat(probs, edges[:-1])
+        pooled_v = np.add.reduceat(probs * values, edges[:-1]) / np.maximum(pooled_p, 1e-300)
+        return np.round(pooled_v), pooled_p
+    return values.astype(np.float64), probs
+
+
+def detection_probability(
+    delta: float,
+    p: float,
+    n_in: int,
+    n_out: int,
+    critical: float,
+    outside: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None,
+) -> float:
+    """Probability that a window of ``n_in`` rollouts at ``p + delta`` has LLR ``> critical``
+    against ``n_out`` rollouts at ``p`` (``outside``: the support of ``Bin(n_out, p)``, if
+    already computed)."""
+    v_in, p_in = _support(n_in, min(1.0, p + delta))
+    v_out, p_out = outside if outside is not None else _support(n_out, p)
+    llr = scan_llr(v_in[:, None], n_in, v_in[:, None] + v_out[None, :], n_in + n_out)
+    return float((p_in[:, None] * p_out[None, :] * (llr > critical)).sum())
+
+
+def detectable_rise(
+    p: float, n_in: int, n_out: int, critical: float, power: float = TARGET_POWER
+) -> float | None:
+    """Smallest ``delta`` detected with probability ``>= power``; ``None`` if no
+    ``delta <= 1 - p`` is (or the critical LLR is infinite)."""
+    if not math.isfinite(critical) or n_in <= 0 or n_out <= 0 or not 0 <= p < 1:
+        return None
+    top = 1.0 - p
+    outside = _support(n_out, p)
+    if detection_probability(top, p, n_in, n_out, critical, outside) < power:
+        return None
+    lo, hi = 0.0, top
+    for _ in range(16):
+        mid = (lo + hi) / 2
+        if detection_probability(mid, p, n_in, n_out, critical, outside) >= power:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+@dataclass(frozen=True)
+class PowerFigures:
+    """What a run's budget could detect, and whether its PASS means anything.
+
+    Attributes
+    ----------
+    fr : float
+        Background failure rate used (the run's FR).
+    rollouts_per_cell : float
+        Mean rollouts per cell with rollouts.
+    critical_llr : float
+        The scan's acceptance threshold the figures refer to.
+    power : float
+        Detection probability the figures are for (0.8).
+    rise_1cell, rise_2x2 : float or None
+        Smallest rise above ``fr`` of a 1-cell and a 2x2-cell blind spot detected with
+        probability ``power``; ``None`` when even a blind spot failing every rollout is not.
+    status : str
+        ``"ok"``, ``"underpowered"`` (a +0.25 2x2 blind spot could not have been seen with
+        80% power) or ``"inconclusive"`` (the policy fails or succeeds almost everywhere).
+    reason : str or None
+        Why the status is not ``"ok"``.
+    """
+
+    fr: float
+    rollouts_per_cell: float
+    critical_llr: float
+    power: float
+    rise_1cell: float | None
+    rise_2x2: float | None
+    status: str
+    reason: str | None
+
+
+def power_figures(
+    counts: npt.ArrayLike, failures: npt.ArrayLike, critical: float
+) -> PowerFigures | None:
+    """:class:`PowerFigures` of a run from its per-cell counts; ``None`` without rollouts."""
+    n_grid = np.asarray(counts, dtype=np.int64)
+    n_total = int(n_grid.sum())
+    c_total = int(np.asarray(failures, dtype=np.int64).sum())
+    used = int((n_grid > 0).sum())
+    if n_total == 0 or used == 0:
+        return None
+    fr = c_total / n_total
+    per_cell = n_total / used
+    rises: list[float | None] = []
+    for cells in (1, 4):
+        n_in = min(int(round(cells * per_cell)), n_total - 1)
+        rises.append(detectable_rise(fr, n_in, n_total - n_in, critical))
+    status, reason = "ok", None
+    if fr >= 1 - ALMOST_EVERYWHERE or fr <= ALMOST_EVERYWHERE:
+        status = "inconclusive"
+        word = "failed" if fr >= 0.5 else "succeeded"
+        share = fr if fr >= 0.5 else 1 - fr
+        reason = (
+            f"the policy {word} in {100 * share:.1f}% of its {n_total} rollouts: a positional "
+            "blind spot needs a failure rate that varies over the table"
+        )
+    elif not math.isfinite(critical):
+        status = "underpowered"
+        reason = "no permutation scan ran, so no blind spot could be detected"
+    elif rises[1] is None or rises[1] > REFERENCE_RISE:
+        status = "underpowered"
+        seen = "no rise" if rises[1] is None else f"+{rises[1]:.2f}"
+        reason = (
+            f"a 2x2 blind spot needs {seen} above FR {fr:.2f} to be seen with 80% power at "
+            f"{per_cell:.0f} rollouts per cell; a +{REFERENCE_RISE:.2f} one could have been missed"
+        )
+    return PowerFigures(
+        fr=fr,
+        rollouts_per_cell=per_cell,
+        critical_llr=critical,
+        power=TARGET_POWER,
+        rise_1cell=rises[0],
+        rise_2x2=rises[1],
+        status=status,
+        reason=reason,
+    )
