@@ -12,18 +12,20 @@ Cases (200 pairs each by default):
   must fail at most alpha of the pairs (false alarms) under every selection rule;
 - ``same policy, same seed``: the same run seed, so positions and rollout seeds match and the
   outcomes are paired; the candidate reuses the baseline's outcome noise with probability
-  ``--coupling`` (a synthetic stand-in for a deterministic simulator: 1 = identical outcomes);
+  ``c`` (the coupling, a synthetic stand-in for how much a deterministic simulator repeats
+  itself: c = 1 gives identical outcomes wherever the failure probability did not change);
 - ``new 2x2 +0.45``: the candidate gains a 2x2 blind spot at 0.60 away from the known one;
 - ``known 0.55->0.95``: the known blind spot worsens;
 - ``worse everywhere +0.15``: every cell rises by 0.15 (a global FR rise, not a region rise);
-- ``one cell +0.30``: one cell rises 0.15 -> 0.45, paired and independent (per-cell compare).
+- ``one cell +0.30``: one cell rises 0.15 -> 0.45, paired (c = 1 and c = 0.5) and
+  independent (per-cell compare; its family-wise false alarms are the other cells flagged).
 
 Selection rules: significant, top:7, kneedle, mixture. For top:7 and kneedle the scan block of
 the report (``scan_p``, ``scan``) is the one of the same run analysed under ``significant``: the
 scan does not depend on the rule, and this halves the run time. Seeded and reproducible; a
 script, not a test.
 
-    python benchmarks/gate_calibration.py [--pairs 200] [--permutations 999] [--seed 0]
+    python benchmarks/gate_calibration.py [--pairs 200] [--permutations 999] [--seed 0] [--cases 0,2]
 """
 
 from __future__ import annotations
@@ -136,6 +138,7 @@ class Case:
     candidate: Callable[[np.random.Generator], tuple[np.ndarray, tuple[int, int] | None]]
     paired: bool
     gate: bool
+    coupling: float = 1.0
 
 
 def _same(rng: np.random.Generator) -> tuple[np.ndarray, tuple[int, int] | None]:
@@ -171,16 +174,17 @@ def _one_cell(rng: np.random.Generator) -> tuple[np.ndarray, tuple[int, int] | N
 
 CASES = (
     Case("same policy, other seed", "gate fails <= alpha", _same, False, True),
-    Case("same policy, same seed", "gate fails <= alpha", _same, True, True),
+    Case("same policy, same seed c=0.5", "gate fails <= alpha", _same, True, True, 0.5),
     Case("new 2x2 +0.45", "gate fails >= 0.90", _new, False, True),
     Case("known 0.55->0.95", "gate fails >= 0.80", _known_rise, False, True),
     Case("worse everywhere +0.15", "region rise rare", _worse, False, True),
-    Case("one cell +0.30, paired", "cell flagged >= 0.50", _one_cell, True, False),
+    Case("one cell +0.30, paired c=1", "cell flagged >= 0.50", _one_cell, True, False, 1.0),
+    Case("one cell +0.30, paired c=0.5", "(sensitivity)", _one_cell, True, False, 0.5),
     Case("one cell +0.30, independent", "(reference)", _one_cell, False, False),
 )
 
 
-def run_case(case: Case, pairs: int, permutations: int, coupling: float, seed: int) -> dict[str, Any]:
+def run_case(case: Case, pairs: int, permutations: int, seed: int) -> dict[str, Any]:
     """Gate and per-cell results of ``pairs`` simulated pairs of one case."""
     gate_fail = {rule: 0 for rule in RULES}
     region_rise = {rule: 0 for rule in RULES}
@@ -195,7 +199,7 @@ def run_case(case: Case, pairs: int, permutations: int, coupling: float, seed: i
         base_draws = synthetic_draws(rng)
         if case.paired:
             fresh = rng.random(base_draws.noise.size)
-            keep = rng.random(base_draws.noise.size) < coupling
+            keep = rng.random(base_draws.noise.size) < case.coupling
             cand_draws = Draws(
                 base_draws.cells, base_draws.x, base_draws.y,
                 np.where(keep, base_draws.noise, fresh),
@@ -240,7 +244,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", type=int, default=200)
     parser.add_argument("--permutations", type=int, default=999)
-    parser.add_argument("--coupling", type=float, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cases", default="", help="comma-separated case indices (default all)")
     args = parser.parse_args()
@@ -249,13 +252,12 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(
         f"gate calibration: {N}x{N} grid, K = {K}, base {BASE}, known 2x2 at {KNOWN_RATE}, "
-        f"alpha 0.05, R = {args.permutations}, {args.pairs} pairs per case, paired coupling "
-        f"{args.coupling}; binomial SE at 0.05 = {np.sqrt(0.05 * 0.95 / args.pairs):.3f}"
+        f"alpha 0.05, R = {args.permutations}, {args.pairs} pairs per case; binomial SE at 0.05 = {np.sqrt(0.05 * 0.95 / args.pairs):.3f}"
     )
     header = f"{'case':30s} {'target':22s} " + " ".join(f"{r:>11s}" for r in RULES)
     print(header)
     for case in chosen:
-        result = run_case(case, args.pairs, args.permutations, args.coupling, args.seed)
+        result = run_case(case, args.pairs, args.permutations, args.seed)
         if case.gate:
             gate = " ".join(f"{result['gate_fail'][r]:>11.3f}" for r in RULES)
             print(f"{case.name:30s} {case.target:22s} {gate}   (gate fails)")

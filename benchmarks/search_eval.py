@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from maps import DELTA, SYNTHETIC_MAPS, oracle_f1
 
 from pytest_pbs.core.search import get_strategy
-from pytest_pbs.core.simulation import load_truth, reference_region, simulate
+from pytest_pbs.core.strategy_eval import load_truth, reference_region, simulate
 from pytest_pbs.core.workspace import Grid, Workspace
 
 #: (label, strategy, selection, budget factor): the rows of the table.

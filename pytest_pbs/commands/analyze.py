@@ -9,6 +9,7 @@ from typing import Any
 
 from pytest_pbs.core.analysis import Analysis, analyze
 from pytest_pbs.core.records import LogHeader, RolloutRecord, read_rollout_log
+from pytest_pbs.core.stats.selection import check_permutations
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import OPTIONS, parse_option
@@ -102,13 +103,18 @@ def analyze_log(
         )
     grid = Grid(workspace, int(setting("grid")))  # type: ignore[call-overload]
     seed = int(setting("seed"))  # type: ignore[call-overload]
+    permutations = int(setting("permutations"))  # type: ignore[call-overload]
+    alpha = float(setting("alpha"))  # type: ignore[arg-type]
+    refused = check_permutations(permutations, alpha)
+    if refused is not None:
+        raise PbsInputError(f"--permutations / --alpha (or the log header): {refused}")
     analysis = analyze(
         records,
         grid,
         select=setting("select"),  # type: ignore[arg-type]
         max_window=int(setting("max_window")),  # type: ignore[call-overload]
-        alpha=float(setting("alpha")),  # type: ignore[arg-type]
-        permutations=int(setting("permutations")),  # type: ignore[call-overload]
+        alpha=alpha,
+        permutations=permutations,
         seed=seed,
     )
     meta = {"source": str(args.log), **{k: v for k, v in header_meta.items() if k == "test"}}

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from pytest_pbs.core.regression import (
+    CORRECTIONS,
     FailExpression,
     RunSummary,
     compare_cells,
@@ -37,6 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also fail when a field rose too much, e.g. fr:+0.05 or region_llr:+20%%",
     )
     parser.add_argument("--test", default=None, help="test key to compare (default: all shared)")
+    parser.add_argument(
+        "--correction",
+        choices=CORRECTIONS,
+        default="holm",
+        help="per-cell multiple-testing correction: holm (family-wise error, default) or bh "
+        "(Benjamini-Hochberg, false discovery rate)",
+    )
 
 
 def _load(spec: str, store: Path) -> tuple[dict[str, dict[str, Any]], str]:
@@ -73,32 +81,51 @@ def run(args: argparse.Namespace) -> int:
             raise PbsInputError(f"test {key!r} is missing from {before_name} or {after_name}")
         a = RunSummary.from_report(before[key], before_name)
         b = RunSummary.from_report(after[key], after_name)
-        changes = compare_cells(a, b, alpha)
+        changes = compare_cells(a, b, alpha, args.correction)
         gate = gate_against_baseline(b, a, alpha)
+        correction = "Holm" if args.correction == "holm" else "BH"
         print(f"{key}: {before_name} -> {after_name}")
         print(
             f"  FR {_fr(a.fr)} -> {_fr(b.fr)}   region LLR {a.region_llr:.3f} -> {b.region_llr:.3f}"
         )
+        pairing = (
+            "paired (same run seed, rollouts matched by seed)"
+            if gate.paired
+            else "independent samples (different run seeds or no per-rollout outcomes)"
+        )
+        print(f"  runs compared as {pairing}")
+        testable = sum(c.testable for c in changes)
         shown = [c for c in changes if c.regression or c.p_value <= _SHOW_P]
+        test_name = changes[0].test if changes else ""
         print(
-            f"  cells whose failure rate rose (one-sided Fisher p <= {_SHOW_P}; "
+            f"  cells whose failure rate rose ({test_name}, p <= {_SHOW_P}; {testable} of "
+            f"{len(changes)} cells testable, {correction} over those; "
             f"{len(changes) - len(shown)} others not shown):"
         )
         if shown:
-            print("  cell    FR before  FR after   p (Fisher, rise)  p (Holm)")
+            print(f"  cell    FR before  FR after   p (rise)  p ({correction})")
         for change in shown:
             mark = "  REGRESSION" if change.regression else ""
+            adjusted = f"{change.p_adjusted:>8.4g}" if change.testable else "untestable"
             print(
                 f"  r{change.row}c{change.col}   {_fr(change.fr_before):>9}  "
-                f"{_fr(change.fr_after):>8}   {change.p_value:>16.4g}  {change.p_holm:>8.4g}{mark}"
+                f"{_fr(change.fr_after):>8}   {change.p_value:>8.4g}  {adjusted}{mark}"
             )
         for region in gate.regions:
             cells = " ".join(f"r{r}c{c}" for r, c in region.cells)
             print(f"  region {region.status}: {cells}")
+        if gate.global_change is not None:
+            change_all = gate.global_change
+            print(
+                f"  outside the known blind spots: FR {_fr(change_all.fr_before)} -> "
+                f"{_fr(change_all.fr_after)} ({change_all.test}, Holm p = "
+                f"{change_all.p_adjusted:.3g})"
+            )
+        print(f"  gate tests: {'; '.join(gate.tests)}")
         reasons = list(gate.reasons)
         reasons += [
             f"cell r{c.row}c{c.col}: failure rose {_fr(c.fr_before)} -> {_fr(c.fr_after)} "
-            f"(Holm p = {c.p_holm:.3g})"
+            f"({c.test}, {'Holm' if c.correction == 'holm' else 'BH'} p = {c.p_adjusted:.3g})"
             for c in changes
             if c.regression
         ]

@@ -10,9 +10,10 @@ import numpy as np
 
 from pytest_pbs.core.search import STRATEGIES, get_strategy
 from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid
-from pytest_pbs.core.simulation import (
+from pytest_pbs.core.strategy_eval import (
     SimulationResult,
     load_truth,
+    paired_difference,
     repeat_generators,
     simulate,
     simulate_search,
@@ -21,7 +22,12 @@ from pytest_pbs.core.stats.intervals import wilson_interval
 from pytest_pbs.core.stats.llr import cell_llr, set_llr
 from pytest_pbs.core.stats.moran import morans_i
 from pytest_pbs.core.stats.regions import connected_regions
-from pytest_pbs.core.stats.selection import SelectionRule
+from pytest_pbs.core.stats.selection import (
+    ScanResult,
+    SelectionRule,
+    check_permutations,
+    scan_counts,
+)
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import parse_option
@@ -34,8 +40,15 @@ TRUTH.npy is an H x W array of true failure probabilities over the workspace, ro
 smallest y. Each repeat runs the strategy with the budget, draws every rollout's outcome as
 Bernoulli(truth) at its position (truth cell by the floor/clip convention), selects cells and
 scores them against the reference region {{p >= mean(p) + delta}} on the H x W grid. The JSON
-holds mean and std (over repeats) of precision, recall, f1 and iou, per-repeat values, and
-the report fields of METHOD section 6 (grid, workspace, cells, regions, ...) for repeat 0.
+holds mean, std and standard error (over repeats) of precision, recall, f1 and iou, per-repeat
+values, and the report fields of METHOD section 6 (grid, workspace, cells, regions, scan_p,
+...) for repeat 0 of the first strategy. The window scan of significant and mixture uses
+--max-window, --permutations and --alpha.
+
+Several strategies (--strategy uniform,random) run on common random numbers: the k-th rollout
+of a cell has the same position and outcome noise whichever strategy asks for it, so their
+per-repeat metrics are paired; the summary gives each difference to the first strategy with
+the standard error of the paired differences.
 
 Strategies: {", ".join(STRATEGIES)}. Selections: top:M, kneedle, significant, {MIXTURE_SELECTION}
 (default: the strategy's own, top:7 for the paper's three, mixture for sequential).
@@ -56,9 +69,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", metavar="N", default="7", help="search grid size (default 7)")
     parser.add_argument("--budget", metavar="Q", default="980", help="rollouts (default 980)")
     parser.add_argument(
-        "--strategy", metavar="NAME", default="uniform", help="search strategy (default uniform)"
+        "--strategy",
+        metavar="NAME[,NAME...]",
+        default="uniform",
+        help="search strategy, or several separated by commas (default uniform)",
     )
     parser.add_argument("--select", metavar="RULE", default=None, help="selection rule")
+    parser.add_argument(
+        "--max-window", metavar="W", default="3", help="scan window side (default 3)"
+    )
+    parser.add_argument(
+        "--permutations", metavar="R", default="999", help="scan permutations (default 999)"
+    )
+    parser.add_argument("--alpha", metavar="A", default="0.05", help="scan level (default 0.05)")
     parser.add_argument(
         "--delta", metavar="D", default="0.2", help="reference offset above mean(p) (default 0.2)"
     )
@@ -95,45 +118,87 @@ def run(args: argparse.Namespace) -> int:
     budget = _positive_int(args.budget, "budget", "--budget")
     repeats = _positive_int(args.repeats, "repeats", "--repeats")
     seed = parse_option("seed", args.seed, "--seed")
+    max_window = int(parse_option("max_window", args.max_window, "--max-window"))
+    permutations = int(parse_option("permutations", args.permutations, "--permutations"))
+    alpha = float(parse_option("alpha", args.alpha, "--alpha"))
+    refused = check_permutations(permutations, alpha)
+    if refused is not None:
+        raise PbsInputError(f"--permutations: {refused}")
     try:
         delta = float(args.delta)
     except ValueError:
         raise PbsInputError(f"invalid delta {args.delta!r} from --delta: not a number") from None
     if not np.isfinite(delta):
         raise PbsInputError(f"invalid delta {args.delta!r} from --delta: must be finite")
-    strategy = get_strategy(args.strategy, "--strategy")
+    names = [name.strip() for name in str(args.strategy).split(",")]
+    strategies = [get_strategy(name, "--strategy") for name in names]
     select = _parse_select(args.select)
     truth = load_truth(args.truth)
+    if args.json and Path(args.json).resolve() == Path(args.truth).resolve():
+        raise PbsInputError(f"--json {args.json} is the truth map itself: choose another file")
     grid = Grid(workspace, int(grid_n))
-    result = simulate(
-        truth,
-        strategy,
-        grid,
-        budget=int(budget),
-        delta=delta,
-        repeats=int(repeats),
-        seed=int(seed),
-        select=select,
-    )
+    scan_settings = {"max_window": max_window, "permutations": permutations, "alpha": alpha}
+    results = [
+        simulate(
+            truth,
+            strategy,
+            grid,
+            budget=int(budget),
+            delta=delta,
+            repeats=int(repeats),
+            seed=int(seed),
+            select=select,
+            **scan_settings,  # type: ignore[arg-type]
+        )
+        for strategy in strategies
+    ]
+    result = results[0]
     counts, failures = simulate_search(
-        truth, strategy, grid, int(budget), repeat_generators(int(seed), 0)
+        truth, strategies[0], grid, int(budget), seed=int(seed), repeat=0
     )
-    selected = strategy.select(counts, failures, select, repeat_generators(int(seed), 0)[3])
+    selected = strategies[0].select(
+        counts, failures, select, repeat_generators(int(seed), 0)[3], **scan_settings
+    )
+    scan = (
+        scan_counts(counts, failures, rng=repeat_generators(int(seed), 0)[3], **scan_settings)
+        if permutations > 0
+        else None
+    )
     report = {
-        **_run_report(grid, counts, failures, selected, result.selection),
+        **_run_report(grid, counts, failures, selected, result.selection, scan),
         "simulate": {
             "truth": str(args.truth),
             "truth_shape": list(truth.shape),
             "seed": int(seed),
             "report_fields_from_repeat": 0,
+            "common_random_numbers": True,
             **result.to_json(),
         },
         **result.summary(),
     }
+    if len(results) > 1:
+        report["strategies"] = [r.to_json() for r in results]
+        report["paired_differences"] = {
+            other.strategy: {
+                name: paired_difference(values, result.metrics()[name])
+                for name, values in other.metrics().items()
+            }
+            for other in results[1:]
+        }
     if args.json:
-        write_report(Path(args.json), report)
+        try:
+            write_report(Path(args.json), report)
+        except OSError as exc:
+            raise PbsInputError(f"--json {args.json}: cannot write the results ({exc})") from None
     if not args.quiet:
-        print(_format(result, args.truth))
+        for one in results:
+            print(_format(one, args.truth))
+        for other in results[1:]:
+            diff = paired_difference(other.f1, result.f1)
+            print(
+                f"  f1 {other.strategy} - {result.strategy}: {diff['mean']:+.3f} ± "
+                f"{diff['se']:.3f} (SE of the paired differences, common random numbers)"
+            )
         if args.json:
             print(f"  results written to {args.json}")
     return 0
@@ -147,14 +212,23 @@ def _format(result: SimulationResult, truth: str) -> str:
         f"{result.reference_cells} cells",
     ]
     for name in ("precision", "recall", "f1", "iou"):
-        lines.append(f"  {name:9s} {summary[name]['mean']:.3f} ± {summary[name]['std']:.3f}")
+        lines.append(
+            f"  {name:9s} {summary[name]['mean']:.3f} ± {summary[name]['std']:.3f} (SE of the "
+            f"mean {summary[name]['se']:.3f})"
+        )
     return "\n".join(lines)
 
 
 def _run_report(
-    grid: Grid, counts: IntGrid, failures: IntGrid, selected: BoolGrid, selection: str
+    grid: Grid,
+    counts: IntGrid,
+    failures: IntGrid,
+    selected: BoolGrid,
+    selection: str,
+    scan: ScanResult | None,
 ) -> dict[str, Any]:
-    """The METHOD section 6 report fields of one simulated search."""
+    """The METHOD section 6 report fields of one simulated search (``scan``: its window scan
+    with the command's W / R / alpha, when permutations run)."""
     llr = cell_llr(failures, counts)
     total_n, total_c = int(counts.sum()), int(failures.sum())
     regions: list[dict[str, Any]] = []
@@ -187,7 +261,7 @@ def _run_report(
             }
         )
         region_of.update({cell: index for cell in cells})
-    moran = morans_i(llr)
+    moran = morans_i(llr, counts > 0)
     return {
         "grid": grid.n,
         "workspace": list(grid.workspace.as_tuple()),
@@ -197,8 +271,8 @@ def _run_report(
         "fr": total_c / total_n if total_n else None,
         "morans_i": None if moran is None or not np.isfinite(moran) else float(moran),
         "region_llr": set_llr(selected, failures, counts),
-        "scan_p": None,
-        "max_window": None,
+        "scan_p": None if scan is None else scan.p_value,
+        "max_window": None if scan is None else scan.max_window,
         "selection": selection,
         "cells": [
             {

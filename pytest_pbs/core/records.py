@@ -191,12 +191,14 @@ def read_rollout_log(path: str | Path) -> tuple[LogHeader | None, list[RolloutRe
         raise PbsInputError(f"{file}: cannot read rollout log ({exc})") from None
     header: LogHeader | None = None
     records: list[RolloutRecord] = []
+    decoder = json.JSONDecoder(parse_constant=_reject_constant)  # one decoder for all lines
+    name = str(file)
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
-        where = f"{file}:{number}"
+        where = f"{name}:{number}"
         try:
-            obj = json.loads(line, parse_constant=_reject_constant)
+            obj = decoder.decode(line)
         except ValueError as exc:
             raise PbsInputError(f"{where}: malformed JSON ({exc})") from None
         if isinstance(obj, dict) and "header" in obj and "x" not in obj:

@@ -64,6 +64,54 @@ def check_region_llr(analysis: Analysis, max_llr: float | None) -> str | None:
     return None
 
 
+def check_conclusive(analysis: Analysis) -> str | None:
+    """Why the run cannot show a positional blind spot (the policy fails or succeeds almost
+    everywhere), or ``None``. Not a failure: a passing run is labelled inconclusive."""
+    power = analysis.power
+    if analysis.n_rollouts == 0:
+        return "no rollout with an outcome: nothing to conclude"
+    if power is not None and power.status == "inconclusive":
+        return power.reason
+    return None
+
+
+def check_power(analysis: Analysis) -> str | None:
+    """Why a passing run could have missed a +0.25 2x2 blind spot, or ``None``."""
+    power = analysis.power
+    if power is not None and power.status == "underpowered":
+        return power.reason
+    return None
+
+
+def power_line(analysis: Analysis) -> str | None:
+    """The smallest rises the run could detect with 80% power, in words; ``None`` without."""
+    power = analysis.power
+    if power is None:
+        return None
+
+    def rise(value: float | None) -> str:
+        return "none possible" if value is None else f"+{value:.2f}"
+
+    return (
+        f"power: at FR {power.fr:.2f} and {power.rollouts_per_cell:.0f} rollouts per cell, the "
+        f"smallest rise seen with {100 * power.power:.0f}% power is {rise(power.rise_1cell)} "
+        f"for a 1-cell and {rise(power.rise_2x2)} for a 2x2 blind spot"
+    )
+
+
+def verdict_label(analysis: Analysis, verdict: Verdict) -> str:
+    """``FAIL``, ``PASS``, ``PASS (underpowered: ...)`` or ``INCONCLUSIVE (...)``."""
+    if not verdict.passed:
+        return "FAIL"
+    inconclusive = check_conclusive(analysis)
+    if inconclusive is not None:
+        return f"INCONCLUSIVE ({inconclusive})"
+    weak = check_power(analysis)
+    if weak is not None:
+        return f"PASS (underpowered: {weak})"
+    return "PASS"
+
+
 def evaluate(analysis: Analysis, thresholds: Thresholds) -> Verdict:
     """Run every check and gather the reasons."""
     reasons = [

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from pytest_pbs.core.analysis import Analysis
-from pytest_pbs.core.verdict import Verdict
+from pytest_pbs.core.verdict import Verdict, verdict_label
 from pytest_pbs.errors import PbsInputError
 
 REPORT_VERSION = 1
@@ -52,6 +52,7 @@ def report_dict(
         "n_errors": analysis.n_errors,
         "fr": _round(analysis.fr),
         "morans_i": _round(analysis.morans_i),
+        "morans_p": _round(analysis.morans_p),
         "region_llr": float(analysis.region_llr),
         "scan_p": None if scan is None else float(scan.p_value),
         "max_window": scan.max_window if scan is not None else None,
@@ -93,6 +94,7 @@ def report_dict(
                 "selected": c.selected,
                 "region": c.region,
                 "feasible": c.feasible,
+                **({"outcomes": [[seed, int(f)] for seed, f in c.outcomes]} if c.outcomes else {}),
             }
             for c in analysis.cells
         ],
@@ -110,8 +112,27 @@ def report_dict(
             for r in analysis.regions
         ],
     }
+    power = analysis.power
+    report["power"] = (
+        None
+        if power is None
+        else {
+            "fr": power.fr,
+            "rollouts_per_cell": power.rollouts_per_cell,
+            "power": power.power,
+            "critical_llr": _round(power.critical_llr),
+            "detectable_rise_1cell": power.rise_1cell,
+            "detectable_rise_2x2": power.rise_2x2,
+            "status": power.status,
+            "reason": power.reason,
+        }
+    )
     if verdict is not None:
-        report["verdict"] = {"passed": verdict.passed, "reasons": list(verdict.reasons)}
+        report["verdict"] = {
+            "passed": verdict.passed,
+            "reasons": list(verdict.reasons),
+            "label": verdict_label(analysis, verdict),
+        }
     if meta:
         report.update(meta)
     return report

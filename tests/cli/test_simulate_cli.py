@@ -53,7 +53,7 @@ def test_simulate_writes_metrics(
     assert code == 0
     report = json.loads(out.read_text())
     for metric in ("precision", "recall", "f1", "iou"):
-        assert set(report[metric]) == {"mean", "std"}
+        assert set(report[metric]) == {"mean", "std", "se"}
         assert 0.0 <= report[metric]["mean"] <= 1.0
     for key in (
         "grid",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -36,12 +37,21 @@ def test_holm_matches_the_definition() -> None:
         assert np.allclose(holm(p), _holm_reference(p))
 
 
-def test_rise_p_value_is_scipys_one_sided_fisher() -> None:
+def test_rise_p_value_is_scipys_one_sided_fisher_or_its_mid_p() -> None:
     for fb, nb, fa, na in itertools.product([0, 3, 10], [10, 20], [0, 5, 12], [12, 20]):
         if fb > nb or fa > na:
             continue
         expected = fisher_exact([[fa, na - fa], [fb, nb - fb]], alternative="greater").pvalue
-        assert rise_p_value(fb, nb, fa, na) == pytest.approx(expected)
+        assert rise_p_value(fb, nb, fa, na, mid_p=False) == pytest.approx(expected)
+        # mid-p by enumeration of the hypergeometric law of the failures after.
+        total, failed = nb + na, fb + fa
+
+        def prob(x: int) -> float:
+            return math.comb(failed, x) * math.comb(total - failed, na - x) / math.comb(total, na)
+
+        top = min(failed, na)
+        mid = sum(prob(x) for x in range(fa + 1, top + 1)) + 0.5 * prob(fa)
+        assert rise_p_value(fb, nb, fa, na) == pytest.approx(mid, abs=1e-12)
     assert rise_p_value(0, 0, 3, 5) == 1.0
 
 

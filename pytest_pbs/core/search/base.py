@@ -9,7 +9,7 @@ array-level method). Both users of a strategy go through that one method:
   :class:`~pytest_pbs.core.seeding.Position` objects with
   :func:`~pytest_pbs.core.seeding.sample_position` (``sub_run=stage``), so every position and
   rollout seed depends only on ``(run seed, cell, k, stage)``, never on worker or test order;
-- ``pytest-pbs simulate`` (:mod:`pytest_pbs.core.simulation`) calls
+- ``pytest-pbs simulate`` (:mod:`pytest_pbs.core.strategy_eval`) calls
   :meth:`SearchStrategy.stage_counts` directly and draws positions in bulk.
 
 Determinism: :meth:`stage_counts` is a pure function of its arguments; its randomness (e.g. which
@@ -29,7 +29,7 @@ import numpy.typing as npt
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.seeding import Feasibility, Position, sample_position
 from pytest_pbs.core.stats.llr import cell_llr
-from pytest_pbs.core.stats.selection import SelectionRule, select_kneedle, select_top_m, window_scan
+from pytest_pbs.core.stats.selection import SelectionRule, scan_counts, select_kneedle, select_top_m
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 
@@ -133,8 +133,13 @@ class SearchStrategy(Protocol):
         failures: IntGrid,
         rule: SelectionRule | str | None = None,
         rng: np.random.Generator | None = None,
+        *,
+        max_window: int = 3,
+        permutations: int = 999,
+        alpha: float = 0.05,
     ) -> BoolGrid:
-        """Boolean ``N x N`` selection from the final per-cell counts."""
+        """Boolean ``N x N`` selection from the final per-cell counts (``max_window``,
+        ``permutations`` and ``alpha`` set the window scan of ``significant`` and ``mixture``)."""
         ...
 
 
@@ -212,11 +217,16 @@ def apply_rule(
     failures: IntGrid,
     rule: SelectionRule | str,
     rng: np.random.Generator | None = None,
+    *,
+    max_window: int = 3,
+    permutations: int = 999,
+    alpha: float = 0.05,
 ) -> BoolGrid:
     """Apply a standard rule (``top:M``, ``kneedle``, ``significant``) to per-cell counts.
 
-    ``significant`` runs the window scan with its defaults (W = 3, 999 permutations,
-    alpha = 0.05) on rollouts rebuilt from the counts; ``rng`` seeds its permutations.
+    ``significant`` runs the window scan (:func:`~pytest_pbs.core.stats.selection.scan_counts`)
+    with ``max_window``, ``permutations`` and ``alpha``; ``rng`` seeds its permutations
+    (``numpy.random.default_rng(0)`` when ``None``).
     """
     parsed = SelectionRule.parse(rule)
     llr = cell_llr(failures, counts)
@@ -225,15 +235,18 @@ def apply_rule(
         return select_top_m(llr, parsed.m)
     if parsed.kind == "kneedle":
         return select_kneedle(llr).selected
-    n = counts.shape[0]
-    flat_counts = counts.ravel()
-    flat_fail = failures.ravel()
-    cells = np.repeat(np.arange(flat_counts.size), flat_counts)
-    labels = np.concatenate(
-        [np.arange(int(c)) < int(f) for c, f in zip(flat_counts, flat_fail, strict=True)]
-        or [np.zeros(0, dtype=bool)]
+    scan = scan_counts(
+        counts,
+        failures,
+        max_window=max_window,
+        permutations=permutations,
+        alpha=alpha,
+        rng=rng if rng is not None else np.random.default_rng(0),
     )
-    scan = window_scan(cells, labels, n, rng=rng if rng is not None else np.random.default_rng(0))
+    if parsed.kind == "mixture":
+        from pytest_pbs.core.search.mixture import mixture_selection
+
+        return mixture_selection(counts, failures, scan)[0]
     return scan.selected
 
 
@@ -334,32 +347,26 @@ class StagedStrategy:
         failures: IntGrid,
         rule: SelectionRule | str | None = None,
         rng: np.random.Generator | None = None,
+        *,
+        max_window: int = 3,
+        permutations: int = 999,
+        alpha: float = 0.05,
     ) -> BoolGrid:
         """Selection from final counts; ``rule=None`` uses :attr:`default_select`.
 
         Accepts ``top:M``, ``kneedle``, ``significant`` and ``mixture`` (see
-        :func:`pytest_pbs.core.search.mixture.select_mixture`).
+        :func:`apply_rule`); the window scan uses ``max_window``, ``permutations``, ``alpha``.
         """
         chosen = self.default_select if rule is None else rule
-        if isinstance(chosen, str) and chosen.strip().lower() == MIXTURE_SELECTION:
-            from pytest_pbs.core.search.mixture import select_mixture
-
-            return select_mixture(counts, failures, rng=rng).selected
         return apply_rule(
-            np.asarray(counts, dtype=np.int64), np.asarray(failures, dtype=np.int64), chosen, rng
+            np.asarray(counts, dtype=np.int64),
+            np.asarray(failures, dtype=np.int64),
+            chosen,
+            rng,
+            max_window=max_window,
+            permutations=permutations,
+            alpha=alpha,
         )
-
-    def select_records(
-        self,
-        records: Sequence[RolloutRecord],
-        grid: Grid,
-        rule: SelectionRule | str | None = None,
-        run_seed: int = 0,
-    ) -> BoolGrid:
-        """:meth:`select` on the per-cell counts of ``records`` (permutations seeded by
-        :func:`selection_rng` of ``run_seed``)."""
-        counts, failures = counts_from_records(records, grid)
-        return self.select(counts, failures, rule, selection_rng(run_seed))
 
 
 def _require_int(value: object, name: str) -> None:

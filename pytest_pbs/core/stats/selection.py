@@ -342,6 +342,10 @@ def permutation_maxima(
     shapes = window_shapes(n, max_window)
     window_n = [block_sums(tn, h, w).astype(np.float64) for h, w in shapes]
     blocked = [block_sums(tg, h, w) > 0 for h, w in shapes]
+    lookups = [
+        _llr_lookup(n_in, block, c_total, n_total, permutations)
+        for n_in, block in zip(window_n, blocked, strict=True)
+    ]
     maxima = np.zeros(max(permutations, 0))
     chunk = max(1, _CHUNK_ELEMENTS // ((n + 1) * (n + 1) * 4))
     for start in range(0, max(permutations, 0), chunk):
@@ -349,12 +353,44 @@ def permutation_maxima(
         perm = permuted_cell_failures(n_grid, c_total, size, rng).reshape(size, n, n)
         table = summed_area(perm)
         best = np.zeros(size)
-        for (h, w), n_in, block in zip(shapes, window_n, blocked, strict=True):
-            llr = scan_llr(block_sums(table, h, w), n_in[None], float(c_total), n_total)
-            llr = np.where(block[None], 0.0, llr)
+        for (h, w), n_in, block, lookup in zip(shapes, window_n, blocked, lookups, strict=True):
+            c_in = block_sums(table, h, w)
+            if lookup is not None:
+                values, index = lookup
+                llr = values[index[None], c_in]
+            else:
+                llr = scan_llr(c_in, n_in[None], float(c_total), n_total)
+                llr = np.where(block[None], 0.0, llr)
             best = np.maximum(best, llr.reshape(size, -1).max(axis=1))
         maxima[start : start + size] = best
     return np.sort(maxima)
+
+
+#: Largest lookup table of window LLRs by (window size, failures inside) kept in memory.
+_LOOKUP_ELEMENTS = 4_000_000
+
+
+def _llr_lookup(
+    n_in: npt.NDArray[np.float64],
+    blocked: BoolGrid,
+    c_total: int,
+    n_total: float,
+    permutations: int,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]] | None:
+    """``(table, index)`` with ``table[index[r, c], k]`` the LLR of window ``(r, c)`` holding
+    ``k`` failures (0 for blocked windows): the same :func:`scan_llr` values, computed once per
+    distinct window size instead of once per permutation. ``None`` when the table would be
+    larger than the direct computation (or than ``_LOOKUP_ELEMENTS``)."""
+    sizes = np.where(blocked, -1.0, n_in)
+    unique, index = np.unique(sizes, return_inverse=True)
+    width = c_total + 1
+    cells = unique.size * width
+    if cells > _LOOKUP_ELEMENTS or cells > permutations * n_in.size:
+        return None
+    k = np.arange(width, dtype=np.float64)[None, :]
+    table = scan_llr(k, np.maximum(unique, 0.0)[:, None], float(c_total), n_total)
+    table = np.where((unique < 0)[:, None] | (k > np.maximum(unique, 0.0)[:, None]), 0.0, table)
+    return table, index.reshape(n_in.shape).astype(np.int64)
 
 
 def monte_carlo_p(maxima: npt.NDArray[np.float64], value: float) -> float:

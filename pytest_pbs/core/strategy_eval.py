@@ -1,4 +1,4 @@
-"""Monte-Carlo evaluation of a search strategy against a known truth map (METHOD section 6).
+"""Strategy evaluation: Monte-Carlo search on a known truth map (METHOD section 6).
 
 A *truth map* is an ``H x W`` array of true failure probabilities over the workspace (row 0 =
 smallest y). One repeat of the simulation runs the strategy stage by stage through its
@@ -8,6 +8,13 @@ cell, looks the position up in the truth map with the grid convention
 (``col = floor((x - xmin) / (width / W))``, clipped; same for rows), draws the outcome as
 ``Bernoulli(truth)``, and scores the strategy's selection against the reference region
 ``{p >= mean(p) + delta}`` with :func:`~pytest_pbs.core.stats.metrics.localisation`.
+
+Common random numbers: the ``k``-th rollout of a cell in repeat ``r`` takes its position and
+outcome noise from a stream of its own, seeded by ``(seed, r, cell)``, whatever strategy
+asked for it. Two strategies evaluated with the same seed therefore see the same rollouts
+wherever they sample the same cell as often, so their per-repeat metrics are paired and the
+difference of two means has a much smaller error than either mean
+(:func:`paired_difference`).
 
 Pure numpy: no per-rollout Python objects; each repeat has its own generators derived from
 ``(seed, repeat)``, so results do not depend on the number of repeats run before.
@@ -143,12 +150,17 @@ class SimulationResult:
         return int(self.f1.size)
 
     def summary(self) -> dict[str, dict[str, float]]:
-        """``{metric: {"mean": ..., "std": ...}}`` for precision, recall, f1 and iou.
+        """``{metric: {"mean": ..., "std": ..., "se": ...}}`` for precision, recall, f1, iou.
 
-        ``std`` is the population standard deviation over the repeats (``ddof=0``).
+        ``std`` is the population standard deviation over the repeats (``ddof=0``); ``se`` the
+        standard error of the mean, ``std(ddof=1) / sqrt(repeats)`` (0 for one repeat).
         """
         return {
-            name: {"mean": float(values.mean()), "std": float(values.std())}
+            name: {
+                "mean": float(values.mean()),
+                "std": float(values.std()),
+                "se": standard_error(values),
+            }
             for name, values in self.metrics().items()
         }
 
@@ -180,10 +192,37 @@ class SimulationResult:
         }
 
 
+def standard_error(values: npt.ArrayLike) -> float:
+    """Standard error of the mean, ``std(ddof=1) / sqrt(n)``; 0 for fewer than two values."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.size < 2:
+        return 0.0
+    return float(array.std(ddof=1) / math.sqrt(array.size))
+
+
+def paired_difference(a: npt.ArrayLike, b: npt.ArrayLike) -> dict[str, float]:
+    """Mean and standard error of the per-repeat differences ``a - b`` (common random numbers)."""
+    diff = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    return {"mean": float(diff.mean()), "se": standard_error(diff)}
+
+
 def repeat_generators(seed: int, repeat: int) -> tuple[np.random.Generator, ...]:
-    """Independent generators (allocation, positions, outcomes, selection) of one repeat."""
+    """Generators (allocation, unused, unused, selection) of one repeat.
+
+    The second and third are kept so the selection stream stays where it was; positions and
+    outcomes come from :func:`cell_generators` (common random numbers).
+    """
     sequences = np.random.SeedSequence([seed, SIMULATION_STREAM, repeat]).spawn(4)
     return tuple(np.random.default_rng(s) for s in sequences)
+
+
+def cell_generators(seed: int, repeat: int, n_cells: int) -> list[np.random.Generator]:
+    """One stream per search cell of a repeat: the ``k``-th draw of cell ``i`` is the same
+    for every strategy (common random numbers)."""
+    return [
+        np.random.default_rng(np.random.SeedSequence([seed, SIMULATION_STREAM, repeat, 1, cell]))
+        for cell in range(n_cells)
+    ]
 
 
 def simulate_search(
@@ -191,7 +230,9 @@ def simulate_search(
     strategy: SearchStrategy,
     grid: Grid,
     budget: int,
-    rngs: tuple[np.random.Generator, ...],
+    *,
+    seed: int,
+    repeat: int,
     feasible: BoolGrid | None = None,
 ) -> tuple[IntGrid, IntGrid]:
     """Run one simulated search; return the final per-cell rollouts and failures.
@@ -206,12 +247,15 @@ def simulate_search(
         Search grid.
     budget
         Total rollouts.
-    rngs
-        Generators from :func:`repeat_generators`.
+    seed, repeat
+        The evaluation's seed and the repeat: the allocation stream is
+        :func:`repeat_generators` ``[0]``, positions and outcome noise come from
+        :func:`cell_generators` (common random numbers).
     feasible
         ``N x N`` feasible cells (all when ``None``).
     """
-    alloc_rng, position_rng, outcome_rng, _ = rngs
+    alloc_rng = repeat_generators(seed, repeat)[0]
+    cells_rng = cell_generators(seed, repeat, grid.n_cells)
     n = grid.n
     h, w = truth.shape
     mask = np.ones((n, n), dtype=bool) if feasible is None else np.asarray(feasible, dtype=bool)
@@ -223,13 +267,16 @@ def simulate_search(
         cells = np.repeat(np.arange(n * n), new.ravel())
         if cells.size == 0:
             continue
+        noise = np.concatenate(
+            [cells_rng[int(cell)].random((int(count), 3)) for cell, count in enumerate(new.ravel()) if count > 0]
+        )
         rows, cols = np.divmod(cells, n)
-        x = ws.xmin + (cols + position_rng.random(cells.size)) * grid.dx
-        y = ws.ymin + (rows + position_rng.random(cells.size)) * grid.dy
+        x = ws.xmin + (cols + noise[:, 0]) * grid.dx
+        y = ws.ymin + (rows + noise[:, 1]) * grid.dy
         fine_col = np.clip(np.floor((x - ws.xmin) / ((ws.xmax - ws.xmin) / w)), 0, w - 1)
         fine_row = np.clip(np.floor((y - ws.ymin) / ((ws.ymax - ws.ymin) / h)), 0, h - 1)
         p = truth[fine_row.astype(np.int64), fine_col.astype(np.int64)]
-        failed = outcome_rng.random(cells.size) < p
+        failed = noise[:, 2] < p
         counts += new
         failures += (
             np.bincount(cells, weights=failed, minlength=n * n).astype(np.int64).reshape(n, n)
@@ -248,6 +295,9 @@ def simulate(
     seed: int = 0,
     select: SelectionRule | str | None = None,
     feasible: BoolGrid | None = None,
+    max_window: int = 3,
+    permutations: int = 999,
+    alpha: float = 0.05,
 ) -> SimulationResult:
     """Evaluate ``strategy`` on ``truth`` over ``repeats`` independent simulated searches.
 
@@ -269,10 +319,12 @@ def simulate(
         Seed of the whole evaluation; repeat ``r`` uses :func:`repeat_generators` of
         ``(seed, r)``.
     select
-        Selection rule (``top:M``, ``kneedle``, ``significant``, ``split``); ``None`` uses the
-        strategy's default.
+        Selection rule (``top:M``, ``kneedle``, ``significant``, ``mixture``); ``None`` uses
+        the strategy's default.
     feasible
         ``N x N`` feasible search cells (all when ``None``).
+    max_window, permutations, alpha
+        The window scan of ``significant`` and ``mixture``.
 
     Raises
     ------
@@ -290,8 +342,18 @@ def simulate(
     n_selected = np.zeros(repeats, dtype=np.int64)
     for repeat in range(repeats):
         rngs = repeat_generators(seed, repeat)
-        counts, failures = simulate_search(truth_map, strategy, grid, budget, rngs, feasible)
-        selected = strategy.select(counts, failures, select, rngs[3])
+        counts, failures = simulate_search(
+            truth_map, strategy, grid, budget, seed=seed, repeat=repeat, feasible=feasible
+        )
+        selected = strategy.select(
+            counts,
+            failures,
+            select,
+            rngs[3],
+            max_window=max_window,
+            permutations=permutations,
+            alpha=alpha,
+        )
         score = localisation(selected, reference)
         metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
         n_selected[repeat] = int(selected.sum())

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 from pytest_pbs.core.search import get_strategy
-from pytest_pbs.core.simulation import (
+from pytest_pbs.core.strategy_eval import (
     load_truth,
     reference_region,
-    repeat_generators,
     simulate,
     simulate_search,
     validate_truth,
@@ -136,7 +135,7 @@ def test_rollouts_follow_the_truth_cell_convention() -> None:
     truth[:, :2] = 1.0
     grid = Grid(Workspace(0.0, 1.0, 0.0, 1.0), 2)
     counts, failures = simulate_search(
-        truth, get_strategy("uniform"), grid, 400, repeat_generators(0, 0)
+        truth, get_strategy("uniform"), grid, 400, seed=0, repeat=0
     )
     assert counts.tolist() == [[100, 100], [100, 100]]
     assert failures.tolist() == [[100, 0], [100, 0]]
@@ -146,7 +145,7 @@ def test_row_zero_is_the_smallest_y() -> None:
     truth = np.zeros((2, 2))
     truth[0, :] = 1.0  # bottom row of the workspace fails
     grid = Grid(Workspace(0.0, 1.0, 0.0, 1.0), 2)
-    _, failures = simulate_search(truth, get_strategy("uniform"), grid, 40, repeat_generators(0, 0))
+    _, failures = simulate_search(truth, get_strategy("uniform"), grid, 40, seed=0, repeat=0)
     assert failures[0].sum() == 20 and failures[1].sum() == 0
 
 
