@@ -25,7 +25,8 @@ the report (``scan_p``, ``scan``) is the one of the same run analysed under ``si
 scan does not depend on the rule, and this halves the run time. Seeded and reproducible; a
 script, not a test.
 
-    python benchmarks/gate_calibration.py [--pairs 200] [--permutations 999] [--seed 0] [--cases 0,2]
+    python benchmarks/gate_calibration.py [--pairs 200] [--permutations 999] [--seed 0]
+        [--cases 0,2]
 """
 
 from __future__ import annotations
@@ -114,8 +115,9 @@ def synthetic_records(draws: Draws, field: np.ndarray, run_seed: int) -> list[Ro
 def reports(records: list[RolloutRecord], seed: int, permutations: int) -> dict[str, Any]:
     """The report dict of one run under every rule (the scan block shared, see the docstring)."""
     out: dict[str, Any] = {}
-    full = report_dict(analyze(records, GRID, select="significant", seed=seed,
-                               permutations=permutations))
+    full = report_dict(
+        analyze(records, GRID, select="significant", seed=seed, permutations=permutations)
+    )
     out["significant"] = full
     for rule in ("top:7", "kneedle"):
         cheap = report_dict(analyze(records, GRID, select=rule, seed=seed, permutations=0))
@@ -201,7 +203,9 @@ def run_case(case: Case, pairs: int, permutations: int, seed: int) -> dict[str, 
             fresh = rng.random(base_draws.noise.size)
             keep = rng.random(base_draws.noise.size) < case.coupling
             cand_draws = Draws(
-                base_draws.cells, base_draws.x, base_draws.y,
+                base_draws.cells,
+                base_draws.x,
+                base_draws.y,
                 np.where(keep, base_draws.noise, fresh),
             )
         else:
@@ -213,10 +217,16 @@ def run_case(case: Case, pairs: int, permutations: int, seed: int) -> dict[str, 
             base_reports = reports(base_records, base_seed, permutations)
             cand_reports = reports(cand_records, cand_seed, permutations)
         else:
-            base_reports = {"significant": report_dict(
-                analyze(base_records, GRID, seed=base_seed, permutations=0))}
-            cand_reports = {"significant": report_dict(
-                analyze(cand_records, GRID, seed=cand_seed, permutations=0))}
+            base_reports = {
+                "significant": report_dict(
+                    analyze(base_records, GRID, seed=base_seed, permutations=0)
+                )
+            }
+            cand_reports = {
+                "significant": report_dict(
+                    analyze(cand_records, GRID, seed=cand_seed, permutations=0)
+                )
+            }
         for rule in rules:
             before = RunSummary.from_report(base_reports[rule], "baseline")
             after = RunSummary.from_report(cand_reports[rule], "candidate")
@@ -252,7 +262,8 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(
         f"gate calibration: {N}x{N} grid, K = {K}, base {BASE}, known 2x2 at {KNOWN_RATE}, "
-        f"alpha 0.05, R = {args.permutations}, {args.pairs} pairs per case; binomial SE at 0.05 = {np.sqrt(0.05 * 0.95 / args.pairs):.3f}"
+        f"alpha 0.05, R = {args.permutations}, {args.pairs} pairs per case; binomial SE at "
+        f"0.05 = {np.sqrt(0.05 * 0.95 / args.pairs):.3f}"
     )
     header = f"{'case':30s} {'target':22s} " + " ".join(f"{r:>11s}" for r in RULES)
     print(header)

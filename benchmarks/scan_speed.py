@@ -58,7 +58,10 @@ def scan_table(args: argparse.Namespace) -> None:
     )
     print(f"{'W':>3} {'impl':>10} {'median ms':>10} {'min ms':>8} {'peak MiB':>9}")
     for max_window in (3, 1):
-        results: dict[str, tuple[list[float], list[float]]] = {"before": ([], []), "after": ([], [])}
+        results: dict[str, tuple[list[float], list[float]]] = {
+            "before": ([], []),
+            "after": ([], []),
+        }
         for index in range(args.repeats + 1):
             for name, scan in (("before", reference_window_scan), ("after", window_scan)):
                 tracemalloc.start()
@@ -124,7 +127,7 @@ def run_analyze(src: Path, log: Path, out: Path) -> tuple[float, float, float]:
 
 def analyze_table(args: argparse.Namespace) -> None:
     """Part 2: ``analyze`` on large logs in child processes."""
-    print(f"\npytest-pbs analyze, grid 14, R = 999, W = 3 (fresh process each run)")
+    print("\npytest-pbs analyze, grid 14, R = 999, W = 3 (fresh process each run)")
     print(f"{'lines':>9} {'code':>7} {'wall s':>8} {'CPU s':>7} {'peak RSS MiB':>13}")
     with tempfile.TemporaryDirectory() as tmp:
         for lines in (int(v) for v in args.lines.split(",")):

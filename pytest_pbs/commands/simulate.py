@@ -10,14 +10,6 @@ import numpy as np
 
 from pytest_pbs.core.search import STRATEGIES, get_strategy
 from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid
-from pytest_pbs.core.strategy_eval import (
-    SimulationResult,
-    load_truth,
-    paired_difference,
-    repeat_generators,
-    simulate,
-    simulate_search,
-)
 from pytest_pbs.core.stats.intervals import wilson_interval
 from pytest_pbs.core.stats.llr import cell_llr, set_llr
 from pytest_pbs.core.stats.moran import morans_i
@@ -27,6 +19,14 @@ from pytest_pbs.core.stats.selection import (
     SelectionRule,
     check_permutations,
     scan_counts,
+)
+from pytest_pbs.core.strategy_eval import (
+    SimulationResult,
+    load_truth,
+    paired_difference,
+    repeat_generators,
+    simulate,
+    simulate_search,
 )
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
@@ -137,7 +137,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json and Path(args.json).resolve() == Path(args.truth).resolve():
         raise PbsInputError(f"--json {args.json} is the truth map itself: choose another file")
     grid = Grid(workspace, int(grid_n))
-    scan_settings = {"max_window": max_window, "permutations": permutations, "alpha": alpha}
     results = [
         simulate(
             truth,
@@ -148,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
             repeats=int(repeats),
             seed=int(seed),
             select=select,
-            **scan_settings,  # type: ignore[arg-type]
+            max_window=max_window,
+            permutations=permutations,
+            alpha=alpha,
         )
         for strategy in strategies
     ]
@@ -157,10 +158,23 @@ def run(args: argparse.Namespace) -> int:
         truth, strategies[0], grid, int(budget), seed=int(seed), repeat=0
     )
     selected = strategies[0].select(
-        counts, failures, select, repeat_generators(int(seed), 0)[3], **scan_settings
+        counts,
+        failures,
+        select,
+        repeat_generators(int(seed), 0)[3],
+        max_window=max_window,
+        permutations=permutations,
+        alpha=alpha,
     )
     scan = (
-        scan_counts(counts, failures, rng=repeat_generators(int(seed), 0)[3], **scan_settings)
+        scan_counts(
+            counts,
+            failures,
+            max_window=max_window,
+            permutations=permutations,
+            alpha=alpha,
+            rng=repeat_generators(int(seed), 0)[3],
+        )
         if permutations > 0
         else None
     )

@@ -708,7 +708,9 @@ def gate_against_baseline(
                 )
             )
     if pairing is not None:
-        global_p = sign_test_p(int(pairing.worse[outside].sum()), int(pairing.better[outside].sum()))
+        global_p = sign_test_p(
+            int(pairing.worse[outside].sum()), int(pairing.better[outside].sum())
+        )
     else:
         global_p = rise_p_value(
             int(baseline.failures[outside].sum()),
@@ -729,9 +731,7 @@ def gate_against_baseline(
             if window.p_value > new_level:
                 break
             cells = frozenset(window.cells())
-            around = [
-                region for region in current.regions if region & cells and not region & known
-            ]
+            around = [region for region in current.regions if region & cells and not region & known]
             found = around[0] if around else cells
             if found in reported:
                 continue

@@ -268,7 +268,11 @@ def simulate_search(
         if cells.size == 0:
             continue
         noise = np.concatenate(
-            [cells_rng[int(cell)].random((int(count), 3)) for cell, count in enumerate(new.ravel()) if count > 0]
+            [
+                cells_rng[int(cell)].random((int(count), 3))
+                for cell, count in enumerate(new.ravel())
+                if count > 0
+            ]
         )
         rows, cols = np.divmod(cells, n)
         x = ws.xmin + (cols + noise[:, 0]) * grid.dx

@@ -60,6 +60,7 @@ h2 { font-size: 16px; margin: 26px 0 8px; border-bottom: 1px solid var(--line);
 .verdict { border-radius: 8px; padding: 14px 18px; color: white; }
 .verdict.fail { background: var(--fail); }
 .verdict.pass { background: var(--pass); }
+.verdict.inconclusive { background: #6b6b6b; }
 .verdict .word { font-size: 26px; font-weight: 800; letter-spacing: .5px; }
 .verdict ul { margin: 6px 0 0 18px; padding: 0; }
 .headline { font-size: 16px; margin: 12px 0 4px; padding: 10px 14px; background: white;
@@ -382,6 +383,21 @@ def _meta(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None) -> di
     return meta
 
 
+def _verdict_word(report: Mapping[str, Any], passed: bool) -> tuple[str, str, str | None]:
+    """``(word, css class, caveat)``: FAIL, PASS, PASS (underpowered) or INCONCLUSIVE, from the
+    verdict and the report's ``power`` section (the caveat says why)."""
+    if not passed:
+        return "FAIL", "fail", None
+    power = report.get("power")
+    status = power.get("status") if isinstance(power, Mapping) else None
+    reason = power.get("reason") if isinstance(power, Mapping) else None
+    if status == "inconclusive":
+        return "INCONCLUSIVE", "inconclusive", f"inconclusive: {reason}"
+    if status == "underpowered":
+        return "PASS (underpowered)", "pass", f"underpowered: {reason}"
+    return "PASS", "pass", None
+
+
 def render_html_report(
     report: Mapping[str, Any],
     *,
@@ -408,7 +424,9 @@ def render_html_report(
     else:
         passed = not report.get("regions")
         reasons = ["no gate was applied (a report from pytest-pbs analyze); shown: regions found"]
-    word = "PASS" if passed else "FAIL"
+    word, css, caveat = _verdict_word(report, passed)
+    if caveat:
+        reasons = [caveat, *reasons]
     reasons_html = "".join(f"<li>{_e(r)}</li>" for r in reasons) or (
         "<li>no threshold exceeded</li>"
     )
@@ -439,7 +457,7 @@ def render_html_report(
 <p class="sub">{_e(sub)} · generated {generated}</p>
 <section class="hero" id="verdict-section">
  <div class="text">
-  <div class="verdict {word.lower()}" id="verdict"><div class="word">{word}</div>
+  <div class="verdict {css}" id="verdict"><div class="word">{_e(word)}</div>
    <ul>{reasons_html}</ul></div>
   <div class="headline" id="headline">{_headline(report)}</div>
   {notes_html}
@@ -544,7 +562,7 @@ def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: s
         verdict = report.get("verdict")
         passed = bool(verdict.get("passed")) if isinstance(verdict, Mapping) else None
         n_fail += passed is False
-        word = "–" if passed is None else ("PASS" if passed else "FAIL")
+        word = "–" if passed is None else _verdict_word(report, passed)[0]
         colour = "var(--pass)" if passed else ("var(--fail)" if passed is False else "inherit")
         try:
             href = Path(page).resolve().relative_to(target.parent.resolve()).as_posix()

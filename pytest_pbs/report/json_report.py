@@ -128,14 +128,21 @@ def report_dict(
         }
     )
     if verdict is not None:
-        report["verdict"] = {
-            "passed": verdict.passed,
-            "reasons": list(verdict.reasons),
-            "label": verdict_label(analysis, verdict),
-        }
+        report["verdict"] = verdict_json(analysis, verdict)
     if meta:
         report.update(meta)
     return report
+
+
+def verdict_json(analysis: Analysis, verdict: Verdict) -> dict[str, Any]:
+    """The report's ``verdict``: ``passed``, ``reasons`` and ``label`` (``PASS``, ``FAIL``,
+    ``PASS (underpowered: ...)`` or ``INCONCLUSIVE (...)``, see
+    :func:`pytest_pbs.core.verdict.verdict_label`)."""
+    return {
+        "passed": verdict.passed,
+        "reasons": list(verdict.reasons),
+        "label": verdict_label(analysis, verdict),
+    }
 
 
 def write_report(path: str | Path, report: Mapping[str, Any]) -> None:

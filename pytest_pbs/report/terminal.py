@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from pytest_pbs.core.analysis import Analysis
-from pytest_pbs.core.verdict import Verdict
+from pytest_pbs.core.verdict import Verdict, power_line, verdict_label
 
 
 def _fmt(value: float | None, spec: str = ".3f") -> str:
@@ -67,7 +67,9 @@ def format_summary(
     lines.append(
         f"  rollouts {analysis.n_rollouts} (failures {analysis.failures}, errors "
         f"{analysis.n_errors})  FR {_fmt(analysis.fr)}  region LLR {analysis.region_llr:.3f}  "
-        f"Moran's I {_fmt(analysis.morans_i)}  scan p "
+        f"Moran's I {_fmt(analysis.morans_i)}"
+        + (f" (p {analysis.morans_p:.3g})" if analysis.morans_p is not None else "")
+        + "  scan p "
         f"{'n/a' if scan is None else format(scan.p_value, '.4g')}"
         + (
             f" (max window {scan.max_window}x{scan.max_window}, {scan.permutations} perms)"
@@ -80,6 +82,9 @@ def format_summary(
     )
     if analysis.note:
         lines.append(f"  note: {analysis.note}")
+    power = power_line(analysis)
+    if power is not None:
+        lines.append(f"  {power}")
     for region in analysis.regions:
         cells = " ".join(f"r{r}c{c}" for r, c in region.cells)
         x0, x1, y0, y1 = region.bounds
@@ -112,7 +117,10 @@ def format_summary(
             lines.append("    no region in either run")
     if verdict is not None:
         if verdict.passed:
-            lines.append("  verdict: PASS (no blind spot above the thresholds)")
+            label = verdict_label(analysis, verdict)
+            if label == "PASS":
+                label = "PASS (no blind spot above the thresholds)"
+            lines.append(f"  verdict: {label}")
         else:
             lines.append("  verdict: FAIL")
             lines.extend(f"    - {reason}" for reason in verdict.reasons)

@@ -150,3 +150,92 @@ def test_bad_truth(
     err = capsys.readouterr().err
     assert code == 2
     assert message in err and "Traceback" not in err
+
+
+def test_significant_uses_the_commands_scan_settings_and_reports_scan_p(
+    truth_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out.json"
+    code = main(
+        [
+            "simulate",
+            "--truth",
+            str(truth_file),
+            "--grid",
+            "7",
+            "--budget",
+            "490",
+            "--select",
+            "significant",
+            "--max-window",
+            "2",
+            "--permutations",
+            "99",
+            "--alpha",
+            "0.1",
+            "--repeats",
+            "2",
+            "--json",
+            str(out),
+        ]
+    )
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert report["max_window"] == 2
+    assert report["scan_p"] is not None and 0 < report["scan_p"] <= 1
+    assert "SE of the mean" in capsys.readouterr().out
+
+
+def test_several_strategies_share_common_random_numbers(
+    truth_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out.json"
+    code = main(
+        [
+            "simulate",
+            "--truth",
+            str(truth_file),
+            "--grid",
+            "7",
+            "--budget",
+            "490",
+            "--strategy",
+            "uniform,random",
+            "--repeats",
+            "3",
+            "--json",
+            str(out),
+        ]
+    )
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert [s["strategy"] for s in report["strategies"]] == ["uniform", "random"]
+    assert set(report["paired_differences"]["random"]["f1"]) == {"mean", "se"}
+    assert "f1 random - uniform" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("permutations", ["1", "10"])
+def test_permutations_that_cannot_reach_alpha_are_a_usage_error(
+    truth_file: Path, capsys: pytest.CaptureFixture[str], permutations: str
+) -> None:
+    code = main(
+        ["simulate", "--truth", str(truth_file), "--repeats", "1", "--permutations", permutations]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert f"R = {permutations}" in err and "alpha = 0.05" in err
+
+
+def test_json_onto_an_unwritable_path_is_one_line(
+    truth_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for target in (tmp_path, blocker / "out.json"):
+        code = main(
+            ["simulate", "--truth", str(truth_file), "--repeats", "1", "--json", str(target)]
+        )
+        err = capsys.readouterr().err
+        assert code == 2, target
+        assert err.startswith("pytest-pbs simulate: error: --json") and err.count("\n") == 1
+        assert "Traceback" not in err

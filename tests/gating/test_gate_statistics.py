@@ -91,8 +91,12 @@ def test_paired_contrast_matches_enumeration() -> None:
         inside = list(rng.choice([-1, 0, 1], size=int(rng.integers(1, 5)), p=[0.2, 0.5, 0.3]))
         outside = list(rng.choice([-1, 0, 1], size=int(rng.integers(1, 7)), p=[0.2, 0.6, 0.2]))
         p = paired_contrast_p(
-            inside.count(1), inside.count(-1), len(inside),
-            outside.count(1), outside.count(-1), len(outside),
+            inside.count(1),
+            inside.count(-1),
+            len(inside),
+            outside.count(1),
+            outside.count(-1),
+            len(outside),
         )
         assert p == pytest.approx(_paired_brute(inside, outside), abs=1e-12)
 
@@ -153,7 +157,9 @@ def test_new_blind_spot_outside_the_known_cells_is_found_under_top7() -> None:
     field = _field()
     field[4:6, 4:6] = 0.6
     now = synthetic_run(field, 2, rng.random(980), "top:7")
-    gate = gate_against_baseline(RunSummary.from_report(now, "now"), RunSummary.from_report(base, "b"))
+    gate = gate_against_baseline(
+        RunSummary.from_report(now, "now"), RunSummary.from_report(base, "b")
+    )
     new = [s for s in gate.regions if s.status == "new"]
     assert new and {(4, 4), (5, 5)} <= set().union(*[set(s.cells) for s in new])
     assert any(reason.startswith("new blind spot") for reason in gate.reasons)
@@ -163,7 +169,9 @@ def test_worse_everywhere_is_a_global_rise_not_a_region_rise() -> None:
     rng = np.random.default_rng(5)
     base = synthetic_run(_field(), 1, rng.random(980))
     now = synthetic_run(_field() + 0.15, 2, rng.random(980))
-    gate = gate_against_baseline(RunSummary.from_report(now, "now"), RunSummary.from_report(base, "b"))
+    gate = gate_against_baseline(
+        RunSummary.from_report(now, "now"), RunSummary.from_report(base, "b")
+    )
     assert not any(s.status == "rise" for s in gate.regions)
     assert gate.global_change is not None and gate.global_change.p_adjusted <= 0.05
     assert any("global FR rise" in reason for reason in gate.reasons)
@@ -199,6 +207,8 @@ def test_bh_flags_at_least_what_holm_flags() -> None:
     now = synthetic_run(field, 2, rng.random(980))
     before, after = RunSummary.from_report(base, "b"), RunSummary.from_report(now, "a")
     holm_cells = {(c.row, c.col) for c in compare_cells(before, after) if c.regression}
-    bh_cells = {(c.row, c.col) for c in compare_cells(before, after, correction="bh") if c.regression}
+    bh_cells = {
+        (c.row, c.col) for c in compare_cells(before, after, correction="bh") if c.regression
+    }
     assert holm_cells <= bh_cells and bh_cells
     assert math.isclose(sum(1 for _ in bh_cells), len(bh_cells))

@@ -46,7 +46,7 @@ def test_rise_p_value_is_scipys_one_sided_fisher_or_its_mid_p() -> None:
         # mid-p by enumeration of the hypergeometric law of the failures after.
         total, failed = nb + na, fb + fa
 
-        def prob(x: int) -> float:
+        def prob(x: int, failed: int = failed, total: int = total, na: int = na) -> float:
             return math.comb(failed, x) * math.comb(total - failed, na - x) / math.comb(total, na)
 
         top = min(failed, na)

@@ -164,3 +164,31 @@ def test_only_errors_gives_empty_statistics() -> None:
     result = analyze(records, GRID, permutations=19)
     assert (result.n_rollouts, result.n_errors, result.fr) == (0, 5, None)
     assert result.morans_i is None and result.scan_p == 1.0 and not result.regions
+
+
+def test_moran_drops_empty_and_infeasible_cells_and_has_a_p_value(hot_records) -> None:
+    grid = Grid(Workspace(0.0, 1.0, 0.0, 1.0), 7)
+    kept = [r for r in hot_records if grid.cell_of(r.x, r.y) != (6, 6)]
+    result = analyze(kept, grid, seed=1, infeasible_cells=[(0, 6)])
+    counts = np.array([[c.n for c in result.cells[i * 7 : i * 7 + 7]] for i in range(7)])
+    used = counts > 0
+    used[0, 6] = False
+    llr = np.array([c.llr for c in result.cells]).reshape(7, 7)
+    assert result.morans_i == pytest.approx(morans_i(llr, used))
+    assert result.morans_p is not None and 0 < result.morans_p <= 1
+    assert not result.cell(6, 6).selected  # a cell without rollouts is never selected
+
+
+def test_report_carries_power_and_pairable_outcomes(hot_records) -> None:
+    grid = Grid(Workspace(0.0, 1.0, 0.0, 1.0), 7)
+    seeded = [
+        RolloutRecord(x=r.x, y=r.y, failed=r.failed, seed=i) for i, r in enumerate(hot_records)
+    ]
+    report = report_dict(analyze(seeded, grid, seed=1))
+    assert report["power"]["status"] in ("ok", "underpowered", "inconclusive")
+    assert report["power"]["detectable_rise_2x2"] is not None
+    cell = report["cells"][0]
+    assert len(cell["outcomes"]) == cell["n"]
+    assert sum(f for _, f in cell["outcomes"]) == cell["failures"]
+    unseeded = report_dict(analyze(hot_records, grid, seed=1))
+    assert "outcomes" not in unseeded["cells"][0]

@@ -134,7 +134,7 @@ def test_permutation_p_value_agrees_with_esda_in_distribution() -> None:
     values[2:4, 2:4] += 3.0  # a clustered blob: positive autocorrelation
     mask = np.ones((7, 7), dtype=bool)
     mask[0, 0] = mask[6, 3] = False
-    np.random.seed(11)  # esda draws from numpy's global generator
+    np.random.seed(11)  # noqa: NPY002  (esda draws from numpy's global generator)
     esda_i_value, esda_p = esda_masked(values, mask, permutations=4999)
     ours = moran_test(values, mask, permutations=4999, rng=np.random.default_rng(3))
     assert ours is not None

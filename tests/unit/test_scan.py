@@ -269,7 +269,10 @@ def test_planted_hot_spot_is_found_and_scan_is_reproducible(synthetic_failure_fi
     assert first.accepted[0].llr == first.max_llr
     assert first.selected[2:4, 4:6].all()
     empty = window_scan(
-        cells[cells != 2 * 7 + 4], labels[cells != 2 * 7 + 4], 7, permutations=199,
+        cells[cells != 2 * 7 + 4],
+        labels[cells != 2 * 7 + 4],
+        7,
+        permutations=199,
         rng=np.random.default_rng(3),
     )
     assert not empty.selected[2, 4]  # a cell without rollouts is never a blind-spot cell

@@ -79,3 +79,34 @@ def test_same_rng_same_selection() -> None:
     a = select_mixture(counts, failures, rng=np.random.default_rng(5))
     b = select_mixture(counts, failures, rng=np.random.default_rng(5))
     assert (a.selected == b.selected).all() and a.p_value == b.p_value
+
+
+def test_mixture_keeps_only_cells_inside_accepted_windows_and_needs_a_gap() -> None:
+    from pytest_pbs.core.search.mixture import MIN_GAP, mixture_selection
+    from pytest_pbs.core.stats.selection import scan_counts
+
+    counts = np.full((7, 7), 20)
+    failures = np.full((7, 7), 3)
+    failures[1:3, 1:3] = 16  # a blind spot the scan accepts
+    failures[5, 5] = 9  # a noisy cell the mixture might like, but no accepted window holds it
+    scan = scan_counts(counts, failures, permutations=199, rng=np.random.default_rng(0))
+    selected, note = mixture_selection(counts, failures, scan)
+    assert note is None
+    assert selected[1:3, 1:3].all()
+    assert not (selected & ~scan.selected).any()
+    # Two rates closer than MIN_GAP are one class: nothing selected, and the note says why.
+    close = np.full((7, 7), 4)
+    close[0, 0] = 6
+    gate = scan_counts(counts, failures, permutations=199, rng=np.random.default_rng(0))
+    chosen, why = mixture_selection(counts, close, gate)
+    fit = fit_mixture(counts, close)
+    if fit is not None and fit.p1 - fit.p0 < MIN_GAP:
+        assert not chosen.any() and why is not None and "differ by less than" in why
+
+
+def test_em_reports_convergence() -> None:
+    counts = np.full((5, 5), 30)
+    failures = np.full((5, 5), 5)
+    failures[0, :2] = 25
+    fit = fit_mixture(counts, failures)
+    assert fit is not None and fit.converged and 0 < fit.iterations < 500

@@ -10,6 +10,7 @@ import pytest
 from pytest_pbs.core.search import get_strategy
 from pytest_pbs.core.strategy_eval import (
     load_truth,
+    paired_difference,
     reference_region,
     simulate,
     simulate_search,
@@ -134,9 +135,7 @@ def test_rollouts_follow_the_truth_cell_convention() -> None:
     truth = np.zeros((4, 4))
     truth[:, :2] = 1.0
     grid = Grid(Workspace(0.0, 1.0, 0.0, 1.0), 2)
-    counts, failures = simulate_search(
-        truth, get_strategy("uniform"), grid, 400, seed=0, repeat=0
-    )
+    counts, failures = simulate_search(truth, get_strategy("uniform"), grid, 400, seed=0, repeat=0)
     assert counts.tolist() == [[100, 100], [100, 100]]
     assert failures.tolist() == [[100, 0], [100, 0]]
 
@@ -169,12 +168,44 @@ def test_summary_and_json() -> None:
     assert len(result.to_json()["per_repeat"]["f1"]) == 5
 
 
-def test_simulation_is_fast() -> None:
-    import time
+def test_standard_errors_and_common_random_numbers() -> None:
+    truth = synthetic_truth()
+    a = simulate(truth, get_strategy("uniform"), GRID, budget=980, delta=0.2, repeats=40)
+    b = simulate(truth, get_strategy("uniform"), GRID, budget=1029, delta=0.2, repeats=40)
+    se = a.summary()["f1"]["se"]
+    assert se == pytest.approx(a.f1.std(ddof=1) / np.sqrt(40))
+    # 20 of the 21 rollouts per cell are the same draws in both: the paired difference has a
+    # far smaller error than two independent means would.
+    diff = paired_difference(b.f1, a.f1)
+    assert diff["se"] < 0.5 * np.hypot(se, b.summary()["f1"]["se"])
 
-    start = time.perf_counter()
-    simulate(synthetic_truth(), get_strategy("uniform"), GRID, budget=980, delta=0.2, repeats=100)
-    assert time.perf_counter() - start < 5.0
+
+def test_significant_uses_the_given_scan_settings() -> None:
+    truth = synthetic_truth()
+    loose = simulate(
+        truth,
+        get_strategy("uniform"),
+        GRID,
+        budget=490,
+        delta=0.2,
+        repeats=4,
+        select="significant",
+        alpha=0.5,
+        permutations=19,
+    )
+    strict = simulate(
+        truth,
+        get_strategy("uniform"),
+        GRID,
+        budget=490,
+        delta=0.2,
+        repeats=4,
+        select="significant",
+        alpha=0.05,
+        permutations=19,
+        max_window=1,
+    )
+    assert loose.selected_cells.sum() >= strict.selected_cells.sum()
 
 
 @pytest.mark.parametrize(

@@ -46,7 +46,9 @@ def _prepare(
     return z, first, second
 
 
-def _statistic(z: npt.NDArray[np.float64], first: npt.NDArray[np.int64], second: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+def _statistic(
+    z: npt.NDArray[np.float64], first: npt.NDArray[np.int64], second: npt.NDArray[np.int64]
+) -> npt.NDArray[np.float64]:
     """I for each row of ``z`` (``(..., m)`` centred values)."""
     cross = 2.0 * (z[..., first] * z[..., second]).sum(axis=-1)
     return np.asarray(

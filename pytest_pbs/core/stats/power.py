@@ -34,8 +34,8 @@ _MAX_SUPPORT = 400
 
 def _support(n: int, q: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Values and probabilities of ``Bin(n, q)`` without the tails below ``1e-12``."""
-    lo = int(binom.ppf(1e-12, n, q)) if 0 < q < 1 else int(round(n * q))
-    hi = int(binom.isf(1e-12, n, q)) + 1 if 0 < q < 1 else int(round(n * q))
+    lo = int(binom.ppf(1e-12, n, q)) if 0 < q < 1 else round(n * q)
+    hi = int(binom.isf(1e-12, n, q)) + 1 if 0 < q < 1 else round(n * q)
     values = np.arange(max(lo - 1, 0), min(hi, n) + 1)
     probs = binom.pmf(values, n, q)
     if values.size > _MAX_SUPPORT:
@@ -132,7 +132,7 @@ def power_figures(
     per_cell = n_total / used
     rises: list[float | None] = []
     for cells in (1, 4):
-        n_in = min(int(round(cells * per_cell)), n_total - 1)
+        n_in = min(round(cells * per_cell), n_total - 1)
         rises.append(detectable_rise(fr, n_in, n_total - n_in, critical))
     status, reason = "ok", None
     if fr >= 1 - ALMOST_EVERYWHERE or fr <= ALMOST_EVERYWHERE:

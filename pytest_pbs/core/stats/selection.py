@@ -39,7 +39,8 @@ class SelectionRule:
 
     @classmethod
     def parse(cls, text: object, where: str = "--select") -> SelectionRule:
-        """Parse ``top:M``, ``kneedle``, ``significant`` or ``mixture``; ``where`` is named in errors."""
+        """Parse ``top:M``, ``kneedle``, ``significant`` or ``mixture``; ``where`` is named in
+        errors."""
         if isinstance(text, SelectionRule):
             return text
         value = str(text).strip().lower()
@@ -216,9 +217,10 @@ def window_shapes(n: int, max_window: int) -> list[tuple[int, int]]:
 
 
 def summed_area(grid: npt.ArrayLike) -> npt.NDArray[np.int64]:
-    """Summed-area table ``S`` of ``(..., n, n)`` integers: ``S[..., i, j] = sum grid[..., :i, :j]``."""
+    """Summed-area table ``S`` of ``(..., n, n)`` integers, ``S[..., i, j] = sum grid[..., :i,
+    :j]``."""
     values = np.asarray(grid, dtype=np.int64)
-    shape = values.shape[:-2] + (values.shape[-2] + 1, values.shape[-1] + 1)
+    shape = (*values.shape[:-2], values.shape[-2] + 1, values.shape[-1] + 1)
     table = np.zeros(shape, dtype=np.int64)
     table[..., 1:, 1:] = values.cumsum(axis=-1).cumsum(axis=-2)
     return table
@@ -470,9 +472,9 @@ def scan_counts(
             break
     selected = np.zeros((n, n), dtype=bool)
     for window in accepted:
-        selected[window.row : window.row + window.height, window.col : window.col + window.width] = (
-            True
-        )
+        selected[
+            window.row : window.row + window.height, window.col : window.col + window.width
+        ] = True
     return ScanResult(
         p_value=scan_p,
         max_llr=max_obs,

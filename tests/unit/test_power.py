@@ -1,0 +1,92 @@
+"""Honest power: detectable rises checked by simulating the scan, and the verdict labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pytest_pbs.core.analysis import analyze
+from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.core.stats.power import detectable_rise, detection_probability, power_figures
+from pytest_pbs.core.stats.selection import scan_counts
+from pytest_pbs.core.verdict import Verdict, power_line, verdict_label
+from pytest_pbs.core.workspace import Grid, Workspace
+
+
+def test_detection_probability_matches_simulation_of_the_window_llr() -> None:
+    from pytest_pbs.core.stats.llr import scan_llr
+
+    rng = np.random.default_rng(0)
+    p, delta, n_in, n_out, critical = 0.15, 0.2, 80, 900, 6.0
+    c_in = rng.binomial(n_in, p + delta, size=20000)
+    c_out = rng.binomial(n_out, p, size=20000)
+    simulated = float((scan_llr(c_in, n_in, c_in + c_out, n_in + n_out) > critical).mean())
+    exact = detection_probability(delta, p, n_in, n_out, critical)
+    assert exact == pytest.approx(simulated, abs=0.015)
+
+
+def test_a_2x2_blind_spot_at_the_detectable_rise_is_found_about_80_percent() -> None:
+    """The figure is for the planted window alone, so the full scan finds it at least as often."""
+    counts = np.full((7, 7), 20)
+    rng = np.random.default_rng(1)
+    critical = scan_counts(
+        counts, rng.binomial(counts, 0.15), permutations=999, rng=np.random.default_rng(2)
+    ).critical_llr
+    rise = detectable_rise(0.15, 80, 900, critical)
+    assert rise is not None and 0.1 < rise < 0.3
+    found = 0
+    runs = 120
+    for run in range(runs):
+        rates = np.full((7, 7), 0.15)
+        rates[2:4, 2:4] += rise
+        failures = rng.binomial(counts, rates)
+        scan = scan_counts(
+            counts, failures, permutations=199, rng=np.random.default_rng([3, run]), max_steps=1
+        )
+        found += bool(scan.accepted) and scan.selected[2:4, 2:4].any()
+    assert found / runs >= 0.7
+
+
+def test_power_status() -> None:
+    counts = np.full((7, 7), 20)
+    ok = power_figures(counts, np.full((7, 7), 3), 6.2)
+    assert ok is not None and ok.status == "ok" and ok.rise_2x2 is not None
+    assert ok.rise_1cell is not None and ok.rise_1cell > ok.rise_2x2
+    few = power_figures(np.full((7, 7), 5), np.ones((7, 7), dtype=int), 6.2)
+    assert few is not None and few.status == "underpowered" and "2x2" in (few.reason or "")
+    always = power_figures(counts, counts, 6.2)
+    assert always is not None and always.status == "inconclusive"
+    assert "failed in 100.0%" in (always.reason or "")
+    never = power_figures(counts, np.zeros((7, 7), dtype=int), 6.2)
+    assert (
+        never is not None and never.status == "inconclusive" and "succeeded" in (never.reason or "")
+    )
+    assert power_figures(np.zeros((3, 3), dtype=int), np.zeros((3, 3), dtype=int), 6.0) is None
+
+
+def _records(rate: np.ndarray, k: int, seed: int) -> list[RolloutRecord]:
+    rng = np.random.default_rng(seed)
+    n = rate.shape[0]
+    return [
+        RolloutRecord(
+            x=(c + rng.random()) / n,
+            y=(r + rng.random()) / n,
+            failed=bool(rng.random() < rate[r, c]),
+        )
+        for r in range(n)
+        for c in range(n)
+        for _ in range(k)
+    ]
+
+
+def test_verdict_labels_in_words() -> None:
+    grid = Grid(Workspace(0, 1, 0, 1), 7)
+    passed = Verdict(True, ())
+    fine = analyze(_records(np.full((7, 7), 0.2), 20, 0), grid, seed=0)
+    assert verdict_label(fine, passed) == "PASS"
+    assert "for a 2x2 blind spot" in (power_line(fine) or "")
+    weak = analyze(_records(np.full((7, 7), 0.2), 3, 0), grid, seed=0)
+    assert verdict_label(weak, passed).startswith("PASS (underpowered: ")
+    stand_in = analyze(_records(np.ones((7, 7)), 5, 0), grid, seed=0)
+    assert verdict_label(stand_in, passed).startswith("INCONCLUSIVE (the policy failed in 100.0%")
+    assert verdict_label(stand_in, Verdict(False, ("x",))) == "FAIL"
