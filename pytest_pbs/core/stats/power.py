@@ -6,7 +6,8 @@ window exceeds the critical LLR of the run's scan (the threshold its acceptance 
 The detection probability of that event is computed exactly from the two binomial
 distributions (``C_in ~ Bin(n_in, p + delta)``, ``C_out ~ Bin(n_out, p)``, the rare tails cut
 off at ``1e-12`` and, for very large budgets, neighbouring outside counts pooled), and the
-smallest ``delta`` with probability ``>= power`` is found by bisection. Other windows can only
+smallest ``delta`` with probability ``>= power`` is found by 12 bisection steps (to 1/4096 of
+``1 - p``). Other windows can only
 add detections, so the figure is an upper bound of the true smallest detectable rise (a
 conservative claim of power).
 """
@@ -33,11 +34,13 @@ _MAX_SUPPORT = 400
 
 
 def _support(n: int, q: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Values and probabilities of ``Bin(n, q)`` without the tails below ``1e-12``."""
-    lo = int(binom.ppf(1e-12, n, q)) if 0 < q < 1 else round(n * q)
-    hi = int(binom.isf(1e-12, n, q)) + 1 if 0 < q < 1 else round(n * q)
-    values = np.arange(max(lo - 1, 0), min(hi, n) + 1)
+    """Values and probabilities of ``Bin(n, q)`` within 8 standard deviations (+8) of the
+    mean, without the points below ``1e-12`` of the mode."""
+    spread = 8.0 * math.sqrt(n * q * (1 - q)) + 8.0
+    values = np.arange(max(math.floor(n * q - spread), 0), min(math.ceil(n * q + spread), n) + 1)
     probs = binom.pmf(values, n, q)
+    keep = probs >= 1e-12 * probs.max()
+    values, probs = values[keep], probs[keep]
     if values.size > _MAX_SUPPORT:
         edges = np.linspace(0, values.size, _MAX_SUPPORT + 1).astype(int)
         pooled_p = np.add.reduceat(probs, edges[:-1])
@@ -75,7 +78,7 @@ def detectable_rise(
     if detection_probability(top, p, n_in, n_out, critical, outside) < power:
         return None
     lo, hi = 0.0, top
-    for _ in range(16):
+    for _ in range(12):
         mid = (lo + hi) / 2
         if detection_probability(mid, p, n_in, n_out, critical, outside) >= power:
             hi = mid
