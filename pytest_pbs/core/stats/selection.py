@@ -453,7 +453,8 @@ def scan_counts(
         shapes, observed = window_llrs(n_grid, c_grid, max_window, gone)
         best = int(np.argmax(observed)) if observed.size else 0
         value = float(observed[best]) if observed.size else 0.0
-        if permutations > 0 and value > 0:
+        # Step 0 always draws its maxima (the critical LLR is reported, and power needs it).
+        if permutations > 0 and (value > 0 or step == 0):
             maxima = permutation_maxima(n_grid, c_grid, max_window, permutations, rng, gone)
         else:
             maxima = np.zeros(0)
