@@ -117,6 +117,7 @@ def run_analyze(src: Path, log: Path, out: Path) -> tuple[float, float, float]:
     done = subprocess.run(
         [sys.executable, "-c", _CHILD, str(log), str(out)],
         env=env,
+        cwd=src,  # sys.path[0] of "-c" is the working directory: import the code under test
         capture_output=True,
         text=True,
         check=True,
