@@ -28,8 +28,9 @@ class SelectionRule:
     ----------
     kind : str
         ``"top"``, ``"kneedle"``, ``"significant"`` or ``"mixture"`` (cells whose posterior of
-        the blind-spot class of a two-class binomial mixture exceeds 1/2, when the window scan
-        is significant; see :mod:`pytest_pbs.core.search.mixture`).
+        the blind-spot class of a two-class binomial mixture exceeds 1/2, inside the windows
+        the scan accepted, when the scan is significant and the fit usable; see
+        :mod:`pytest_pbs.core.search.mixture`).
     m : int or None
         Number of cells for ``top``; ``None`` otherwise.
     """
