@@ -7,7 +7,8 @@ Two runs with the same run seed place the distractor at the same positions with 
 rollout seeds, so their outcomes are *paired* (the reports carry each rollout's seed and
 outcome per cell); then every test is on the discordant pairs (exact McNemar / sign test, an
 exact conditional test for the inside-vs-outside contrast). Otherwise the runs are independent
-samples (mid-p Fisher per cell, a Wald test of the contrast). Every result names its test.
+samples (Fisher exact per cell, mid-p Fisher for the global rise, a Wald test of the
+contrast). Every result names its test.
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ GATE_STREAM = 0x6A7E
 PAIRING_SHARE = 0.9
 #: Names of the tests, as printed.
 PAIRED_CELL_TEST = "exact McNemar (sign test on discordant pairs)"
-INDEPENDENT_CELL_TEST = "mid-p Fisher (independent samples)"
+INDEPENDENT_CELL_TEST = "one-sided Fisher exact (independent samples)"
+GLOBAL_INDEPENDENT_TEST = "mid-p Fisher (independent samples)"
 PAIRED_CONTRAST_TEST = "exact conditional test of the paired change, inside vs outside"
 INDEPENDENT_CONTRAST_TEST = "Wald z of the rise inside minus the rise outside (Agresti-Caffo)"
 CORRECTIONS = ("holm", "bh")
@@ -273,14 +275,14 @@ def rise_p_value(
 
 
 def rise_min_p(fail_before: int, n_before: int, fail_after: int, n_after: int) -> float:
-    """Smallest mid-p value the margins allow (all failures as late as possible)."""
+    """Smallest one-sided Fisher p-value the margins allow (all failures as late as possible)."""
     if n_before == 0 or n_after == 0:
         return 1.0
     total, failed = n_before + n_after, fail_before + fail_after
     most = min(failed, n_after)
     if most == max(0, failed - n_before):
         return 1.0  # the margins fix the table
-    return float(0.5 * hypergeom.pmf(most, total, failed, n_after))
+    return float(hypergeom.pmf(most, total, failed, n_after))
 
 
 def sign_test_p(worse: int, better: int) -> float:
@@ -419,7 +421,7 @@ class CellChange:
     regression : bool
         ``p_adjusted <= alpha``.
     test : str
-        The test used (paired sign test or mid-p Fisher).
+        The test used (paired sign test or one-sided Fisher exact).
     testable : bool
         Whether the cell belongs to the family (its smallest attainable p-value is small
         enough, Tarone's rule).
@@ -461,7 +463,8 @@ def compare_cells(
     """Per-cell one-sided test of a rise, adjusted over the testable cells, row-major.
 
     Paired runs (:func:`pair_runs`): exact McNemar on each cell's discordant pairs; otherwise
-    mid-p Fisher. The family is restricted to the cells that can reach significance
+    the one-sided Fisher exact test (its mid-p value is not used here: at Holm's small levels
+    its size exceeds the level). The family is restricted to the cells that can reach significance
     (:func:`tarone_family`), then adjusted by Holm (family-wise error) or
     Benjamini-Hochberg (``correction="bh"``, false discovery rate).
     """
@@ -484,7 +487,9 @@ def compare_cells(
                 int(after.failures[cell]),
                 int(after.n[cell]),
             )
-            raw.append(rise_p_value(*args))
+            # The exact test, not mid-p: under Holm's small per-cell levels the mid-p value's
+            # size exceeds its level (measured: family-wise false alarms 0.095 at alpha 0.05).
+            raw.append(rise_p_value(*args, mid_p=False))
             least.append(rise_min_p(*args))
     family = tarone_family(least, alpha)
     tested = [p for p, inside in zip(raw, family, strict=True) if inside]
@@ -667,7 +672,7 @@ def gate_against_baseline(
       change outside the known cells (paired: :func:`paired_contrast_p`; independent:
       :func:`independent_contrast_p`), so a policy worse everywhere is not a region rise;
     - **global rise**: the failure rate outside the known cells (paired: sign test on the
-      discordant pairs; independent: mid-p Fisher).
+      discordant pairs; independent: mid-p Fisher, one test).
     """
     check_compatible(current, baseline)
     grid = current.grid
@@ -765,7 +770,7 @@ def gate_against_baseline(
         statuses.append(RegionStatus(tuple(sorted(cells)), bounds, status, raw[index]))
     fr_before = _rate(baseline.failures[outside].sum(), baseline.n[outside].sum())
     fr_after = _rate(current.failures[outside].sum(), current.n[outside].sum())
-    global_test = PAIRED_CELL_TEST if pairing is not None else INDEPENDENT_CELL_TEST
+    global_test = PAIRED_CELL_TEST if pairing is not None else GLOBAL_INDEPENDENT_TEST
     change = GlobalChange(fr_before, fr_after, global_p, adjusted[-1], global_test)
     if adjusted[-1] <= alpha:
         reasons.append(
