@@ -6,12 +6,14 @@
 
 from __future__ import annotations
 
+import io
 import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.files import atomic_write_bytes, exclusive_lock
 from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
 from pytest_pbs.core.topview import TopView
 from pytest_pbs.errors import PbsMissingExtraError
@@ -86,6 +88,13 @@ def emit(
         When the folder or a file cannot be written.
     """
     stem = stem or report_stem(result.key)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    # two runs writing into one folder at once: each test's files are written as one set
+    with exclusive_lock(report_dir / f".{stem}.lock"):
+        return _emit(result, report_dir, stem, visual)
+
+
+def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emitted:
     report_path = report_dir / f"{stem}.report.json"
     log_path = report_dir / f"{stem}.rollouts.jsonl"
     report = dict(result.report)
@@ -173,8 +182,9 @@ def write_visuals(
         heatmaps.matplotlib_module()
         import matplotlib.image
 
-        top_view.parent.mkdir(parents=True, exist_ok=True)
-        matplotlib.image.imsave(top_view, inputs.top_view.image)
+        png = io.BytesIO()
+        matplotlib.image.imsave(png, inputs.top_view.image, format="png")
+        atomic_write_bytes(top_view, png.getvalue())
         written.append(top_view)
     if html is not None:
         meta = {"policy": report.get("policy"), "scene": report.get("scene")}

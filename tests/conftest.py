@@ -1,12 +1,23 @@
-"""Shared test doubles for the pure-core and CLI tests.
+"""Shared test doubles for the pure-core and CLI tests, and the strict switch of ``make test``.
 
 Every double is named as such: ``synthetic_*`` values are generated Bernoulli failure fields,
 not outcomes of any policy.
+
+``PBS_REQUIRE_ALL=1`` (set by ``make test``) turns every skip into a failure: a test that skips
+because the browser, the bundled checkpoint or an optional dependency the set-up installs is
+missing then fails, naming the skip's reason, so that CI never passes on a half-built
+environment. ``pytest.importorskip``, ``pytest.skip`` and ``skipif`` markers are all caught,
+at collection and at run time; expected failures (``xfail``) are left alone.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+import os
+from collections.abc import Callable, Generator
+from importlib import resources
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -74,3 +85,179 @@ def hot_spot_rates(n: int, base: float, cells: list[tuple[int, int]], lift: floa
 def planted_rates() -> Callable[..., np.ndarray]:
     """Factory of rate grids with a planted blind spot (see :func:`hot_spot_rates`)."""
     return hot_spot_rates
+
+
+#: Environment switch: when set (not empty, not ``0``), a skipped test is a failed one.
+REQUIRE_ALL_ENV = "PBS_REQUIRE_ALL"
+
+
+def require_all() -> bool:
+    """Whether ``$PBS_REQUIRE_ALL`` asks for every test to run (``make test`` sets it)."""
+    return os.environ.get(REQUIRE_ALL_ENV, "") not in ("", "0")
+
+
+def _skip_reason(report: pytest.CollectReport | pytest.TestReport) -> str:
+    longrepr = report.longrepr
+    if isinstance(longrepr, tuple) and len(longrepr) == 3:
+        return str(longrepr[2]).removeprefix("Skipped: ")
+    return str(longrepr)
+
+
+def _fail_skip(report: pytest.CollectReport | pytest.TestReport) -> None:
+    """Turn a skip (not an xfail) into a failure that names the skip's reason."""
+    if not report.skipped or hasattr(report, "wasxfail") or not require_all():
+        return
+    reason = _skip_reason(report)
+    report.outcome = "failed"
+    report.longrepr = (
+        f"skipped under {REQUIRE_ALL_ENV}=1, which requires every test to run: {reason}\n"
+        f"Install what is missing (make setup / make setup-libero), or unset {REQUIRE_ALL_ENV} "
+        "to let it skip."
+    )
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, Any, None]:
+    """Under ``$PBS_REQUIRE_ALL``, a test that skips (setup or call) fails instead."""
+    outcome = yield
+    _fail_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(
+    collector: pytest.Collector,
+) -> Generator[None, Any, None]:
+    """Under ``$PBS_REQUIRE_ALL``, a module that skips at import (``importorskip``) fails."""
+    outcome = yield
+    _fail_skip(outcome.get_result())
+
+
+# --- JSON Schemas of the files pytest-pbs writes -------------------------------------------
+
+
+def _schema(name: str) -> dict[str, Any]:
+    folder = resources.files("pytest_pbs") / "schemas"
+    loaded: dict[str, Any] = json.loads((folder / f"{name}.schema.json").read_text("utf-8"))
+    return loaded
+
+
+def _validator(name: str) -> Any:
+    import jsonschema
+    import referencing
+
+    report = referencing.Resource.from_contents(_schema("report"))
+    registry = referencing.Registry().with_resource(report.id() or "", report)
+    schema = _schema(name)
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema, registry=registry)
+
+
+def schema_kind(path: Path) -> str:
+    """The schema of a file pytest-pbs writes, chosen by its name."""
+    name = path.name
+    if name.endswith(".rollouts.jsonl") or name.endswith(".jsonl"):
+        return "rollout-log"
+    if name.endswith(".manifest.json"):
+        return "manifest"
+    if path.parent.parent.name == ".pbs" or (path.parent.name == ".pbs"):
+        return "stored-run"
+    return "report"
+
+
+def assert_valid(path: str | Path, kind: str | None = None) -> None:
+    """Assert that a written file validates against its JSON Schema in ``pytest_pbs/schemas``.
+
+    ``kind`` (``report``, ``manifest``, ``rollout-log``, ``stored-run``) defaults to the one its
+    name says: ``*.report.json`` or any other ``.json`` a report, ``*.manifest.json`` a manifest,
+    ``*.jsonl`` a rollout log (every line: a header line first, then record lines), a file
+    under ``.pbs/<machine>/`` a stored run.
+    """
+    file = Path(path)
+    chosen = kind or schema_kind(file)
+    validator = _validator(chosen)
+    if chosen == "rollout-log":
+        lines = [line for line in file.read_text("utf-8").splitlines() if line.strip()]
+        assert lines, f"{file}: empty rollout log"
+        for number, line in enumerate(lines, start=1):
+            obj = json.loads(line)
+            errors = [e.message for e in validator.iter_errors(obj)]
+            assert not errors, f"{file}:{number}: {errors}"
+            if number > 1:
+                assert "header" not in obj or "x" in obj, f"{file}:{number}: header not first"
+        return
+    document = json.loads(file.read_text("utf-8"))
+    errors = [f"{list(e.absolute_path)}: {e.message}" for e in validator.iter_errors(document)]
+    assert not errors, f"{file} breaks the {chosen} schema: {errors}"
+
+
+def assert_all_valid(directory: str | Path) -> list[Path]:
+    """:func:`assert_valid` on every report, manifest and rollout log under ``directory``."""
+    root = Path(directory)
+    files = sorted(
+        [*root.rglob("*.report.json"), *root.rglob("*.manifest.json"), *root.rglob("*.jsonl")]
+    )
+    for file in files:
+        assert_valid(file)
+    return files
+
+
+SchemaCheck = Callable[..., None]
+
+_EXEMPT = pytest.StashKey[set[Path]]()
+
+
+def written_files(root: Path) -> list[Path]:
+    """Every report, manifest, rollout log and stored run under ``root``, by file name."""
+    found = [*root.rglob("*.report.json"), *root.rglob("*.manifest.json")]
+    found += root.rglob("*.rollouts.jsonl")
+    found += [
+        p for p in root.rglob("*.json") if p.parent.parent.name == ".pbs" and p.name[:4].isdigit()
+    ]
+    return sorted(set(found))
+
+
+@pytest.fixture(scope="session")
+def assert_schema_valid() -> SchemaCheck:
+    """:func:`assert_valid`: check a written report, manifest, rollout log or stored run."""
+    return assert_valid
+
+
+@pytest.fixture(scope="session")
+def assert_dir_valid() -> Callable[[str | Path], list[Path]]:
+    """:func:`assert_all_valid`: check every pytest-pbs file under a directory."""
+    return assert_all_valid
+
+
+@pytest.fixture
+def schema_exempt(request: pytest.FixtureRequest) -> Callable[[Path], Path]:
+    """Mark a deliberately malformed file so :func:`_written_files_match_the_schemas` skips it."""
+    exempt = request.node.stash.setdefault(_EXEMPT, set())
+
+    def mark(path: Path) -> Path:
+        exempt.add(Path(path).resolve())
+        return path
+
+    return mark
+
+
+@pytest.fixture(autouse=True)
+def _written_files_match_the_schemas(request: pytest.FixtureRequest) -> Any:
+    """After every test: each report, manifest, rollout log and stored run it wrote (under its
+    ``tmp_path`` or its ``pytester`` folder) validates against ``pytest_pbs/schemas``.
+
+    A test that writes a malformed file on purpose names it with the ``schema_exempt`` fixture.
+    """
+    # requested before the test runs, so they are torn down after this check
+    roots = [
+        request.getfixturevalue(name).path if name == "pytester" else request.getfixturevalue(name)
+        for name in ("tmp_path", "pytester")
+        if name in request.fixturenames
+    ]
+    yield
+    exempt = request.node.stash.get(_EXEMPT, set())
+    for root in roots:
+        for file in written_files(Path(root)):
+            if file.resolve() not in exempt:
+                assert_valid(file)

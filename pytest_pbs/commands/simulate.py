@@ -1,4 +1,4 @@
-"""``pytest-pbs simulate``: a search strategy evaluated against a known truth map (METHOD s. 6)."""
+"""``pytest-pbs simulate``: a search strategy evaluated on a known truth map (docs/method.md §6)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.core.search import STRATEGIES, get_strategy
 from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid
 from pytest_pbs.core.stats.intervals import wilson_interval
@@ -41,7 +42,7 @@ smallest y. Each repeat runs the strategy with the budget, draws every rollout's
 Bernoulli(truth) at its position (truth cell by the floor/clip convention), selects cells and
 scores them against the reference region {{p >= mean(p) + delta}} on the H x W grid. The JSON
 holds mean, std and standard error (over repeats) of precision, recall, f1 and iou, per-repeat
-values, and the report fields of METHOD section 6 (grid, workspace, cells, regions, scan_p,
+values, and the report fields of docs/method.md §6 (grid, workspace, cells, regions, scan_p,
 ...) for repeat 0 of the first strategy. The window scan of significant and mixture uses
 --max-window, --permutations and --alpha.
 
@@ -113,6 +114,7 @@ def _parse_select(value: str | None) -> SelectionRule | str | None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the simulation; 0 on success."""
+    refuse_output_onto_input([("--truth", args.truth)], [("--json", args.json)])
     grid_n = parse_option("grid", args.grid, "--grid")
     workspace = Workspace.from_sequence(args.workspace, where="--workspace")
     budget = _positive_int(args.budget, "budget", "--budget")
@@ -134,8 +136,6 @@ def run(args: argparse.Namespace) -> int:
     strategies = [get_strategy(name, "--strategy") for name in names]
     select = _parse_select(args.select)
     truth = load_truth(args.truth)
-    if args.json and Path(args.json).resolve() == Path(args.truth).resolve():
-        raise PbsInputError(f"--json {args.json} is the truth map itself: choose another file")
     grid = Grid(workspace, int(grid_n))
     results = [
         simulate(
@@ -241,7 +241,7 @@ def _run_report(
     selection: str,
     scan: ScanResult | None,
 ) -> dict[str, Any]:
-    """The METHOD section 6 report fields of one simulated search (``scan``: its window scan
+    """The docs/method.md §6 report fields of one simulated search (``scan``: its window scan
     with the command's W / R / alpha, when permutations run)."""
     llr = cell_llr(failures, counts)
     total_n, total_c = int(counts.sum()), int(failures.sum())

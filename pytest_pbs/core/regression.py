@@ -1,6 +1,6 @@
 """Comparing PBS runs: new blind spots against a baseline, rises inside known ones, per cell.
 
-Works on report dicts (METHOD section 6 schema) so that a baseline from any earlier run, any
+Works on report dicts (docs/method.md §6 schema) so that a baseline from any earlier run, any
 seed, any machine, can be compared with the current one, as long as grid and workspace match.
 
 Two runs with the same run seed place the distractor at the same positions with the same

@@ -8,7 +8,7 @@ posterior probability of the blind-spot class exceeds 1/2, so the number of sele
 adapts to the data, unlike ``top:M``.
 
 A mixture always finds *some* second class, so the selection is gated: nothing is selected
-unless the window scan of METHOD section 3 (windows up to ``max_window x max_window`` cells,
+unless the window scan of docs/method.md §3 (windows up to ``max_window x max_window`` cells,
 label permutations with positions fixed) finds an elevated window at level ``alpha``, and
 only cells inside the scan's accepted windows are kept. The fit itself must be usable: EM
 must converge (log-likelihood change below ``1e-9`` within ``_EM_MAX_ITERATIONS`` steps) and

@@ -1,4 +1,4 @@
-"""Cell selection rules: ``top:M``, ``kneedle`` and ``significant`` (METHOD section 3)."""
+"""Cell selection rules: ``top:M``, ``kneedle`` and ``significant`` (docs/method.md §3)."""
 
 from __future__ import annotations
 
