@@ -574,13 +574,13 @@ def _check_combination(
     values: Mapping[str, Any], sources: Mapping[str, str], test_name: str, random_seed: bool
 ) -> None:
     """Settings that are valid alone but not together (each message names both sources)."""
-    permutations, alpha = values["permutations"], values["alpha"]
-    if permutations > 0 and 1.0 / (permutations + 1) > alpha:
+    from pytest_pbs.core.stats.selection import check_permutations
+
+    problem = check_permutations(values["permutations"], values["alpha"])
+    if problem is not None:
         raise PbsInputError(
-            f"{permutations} permutations (from {sources['permutations']}) cannot reach alpha "
-            f"{alpha} (from {sources['alpha']}) in {test_name}: the smallest scan p-value is "
-            f"1/(R+1) = {1.0 / (permutations + 1):.3g}; use at least "
-            f"{math.ceil(1.0 / alpha - 1)} permutations, or 0 to skip the scan"
+            f"{problem} (R from {sources['permutations']}, alpha from {sources['alpha']}, "
+            f"in {test_name})"
         )
     grid, k = values["grid"], values["k"]
     if grid > MAX_GRID:

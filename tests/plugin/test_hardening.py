@@ -57,7 +57,7 @@ def test_too_few_permutations_for_alpha_is_a_usage_error(
     pytester.makepyfile(SYNTHETIC.format(extra=", grid=2, k=2"))
     result = pytester.runpytest(f"--pbs-permutations={permutations}", "-p", "no:xdist")
     assert result.ret != 0
-    result.stdout.fnmatch_lines([f"*{permutations} permutations*cannot reach alpha 0.05*"])
+    result.stdout.fnmatch_lines([f"*permutations R = {permutations} with alpha = 0.05*"])
     assert "passed" not in result.stdout.str().splitlines()[-1]
 
 
