@@ -15,9 +15,9 @@ import statistics
 import time
 
 import numpy as np
+from pytest_pbs.core.simulation import simulate
 
 from pytest_pbs.core.search import get_strategy
-from pytest_pbs.core.simulation import simulate
 from pytest_pbs.core.workspace import Grid, Workspace
 
 GRID = Grid(Workspace(-0.3, 0.3, -0.2, 0.2), 7)

@@ -10,7 +10,7 @@ from typing import Any
 
 from pytest_pbs.core.analysis import Analysis
 from pytest_pbs.core.files import read_json_document, write_json_document
-from pytest_pbs.core.verdict import Verdict
+from pytest_pbs.core.verdict import Verdict, verdict_label
 from pytest_pbs.errors import PbsInputError
 
 REPORT_VERSION = 1
@@ -53,6 +53,7 @@ def report_dict(
         "n_errors": analysis.n_errors,
         "fr": _round(analysis.fr),
         "morans_i": _round(analysis.morans_i),
+        "morans_p": _round(analysis.morans_p),
         "region_llr": float(analysis.region_llr),
         "scan_p": None if scan is None else float(scan.p_value),
         "max_window": scan.max_window if scan is not None else None,
@@ -94,6 +95,7 @@ def report_dict(
                 "selected": c.selected,
                 "region": c.region,
                 "feasible": c.feasible,
+                **({"outcomes": [[seed, int(f)] for seed, f in c.outcomes]} if c.outcomes else {}),
             }
             for c in analysis.cells
         ],
@@ -111,11 +113,37 @@ def report_dict(
             for r in analysis.regions
         ],
     }
+    power = analysis.power
+    report["power"] = (
+        None
+        if power is None
+        else {
+            "fr": power.fr,
+            "rollouts_per_cell": power.rollouts_per_cell,
+            "power": power.power,
+            "critical_llr": _round(power.critical_llr),
+            "detectable_rise_1cell": power.rise_1cell,
+            "detectable_rise_2x2": power.rise_2x2,
+            "status": power.status,
+            "reason": power.reason,
+        }
+    )
     if verdict is not None:
-        report["verdict"] = {"passed": verdict.passed, "reasons": list(verdict.reasons)}
+        report["verdict"] = verdict_json(analysis, verdict)
     if meta:
         report.update(meta)
     return report
+
+
+def verdict_json(analysis: Analysis, verdict: Verdict) -> dict[str, Any]:
+    """The report's ``verdict``: ``passed``, ``reasons`` and ``label`` (``PASS``, ``FAIL``,
+    ``PASS (underpowered: ...)`` or ``INCONCLUSIVE (...)``, see
+    :func:`pytest_pbs.core.verdict.verdict_label`)."""
+    return {
+        "passed": verdict.passed,
+        "reasons": list(verdict.reasons),
+        "label": verdict_label(analysis, verdict),
+    }
 
 
 def write_report(path: str | Path, report: Mapping[str, Any]) -> None:

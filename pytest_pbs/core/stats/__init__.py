@@ -1,4 +1,4 @@
-"""Statistics of METHOD section 3, on cells.
+"""Statistics of docs/method.md §3, on cells.
 
 LLR, selection, regions, Moran's I, Wilson intervals, localisation metrics.
 """
