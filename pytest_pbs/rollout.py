@@ -1,24 +1,43 @@
-"""Run one rollout: a policy in a scene from a distractor position and seed, errors isolated.
+"""Run rollouts: a policy in scenes from distractor positions and seeds, errors isolated.
+
+:func:`run_rollouts` steps B scenes in lockstep (one *slot* each) and asks the policy once
+per control step for every running slot (:class:`~pytest_pbs.policies.base.BatchedPolicy`);
+a rollout that ends frees its slot for the next job. :func:`run_rollout` is the one-rollout
+case (one scene, one slot).
+
+Each rollout's outcome depends only on its own position and seed: the scene is reset with
+that seed, the policy's slot is reset, and a batched policy answers each slot from that
+slot's observations alone. Which slot a job runs in, and which jobs share a call, changes
+nothing but floating-point rounding in a batched forward pass.
 
 An exception in the policy or the simulator, a non-finite action or state, or a rejected
 placement is an *error* outcome: recorded with its message, excluded from the statistics,
-shown in the report, and never raised to the caller.
+shown in the report, and never raised to the caller. Errors are isolated per slot.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.policies.base import Policy
+from pytest_pbs.policies.base import (
+    BatchedPolicy,
+    EpisodeOutcome,
+    Observation,
+    Policy,
+    SlotErrors,
+    as_batched,
+)
 from pytest_pbs.sim.base import STATE_KEY, Scene
 
-__all__ = ["RolloutResult", "run_rollout"]
+__all__ = ["RolloutJob", "RolloutResult", "rollout_jobs", "run_rollout", "run_rollouts"]
 
 
 @dataclass(frozen=True)
@@ -37,11 +56,13 @@ class RolloutResult:
     error : str or None
         ``"<ExceptionType>: <message>"`` if the rollout ended in an error, else ``None``.
     wall_time : float
-        Seconds for the whole rollout (reset included).
+        Seconds from the rollout's reset to its end (in lockstep, other slots' steps
+        interleave with its own).
     sim_time : float
         Seconds spent in ``scene.reset`` and ``scene.step`` (physics and rendering).
     policy_time : float
-        Seconds spent in ``policy.reset`` and ``policy.select_action``.
+        Seconds spent in ``policy.reset`` and ``policy.select_action``; a batched call's
+        time is shared equally among the slots it answered.
     render_time : float or None
         Seconds of ``sim_time`` spent rendering cameras, if the scene reports it.
     x, y : float or None
@@ -100,9 +121,243 @@ def _resolve(
     return xy, int(resolved)
 
 
+@dataclass(frozen=True)
+class RolloutJob:
+    """One rollout to run: where the distractor goes and the scene seed.
+
+    Attributes
+    ----------
+    xy : tuple of float or None
+        Distractor position (metres, world frame); ``None`` removes the distractor.
+    seed : int
+        Seed the scene is reset with.
+    """
+
+    xy: tuple[float, float] | None
+    seed: int
+
+    @classmethod
+    def of(
+        cls, position: Position | tuple[float, float] | None, seed: int | None = None
+    ) -> RolloutJob:
+        """The job for ``position`` (a Position's own seed unless ``seed`` is given; else 0).
+
+        Raises
+        ------
+        PbsInputError
+            If ``position`` is not a Position, an ``(x, y)`` pair or None, or the seed is
+            not an integer.
+        """
+        xy, resolved = _resolve(position, seed)
+        return cls(xy, resolved)
+
+
+def rollout_jobs(positions: Iterable[Position], distractor: bool = True) -> list[RolloutJob]:
+    """One job per position, with the position's seed; ``distractor=False`` removes it.
+
+    The control arm of ``--pbs-control`` runs the same seeds with the distractor removed.
+    """
+    return [RolloutJob(RolloutJob.of(p).xy if distractor else None, p.seed) for p in positions]
+
+
+@dataclass
+class _Episode:
+    """A rollout running in one slot (mutable bookkeeping of the runner)."""
+
+    index: int
+    job: RolloutJob
+    start: float
+    render_before: float | None
+    observation: Observation = field(default_factory=dict)
+    steps: int = 0
+    sim_time: float = 0.0
+    policy_time: float = 0.0
+
+
+def _render_total(scene: Scene) -> float | None:
+    value = getattr(scene, "render_time_total", None)
+    return value if isinstance(value, float) else None
+
+
+def _check_horizon(limit: object) -> int:
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise PbsInputError(f"rollout horizon must be an integer >= 1, got {limit!r}")
+    return limit
+
+
+def run_rollouts(
+    scenes: Sequence[Scene],
+    policy: Policy | BatchedPolicy,
+    jobs: Sequence[RolloutJob],
+    horizon: int | None = None,
+) -> list[RolloutResult]:
+    """Run every job, ``len(scenes)`` at a time in lockstep; results in the order of ``jobs``.
+
+    Parameters
+    ----------
+    scenes
+        One scene per slot (B = ``len(scenes)``; fewer are used when there are fewer jobs or
+        the policy caps ``max_slots``). Each is reset here before each of its rollouts.
+    policy
+        A :class:`~pytest_pbs.policies.base.BatchedPolicy`, or a plain
+        :class:`~pytest_pbs.policies.base.Policy` (run one slot at a time through
+        :class:`~pytest_pbs.policies.base.SerialSlots`; wrap it with
+        :func:`~pytest_pbs.policies.base.as_batched` and a factory for B instances).
+    jobs
+        The rollouts (:func:`rollout_jobs` makes them from a cell's positions). A slot whose
+        rollout ended takes the next job at once.
+    horizon
+        Maximum control steps per rollout; default each scene's ``horizon``.
+
+    Returns
+    -------
+    list of RolloutResult
+        One per job. Never raises for policy or simulator problems: those become ``error``
+        outcomes of the slots they hit (a policy that cannot tell which slot failed fails
+        every slot of that call). ``end_slot(slot, outcome)`` is called on the policy, when
+        it has one, as each rollout ends.
+
+    Raises
+    ------
+    PbsInputError
+        For malformed arguments (no scene, a bad horizon, a job that is not a RolloutJob).
+    """
+    if not scenes:
+        raise PbsInputError("run_rollouts needs at least one scene")
+    limits = [_check_horizon(scene.horizon if horizon is None else horizon) for scene in scenes]
+    for job in jobs:
+        if not isinstance(job, RolloutJob):
+            raise PbsInputError(f"run_rollouts takes RolloutJob items, got {job!r}")
+    batched = as_batched(policy)
+    cap = getattr(batched, "max_slots", None)
+    n_slots = min(len(scenes), len(jobs), cap if isinstance(cap, int) and cap >= 1 else len(jobs))
+    results: list[RolloutResult | None] = [None] * len(jobs)
+    if n_slots == 0:
+        return []
+    bind = getattr(batched, "bind_scene", None)
+    if callable(bind):
+        for slot in range(n_slots):
+            bind(slot, scenes[slot])
+    end_slot = getattr(batched, "end_slot", None)
+    pending = deque(range(len(jobs)))
+    active: dict[int, _Episode] = {}
+
+    def finish(slot: int, episode: _Episode, success: bool, error: str | None) -> None:
+        active.pop(slot, None)
+        if callable(end_slot):
+            try:
+                end_slot(slot, EpisodeOutcome(success and error is None, episode.steps, error))
+            except Exception as exc:  # a failing hook fails its rollout, not the others
+                error = error or f"{_describe(exc)} (raised by the policy's end_slot)"
+        render_after = _render_total(scenes[slot])
+        render_time = None
+        if episode.render_before is not None and render_after is not None:
+            render_time = render_after - episode.render_before
+        xy = episode.job.xy
+        results[episode.index] = RolloutResult(
+            failed=error is None and not success,
+            success=success and error is None,
+            steps=episode.steps,
+            error=error,
+            wall_time=time.perf_counter() - episode.start,
+            sim_time=episode.sim_time,
+            policy_time=episode.policy_time,
+            render_time=render_time,
+            x=None if xy is None else xy[0],
+            y=None if xy is None else xy[1],
+            seed=episode.job.seed,
+        )
+
+    def start(slot: int) -> bool:
+        """Start the next pending job in ``slot``; False when none is left."""
+        scene = scenes[slot]
+        while pending:
+            index = pending.popleft()
+            job = jobs[index]
+            episode = _Episode(index, job, time.perf_counter(), _render_total(scene))
+            try:
+                t0 = time.perf_counter()
+                episode.observation = scene.reset(job.xy, job.seed)
+                t1 = time.perf_counter()
+                episode.sim_time += t1 - t0
+                batched.reset_slot(slot)
+                episode.policy_time += time.perf_counter() - t1
+            except Exception as exc:
+                finish(slot, episode, False, _describe(exc))
+                continue
+            active[slot] = episode
+            return True
+        return False
+
+    # Episodes start only on ticks that are multiples of the policy's chunk length, so that
+    # the slots of a chunking policy run out of actions on the same ticks and share one
+    # forward pass; a freed slot waits at most period - 1 ticks (and costs nothing then).
+    period = getattr(batched, "sync_period", 1)
+    period = period if isinstance(period, int) and period >= 1 else 1
+    free = list(range(n_slots))
+    tick = 0
+    while True:
+        if not active:
+            tick = 0
+        if free and pending and tick % period == 0:
+            for slot in sorted(free):
+                if start(slot):
+                    free.remove(slot)
+        if not active:
+            break
+        slots = sorted(active)
+        t0 = time.perf_counter()
+        errors: dict[int, str] = {}
+        try:
+            actions: Mapping[int, Any] = batched.select_actions(
+                {slot: active[slot].observation for slot in slots}
+            )
+        except SlotErrors as exc:
+            actions = exc.actions
+            errors = {slot: _describe(err) for slot, err in exc.errors.items()}
+        except Exception as exc:
+            actions = {}
+            errors = dict.fromkeys(slots, _describe(exc))
+        share = (time.perf_counter() - t0) / len(slots)
+        for slot in slots:
+            episode = active[slot]
+            episode.policy_time += share
+            if slot in errors:
+                finish(slot, episode, False, errors[slot])
+                free.append(slot)
+                continue
+            scene = scenes[slot]
+            try:
+                if slot not in actions:
+                    raise KeyError(f"the batched policy returned no action for slot {slot}")
+                action = np.asarray(actions[slot], dtype=np.float64)
+                if not np.all(np.isfinite(action)):
+                    raise FloatingPointError(
+                        f"policy returned a non-finite action {action.reshape(-1).tolist()}"
+                    )
+                t1 = time.perf_counter()
+                observation, done = scene.step(action)
+                episode.sim_time += time.perf_counter() - t1
+                episode.steps += 1
+                state = np.asarray(observation.get(STATE_KEY, ()), dtype=np.float64)
+                if not np.all(np.isfinite(state)):
+                    raise FloatingPointError(
+                        f"simulator returned a non-finite state {state.tolist()}"
+                    )
+                episode.observation = observation
+                if done or episode.steps >= limits[slot]:
+                    finish(slot, episode, bool(scene.success()), None)
+                    free.append(slot)
+            except Exception as exc:
+                finish(slot, episode, False, _describe(exc))
+                free.append(slot)
+        tick += 1
+    return [r for r in results if r is not None]
+
+
 def run_rollout(
     scene: Scene,
-    policy: Policy,
+    policy: Policy | BatchedPolicy,
     position: Position | tuple[float, float] | None,
     seed: int | None = None,
     horizon: int | None = None,
@@ -114,7 +369,8 @@ def run_rollout(
     scene
         The scene (it is reset here).
     policy
-        The policy (``reset()`` is called before the first step).
+        The policy (``reset()``, or ``reset_slot(0)`` for a batched one, before the first
+        step).
     position
         A :class:`~pytest_pbs.core.seeding.Position` (its seed is used unless ``seed`` is
         given), an ``(x, y)`` pair in metres, or ``None`` to remove the distractor.
@@ -133,61 +389,6 @@ def run_rollout(
     PbsInputError
         Only for malformed arguments (a position that is not a pair, a bad horizon).
     """
-    xy, resolved_seed = _resolve(position, seed)
-    limit = scene.horizon if horizon is None else horizon
-    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
-        raise PbsInputError(f"rollout horizon must be an integer >= 1, got {limit!r}")
-
-    render_before = getattr(scene, "render_time_total", None)
-    sim_time = 0.0
-    policy_time = 0.0
-    steps = 0
-    success = False
-    error: str | None = None
-    start = time.perf_counter()
-    try:
-        t0 = time.perf_counter()
-        observation = scene.reset(xy, resolved_seed)
-        t1 = time.perf_counter()
-        sim_time += t1 - t0
-        policy.reset()
-        policy_time += time.perf_counter() - t1
-        for _ in range(limit):
-            t0 = time.perf_counter()
-            action = np.asarray(policy.select_action(observation), dtype=np.float64)
-            t1 = time.perf_counter()
-            policy_time += t1 - t0
-            if not np.all(np.isfinite(action)):
-                raise FloatingPointError(
-                    f"policy returned a non-finite action {action.reshape(-1).tolist()}"
-                )
-            observation, done = scene.step(action)
-            sim_time += time.perf_counter() - t1
-            steps += 1
-            state = np.asarray(observation.get(STATE_KEY, ()), dtype=np.float64)
-            if not np.all(np.isfinite(state)):
-                raise FloatingPointError(f"simulator returned a non-finite state {state.tolist()}")
-            if done:
-                break
-        success = bool(scene.success())
-    except Exception as exc:
-        error = _describe(exc)
-        success = False
-    wall = time.perf_counter() - start
-    render_after = getattr(scene, "render_time_total", None)
-    render_time: float | None = None
-    if isinstance(render_before, float) and isinstance(render_after, float):
-        render_time = render_after - render_before
-    return RolloutResult(
-        failed=error is None and not success,
-        success=success,
-        steps=steps,
-        error=error,
-        wall_time=wall,
-        sim_time=sim_time,
-        policy_time=policy_time,
-        render_time=render_time,
-        x=None if xy is None else xy[0],
-        y=None if xy is None else xy[1],
-        seed=resolved_seed,
-    )
+    job = RolloutJob.of(position, seed)
+    _check_horizon(scene.horizon if horizon is None else horizon)
+    return run_rollouts([scene], policy, [job], horizon)[0]

@@ -15,6 +15,12 @@ For chunking policies (``n_action_steps > 1``, no temporal ensembling) the adapt
 action queue itself and runs the pre/post-processors once per chunk rather than every step;
 the actions are the same ones ``policy.select_action`` would return.
 
+It is also a :class:`~pytest_pbs.policies.base.BatchedPolicy`: ``select_actions`` stacks the
+observations of every slot whose action queue ran dry into one batch, runs one forward pass
+(``predict_action_chunk``) and keeps each slot's chunk in that slot's own queue. Policies
+that keep state across calls (temporal ensembling, observation history ``n_obs_steps > 1``)
+cannot share one forward pass between episodes: for them ``max_slots`` is 1.
+
 torch and lerobot are imported lazily; without them :class:`PbsMissingExtraError` names the
 pip extra (``lerobot``).
 """
@@ -25,13 +31,14 @@ import importlib.util
 import json
 import os
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
-from pytest_pbs.policies.base import Observation, Policy
+from pytest_pbs.policies.base import Observation, Policy, SlotErrors
 
 __all__ = ["LeRobotPolicy", "load_policy"]
 
@@ -103,7 +110,13 @@ class LeRobotPolicy:
     action_dim : int
         Length of the action vector.
     inference_calls : int
-        How many times the network ran (chunks predicted), since construction.
+        How many times the network ran (forward passes, single or batched), since
+        construction.
+    max_slots : int or None
+        ``None`` when episodes can share a batched forward pass, 1 otherwise.
+    sync_period : int
+        The chunk length ``n_action_steps``: the runner starts episodes on ticks that are
+        multiples of it, so that the slots' queues run dry on the same ticks.
     """
 
     def __init__(
@@ -143,6 +156,16 @@ class LeRobotPolicy:
         self._n_action_steps = int(steps) if self._chunked else 1
         self._queue: deque[np.ndarray] = deque()
         self.inference_calls = 0
+        history = getattr(config, "n_obs_steps", 1)
+        self._batchable = (
+            hasattr(policy, "predict_action_chunk")
+            and not ensembling
+            and (history is None or int(history) <= 1)
+        )
+        self.max_slots: int | None = None if self._batchable else 1
+        # Slots started on the same tick run out of actions together and share a forward pass.
+        self.sync_period = self._n_action_steps if self._batchable else 1
+        self._slot_queues: dict[int, deque[np.ndarray]] = {}
 
     def __repr__(self) -> str:
         kind = getattr(self.policy.config, "type", type(self.policy).__name__)
@@ -249,6 +272,74 @@ class LeRobotPolicy:
         array = np.asarray(actions.to("cpu", torch.float64).numpy()).reshape(-1, actions.shape[-1])
         self._queue.extend(array[1:])
         return array[0]
+
+    # ------------------------------------------------------------------ batched interface
+    def reset_slot(self, slot: int) -> None:
+        """Start a new episode in ``slot``: empty that slot's action queue."""
+        if not self._batchable:
+            self.reset()
+        self._slot_queues[slot] = deque()
+
+    def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
+        """One action per slot; one batched forward pass for the slots whose queue is empty.
+
+        Raises
+        ------
+        SlotErrors
+            Naming the slots whose observation does not fit the policy (the others get
+            their actions), or every slot that needed the forward pass if it failed.
+        """
+        if not self._batchable:
+            actions: dict[int, np.ndarray] = {}
+            errors: dict[int, BaseException] = {}
+            for slot, observation in observations.items():
+                try:
+                    actions[slot] = self.select_action(observation)
+                except Exception as exc:
+                    errors[slot] = exc
+            if errors:
+                raise SlotErrors(errors, actions)
+            return actions
+        errors = {}
+        needed: dict[int, dict[str, Any]] = {}
+        for slot, observation in observations.items():
+            if self._slot_queues.get(slot):
+                continue
+            try:
+                self.check_observation(observation, where=f"the scene of slot {slot}")
+                needed[slot] = self._batch(observation)
+            except Exception as exc:
+                errors[slot] = exc
+        if needed:
+            try:
+                chunks = self._forward(list(needed.values()))
+            except Exception as exc:
+                errors.update(dict.fromkeys(needed, exc))
+            else:
+                for slot, chunk in zip(needed, chunks, strict=True):
+                    self._slot_queues[slot] = deque(chunk)
+        actions = {
+            slot: self._slot_queues[slot].popleft() for slot in observations if slot not in errors
+        }
+        if errors:
+            raise SlotErrors(errors, actions)
+        return actions
+
+    def _forward(self, frames: list[dict[str, Any]]) -> np.ndarray:
+        """Stack single-observation frames into a batch; the post-processed chunks,
+        ``(len(frames), n_action_steps, action_dim)`` as ``float64``."""
+        torch = self._torch
+        batch: dict[str, Any] = {}
+        for key in frames[0]:
+            values = [frame[key] for frame in frames]
+            batch[key] = values if key == "task" else torch.stack(values)
+        batch = self.preprocessor(batch)
+        with torch.inference_mode():
+            chunk = self.policy.predict_action_chunk(batch)[:, : self._n_action_steps]
+            self.inference_calls += 1
+            actions = self.postprocessor(chunk)
+        array = np.asarray(actions.to("cpu", torch.float64).numpy())
+        return array.reshape(len(frames), -1, array.shape[-1])
 
 
 def _is_visual(feature: Any) -> bool:

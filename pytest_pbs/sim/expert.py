@@ -8,17 +8,18 @@ failure is recorded like any other.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pytest_pbs.policies.base import Observation
+from pytest_pbs.policies.base import Observation, Policy, select_each
 from pytest_pbs.sim.base import STATE_KEY
 
 if TYPE_CHECKING:
     from pytest_pbs.sim.tabletop import TabletopScene
 
-__all__ = ["TabletopExpert"]
+__all__ = ["SceneExperts", "TabletopExpert"]
 
 #: Height of the grasp point while travelling (metres).
 HOVER_Z = 0.11
@@ -110,3 +111,33 @@ class TabletopExpert:
         self._phase_steps += 1
         grip = _PHASES[self._phase][1]
         return np.array([*self._cmd, grip], dtype=np.float64)
+
+
+class SceneExperts:
+    """The scripted expert of each slot's scene, behind the batched policy interface.
+
+    The runner binds every slot to its scene (``bind_scene``) before the first episode; each
+    slot then gets ``scene.expert()`` of its own scene, reset when an episode starts there.
+    The class itself is a picklable zero-argument factory, e.g. for ``pbs_cell.run(policy=
+    SceneExperts)``.
+    """
+
+    def __init__(self) -> None:
+        self.experts: dict[int, Policy] = {}
+
+    def __repr__(self) -> str:
+        return f"SceneExperts({len(self.experts)} slots)"
+
+    def bind_scene(self, slot: int, scene: Any) -> None:
+        """Give ``slot`` the expert of ``scene`` (kept while the slot's scene stays the same)."""
+        current = self.experts.get(slot)
+        if current is None or getattr(current, "scene", None) is not scene:
+            self.experts[slot] = scene.expert()
+
+    def reset_slot(self, slot: int) -> None:
+        """Start the slot's expert from its first phase."""
+        self.experts[slot].reset()
+
+    def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
+        """Each slot's expert answers its own observation."""
+        return select_each(self.experts, observations)
