@@ -24,6 +24,13 @@ import numpy as np
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.mitigation.data import ChunkSampler, FrameArrays, read_frames
 
+# Loading lives with the policy adapter (policies never import mitigation); re-exported here.
+from pytest_pbs.policies.lerobot_policy import adapter_base_path as adapter_base_path
+from pytest_pbs.policies.lerobot_policy import (
+    load_adapter_for_inference as load_adapter_for_inference,
+)
+from pytest_pbs.policies.lerobot_policy import load_checkpoint
+
 #: LoRA targets of ACT: the transformer's feed-forward and attention output projections.
 DEFAULT_TARGET_MODULES = ("linear1", "linear2", "out_proj")
 
@@ -112,8 +119,6 @@ def load_base_for_training(
 ) -> tuple[Any, Any, Any]:
     """A LeRobot checkpoint's policy (float32, train mode) and its pre/post-processors."""
     _require()
-    from pytest_pbs.policies.lerobot_policy import load_checkpoint
-
     directory = Path(path)
     if not (directory / "config.json").is_file():
         raise PbsInputError(f"--policy {directory}: not a LeRobot checkpoint (no config.json)")
@@ -254,55 +259,6 @@ def finetune(
     )
     (out_dir / "finetune_summary.json").write_text(json.dumps(asdict(summary), indent=1) + "\n")
     return summary
-
-
-def is_adapter_dir(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` holds a peft adapter (``adapter_config.json``)."""
-    return (Path(path) / "adapter_config.json").is_file()
-
-
-def adapter_base_path(path: str | os.PathLike[str]) -> Path:
-    """The base checkpoint an adapter folder was trained on (relative paths resolved against
-    the adapter folder, then the working directory)."""
-    directory = Path(path)
-    try:
-        config = json.loads((directory / "adapter_config.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise PbsInputError(f"{directory}: unreadable adapter_config.json ({exc})") from None
-    base = config.get("base_model_name_or_path")
-    if not base:
-        raise PbsInputError(f"{directory}/adapter_config.json names no base_model_name_or_path")
-    candidate = Path(base)
-    if not candidate.is_absolute() and (directory / candidate).is_dir():
-        candidate = directory / candidate
-    if not candidate.is_dir():
-        raise PbsInputError(
-            f"{directory}: the adapter's base checkpoint {base!r} is not a folder here; copy it "
-            "or edit base_model_name_or_path"
-        )
-    return candidate
-
-
-def load_adapter_for_inference(
-    path: str | os.PathLike[str], device: str = "cpu"
-) -> tuple[Any, Any, Any]:
-    """Base policy + LoRA adapter (merged, eval mode) and the processors.
-
-    Follows lerobot's own loading of a PEFT policy (``PeftConfig`` -> base checkpoint ->
-    ``PeftModel.from_pretrained``), then merges the adapter into the weights so rollouts run at
-    the base policy's speed. The processors are the base checkpoint's (the adapter folder holds
-    copies of them).
-    """
-    _require()
-    from peft import PeftModel
-
-    from pytest_pbs.policies.lerobot_policy import load_checkpoint
-
-    directory = Path(path)
-    policy, preprocessor, postprocessor = load_checkpoint(adapter_base_path(directory), device)
-    merged = PeftModel.from_pretrained(policy, str(directory)).merge_and_unload()
-    merged.eval()
-    return merged, preprocessor, postprocessor
 
 
 def save_merged(adapter: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import types
 from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
@@ -40,7 +41,13 @@ import numpy as np
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.policies.base import Observation, Policy, SlotErrors
 
-__all__ = ["LeRobotPolicy", "load_policy"]
+__all__ = [
+    "LeRobotPolicy",
+    "adapter_base_path",
+    "load_adapter_for_inference",
+    "load_checkpoint",
+    "load_policy",
+]
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
@@ -347,10 +354,122 @@ def _is_visual(feature: Any) -> bool:
     return getattr(kind, "name", str(kind)).upper() == "VISUAL"
 
 
+class _DeferredPackage(types.ModuleType):
+    """A package whose ``__init__`` runs only when a name it defines is first asked for.
+
+    ``lerobot.policies``'s ``__init__`` imports the configuration of every policy type (and
+    through GR00T's, its model code); importing one type's submodules needs only the
+    package's ``__path__``. Any other attribute access runs the real ``__init__`` once, so
+    ``from lerobot.policies import ACTConfig`` elsewhere still works.
+    """
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or self.__dict__.get("_pbs_loaded", False):
+            raise AttributeError(name)
+        self._pbs_loaded = True
+        spec = self.__spec__
+        if spec is None or spec.loader is None:
+            raise AttributeError(name)
+        spec.loader.exec_module(self)
+        return getattr(self, name)
+
+
+def _defer_policies_package() -> None:
+    import sys
+
+    if "lerobot.policies" in sys.modules:
+        return
+    import lerobot
+
+    spec = importlib.util.find_spec("lerobot.policies")
+    if spec is None or spec.submodule_search_locations is None:
+        return
+    package = _DeferredPackage(spec.name)
+    package.__spec__ = spec
+    package.__path__ = list(spec.submodule_search_locations)
+    package.__file__ = spec.origin
+    package.__package__ = spec.name
+    package.__loader__ = spec.loader
+    sys.modules[spec.name] = package
+    lerobot.policies = package  # type: ignore[attr-defined]
+
+
+def _own_modules(kind: str) -> Any:
+    """The policy class of type ``kind``, importing only that type's modules (or None).
+
+    lerobot's factory imports every policy type's configuration (GR00T's model code
+    included) to dispatch on the type; a checkpoint needs its own type's
+    ``configuration_<type>`` (registers the config), ``modeling_<type>`` and, where it
+    exists, ``processor_<type>`` (registers its processor steps). None where the layout
+    differs or the type needs the factory's special cases (GR00T).
+    """
+    if not kind.isidentifier() or kind == "groot":
+        return None
+    _defer_policies_package()
+    base = f"lerobot.policies.{kind}"
+    try:
+        if importlib.util.find_spec(f"{base}.modeling_{kind}") is None:
+            return None
+        importlib.import_module(f"{base}.configuration_{kind}")
+        modeling = importlib.import_module(f"{base}.modeling_{kind}")
+        if importlib.util.find_spec(f"{base}.processor_{kind}") is not None:
+            importlib.import_module(f"{base}.processor_{kind}")
+    except ImportError:
+        return None
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
+    for value in vars(modeling).values():
+        if (
+            isinstance(value, type)
+            and issubclass(value, PreTrainedPolicy)
+            and getattr(value, "name", None) == kind
+        ):
+            return value
+    return None
+
+
+def _load_processors(path: str, device: str) -> tuple[Any, Any]:
+    """The checkpoint's saved pre/post-processor pipelines (as ``make_pre_post_processors``
+    loads them for a pretrained path)."""
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor.converters import (
+        batch_to_transition,
+        policy_action_to_transition,
+        transition_to_batch,
+        transition_to_policy_action,
+    )
+
+    preprocessor = PolicyProcessorPipeline.from_pretrained(
+        pretrained_model_name_or_path=path,
+        config_filename=PREPROCESSOR_FILE,
+        overrides={"device_processor": {"device": device}},
+        to_transition=batch_to_transition,
+        to_output=transition_to_batch,
+    )
+    postprocessor = PolicyProcessorPipeline.from_pretrained(
+        pretrained_model_name_or_path=path,
+        config_filename=POSTPROCESSOR_FILE,
+        overrides={},
+        to_transition=policy_action_to_transition,
+        to_output=transition_to_policy_action,
+    )
+    return preprocessor, postprocessor
+
+
+def _checkpoint_type(path: str) -> str:
+    try:
+        kind = json.loads((Path(path) / "config.json").read_text()).get("type")
+    except (OSError, ValueError, AttributeError):
+        return ""
+    return kind if isinstance(kind, str) else ""
+
+
 def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> tuple[Any, Any, Any]:
     """A LeRobot ``save_pretrained`` folder as ``(policy, preprocessor, postprocessor)``.
 
-    The policy is float32 and in eval mode; everything is loaded offline.
+    The policy is float32 and in eval mode; everything is loaded offline. Only the
+    checkpoint's own policy type is imported where lerobot's layout allows it (lerobot's
+    factory, which imports every type, otherwise).
 
     Raises
     ------
@@ -359,11 +478,11 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
     """
     _require_lerobot()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    path = str(directory)
+    policy_class = _own_modules(_checkpoint_type(path))
     import torch
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    path = str(directory)
     try:
         config = PreTrainedConfig.from_pretrained(path)
     except Exception as exc:
@@ -374,16 +493,66 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
     config.device = device
     if hasattr(config, "pretrained_backbone_weights"):
         config.pretrained_backbone_weights = None  # weights come from the checkpoint, offline
-    policy = get_policy_class(config.type).from_pretrained(path, config=config)
+    if policy_class is None:
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        policy = get_policy_class(config.type).from_pretrained(path, config=config)
+        preprocessor, postprocessor = make_pre_post_processors(
+            config,
+            pretrained_path=path,
+            preprocessor_overrides={"device_processor": {"device": device}},
+        )
+    else:
+        policy = policy_class.from_pretrained(path, config=config)
+        preprocessor, postprocessor = _load_processors(path, device)
     policy.to(device)
     policy.to(torch.float32)
     policy.eval()
-    preprocessor, postprocessor = make_pre_post_processors(
-        config,
-        pretrained_path=path,
-        preprocessor_overrides={"device_processor": {"device": device}},
-    )
     return policy, preprocessor, postprocessor
+
+
+def adapter_base_path(path: str | os.PathLike[str]) -> Path:
+    """The base checkpoint an adapter folder was trained on (relative paths resolved against
+    the adapter folder, then the working directory)."""
+    directory = Path(path)
+    try:
+        config = json.loads((directory / "adapter_config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise PbsInputError(f"{directory}: unreadable adapter_config.json ({exc})") from None
+    base = config.get("base_model_name_or_path")
+    if not base:
+        raise PbsInputError(f"{directory}/adapter_config.json names no base_model_name_or_path")
+    candidate = Path(base)
+    if not candidate.is_absolute() and (directory / candidate).is_dir():
+        candidate = directory / candidate
+    if not candidate.is_dir():
+        raise PbsInputError(
+            f"{directory}: the adapter's base checkpoint {base!r} is not a folder here; copy it "
+            "or edit base_model_name_or_path"
+        )
+    return candidate
+
+
+def load_adapter_for_inference(
+    path: str | os.PathLike[str], device: str = "cpu"
+) -> tuple[Any, Any, Any]:
+    """Base policy + LoRA adapter (merged, eval mode) and the processors.
+
+    Follows lerobot's own loading of a PEFT policy (``PeftConfig`` -> base checkpoint ->
+    ``PeftModel.from_pretrained``), then merges the adapter into the weights so rollouts run at
+    the base policy's speed. The processors are the base checkpoint's (the adapter folder holds
+    copies of them).
+    """
+    _require_lerobot()
+    if importlib.util.find_spec("peft") is None:
+        raise PbsMissingExtraError("peft", extra="lerobot")
+    from peft import PeftModel
+
+    directory = Path(path)
+    policy, preprocessor, postprocessor = load_checkpoint(adapter_base_path(directory), device)
+    merged = PeftModel.from_pretrained(policy, str(directory)).merge_and_unload()
+    merged.eval()
+    return merged, preprocessor, postprocessor
 
 
 def load_policy(
@@ -433,8 +602,6 @@ def load_policy(
         torch.set_num_threads(int(num_threads))
     if (directory / "adapter_config.json").is_file():
         # A LoRA adapter from `pytest-pbs finetune`: base checkpoint + adapter, merged.
-        from pytest_pbs.mitigation.finetune import load_adapter_for_inference
-
         policy, preprocessor, postprocessor = load_adapter_for_inference(directory, device)
     else:
         policy, preprocessor, postprocessor = load_checkpoint(directory, device)
