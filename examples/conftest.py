@@ -1,4 +1,4 @@
-"""Fixtures of the example PBS test: the bundled scene and a LeRobot policy checkpoint.
+"""Fixtures of the example PBS test: the LeRobot policy checkpoint under test, as a factory.
 
 ``--pbs-policy=PATH`` tests another LeRobot checkpoint (a ``save_pretrained`` folder) in the
 same scene; the default is the bundled one, ``examples/checkpoints/act_tabletop``.
@@ -7,7 +7,7 @@ same scene; the default is the bundled one, ``examples/checkpoints/act_tabletop`
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -18,8 +18,6 @@ import pytest
 
 #: The checkpoint trained by ``examples/train_policy.py`` and shipped with the repository.
 BUNDLED_POLICY = Path(__file__).resolve().parent / "checkpoints" / "act_tabletop"
-#: Camera image side the bundled policy was trained with.
-IMAGE_SIZE = 64
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -32,20 +30,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 @pytest.fixture(scope="session")
-def scene() -> Iterator[Any]:
-    """The bundled tabletop scene, one per worker process."""
-    from pytest_pbs.sim import load_scene
-
-    tabletop = load_scene("tabletop", image_size=IMAGE_SIZE)
-    yield tabletop
-    tabletop.close()
-
-
-@pytest.fixture(scope="session")
-def policy(request: pytest.FixtureRequest, scene: Any) -> Any:
-    """The policy under test, loaded once per worker and checked against the scene."""
+def policy_factory(request: pytest.FixtureRequest) -> Any:
+    """A picklable factory of the policy under test: ``pbs_cell.run`` builds it once per worker
+    (and checks it against the scene's observations)."""
     from pytest_pbs.policies.lerobot_policy import load_policy
 
     path = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
     # One torch thread per process: pytest-xdist runs one worker per core.
-    return load_policy(path, scene=scene, num_threads=1)
+    return partial(load_policy, str(path), num_threads=1)

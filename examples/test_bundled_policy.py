@@ -1,13 +1,14 @@
 """The main job: where on the table does the orange look-alike cube make the policy fail?
 
 Run ``pytest --pbs-grid=7 examples/ -n 2 --pbs-report=pbs-report`` (or ``make demo``): 49
-cells x K = 20 rollouts. Written with pytest-pbs's public API only.
+cells x K = 20 rollouts; ``--pbs-batch=8`` steps 8 scenes in lockstep per worker with one
+batched policy call per step. Written with pytest-pbs's public API only.
 """
 
 from __future__ import annotations
 
 import os
-from functools import cache
+from functools import cache, partial
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -15,8 +16,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 
 from pytest_pbs import PbsCell
-from pytest_pbs.rollout import run_rollout
 from pytest_pbs.sim import load_scene
+
+#: Camera image side the bundled policy was trained with.
+IMAGE_SIZE = 64
+#: The scene every rollout runs in: a picklable factory, built once per worker (and per slot).
+SCENE = partial(load_scene, "tabletop", image_size=IMAGE_SIZE)
 
 
 @cache
@@ -37,12 +42,9 @@ WORKSPACE = _feasibility_scene().workspace
     workspace=(WORKSPACE.xmin, WORKSPACE.xmax, WORKSPACE.ymin, WORKSPACE.ymax),
     feasible=tabletop_feasible,
 )
-def test_policy_has_no_blind_spot(pbs_cell: PbsCell, scene: Any, policy: Any) -> None:
-    """Run one rollout per seeded distractor position of this cell and record the outcome."""
-    pbs_cell.label(scene=scene, policy=policy.path)
-    for position in pbs_cell.positions:
-        result = run_rollout(scene, policy, position)
-        if result.error is not None:
-            pbs_cell.record(position, failed=False, error=result.error, steps=result.steps)
-        else:
-            pbs_cell.record(position, failed=result.failed, steps=result.steps)
+def test_policy_has_no_blind_spot(pbs_cell: PbsCell, policy_factory: Any) -> None:
+    """One rollout per seeded distractor position of this cell, run and recorded by the plugin.
+
+    In the control arm of ``--pbs-control`` the plugin removes the distractor itself.
+    """
+    pbs_cell.run(scene=SCENE, policy=policy_factory)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, TypedDict
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypedDict
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
 from pytest_pbs.core.records import RolloutRecord
@@ -14,6 +15,9 @@ from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
+
+if TYPE_CHECKING:
+    from pytest_pbs.rollout import FactoryCache, RolloutResult
 
 __all__ = ["CellPayload", "PbsCell"]
 
@@ -105,6 +109,8 @@ class PbsCell:
         self._positions: list[Position] | None = positions
         self._feasible_cell = feasible_cell
         self._records: list[RolloutRecord] = []
+        #: Where :meth:`run` gets its scenes and policy (the plugin sets its worker's cache).
+        self.cache: FactoryCache | None = None
 
     def __repr__(self) -> str:
         return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
@@ -212,6 +218,76 @@ class PbsCell:
         )
         self._records.append(record)
         return record
+
+    def run(
+        self,
+        scene: Callable[[], Any],
+        policy: Callable[[], Any],
+        *,
+        horizon: int | None = None,
+        batch: int | None = None,
+    ) -> list[RolloutResult]:
+        """Run a rollout from every position of the cell and record each outcome.
+
+        Parameters
+        ----------
+        scene, policy
+            Picklable zero-argument factories, e.g. ``functools.partial(load_scene,
+            "tabletop")`` and ``functools.partial(load_policy, PATH, num_threads=1)``. Each
+            worker process builds them once and reuses them across cells and tests (equal
+            factories share; see :class:`~pytest_pbs.rollout.FactoryCache`). The policy may be
+            plain (``reset`` / ``select_action``) or batched (``reset_slot`` /
+            ``select_actions``); at B > 1 a plain one is made once more per slot.
+        horizon
+            Maximum control steps per rollout; default the scene's ``horizon``.
+        batch
+            Rollouts stepped in lockstep (B); default ``--pbs-batch`` / ``pbs_batch`` / the
+            marker's ``batch=`` (1). Outcomes do not depend on it.
+
+        Returns
+        -------
+        list of RolloutResult
+            One per position, in the order of :attr:`positions`; each is also recorded
+            (an error outcome with its message and steps). In the control arm of
+            ``--pbs-control`` the rollouts run with the distractor removed, same seeds.
+
+        Raises
+        ------
+        PbsInputError
+            If a factory is not a picklable zero-argument callable, or the policy does not
+            fit the scene's observations.
+        """
+        from pytest_pbs.rollout import FactoryCache, rollout_jobs, run_rollouts
+
+        where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
+        size = self.settings.batch if batch is None else batch
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
+        if self.cache is None:
+            self.cache = FactoryCache()
+        positions = self.positions
+        slots = max(1, min(size, len(positions)))
+        try:
+            scenes = self.cache.scenes(scene, slots)
+            running = self.cache.policy(policy, slots)
+            base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
+        except PbsInputError as exc:
+            raise PbsInputError(f"{where}: {exc}") from None
+        self.cache.check(base, scenes[0])
+        if "scene" not in self.labels:
+            self.label(scene=scenes[0])
+        if "policy" not in self.labels:
+            self.label(policy=getattr(base, "path", None) or type(base).__name__)
+        if not positions:
+            return []
+        jobs = rollout_jobs(positions, distractor=self.distractor_present)
+        results = run_rollouts(scenes, running, jobs, horizon)
+        for position, result in zip(positions, results, strict=True):
+            if result.error is not None:
+                self.record(position, failed=False, error=result.error, steps=result.steps)
+            else:
+                self.record(position, failed=result.failed, steps=result.steps)
+        return results
 
     def payload(self, *, with_top_view: bool = False, n_demos: int = DEFAULT_DEMOS) -> CellPayload:
         """What travels from the worker to the controller in the test report.

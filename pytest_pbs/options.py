@@ -212,6 +212,15 @@ OPTIONS: tuple[OptionSpec, ...] = (
         cli=False,
         metavar="LLR",
     ),
+    OptionSpec(
+        "batch",
+        "rollouts pbs_cell.run steps in lockstep per worker, one batched policy call per step "
+        "(default 1); outcomes do not depend on it",
+        _positive_int,
+        1,
+        cli=False,
+        metavar="B",
+    ),
 )
 
 
@@ -382,6 +391,9 @@ class PbsSettings:
         Extra thresholds.
     strategy : str
         Search strategy (budget ``Q = grid**2 * k``).
+    batch : int
+        Rollouts :meth:`PbsCell.run <pytest_pbs.cell.PbsCell.run>` steps in lockstep (an
+        execution setting: not in :meth:`to_json`, the statistics never see it).
     feasible : callable or None
         Scene feasibility test for sampling positions.
     """
@@ -397,6 +409,7 @@ class PbsSettings:
     max_fr: float | None = None
     max_llr: float | None = None
     strategy: str = "uniform"
+    batch: int = 1
     feasible: Feasibility | None = None
 
     def to_json(self) -> dict[str, Any]:

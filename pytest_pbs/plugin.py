@@ -35,6 +35,8 @@ CELL_KEY = pytest.StashKey[PbsCell]()
 PLANS_KEY = pytest.StashKey[dict[str, Any]]()
 #: Test keys whose scene top view this process has already sent to the controller.
 TOP_VIEWS_SENT_KEY = pytest.StashKey[set[str]]()
+#: This process's scenes and policies for ``pbs_cell.run``, built once from their factories.
+FACTORY_CACHE_KEY = pytest.StashKey[Any]()
 
 _CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
@@ -175,8 +177,25 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
             positions=plan.positions.get((row, col), []),
             feasible_cell=bool(plan.feasible[row, col]),
         )
+    cell.cache = _factory_cache(request.config)
     item.stash[CELL_KEY] = cell
     return cell
+
+
+def _factory_cache(config: pytest.Config) -> Any:
+    """The worker process's :class:`~pytest_pbs.rollout.FactoryCache` (made on first use)."""
+    cache = config.stash.get(FACTORY_CACHE_KEY, None)
+    if cache is None:
+        from pytest_pbs.rollout import FactoryCache
+
+        cache = config.stash[FACTORY_CACHE_KEY] = FactoryCache()
+    return cache
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    cache = config.stash.get(FACTORY_CACHE_KEY, None)
+    if cache is not None:
+        cache.close()  # the scenes' renderers and the policies the tests' factories built
 
 
 def _report_dir(config: pytest.Config) -> Path | None:

@@ -17,9 +17,11 @@ shown in the report, and never raised to the caller. Errors are isolated per slo
 
 from __future__ import annotations
 
+import contextlib
+import pickle
 import time
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -32,12 +34,21 @@ from pytest_pbs.policies.base import (
     EpisodeOutcome,
     Observation,
     Policy,
+    PolicyPerSlot,
     SlotErrors,
     as_batched,
 )
 from pytest_pbs.sim.base import STATE_KEY, Scene
 
-__all__ = ["RolloutJob", "RolloutResult", "rollout_jobs", "run_rollout", "run_rollouts"]
+__all__ = [
+    "FactoryCache",
+    "RolloutJob",
+    "RolloutResult",
+    "factory_key",
+    "rollout_jobs",
+    "run_rollout",
+    "run_rollouts",
+]
 
 
 @dataclass(frozen=True)
@@ -392,3 +403,93 @@ def run_rollout(
     job = RolloutJob.of(position, seed)
     _check_horizon(scene.horizon if horizon is None else horizon)
     return run_rollouts([scene], policy, [job], horizon)[0]
+
+
+def factory_key(factory: object, what: str = "factory") -> bytes:
+    """The cache key of a zero-argument factory: its pickle (equal partials, equal keys).
+
+    Raises
+    ------
+    PbsInputError
+        If ``factory`` is not callable or cannot be pickled (a lambda, a local function).
+    """
+    if not callable(factory):
+        raise PbsInputError(f"{what} must be a zero-argument callable, got {factory!r}")
+    try:
+        return pickle.dumps(factory, protocol=4)
+    except Exception as exc:
+        raise PbsInputError(
+            f"{what} {factory!r} cannot be pickled ({type(exc).__name__}: {exc}); give a "
+            "module-level function or class, or functools.partial of one, e.g. "
+            'functools.partial(load_scene, "tabletop")'
+        ) from None
+
+
+class FactoryCache:
+    """Scenes and policies built once per process from picklable zero-argument factories.
+
+    Equal factories (same pickle: the same function or class, or ``functools.partial`` s of
+    it with equal arguments) share their products across cells and tests. The plugin keeps
+    one per worker process and closes it when the worker ends.
+
+    Attributes
+    ----------
+    built : dict of str to int
+        How many scenes and policies the factories made (``"scene"``, ``"policy"``).
+    """
+
+    def __init__(self) -> None:
+        self._scenes: dict[bytes, list[Scene]] = {}
+        self._policies: dict[bytes, Policy | BatchedPolicy] = {}
+        self._per_slot: dict[bytes, PolicyPerSlot] = {}
+        self._checked: set[tuple[int, int]] = set()
+        self.built = {"scene": 0, "policy": 0}
+
+    def scenes(self, factory: Callable[[], Scene], n: int) -> list[Scene]:
+        """``n`` scenes from ``factory`` (made on first need, then reused)."""
+        made = self._scenes.setdefault(factory_key(factory, "scene="), [])
+        while len(made) < n:
+            made.append(factory())
+            self.built["scene"] += 1
+        return made[:n]
+
+    def policy(
+        self, factory: Callable[[], Policy | BatchedPolicy], slots: int
+    ) -> Policy | BatchedPolicy:
+        """The policy from ``factory``; for a plain policy and ``slots > 1``, a
+        :class:`~pytest_pbs.policies.base.PolicyPerSlot` making one more instance per slot."""
+        key = factory_key(factory, "policy=")
+        if key not in self._policies:
+            self._policies[key] = factory()
+            self.built["policy"] += 1
+        policy = self._policies[key]
+        if slots <= 1 or isinstance(policy, BatchedPolicy):
+            return policy
+        if key not in self._per_slot:
+            self._per_slot[key] = PolicyPerSlot(factory, first=policy)  # type: ignore[arg-type]
+        return self._per_slot[key]
+
+    def check(self, policy: object, scene: Scene) -> None:
+        """``policy.check_scene(scene)`` once per pair, where the policy has it (LeRobot
+        policies compare their input keys and shapes with the scene's observations)."""
+        pair = (id(policy), id(scene))
+        check = getattr(policy, "check_scene", None)
+        if pair in self._checked or not callable(check):
+            return
+        check(scene)
+        self._checked.add(pair)
+
+    def close(self) -> None:
+        """Close every scene and policy that has ``close()``; the cache is empty afterwards."""
+        everything: list[object] = [s for made in self._scenes.values() for s in made]
+        everything += list(self._policies.values())
+        everything += [p for per in self._per_slot.values() for p in per.policies.values()]
+        for thing in {id(t): t for t in everything}.values():
+            close = getattr(thing, "close", None)
+            if callable(close):
+                with contextlib.suppress(Exception):  # one failing must not keep others open
+                    close()
+        self._scenes.clear()
+        self._policies.clear()
+        self._per_slot.clear()
+        self._checked.clear()
