@@ -20,12 +20,13 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Iterator
+from functools import partial
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
-from libero_example import ReachDownPolicy, settings  # type: ignore[import-not-found]
+from libero_example import ReachDownPolicy  # type: ignore[import-not-found]
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -40,18 +41,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 @pytest.fixture(scope="session")
-def scene() -> Iterator[Any]:
-    """The LIBERO task, one per worker process."""
-    from pytest_pbs.sim import load_scene
-
-    libero = load_scene("libero", **settings())
-    yield libero
-    libero.close()
-
-
-@pytest.fixture(scope="session")
-def policy(request: pytest.FixtureRequest) -> Iterator[Any]:
-    """An openpi client: to ``--pbs-policy`` if given, else to a loopback stand-in server."""
+def policy_factory(request: pytest.FixtureRequest) -> Iterator[Any]:
+    """A factory of openpi clients: to ``--pbs-policy`` if given, else to a loopback stand-in
+    server started here, once per worker (``pbs_cell.run`` builds the client once per worker)."""
     from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
 
     uri = request.config.getoption("--pbs-policy")
@@ -67,8 +59,6 @@ def policy(request: pytest.FixtureRequest) -> Iterator[Any]:
         server = OpenpiPolicyServer(ReachDownPolicy(), metadata={"policy": "reach-down toy"})
         server.start()
         uri = server.uri
-    client = RemotePolicy(str(uri), mapping=LiberoObservationMapping(), replan_steps=replan)
-    yield client
-    client.close()
+    yield partial(RemotePolicy, str(uri), mapping=LiberoObservationMapping(), replan_steps=replan)
     if server is not None:
         server.stop()

@@ -7,7 +7,7 @@ GPU with an openpi server: see README.md. Written with pytest-pbs's public API o
 from __future__ import annotations
 
 import os
-from functools import cache
+from functools import cache, partial
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -21,8 +21,10 @@ pytest.importorskip(
 from libero_example import settings  # type: ignore[import-not-found]
 
 from pytest_pbs import PbsCell
-from pytest_pbs.rollout import run_rollout
 from pytest_pbs.sim import load_scene
+
+#: The LIBERO task every rollout runs in: a picklable factory, built once per worker.
+SCENE = partial(load_scene, "libero", **settings())
 
 
 @cache
@@ -43,11 +45,9 @@ WORKSPACE = _feasibility_scene().workspace
     workspace=(WORKSPACE.xmin, WORKSPACE.xmax, WORKSPACE.ymin, WORKSPACE.ymax),
     feasible=libero_feasible,
 )
-def test_libero_policy_has_no_blind_spot(pbs_cell: PbsCell, scene: Any, policy: Any) -> None:
-    """One rollout per seeded distractor position of this cell; the task's own success check."""
-    for position in pbs_cell.positions:
-        result = run_rollout(scene, policy, position)
-        if result.error is not None:
-            pbs_cell.record(position, failed=False, error=result.error, steps=result.steps)
-        else:
-            pbs_cell.record(position, failed=result.failed, steps=result.steps)
+def test_libero_policy_has_no_blind_spot(pbs_cell: PbsCell, policy_factory: Any) -> None:
+    """One rollout per seeded distractor position of this cell; the task's own success check.
+
+    The plugin runs and records them (and removes the distractor in ``--pbs-control`` items).
+    """
+    pbs_cell.run(scene=SCENE, policy=policy_factory)
