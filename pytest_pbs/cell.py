@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any, TypedDict
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
@@ -19,7 +19,7 @@ from pytest_pbs.report.manifest import demo_draws
 if TYPE_CHECKING:
     from pytest_pbs.rollout import FactoryCache, RolloutResult
 
-__all__ = ["CellPayload", "PbsCell"]
+__all__ = ["CellPayload", "PbsCell", "control_ignored_warning"]
 
 
 class CellPayload(TypedDict):
@@ -330,3 +330,53 @@ class PbsCell:
             "top_view": top_view,
             "demo_draws": draws,
         }
+
+
+def control_ignored_warning(
+    key: str,
+    treatment: Mapping[tuple[int, int], CellPayload],
+    control: Mapping[tuple[int, int], CellPayload],
+) -> str | None:
+    """A warning when the control arm repeats the treatment arm rollout by rollout.
+
+    The control arm of ``--pbs-control`` runs the same seeds with the distractor removed
+    (``pbs_cell.distractor_present`` is False; :meth:`PbsCell.run` removes it itself). A test
+    that loops over positions and ignores the flag runs the distractor in both arms, and its
+    "control" is a copy: every rollout with the same outcome, error and steps.
+
+    Parameters
+    ----------
+    key
+        The test.
+    treatment, control
+        The two arms' payloads by cell.
+
+    Returns
+    -------
+    str or None
+        The warning, or None when the arms differ somewhere (or there is no control arm).
+    """
+
+    def rollouts(payload: CellPayload) -> list[tuple[Any, ...]]:
+        return sorted(
+            (r.get("k"), r.get("seed"), r.get("failed"), r.get("error"), r.get("steps"))
+            for r in payload["records"]
+        )
+
+    compared = 0
+    for cell, payload in control.items():
+        other = treatment.get(cell)
+        if other is None:
+            continue
+        mine, theirs = rollouts(payload), rollouts(other)
+        if mine != theirs:
+            return None
+        compared += len(mine)
+    if compared == 0:
+        return None
+    return (
+        f"pytest-pbs: the control arm of {key} repeats the distractor arm rollout by rollout "
+        f"({compared} rollouts, same outcomes and steps): the test seems to ignore "
+        "pbs_cell.distractor_present, so both arms ran with the distractor; remove it when "
+        "the flag is False, or let pbs_cell.run(scene=..., policy=...) run the rollouts"
+    )
