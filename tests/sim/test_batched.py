@@ -275,3 +275,48 @@ def test_bad_arguments_raise(scenes) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(PbsInputError, match="horizon"):
         run_rollouts(scenes[:1], SceneExperts(), [RolloutJob(None, 0)], horizon=0)
     assert run_rollouts(scenes[:1], SceneExperts(), []) == []
+
+
+class SyntheticClosable:
+    """Test double: counts instances and closes."""
+
+    made = 0
+
+    def __init__(self, tag: str = "a") -> None:
+        SyntheticClosable.made += 1
+        self.tag = tag
+        self.closed = False
+
+    def close(self) -> None:
+        self.closed = True
+
+    def reset(self) -> None:
+        pass
+
+    def select_action(self, observation):  # type: ignore[no-untyped-def]
+        return np.zeros(1)
+
+
+def test_factory_cache_shares_equal_factories_and_closes_everything() -> None:
+    from functools import partial
+
+    from pytest_pbs.rollout import FactoryCache, factory_key
+
+    cache = FactoryCache()
+    first = cache.scenes(partial(SyntheticClosable, "a"), 2)
+    again = cache.scenes(partial(SyntheticClosable, "a"), 3)  # a new but equal partial
+    assert again[:2] == first and len(again) == 3 and cache.built["scene"] == 3
+    other = cache.scenes(partial(SyntheticClosable, "b"), 1)
+    assert other[0] not in again
+    plain = cache.policy(SyntheticClosable, 1)
+    per_slot = cache.policy(SyntheticClosable, 3)
+    assert isinstance(per_slot, PolicyPerSlot) and per_slot.policies[0] is plain
+    assert cache.policy(SyntheticClosable, 1) is plain and cache.built["policy"] == 1
+    per_slot.reset_slot(2)  # makes slot 2's own instance
+    made = [*again, *other, plain, per_slot.policies[2]]
+    cache.close()
+    assert all(thing.closed for thing in made)  # type: ignore[attr-defined]
+    with pytest.raises(PbsInputError, match="cannot be pickled"):
+        factory_key(lambda: None, "scene=")
+    with pytest.raises(PbsInputError, match="zero-argument callable"):
+        factory_key(3, "policy=")
