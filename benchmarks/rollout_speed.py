@@ -3,9 +3,11 @@
 Prints, side by side on this machine: one scene control step with one camera render (physics
 plus rendering, through ``TabletopScene.step``), the same model driven by raw
 ``mj_step(nstep=substeps)`` plus ``Renderer.render`` (the floor), their ratio, and expert
-rollouts per second. Run on one core for the numbers the targets refer to::
+rollouts per second, one at a time and ``--batch`` scenes in lockstep (``run_rollouts`` with
+per-slot experts: the runner's own cost, since the expert has no forward pass to share). Run
+on one core for the numbers the targets refer to::
 
-    taskset -c 0 python benchmarks/rollout_speed.py [--steps 2000] [--rollouts 50]
+    taskset -c 0 python benchmarks/rollout_speed.py [--steps 2000] [--rollouts 50] [--batch 8]
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
-from pytest_pbs.rollout import run_rollout
+from pytest_pbs.rollout import RolloutJob, run_rollout, run_rollouts
+from pytest_pbs.sim.expert import SceneExperts
 from pytest_pbs.sim.tabletop import SUBSTEPS, TabletopScene
 
 
@@ -113,12 +116,42 @@ def rollouts_per_second(scene: TabletopScene, n: int) -> tuple[float, float, flo
     return n / elapsed, steps / n, successes / n
 
 
+def _feasible_jobs(scene: TabletopScene, n: int) -> list[RolloutJob]:
+    rng = np.random.default_rng(0)
+    jobs = []
+    for seed in range(n):
+        while True:
+            x = float(rng.uniform(scene.workspace.xmin, scene.workspace.xmax))
+            y = float(rng.uniform(scene.workspace.ymin, scene.workspace.ymax))
+            if scene.is_feasible(x, y):
+                break
+        jobs.append(RolloutJob((x, y), seed))
+    return jobs
+
+
+def batched_rollouts_per_second(scenes: list[TabletopScene], n: int) -> tuple[float, float, bool]:
+    """Expert rollouts per second with ``len(scenes)`` in lockstep, one at a time for the same
+    jobs (interleaved: B = 1, B, B = 1, B), and whether both gave the same outcomes."""
+    jobs = _feasible_jobs(scenes[0], n)
+    times: dict[int, list[float]] = {1: [], len(scenes): []}
+    outcomes: dict[int, list[tuple[bool, int]]] = {}
+    for _ in range(2):
+        for b in (1, len(scenes)):
+            t0 = time.perf_counter()
+            results = run_rollouts(scenes[:b], SceneExperts(), jobs)
+            times[b].append(time.perf_counter() - t0)
+            outcomes[b] = [(r.failed, r.steps) for r in results]
+    one, many = min(times[1]), min(times[len(scenes)])
+    return n / one, n / many, outcomes[1] == outcomes[len(scenes)]
+
+
 def main() -> None:
     """Run the benchmark and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2000, help="control steps to time")
     parser.add_argument("--rollouts", type=int, default=50, help="expert rollouts to time")
     parser.add_argument("--image-size", type=int, default=84)
+    parser.add_argument("--batch", type=int, default=8, help="scenes in lockstep")
     args = parser.parse_args()
 
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
@@ -130,7 +163,10 @@ def main() -> None:
     step_ms = scene_step_ms(scene, args.steps)
     floor_ms, floor_physics, floor_render = raw_floor_ms(scene, args.steps)
     rps, mean_steps, success = rollouts_per_second(scene, args.rollouts)
-    scene.close()
+    lockstep = [scene] + [TabletopScene(image_size=args.image_size) for _ in range(args.batch - 1)]
+    rps_one, rps_many, same = batched_rollouts_per_second(lockstep, args.rollouts)
+    for other in lockstep:
+        other.close()
 
     gl = os.environ.get("MUJOCO_GL")
     lp = os.environ.get("LP_NUM_THREADS")
@@ -153,6 +189,12 @@ def main() -> None:
             "expert rollouts/s (random feasible placements)",
             f"{rps:.2f}",
             f"{mean_steps:.1f} steps/rollout, success {success:.0%} of {args.rollouts}",
+        ),
+        (
+            f"expert rollouts/s, run_rollouts B = 1 vs B = {args.batch}",
+            f"{rps_one:.2f} / {rps_many:.2f}",
+            f"ratio {rps_many / rps_one:.2f}x (placements drawn beforehand; no forward pass to "
+            f"share); same outcomes: {same}",
         ),
     ]
     width = max(len(r[0]) for r in rows)
