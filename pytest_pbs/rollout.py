@@ -225,8 +225,8 @@ def run_rollouts(
     list of RolloutResult
         One per job. Never raises for policy or simulator problems: those become ``error``
         outcomes of the slots they hit (a policy that cannot tell which slot failed fails
-        every slot of that call). ``end_slot(slot, outcome)`` is called on the policy, when
-        it has one, as each rollout ends.
+        every slot of that call). ``end_slot(slot, outcome)`` (else ``end_episode(outcome)``)
+        is called on the policy, when it has one, as each rollout ends.
 
     Raises
     ------
@@ -250,6 +250,12 @@ def run_rollouts(
         for slot in range(n_slots):
             bind(slot, scenes[slot])
     end_slot = getattr(batched, "end_slot", None)
+    end_episode = getattr(batched, "end_episode", None)
+    if not callable(end_slot) and callable(end_episode):
+        # a batched policy with the one-episode hook only: tell it every outcome, slot aside
+        def end_slot(slot: int, outcome: EpisodeOutcome) -> None:
+            end_episode(outcome)
+
     pending = deque(range(len(jobs)))
     active: dict[int, _Episode] = {}
 
