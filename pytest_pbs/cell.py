@@ -302,9 +302,11 @@ class PbsCell:
         positions = self.positions
         slots = max(1, min(size, len(positions)))
         try:
-            scenes = self.cache.scenes(scene, slots)
-            running = self.cache.policy(policy, slots)
+            # The policy first: torch's compiler stack (triton) crashes when it is first
+            # imported after Mesa's software renderer has started in the process.
             base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
+            running = self.cache.policy(policy, slots)
+            scenes = self.cache.scenes(scene, slots)
         except PbsInputError as exc:
             raise PbsInputError(f"{where}: {exc}") from None
         self.cache.check(base, scenes[0])

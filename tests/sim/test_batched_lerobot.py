@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -12,6 +13,10 @@ import pytest
 
 from pytest_pbs.policies.base import BatchedPolicy, SlotErrors
 from pytest_pbs.rollout import RolloutJob, run_rollouts
+
+# torch's compiler stack (triton) crashes if first imported after Mesa rendered in the process
+with contextlib.suppress(ImportError):
+    import torchvision.ops  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[2]
 CHECKPOINT = REPO / "examples" / "checkpoints" / "act_tabletop"
