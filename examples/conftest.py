@@ -1,7 +1,10 @@
-"""Fixtures of the example PBS test: the LeRobot policy checkpoint under test, as a factory.
+"""Fixtures of the example PBS test: the policy under test, as a picklable factory.
 
-``--pbs-policy=PATH`` tests another LeRobot checkpoint (a ``save_pretrained`` folder) in the
-same scene; the default is the bundled one, ``examples/checkpoints/act_tabletop``.
+``--pbs-policy`` names the policy (default: the bundled ``examples/checkpoints/act_tabletop``):
+``PATH`` (a LeRobot ``save_pretrained`` folder), ``ws://HOST:PORT`` (an openpi server, e.g.
+``pytest-pbs serve``), ``vla-eval://HOST:PORT`` (a vla-eval model server) or
+``http://HOST:PORT/act`` (an OpenVLA-OFT server); see
+:func:`pytest_pbs.policies.open_policy`. ``pbs_cell.run`` builds it once per worker.
 """
 
 from __future__ import annotations
@@ -24,17 +27,18 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.getgroup("pbs").addoption(
         "--pbs-policy",
         default=None,
-        metavar="PATH",
-        help=f"LeRobot checkpoint folder to test (default: the bundled {BUNDLED_POLICY.name})",
+        metavar="PATH|ws://H:P|vla-eval://H:P|http://H:P/act",
+        help="policy to test: a LeRobot checkpoint folder or a policy server's address "
+        f"(default: the bundled {BUNDLED_POLICY.name})",
     )
 
 
 @pytest.fixture(scope="session")
 def policy_factory(request: pytest.FixtureRequest) -> Any:
     """A picklable factory of the policy under test: ``pbs_cell.run`` builds it once per worker
-    (and checks it against the scene's observations)."""
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    (and checks a checkpoint against the scene's observations)."""
+    from pytest_pbs.policies import open_policy
 
-    path = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
+    spec = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
     # One torch thread per process: pytest-xdist runs one worker per core.
-    return partial(load_policy, str(path), num_threads=1)
+    return partial(open_policy, str(spec), num_threads=1)

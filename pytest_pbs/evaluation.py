@@ -28,7 +28,7 @@ from pytest_pbs.core.verdict import Thresholds, Verdict, check_fr, check_region_
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
-from pytest_pbs.report.json_report import report_dict
+from pytest_pbs.report.json_report import report_dict, verdict_json
 from pytest_pbs.report.manifest import build_manifest
 
 __all__ = ["Baseline", "CellPayloads", "Evaluation", "check_baseline_fits", "evaluate", "stage_of"]
@@ -431,7 +431,7 @@ def evaluate(
         reasons = []  # an unfinished search is not gated
         current["stage_note"] = stage_note
     verdict = Verdict(not reasons, tuple(reasons))
-    current["verdict"] = {"passed": verdict.passed, "reasons": list(verdict.reasons)}
+    current["verdict"] = verdict_json(analysis, verdict)
 
     manifest: dict[str, Any] | None = None
     if stage_note is None:

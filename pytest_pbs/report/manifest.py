@@ -1,4 +1,4 @@
-"""The demo-collection manifest (METHOD section 5) and its printable placement guide.
+"""The demo-collection manifest (``docs/method.md``, mitigation) and its printable placement guide.
 
 :func:`build_manifest` turns a report's selected regions into ``N_demo`` feasible distractor
 positions, drawn with the core's seeded sampler (:func:`pytest_pbs.core.seeding.sample_position`)
@@ -13,12 +13,14 @@ table's top view with the numbered positions, for a person placing the distracto
 
 from __future__ import annotations
 
-import json
+import os
+import textwrap
 from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
+from pytest_pbs.core.files import atomic_writer, read_json_document, write_json_document
 from pytest_pbs.core.seeding import Position, sample_position
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
@@ -62,7 +64,7 @@ def build_manifest(
     Parameters
     ----------
     report
-        A report dict (METHOD section 6) with ``grid``, ``workspace`` and ``regions``.
+        A report dict (``schemas/report.schema.json``) with ``grid``, ``workspace`` and ``regions``.
     scene_name
         The scene's registry name (``"tabletop"``), recorded for the collector.
     instruction
@@ -263,28 +265,44 @@ def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -
     }
 
 
+def portable_policy(policy: str | None, folder: str | Path) -> str | None:
+    """``policy`` as a manifest in ``folder`` stores it: an absolute local path relative to it.
+
+    A checkpoint folder given as an absolute path (``/home/me/repo/ckpt``) becomes relative to
+    the folder the manifest is written to (``../ckpt``), so that the manifest names no machine
+    path and still finds the checkpoint from its own place; a relative path, a hub id or a
+    ``ws://`` address is kept as given. Paths on another drive (no relative form) are kept too.
+    """
+    if not policy or not os.path.isabs(policy) or not os.path.exists(policy):
+        return policy
+    try:
+        return os.path.relpath(policy, Path(folder).resolve())
+    except ValueError:
+        return policy
+
+
 def write_manifest(manifest: Mapping[str, Any], path: str | Path) -> Path:
-    """Write a manifest as indented JSON (``<stem>.manifest.json``), atomically."""
-    file = Path(path)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    temporary = file.with_name(file.name + ".tmp")
-    temporary.write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    temporary.replace(file)
-    return file
+    """Write a manifest as indented JSON (``<stem>.manifest.json``), atomically.
+
+    The ``policy`` entry is stored by :func:`portable_policy` (relative to the manifest's
+    folder when it is an absolute local path).
+    """
+    folder = Path(path).parent
+    return write_json_document(
+        path, {**manifest, "policy": portable_policy(manifest.get("policy"), folder)}
+    )
 
 
 def read_manifest(path: str | Path) -> dict[str, Any]:
-    """Read a manifest JSON; :class:`PbsInputError` naming the file if missing or corrupt."""
-    file = Path(path)
-    try:
-        data = json.loads(file.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PbsInputError(f"{file}: manifest not found") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise PbsInputError(f"{file}: not a readable manifest JSON ({exc})") from None
-    if not isinstance(data, dict) or not {"positions", "cells", "workspace"} <= set(data):
-        raise PbsInputError(f"{file}: not a pytest-pbs demo-collection manifest")
-    return data
+    """Read and validate a manifest JSON (``schemas/manifest.schema.json``).
+
+    Raises
+    ------
+    PbsInputError
+        If the file is missing, not JSON or breaks the manifest schema; the message names the
+        file and the field.
+    """
+    return read_json_document(path, "manifest")
 
 
 def _zoom_to_regions(ax: Any, manifest: Mapping[str, Any], extent: Any) -> None:
@@ -346,7 +364,7 @@ def write_placement_guide(
         top_view, extent = heatmaps.scene_top_view(scene, size)
     positions = list(manifest["positions"])
     fig = heatmaps.new_figure(11.0, 8.0)
-    ax = fig.add_axes((0.06, 0.08, 0.62, 0.82))
+    ax = fig.add_axes((0.06, 0.08, 0.62, 0.78))  # room above for a title of up to 4 lines
     heatmaps.draw_top_view(ax, report_like, top_view, extent)
     heatmaps.draw_regions(ax, report_like, fill=True)
     _zoom_to_regions(ax, manifest, extent)
@@ -365,15 +383,21 @@ def write_placement_guide(
             path_effects=halo,
         )
     title = "Distractor placement guide"
+    policy = manifest.get("policy")
+    if policy and ("/" in str(policy) or os.sep in str(policy)):
+        policy = Path(str(policy)).name  # a checkpoint folder: its name, not a machine path
     who = " · ".join(
-        str(v)
-        for v in (manifest.get("scene"), manifest.get("policy"), f"seed {manifest.get('seed')}")
-        if v
+        str(v) for v in (manifest.get("scene"), policy, f"seed {manifest.get('seed')}") if v
+    )
+    how = (
+        f"“{manifest.get('instruction') or ''}” — place the distractor's centre on the "
+        "numbered dot, then record one successful demo (view zoomed on the regions)"
     )
     fig.suptitle(title, fontsize=14, fontweight="bold", x=0.37, y=0.97)
+    # Wrapped to the axes' width (about 105 characters of 8.5 pt on its 6.8 in): a centred
+    # one-line title wider than the axes was clipped at the figure's left edge.
     ax.set_title(
-        f"{who}\n“{manifest.get('instruction') or ''}” — place the distractor's centre on the "
-        "numbered dot, then record one successful demo (view zoomed on the regions)",
+        "\n".join([*textwrap.wrap(who, 105), *textwrap.wrap(how, 105)]),
         fontsize=8.5,
         color="#333333",
     )
@@ -397,7 +421,6 @@ def write_placement_guide(
         ha="left",
         transform=listing.transAxes,
     )
-    file = Path(path)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(file, format="png", dpi=heatmaps.DPI * 1.5)
-    return file
+    with atomic_writer(path, "wb") as stream:
+        fig.savefig(stream, format="png", dpi=heatmaps.DPI * 1.5)
+    return Path(path)

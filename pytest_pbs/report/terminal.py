@@ -6,11 +6,17 @@ from collections.abc import Mapping
 from typing import Any
 
 from pytest_pbs.core.analysis import Analysis
-from pytest_pbs.core.verdict import Verdict
+from pytest_pbs.core.verdict import Verdict, power_line, verdict_label
 
 
 def _fmt(value: float | None, spec: str = ".3f") -> str:
     return "n/a" if value is None else format(value, spec)
+
+
+def _window(asked: int, n: int) -> str:
+    """The largest window the scan used: ``W x W`` cells, at most the grid's ``N x N``."""
+    side = min(asked, n)
+    return f"{side}x{side}"
 
 
 def ascii_heatmap(analysis: Analysis) -> list[str]:
@@ -19,18 +25,18 @@ def ascii_heatmap(analysis: Analysis) -> list[str]:
     ``--`` marks a cell without rollouts, ``xx`` a cell with no feasible placement.
     """
     n = analysis.grid.n
-    lines = ["      " + "".join(f" c{c:<3d}" for c in range(n))]
+    lines = ["      " + "".join(f"  c{c:<3d}" for c in range(n))]
     for row in reversed(range(n)):
         parts = []
         for col in range(n):
             cell = analysis.cell(row, col)
             if not cell.feasible:
-                text = " xx "
+                text = "  xx "
             elif cell.fr is None:
-                text = " -- "
+                text = "  -- "
             else:
-                pct = min(99, round(100 * cell.fr))
-                text = f"[{pct:2d}]" if cell.selected else f" {pct:2d} "
+                pct = round(100 * cell.fr)
+                text = f"[{pct:3d}]" if cell.selected else f" {pct:3d} "
             parts.append(text)
         lines.append(f"  r{row:<2d} " + " ".join(parts))
     lines.append("  (failure rate %, row 0 = smallest y; [..] = selected cell)")
@@ -67,10 +73,12 @@ def format_summary(
     lines.append(
         f"  rollouts {analysis.n_rollouts} (failures {analysis.failures}, errors "
         f"{analysis.n_errors})  FR {_fmt(analysis.fr)}  region LLR {analysis.region_llr:.3f}  "
-        f"Moran's I {_fmt(analysis.morans_i)}  scan p "
+        f"Moran's I {_fmt(analysis.morans_i)}"
+        + (f" (p {analysis.morans_p:.3g})" if analysis.morans_p is not None else "")
+        + "  scan p "
         f"{'n/a' if scan is None else format(scan.p_value, '.4g')}"
         + (
-            f" (max window {scan.max_window}x{scan.max_window}, {scan.permutations} perms)"
+            f" (max window {_window(scan.max_window, analysis.grid.n)}, {scan.permutations} perms)"
             if scan is not None
             else ""
         )
@@ -80,6 +88,9 @@ def format_summary(
     )
     if analysis.note:
         lines.append(f"  note: {analysis.note}")
+    power = power_line(analysis)
+    if power is not None:
+        lines.append(f"  {power}")
     for region in analysis.regions:
         cells = " ".join(f"r{r}c{c}" for r, c in region.cells)
         x0, x1, y0, y1 = region.bounds
@@ -112,7 +123,10 @@ def format_summary(
             lines.append("    no region in either run")
     if verdict is not None:
         if verdict.passed:
-            lines.append("  verdict: PASS (no blind spot above the thresholds)")
+            label = verdict_label(analysis, verdict)
+            if label == "PASS":
+                label = "PASS (no blind spot above the thresholds)"
+            lines.append(f"  verdict: {label}")
         else:
             lines.append("  verdict: FAIL")
             lines.extend(f"    - {reason}" for reason in verdict.reasons)

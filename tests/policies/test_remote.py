@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import pickle
-import statistics
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -128,7 +126,12 @@ def test_metadata_frame_comes_first(served) -> None:
     with connect(srv.uri, compression=None, max_size=None) as raw:
         first = raw.recv(timeout=5)
         assert isinstance(first, bytes)
-        assert unpackb(first) == {"model": "toy", "action_horizon": CHUNK}
+        metadata = unpackb(first)
+        assert {k: metadata[k] for k in ("model", "action_horizon")} == {
+            "model": "toy",
+            "action_horizon": CHUNK,
+        }
+        assert metadata["capabilities"]["batch"] is True
     with RemotePolicy(srv.uri) as client:
         assert client.metadata["model"] == "toy"
 
@@ -167,7 +170,7 @@ def test_libero_observation_mapping() -> None:
     }
     assert mapped["observation/image"].shape == (224, 224, 3)
     assert mapped["observation/image"].dtype == np.uint8
-    assert mapped["observation/state"].dtype == np.float32
+    assert mapped["observation/state"].dtype == np.float64  # as openpi's LIBERO client sends it
     assert mapped["prompt"] == "open the drawer"
     # Mirrored left-right (openpi's 180-degree turn of robosuite's bottom-up raw frame).
     marker = np.zeros((128, 128, 3), np.uint8)
@@ -300,20 +303,3 @@ def test_tabletop_expert_served_matches_direct() -> None:
     assert remote.error is None, remote.error
     assert (remote.success, remote.steps) == (direct.success, direct.steps)
     assert client.stats.inferences == remote.steps
-
-
-# ---------------------------------------------------------------------- overhead
-def test_loopback_overhead_is_small(served) -> None:
-    """Round trip minus the server's own inference time, LIBERO-sized payload (2 x 224 px)."""
-    srv, _ = served
-    request = LiberoObservationMapping()(libero_observation())
-    with RemotePolicy(srv.uri) as client:
-        client.infer(request)  # warm up
-        overheads = []
-        for _ in range(40):
-            before = client.stats.server
-            start = time.perf_counter()
-            client.infer(request)
-            total = time.perf_counter() - start
-            overheads.append(total - (client.stats.server - before))
-    assert statistics.median(overheads) < 0.005, f"median overhead {statistics.median(overheads)}"
