@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pytest_pbs.cell import CellPayload
+from pytest_pbs.cell import CellPayload, control_ignored_warning
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.core.regression import FailExpression
 from pytest_pbs.emit import emit, report_stem
@@ -151,6 +151,9 @@ class PbsSession:
             command=command,
         )
         self.usage_errors.extend(result.usage_errors)
+        ignored = control_ignored_warning(payloads.key, payloads.cells, payloads.control)
+        if ignored:
+            self.warnings.append(ignored)
         files: tuple[Path, ...] = ()
         if report_dir is not None:
             emitted = emit(result, report_dir, stem)

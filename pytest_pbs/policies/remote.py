@@ -43,7 +43,7 @@ import numpy as np
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.policies import oft, vla_eval
-from pytest_pbs.policies.base import EpisodeOutcome, Observation
+from pytest_pbs.policies.base import EpisodeOutcome, Observation, SlotErrors
 from pytest_pbs.policies.openpi_io import WireFormatError, packb, unpackb
 from pytest_pbs.policies.transport import (
     ConnectionLost,
@@ -84,9 +84,9 @@ class RemoteChunkWarning(UserWarning):
     """A server's action chunk is shorter than the replanning horizon."""
 
 
-class RemoteBatchError(RemotePolicyError):
+class RemoteBatchError(RemotePolicyError, SlotErrors):
     """Some slots of a :meth:`RemotePolicy.select_actions` call failed; the others have their
-    actions (the shape of the batched runner's ``SlotErrors``).
+    actions (a ``SlotErrors``, so the batched runner fails only those slots).
 
     Attributes
     ----------
@@ -101,9 +101,10 @@ class RemoteBatchError(RemotePolicyError):
     ) -> None:
         self.errors = dict(errors)
         self.actions = dict(actions)
-        super().__init__(
+        Exception.__init__(
+            self,
             f"{len(self.errors)} slot(s) failed: "
-            + "; ".join(f"slot {s}: {e}" for s, e in sorted(self.errors.items()))
+            + "; ".join(f"slot {s}: {e}" for s, e in sorted(self.errors.items())),
         )
 
 

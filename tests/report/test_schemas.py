@@ -131,6 +131,4 @@ def test_pbs_compare_skips_a_corrupt_stored_run_with_a_warning(
     assert "0002_deadbeef.json" in text and "skipped a stored run" in text
     assert "compared with stored run" in text
     # the store still lists the good run
-    assert [r.path for r in RunStore(pytester.path / ".pbs", warn=lambda m: None).runs()] == [
-        entry
-    ]
+    assert [r.path for r in RunStore(pytester.path / ".pbs", warn=lambda m: None).runs()] == [entry]
