@@ -1,16 +1,16 @@
-"""Fixtures of the example PBS test: the bundled scene and the policy under test.
+"""Fixtures of the example PBS test: the policy under test, as a picklable factory.
 
 ``--pbs-policy`` names the policy (default: the bundled ``examples/checkpoints/act_tabletop``):
 ``PATH`` (a LeRobot ``save_pretrained`` folder), ``ws://HOST:PORT`` (an openpi server, e.g.
 ``pytest-pbs serve``), ``vla-eval://HOST:PORT`` (a vla-eval model server) or
 ``http://HOST:PORT/act`` (an OpenVLA-OFT server); see
-:func:`pytest_pbs.policies.open_policy`.
+:func:`pytest_pbs.policies.open_policy`. ``pbs_cell.run`` builds it once per worker.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +21,6 @@ import pytest
 
 #: The checkpoint trained by ``examples/train_policy.py`` and shipped with the repository.
 BUNDLED_POLICY = Path(__file__).resolve().parent / "checkpoints" / "act_tabletop"
-#: Camera image side the bundled policy was trained with.
-IMAGE_SIZE = 64
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -36,25 +34,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 @pytest.fixture(scope="session")
-def scene() -> Iterator[Any]:
-    """The bundled tabletop scene, one per worker process."""
-    from pytest_pbs.sim import load_scene
-
-    tabletop = load_scene("tabletop", image_size=IMAGE_SIZE)
-    yield tabletop
-    tabletop.close()
-
-
-@pytest.fixture(scope="session")
-def policy(request: pytest.FixtureRequest, scene: Any) -> Iterator[Any]:
-    """The policy under test, opened once per worker (a checkpoint is checked against the
-    scene; a server is connected to on the first rollout)."""
+def policy_factory(request: pytest.FixtureRequest) -> Any:
+    """A picklable factory of the policy under test: ``pbs_cell.run`` builds it once per worker
+    (and checks a checkpoint against the scene's observations)."""
     from pytest_pbs.policies import open_policy
 
     spec = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
     # One torch thread per process: pytest-xdist runs one worker per core.
-    opened = open_policy(spec, scene=scene, num_threads=1)
-    yield opened
-    close = getattr(opened, "close", None)
-    if callable(close):
-        close()
+    return partial(open_policy, str(spec), num_threads=1)

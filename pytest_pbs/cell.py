@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, TypedDict
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any, TypedDict
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
 from pytest_pbs.core.records import RolloutRecord
@@ -16,7 +17,10 @@ from pytest_pbs.journal import CellJournal
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
 
-__all__ = ["CellPayload", "PbsCell"]
+if TYPE_CHECKING:
+    from pytest_pbs.rollout import FactoryCache, RolloutResult
+
+__all__ = ["CellPayload", "PbsCell", "control_ignored_warning"]
 
 
 class CellPayload(TypedDict):
@@ -116,6 +120,8 @@ class PbsCell:
         self._journal: CellJournal | None = None
         self._planned = False
         self._reused: dict[int, RolloutRecord] = {}
+        #: Where :meth:`run` gets its scenes and policy (the plugin sets its worker's cache).
+        self.cache: FactoryCache | None = None
 
     def __repr__(self) -> str:
         return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
@@ -277,6 +283,78 @@ class PbsCell:
             self._journal.append(record, scene)
         return record
 
+    def run(
+        self,
+        scene: Callable[[], Any],
+        policy: Callable[[], Any],
+        *,
+        horizon: int | None = None,
+        batch: int | None = None,
+    ) -> list[RolloutResult]:
+        """Run a rollout from every position of the cell and record each outcome.
+
+        Parameters
+        ----------
+        scene, policy
+            Picklable zero-argument factories, e.g. ``functools.partial(load_scene,
+            "tabletop")`` and ``functools.partial(load_policy, PATH, num_threads=1)``. Each
+            worker process builds them once and reuses them across cells and tests (equal
+            factories share; see :class:`~pytest_pbs.rollout.FactoryCache`). The policy may be
+            plain (``reset`` / ``select_action``) or batched (``reset_slot`` /
+            ``select_actions``); at B > 1 a plain one is made once more per slot.
+        horizon
+            Maximum control steps per rollout; default the scene's ``horizon``.
+        batch
+            Rollouts stepped in lockstep (B); default ``--pbs-batch`` / ``pbs_batch`` / the
+            marker's ``batch=`` (1). Outcomes do not depend on it.
+
+        Returns
+        -------
+        list of RolloutResult
+            One per position, in the order of :attr:`positions`; each is also recorded
+            (an error outcome with its message and steps). In the control arm of
+            ``--pbs-control`` the rollouts run with the distractor removed, same seeds.
+
+        Raises
+        ------
+        PbsInputError
+            If a factory is not a picklable zero-argument callable, or the policy does not
+            fit the scene's observations.
+        """
+        from pytest_pbs.rollout import FactoryCache, rollout_jobs, run_rollouts
+
+        where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
+        size = self.settings.batch if batch is None else batch
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
+        if self.cache is None:
+            self.cache = FactoryCache()
+        positions = self.positions
+        slots = max(1, min(size, len(positions)))
+        try:
+            # The policy first: torch's compiler stack (triton) crashes when it is first
+            # imported after Mesa's software renderer has started in the process.
+            base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
+            running = self.cache.policy(policy, slots)
+            scenes = self.cache.scenes(scene, slots)
+        except PbsInputError as exc:
+            raise PbsInputError(f"{where}: {exc}") from None
+        self.cache.check(base, scenes[0])
+        if "scene" not in self.labels:
+            self.label(scene=scenes[0])
+        if "policy" not in self.labels:
+            self.label(policy=getattr(base, "path", None) or type(base).__name__)
+        if not positions:
+            return []
+        jobs = rollout_jobs(positions, distractor=self.distractor_present)
+        results = run_rollouts(scenes, running, jobs, horizon)
+        for position, result in zip(positions, results, strict=True):
+            if result.error is not None:
+                self.record(position, failed=False, error=result.error, steps=result.steps)
+            else:
+                self.record(position, failed=result.failed, steps=result.steps)
+        return results
+
     def _check_position(self, position: Any, x: float, y: float, where: str) -> None:
         """Refuse a position from another cell, outside this one, or recorded twice."""
         row, col = getattr(position, "row", None), getattr(position, "col", None)
@@ -356,3 +434,53 @@ class PbsCell:
             "top_view": top_view,
             "demo_draws": draws,
         }
+
+
+def control_ignored_warning(
+    key: str,
+    treatment: Mapping[tuple[int, int], CellPayload],
+    control: Mapping[tuple[int, int], CellPayload],
+) -> str | None:
+    """A warning when the control arm repeats the treatment arm rollout by rollout.
+
+    The control arm of ``--pbs-control`` runs the same seeds with the distractor removed
+    (``pbs_cell.distractor_present`` is False; :meth:`PbsCell.run` removes it itself). A test
+    that loops over positions and ignores the flag runs the distractor in both arms, and its
+    "control" is a copy: every rollout with the same outcome, error and steps.
+
+    Parameters
+    ----------
+    key
+        The test.
+    treatment, control
+        The two arms' payloads by cell.
+
+    Returns
+    -------
+    str or None
+        The warning, or None when the arms differ somewhere (or there is no control arm).
+    """
+
+    def rollouts(payload: CellPayload) -> list[tuple[Any, ...]]:
+        return sorted(
+            (r.get("k"), r.get("seed"), r.get("failed"), r.get("error"), r.get("steps"))
+            for r in payload["records"]
+        )
+
+    compared = 0
+    for cell, payload in control.items():
+        other = treatment.get(cell)
+        if other is None:
+            continue
+        mine, theirs = rollouts(payload), rollouts(other)
+        if mine != theirs:
+            return None
+        compared += len(mine)
+    if compared == 0:
+        return None
+    return (
+        f"pytest-pbs: the control arm of {key} repeats the distractor arm rollout by rollout "
+        f"({compared} rollouts, same outcomes and steps): the test seems to ignore "
+        "pbs_cell.distractor_present, so both arms ran with the distractor; remove it when "
+        "the flag is False, or let pbs_cell.run(scene=..., policy=...) run the rollouts"
+    )

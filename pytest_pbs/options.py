@@ -246,6 +246,16 @@ OPTIONS: tuple[OptionSpec, ...] = (
         metavar="Q",
         ini_type=int,
     ),
+    OptionSpec(
+        "batch",
+        "rollouts pbs_cell.run steps in lockstep per worker, one batched policy call per step "
+        "(default 1); outcomes do not depend on it",
+        _positive_int,
+        1,
+        cli=False,
+        metavar="B",
+        ini_type=int,
+    ),
 )
 
 
@@ -464,6 +474,9 @@ class PbsSettings:
         Search strategy (budget ``Q = grid**2 * k``).
     max_rollouts : int
         Ceiling on the budget (a guard against typos).
+    batch : int
+        Rollouts :meth:`PbsCell.run <pytest_pbs.cell.PbsCell.run>` steps in lockstep (an
+        execution setting: not in :meth:`to_json`, the statistics never see it).
     feasible : callable or None
         Scene feasibility test for sampling positions.
     """
@@ -480,6 +493,7 @@ class PbsSettings:
     max_llr: float | None = None
     strategy: str = "uniform"
     max_rollouts: int = DEFAULT_MAX_ROLLOUTS
+    batch: int = 1
     feasible: Feasibility | None = None
 
     def to_json(self) -> dict[str, Any]:

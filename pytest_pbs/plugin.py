@@ -43,6 +43,8 @@ TOP_VIEWS_SENT_KEY = pytest.StashKey[set[str]]()
 JOURNAL_KEY = pytest.StashKey[JournalContext | None]()
 #: A session temporary journal folder the controller made (removed at the end).
 JOURNAL_TEMP_KEY = pytest.StashKey[Path | None]()
+#: This process's scenes and policies for ``pbs_cell.run``, built once from their factories.
+FACTORY_CACHE_KEY = pytest.StashKey[Any]()
 
 # The plugin parametrizes last (trylast), so its cell id is the last part of an item's id.
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?\]$")
@@ -257,8 +259,26 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
     journal = request.config.stash.get(JOURNAL_KEY, None)
     if journal is not None:
         cell.attach_journal(journal.cell(key, settings.to_json(), arm, cell.stage))
+    cell.cache = _factory_cache(request.config)
     item.stash[CELL_KEY] = cell
     return cell
+
+
+def _factory_cache(config: pytest.Config) -> Any:
+    """The worker process's :class:`~pytest_pbs.rollout.FactoryCache` (made on first use)."""
+    cache = config.stash.get(FACTORY_CACHE_KEY, None)
+    if cache is None:
+        from pytest_pbs.rollout import FactoryCache
+
+        cache = config.stash[FACTORY_CACHE_KEY] = FactoryCache()
+    return cache
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    _close_journal(config)
+    cache = config.stash.get(FACTORY_CACHE_KEY, None)
+    if cache is not None:
+        cache.close()  # the scenes' renderers and the policies the tests' factories built
 
 
 def _report_dir(config: pytest.Config) -> Path | None:
@@ -640,7 +660,8 @@ def _check_journal_headers(journal: JournalContext, name: str, settings: PbsSett
             check_settings(path, header, settings.to_json())
 
 
-def pytest_unconfigure(config: pytest.Config) -> None:
+def _close_journal(config: pytest.Config) -> None:
+    """Close this process's journal files and remove a session temporary journal."""
     journal = config.stash.get(JOURNAL_KEY, None)
     if journal is not None:
         journal.close()

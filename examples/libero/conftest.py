@@ -22,12 +22,13 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Iterator
+from functools import partial
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
-from libero_example import ReachDownPolicy, settings  # type: ignore[import-not-found]
+from libero_example import ReachDownPolicy  # type: ignore[import-not-found]
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -42,19 +43,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 @pytest.fixture(scope="session")
-def scene() -> Iterator[Any]:
-    """The LIBERO task, one per worker process."""
-    from pytest_pbs.sim import load_scene
-
-    libero = load_scene("libero", **settings())
-    yield libero
-    libero.close()
-
-
-@pytest.fixture(scope="session")
-def policy(request: pytest.FixtureRequest, scene: Any) -> Iterator[Any]:
-    """The policy: ``--pbs-policy`` if given, else an openpi client to a loopback stand-in."""
+def policy_factory(request: pytest.FixtureRequest) -> Iterator[Any]:
+    """A picklable factory of the policy: ``--pbs-policy`` if given, else an openpi client to a
+    loopback stand-in server started here (``pbs_cell.run`` builds the client once per worker)."""
     from pytest_pbs.policies import open_policy
+    from pytest_pbs.policies.remote import LiberoObservationMapping
 
     spec = request.config.getoption("--pbs-policy")
     replan = int(os.environ.get("PBS_LIBERO_REPLAN", "5"))
@@ -68,10 +61,9 @@ def policy(request: pytest.FixtureRequest, scene: Any) -> Iterator[Any]:
     options: dict[str, Any] = {}
     if str(spec).startswith(("ws://", "wss://")):
         options["replan_steps"] = replan  # openpi's LIBERO client replans every 5 steps
-    client = open_policy(str(spec), scene=scene, **options)
-    yield client
-    close = getattr(client, "close", None)
-    if callable(close):
-        close()
+        # what open_policy(scene=...) picks for LIBERO's agentview camera and 8-d state
+        options["mapping"] = LiberoObservationMapping(state_dim=8)
+        options["action_dim"] = 7
+    yield partial(open_policy, str(spec), **options)
     if server is not None:
         server.stop()

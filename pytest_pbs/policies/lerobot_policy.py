@@ -15,6 +15,12 @@ For chunking policies (``n_action_steps > 1``, no temporal ensembling) the adapt
 action queue itself and runs the pre/post-processors once per chunk rather than every step;
 the actions are the same ones ``policy.select_action`` would return.
 
+It is also a :class:`~pytest_pbs.policies.base.BatchedPolicy`: ``select_actions`` stacks the
+observations of every slot whose action queue ran dry into one batch, runs one forward pass
+(``predict_action_chunk``) and keeps each slot's chunk in that slot's own queue. Policies
+that keep state across calls (temporal ensembling, observation history ``n_obs_steps > 1``)
+cannot share one forward pass between episodes: for them ``max_slots`` is 1.
+
 torch and lerobot are imported lazily; without them :class:`PbsMissingExtraError` names the
 pip extra (``lerobot``).
 """
@@ -24,16 +30,24 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import types
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
-from pytest_pbs.policies.base import Observation, Policy
+from pytest_pbs.policies.base import Observation, Policy, SlotErrors
 
-__all__ = ["LeRobotPolicy", "load_policy"]
+__all__ = [
+    "LeRobotPolicy",
+    "adapter_base_path",
+    "load_adapter_for_inference",
+    "load_checkpoint",
+    "load_policy",
+]
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
@@ -103,7 +117,13 @@ class LeRobotPolicy:
     action_dim : int
         Length of the action vector.
     inference_calls : int
-        How many times the network ran (chunks predicted), since construction.
+        How many times the network ran (forward passes, single or batched), since
+        construction.
+    max_slots : int or None
+        ``None`` when episodes can share a batched forward pass, 1 otherwise.
+    sync_period : int
+        The chunk length ``n_action_steps``: the runner starts episodes on ticks that are
+        multiples of it, so that the slots' queues run dry on the same ticks.
     """
 
     def __init__(
@@ -143,6 +163,16 @@ class LeRobotPolicy:
         self._n_action_steps = int(steps) if self._chunked else 1
         self._queue: deque[np.ndarray] = deque()
         self.inference_calls = 0
+        history = getattr(config, "n_obs_steps", 1)
+        self._batchable = (
+            hasattr(policy, "predict_action_chunk")
+            and not ensembling
+            and (history is None or int(history) <= 1)
+        )
+        self.max_slots: int | None = None if self._batchable else 1
+        # Slots started on the same tick run out of actions together and share a forward pass.
+        self.sync_period = self._n_action_steps if self._batchable else 1
+        self._slot_queues: dict[int, deque[np.ndarray]] = {}
 
     def __repr__(self) -> str:
         kind = getattr(self.policy.config, "type", type(self.policy).__name__)
@@ -250,16 +280,196 @@ class LeRobotPolicy:
         self._queue.extend(array[1:])
         return array[0]
 
+    # ------------------------------------------------------------------ batched interface
+    def reset_slot(self, slot: int) -> None:
+        """Start a new episode in ``slot``: empty that slot's action queue."""
+        if not self._batchable:
+            self.reset()
+        self._slot_queues[slot] = deque()
+
+    def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
+        """One action per slot; one batched forward pass for the slots whose queue is empty.
+
+        Raises
+        ------
+        SlotErrors
+            Naming the slots whose observation does not fit the policy (the others get
+            their actions), or every slot that needed the forward pass if it failed.
+        """
+        if not self._batchable:
+            actions: dict[int, np.ndarray] = {}
+            errors: dict[int, BaseException] = {}
+            for slot, observation in observations.items():
+                try:
+                    actions[slot] = self.select_action(observation)
+                except Exception as exc:
+                    errors[slot] = exc
+            if errors:
+                raise SlotErrors(errors, actions)
+            return actions
+        errors = {}
+        needed: dict[int, dict[str, Any]] = {}
+        for slot, observation in observations.items():
+            if self._slot_queues.get(slot):
+                continue
+            try:
+                self.check_observation(observation, where=f"the scene of slot {slot}")
+                needed[slot] = self._batch(observation)
+            except Exception as exc:
+                errors[slot] = exc
+        if needed:
+            try:
+                chunks = self._forward(list(needed.values()))
+            except Exception as exc:
+                errors.update(dict.fromkeys(needed, exc))
+            else:
+                for slot, chunk in zip(needed, chunks, strict=True):
+                    self._slot_queues[slot] = deque(chunk)
+        actions = {
+            slot: self._slot_queues[slot].popleft() for slot in observations if slot not in errors
+        }
+        if errors:
+            raise SlotErrors(errors, actions)
+        return actions
+
+    def _forward(self, frames: list[dict[str, Any]]) -> np.ndarray:
+        """Stack single-observation frames into a batch; the post-processed chunks,
+        ``(len(frames), n_action_steps, action_dim)`` as ``float64``."""
+        torch = self._torch
+        batch: dict[str, Any] = {}
+        for key in frames[0]:
+            values = [frame[key] for frame in frames]
+            batch[key] = values if key == "task" else torch.stack(values)
+        batch = self.preprocessor(batch)
+        with torch.inference_mode():
+            chunk = self.policy.predict_action_chunk(batch)[:, : self._n_action_steps]
+            self.inference_calls += 1
+            actions = self.postprocessor(chunk)
+        array = np.asarray(actions.to("cpu", torch.float64).numpy())
+        return array.reshape(len(frames), -1, array.shape[-1])
+
 
 def _is_visual(feature: Any) -> bool:
     kind = getattr(feature, "type", None)
     return getattr(kind, "name", str(kind)).upper() == "VISUAL"
 
 
+class _DeferredPackage(types.ModuleType):
+    """A package whose ``__init__`` runs only when a name it defines is first asked for.
+
+    ``lerobot.policies``'s ``__init__`` imports the configuration of every policy type (and
+    through GR00T's, its model code); importing one type's submodules needs only the
+    package's ``__path__``. Any other attribute access runs the real ``__init__`` once, so
+    ``from lerobot.policies import ACTConfig`` elsewhere still works.
+    """
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or self.__dict__.get("_pbs_loaded", False):
+            raise AttributeError(name)
+        self._pbs_loaded = True
+        spec = self.__spec__
+        if spec is None or spec.loader is None:
+            raise AttributeError(name)
+        spec.loader.exec_module(self)
+        return getattr(self, name)
+
+
+def _defer_policies_package() -> None:
+    import sys
+
+    if "lerobot.policies" in sys.modules:
+        return
+    import lerobot
+
+    spec = importlib.util.find_spec("lerobot.policies")
+    if spec is None or spec.submodule_search_locations is None:
+        return
+    package = _DeferredPackage(spec.name)
+    package.__spec__ = spec
+    package.__path__ = list(spec.submodule_search_locations)
+    package.__file__ = spec.origin
+    package.__package__ = spec.name
+    package.__loader__ = spec.loader
+    sys.modules[spec.name] = package
+    lerobot.policies = package  # type: ignore[attr-defined]
+
+
+def _own_modules(kind: str) -> Any:
+    """The policy class of type ``kind``, importing only that type's modules (or None).
+
+    lerobot's factory imports every policy type's configuration (GR00T's model code
+    included) to dispatch on the type; a checkpoint needs its own type's
+    ``configuration_<type>`` (registers the config), ``modeling_<type>`` and, where it
+    exists, ``processor_<type>`` (registers its processor steps). None where the layout
+    differs or the type needs the factory's special cases (GR00T).
+    """
+    if not kind.isidentifier() or kind == "groot":
+        return None
+    _defer_policies_package()
+    base = f"lerobot.policies.{kind}"
+    try:
+        if importlib.util.find_spec(f"{base}.modeling_{kind}") is None:
+            return None
+        importlib.import_module(f"{base}.configuration_{kind}")
+        modeling = importlib.import_module(f"{base}.modeling_{kind}")
+        if importlib.util.find_spec(f"{base}.processor_{kind}") is not None:
+            importlib.import_module(f"{base}.processor_{kind}")
+    except ImportError:
+        return None
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
+    for value in vars(modeling).values():
+        if (
+            isinstance(value, type)
+            and issubclass(value, PreTrainedPolicy)
+            and getattr(value, "name", None) == kind
+        ):
+            return value
+    return None
+
+
+def _load_processors(path: str, device: str) -> tuple[Any, Any]:
+    """The checkpoint's saved pre/post-processor pipelines (as ``make_pre_post_processors``
+    loads them for a pretrained path)."""
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor.converters import (
+        batch_to_transition,
+        policy_action_to_transition,
+        transition_to_batch,
+        transition_to_policy_action,
+    )
+
+    preprocessor = PolicyProcessorPipeline.from_pretrained(
+        pretrained_model_name_or_path=path,
+        config_filename=PREPROCESSOR_FILE,
+        overrides={"device_processor": {"device": device}},
+        to_transition=batch_to_transition,
+        to_output=transition_to_batch,
+    )
+    postprocessor = PolicyProcessorPipeline.from_pretrained(
+        pretrained_model_name_or_path=path,
+        config_filename=POSTPROCESSOR_FILE,
+        overrides={},
+        to_transition=policy_action_to_transition,
+        to_output=transition_to_policy_action,
+    )
+    return preprocessor, postprocessor
+
+
+def _checkpoint_type(path: str) -> str:
+    try:
+        kind = json.loads((Path(path) / "config.json").read_text()).get("type")
+    except (OSError, ValueError, AttributeError):
+        return ""
+    return kind if isinstance(kind, str) else ""
+
+
 def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> tuple[Any, Any, Any]:
     """A LeRobot ``save_pretrained`` folder as ``(policy, preprocessor, postprocessor)``.
 
-    The policy is float32 and in eval mode; everything is loaded offline.
+    The policy is float32 and in eval mode; everything is loaded offline. Only the
+    checkpoint's own policy type is imported where lerobot's layout allows it (lerobot's
+    factory, which imports every type, otherwise).
 
     Raises
     ------
@@ -268,11 +478,11 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
     """
     _require_lerobot()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    path = str(directory)
+    policy_class = _own_modules(_checkpoint_type(path))
     import torch
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    path = str(directory)
     try:
         config = PreTrainedConfig.from_pretrained(path)
     except Exception as exc:
@@ -283,16 +493,66 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
     config.device = device
     if hasattr(config, "pretrained_backbone_weights"):
         config.pretrained_backbone_weights = None  # weights come from the checkpoint, offline
-    policy = get_policy_class(config.type).from_pretrained(path, config=config)
+    if policy_class is None:
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        policy = get_policy_class(config.type).from_pretrained(path, config=config)
+        preprocessor, postprocessor = make_pre_post_processors(
+            config,
+            pretrained_path=path,
+            preprocessor_overrides={"device_processor": {"device": device}},
+        )
+    else:
+        policy = policy_class.from_pretrained(path, config=config)
+        preprocessor, postprocessor = _load_processors(path, device)
     policy.to(device)
     policy.to(torch.float32)
     policy.eval()
-    preprocessor, postprocessor = make_pre_post_processors(
-        config,
-        pretrained_path=path,
-        preprocessor_overrides={"device_processor": {"device": device}},
-    )
     return policy, preprocessor, postprocessor
+
+
+def adapter_base_path(path: str | os.PathLike[str]) -> Path:
+    """The base checkpoint an adapter folder was trained on (relative paths resolved against
+    the adapter folder, then the working directory)."""
+    directory = Path(path)
+    try:
+        config = json.loads((directory / "adapter_config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise PbsInputError(f"{directory}: unreadable adapter_config.json ({exc})") from None
+    base = config.get("base_model_name_or_path")
+    if not base:
+        raise PbsInputError(f"{directory}/adapter_config.json names no base_model_name_or_path")
+    candidate = Path(base)
+    if not candidate.is_absolute() and (directory / candidate).is_dir():
+        candidate = directory / candidate
+    if not candidate.is_dir():
+        raise PbsInputError(
+            f"{directory}: the adapter's base checkpoint {base!r} is not a folder here; copy it "
+            "or edit base_model_name_or_path"
+        )
+    return candidate
+
+
+def load_adapter_for_inference(
+    path: str | os.PathLike[str], device: str = "cpu"
+) -> tuple[Any, Any, Any]:
+    """Base policy + LoRA adapter (merged, eval mode) and the processors.
+
+    Follows lerobot's own loading of a PEFT policy (``PeftConfig`` -> base checkpoint ->
+    ``PeftModel.from_pretrained``), then merges the adapter into the weights so rollouts run at
+    the base policy's speed. The processors are the base checkpoint's (the adapter folder holds
+    copies of them).
+    """
+    _require_lerobot()
+    if importlib.util.find_spec("peft") is None:
+        raise PbsMissingExtraError("peft", extra="lerobot")
+    from peft import PeftModel
+
+    directory = Path(path)
+    policy, preprocessor, postprocessor = load_checkpoint(adapter_base_path(directory), device)
+    merged = PeftModel.from_pretrained(policy, str(directory)).merge_and_unload()
+    merged.eval()
+    return merged, preprocessor, postprocessor
 
 
 def load_policy(
@@ -350,8 +610,6 @@ def load_policy(
         torch.set_num_threads(int(num_threads))
     if (directory / "adapter_config.json").is_file():
         # A LoRA adapter from `pytest-pbs finetune`: base checkpoint + adapter, merged.
-        from pytest_pbs.mitigation.finetune import load_adapter_for_inference
-
         policy, preprocessor, postprocessor = load_adapter_for_inference(directory, device)
     else:
         policy, preprocessor, postprocessor = load_checkpoint(directory, device)
