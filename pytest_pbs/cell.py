@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, TypedDict
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
@@ -17,6 +17,7 @@ from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
 
 if TYPE_CHECKING:
+    from pytest_pbs.executors import CellWork, Executor
     from pytest_pbs.rollout import FactoryCache, RolloutResult
 
 __all__ = ["CellPayload", "PbsCell", "control_ignored_warning"]
@@ -111,6 +112,11 @@ class PbsCell:
         self._records: list[RolloutRecord] = []
         #: Where :meth:`run` gets its scenes and policy (the plugin sets its worker's cache).
         self.cache: FactoryCache | None = None
+        #: Who runs :meth:`run`'s rollouts when not this process (``--pbs-executor``), and
+        #: ``plan(test_key)``, the work of every cell item of a test (the plugin sets both).
+        self.executor: Executor | None = None
+        self.plan: Callable[[str], Sequence[CellWork]] | None = None
+        self._top_view_json: TopViewJson | None = None
 
     def __repr__(self) -> str:
         return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
@@ -263,6 +269,8 @@ class PbsCell:
         size = self.settings.batch if batch is None else batch
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
+        if self.executor is not None:
+            return self._run_on_executor(where, scene, policy, horizon, size)
         if self.cache is None:
             self.cache = FactoryCache()
         positions = self.positions
@@ -289,6 +297,54 @@ class PbsCell:
                 self.record(position, failed=result.failed, steps=result.steps)
         return results
 
+    def work(self) -> CellWork:
+        """This cell's rollouts as an executor takes them (one job per position)."""
+        from pytest_pbs.executors import CellWork
+        from pytest_pbs.rollout import rollout_jobs
+
+        jobs = rollout_jobs(self.positions, distractor=self.distractor_present)
+        return CellWork(self.test_key, self.row, self.col, self.arm, tuple(jobs))
+
+    def _run_on_executor(
+        self,
+        where: str,
+        scene: Callable[[], Any],
+        policy: Callable[[], Any],
+        horizon: int | None,
+        size: int,
+    ) -> list[RolloutResult]:
+        """:meth:`run` through ``self.executor``: the first cell of a test submits them all."""
+        from pytest_pbs.rollout import factory_key
+
+        assert self.executor is not None
+        try:
+            factory_key(scene, "scene=")
+            factory_key(policy, "policy=")
+        except PbsInputError as exc:
+            raise PbsInputError(f"{where}: {exc}") from None
+        work = self.work()
+        plan = self.plan or (lambda key: [work])
+        try:
+            outcome = self.executor.run_cell(work, scene, policy, horizon, size, plan)
+        except PbsInputError as exc:
+            raise PbsInputError(f"{where}: {exc}") from None
+        got = outcome.labels
+        if "scene" not in self.labels and "scene" in got:
+            self.labels["scene"] = got["scene"]
+            if "instruction" not in self.labels and "instruction" in got:
+                self.labels["instruction"] = got["instruction"]
+        if "policy" not in self.labels and "policy" in got:
+            self.labels["policy"] = got["policy"]
+        if outcome.top_view is not None:
+            self._top_view_json = outcome.top_view  # type: ignore[assignment]
+        positions = self.positions
+        for position, result in zip(positions, outcome.results, strict=True):
+            if result.error is not None:
+                self.record(position, failed=False, error=result.error, steps=result.steps)
+            else:
+                self.record(position, failed=result.failed, steps=result.steps)
+        return outcome.results
+
     def payload(self, *, with_top_view: bool = False, n_demos: int = DEFAULT_DEMOS) -> CellPayload:
         """What travels from the worker to the controller in the test report.
 
@@ -303,6 +359,8 @@ class PbsCell:
         top_view: TopViewJson | None = None
         if with_top_view and self._scene is not None:
             top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE).to_json()
+        elif with_top_view:
+            top_view = self._top_view_json  # rendered by the executor's actor
         draws: list[list[float] | None] | None = None
         if self.arm == "distractor":
             draws = [

@@ -320,6 +320,38 @@ SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
         "False there) and report both arms side by side",
         kind="flag",
     ),
+    SessionOptionSpec(
+        "executor",
+        "where pbs_cell.run's rollouts run: 'process' (the pytest process or xdist worker, "
+        "default) or 'ray' (actors on a Ray cluster, see --pbs-ray-address)",
+        metavar="NAME",
+        ini=True,
+    ),
+    SessionOptionSpec(
+        "ray_address",
+        "the Ray cluster of --pbs-executor=ray: 'local' (start one on this machine's cores, "
+        "default), 'auto' (join the one 'ray start' made) or ray://HOST:PORT",
+        metavar="ADDRESS",
+        ini=True,
+    ),
+    SessionOptionSpec(
+        "ray_cpus",
+        "CPUs each Ray rollout actor reserves (default 1; fractions allowed)",
+        metavar="N",
+        ini=True,
+    ),
+    SessionOptionSpec(
+        "ray_gpus",
+        "GPUs each Ray rollout actor reserves (default 0; fractions such as 0.25 share a GPU)",
+        metavar="N",
+        ini=True,
+    ),
+    SessionOptionSpec(
+        "ray_actors",
+        "Ray rollout actors to start (default: as many as the cluster's CPUs and GPUs fit)",
+        metavar="N",
+        ini=True,
+    ),
 )
 
 

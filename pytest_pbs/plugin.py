@@ -6,6 +6,8 @@ Only translation between pytest and the core lives here; the statistics run in
 
 from __future__ import annotations
 
+import functools
+import os
 import re
 import shlex
 from collections.abc import Mapping
@@ -37,6 +39,9 @@ PLANS_KEY = pytest.StashKey[dict[str, Any]]()
 TOP_VIEWS_SENT_KEY = pytest.StashKey[set[str]]()
 #: This process's scenes and policies for ``pbs_cell.run``, built once from their factories.
 FACTORY_CACHE_KEY = pytest.StashKey[Any]()
+#: The session's executor options, and the executor itself once started (``--pbs-executor``).
+EXECUTOR_SETTINGS_KEY = pytest.StashKey[Any]()
+EXECUTOR_KEY = pytest.StashKey[Any]()
 
 _CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
@@ -81,6 +86,10 @@ def pytest_configure(config: pytest.Config) -> None:
     config.stash[SETTINGS_KEY] = {}
     config.stash[SESSION_KEY] = PbsSession(run_seed=int(values["seed"]), n_demos=n_demos)
     config.stash[TOP_VIEWS_SENT_KEY] = set()
+    try:
+        config.stash[EXECUTOR_SETTINGS_KEY] = _executor_settings(config)
+    except PbsInputError as exc:
+        raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
     if config.pluginmanager.hasplugin("xdist"):
@@ -159,27 +168,99 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
         raise pytest.UsageError(
             f"{_ERROR_PREFIX} the pbs_cell fixture of {item.nodeid} needs @pytest.mark.pbs(...)"
         )
-    definition = f"{item.parent.nodeid}::{item.originalname}"
-    settings = request.config.stash[SETTINGS_KEY][definition]
     row, col, arm = request.param
-    key = _test_key(item)
-    if settings.strategy == "uniform":
-        cell = PbsCell(row, col, settings, key, arm)
-    else:
-        plan = _stage_plan(request.config, key, settings)
-        cell = PbsCell(
-            row,
-            col,
-            settings,
-            key,
-            arm,
-            stage=plan.stage,
-            positions=plan.positions.get((row, col), []),
-            feasible_cell=bool(plan.feasible[row, col]),
-        )
+    cell = _make_cell(item, row, col, arm)
     cell.cache = _factory_cache(request.config)
+    executor = request.config.stash.get(EXECUTOR_KEY, None)
+    if executor is not None:
+        cell.executor = executor
+        cell.plan = functools.partial(_plan_test, request.session)
     item.stash[CELL_KEY] = cell
     return cell
+
+
+def _make_cell(item: pytest.Item, row: int, col: int, arm: str) -> PbsCell:
+    """The :class:`PbsCell` of a cell item (its positions drawn lazily)."""
+    definition = f"{item.parent.nodeid}::{getattr(item, 'originalname', item.name)}"  # type: ignore[union-attr]
+    settings = item.config.stash[SETTINGS_KEY][definition]
+    key = _test_key(item)
+    if settings.strategy == "uniform":
+        return PbsCell(row, col, settings, key, arm)
+    plan = _stage_plan(item.config, key, settings)
+    return PbsCell(
+        row,
+        col,
+        settings,
+        key,
+        arm,
+        stage=plan.stage,
+        positions=plan.positions.get((row, col), []),
+        feasible_cell=bool(plan.feasible[row, col]),
+    )
+
+
+def _plan_test(session: pytest.Session, key: str) -> list[Any]:
+    """The :class:`~pytest_pbs.executors.CellWork` of every cell item of test ``key`` in this
+    session, in run order (what an executor submits when the test's first item runs)."""
+    works = []
+    for item in session.items:
+        callspec = getattr(item, "callspec", None)
+        param = callspec.params.get("pbs_cell") if callspec is not None else None
+        if param is None or _test_key(item) != key:
+            continue
+        row, col, arm = param
+        works.append(_make_cell(item, row, col, arm).work())
+    return works
+
+
+def _executor_settings(config: pytest.Config) -> Any:
+    """``--pbs-executor`` and the ``--pbs-ray-*`` options, validated (command line > ini)."""
+    from pytest_pbs.executors import executor_settings
+
+    raw: dict[str, tuple[object, str]] = {}
+    for name in ("executor", "ray_address", "ray_cpus", "ray_gpus", "ray_actors"):
+        flag = "--pbs-" + name.replace("_", "-")
+        value, where = config.getoption(f"pbs_{name}"), f"command-line option {flag}"
+        if value is None:
+            value, where = config.getini(f"pbs_{name}"), f"ini option pbs_{name}"
+        raw[name] = (value, where)
+    settings = executor_settings(raw)
+    workers = config.getoption("numprocesses", None)
+    if settings.name == "ray" and workers not in (None, 0, "0"):
+        raise PbsInputError(
+            f"--pbs-executor=ray cannot be combined with -n {workers}: the Ray executor runs "
+            "every cell's rollouts on its actors from one pytest process (the first item of a "
+            "test submits all its cells), so xdist workers would each submit the whole test "
+            "again; drop -n (or use -n 0) and size the pool with --pbs-ray-cpus / "
+            "--pbs-ray-actors"
+        )
+    return settings
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtestloop(session: pytest.Session) -> None:
+    """Start the executor of ``--pbs-executor`` before the first item, if a pbs item runs."""
+    config = session.config
+    settings = config.stash.get(EXECUTOR_SETTINGS_KEY, None)
+    if settings is None or settings.name == "process" or config.option.collectonly:
+        return
+    if not any(_is_cell(item) for item in session.items):
+        return
+    from pytest_pbs.errors import PbsMissingExtraError
+    from pytest_pbs.executors.ray_executor import RayExecutor
+
+    temp = os.environ.get("RAY_TMPDIR") or str(config.rootpath / ".pbs" / "ray")
+    try:
+        config.stash[EXECUTOR_KEY] = RayExecutor(
+            settings, Path(temp), local_paths=[config.rootpath]
+        )
+    except (PbsInputError, PbsMissingExtraError) as exc:
+        raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
+
+
+def _is_cell(item: pytest.Item) -> bool:
+    callspec = getattr(item, "callspec", None)
+    return callspec is not None and "pbs_cell" in callspec.params
 
 
 def _factory_cache(config: pytest.Config) -> Any:
@@ -193,6 +274,9 @@ def _factory_cache(config: pytest.Config) -> Any:
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
+    executor = config.stash.get(EXECUTOR_KEY, None)
+    if executor is not None:
+        executor.close()  # its actors, and the cluster it started
     cache = config.stash.get(FACTORY_CACHE_KEY, None)
     if cache is not None:
         cache.close()  # the scenes' renderers and the policies the tests' factories built

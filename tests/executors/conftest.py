@@ -1,0 +1,29 @@
+"""Ray on this machine: loopback only, session files under pytest's temporary folder."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from pytest_pbs.executors.ray_executor import LOOPBACK_ENV
+
+
+@pytest.fixture
+def ray_env(
+    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[Path]:
+    """``RAY_TMPDIR`` under pytest's base temp (short: Ray's socket paths are length-limited),
+    loopback addresses, no inherited ``RAY_ADDRESS``."""
+    folder = tmp_path_factory.getbasetemp() / "ray"
+    folder.mkdir(exist_ok=True)
+    monkeypatch.setenv("RAY_TMPDIR", str(folder))
+    monkeypatch.setenv(LOOPBACK_ENV, "0")
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv(
+        "PYTHONPATH",
+        os.pathsep.join(filter(None, [str(Path.cwd()), os.environ.get("PYTHONPATH", "")])),
+    )
+    yield folder
