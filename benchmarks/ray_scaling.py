@@ -61,6 +61,8 @@ class TreeCpu:
         self._psutil = psutil
         self._root = psutil.Process(pid)
         self._seen: dict[int, float] = {}
+        self._sample()
+        self._start = dict(self._seen)  # CPU already spent when the meter started
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -83,11 +85,11 @@ class TreeCpu:
             self._sample()
 
     def stop(self) -> float:
-        """Stop sampling; the summed CPU seconds last seen of every process."""
+        """Stop sampling; the CPU seconds every process spent since the meter started."""
         self._sample()
         self._stop.set()
         self._thread.join()
-        return sum(self._seen.values())
+        return sum(cpu - self._start.get(pid, 0.0) for pid, cpu in self._seen.items())
 
 
 def scaling(actor_counts: list[int], grid_n: int, k: int, seed: int, batch: int) -> None:
@@ -183,7 +185,7 @@ def _rollouts(out: Path) -> list[tuple[Any, ...]]:
     (path,) = out.glob("*.rollouts.jsonl")
     rows = [json.loads(line) for line in path.read_text().splitlines()[1:]]
     return sorted(
-        (r["cell"][0], r["cell"][1], r["k"], r["seed"], r["failed"], r["error"], r["steps"])
+        (r["cell"][0], r["cell"][1], r["k"], r["seed"], r["failed"], r.get("error"), r.get("steps"))
         for r in rows
     )
 

@@ -10,6 +10,7 @@ import functools
 import os
 import re
 import shlex
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ FACTORY_CACHE_KEY = pytest.StashKey[Any]()
 #: The session's executor options, and the executor itself once started (``--pbs-executor``).
 EXECUTOR_SETTINGS_KEY = pytest.StashKey[Any]()
 EXECUTOR_KEY = pytest.StashKey[Any]()
+EXECUTOR_START_KEY = pytest.StashKey[Any]()
 
 _CELL_ID = re.compile(r"(?:^|-)r\d+c\d+(?:_control)?(?=-|$)")
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?[\]-]")
@@ -92,6 +94,7 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
+        _start_executor(config)
     if config.pluginmanager.hasplugin("xdist"):
         config.pluginmanager.register(_XdistHooks(), "pbs-xdist")
 
@@ -237,30 +240,71 @@ def _executor_settings(config: pytest.Config) -> Any:
     return settings
 
 
+class _ExecutorStart:
+    """Starts the executor of ``--pbs-executor`` in a thread from ``pytest_configure``, so
+    that the cluster and its actors come up while pytest collects."""
+
+    def __init__(self, config: pytest.Config, settings: Any) -> None:
+        self.executor: Any = None
+        self.error: BaseException | None = None
+        temp = os.environ.get("RAY_TMPDIR") or str(config.rootpath / ".pbs" / "ray")
+        self._args = (settings, Path(temp), [config.rootpath])
+        self._ready = threading.Event()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._start, name="pbs-executor-start", daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        from pytest_pbs.executors.ray_executor import RayExecutor
+
+        settings, temp, roots = self._args
+        try:
+            self.executor = RayExecutor(settings, temp, local_paths=roots)
+        except BaseException as exc:  # handed to the main thread in result()
+            self.error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        # Ray's processes die with the thread that started them (PR_SET_PDEATHSIG): this
+        # thread lives until the executor is closed.
+        self._closed.wait()
+
+    def close(self) -> None:
+        """Close the executor (if it started) and let the starting thread end."""
+        self._ready.wait()
+        try:
+            if self.executor is not None:
+                self.executor.close()
+        finally:
+            self._closed.set()
+            self._thread.join(timeout=30)
+
+    def result(self) -> Any:
+        """The started executor; a usage error if it could not start."""
+        from pytest_pbs.errors import PbsMissingExtraError
+
+        self._ready.wait()
+        if isinstance(self.error, (PbsInputError, PbsMissingExtraError)):
+            raise pytest.UsageError(f"{_ERROR_PREFIX} {self.error}")
+        if self.error is not None:
+            raise self.error
+        return self.executor
+
+
+def _start_executor(config: pytest.Config) -> None:
+    """From ``pytest_configure`` of the process that runs the items: start a non-default
+    executor in the background (never for ``--collect-only``)."""
+    settings = config.stash[EXECUTOR_SETTINGS_KEY]
+    if settings.name != "process" and not config.option.collectonly:
+        config.stash[EXECUTOR_START_KEY] = _ExecutorStart(config, settings)
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtestloop(session: pytest.Session) -> None:
-    """Start the executor of ``--pbs-executor`` before the first item, if a pbs item runs."""
-    config = session.config
-    settings = config.stash.get(EXECUTOR_SETTINGS_KEY, None)
-    if settings is None or settings.name == "process" or config.option.collectonly:
-        return
-    if not any(_is_cell(item) for item in session.items):
-        return
-    from pytest_pbs.errors import PbsMissingExtraError
-    from pytest_pbs.executors.ray_executor import RayExecutor
-
-    temp = os.environ.get("RAY_TMPDIR") or str(config.rootpath / ".pbs" / "ray")
-    try:
-        config.stash[EXECUTOR_KEY] = RayExecutor(
-            settings, Path(temp), local_paths=[config.rootpath]
-        )
-    except (PbsInputError, PbsMissingExtraError) as exc:
-        raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
-
-
-def _is_cell(item: pytest.Item) -> bool:
-    callspec = getattr(item, "callspec", None)
-    return callspec is not None and "pbs_cell" in callspec.params
+    """Wait for the executor of ``--pbs-executor`` before the first item."""
+    start = session.config.stash.get(EXECUTOR_START_KEY, None)
+    if start is not None:
+        session.config.stash[EXECUTOR_KEY] = start.result()
 
 
 def _factory_cache(config: pytest.Config) -> Any:
@@ -274,9 +318,9 @@ def _factory_cache(config: pytest.Config) -> Any:
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    executor = config.stash.get(EXECUTOR_KEY, None)
-    if executor is not None:
-        executor.close()  # its actors, and the cluster it started
+    start = config.stash.get(EXECUTOR_START_KEY, None)
+    if start is not None:
+        start.close()  # its actors, and the cluster it started
     cache = config.stash.get(FACTORY_CACHE_KEY, None)
     if cache is not None:
         cache.close()  # the scenes' renderers and the policies the tests' factories built

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import pickle
 import socket
 import sys
 import threading
@@ -76,14 +77,27 @@ class RolloutActor:
 
     def run(
         self,
-        scene: Callable[[], Any],
-        policy: Callable[[], Any],
+        scene_pickle: bytes,
+        policy_pickle: bytes,
         jobs: Sequence[RolloutJob],
         horizon: int | None,
         batch: int,
         want_view: bool,
+        paths: Sequence[str] = (),
     ) -> CellOutcome:
         """Run one cell's ``jobs`` ``batch`` at a time, as :meth:`PbsCell.run` does in-process.
+
+        Parameters
+        ----------
+        scene_pickle, policy_pickle
+            The factories' pickles (by reference: unpickled here, once ``paths`` are on
+            ``sys.path``, so the test's own modules import).
+        jobs, horizon, batch
+            As for :func:`~pytest_pbs.rollout.run_rollouts` with ``batch`` scenes.
+        want_view
+            Render the scene's top view too.
+        paths
+            The driver's ``sys.path`` entries of the test code.
 
         Returns
         -------
@@ -95,6 +109,11 @@ class RolloutActor:
         from pytest_pbs.core.topview import TopView
         from pytest_pbs.rollout import run_rollouts
 
+        for path in paths:
+            if path not in sys.path:
+                sys.path.append(path)
+        scene = pickle.loads(scene_pickle)
+        policy = pickle.loads(policy_pickle)
         slots = max(1, min(batch, len(jobs)))
         scenes = self.cache.scenes(scene, slots)
         running = self.cache.policy(policy, slots)
@@ -122,11 +141,12 @@ class _Task:
     """One cell's work on its way through the pool (mutable; guarded by the executor's lock)."""
 
     work: CellWork
-    scene: Callable[[], Any]
-    policy: Callable[[], Any]
+    scene: bytes
+    policy: bytes
     horizon: int | None
     batch: int
     want_view: bool
+    paths: tuple[str, ...]
     lost: list[str] = field(default_factory=list)
     outcome: CellOutcome | None = None
     error: BaseException | None = None
@@ -167,9 +187,9 @@ class RayExecutor:
         Ray's own.
     local_paths
         Directories of the user's test code (the rootdir): the entries of ``sys.path`` inside
-        them become the job's code search path, so the actors import the test's own modules
-        (factories are pickled by reference). A cluster on other machines needs the same code
-        there (or a Ray ``runtime_env`` with a ``working_dir``).
+        them go with every call, so the actors import the test's own modules (factories are
+        pickled by reference). A cluster on other machines needs the same code at the same
+        paths (or a Ray ``runtime_env`` with a ``working_dir``).
 
     Raises
     ------
@@ -230,17 +250,6 @@ class RayExecutor:
         }
         if ray.is_initialized():
             return
-        search = [
-            entry
-            for entry in dict.fromkeys(sys.path)
-            if entry
-            and Path(entry).is_dir()
-            and any(Path(entry).resolve().is_relative_to(root) for root in self._local_paths)
-        ]
-        if search:
-            from ray.job_config import JobConfig
-
-            options["job_config"] = JobConfig(code_search_path=search)
         if address == "local":
             folder = temp_dir
             if folder is None and os.environ.get("RAY_TMPDIR"):
@@ -302,6 +311,17 @@ class RayExecutor:
 
     # -- submitting and collecting ---------------------------------------------------------
 
+    def _paths(self) -> tuple[str, ...]:
+        """The entries of ``sys.path`` inside the test code's folders."""
+        found = []
+        for entry in dict.fromkeys(sys.path):
+            if not entry or not Path(entry).is_dir():
+                continue
+            path = Path(entry).resolve()
+            if any(path.is_relative_to(root) for root in self._local_paths):
+                found.append(str(path))
+        return tuple(found)
+
     def run_cell(
         self,
         work: CellWork,
@@ -336,13 +356,14 @@ class RayExecutor:
         Exception
             Whatever else a factory or the runner raised on the actor.
         """
-        signature = (
-            work.test_key,
-            factory_key(scene, "scene="),
-            factory_key(policy, "policy="),
-            horizon,
-            batch,
-        )
+        scene_pickle = factory_key(scene, "scene=")
+        policy_pickle = factory_key(policy, "policy=")
+        signature = (work.test_key, scene_pickle, policy_pickle, horizon, batch)
+        paths = self._paths()
+
+        def task_of(item: CellWork, want_view: bool) -> _Task:
+            return _Task(item, scene_pickle, policy_pickle, horizon, batch, want_view, paths)
+
         with self._cond:
             if signature not in self._submitted:
                 self._submitted.add(signature)
@@ -350,12 +371,12 @@ class RayExecutor:
                 for item in [work, *others]:
                     key = (item.cell_id, signature)
                     if key not in self._tasks:
-                        task = _Task(item, scene, policy, horizon, batch, item is work)
+                        task = task_of(item, item is work)
                         self._tasks[key] = task
                         self._queue.append(task)
             task_or_none = self._tasks.pop((work.cell_id, signature), None)
             if task_or_none is None or task_or_none.work.jobs != work.jobs:
-                task = _Task(work, scene, policy, horizon, batch, True)
+                task = task_of(work, True)
                 self._queue.appendleft(task)
             else:
                 task = task_or_none
@@ -402,7 +423,13 @@ class RayExecutor:
 
     def _dispatch(self, task: _Task, actor: Any) -> None:
         ref = actor.run.remote(
-            task.scene, task.policy, task.work.jobs, task.horizon, task.batch, task.want_view
+            task.scene,
+            task.policy,
+            task.work.jobs,
+            task.horizon,
+            task.batch,
+            task.want_view,
+            task.paths,
         )
         self._inflight[ref] = (task, actor)
 
