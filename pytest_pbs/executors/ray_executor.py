@@ -236,6 +236,7 @@ class RayExecutor:
         self._submitted: set[tuple[Any, ...]] = set()
         self._cond = threading.Condition()
         self._stop = False
+        self._broken: BaseException | None = None
         self._thread = threading.Thread(target=self._loop, name="pbs-ray-dispatch", daemon=True)
         self._thread.start()
 
@@ -365,6 +366,8 @@ class RayExecutor:
             return _Task(item, scene_pickle, policy_pickle, horizon, batch, want_view, paths)
 
         with self._cond:
+            if self._broken is not None:
+                raise self._broken
             if signature not in self._submitted:
                 self._submitted.add(signature)
                 others = [w for w in plan(work.test_key) if w.cell_id != work.cell_id]
@@ -399,6 +402,19 @@ class RayExecutor:
         task.done.set()
 
     def _loop(self) -> None:
+        try:
+            self._dispatch()
+        except BaseException as exc:  # never leave an item waiting for ever
+            error = RuntimeError(f"the Ray executor's dispatcher stopped: {_describe(exc)}")
+            with self._cond:
+                self._broken = error
+                pending = [*self._queue, *(task for task, _ in self._inflight.values())]
+                self._queue.clear()
+                self._inflight.clear()
+            for task in pending:
+                self._finish(task, None, error)
+
+    def _dispatch(self) -> None:
         ray = self.ray
         while True:
             with self._cond:
@@ -406,7 +422,7 @@ class RayExecutor:
                     if self._stop:
                         return
                     while self._queue and self._idle:
-                        self._dispatch(self._queue.popleft(), self._idle.popleft())
+                        self._send(self._queue.popleft(), self._idle.popleft())
                     if self._queue and not self._inflight:  # every actor is gone
                         reason = "; ".join(self.lost) or "none could be started"
                         while self._queue:
@@ -421,7 +437,7 @@ class RayExecutor:
             for ref in ready:
                 self._collect(ref)
 
-    def _dispatch(self, task: _Task, actor: Any) -> None:
+    def _send(self, task: _Task, actor: Any) -> None:
         ref = actor.run.remote(
             task.scene,
             task.policy,

@@ -17,7 +17,11 @@ def ray_env(
 ) -> Iterator[Path]:
     """``RAY_TMPDIR`` under pytest's base temp (short: Ray's socket paths are length-limited),
     loopback addresses, no inherited ``RAY_ADDRESS``."""
-    folder = tmp_path_factory.getbasetemp() / "ray"
+    base = tmp_path_factory.getbasetemp()
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is not None:  # the run's own root, not the longer per-worker one
+        base = base.parent
+    folder = base / f"r{(worker or '').removeprefix('gw')}"
     folder.mkdir(exist_ok=True)
     monkeypatch.setenv("RAY_TMPDIR", str(folder))
     monkeypatch.setenv(LOOPBACK_ENV, "0")
