@@ -1,4 +1,4 @@
-"""The distractor workspace Omega and its N x N grid of cells (METHOD section 2)."""
+"""The distractor workspace Omega and its N x N grid of cells (docs/method.md §2)."""
 
 from __future__ import annotations
 
@@ -30,6 +30,11 @@ class Workspace:
         if not (self.xmin < self.xmax and self.ymin < self.ymax):
             raise PbsInputError(
                 f"workspace {values} is empty or inverted: need xmin < xmax and ymin < ymax"
+            )
+        widths = (self.xmax - self.xmin, self.ymax - self.ymin)
+        if not all(math.isfinite(w) for w in widths):
+            raise PbsInputError(
+                f"workspace {values} is too large: its width or depth overflows to infinity"
             )
 
     @classmethod
@@ -82,7 +87,7 @@ class Workspace:
 class Grid:
     """``N x N`` grid of equal cells over a workspace.
 
-    Cell convention (METHOD section 2): ``col = floor((x - xmin) / dx)``,
+    Cell convention (docs/method.md §2): ``col = floor((x - xmin) / dx)``,
     ``row = floor((y - ymin) / dy)``, clipped to ``[0, N - 1]``; row 0 is the smallest y.
 
     Attributes

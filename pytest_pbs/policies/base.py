@@ -19,6 +19,7 @@ import numpy as np
 
 __all__ = [
     "BatchedPolicy",
+    "EpisodeHooks",
     "EpisodeOutcome",
     "Observation",
     "Policy",
@@ -71,6 +72,19 @@ class EpisodeOutcome:
     success: bool
     steps: int
     error: str | None = None
+
+
+@runtime_checkable
+class EpisodeHooks(Protocol):
+    """Optional on any policy: told how each episode ended.
+
+    Remote protocols that keep an episode on the server (vla-eval's ``episode_end``) implement
+    it; the rollout runner calls it after the last step when the policy has it.
+    """
+
+    def end_episode(self, outcome: EpisodeOutcome) -> None:
+        """The episode started by the last ``reset()`` ended with ``outcome``."""
+        ...
 
 
 @runtime_checkable

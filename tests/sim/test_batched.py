@@ -320,3 +320,22 @@ def test_factory_cache_shares_equal_factories_and_closes_everything() -> None:
         factory_key(lambda: None, "scene=")
     with pytest.raises(PbsInputError, match="zero-argument callable"):
         factory_key(3, "policy=")
+
+
+def test_end_episode_reaches_a_batched_policy_without_end_slot(scenes) -> None:  # type: ignore[no-untyped-def]
+    class SyntheticBatchedWithEpisodeHook:
+        def __init__(self) -> None:
+            self.outcomes: list[EpisodeOutcome] = []
+
+        def reset_slot(self, slot: int) -> None:
+            pass
+
+        def select_actions(self, observations):  # type: ignore[no-untyped-def]
+            return {s: np.array([*o[STATE_KEY][:3], -1.0]) for s, o in observations.items()}
+
+        def end_episode(self, outcome: EpisodeOutcome) -> None:
+            self.outcomes.append(outcome)
+
+    policy = SyntheticBatchedWithEpisodeHook()
+    run_rollouts(scenes[:2], policy, [RolloutJob(None, s) for s in range(3)], horizon=2)
+    assert policy.outcomes == [EpisodeOutcome(False, 2, None)] * 3
