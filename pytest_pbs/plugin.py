@@ -6,10 +6,12 @@ Only translation between pytest and the core lives here; the statistics run in
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import secrets
 import shlex
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -45,6 +47,10 @@ JOURNAL_KEY = pytest.StashKey[JournalContext | None]()
 JOURNAL_TEMP_KEY = pytest.StashKey[Path | None]()
 #: This process's scenes and policies for ``pbs_cell.run``, built once from their factories.
 FACTORY_CACHE_KEY = pytest.StashKey[Any]()
+#: The session's executor options, and the executor itself once started (``--pbs-executor``).
+EXECUTOR_SETTINGS_KEY = pytest.StashKey[Any]()
+EXECUTOR_KEY = pytest.StashKey[Any]()
+EXECUTOR_START_KEY = pytest.StashKey[Any]()
 
 # The plugin parametrizes last (trylast), so its cell id is the last part of an item's id.
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?\]$")
@@ -128,10 +134,12 @@ def pytest_configure(config: pytest.Config) -> None:
     config.stash[TOP_VIEWS_SENT_KEY] = set()
     try:
         _configure_reliability(config)
+        config.stash[EXECUTOR_SETTINGS_KEY] = _executor_settings(config)
     except PbsInputError as exc:
         raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
+        _start_executor(config)
     if config.pluginmanager.hasplugin("xdist"):
         config.pluginmanager.register(_XdistHooks(), "pbs-xdist")
 
@@ -238,30 +246,143 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
         raise pytest.UsageError(
             f"{_ERROR_PREFIX} the pbs_cell fixture of {item.nodeid} needs @pytest.mark.pbs(...)"
         )
-    definition = f"{item.parent.nodeid}::{item.originalname}"
-    settings = request.config.stash[SETTINGS_KEY][definition]
     row, col, arm = request.param
-    key = _test_key(item)
-    if settings.strategy == "uniform":
-        cell = PbsCell(row, col, settings, key, arm)
-    else:
-        plan = _stage_plan(request.config, key, settings)
-        cell = PbsCell(
-            row,
-            col,
-            settings,
-            key,
-            arm,
-            stage=plan.stage,
-            positions=plan.positions.get((row, col), []),
-            feasible_cell=bool(plan.feasible[row, col]),
-        )
+    cell = _make_cell(item, row, col, arm)
     journal = request.config.stash.get(JOURNAL_KEY, None)
     if journal is not None:
-        cell.attach_journal(journal.cell(key, settings.to_json(), arm, cell.stage))
+        cell.attach_journal(journal.cell(cell.test_key, cell.settings.to_json(), arm, cell.stage))
     cell.cache = _factory_cache(request.config)
+    executor = request.config.stash.get(EXECUTOR_KEY, None)
+    if executor is not None:
+        cell.executor = executor
+        cell.plan = functools.partial(_plan_test, request.session)
     item.stash[CELL_KEY] = cell
     return cell
+
+
+def _make_cell(item: pytest.Item, row: int, col: int, arm: str) -> PbsCell:
+    """The :class:`PbsCell` of a cell item (its positions drawn lazily)."""
+    definition = f"{item.parent.nodeid}::{getattr(item, 'originalname', item.name)}"  # type: ignore[union-attr]
+    settings = item.config.stash[SETTINGS_KEY][definition]
+    key = _test_key(item)
+    if settings.strategy == "uniform":
+        return PbsCell(row, col, settings, key, arm)
+    plan = _stage_plan(item.config, key, settings)
+    return PbsCell(
+        row,
+        col,
+        settings,
+        key,
+        arm,
+        stage=plan.stage,
+        positions=plan.positions.get((row, col), []),
+        feasible_cell=bool(plan.feasible[row, col]),
+    )
+
+
+def _plan_test(session: pytest.Session, key: str) -> list[Any]:
+    """The :class:`~pytest_pbs.executors.CellWork` of every cell item of test ``key`` in this
+    session, in run order (what an executor submits when the test's first item runs)."""
+    works = []
+    for item in session.items:
+        callspec = getattr(item, "callspec", None)
+        param = callspec.params.get("pbs_cell") if callspec is not None else None
+        if param is None or _test_key(item) != key:
+            continue
+        row, col, arm = param
+        works.append(_make_cell(item, row, col, arm).work())
+    return works
+
+
+def _executor_settings(config: pytest.Config) -> Any:
+    """``--pbs-executor`` and the ``--pbs-ray-*`` options, validated (command line > ini)."""
+    from pytest_pbs.executors import executor_settings
+
+    raw: dict[str, tuple[object, str]] = {}
+    for name in ("executor", "ray_address", "ray_cpus", "ray_gpus", "ray_actors"):
+        flag = "--pbs-" + name.replace("_", "-")
+        value, where = config.getoption(f"pbs_{name}"), f"command-line option {flag}"
+        if value is None:
+            value, where = config.getini(f"pbs_{name}"), f"ini option pbs_{name}"
+        raw[name] = (value, where)
+    settings = executor_settings(raw)
+    workers = config.getoption("numprocesses", None)
+    if settings.name == "ray" and workers not in (None, 0, "0"):
+        raise PbsInputError(
+            f"--pbs-executor=ray cannot be combined with -n {workers}: the Ray executor runs "
+            "every cell's rollouts on its actors from one pytest process (the first item of a "
+            "test submits all its cells), so xdist workers would each submit the whole test "
+            "again; drop -n (or use -n 0) and size the pool with --pbs-ray-cpus / "
+            "--pbs-ray-actors"
+        )
+    return settings
+
+
+class _ExecutorStart:
+    """Starts the executor of ``--pbs-executor`` in a thread from ``pytest_configure``, so
+    that the cluster and its actors come up while pytest collects."""
+
+    def __init__(self, config: pytest.Config, settings: Any) -> None:
+        self.executor: Any = None
+        self.error: BaseException | None = None
+        temp = os.environ.get("RAY_TMPDIR") or str(config.rootpath / ".pbs" / "ray")
+        self._args = (settings, Path(temp), [config.rootpath])
+        self._ready = threading.Event()
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._start, name="pbs-executor-start", daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        from pytest_pbs.executors.ray_executor import RayExecutor
+
+        settings, temp, roots = self._args
+        try:
+            self.executor = RayExecutor(settings, temp, local_paths=roots)
+        except BaseException as exc:  # handed to the main thread in result()
+            self.error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        # Ray's processes die with the thread that started them (PR_SET_PDEATHSIG): this
+        # thread lives until the executor is closed.
+        self._closed.wait()
+
+    def close(self) -> None:
+        """Close the executor (if it started) and let the starting thread end."""
+        self._ready.wait()
+        try:
+            if self.executor is not None:
+                self.executor.close()
+        finally:
+            self._closed.set()
+            self._thread.join(timeout=30)
+
+    def result(self) -> Any:
+        """The started executor; a usage error if it could not start."""
+        from pytest_pbs.errors import PbsMissingExtraError
+
+        self._ready.wait()
+        if isinstance(self.error, (PbsInputError, PbsMissingExtraError)):
+            raise pytest.UsageError(f"{_ERROR_PREFIX} {self.error}")
+        if self.error is not None:
+            raise self.error
+        return self.executor
+
+
+def _start_executor(config: pytest.Config) -> None:
+    """From ``pytest_configure`` of the process that runs the items: start a non-default
+    executor in the background (never for ``--collect-only``)."""
+    settings = config.stash[EXECUTOR_SETTINGS_KEY]
+    if settings.name != "process" and not config.option.collectonly:
+        config.stash[EXECUTOR_START_KEY] = _ExecutorStart(config, settings)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtestloop(session: pytest.Session) -> None:
+    """Wait for the executor of ``--pbs-executor`` before the first item."""
+    start = session.config.stash.get(EXECUTOR_START_KEY, None)
+    if start is not None:
+        session.config.stash[EXECUTOR_KEY] = start.result()
 
 
 def _factory_cache(config: pytest.Config) -> Any:
@@ -276,6 +397,9 @@ def _factory_cache(config: pytest.Config) -> Any:
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     _close_journal(config)
+    start = config.stash.get(EXECUTOR_START_KEY, None)
+    if start is not None:
+        start.close()  # its actors, and the cluster it started
     cache = config.stash.get(FACTORY_CACHE_KEY, None)
     if cache is not None:
         cache.close()  # the scenes' renderers and the policies the tests' factories built
