@@ -23,6 +23,10 @@ import pytest
 BUNDLED_POLICY = Path(__file__).resolve().parent / "checkpoints" / "act_tabletop"
 
 
+#: Camera image side the bundled policy was trained with.
+IMAGE_SIZE = 64
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.getgroup("pbs").addoption(
         "--pbs-policy",
@@ -34,11 +38,20 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 @pytest.fixture(scope="session")
-def policy_factory(request: pytest.FixtureRequest) -> Any:
-    """A picklable factory of the policy under test: ``pbs_cell.run`` builds it once per worker
-    (and checks a checkpoint against the scene's observations)."""
+def scene_factory() -> Any:
+    """The scene every rollout runs in, as a picklable factory (built once per worker and slot)."""
+    from pytest_pbs.sim import load_scene
+
+    return partial(load_scene, "tabletop", image_size=IMAGE_SIZE)
+
+
+@pytest.fixture(scope="session")
+def policy_factory(request: pytest.FixtureRequest, scene_factory: Any) -> Any:
+    """A picklable factory of the policy under test: ``pbs_cell.run`` builds it once per worker.
+    It sees the scene (a checkpoint is checked against its observations; a server's observation
+    mapping and action length come from it)."""
     from pytest_pbs.policies import open_policy
 
     spec = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
     # One torch thread per process: pytest-xdist runs one worker per core.
-    return partial(open_policy, str(spec), num_threads=1)
+    return partial(open_policy, str(spec), scene=scene_factory, num_threads=1)

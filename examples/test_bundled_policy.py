@@ -8,7 +8,7 @@ batched policy call per step. Written with pytest-pbs's public API only.
 from __future__ import annotations
 
 import os
-from functools import cache, partial
+from functools import cache
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -17,11 +17,6 @@ import pytest
 
 from pytest_pbs import PbsCell
 from pytest_pbs.sim import load_scene
-
-#: Camera image side the bundled policy was trained with.
-IMAGE_SIZE = 64
-#: The scene every rollout runs in: a picklable factory, built once per worker (and per slot).
-SCENE = partial(load_scene, "tabletop", image_size=IMAGE_SIZE)
 
 
 @cache
@@ -42,9 +37,11 @@ WORKSPACE = _feasibility_scene().workspace
     workspace=(WORKSPACE.xmin, WORKSPACE.xmax, WORKSPACE.ymin, WORKSPACE.ymax),
     feasible=tabletop_feasible,
 )
-def test_policy_has_no_blind_spot(pbs_cell: PbsCell, policy_factory: Any) -> None:
+def test_policy_has_no_blind_spot(
+    pbs_cell: PbsCell, scene_factory: Any, policy_factory: Any
+) -> None:
     """One rollout per seeded distractor position of this cell, run and recorded by the plugin.
 
     In the control arm of ``--pbs-control`` the plugin removes the distractor itself.
     """
-    pbs_cell.run(scene=SCENE, policy=policy_factory)
+    pbs_cell.run(scene=scene_factory, policy=policy_factory)

@@ -52,9 +52,10 @@ def open_policy(
         ``vla-eval://HOST:PORT`` (a vla-eval model server) or ``http://HOST:PORT/act``
         (an OpenVLA-OFT server).
     scene
-        The scene the policy will act in: a checkpoint is checked against it; for openpi the
-        observation mapping takes its cameras (:meth:`LiberoObservationMapping.for_scene`)
-        and the action length its ``action_dim``.
+        The scene the policy will act in, or a zero-argument factory of it (built here and
+        closed again, so that a policy factory stays picklable): a checkpoint is checked against
+        it; for openpi the observation mapping takes its cameras
+        (:meth:`LiberoObservationMapping.for_scene`) and the action length its ``action_dim``.
     device, num_threads
         For a checkpoint: torch device and threads.
     **remote
@@ -71,6 +72,12 @@ def open_policy(
     PbsInputError
         If ``spec`` is a malformed address or not a checkpoint folder.
     """
+    if scene is not None and callable(scene) and not hasattr(scene, "reset"):
+        built = scene()
+        try:
+            return open_policy(spec, built, device, num_threads, **remote)
+        finally:
+            built.close()
     text = os.fspath(spec)
     if "://" in text and not text.startswith(SERVER_SCHEMES) and not os.path.exists(text):
         from pytest_pbs.errors import PbsInputError

@@ -99,7 +99,8 @@ def test_bundled_example_runs_against_the_server(server_uri: str, tmp_path: Path
     lines = [json.loads(line) for line in log.read_text().splitlines()]
     rollouts = [r for r in lines[1:] if "failed" in r]
     assert len(rollouts) == 4
-    assert all(r.get("error") is None for r in rollouts), rollouts
+    errors = [r["error"] for r in rollouts if r.get("error") is not None]
+    assert not errors, errors
     assert all(r["steps"] > 0 for r in rollouts)
     (summary,) = report.glob("*.report.json")
     assert json.loads(summary.read_text())["policy"] == server_uri  # the report names the server
