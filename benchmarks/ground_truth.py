@@ -1,4 +1,4 @@
-"""Exhaustive ground truth of the bundled policy: a fine grid over the workspace (issue 7).
+"""Exhaustive ground truth of the bundled policy: a fine grid over the workspace.
 
 Runs the example PBS test on an ``N x N`` fine grid (default 14 x 14: cells about the size of
 the distractor's 4 cm footprint) with ``K`` rollouts per fine cell, then stores the per-cell

@@ -7,7 +7,7 @@ reproducible; a script, not a test.
 
     python benchmarks/power.py [--runs 200] [--permutations 999] [--seed 0]
 
-METHOD section 3 quotes, from an independent implementation (60 runs each): 2x2 at +0.2 is
+docs/method.md §3 quotes, from an independent implementation (60 runs each): 2x2 at +0.2 is
 detected 37% (W = 1) vs 92% (W = 3); 1x2 at +0.25: 38% vs 63-67%; false alarms 2-5%.
 """
 

@@ -1,4 +1,4 @@
-"""Search strategies compared side by side on truth maps (issue 7; METHOD section 4).
+"""Search strategies compared side by side on truth maps (docs/method.md §4).
 
 Runs every strategy on every map in one process at the same budget (default Q = 980 on the
 7 x 7 grid, 100 repeats) and prints precision, recall, F1 and IoU as mean +- std, plus the

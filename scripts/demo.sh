@@ -6,7 +6,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -f examples/conftest.py ] || [ ! -d examples/checkpoints ]; then
   echo "make demo: the bundled example policy does not exist yet (examples/checkpoints/)."
-  echo "It is trained by issue 4 (examples/train_policy.py); nothing is faked in its place."
+  echo "It is trained by examples/train_policy.py; nothing is faked in its place."
   exit 1
 fi
 .venv/bin/python -m pytest --pbs-grid=7 examples/ -n 2 --pbs-report=pbs-report -p no:cacheprovider

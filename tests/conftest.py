@@ -198,6 +198,8 @@ def assert_all_valid(directory: str | Path) -> list[Path]:
     files = sorted(
         [*root.rglob("*.report.json"), *root.rglob("*.manifest.json"), *root.rglob("*.jsonl")]
     )
+    # the rollout journal (<stem>.journal/) has its own line format, checked by its reader
+    files = [f for f in files if not any(part.endswith(".journal") for part in f.parts)]
     for file in files:
         assert_valid(file)
     return files

@@ -1,4 +1,4 @@
-"""The Bernoulli scan LLR against a brute-force float64 transcription of METHOD section 3."""
+"""The Bernoulli scan LLR against a brute-force float64 transcription of docs/method.md §3."""
 
 from __future__ import annotations
 

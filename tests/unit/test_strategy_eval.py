@@ -30,7 +30,7 @@ def synthetic_truth() -> np.ndarray:
     return truth
 
 
-# --- An independent transcription of METHOD sections 3-4, one rollout at a time. ----------
+# --- An independent transcription of docs/method.md §3-4, one rollout at a time. ----------
 
 
 def _log_l(k: int, n: int, q: float) -> float:

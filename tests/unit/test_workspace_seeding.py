@@ -1,4 +1,4 @@
-"""Workspace, grid cell convention (METHOD section 2) and seeded positions."""
+"""Workspace, grid cell convention (docs/method.md §2) and seeded positions."""
 
 from __future__ import annotations
 
