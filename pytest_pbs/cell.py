@@ -117,6 +117,9 @@ class PbsCell:
         self._positions: list[Position] | None = positions
         self._feasible_cell = feasible_cell
         self._records: list[RolloutRecord] = []
+        # what record() has seen, for its duplicate checks in O(1)
+        self._recorded_k: set[int] = set()
+        self._recorded_xy: set[tuple[float, float]] = set()
         # the rollout journal (--pbs-report / xdist) and what --pbs-resume reuses from it
         self._journal: CellJournal | None = None
         self._planned = False
@@ -283,6 +286,9 @@ class PbsCell:
             extra={**extra, "stage": self.stage} if self.stage else extra,
         )
         self._records.append(record)
+        if record.k is not None:
+            self._recorded_k.add(record.k)
+        self._recorded_xy.add((record.x, record.y))
         if self._journal is not None:
             scene = self.labels.get("scene")
             self._journal.check_scene(scene)
@@ -427,9 +433,9 @@ class PbsCell:
                 f"[{x0:.4f}, {x1:.4f}] x [{y0:.4f}, {y1:.4f}]"
             )
         k = getattr(position, "k", None)
-        if k is not None and any(r.k == k for r in self._records):
+        if k is not None and k in self._recorded_k:
             raise PbsInputError(f"{where}: position {k} recorded twice")
-        if any(r.x == x and r.y == y for r in self._records):
+        if (x, y) in self._recorded_xy:
             raise PbsInputError(f"{where}: position ({x}, {y}) recorded twice")
         limit = max(self.settings.k, len(self._positions or ()))
         if len(self._records) >= limit:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 from pytest_pbs.cell import CellPayload
@@ -69,9 +70,9 @@ class CellPayloads:
     cells: Mapping[Cell, CellPayload]
     control: Mapping[Cell, CellPayload] = field(default_factory=dict)
 
-    @property
+    @cached_property
     def settings(self) -> PbsSettings:
-        """The test's settings (every cell carries the same)."""
+        """The test's settings (every cell carries the same; parsed once)."""
         return PbsSettings.from_json(self.cells[min(self.cells)]["settings"])
 
 

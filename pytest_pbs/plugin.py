@@ -86,14 +86,24 @@ def _option_values(config: pytest.Config) -> tuple[dict[str, Any], bool]:
 
 
 def _check_writable_dir(path: Path, where: str) -> None:
-    """Refuse, before any rollout runs, an output folder that cannot be created or written."""
+    """Refuse, before any rollout runs, an output folder that cannot be created or written.
+
+    A file is created and removed there: ``os.access`` calls a read-only folder writable for
+    root, a real write does not.
+    """
     if path.exists() and not path.is_dir():
         raise PbsInputError(f"{where} {str(path)!r} is a file, not a directory")
-    probe = path
-    while not probe.exists():
-        probe = probe.parent
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise PbsInputError(f"{where} {str(path)!r} is not writable (checked {str(probe)!r})")
+    import tempfile
+
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".pbs-write-check-"):
+            pass
+    except OSError as exc:
+        raise PbsInputError(
+            f"{where} {str(path)!r} is not writable ({type(exc).__name__}: "
+            f"{exc.strerror or exc}); give a directory you can write to"
+        ) from None
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -733,8 +743,7 @@ def _configure_reliability(config: pytest.Config) -> None:
                 "in that directory"
             )
         run = uuid.uuid4().hex
-        if report_dir is not None:
-            _check_writable(report_dir)
+        if report_dir is not None:  # checked writable in pytest_configure
             context = JournalContext(report_dir, run, "main", resume)
             if resume:
                 config.stash[SESSION_KEY].warnings.append(_resume_note(report_dir))
@@ -759,21 +768,6 @@ def _resume_note(report_dir: Path) -> str:
         f"pytest-pbs: --pbs-resume found {done} finished rollout(s) in {len(files)} journal "
         f"file(s) under {report_dir}" + (f" ({torn} torn line(s) dropped)" if torn else "")
     )
-
-
-def _check_writable(report_dir: Path) -> None:
-    """Refuse an unwritable ``--pbs-report`` directory before any rollout runs."""
-    import tempfile
-
-    try:
-        report_dir.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=report_dir, prefix=".pbs-write-check-"):
-            pass
-    except OSError as exc:
-        raise PbsInputError(
-            f"report directory {str(report_dir)!r} from --pbs-report is not writable "
-            f"({type(exc).__name__}: {exc.strerror or exc}); give a directory you can write to"
-        ) from None
 
 
 def _check_journal_headers(journal: JournalContext, name: str, settings: PbsSettings) -> None:

@@ -10,6 +10,7 @@ from typing import Any
 
 from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log
+from pytest_pbs.core.files import read_text
 from pytest_pbs.core.records import RolloutRecord, read_rollout_log
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.report.json_report import read_report
@@ -51,14 +52,7 @@ def _is_log(path: Path) -> bool:
     ``header`` (a one-line log); one that does not parse as a whole but whose first line is a
     JSON object is a multi-line log. The file name does not decide.
     """
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise PbsInputError(f"{path}: file not found") from None
-    except IsADirectoryError:
-        raise PbsInputError(f"{path}: is a directory, expected a file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PbsInputError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path, "file")
     try:
         whole = json.loads(text)
     except ValueError:

@@ -296,17 +296,24 @@ def _reject_constant(token: str) -> float:
     raise ValueError(f"{token} is not valid JSON")
 
 
-def load_json(path: str | Path, noun: str) -> object:
-    """Parse one JSON file; :class:`PbsInputError` naming it if missing or unreadable."""
+def read_text(path: str | Path, noun: str) -> str:
+    """The UTF-8 text of ``path``; :class:`PbsInputError` naming it if missing or unreadable."""
     file = Path(path)
     try:
-        text = file.read_text(encoding="utf-8")
+        return file.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise PbsInputError(f"{file}: {noun} not found") from None
     except IsADirectoryError:
-        raise PbsInputError(f"{file}: is a directory, expected a {noun} file") from None
+        expected = noun if noun.endswith("file") else f"{noun} file"
+        raise PbsInputError(f"{file}: is a directory, expected a {expected}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise PbsInputError(f"{file}: cannot read the {noun} ({exc})") from None
+
+
+def load_json(path: str | Path, noun: str) -> object:
+    """Parse one JSON file; :class:`PbsInputError` naming it if missing or unreadable."""
+    file = Path(path)
+    text = read_text(file, noun)
     try:
         return json.loads(text, parse_constant=_reject_constant)
     except ValueError as exc:

@@ -488,10 +488,6 @@ Hover a cell for its counts and Wilson 95% interval.</p>
     )
 
 
-def _write(path: Path, text: str) -> Path:
-    return atomic_write_text(path, text)
-
-
 def write_html_report(
     report: Mapping[str, Any],
     path: str | Path,
@@ -534,7 +530,7 @@ def write_html_report(
     text = render_html_report(
         report, rollouts=rollouts, scene=scene, title_meta=title_meta, log_name=log_name
     )
-    return _write(Path(path), text)
+    return atomic_write_text(Path(path), text)
 
 
 def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: str | Path) -> Path:
@@ -588,4 +584,4 @@ def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: s
         f"<title>pytest-pbs session</title><style>{_CSS}</style></head>"
         f"<body>{body}<script>{_SCRIPT}</script></body></html>\n"
     )
-    return _write(target, text)
+    return atomic_write_text(target, text)

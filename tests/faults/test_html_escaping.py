@@ -68,6 +68,7 @@ def test_report_and_index_escape_labels_test_ids_instructions_and_errors(tmp_pat
             session.add(payload)
     session.max_error_rate = None
     results = session.finish(tmp_path, command=f"pytest -k '{EVIL}'")
+    assert not session.warnings, session.warnings
     assert len(results) == 2
     for result in results:
         page = (tmp_path / f"{result.stem}.html").read_text()
@@ -80,5 +81,6 @@ def test_report_and_index_escape_labels_test_ids_instructions_and_errors(tmp_pat
 def test_emit_alone_escapes_too(tmp_path: Path) -> None:
     key = f"test_evil.py::test_policy[{EVIL}]"
     result = evaluate(_payloads(key), command=EVIL)
-    emit(result, tmp_path)
+    emitted = emit(result, tmp_path)
+    assert not emitted.warnings, emitted.warnings
     _assert_escaped((tmp_path / f"{report_stem(key)}.html").read_text())

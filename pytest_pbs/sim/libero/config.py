@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.errors import PbsMissingExtraError
 
 __all__ = ["CONFIG_ENV", "ensure_libero_config", "import_libero", "point_libero_at_venv"]
@@ -100,10 +101,7 @@ def ensure_libero_config() -> Path:
     if config.exists() and config.read_text() == text:
         return config
     # Missing, or written by this venv when it stood elsewhere (moved, rebuilt): (re)write it.
-    temporary = directory / f".config.yaml.{os.getpid()}"
-    temporary.write_text(text)
-    os.replace(temporary, config)
-    return config
+    return atomic_write_text(config, text)
 
 
 def _assets_dir() -> Path:
