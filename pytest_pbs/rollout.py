@@ -327,6 +327,12 @@ def run_rollouts(
     # forward pass; a freed slot waits at most period - 1 ticks (and costs nothing then).
     period = getattr(batched, "sync_period", 1)
     period = period if isinstance(period, int) and period >= 1 else 1
+    # Frames nobody looks at are not drawn: where the policy says it will not read a slot's
+    # next observation (a chunking policy with actions left in that slot's queue) and the
+    # scene can step without rendering, the step's observation carries no images. The
+    # physics is the same either way, so the outcomes are too.
+    reads = getattr(batched, "reads_next_observation", None)
+    blind_steps = [getattr(scene, "step_without_images", None) for scene in scenes]
     free = list(range(n_slots))
     tick = 0
     while True:
@@ -379,8 +385,12 @@ def run_rollouts(
                     raise FloatingPointError(
                         f"policy returned a non-finite action {action.reshape(-1).tolist()}"
                     )
+                blind = blind_steps[slot]
                 t1 = time.perf_counter()
-                observation, done = scene.step(action)
+                if callable(blind) and callable(reads) and not reads(slot):
+                    observation, done = blind(action)
+                else:
+                    observation, done = scene.step(action)
                 episode.sim_time += time.perf_counter() - t1
                 episode.steps += 1
                 state = np.asarray(observation.get(STATE_KEY, ()), dtype=np.float64)

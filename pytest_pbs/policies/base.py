@@ -106,7 +106,10 @@ class BatchedPolicy(Protocol):
     ``max_slots`` (an int capping B, or None) and ``sync_period`` (an int: the runner starts
     episodes only on lockstep ticks that are multiples of it, so that a chunking policy's
     slots need a new chunk on the same ticks; a freed slot then waits at most
-    ``sync_period - 1`` ticks). A policy that can tell which slots failed
+    ``sync_period - 1`` ticks) and ``reads_next_observation(slot)`` (False when the next
+    call will answer that slot without looking at its observation, e.g. from a chunk's
+    queue: the runner then steps a scene that has ``step_without_images`` with it, so the
+    frame is never rendered). A policy that can tell which slots failed
     raises :class:`SlotErrors`; any other exception fails every slot of the call.
     """
 

@@ -281,6 +281,17 @@ class LeRobotPolicy:
         return array[0]
 
     # ------------------------------------------------------------------ batched interface
+    def reads_next_observation(self, slot: int) -> bool:
+        """Whether the next :meth:`select_actions` call reads ``slot``'s observation.
+
+        Only when that slot's action queue is empty (a new chunk is needed); otherwise its
+        next action comes from the queue and the observation is not looked at, so the
+        rollout runner lets the scene skip rendering it.
+        """
+        if not self._batchable:
+            return not self._queue
+        return not self._slot_queues.get(slot)
+
     def reset_slot(self, slot: int) -> None:
         """Start a new episode in ``slot``: empty that slot's action queue."""
         if not self._batchable:

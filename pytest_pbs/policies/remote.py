@@ -719,6 +719,12 @@ class RemotePolicy:
         self.end_slot(0, outcome)
 
     # ------------------------------------------------------------------ BatchedPolicy
+    def reads_next_observation(self, slot: int) -> bool:
+        """Whether the next :meth:`select_actions` call sends ``slot``'s observation: only
+        when that slot's chunk ran out (the runner skips rendering the others)."""
+        state = self._slots.get(slot)
+        return state is None or not state.queue
+
     def reset_slot(self, slot: int) -> None:
         """A new episode starts in ``slot`` (its own connection and action queue)."""
         state = self._slot(slot)

@@ -102,7 +102,12 @@ class Scene(Protocol):
         ...
 
     def step(self, action: np.ndarray) -> tuple[Observation, bool]:
-        """Apply one control step; return the new observation and whether the episode ended."""
+        """Apply one control step; return the new observation and whether the episode ended.
+
+        A scene may also define ``step_without_images(action)``: the same step with an
+        observation without camera images, which the rollout runner uses for the steps whose
+        observation the policy will not read (``reads_next_observation``).
+        """
         ...
 
     def success(self) -> bool:

@@ -398,6 +398,18 @@ class TabletopScene:
         SimulationError
             If the action is not finite or the physics became unstable.
         """
+        return self._step(action, images=True)
+
+    def step_without_images(self, action: np.ndarray) -> tuple[Observation, bool]:
+        """:meth:`step`, with an observation that holds no camera images (state and task only).
+
+        The physics is exactly :meth:`step`'s (rendering reads the state, never writes it); the
+        rollout runner calls this for the steps whose observation the policy will not read
+        (a chunking policy reads one observation per chunk), so those frames are never drawn.
+        """
+        return self._step(action, images=False)
+
+    def _step(self, action: np.ndarray, images: bool) -> tuple[Observation, bool]:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (4,):
             raise PbsInputError(f"tabletop expects a 4-d action [x, y, z, grip], got {a.shape}")
@@ -412,7 +424,7 @@ class TabletopScene:
             np.isfinite(d.qpos)
         ):
             raise SimulationError("physics became unstable (non-finite state)")
-        obs = self._observation()
+        obs = self._observation(images)
         tz = d.qpos[self._target_qadr + 2]
         done = self.success() or tz < -0.05
         return obs, bool(done)
@@ -447,9 +459,9 @@ class TabletopScene:
             dtype=np.float32,
         )
 
-    def _observation(self) -> Observation:
+    def _observation(self, images: bool = True) -> Observation:
         obs: Observation = {STATE_KEY: self._state(), TASK_KEY: self.instruction}
-        if self.camera_names:
+        if images and self.camera_names:
             t0 = time.perf_counter()
             if self._renderer is None:
                 self._renderer = _new_renderer(self.model, self.image_size, self.image_size)

@@ -80,6 +80,26 @@ def test_b1_batched_path_is_identical_to_the_plain_path(bundled, scenes) -> None
     np.testing.assert_array_equal(np.array(ours), np.array(theirs))
 
 
+def test_frames_the_policy_does_not_read_are_not_rendered(bundled, scenes, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    blind = {"steps": 0}
+    real = scenes[0].step_without_images
+
+    def counting(action):  # type: ignore[no-untyped-def]
+        blind["steps"] += 1
+        return real(action)
+
+    monkeypatch.setattr(scenes[0], "step_without_images", counting)
+    drawn = run_rollouts(scenes[:1], PlainView(bundled), JOBS, horizon=25)  # renders every step
+    assert blind["steps"] == 0
+    lazy = run_rollouts(scenes[:1], bundled, JOBS, horizon=25)
+    assert [(r.failed, r.steps, r.error) for r in drawn] == [
+        (r.failed, r.steps, r.error) for r in lazy
+    ]
+    steps = sum(r.steps for r in lazy)
+    # one observation per chunk of 10 is read: the other nine steps are not drawn
+    assert steps - len(JOBS) * 3 <= blind["steps"] < steps
+
+
 def test_slots_keep_their_own_chunks(bundled, scenes) -> None:  # type: ignore[no-untyped-def]
     first = scenes[0].reset((-0.22, 0.22), 1)
     second = scenes[1].reset((0.1, -0.1), 2)

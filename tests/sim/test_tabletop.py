@@ -40,6 +40,27 @@ def test_scene_satisfies_protocol(tabletop) -> None:
     assert set(obs) == {"observation.state", "observation.images.front", "task"}
 
 
+def test_a_step_without_images_is_the_same_physics(tabletop) -> None:
+    drawn = load_scene("tabletop", image_size=32)
+    try:
+        expert_a, expert_b = tabletop.expert(), drawn.expert()
+        obs_a = tabletop.reset((0.15, 0.2), seed=5)
+        obs_b = drawn.reset((0.15, 0.2), seed=5)
+        expert_a.reset()
+        expert_b.reset()
+        before = drawn.render_time_total
+        for _ in range(40):
+            obs_a, done_a = tabletop.step_without_images(expert_a.select_action(obs_a))
+            obs_b, done_b = drawn.step(expert_b.select_action(obs_b))
+            assert done_a == done_b
+            np.testing.assert_array_equal(tabletop.physics_state(), drawn.physics_state())
+            np.testing.assert_array_equal(obs_a["observation.state"], obs_b["observation.state"])
+        assert set(obs_a) == {"observation.state", "task"}
+        assert "observation.images.front" in obs_b and drawn.render_time_total > before
+    finally:
+        drawn.close()
+
+
 def test_unknown_scene_names_the_valid_ones() -> None:
     with pytest.raises(PbsInputError, match="tabletop"):
         load_scene("nope")
