@@ -35,6 +35,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="policy to test: a LeRobot checkpoint folder or a policy server's address "
         f"(default: the bundled {BUNDLED_POLICY.name})",
     )
+    parser.getgroup("pbs").addoption(
+        "--pbs-policy-device",
+        default="cpu",
+        metavar="DEVICE",
+        help="torch device a checkpoint runs on in each worker, e.g. cuda (default cpu)",
+    )
 
 
 @pytest.fixture(scope="session")
@@ -53,5 +59,6 @@ def policy_factory(request: pytest.FixtureRequest, scene_factory: Any) -> Any:
     from pytest_pbs.policies import open_policy
 
     spec = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
+    device = str(request.config.getoption("--pbs-policy-device"))
     # One torch thread per process: pytest-xdist runs one worker per core.
-    return partial(open_policy, str(spec), scene=scene_factory, num_threads=1)
+    return partial(open_policy, str(spec), scene=scene_factory, device=device, num_threads=1)

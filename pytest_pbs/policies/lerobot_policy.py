@@ -369,30 +369,80 @@ class _DeferredPackage(types.ModuleType):
     """A package whose ``__init__`` runs only when a name it defines is first asked for.
 
     ``lerobot.policies``'s ``__init__`` imports the configuration of every policy type (and
-    through GR00T's, its model code); importing one type's submodules needs only the
-    package's ``__path__``. Any other attribute access runs the real ``__init__`` once, so
-    ``from lerobot.policies import ACTConfig`` elsewhere still works.
+    through GR00T's, its model code); ``lerobot.processor``'s imports every processor step,
+    the tokenizer's among them (hence transformers and scikit-learn). Importing one
+    submodule needs only the package's ``__path__``. Where the ``__init__`` is nothing but
+    ``from .submodule import name`` lines (``exports``), asking for such a name imports that
+    submodule alone and returns the very object the ``__init__`` would have bound; any other
+    name runs the real ``__init__`` once, so ``from lerobot.policies import ACTConfig`` or
+    ``lerobot.processor.TokenizerProcessorStep`` elsewhere still work.
     """
+
+    _pbs_exports: dict[str, str]
+    _pbs_loaded: bool
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("__") or self.__dict__.get("_pbs_loaded", False):
             raise AttributeError(name)
-        self._pbs_loaded = True
-        spec = self.__spec__
-        if spec is None or spec.loader is None:
-            raise AttributeError(name)
-        spec.loader.exec_module(self)
+        exports: dict[str, str] = self.__dict__.get("_pbs_exports", {})
+        if name in exports or importlib.util.find_spec(f"{self.__name__}.{name}") is not None:
+            submodule = importlib.import_module(f"{self.__name__}.{exports.get(name, name)}")
+            value = getattr(submodule, name) if name in exports else submodule
+            setattr(self, name, value)
+            return value
+        self.load_fully()
         return getattr(self, name)
 
+    def load_fully(self) -> None:
+        """Run the package's real ``__init__`` (once)."""
+        if self.__dict__.get("_pbs_loaded", False):
+            return
+        self._pbs_loaded = True
+        spec = self.__spec__
+        if spec is not None and spec.loader is not None:
+            spec.loader.exec_module(self)
 
-def _defer_policies_package() -> None:
+
+def _init_exports(origin: str | None) -> dict[str, str]:
+    """``name -> submodule`` for an ``__init__`` made only of ``from .sub import name`` lines
+    (besides its docstring and ``__all__``); empty where it does anything else."""
+    import ast
+
+    if origin is None:
+        return {}
+    try:
+        tree = ast.parse(Path(origin).read_text())
+    except (OSError, SyntaxError, ValueError):
+        return {}
+    exports: dict[str, str] = {}
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+            if "." in node.module or any(alias.name == "*" for alias in node.names):
+                return {}
+            for alias in node.names:
+                exports[alias.asname or alias.name] = node.module
+        elif isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant):
+            continue  # the docstring
+        elif isinstance(node, ast.Assign) and all(
+            isinstance(target, ast.Name) and target.id == "__all__" for target in node.targets
+        ):
+            continue
+        else:
+            return {}
+    return exports
+
+
+def _defer_package(name: str, per_name: bool) -> None:
+    """Put ``name`` (a subpackage of lerobot) in ``sys.modules`` as a :class:`_DeferredPackage`
+    of its own spec, unless it is imported already; ``per_name``: resolve the names its
+    ``__init__`` imports one submodule at a time."""
     import sys
 
-    if "lerobot.policies" in sys.modules:
+    if name in sys.modules:
         return
     import lerobot
 
-    spec = importlib.util.find_spec("lerobot.policies")
+    spec = importlib.util.find_spec(name)
     if spec is None or spec.submodule_search_locations is None:
         return
     package = _DeferredPackage(spec.name)
@@ -401,8 +451,14 @@ def _defer_policies_package() -> None:
     package.__file__ = spec.origin
     package.__package__ = spec.name
     package.__loader__ = spec.loader
+    package._pbs_exports = _init_exports(spec.origin) if per_name else {}
     sys.modules[spec.name] = package
-    lerobot.policies = package  # type: ignore[attr-defined]
+    setattr(lerobot, name.rsplit(".", 1)[-1], package)
+
+
+def _defer_policies_package() -> None:
+    _defer_package("lerobot.policies", per_name=False)
+    _defer_package("lerobot.processor", per_name=True)
 
 
 def _own_modules(kind: str) -> Any:
@@ -450,21 +506,36 @@ def _load_processors(path: str, device: str) -> tuple[Any, Any]:
         transition_to_policy_action,
     )
 
-    preprocessor = PolicyProcessorPipeline.from_pretrained(
-        pretrained_model_name_or_path=path,
-        config_filename=PREPROCESSOR_FILE,
-        overrides={"device_processor": {"device": device}},
-        to_transition=batch_to_transition,
-        to_output=transition_to_batch,
-    )
-    postprocessor = PolicyProcessorPipeline.from_pretrained(
-        pretrained_model_name_or_path=path,
-        config_filename=POSTPROCESSOR_FILE,
-        overrides={},
-        to_transition=policy_action_to_transition,
-        to_output=transition_to_policy_action,
-    )
-    return preprocessor, postprocessor
+    def load() -> tuple[Any, Any]:
+        preprocessor = PolicyProcessorPipeline.from_pretrained(
+            pretrained_model_name_or_path=path,
+            config_filename=PREPROCESSOR_FILE,
+            overrides={"device_processor": {"device": device}},
+            to_transition=batch_to_transition,
+            to_output=transition_to_batch,
+        )
+        postprocessor = PolicyProcessorPipeline.from_pretrained(
+            pretrained_model_name_or_path=path,
+            config_filename=POSTPROCESSOR_FILE,
+            overrides={},
+            to_transition=policy_action_to_transition,
+            to_output=transition_to_policy_action,
+        )
+        return preprocessor, postprocessor
+
+    try:
+        return load()
+    except ImportError:
+        # A step registered by a processor module nothing imported yet (lerobot reports an
+        # unknown registry name as ImportError): register them all, as lerobot's factory
+        # would have, and load again.
+        import lerobot.processor
+
+        full = getattr(lerobot.processor, "load_fully", None)
+        if not callable(full):
+            raise
+        full()
+        return load()
 
 
 def _checkpoint_type(path: str) -> str:

@@ -164,3 +164,18 @@ def test_missing_camera_key_names_both_sides(bundled, scene64) -> None:  # type:
     message = str(info.value)
     assert "observation.images.front (3, 64, 64): missing" in message
     assert "observation.images.wrist" in message
+
+
+def test_init_exports_maps_names_to_submodules_only_for_import_only_inits(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from pytest_pbs.policies.lerobot_policy import _init_exports
+
+    plain = tmp_path / "plain.py"
+    plain.write_text(
+        '"""Doc."""\nfrom .core import A, B as C\nfrom .pipeline import D\n'
+        '__all__ = ["A", "C", "D"]\n'
+    )
+    assert _init_exports(str(plain)) == {"A": "core", "C": "core", "D": "pipeline"}
+    busy = tmp_path / "busy.py"
+    busy.write_text("from .core import A\nREGISTRY = {}\n")
+    assert _init_exports(str(busy)) == {}  # anything else: the whole __init__ runs on demand
+    assert _init_exports(str(tmp_path / "missing.py")) == {}

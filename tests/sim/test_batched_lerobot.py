@@ -149,13 +149,42 @@ def test_loading_imports_only_the_checkpoints_policy_type() -> None:
         f"load_checkpoint({str(CHECKPOINT)!r})\n"
         "print(sorted(k for k in sys.modules if k.startswith('lerobot.policies.')"
         " and k.count('.') == 2))\n"
+        "print('transformers' in sys.modules, 'sklearn' in sys.modules)\n"
         "from lerobot.policies import DiffusionConfig\n"  # the package still works in full
-        "print('deferred', DiffusionConfig.__name__)\n"
+        "import lerobot.processor\n"
+        "print('deferred', DiffusionConfig.__name__, "
+        "lerobot.processor.TokenizerProcessorStep.__name__)\n"
     )
     env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1"}
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
     ).stdout
-    loaded = out.splitlines()[-2]
+    loaded = out.splitlines()[-3]
     assert "lerobot.policies.act" in loaded and "groot" not in loaded and "pi0" not in loaded
-    assert out.splitlines()[-1] == "deferred DiffusionConfig"
+    # ACT's processors need no tokenizer: lerobot.processor's names load one module at a time
+    assert out.splitlines()[-2] == "False False"
+    assert out.splitlines()[-1] == "deferred DiffusionConfig TokenizerProcessorStep"
+
+
+@pytest.mark.slow
+def test_a_processor_step_from_a_module_not_yet_imported_still_loads(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+    import shutil
+
+    checkpoint = tmp_path / "act"
+    shutil.copytree(CHECKPOINT, checkpoint)
+    post = checkpoint / "policy_postprocessor.json"
+    pipeline = json.loads(post.read_text())
+    # a step registered by lerobot.processor.gym_action_processor, which ACT never imports
+    pipeline["steps"].append({"registry_name": "numpy2torch_action_processor", "config": {}})
+    post.write_text(json.dumps(pipeline))
+    code = (
+        "from pytest_pbs.policies.lerobot_policy import load_checkpoint\n"
+        f"_, _, post = load_checkpoint({str(checkpoint)!r})\n"
+        "print([type(step).__name__ for step in post.steps][-1])\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    ).stdout
+    assert out.splitlines()[-1] == "Numpy2TorchActionProcessorStep"
