@@ -5,18 +5,26 @@ every wall time):
 
 - ``raw``: a plain Python loop over exactly the rollouts the pbs test runs (same positions
   and seeds, from the core's seeding), no pytest; it reports the split of rollout time between
-  physics, rendering and policy inference.
-- ``pytest -n 0`` and ``pytest -n W``: ``pytest --pbs-grid=N examples/`` as ``make demo``
-  runs it (analysis with 999 permutations and report files included).
+  physics, rendering and policy inference, and what the process paid before its first rollout
+  (imports, scenes, policy load; wall and CPU).
+- ``n0`` and ``nW``: ``pytest --pbs-grid=N examples/ -n 0`` / ``-n W`` as ``make demo`` runs
+  it (analysis with 999 permutations and report files included), for every W of
+  ``--workers``.
+- ``srv``: ``-n W`` with one shared batching server (``pytest-pbs serve`` on ``--device``,
+  started fresh for each measurement; its CPU time is counted) and ``--pbs-policy=ws://...``.
 - every mode at each batch size of ``--batches`` (``--pbs-batch=B``: B scenes stepped in
-  lockstep per process, one batched forward pass per step); the raw loop runs each cell's
-  rollouts through :func:`pytest_pbs.rollout.run_rollouts` with B scenes.
-- ``fixed``: the fixed cost, i.e. what a process pays before its first rollout: the raw child
-  times its imports, scene, policy load and first rollout (``startup_s``), and
-  ``pytest --pbs-grid=2 --pbs-k=1`` (4 rollouts) is timed at ``-n 0`` and ``-n W``.
+  lockstep per process, one batched forward pass per step).
+- ``fixed``: the fixed cost: ``pytest --pbs-grid=2 --pbs-k=1`` (4 rollouts) at ``-n 0`` and
+  ``-n W``, and the raw child's time to its first rollout (wall and CPU).
+
+``--against REF`` also measures the tree of git revision REF (exported to a temporary folder),
+interleaved run by run with the working tree, so a change is timed before and after on the
+same machine minutes apart. ``--device cuda`` runs the policy on the GPU (the examples'
+``--pbs-policy-device``).
 
 Beside every wall time: the CPU time (user + system) of the process and all its children
-(pytest-xdist workers included), so that a busy machine shows as wall >> CPU / cores.
+(pytest-xdist workers and the policy server included), so that a busy machine shows as
+wall >> CPU / cores; the load average is printed with each run.
 
 Plugin overhead = ``(wall(pytest -n 0) - wall(raw)) / wall(raw)``; speed-up =
 ``wall(-n 0) / wall(-n W)``; batch speed-up = ``wall(B = 1) / wall(B)`` per mode. Every run
@@ -25,19 +33,22 @@ the region.
 
 Usage::
 
-    MUJOCO_GL=egl python benchmarks/main_job.py                # everything (about 3 jobs)
-    python benchmarks/main_job.py --k 4 --modes raw,n0         # a quick look
-    python benchmarks/main_job.py --repeats 3                  # interleaved, medians
-    python benchmarks/main_job.py --modes nW --batches 1,4,8,16
-    python benchmarks/main_job.py --modes fixed
+    MUJOCO_GL=egl python benchmarks/main_job.py                # raw, -n 0, -n 2 at B = 1
+    python benchmarks/main_job.py --k 4 --modes n0,nW          # the K = 4 job, -n 0 vs -n 2
+    python benchmarks/main_job.py --modes nW --batches 1,4,8,16 --repeats 3
+    python benchmarks/main_job.py --modes fixed,raw --k 2 --against main --repeats 3
+    python benchmarks/main_job.py --device cuda --workers 8,16 --modes nW,srv --batches 8,16
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
+import shutil
+import socket
 import subprocess
 import sys
 import tempfile
@@ -49,12 +60,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 REPO = Path(__file__).resolve().parents[1]
-CHECKPOINT = REPO / "examples" / "checkpoints" / "act_tabletop"
+CHECKPOINT = Path("examples") / "checkpoints" / "act_tabletop"
 IMAGE_SIZE = 64
 
 
 def raw_loop(
-    grid_n: int, k: int, seed: int, policy_path: Path, batch: int = 1, launched: float = 0.0
+    grid_n: int,
+    k: int,
+    seed: int,
+    policy_path: Path,
+    batch: int = 1,
+    launched: float = 0.0,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Run the main job's rollouts in a plain loop; return counts and the time split.
 
@@ -70,6 +87,8 @@ def raw_loop(
     launched
         ``time.time()`` when the parent started this process (0: not known); the fixed
         cost before the first rollout is measured from it.
+    device
+        Torch device of the policy.
     """
     t_imports = time.perf_counter()
     from pytest_pbs.core.seeding import cell_positions
@@ -82,7 +101,7 @@ def raw_loop(
     feasibility = load_scene("tabletop", cameras=())
     scenes = [load_scene("tabletop", image_size=IMAGE_SIZE) for _ in range(batch)]
     t_scene = time.perf_counter()
-    policy = load_policy(policy_path, scene=scenes[0], num_threads=1)
+    policy = load_policy(policy_path, device=device, scene=scenes[0], num_threads=1)
     t_policy = time.perf_counter()
     grid = Grid(scenes[0].workspace, grid_n)
     setup = time.perf_counter() - start
@@ -99,6 +118,8 @@ def raw_loop(
                     "imports_s": round(start - t_imports, 2),
                     "scenes_s": round(t_scene - start, 2),
                     "policy_load_s": round(t_policy - t_scene, 2),
+                    # CPU of this process (all its threads) up to its first rollout
+                    "cpu_to_first_rollout_s": round(time.process_time(), 2),
                 }
                 if launched:
                     # interpreter start and the module's own imports, then the above
@@ -131,6 +152,7 @@ def raw_loop(
         "batch": batch,
         "startup_s": startup,
         "rollouts": n + errors,
+        "n_rollouts": n + errors,
         "errors": errors,
         "failures": failures,
         "fr": failures / n if n else None,
@@ -157,22 +179,81 @@ def raw_loop(
     }
 
 
-def _timed(command: list[str]) -> tuple[float, float, int, str]:
-    """Wall time, CPU time (user + system of the child and its waited-for descendants),
-    exit code and output of ``command``."""
+def _env(tree: Path) -> dict[str, str]:
+    """The environment of a child measuring ``tree``: its code first on the path."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(tree), *filter(None, [env.get("PYTHONPATH")])])
+    return env
+
+
+def _timed(command: list[str], tree: Path, extra_cpu: Any = None) -> tuple[float, float, int, str]:
+    """Wall time, CPU time (user + system of the child and its waited-for descendants), exit
+    code and output of ``command`` run in ``tree``."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    proc = subprocess.run(command, cwd=REPO, capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        command, cwd=tree, env=_env(tree), capture_output=True, text=True, check=False
+    )
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return wall, cpu, proc.returncode, proc.stdout + proc.stderr
 
 
+def _proc_cpu(pid: int) -> float:
+    """User + system CPU seconds of a running process (all its threads), from /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@contextlib.contextmanager
+def policy_server(tree: Path, policy: Path, device: str, max_batch: int) -> Any:
+    """``pytest-pbs serve`` of ``policy`` on 127.0.0.1 (a free port) while the block runs;
+    yields ``(address, cpu)`` where ``cpu()`` is the server's CPU time so far."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    command = [
+        sys.executable, "-m", "pytest_pbs.cli", "serve", str(policy),
+        "--port", str(port), "--device", device, "--max-batch", str(max_batch),
+        "--num-threads", "1",
+    ]  # fmt: skip
+    server = subprocess.Popen(
+        command, cwd=tree, env=_env(tree), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True,
+    )  # fmt: skip
+    try:
+        assert server.stdout is not None
+        for line in server.stdout:
+            if line.startswith("serving "):
+                break
+        else:
+            raise RuntimeError(f"pytest-pbs serve exited (code {server.wait()})")
+        yield f"ws://127.0.0.1:{port}", lambda: _proc_cpu(server.pid)
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+
+
 def run_pytest(
-    grid_n: int, k: int, seed: int, workers: int, policy: Path, batch: int = 1
+    tree: Path,
+    grid_n: int,
+    k: int,
+    seed: int,
+    workers: int,
+    policy: Path | str,
+    batch: int = 1,
+    device: str = "cpu",
+    extra_cpu: Any = None,
 ) -> dict[str, Any]:
-    """Time ``pytest --pbs-grid=N examples/ -n W --pbs-batch=B`` in a subprocess; read its
+    """Time ``pytest --pbs-grid=N examples/ -n W --pbs-batch=B`` in ``tree``; read its
     report."""
     with tempfile.TemporaryDirectory() as report_dir:
         command = [
@@ -192,7 +273,12 @@ def run_pytest(
             "no:cacheprovider",
             "-q",
         ]
-        wall, cpu, code, output = _timed(command)
+        if device != "cpu":
+            command.append(f"--pbs-policy-device={device}")
+        cpu_before = extra_cpu() if extra_cpu else 0.0
+        wall, cpu, code, output = _timed(command, tree)
+        if extra_cpu:
+            cpu += extra_cpu() - cpu_before
         reports = sorted(Path(report_dir).glob("*.report.json"))
         report = json.loads(reports[0].read_text()) if reports else {}
         rollouts = sorted(Path(report_dir).glob("*.rollouts.jsonl"))
@@ -204,13 +290,15 @@ def run_pytest(
                     outcomes.append([round(row["x"], 6), round(row["y"], 6), row["failed"]])
     if code not in (0, 1):
         raise RuntimeError(f"pytest -n {workers} did not complete (exit {code}):\n{output[-3000:]}")
+    n_rollouts = report.get("n_rollouts") or 0
     return {
         "workers": workers,
         "batch": batch,
         "wall_s": round(wall, 2),
         "cpu_s": round(cpu, 2),
         "exit_code": code,
-        "n_rollouts": report.get("n_rollouts"),
+        "n_rollouts": n_rollouts,
+        "rollouts_per_s": round(n_rollouts / wall, 2),
         "fr": report.get("fr"),
         "scan_p": report.get("scan_p"),
         "timings": report.get("timings", {}),
@@ -222,7 +310,7 @@ def run_pytest(
     }
 
 
-def _raw_run(args: argparse.Namespace, batch: int) -> dict[str, Any]:
+def _raw_run(args: argparse.Namespace, tree: Path, batch: int) -> dict[str, Any]:
     """The raw loop in a fresh process (interpreter start and imports included)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "raw.json"
@@ -234,10 +322,11 @@ def _raw_run(args: argparse.Namespace, batch: int) -> dict[str, Any]:
             f"--seed={args.seed}",
             f"--policy={args.policy}",
             f"--batches={batch}",
+            f"--device={args.device}",
             f"--raw-only={out}",
             f"--launched={time.time()!r}",
         ]
-        wall, cpu, code, output = _timed(command)
+        wall, cpu, code, output = _timed(command, tree)
         if code != 0:
             raise RuntimeError(f"raw loop failed:\n{output[-3000:]}")
         raw: dict[str, Any] = json.loads(out.read_text())
@@ -263,17 +352,40 @@ def _region_cells(run: dict[str, Any]) -> list[list[list[int]]]:
     return [sorted(map(list, r["cells"])) for r in run.get("regions", [])]
 
 
+def _export(ref: str, into: Path) -> Path:
+    """The tree of git revision ``ref`` in ``into`` (``git archive``), for ``--against``."""
+    archive = subprocess.run(
+        ["git", "-C", str(REPO), "archive", "--format=tar", ref],
+        capture_output=True,
+        check=True,
+    ).stdout
+    into.mkdir(parents=True, exist_ok=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
+def _load() -> str:
+    return "load {:.1f} {:.1f} {:.1f}".format(*os.getloadavg())
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--grid", type=int, default=7)
     parser.add_argument("--k", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", default="2", help="comma list of -n W values, e.g. 8,16")
     parser.add_argument("--policy", type=Path, default=CHECKPOINT)
-    parser.add_argument("--modes", default="raw,n0,nW", help="comma list of raw, n0, nW, fixed")
+    parser.add_argument(
+        "--modes", default="raw,n0,nW", help="comma list of raw, n0, nW, srv, fixed"
+    )
     parser.add_argument(
         "--batches", default="1", help="comma list of --pbs-batch values, e.g. 1,4,8,16"
+    )
+    parser.add_argument("--device", default="cpu", help="torch device of the policy (cuda)")
+    parser.add_argument("--server-batch", type=int, default=64, help="serve --max-batch")
+    parser.add_argument(
+        "--against", default=None, help="also measure this git revision's tree, interleaved"
     )
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     parser.add_argument(
@@ -283,112 +395,102 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--launched", type=float, default=0.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     batches = [int(b) for b in str(args.batches).split(",") if b]
+    workers = [int(w) for w in str(args.workers).split(",") if w]
 
     if args.raw_only is not None:  # the child process of the raw measurement
-        result = raw_loop(args.grid, args.k, args.seed, args.policy, batches[0], args.launched)
+        result = raw_loop(
+            args.grid, args.k, args.seed, args.policy, batches[0], args.launched, args.device
+        )
         args.raw_only.write_text(json.dumps(result))
         return 0
 
     modes = set(args.modes.split(","))
-    results: dict[str, Any] = {"grid": args.grid, "k": args.k, "seed": args.seed}
+    results: dict[str, Any] = {
+        "grid": args.grid, "k": args.k, "seed": args.seed, "device": args.device,
+    }  # fmt: skip
     runs: dict[str, list[dict[str, Any]]] = {}
-    # Alternate the modes repeat by repeat: this machine's speed drifts by 10-20% over minutes
-    # (other tenants), so each mode's median over interleaved runs is compared.
-    for repeat in range(1, args.repeats + 1):
-        if "fixed" in modes:
-            for workers in (0, args.workers):
-                res = run_pytest(2, 1, args.seed, workers, args.policy)
-                runs.setdefault(f"fixed_n{workers}", []).append(res)
-                print(
-                    f"[{repeat}] fixed cost, pytest --pbs-grid=2 --pbs-k=1 -n {workers}: "
-                    f"{res['wall_s']:6.1f} s wall  {res['cpu_s']:6.1f} s CPU",
-                    flush=True,
-                )
-        for batch in batches:
-            if "raw" in modes:
-                raw = _raw_run(args, batch)
-                runs.setdefault(f"raw_b{batch}", []).append(raw)
-                print(
-                    f"[{repeat}] raw loop   B={batch:<2}: {raw['wall_s']:7.1f} s wall "
-                    f"{raw['cpu_s']:7.1f} s CPU  {raw['rollouts']} rollouts  "
-                    f"{raw['rollouts_per_s']:.2f} rollouts/s  FR {raw['fr']:.3f}  "
-                    f"split {raw['split_fraction']}  before first rollout {raw['startup_s']}",
-                    flush=True,
-                )
-            for mode, workers in (("n0", 0), ("nW", args.workers)):
-                if mode not in modes:
+    scratch = Path(tempfile.mkdtemp(prefix="pbs-main-job-"))
+    trees: list[tuple[str, Path]] = [("", REPO)]
+    if args.against:
+        trees.insert(0, (f"{args.against}:", _export(args.against, scratch / "against")))
+
+    def note(key: str, res: dict[str, Any]) -> None:
+        res["load"] = os.getloadavg()[0]
+        runs.setdefault(key, []).append(res)
+
+    try:
+        # Alternate the modes (and trees) run by run: this machine's speed drifts by 10-20%
+        # over minutes (other tenants), so each one's median over interleaved runs is compared.
+        for repeat in range(1, args.repeats + 1):
+            for label, tree in trees:
+                if "fixed" not in modes:
                     continue
-                res = run_pytest(args.grid, args.k, args.seed, workers, args.policy, batch)
-                res["rollouts_per_s"] = round((res["n_rollouts"] or 0) / res["wall_s"], 2)
-                runs.setdefault(f"pytest_n{workers}_b{batch}", []).append(res)
-                print(
-                    f"[{repeat}] pytest -n {workers} B={batch:<2}: {res['wall_s']:7.1f} s wall "
-                    f"{res['cpu_s']:7.1f} s CPU  {res['n_rollouts']} rollouts  "
-                    f"{res['rollouts_per_s']:.2f} rollouts/s  FR {res['fr']}  "
-                    f"scan p {res['scan_p']}  regions {_region_cells(res)}  "
-                    f"exit {res['exit_code']}",
-                    flush=True,
-                )
+                for w in (0, *workers):
+                    res = run_pytest(tree, 2, 1, args.seed, w, args.policy, 1, args.device)
+                    note(f"{label}fixed_n{w}", res)
+                    print(
+                        f"[{repeat}] {label}fixed cost, pytest --pbs-grid=2 --pbs-k=1 -n {w}: "
+                        f"{res['wall_s']:6.1f} s wall  {res['cpu_s']:6.1f} s CPU  ({_load()})",
+                        flush=True,
+                    )
+            for batch in batches:
+                for label, tree in trees:
+                    if "raw" in modes:
+                        raw = _raw_run(args, tree, batch)
+                        note(f"{label}raw_b{batch}", raw)
+                        print(
+                            f"[{repeat}] {label}raw loop   B={batch:<2}: {raw['wall_s']:7.1f} s "
+                            f"wall {raw['cpu_s']:7.1f} s CPU  {raw['rollouts']} rollouts  "
+                            f"{raw['rollouts_per_s']:.2f} rollouts/s  FR {raw['fr']:.3f}  "
+                            f"split {raw['split_fraction']}  "
+                            f"before first rollout {raw['startup_s']}  ({_load()})",
+                            flush=True,
+                        )
+                    plan = [("n0", 0)] if "n0" in modes else []
+                    plan += [("nW", w) for w in workers if "nW" in modes]
+                    plan += [("srv", w) for w in workers if "srv" in modes]
+                    for mode, w in plan:
+                        if mode == "srv":
+                            with policy_server(
+                                tree, args.policy, args.device, args.server_batch
+                            ) as (address, server_cpu):
+                                res = run_pytest(
+                                    tree, args.grid, args.k, args.seed, w, address, batch,
+                                    args.device, server_cpu,
+                                )  # fmt: skip
+                            key = f"{label}pytest_n{w}_b{batch}_server"
+                        else:
+                            res = run_pytest(
+                                tree, args.grid, args.k, args.seed, w, args.policy, batch,
+                                args.device,
+                            )  # fmt: skip
+                            key = f"{label}pytest_n{w}_b{batch}"
+                        note(key, res)
+                        print(
+                            f"[{repeat}] {label}pytest -n {w}{' +server' if mode == 'srv' else ''}"
+                            f" B={batch:<2}: {res['wall_s']:7.1f} s wall "
+                            f"{res['cpu_s']:7.1f} s CPU  {res['n_rollouts']} rollouts  "
+                            f"{res['rollouts_per_s']:.2f} rollouts/s  FR {res['fr']}  "
+                            f"scan p {res['scan_p']}  regions {_region_cells(res)}  "
+                            f"exit {res['exit_code']}  ({_load()})",
+                            flush=True,
+                        )
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     for key, measured in runs.items():
         results[key] = _median(measured)
-    if args.repeats > 1:
-        print(
-            "medians: "
-            + ", ".join(
-                f"{k} {v['wall_s']:.1f} s" for k, v in results.items() if isinstance(v, dict)
+    print(f"\nmedians over {args.repeats} interleaved repeat(s) (wall s / CPU s of all processes):")
+    for key, value in results.items():
+        if isinstance(value, dict):
+            print(
+                f"  {key:<34} {value['wall_s']:7.1f} / {value['cpu_s']:7.1f}"
+                f"  {value.get('rollouts_per_s', 0):6.2f} rollouts/s  FR {value.get('fr')}"
             )
-        )
     comparisons: dict[str, Any] = {}
-    b0 = batches[0]
-    raw_res = results.get(f"raw_b{b0}")
-    n0 = results.get(f"pytest_n0_b{b0}")
-    if raw_res and n0:
-        overhead = (n0["wall_s"] - raw_res["wall_s"]) / raw_res["wall_s"]
-        comparisons["plugin_overhead"] = round(overhead, 4)
-        comparisons["same_outcomes_raw_vs_pytest"] = same = _same(raw_res, n0)
-        print(f"plugin overhead (pytest -n 0 vs raw loop, B={b0}): {overhead:+.1%}; same: {same}")
-        visual = float(n0.get("timings", {}).get("visual_reports_s", 0.0))
-        if visual:
-            # The raw loop writes no HTML / heatmaps / manifest / placement guide.
-            bare = (n0["wall_s"] - visual - raw_res["wall_s"]) / raw_res["wall_s"]
-            comparisons["plugin_overhead_without_visual_reports"] = round(bare, 4)
-            print(
-                f"  of which HTML, heatmaps, manifest and placement guide: {visual:.1f} s; "
-                f"overhead without them: {bare:+.1%}"
-            )
-    for batch in batches:
-        n0 = results.get(f"pytest_n0_b{batch}")
-        nw = results.get(f"pytest_n{args.workers}_b{batch}")
-        if n0 and nw and args.workers:
-            speedup = n0["wall_s"] / nw["wall_s"]
-            comparisons[f"speedup_nW_vs_n0_b{batch}"] = round(speedup, 3)
-            same = _same(n0, nw)
-            comparisons[f"same_outcomes_n0_vs_nW_b{batch}"] = same
-            print(
-                f"B={batch}: speed-up -n {args.workers} vs -n 0: {speedup:.2f}x wall "
-                f"(CPU {n0['cpu_s']:.1f} vs {nw['cpu_s']:.1f} s); same outcomes: {same}"
-            )
-    for prefix in ("raw", "pytest_n0", f"pytest_n{args.workers}"):
-        first = results.get(f"{prefix}_b{b0}")
-        for batch in batches[1:]:
-            other = results.get(f"{prefix}_b{batch}")
-            if not (first and other):
-                continue
-            ratio = first["wall_s"] / other["wall_s"]
-            d_fr = (other["fr"] or 0.0) - (first["fr"] or 0.0)
-            same_region = _region_cells(first) == _region_cells(other)
-            comparisons[f"{prefix}_b{batch}_vs_b{b0}"] = {
-                "speedup": round(ratio, 3),
-                "fr_difference": round(d_fr, 4),
-                "same_region": same_region,
-                "same_outcomes": _same(first, other),
-            }
-            print(
-                f"{prefix}: B={batch} vs B={b0}: {ratio:.2f}x wall "
-                f"({first['wall_s']:.1f} -> {other['wall_s']:.1f} s; CPU {first['cpu_s']:.1f} "
-                f"-> {other['cpu_s']:.1f} s); FR {d_fr:+.3f}; same region: {same_region}; "
-                f"same outcomes rollout by rollout: {_same(first, other)}"
-            )
+    for label, _tree in trees:
+        _compare(results, comparisons, label, batches, workers)
+    if args.against:
+        _compare_trees(results, comparisons, f"{args.against}:")
     results["comparisons"] = comparisons
     if args.json is not None:
         for value in results.values():
@@ -398,6 +500,104 @@ def main(argv: list[str] | None = None) -> int:
         results["load_average"] = os.getloadavg()
         args.json.write_text(json.dumps(results, indent=1))
     return 0
+
+
+def _compare(
+    results: dict[str, Any],
+    comparisons: dict[str, Any],
+    label: str,
+    batches: list[int],
+    workers: list[int],
+) -> None:
+    """Print and store the ratios within one tree: plugin overhead, -n W vs -n 0, B vs B1."""
+    b0 = batches[0]
+    raw_res = results.get(f"{label}raw_b{b0}")
+    n0 = results.get(f"{label}pytest_n0_b{b0}")
+    if raw_res and n0:
+        overhead = (n0["wall_s"] - raw_res["wall_s"]) / raw_res["wall_s"]
+        comparisons[f"{label}plugin_overhead"] = round(overhead, 4)
+        comparisons[f"{label}same_outcomes_raw_vs_pytest"] = same = _same(raw_res, n0)
+        print(
+            f"{label}plugin overhead (pytest -n 0 vs raw loop, B={b0}): {overhead:+.1%}; "
+            f"same: {same}"
+        )
+    for batch in batches:
+        n0 = results.get(f"{label}pytest_n0_b{batch}")
+        for w in workers:
+            for suffix in ("", "_server"):
+                nw = results.get(f"{label}pytest_n{w}_b{batch}{suffix}")
+                if not (n0 and nw and w):
+                    continue
+                speedup = n0["wall_s"] / nw["wall_s"]
+                comparisons[f"{label}speedup_n{w}{suffix}_vs_n0_b{batch}"] = round(speedup, 3)
+                same = _same(n0, nw)
+                comparisons[f"{label}same_outcomes_n0_vs_n{w}{suffix}_b{batch}"] = same
+                print(
+                    f"{label}B={batch}: speed-up -n {w}{suffix.replace('_', ' +')} vs -n 0: "
+                    f"{speedup:.2f}x wall (CPU {n0['cpu_s']:.1f} vs {nw['cpu_s']:.1f} s); "
+                    f"same outcomes: {same}"
+                )
+    prefixes = ["raw", "pytest_n0"] + [f"pytest_n{w}{s}" for w in workers for s in ("", "@srv")]
+    for prefix in prefixes:
+
+        def key(batch: int, prefix: str = prefix) -> str:
+            if prefix.endswith("@srv"):
+                return f"{label}{prefix[:-4]}_b{batch}_server"
+            return f"{label}{prefix}_b{batch}"
+
+        first = results.get(key(b0))
+        for batch in batches[1:]:
+            other = results.get(key(batch))
+            if not (first and other):
+                continue
+            ratio = first["wall_s"] / other["wall_s"]
+            cpu_ratio = first["cpu_s"] / other["cpu_s"]
+            d_fr = (other["fr"] or 0.0) - (first["fr"] or 0.0)
+            same_region = _region_cells(first) == _region_cells(other)
+            comparisons[f"{key(batch)}_vs_b{b0}"] = {
+                "speedup": round(ratio, 3),
+                "cpu_ratio": round(cpu_ratio, 3),
+                "fr_difference": round(d_fr, 4),
+                "same_region": same_region,
+                "same_outcomes": _same(first, other),
+            }
+            print(
+                f"{key(batch)} vs B={b0}: {ratio:.2f}x wall, {cpu_ratio:.2f}x CPU "
+                f"({first['wall_s']:.1f} -> {other['wall_s']:.1f} s; CPU {first['cpu_s']:.1f} "
+                f"-> {other['cpu_s']:.1f} s); FR {d_fr:+.3f}; same region: {same_region}; "
+                f"same outcomes rollout by rollout: {_same(first, other)}"
+            )
+
+
+def _compare_trees(results: dict[str, Any], comparisons: dict[str, Any], label: str) -> None:
+    """Print and store working tree vs ``--against`` tree, per measurement."""
+    for key, value in list(results.items()):
+        if not key.startswith(label) or not isinstance(value, dict):
+            continue
+        ours = results.get(key[len(label) :])
+        if not isinstance(ours, dict):
+            continue
+        wall, cpu = value["wall_s"] / ours["wall_s"], value["cpu_s"] / ours["cpu_s"]
+        comparisons[f"{key[len(label) :]}_vs_{label[:-1]}"] = {
+            "wall_ratio": round(wall, 3),
+            "cpu_ratio": round(cpu, 3),
+            "same_outcomes": _same(value, ours),
+        }
+        extra = ""
+        before, after = value.get("startup_s"), ours.get("startup_s")
+        if before and after:
+            extra = (
+                f"; to first rollout {before.get('to_first_rollout_s')} -> "
+                f"{after.get('to_first_rollout_s')} s wall, "
+                f"{before.get('cpu_to_first_rollout_s')} -> "
+                f"{after.get('cpu_to_first_rollout_s')} s CPU"
+            )
+        name = key[len(label) :]
+        print(
+            f"{name}: {label[:-1]} {value['wall_s']:.1f} s / {value['cpu_s']:.1f} s CPU"
+            f" -> working tree {ours['wall_s']:.1f} s / {ours['cpu_s']:.1f} s CPU: "
+            f"{wall:.2f}x wall, {cpu:.2f}x CPU; same outcomes: {_same(value, ours)}{extra}"
+        )
 
 
 if __name__ == "__main__":
