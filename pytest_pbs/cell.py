@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import TYPE_CHECKING, Any, TypedDict
+from typing import TYPE_CHECKING, Any, NotRequired, TypedDict
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
+from pytest_pbs.core.factors import level_id, level_indices, level_seed
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.seeding import Position, cell_positions
 from pytest_pbs.core.topview import TopView, TopViewJson
@@ -53,6 +54,10 @@ class CellPayload(TypedDict):
         index), checked with the test's own ``feasible=`` on the worker.
     rejected_by_feasible : bool
         The test's ``feasible=`` rejected every draw of the cell.
+    levels : dict, optional
+        The item's factor levels (only for a test with ``factors=``).
+    factor_group : str, optional
+        The test key without the level part: the keys of one group are its level combinations.
     """
 
     key: str
@@ -67,6 +72,8 @@ class CellPayload(TypedDict):
     top_view: TopViewJson | None
     demo_draws: list[list[float] | None] | None
     rejected_by_feasible: bool
+    levels: NotRequired[dict[str, Any]]
+    factor_group: NotRequired[str]
 
 
 class PbsCell:
@@ -87,6 +94,9 @@ class PbsCell:
         (same positions and seeds, distractor removed: see :attr:`distractor_present`).
     labels : dict
         ``scene``, ``policy``, ``instruction``... set with :meth:`label`, shown in reports.
+    factors : dict
+        This item's factor levels, ``{name: level}`` (``{}`` for a test without
+        ``factors=``). :meth:`run` calls the scene factory with them as keyword arguments.
     """
 
     def __init__(
@@ -100,6 +110,7 @@ class PbsCell:
         stage: int = 0,
         positions: list[Position] | None = None,
         feasible_cell: bool = True,
+        factors: Mapping[str, Any] | None = None,
     ) -> None:
         self.row = row
         self.col = col
@@ -131,6 +142,23 @@ class PbsCell:
         self.executor: Executor | None = None
         self.plan: Callable[[str], Sequence[CellWork]] | None = None
         self._top_view_json: TopViewJson | None = None
+        self.factors: dict[str, Any] = dict(factors or {})
+        #: Seed of this item's draws: the run seed, or its level combination's level seed.
+        self.draw_seed = level_seed(
+            settings.seed, level_indices(settings.factors, self.factors) if self.factors else ()
+        )
+
+    @property
+    def factor_group(self) -> str:
+        """The test key without this item's level part (the key itself without factors)."""
+        if not self.factors:
+            return self.test_key
+        part = level_id(self.factors)
+        key = self.test_key
+        for inner, outer in ((f"[{part}]", ""), (f"-{part}]", "]")):
+            if key.endswith(inner):
+                return key[: -len(inner)] + outer
+        return key
 
     def __repr__(self) -> str:
         return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
@@ -152,7 +180,7 @@ class PbsCell:
                 self.row,
                 self.col,
                 self.settings.k,
-                self.settings.seed,
+                self.draw_seed,
                 None if feasible is None else self._checked(feasible),
             )
             if not self._positions and feasible is not None:
@@ -336,6 +364,7 @@ class PbsCell:
         from pytest_pbs.rollout import FactoryCache, rollout_jobs, run_rollouts
 
         where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
+        scene = self._levelled(scene, where)
         size = self.settings.batch if batch is None else batch
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
@@ -368,6 +397,32 @@ class PbsCell:
             else:
                 self.record(position, failed=result.failed, steps=result.steps)
         return results
+
+    def _levelled(self, scene: Callable[..., Any], where: str) -> Callable[[], Any]:
+        """The scene factory called with this item's factor levels as keyword arguments."""
+        if not self.factors:
+            return scene
+        import functools
+        import inspect
+
+        try:
+            signature = inspect.signature(scene)
+        except (TypeError, ValueError):
+            signature = None
+        if signature is not None:
+            params = signature.parameters
+            takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+            missing = [n for n in self.factors if n not in params and not takes_any]
+            if missing:
+                raise PbsInputError(
+                    f"{where}: the scene factory {scene!r} takes no keyword argument "
+                    f"{', '.join(map(repr, missing))}, but the marker's factors= name "
+                    f"{'it' if len(missing) == 1 else 'them'}; make the factory accept each "
+                    "factor (run() calls it with the item's levels, e.g. "
+                    "scene(distractor='green_cylinder')) or loop over pbs_cell.positions and "
+                    "use pbs_cell.factors yourself"
+                )
+        return functools.partial(scene, **self.factors)
 
     def work(self) -> CellWork:
         """This cell's rollouts as an executor takes them (one job per position)."""
@@ -476,14 +531,17 @@ class PbsCell:
                         self.grid,
                         self.row,
                         self.col,
-                        self.settings.seed,
+                        self.draw_seed,
                         None if feasible is None else self._checked(feasible),
                         n_demos,
                     )
                 ]
             except Exception:  # feasible= raised: the manifest leaves the cell out
                 draws = [None]
-        return {
+        levels: dict[str, Any] = (
+            {"levels": dict(self.factors), "factor_group": self.factor_group} if self.factors else {}
+        )
+        return levels | {  # type: ignore[return-value]
             "key": self.test_key,
             "row": self.row,
             "col": self.col,

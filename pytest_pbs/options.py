@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, DEFAULT_STORE
+from pytest_pbs.core.factors import FactorSpec, parse_factors
 from pytest_pbs.core.seeding import Feasibility
 from pytest_pbs.core.stats.selection import SelectionRule
 from pytest_pbs.core.workspace import Workspace
@@ -260,7 +261,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
 
 
 OPTIONS_BY_NAME: dict[str, OptionSpec] = {spec.name: spec for spec in OPTIONS}
-MARKER_ARGS = ("workspace", "feasible", *[s.name for s in OPTIONS if s.marker])
+MARKER_ARGS = ("workspace", "feasible", *[s.name for s in OPTIONS if s.marker], "factors")
 #: The marker's signature, as ``pytest --markers`` shows it (generated, so it cannot drift).
 MARKER_HELP = (
     "pbs(workspace, feasible=None, "
@@ -511,6 +512,9 @@ class PbsSettings:
         execution setting: not in :meth:`to_json`, the statistics never see it).
     feasible : callable or None
         Scene feasibility test for sampling positions.
+    factors : tuple of FactorSpec
+        Factor axes crossed with the grid (marker argument ``factors=``; empty: none). In
+        :meth:`to_json` only when there are some, so a test without factors is unchanged.
     """
 
     workspace: Workspace
@@ -527,10 +531,12 @@ class PbsSettings:
     max_rollouts: int = DEFAULT_MAX_ROLLOUTS
     batch: int = 1
     feasible: Feasibility | None = None
+    factors: tuple[FactorSpec, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """JSON-serialisable form (without ``feasible``)."""
-        return {
+        factors = {"factors": [f.to_json() for f in self.factors]} if self.factors else {}
+        return factors | {
             "workspace": list(self.workspace.as_tuple()),
             "grid": self.grid,
             "k": self.k,
@@ -561,6 +567,7 @@ class PbsSettings:
             max_llr=obj["max_llr"],
             strategy=obj.get("strategy", "uniform"),
             max_rollouts=obj.get("max_rollouts", DEFAULT_MAX_ROLLOUTS),
+            factors=tuple(FactorSpec.from_json(f) for f in obj.get("factors", ())),
         )
 
 
@@ -651,7 +658,24 @@ def resolve_settings(
             continue
         values[spec.name] = spec.parse(raw, where, spec.name)
     _check_combination(values, sources, test_name, random_seed)
-    return PbsSettings(workspace=workspace, feasible=feasible, **values)
+    factors = parse_factors(
+        marker_kwargs.get("factors"), f"marker argument factors= of {test_name}"
+    )
+    if factors and values["strategy"] != "uniform":
+        raise PbsInputError(
+            f"marker argument factors= of {test_name} needs strategy 'uniform' (got "
+            f"{values['strategy']!r} from {sources['strategy']}): a staged search plans its "
+            "positions per test, not per level combination"
+        )
+    combos = math.prod(len(f.levels) for f in factors)
+    budget = values["grid"] ** 2 * values["k"] * combos
+    if factors and budget > values["max_rollouts"]:
+        raise PbsInputError(
+            f"{test_name} would run grid^2 x K x level combinations = {values['grid']}^2 x "
+            f"{values['k']} x {combos} = {budget:,} rollouts, more than max_rollouts "
+            f"{values['max_rollouts']:,}; pass --pbs-max-rollouts={budget} if you mean it"
+        )
+    return PbsSettings(workspace=workspace, feasible=feasible, factors=factors, **values)
 
 
 def _check_combination(

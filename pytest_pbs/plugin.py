@@ -233,6 +233,14 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         (r, c, arm) for arm in arms for r in range(settings.grid) for c in range(settings.grid)
     ]
     ids = [cell_id(r, c, arm) for r, c, arm in cells]
+    if settings.factors:
+        # one item per (level combination, cell); the cell id stays the last part of the id
+        from pytest_pbs.core.factors import level_combinations, level_id
+
+        combos = level_combinations(settings.factors)
+        metafunc.parametrize(
+            LEVELS_FIXTURE, combos, ids=[level_id(c) for c in combos], indirect=True
+        )
     metafunc.parametrize("pbs_cell", cells, ids=ids, indirect=True, scope="function")
 
 
@@ -248,8 +256,18 @@ def _test_key(item: pytest.Item) -> str:
     return f"{definition}[{rest}]" if rest else definition
 
 
+#: The internal fixture a test with ``factors=`` is parametrised over (its level combinations).
+LEVELS_FIXTURE = "_pbs_levels"
+
+
 @pytest.fixture
-def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
+def _pbs_levels(request: pytest.FixtureRequest) -> dict[str, Any]:
+    """The item's factor levels (``{}`` for a test without ``factors=``)."""
+    return dict(getattr(request, "param", {}))
+
+
+@pytest.fixture
+def pbs_cell(request: pytest.FixtureRequest, _pbs_levels: dict[str, Any]) -> PbsCell:
     """The grid cell this item of a pbs-marked test covers (see :class:`pytest_pbs.PbsCell`)."""
     item = request.node
     if not hasattr(request, "param"):
@@ -276,7 +294,9 @@ def _make_cell(item: pytest.Item, row: int, col: int, arm: str) -> PbsCell:
     settings = item.config.stash[SETTINGS_KEY][definition]
     key = _test_key(item)
     if settings.strategy == "uniform":
-        return PbsCell(row, col, settings, key, arm)
+        callspec = getattr(item, "callspec", None)
+        levels = callspec.params.get(LEVELS_FIXTURE, {}) if callspec is not None else {}
+        return PbsCell(row, col, settings, key, arm, factors=levels)
     plan = _stage_plan(item.config, key, settings)
     return PbsCell(
         row,

@@ -48,7 +48,17 @@ from pytest_pbs.sim.base import (
 )
 from pytest_pbs.sim.expert import TabletopExpert
 
-__all__ = ["TabletopLayout", "TabletopScene", "default_scene_path"]
+__all__ = ["DISTRACTORS", "TabletopLayout", "TabletopScene", "default_scene_path"]
+
+#: Distractor identities (factor ``distractor``): ``name -> (MuJoCo geom type, rgba)``; every
+#: one has the target's 4 cm footprint and height, so feasibility does not depend on it.
+#: ``orange_cube`` is the MJCF's own look-alike, ``crimson_cube`` a second look-alike (closer
+#: to the target's red), ``green_cylinder`` a clearly different object (colour and shape).
+DISTRACTORS: dict[str, tuple[str, tuple[float, float, float, float]]] = {
+    "orange_cube": ("box", (0.85, 0.25, 0.1, 1.0)),
+    "crimson_cube": ("box", (0.7, 0.05, 0.18, 1.0)),
+    "green_cylinder": ("cylinder", (0.15, 0.65, 0.2, 1.0)),
+}
 
 #: Environment variable naming a folder that holds ``tabletop.xml`` (overrides the default).
 SCENES_DIR_ENV = "PBS_SCENES_DIR"
@@ -158,6 +168,22 @@ class TabletopScene:
         Scene geometry; the default matches ``pytest_pbs/scenes/tabletop.xml``.
     xml_path
         MJCF file; default :func:`default_scene_path`.
+    distractor
+        Identity of the distractor, one of :data:`DISTRACTORS` (default the orange look-alike).
+    camera_yaw, camera_pitch
+        Degrees the front camera is turned about the vertical axis through the table point it
+        looks at (positive: towards +y) and raised above its elevation of about 41.8 degrees.
+    camera_distance
+        Factor on the front camera's distance from that point (1: the MJCF's 0.75 m).
+    light
+        Factor on the light's diffuse and ambient intensity (1: as in the MJCF).
+
+    Notes
+    -----
+    ``distractor``, ``camera_*`` and ``light`` are the scene's factors
+    (``@pytest.mark.pbs(factors={"camera_yaw": (-15, 15, 3)})``): ``pbs_cell.run`` calls the
+    scene factory with the item's levels as keyword arguments. At their defaults the model is
+    the MJCF's, unchanged.
     """
 
     name = "tabletop"
@@ -173,6 +199,11 @@ class TabletopScene:
         horizon: int = 120,
         layout: TabletopLayout | None = None,
         xml_path: str | os.PathLike[str] | None = None,
+        distractor: str = "orange_cube",
+        camera_yaw: float = 0.0,
+        camera_pitch: float = 0.0,
+        camera_distance: float = 1.0,
+        light: float = 1.0,
     ) -> None:
         self.layout = layout if layout is not None else TabletopLayout()
         self.horizon = int(horizon)
@@ -192,6 +223,8 @@ class TabletopScene:
             )
         with importlib.resources.as_file(resource) as path:
             self.model = mujoco.MjModel.from_xml_path(str(path))
+        self.distractor = str(distractor)
+        self._apply_factors(float(camera_yaw), float(camera_pitch), float(camera_distance), light)
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)
         for camera in self.camera_names:
@@ -225,6 +258,63 @@ class TabletopScene:
         # top view of a scene that was never reset renders black.
         mujoco.mj_forward(self.model, self.data)
         _LIVE_SCENES.add(self)
+
+    def _apply_factors(self, yaw: float, pitch: float, distance: float, light: float) -> None:
+        """Distractor identity, front-camera pose and light, set on the compiled model."""
+        m = self.model
+        if self.distractor not in DISTRACTORS:
+            raise PbsInputError(
+                f"unknown distractor {self.distractor!r} for scene 'tabletop'; valid: "
+                f"{', '.join(DISTRACTORS)}"
+            )
+        for name, value, low, high in (
+            ("camera_yaw", yaw, -90.0, 90.0),
+            ("camera_pitch", pitch, -35.0, 45.0),
+            ("camera_distance", distance, 0.5, 2.0),
+            ("light", float(light), 0.0, 3.0),
+        ):
+            if not (math.isfinite(value) and low <= value <= high):
+                raise PbsInputError(
+                    f"{name}={value!r} for scene 'tabletop' is outside [{low:g}, {high:g}]"
+                )
+        geom_type, rgba = DISTRACTORS[self.distractor]
+        gid = m.geom("distractor").id
+        m.geom_rgba[gid] = rgba
+        if geom_type == "cylinder":
+            half = self.layout.cube_half
+            m.geom_type[gid] = mujoco.mjtGeom.mjGEOM_CYLINDER
+            m.geom_size[gid] = [half, half, 0.0]
+            m.geom_rbound[gid] = half * math.sqrt(2.0)
+        if (yaw, pitch, distance) != (0.0, 0.0, 1.0):
+            cam = m.camera("front").id
+            pos = m.cam_pos[cam].copy()
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, m.cam_quat[cam])
+            forward = -rot.reshape(3, 3)[:, 2]
+            look_at = pos + forward * (-pos[2] / forward[2])  # where the view axis meets the table
+            offset = pos - look_at
+            radius = float(np.linalg.norm(offset)) * distance
+            azimuth = math.atan2(offset[1], offset[0]) + math.radians(yaw)
+            elevation = math.asin(offset[2] / np.linalg.norm(offset)) + math.radians(pitch)
+            new_pos = look_at + radius * np.array(
+                [
+                    math.cos(elevation) * math.cos(azimuth),
+                    math.cos(elevation) * math.sin(azimuth),
+                    math.sin(elevation),
+                ]
+            )
+            z_axis = (new_pos - look_at) / np.linalg.norm(new_pos - look_at)
+            x_axis = np.cross(-z_axis, [0.0, 0.0, 1.0])
+            x_axis /= np.linalg.norm(x_axis)
+            y_axis = np.cross(z_axis, x_axis)
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, np.column_stack([x_axis, y_axis, z_axis]).reshape(-1))
+            m.cam_pos[cam] = new_pos
+            m.cam_quat[cam] = quat
+        if light != 1.0:
+            m.light_diffuse[:] = m.light_diffuse * light
+            m.vis.headlight.diffuse[:] = np.asarray(m.vis.headlight.diffuse) * light
+            m.vis.headlight.ambient[:] = np.asarray(m.vis.headlight.ambient) * light
 
     # ------------------------------------------------------------------ placement
     def is_feasible(self, x: float, y: float) -> bool:

@@ -1,0 +1,251 @@
+"""Does a factor change the failure rate, and does its effect depend on the position?
+
+Data: an ``S x L`` table of rollouts ``n`` and failures ``f`` -- one row per *stratum* (a grid
+cell, crossed with the levels of the test's other factors), one column per level of the factor
+under test. Three nested binomial-logit models (docs/statistics.md, "Factor effects"):
+
+* ``strata``:   ``logit p_sl = a_s``            (the factor does nothing),
+* ``additive``: ``logit p_sl = a_s + b_l``      (the same log-odds shift in every stratum),
+* ``saturated``: ``logit p_sl = a_sl``          (a shift of its own per stratum).
+
+Likelihood-ratio statistics (deviance differences): ``any = D(strata) - D(saturated)`` (the
+factor changes the failure rate somewhere), ``main = D(strata) - D(additive)`` and
+``interaction = D(additive) - D(saturated)``, so ``any = main + interaction``. ``any`` and
+``main`` get stratified permutation p-values (level labels shuffled among the rollouts of each
+stratum, i.e. the failures of a stratum redrawn multivariate-hypergeometrically over its levels:
+exact under "no effect", whatever the strata's rates), ``interaction`` a parametric bootstrap
+from the fitted additive model; the chi-square p-values are given beside them.
+
+Strata with no failure or no success carry no information about the factor (their rows add
+zero to every statistic) and are dropped first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy import stats
+
+__all__ = ["FactorTest", "additive_deviance", "factor_test", "strata_deviance"]
+
+#: Linear predictors are clipped to this magnitude (a level with no failure drifts to -inf).
+_ETA_LIMIT = 30.0
+_TINY = 1e-300
+
+
+def _xlogy(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.where(x > 0, x * np.log(np.maximum(y, _TINY)), 0.0)
+
+
+def _loglik_saturated(n: np.ndarray, f: np.ndarray) -> float:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = np.where(n > 0, f / np.maximum(n, 1), 0.0)
+    return float((_xlogy(f, p) + _xlogy(n - f, 1.0 - p)).sum())
+
+
+def _loglik(n: np.ndarray, f: np.ndarray, p: np.ndarray) -> float:
+    return float((_xlogy(f, p) + _xlogy(n - f, 1.0 - p)).sum())
+
+
+def strata_deviance(n: npt.ArrayLike, f: npt.ArrayLike) -> float:
+    """Deviance of the ``strata`` model (one rate per row) against the saturated one."""
+    n_, f_ = np.asarray(n, dtype=float), np.asarray(f, dtype=float)
+    rows_n, rows_f = n_.sum(axis=1, keepdims=True), f_.sum(axis=1, keepdims=True)
+    p = np.broadcast_to(rows_f / np.maximum(rows_n, 1.0), n_.shape)
+    return max(0.0, 2.0 * (_loglik_saturated(n_, f_) - _loglik(n_, f_, p)))
+
+
+def additive_deviance(
+    n: npt.ArrayLike, f: npt.ArrayLike, *, max_iter: int = 100, tol: float = 1e-10
+) -> tuple[float, np.ndarray]:
+    """Fit the ``additive`` model by Newton's method; its deviance and fitted rates.
+
+    The Hessian's block structure (a diagonal block per set of terms) is solved through the
+    Schur complement of the stratum block, so a step costs ``O(S L^2)``. Steps are halved
+    until the likelihood does not fall; a level whose estimate drifts to infinity (separation)
+    leaves the deviance converging to its limit.
+
+    Parameters
+    ----------
+    n, f
+        ``S x L`` rollouts and failures (rows: strata, columns: levels).
+    max_iter, tol
+        Iteration limit and convergence tolerance on the deviance.
+
+    Returns
+    -------
+    deviance : float
+        ``D(additive)`` against the saturated model.
+    fitted : ndarray
+        ``S x L`` fitted failure rates.
+    """
+    n_, f_ = np.asarray(n, dtype=float), np.asarray(f, dtype=float)
+    s, levels = n_.shape
+    rows_n = n_.sum(axis=1)
+    a = np.log((f_.sum(axis=1) + 0.5) / (rows_n - f_.sum(axis=1) + 0.5))
+    b = np.zeros(levels)  # b[0] stays 0 (reference level)
+    sat = _loglik_saturated(n_, f_)
+
+    def rates(a_: np.ndarray, b_: np.ndarray) -> np.ndarray:
+        eta = np.clip(a_[:, None] + b_[None, :], -_ETA_LIMIT, _ETA_LIMIT)
+        return 1.0 / (1.0 + np.exp(-eta))
+
+    p = rates(a, b)
+    ll = _loglik(n_, f_, p)
+    for _ in range(max_iter):
+        resid = f_ - n_ * p
+        w = n_ * p * (1.0 - p) + 1e-12
+        g_a, g_b = resid.sum(axis=1), resid.sum(axis=0)[1:]
+        d_a, d_b = w.sum(axis=1) + 1e-9, w.sum(axis=0)[1:] + 1e-9
+        c = w[:, 1:]  # S x (L-1): cross second derivatives
+        schur = np.diag(d_b) - c.T @ (c / d_a[:, None])
+        rhs = g_b - c.T @ (g_a / d_a)
+        try:
+            step_b = np.linalg.solve(schur + 1e-9 * np.eye(levels - 1), rhs)
+        except np.linalg.LinAlgError:
+            step_b = np.zeros(levels - 1)
+        step_a = (g_a - c @ step_b) / d_a
+        scale = 1.0
+        while True:
+            a_new = a + scale * step_a
+            b_new = b.copy()
+            b_new[1:] += scale * step_b
+            p_new = rates(a_new, b_new)
+            ll_new = _loglik(n_, f_, p_new)
+            if ll_new >= ll - 1e-12 or scale < 1e-6:
+                break
+            scale /= 2.0
+        done = abs(ll_new - ll) < tol
+        a, b, p, ll = a_new, b_new, p_new, max(ll_new, ll)
+        if done:
+            break
+    return max(0.0, 2.0 * (sat - ll)), p
+
+
+def _informative(n: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rows_n, rows_f = n.sum(axis=1), f.sum(axis=1)
+    keep = (rows_f > 0) & (rows_f < rows_n)
+    return n[keep], f[keep]
+
+
+@dataclass(frozen=True)
+class FactorTest:
+    """The three likelihood-ratio tests of one factor (see the module docstring).
+
+    Attributes
+    ----------
+    any_lr, main_lr, interaction_lr : float
+        Deviance differences ``D(strata) - D(saturated)``, ``D(strata) - D(additive)`` and
+        ``D(additive) - D(saturated)``.
+    any_df, main_df, interaction_df : int
+        Their degrees of freedom (informative strata and levels only).
+    any_p, main_p : float
+        Stratified permutation p-values, ``(1 + #{T* >= T}) / (1 + R)``.
+    interaction_p : float
+        Parametric-bootstrap p-value from the fitted additive model.
+    any_p_chi2, main_p_chi2, interaction_p_chi2 : float
+        The same tests' chi-square p-values (asymptotic; unreliable for sparse tables).
+    strata : int
+        Informative strata (rows with at least one failure and one success).
+    replicates : int
+        Permutations / bootstrap draws ``R``.
+    """
+
+    any_lr: float
+    main_lr: float
+    interaction_lr: float
+    any_df: int
+    main_df: int
+    interaction_df: int
+    any_p: float
+    main_p: float
+    interaction_p: float
+    any_p_chi2: float
+    main_p_chi2: float
+    interaction_p_chi2: float
+    strata: int
+    replicates: int
+
+
+def _chi2(lr: float, df: int) -> float:
+    return 1.0 if df <= 0 else float(stats.chi2.sf(lr, df))
+
+
+def factor_test(
+    n: npt.ArrayLike, f: npt.ArrayLike, *, replicates: int = 999, rng: np.random.Generator
+) -> FactorTest:
+    """Test one factor on an ``S x L`` table of rollouts ``n`` and failures ``f``.
+
+    Parameters
+    ----------
+    n, f
+        Rows: strata (cells, crossed with the other factors' levels); columns: the levels.
+    replicates
+        Permutations (``any``, ``main``) and bootstrap draws (``interaction``); 0: chi-square
+        p-values only (the Monte Carlo ones are then 1).
+    rng
+        Source of the permutations and bootstrap draws.
+
+    Returns
+    -------
+    FactorTest
+    """
+    n_all = np.asarray(n, dtype=np.int64)
+    f_all = np.asarray(f, dtype=np.int64)
+    if n_all.ndim != 2 or n_all.shape != f_all.shape:
+        raise ValueError(f"n and f must be S x L tables of one shape, got {n_all.shape}, {f_all.shape}")
+    if np.any(f_all < 0) or np.any(f_all > n_all):
+        raise ValueError("failures must lie in 0..n for every stratum and level")
+    n_, f_ = _informative(n_all, f_all)
+    # levels never observed in an informative stratum carry nothing either
+    seen = n_.sum(axis=0) > 0
+    n_, f_ = n_[:, seen], f_[:, seen]
+    strata, levels = n_.shape
+    if strata == 0 or levels < 2:
+        return FactorTest(0.0, 0.0, 0.0, 0, 0, 0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, strata, replicates)
+    cells_seen = int((n_ > 0).sum())
+    any_df = cells_seen - strata
+    main_df = levels - 1
+    inter_df = max(0, any_df - main_df)
+
+    d_strata = strata_deviance(n_, f_)
+    d_add, fitted = additive_deviance(n_, f_)
+    any_lr, main_lr, inter_lr = d_strata, max(0.0, d_strata - d_add), d_add
+
+    any_hits = main_hits = inter_hits = 0
+    if replicates > 0:
+        totals = f_.sum(axis=1)
+        for _ in range(replicates):
+            perm = np.stack(
+                [
+                    rng.multivariate_hypergeometric(n_[s], int(totals[s]))
+                    for s in range(strata)
+                ]
+            )
+            d_s = strata_deviance(n_, perm)
+            d_a, _ = additive_deviance(n_, perm)
+            any_hits += d_s >= any_lr - 1e-9
+            main_hits += d_s - d_a >= main_lr - 1e-9
+            boot = rng.binomial(n_, fitted)
+            b_n, b_f = _informative(n_, boot)
+            d_b = additive_deviance(b_n, b_f)[0] if len(b_n) else 0.0
+            inter_hits += d_b >= inter_lr - 1e-9
+    denominator = replicates + 1
+    return FactorTest(
+        any_lr=any_lr,
+        main_lr=main_lr,
+        interaction_lr=inter_lr,
+        any_df=any_df,
+        main_df=main_df,
+        interaction_df=inter_df,
+        any_p=(1 + any_hits) / denominator if replicates else 1.0,
+        main_p=(1 + main_hits) / denominator if replicates else 1.0,
+        interaction_p=(1 + inter_hits) / denominator if replicates else 1.0,
+        any_p_chi2=_chi2(any_lr, any_df),
+        main_p_chi2=_chi2(main_lr, main_df),
+        interaction_p_chi2=_chi2(inter_lr, inter_df),
+        strata=strata,
+        replicates=replicates,
+    )
