@@ -35,6 +35,23 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="policy to test: a LeRobot checkpoint folder or a policy server's address "
         f"(default: the bundled {BUNDLED_POLICY.name})",
     )
+    parser.getgroup("pbs").addoption(
+        "--pbs-factors",
+        action="store_true",
+        default=False,
+        help="also run examples/test_factors.py (factor axes crossed with the grid); it runs "
+        "anyway when named on the command line",
+    )
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Leave out the factor tests unless asked for (``make demo`` runs the main job alone)."""
+    if config.getoption("--pbs-factors") or any("test_factors" in a for a in config.args):
+        return
+    left_out = [i for i in items if i.path.name == "test_factors.py"]
+    if left_out:
+        config.hook.pytest_deselected(items=left_out)
+        items[:] = [i for i in items if i.path.name != "test_factors.py"]
 
 
 @pytest.fixture(scope="session")

@@ -371,6 +371,13 @@ def _error_rate_reason(
     return check_error_rate(n_errors, n_rollouts, max_error_rate)
 
 
+def _level_seed(settings: PbsSettings, levels: Mapping[str, Any]) -> int:
+    """The seed a level combination drew its positions (and demo positions) from."""
+    from pytest_pbs.core.factors import level_indices, level_seed
+
+    return level_seed(settings.seed, level_indices(settings.factors, levels))
+
+
 def evaluate(
     payloads: CellPayloads,
     *,
@@ -442,6 +449,9 @@ def evaluate(
         "reproduce": command,
     }
     meta.update(_scene_meta(payloads.cells))
+    levels = next((dict(p["levels"]) for p in payloads.cells.values() if "levels" in p), None)
+    if levels is not None:  # one level combination of a test with factors
+        meta["levels"] = levels
     control = control_summary(payloads.control, grid)
     if control is not None:
         meta["control"] = control
@@ -467,9 +477,11 @@ def evaluate(
             policy=current.get("policy"),
             feasible=settings.feasible,
             n_demos=n_demos,
-            seed=settings.seed,
+            seed=settings.seed if levels is None else _level_seed(settings, levels),
             draws=_demo_draws(payloads.cells),
         )
+        if levels is not None:
+            manifest["levels"] = levels
     return Evaluation(
         key=key,
         settings=settings,

@@ -695,6 +695,16 @@ class _Controller:
                 terminalreporter.write_line(f"  {result.stage_note}", yellow=True)
             for path in done.files:
                 terminalreporter.write_line(f"  wrote {path}")
+        if state.factor_results:
+            from pytest_pbs.report.factors import factor_summary_lines
+
+        for factor in state.factor_results:
+            for line in factor_summary_lines(factor.document):
+                terminalreporter.write_line(line)
+            for path in factor.files:
+                terminalreporter.write_line(f"  wrote {path}")
+            for warning in factor.warnings:
+                terminalreporter.write_line(warning, yellow=True)
         for warning in state.warnings:
             terminalreporter.write_line(warning, yellow=True)
         if state.index is not None:

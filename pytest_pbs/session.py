@@ -9,18 +9,21 @@ I/O here.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from pytest_pbs.cell import CellPayload, control_ignored_warning
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.core.regression import FailExpression
 from pytest_pbs.emit import emit, report_stem
+from pytest_pbs.errors import PbsMissingExtraError
 from pytest_pbs.evaluation import Baseline, CellPayloads, Evaluation, evaluate, stage_of
 from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE
 from pytest_pbs.stages import completed_stages, stage_log_path
 
-__all__ = ["PbsSession", "PbsTestResult", "report_stem"]
+__all__ = ["FactorResult", "PbsSession", "PbsTestResult", "report_stem"]
 
 Cell = tuple[int, int]
 
@@ -79,6 +82,9 @@ class PbsSession:
     write_errors : list of str
         Tests whose evaluation or files failed (each isolated from the others; they fail the
         session).
+    factor_results : list of FactorResult
+        Filled by :meth:`finish` for every test with ``factors=`` (one per test, across its
+        level combinations).
     """
 
     run_seed: int
@@ -95,6 +101,7 @@ class PbsSession:
     seed_was_random: bool = False
     write_errors: list[str] = field(default_factory=list)
     max_error_rate: float | None = DEFAULT_MAX_ERROR_RATE
+    factor_results: list[FactorResult] = field(default_factory=list)
 
     def add(self, payload: CellPayload) -> None:
         """Store one cell payload (the last one wins for a cell reported twice)."""
@@ -130,6 +137,7 @@ class PbsSession:
                 )
                 continue
             self.results.append(PbsTestResult(result, files, stem))
+        self._finish_factors(report_dir)
         if report_dir is not None:
             try:
                 self.index = self.write_index(report_dir)
@@ -167,6 +175,26 @@ class PbsSession:
                     stage_log_path(report_dir, stem, done).unlink(missing_ok=True)
         return result, files
 
+    def _finish_factors(self, report_dir: Path | None) -> None:
+        """Per test with factors: the statistics across its level combinations and their files."""
+        self.factor_results = []
+        groups: dict[str, list[tuple[PbsTestResult, dict[str, Any]]]] = {}
+        for result in self.results:
+            found = _levels_of(self.payloads.get(result.evaluation.key, {}))
+            if found is not None:
+                levels, group = found
+                groups.setdefault(group, []).append((result, levels))
+        for group, members in sorted(groups.items()):
+            try:
+                self.factor_results.append(_factor_result(group, members, report_dir))
+            except OSError as exc:
+                self.write_errors.append(_write_error(report_dir, group, exc))
+            except Exception as exc:  # one test's failure must not take the others with it
+                self.write_errors.append(
+                    f"pytest-pbs: the factor analysis of {group} failed "
+                    f"({type(exc).__name__}: {exc})"
+                )
+
     def write_index(self, report_dir: Path) -> Path | None:
         """``index.html`` linking every pbs test's HTML report, when there are several."""
         pages = [
@@ -179,6 +207,92 @@ class PbsSession:
         from pytest_pbs.report.html import write_index
 
         return write_index(pages, report_dir / "index.html")
+
+
+@dataclass(frozen=True)
+class FactorResult:
+    """One test with factors after the session.
+
+    Attributes
+    ----------
+    group : str
+        The test key without the level part.
+    document : dict
+        The factors JSON (:func:`pytest_pbs.report.factors.factors_dict`).
+    files : tuple of Path
+        ``<stem>.factors.json`` and ``.factors.html`` when written.
+    warnings : tuple of str
+        Problems that did not stop it (e.g. no matplotlib for the page).
+    """
+
+    group: str
+    document: dict[str, Any]
+    files: tuple[Path, ...] = ()
+    warnings: tuple[str, ...] = ()
+
+
+def _levels_of(cells: Mapping[Cell, CellPayload]) -> tuple[dict[str, Any], str] | None:
+    """``(levels, factor group)`` of a test's payloads, None for a test without factors."""
+    for payload in cells.values():
+        if "levels" in payload and "factor_group" in payload:
+            return dict(payload["levels"]), str(payload["factor_group"])
+    return None
+
+
+def _factor_result(
+    group: str,
+    members: Sequence[tuple[PbsTestResult, dict[str, Any]]],
+    report_dir: Path | None,
+) -> FactorResult:
+    """Analyse one test's level combinations together and write its factors files."""
+    from pytest_pbs.core.factor_analysis import LevelRun, analyze_factors
+    from pytest_pbs.core.files import validate_document, write_json_document
+    from pytest_pbs.core.workspace import Grid
+    from pytest_pbs.report.factors import factors_dict, write_factors_html
+
+    settings = members[0][0].evaluation.settings
+    runs = [LevelRun(levels, r.evaluation.records, r.evaluation.key) for r, levels in members]
+    analysis = analyze_factors(
+        runs,
+        settings.factors,
+        Grid(settings.workspace, settings.grid),
+        alpha=settings.alpha,
+        permutations=settings.permutations,
+        seed=settings.seed,
+        select=settings.select,
+        max_window=settings.max_window,
+        analyses={r.evaluation.key: r.evaluation.analysis for r, _ in members},
+    )
+    combinations = []
+    for result, levels in members:
+        ev = result.evaluation
+        entry: dict[str, Any] = {
+            "levels": levels,
+            "key": ev.key,
+            "n_rollouts": ev.analysis.n_rollouts,
+            "fr": ev.report.get("fr"),
+            "scan_p": ev.report.get("scan_p"),
+            "passed": ev.verdict.passed,
+        }
+        for suffix, name in ((".report.json", "report"), (".manifest.json", "manifest"),
+                             (".html", "html")):
+            if report_dir is not None and (report_dir / f"{result.stem}{suffix}").is_file():
+                entry[name] = f"{result.stem}{suffix}"
+        combinations.append(entry)
+    doc = factors_dict(
+        analysis, test=group, combinations=combinations, settings=settings.to_json()
+    )
+    validate_document(doc, "factors", f"factors JSON of {group}")
+    files: list[Path] = []
+    warnings: list[str] = []
+    if report_dir is not None:
+        stem = report_stem(group)
+        files.append(write_json_document(report_dir / f"{stem}.factors.json", doc))
+        try:
+            files.append(write_factors_html(doc, report_dir / f"{stem}.factors.html"))
+        except PbsMissingExtraError as exc:
+            warnings.append(f"pytest-pbs: no factors page: {exc}")
+    return FactorResult(group, doc, tuple(files), tuple(warnings))
 
 
 def _write_error(report_dir: Path | None, key: str, exc: OSError) -> str:

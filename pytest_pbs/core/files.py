@@ -28,7 +28,9 @@ from typing import IO, Any, Literal
 from pytest_pbs.errors import PbsInputError
 
 #: Kinds of document with a schema in ``pytest_pbs/schemas/``.
-DocumentKind = Literal["report", "manifest", "stored-run", "rollout-header", "rollout-record"]
+DocumentKind = Literal[
+    "report", "manifest", "stored-run", "rollout-header", "rollout-record", "factors"
+]
 
 
 def _read_umask() -> int:
@@ -46,6 +48,7 @@ _NOUN: dict[str, str] = {
     "stored-run": "stored run",
     "rollout-header": "rollout log header",
     "rollout-record": "rollout log line",
+    "factors": "factors JSON",
 }
 
 
