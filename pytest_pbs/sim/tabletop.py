@@ -43,7 +43,9 @@ from pytest_pbs.sim.base import (
     TASK_KEY,
     PlacementRejected,
     SimulationError,
+    check_factor_range,
     image_key,
+    orbit_camera,
     top_view_pixels,
 )
 from pytest_pbs.sim.expert import TabletopExpert
@@ -267,16 +269,7 @@ class TabletopScene:
                 f"unknown distractor {self.distractor!r} for scene 'tabletop'; valid: "
                 f"{', '.join(DISTRACTORS)}"
             )
-        for name, value, low, high in (
-            ("camera_yaw", yaw, -90.0, 90.0),
-            ("camera_pitch", pitch, -35.0, 45.0),
-            ("camera_distance", distance, 0.5, 2.0),
-            ("light", float(light), 0.0, 3.0),
-        ):
-            if not (math.isfinite(value) and low <= value <= high):
-                raise PbsInputError(
-                    f"{name}={value!r} for scene 'tabletop' is outside [{low:g}, {high:g}]"
-                )
+        light = check_factor_range("tabletop", "light", light, 0.0, 3.0)
         geom_type, rgba = DISTRACTORS[self.distractor]
         gid = m.geom("distractor").id
         m.geom_rgba[gid] = rgba
@@ -285,32 +278,7 @@ class TabletopScene:
             m.geom_type[gid] = mujoco.mjtGeom.mjGEOM_CYLINDER
             m.geom_size[gid] = [half, half, 0.0]
             m.geom_rbound[gid] = half * math.sqrt(2.0)
-        if (yaw, pitch, distance) != (0.0, 0.0, 1.0):
-            cam = m.camera("front").id
-            pos = m.cam_pos[cam].copy()
-            rot = np.zeros(9)
-            mujoco.mju_quat2Mat(rot, m.cam_quat[cam])
-            forward = -rot.reshape(3, 3)[:, 2]
-            look_at = pos + forward * (-pos[2] / forward[2])  # where the view axis meets the table
-            offset = pos - look_at
-            radius = float(np.linalg.norm(offset)) * distance
-            azimuth = math.atan2(offset[1], offset[0]) + math.radians(yaw)
-            elevation = math.asin(offset[2] / np.linalg.norm(offset)) + math.radians(pitch)
-            new_pos = look_at + radius * np.array(
-                [
-                    math.cos(elevation) * math.cos(azimuth),
-                    math.cos(elevation) * math.sin(azimuth),
-                    math.sin(elevation),
-                ]
-            )
-            z_axis = (new_pos - look_at) / np.linalg.norm(new_pos - look_at)
-            x_axis = np.cross(-z_axis, [0.0, 0.0, 1.0])
-            x_axis /= np.linalg.norm(x_axis)
-            y_axis = np.cross(z_axis, x_axis)
-            quat = np.zeros(4)
-            mujoco.mju_mat2Quat(quat, np.column_stack([x_axis, y_axis, z_axis]).reshape(-1))
-            m.cam_pos[cam] = new_pos
-            m.cam_quat[cam] = quat
+        orbit_camera(m, "front", yaw, pitch, distance, 0.0, scene="tabletop")
         if light != 1.0:
             m.light_diffuse[:] = m.light_diffuse * light
             m.vis.headlight.diffuse[:] = np.asarray(m.vis.headlight.diffuse) * light

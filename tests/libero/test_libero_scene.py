@@ -173,3 +173,32 @@ class _Still:
 
     def select_action(self, observation: Any) -> np.ndarray:
         return np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+
+
+def test_camera_factors_move_agentview(scene) -> None:
+    """camera_yaw turns the agentview camera about the table point it looks at: the image
+    changes, the distance to that point does not, and 0 leaves LIBERO's camera as it was."""
+    turned = load_scene(
+        "libero",
+        suite="libero_spatial",
+        task_id=0,
+        cameras=("agentview",),
+        image_size=64,
+        camera_yaw=15.0,
+    )
+    try:
+        base_obs = scene.reset(FREE, seed=3)
+        turned_obs = turned.reset(FREE, seed=3)
+        key = "observation.images.agentview"
+        assert np.abs(base_obs[key].astype(int) - turned_obs[key]).mean() > 1.0
+        cam0, cam1 = scene._model.camera("agentview").id, turned._model.camera("agentview").id
+        top = scene._table_top
+        p0, p1 = scene._model.cam_pos[cam0], turned._model.cam_pos[cam1]
+        assert p1[2] == pytest.approx(p0[2])  # yaw keeps the height
+        assert turned.camera_pose == (15.0, 0.0, 1.0)
+        assert scene.camera_pose == (0.0, 0.0, 1.0)
+        assert top == pytest.approx(turned._table_top)
+    finally:
+        turned.close()
+    with pytest.raises(PbsInputError, match="camera_yaw"):
+        load_scene("libero", suite="libero_spatial", task_id=0, cameras=(), camera_yaw=120)

@@ -48,6 +48,7 @@ from pytest_pbs.sim.base import (
     PlacementRejected,
     SimulationError,
     image_key,
+    orbit_camera,
     top_view_pixels,
 )
 from pytest_pbs.sim.libero.camera import quat_to_axis_angle, render_top_view, top_view_extent
@@ -65,6 +66,8 @@ from pytest_pbs.sim.libero.tasks import SUITE_MAX_STEPS, libero_tasks
 __all__ = ["LiberoScene"]
 
 #: The no-op action LIBERO clients send while objects settle (arm still, gripper open).
+#: The LIBERO camera the camera factors move.
+AGENTVIEW = "agentview"
 DUMMY_ACTION = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 #: Margin kept from the table edges and between footprints (metres).
 EDGE_MARGIN = 0.05
@@ -110,6 +113,16 @@ class LiberoScene:
         (their init-state bounding box padded by 0.10 m, inside the table top less 0.05 m).
     fast_render
         Turn off shadows, reflections and multisampling (3x faster on CPU).
+    camera_yaw, camera_pitch, camera_distance
+        The ``agentview`` camera turned (degrees) about the vertical axis through the table
+        point it looks at, raised (degrees), and its distance scaled; at 0, 0, 1 LIBERO's own.
+
+    Notes
+    -----
+    Factors (``@pytest.mark.pbs(factors=...)``, passed by ``pbs_cell.run`` as keyword
+    arguments): ``distractor`` (which non-target object moves; the candidates are
+    :attr:`distractor_candidates`) and the three camera factors; :attr:`camera_pose` holds the
+    pose in use.
     """
 
     name = "libero"
@@ -128,6 +141,9 @@ class LiberoScene:
         settle_steps: int = 10,
         workspace: tuple[float, float, float, float] | None = None,
         fast_render: bool = True,
+        camera_yaw: float = 0.0,
+        camera_pitch: float = 0.0,
+        camera_distance: float = 1.0,
     ) -> None:
         libero_pkg = import_libero()
         tasks = libero_tasks(suite)
@@ -209,6 +225,17 @@ class LiberoScene:
         table = model.geom("table_collision")
         table_pos = self._data.geom_xpos[table.id]
         self._table_top = float(table_pos[2] + model.geom_size[table.id][2])
+        # camera factors: the agentview camera orbits the table point it looks at
+        orbit_camera(
+            model,
+            AGENTVIEW,
+            float(camera_yaw),
+            float(camera_pitch),
+            float(camera_distance),
+            self._table_top,
+            scene=self.name,
+        )
+        self.camera_pose = (float(camera_yaw), float(camera_pitch), float(camera_distance))
         half = model.geom_size[table.id][:2]
         centre = table_pos[:2]
         self._table_rect = (
