@@ -4,8 +4,10 @@ Every level combination of a test is evaluated like a test of its own (its map, 
 verdict). :func:`analyze_factors` then looks across them: per factor, a blind-spot map per
 level (the same :func:`~pytest_pbs.core.analysis.analyze`, on the rollouts of that level pooled
 over the other factors), the tests of :mod:`pytest_pbs.core.stats.factors` (strata: grid cells
-crossed with the other factors' levels) and which factors the blind spots depend on (Holm over
-the factors' ``any`` p-values). Two continuous factors with as many levels each also get a map
+crossed with the other factors' levels) and which factors the blind spots depend on: a
+factor's p-value is ``min(1, 2 min(p_any, p_main))`` (Bonferroni over its two permutation
+tests: ``any`` sees an effect of either sign that differs between cells, ``main`` a consistent
+shift with far fewer degrees of freedom), Holm-adjusted across the test's factors. Two continuous factors with as many levels each also get a map
 over their levels in place of x and y -- the same scan, on a ``L x L`` grid of levels.
 """
 
@@ -79,14 +81,17 @@ class FactorEffect:
         The factor.
     test : FactorTest
         Its likelihood-ratio tests.
+    p : float
+        The factor's p-value, ``min(1, 2 min(any_p, main_p))``.
     holm_p : float
-        Holm-adjusted ``any`` p-value across the test's factors.
+        ``p`` Holm-adjusted across the test's factors.
     levels : tuple of LevelSummary
         One map per level, in the spec's order.
     """
 
     spec: FactorSpec
     test: FactorTest
+    p: float
     holm_p: float
     levels: tuple[LevelSummary, ...]
 
@@ -118,7 +123,7 @@ class FactorAnalysis:
     effects : tuple of FactorEffect
         One per factor, in the marker's order.
     depends_on : tuple of str
-        Factors whose Holm-adjusted ``any`` p-value is at most ``alpha``.
+        Factors whose Holm-adjusted p-value is at most ``alpha``.
     interacts : tuple of str
         Those of ``depends_on`` whose interaction p-value is at most ``alpha`` too (their
         effect differs from cell to cell: the blind spot moves or appears with the level).
@@ -271,10 +276,11 @@ def analyze_factors(
                 analysis = analyze(pooled, grid, **scan)
             per_level.append(LevelSummary(level, analysis))
         summaries.append(tuple(per_level))
-    adjusted = holm([t.any_p for t in tests])
+    own = [min(1.0, 2.0 * min(t.any_p, t.main_p)) for t in tests]
+    adjusted = holm(own)
     effects = tuple(
-        FactorEffect(spec, test, p, levels)
-        for spec, test, p, levels in zip(specs, tests, adjusted, summaries, strict=True)
+        FactorEffect(spec, test, p, q, levels)
+        for spec, test, p, q, levels in zip(specs, tests, own, adjusted, summaries, strict=True)
     )
     depends = tuple(e.spec.name for e in effects if e.holm_p <= alpha)
     interacts = tuple(

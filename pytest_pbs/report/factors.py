@@ -59,6 +59,7 @@ def _effect_json(effect: FactorEffect, alpha: float) -> dict[str, Any]:
             "p": _p(t.interaction_p),
             "p_chi2": _p(t.interaction_p_chi2),
         },
+        "p": _p(effect.p),
         "holm_p": _p(effect.holm_p),
         "depends": effect.holm_p <= alpha,
         "strata": t.strata,
@@ -122,9 +123,9 @@ def factor_summary_lines(doc: Mapping[str, Any]) -> list[str]:
         )
         verdict = "CHANGES the failure rate" if effect["depends"] else "no significant effect"
         lines.append(
-            f"  {effect['name']}: {verdict} (any p={_fmt_p(effect['any']['p'])}, Holm "
-            f"{_fmt_p(effect['holm_p'])}; main p={_fmt_p(effect['main']['p'])}; x position "
-            f"p={_fmt_p(effect['interaction']['p'])})"
+            f"  {effect['name']}: {verdict} (p={_fmt_p(effect['p'])}, Holm "
+            f"{_fmt_p(effect['holm_p'])}; any p={_fmt_p(effect['any']['p'])}, main "
+            f"p={_fmt_p(effect['main']['p'])}, x position p={_fmt_p(effect['interaction']['p'])})"
         )
         lines.append(f"    FR by level: {frs}")
     depends = doc["depends_on"]
@@ -241,7 +242,7 @@ def _img(png: bytes, alt: str) -> str:
 def _effects_table(doc: Mapping[str, Any]) -> str:
     rows = [
         "<table><tr><th class=l>factor</th><th class=l>levels</th><th>any: LR (df)</th>"
-        "<th>any p</th><th>Holm p</th><th>main: LR (df)</th><th>main p</th>"
+        "<th>any p</th><th>main: LR (df)</th><th>main p</th><th>factor p</th><th>Holm p</th>"
         "<th>x position: LR (df)</th><th>x position p</th><th class=l>blind spot depends on it?"
         "</th></tr>"
     ]
@@ -251,8 +252,8 @@ def _effects_table(doc: Mapping[str, Any]) -> str:
             f"<tr{' class=sel' if e['depends'] else ''}><td class=l>{html.escape(e['name'])}</td>"
             f"<td class=l>{levels}</td>"
             f"<td>{e['any']['lr']:.2f} ({e['any']['df']})</td><td>{_fmt_p(e['any']['p'])}</td>"
-            f"<td>{_fmt_p(e['holm_p'])}</td>"
             f"<td>{e['main']['lr']:.2f} ({e['main']['df']})</td><td>{_fmt_p(e['main']['p'])}</td>"
+            f"<td>{_fmt_p(e['p'])}</td><td>{_fmt_p(e['holm_p'])}</td>"
             f"<td>{e['interaction']['lr']:.2f} ({e['interaction']['df']})</td>"
             f"<td>{_fmt_p(e['interaction']['p'])}</td>"
             f"<td class=l>{'yes' if e['depends'] else 'no'}</td></tr>"
@@ -300,8 +301,9 @@ def render_factors_html(doc: Mapping[str, Any]) -> str:
         _effects_table(doc),
         '<p class="muted">any: the factor changes the failure rate somewhere (strata = grid '
         "cells crossed with the other factors' levels; stratified permutation p). main: the same "
-        "log-odds shift everywhere. x position: the shift differs between strata (parametric "
-        "bootstrap p). See docs/statistics.md.</p>",
+        "log-odds shift everywhere (stratified permutation p). x position: the shift differs "
+        "between strata (conditional parametric bootstrap p). factor p = min(1, 2 min(any p, "
+        "main p)), Holm across the factors. See docs/statistics.md.</p>",
     ]
     for effect in doc["effects"]:
         panels = [(f"{effect['name']}={_level_text(lv['level'])}", lv["report"]) for lv in

@@ -13,8 +13,13 @@ factor changes the failure rate somewhere), ``main = D(strata) - D(additive)`` a
 ``interaction = D(additive) - D(saturated)``, so ``any = main + interaction``. ``any`` and
 ``main`` get stratified permutation p-values (level labels shuffled among the rollouts of each
 stratum, i.e. the failures of a stratum redrawn multivariate-hypergeometrically over its levels:
-exact under "no effect", whatever the strata's rates), ``interaction`` a parametric bootstrap
-from the fitted additive model; the chi-square p-values are given beside them.
+exact under "no effect", whatever the strata's rates). ``interaction`` gets a *conditional*
+parametric bootstrap: given its total failures, a stratum's failures over the levels follow
+Fisher's noncentral hypergeometric law with odds ``exp(b_l)``, free of the stratum's own
+``a_s``; tables are drawn from it at the fitted ``b`` (binomial draws at the fitted rates,
+kept when they sum to the stratum's total), so the ``S`` nuisance intercepts -- poorly
+estimated from a few rollouts each, which makes a plain plug-in bootstrap anti-conservative --
+never enter. The chi-square p-values are given beside them.
 
 Strata with no failure or no success carry no information about the factor (their rows add
 zero to every statistic) and are dropped first.
@@ -28,7 +33,13 @@ import numpy as np
 import numpy.typing as npt
 from scipy import stats
 
-__all__ = ["FactorTest", "additive_deviance", "factor_test", "strata_deviance"]
+__all__ = [
+    "FactorTest",
+    "additive_deviance",
+    "conditional_draw",
+    "factor_test",
+    "strata_deviance",
+]
 
 #: Linear predictors are clipped to this magnitude (a level with no failure drifts to -inf).
 _ETA_LIMIT = 30.0
@@ -169,6 +180,46 @@ class FactorTest:
     replicates: int
 
 
+def conditional_draw(
+    n: np.ndarray,
+    rates: np.ndarray,
+    totals: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    tries: int = 16,
+) -> np.ndarray:
+    """Failures per (stratum, level) with each stratum's total fixed, from the additive model.
+
+    Independent binomials at ``rates`` conditioned on their row sum equal ``totals`` (drawn by
+    rejection, ``tries`` candidates per stratum and round): given the total, their law is
+    Fisher's noncentral hypergeometric one and depends on the levels' odds ratios only.
+
+    Parameters
+    ----------
+    n
+        ``S x L`` rollouts.
+    rates
+        ``S x L`` failure rates of an additive logit model.
+    totals
+        ``S`` failures per stratum (``0 < totals[s] < n[s].sum()``).
+    rng
+        Source of the draws.
+    """
+    out = np.zeros_like(n)
+    todo = np.arange(n.shape[0])
+    for _ in range(10_000):
+        draws = rng.binomial(n[todo][:, None, :], rates[todo][:, None, :],
+                             size=(len(todo), tries, n.shape[1]))
+        hit = draws.sum(axis=2) == totals[todo][:, None]
+        found = hit.any(axis=1)
+        first = hit.argmax(axis=1)
+        out[todo[found]] = draws[found, first[found]]
+        todo = todo[~found]
+        if not len(todo):
+            return out
+    raise RuntimeError("conditional draw did not converge")  # pragma: no cover - p > 1e-6
+
+
 def _chi2(lr: float, df: int) -> float:
     return 1.0 if df <= 0 else float(stats.chi2.sf(lr, df))
 
@@ -228,10 +279,8 @@ def factor_test(
             d_a, _ = additive_deviance(n_, perm)
             any_hits += d_s >= any_lr - 1e-9
             main_hits += d_s - d_a >= main_lr - 1e-9
-            boot = rng.binomial(n_, fitted)
-            b_n, b_f = _informative(n_, boot)
-            d_b = additive_deviance(b_n, b_f)[0] if len(b_n) else 0.0
-            inter_hits += d_b >= inter_lr - 1e-9
+            boot = conditional_draw(n_, fitted, totals, rng)
+            inter_hits += additive_deviance(n_, boot)[0] >= inter_lr - 1e-9
     denominator = replicates + 1
     return FactorTest(
         any_lr=any_lr,
