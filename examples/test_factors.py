@@ -18,10 +18,9 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
+from test_bundled_policy import WORKSPACE, tabletop_feasible
 
 from pytest_pbs import PbsCell
-
-from test_bundled_policy import WORKSPACE, tabletop_feasible
 
 #: The orange look-alike of the training data, a second look-alike (crimson, closer to the
 #: target's red) and a clearly different object (a green cylinder).

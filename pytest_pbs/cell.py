@@ -539,7 +539,9 @@ class PbsCell:
             except Exception:  # feasible= raised: the manifest leaves the cell out
                 draws = [None]
         levels: dict[str, Any] = (
-            {"levels": dict(self.factors), "factor_group": self.factor_group} if self.factors else {}
+            {"levels": dict(self.factors), "factor_group": self.factor_group}
+            if self.factors
+            else {}
         )
         return levels | {  # type: ignore[return-value]
             "key": self.test_key,

@@ -274,14 +274,15 @@ def _factor_result(
             "scan_p": ev.report.get("scan_p"),
             "passed": ev.verdict.passed,
         }
-        for suffix, name in ((".report.json", "report"), (".manifest.json", "manifest"),
-                             (".html", "html")):
+        for suffix, name in (
+            (".report.json", "report"),
+            (".manifest.json", "manifest"),
+            (".html", "html"),
+        ):
             if report_dir is not None and (report_dir / f"{result.stem}{suffix}").is_file():
                 entry[name] = f"{result.stem}{suffix}"
         combinations.append(entry)
-    doc = factors_dict(
-        analysis, test=group, combinations=combinations, settings=settings.to_json()
-    )
+    doc = factors_dict(analysis, test=group, combinations=combinations, settings=settings.to_json())
     validate_document(doc, "factors", f"factors JSON of {group}")
     files: list[Path] = []
     warnings: list[str] = []

@@ -7,7 +7,8 @@ over the other factors), the tests of :mod:`pytest_pbs.core.stats.factors` (stra
 crossed with the other factors' levels) and which factors the blind spots depend on: a
 factor's p-value is ``min(1, 2 min(p_any, p_main))`` (Bonferroni over its two permutation
 tests: ``any`` sees an effect of either sign that differs between cells, ``main`` a consistent
-shift with far fewer degrees of freedom), Holm-adjusted across the test's factors. Two continuous factors with as many levels each also get a map
+shift with far fewer degrees of freedom), Holm-adjusted across the test's factors. Two
+continuous factors with as many levels each also get a map
 over their levels in place of x and y -- the same scan, on a ``L x L`` grid of levels.
 """
 
@@ -152,9 +153,7 @@ def holm(p_values: Sequence[float]) -> list[float]:
     return adjusted
 
 
-def _counts(
-    runs: Sequence[LevelRun], grid: Grid
-) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+def _counts(runs: Sequence[LevelRun], grid: Grid) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Per run: rollouts and failures per flat cell index."""
     n_cells = grid.n * grid.n
     out = {}
@@ -198,10 +197,9 @@ def _table(
     return n, f
 
 
-def _factor_map(
-    runs: Sequence[LevelRun], x: FactorSpec, y: FactorSpec, **scan: Any
-) -> FactorMap:
+def _factor_map(runs: Sequence[LevelRun], x: FactorSpec, y: FactorSpec, **scan: Any) -> FactorMap:
     """The analysis over ``x`` x ``y`` levels: each rollout placed at its levels' cell centre."""
+
     def edges(spec: FactorSpec) -> tuple[float, float]:
         step = (spec.levels[-1] - spec.levels[0]) / (len(spec.levels) - 1)
         return spec.levels[0] - step / 2, spec.levels[-1] + step / 2

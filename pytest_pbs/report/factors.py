@@ -65,8 +65,7 @@ def _effect_json(effect: FactorEffect, alpha: float) -> dict[str, Any]:
         "strata": t.strata,
         "replicates": t.replicates,
         "per_level": [
-            {"level": level.level, "report": report_dict(level.analysis)}
-            for level in effect.levels
+            {"level": level.level, "report": report_dict(level.analysis)} for level in effect.levels
         ],
     }
 
@@ -102,8 +101,7 @@ def factors_dict(
         "effects": [_effect_json(e, analysis.alpha) for e in analysis.effects],
         "combinations": [dict(c) for c in combinations],
         "maps": [
-            {"x": m.x.name, "y": m.y.name, "report": report_dict(m.analysis)}
-            for m in analysis.maps
+            {"x": m.x.name, "y": m.y.name, "report": report_dict(m.analysis)} for m in analysis.maps
         ],
     }
 
@@ -136,8 +134,7 @@ def factor_summary_lines(doc: Mapping[str, Any]) -> list[str]:
             + (f" (and move with the position: {', '.join(where)})" if where else "")
         )
     else:
-        lines.append("  the blind spots depend on none of the factors (at alpha "
-                     f"{doc['alpha']})")
+        lines.append(f"  the blind spots depend on none of the factors (at alpha {doc['alpha']})")
     return lines
 
 
@@ -220,14 +217,12 @@ def small_multiples_png(
             ax.set_ylabel(axis_labels[1], fontsize=8)
         fr_all = report.get("fr")
         scan_p = report.get("scan_p")
-        ax.set_title(
-            f"{title}\nFR {_pct(fr_all)}, scan p {_fmt_opt(scan_p)}", fontsize=8.5
-        )
+        ax.set_title(f"{title}\nFR {_pct(fr_all)}, scan p {_fmt_opt(scan_p)}", fontsize=8.5)
     if mesh is not None:
         cax = fig.add_axes((0.915, 0.16, 0.012, 0.66))
         fig.colorbar(mesh, cax=cax, label="failure rate")
     fig.suptitle(heading, fontsize=10.5, fontweight="bold", y=0.985)
-    figure = heatmaps._finish(fig, None, None, heading)  # noqa: SLF001 - the shared encoder
+    figure = heatmaps._finish(fig, None, None, heading)
     return figure.png
 
 
@@ -283,7 +278,7 @@ def _combinations_table(doc: Mapping[str, Any]) -> str:
 
 def render_factors_html(doc: Mapping[str, Any]) -> str:
     """The self-contained factors page of one test (see the module docstring)."""
-    from pytest_pbs.report.html import _CSS  # noqa: PLC2701 - one stylesheet for every page
+    from pytest_pbs.report.html import _CSS
 
     depends = doc["depends_on"]
     headline = (
@@ -293,7 +288,8 @@ def render_factors_html(doc: Mapping[str, Any]) -> str:
     ) + f" (Holm-adjusted permutation test at alpha {doc['alpha']})."
     parts = [
         "<!doctype html><html lang=en><head><meta charset=utf-8>",
-        f"<title>factors: {html.escape(doc['test'])}</title><style>{_CSS}</style></head><body><main>",
+        f"<title>factors: {html.escape(doc['test'])}</title><style>{_CSS}</style></head>",
+        "<body><main>",
         f"<h1>{html.escape(doc['test'])}</h1>",
         '<p class="sub">positional blind spots crossed with factors (pytest-pbs)</p>',
         f'<p class="headline">{headline}</p>',
@@ -306,8 +302,10 @@ def render_factors_html(doc: Mapping[str, Any]) -> str:
         "main p)), Holm across the factors. See docs/statistics.md.</p>",
     ]
     for effect in doc["effects"]:
-        panels = [(f"{effect['name']}={_level_text(lv['level'])}", lv["report"]) for lv in
-                  effect["per_level"]]
+        panels = [
+            (f"{effect['name']}={_level_text(lv['level'])}", lv["report"])
+            for lv in effect["per_level"]
+        ]
         png = small_multiples_png(panels, heading=f"Failure rate per cell, by {effect['name']}")
         parts.append(f"<h2>By {html.escape(effect['name'])}</h2>")
         parts.append(_img(png, f"failure-rate maps per level of {effect['name']}"))

@@ -212,7 +212,11 @@ def orbit_camera(
     """
     import mujoco
 
-    for name, value in (("camera_yaw", yaw), ("camera_pitch", pitch), ("camera_distance", distance)):
+    for name, value in (
+        ("camera_yaw", yaw),
+        ("camera_pitch", pitch),
+        ("camera_distance", distance),
+    ):
         check_factor_range(scene, name, value, *CAMERA_LIMITS[name])
     if (yaw, pitch, distance) == (0.0, 0.0, 1.0):
         return

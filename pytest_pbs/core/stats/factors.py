@@ -93,7 +93,7 @@ def additive_deviance(
         ``S x L`` fitted failure rates.
     """
     n_, f_ = np.asarray(n, dtype=float), np.asarray(f, dtype=float)
-    s, levels = n_.shape
+    levels = n_.shape[1]
     rows_n = n_.sum(axis=1)
     a = np.log((f_.sum(axis=1) + 0.5) / (rows_n - f_.sum(axis=1) + 0.5))
     b = np.zeros(levels)  # b[0] stays 0 (reference level)
@@ -208,8 +208,9 @@ def conditional_draw(
     out = np.zeros_like(n)
     todo = np.arange(n.shape[0])
     for _ in range(10_000):
-        draws = rng.binomial(n[todo][:, None, :], rates[todo][:, None, :],
-                             size=(len(todo), tries, n.shape[1]))
+        draws = rng.binomial(
+            n[todo][:, None, :], rates[todo][:, None, :], size=(len(todo), tries, n.shape[1])
+        )
         hit = draws.sum(axis=2) == totals[todo][:, None]
         found = hit.any(axis=1)
         first = hit.argmax(axis=1)
@@ -246,7 +247,9 @@ def factor_test(
     n_all = np.asarray(n, dtype=np.int64)
     f_all = np.asarray(f, dtype=np.int64)
     if n_all.ndim != 2 or n_all.shape != f_all.shape:
-        raise ValueError(f"n and f must be S x L tables of one shape, got {n_all.shape}, {f_all.shape}")
+        raise ValueError(
+            f"n and f must be S x L tables of one shape, got {n_all.shape}, {f_all.shape}"
+        )
     if np.any(f_all < 0) or np.any(f_all > n_all):
         raise ValueError("failures must lie in 0..n for every stratum and level")
     n_, f_ = _informative(n_all, f_all)
@@ -270,10 +273,7 @@ def factor_test(
         totals = f_.sum(axis=1)
         for _ in range(replicates):
             perm = np.stack(
-                [
-                    rng.multivariate_hypergeometric(n_[s], int(totals[s]))
-                    for s in range(strata)
-                ]
+                [rng.multivariate_hypergeometric(n_[s], int(totals[s])) for s in range(strata)]
             )
             d_s = strata_deviance(n_, perm)
             d_a, _ = additive_deviance(n_, perm)
