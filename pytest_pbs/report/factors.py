@@ -192,9 +192,9 @@ def small_multiples_png(
     fig = heatmaps.new_figure(0.6 + 2.7 * count, 3.3)
     colormap = mpl.colormaps[heatmaps.FR_CMAP].with_extremes(bad=heatmaps.EMPTY_COLOR)
     mesh = None
-    width = 0.86 / count
+    width = 0.84 / count
     for i, ((title, report), (fr, _counts)) in enumerate(zip(panels, grids, strict=True)):
-        ax = fig.add_axes((0.05 + i * width, 0.16, width * 0.86, 0.66))
+        ax = fig.add_axes((0.07 + i * width, 0.16, width * 0.84, 0.66))
         xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
         side = int(report["grid"])
         xs, ys = np.linspace(xmin, xmax, side + 1), np.linspace(ymin, ymax, side + 1)
