@@ -59,7 +59,7 @@ def test_defaults_leave_the_model_as_the_mjcf_has_it() -> None:
 )
 def test_each_factor_changes_the_image_not_the_physics_feasibility(factors: dict) -> None:
     base, _ = _image()
-    changed, scene = _image(**factors)
+    changed, _ = _image(**factors)
     assert np.abs(base - changed).mean() > 0.05
     reference = load_scene("tabletop", cameras=())
     other = load_scene("tabletop", cameras=(), **factors)
