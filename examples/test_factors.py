@@ -38,3 +38,19 @@ def test_distractor_identity(pbs_cell: PbsCell, scene_factory: Any, policy_facto
 def test_camera_yaw(pbs_cell: PbsCell, scene_factory: Any, policy_factory: Any) -> None:
     """The front camera turned by -10, 0 and +10 degrees about the table point it looks at."""
     pbs_cell.run(scene=scene_factory, policy=policy_factory)
+
+
+#: Where the distractor stands for the view-angle map: out of the way, behind the cube.
+FIXED = (-0.20, 0.20)
+
+
+@pytest.mark.pbs(
+    workspace=(FIXED[0] - 0.005, FIXED[0] + 0.005, FIXED[1] - 0.005, FIXED[1] + 0.005),
+    grid=1,
+    k=8,
+    factors={"camera_yaw": (-10, 10, 3), "camera_pitch": (-8, 8, 3)},
+)
+def test_view_angle_map(pbs_cell: PbsCell, scene_factory: Any, policy_factory: Any) -> None:
+    """A map over camera yaw x pitch instead of x and y: the distractor fixed (one 1 cm cell),
+    every (yaw, pitch) one cell of the factors' 3 x 3 map in ``<stem>.factors.json``."""
+    pbs_cell.run(scene=scene_factory, policy=policy_factory)

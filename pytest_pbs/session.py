@@ -251,6 +251,10 @@ def _factor_result(
     from pytest_pbs.report.factors import factors_dict, write_factors_html
 
     settings = members[0][0].evaluation.settings
+    from pytest_pbs.core.factors import level_indices
+
+    # in the marker's level order, not the keys' alphabetical one
+    members = sorted(members, key=lambda m: level_indices(settings.factors, m[1]))
     runs = [LevelRun(levels, r.evaluation.records, r.evaluation.key) for r, levels in members]
     analysis = analyze_factors(
         runs,
