@@ -189,12 +189,15 @@ def small_multiples_png(
     top = max((float(v.max()) for v in finite if v.size), default=0.0)
     vmax = max(0.05, math.ceil(top * 20) / 20)  # one scale for every panel (5 % steps)
     count = len(panels)
-    fig = heatmaps.new_figure(0.6 + 2.7 * count, 3.3)
+    # laid out in inches: 0.75 left, 2.4 per panel + 0.35 gap, 0.9 for the colour bar
+    panel, gap, left, right = 2.4, 0.35, 0.75, 0.9
+    width_in = left + count * panel + (count - 1) * gap + right
+    fig = heatmaps.new_figure(width_in, 3.4)
     colormap = mpl.colormaps[heatmaps.FR_CMAP].with_extremes(bad=heatmaps.EMPTY_COLOR)
     mesh = None
-    width = 0.84 / count
     for i, ((title, report), (fr, _counts)) in enumerate(zip(panels, grids, strict=True)):
-        ax = fig.add_axes((0.07 + i * width, 0.16, width * 0.84, 0.66))
+        x0 = (left + i * (panel + gap)) / width_in
+        ax = fig.add_axes((x0, 0.15, panel / width_in, 0.64))
         xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
         side = int(report["grid"])
         xs, ys = np.linspace(xmin, xmax, side + 1), np.linspace(ymin, ymax, side + 1)
@@ -219,7 +222,7 @@ def small_multiples_png(
         scan_p = report.get("scan_p")
         ax.set_title(f"{title}\nFR {_pct(fr_all)}, scan p {_fmt_opt(scan_p)}", fontsize=8.5)
     if mesh is not None:
-        cax = fig.add_axes((0.915, 0.16, 0.012, 0.66))
+        cax = fig.add_axes(((width_in - right + 0.2) / width_in, 0.15, 0.12 / width_in, 0.64))
         fig.colorbar(mesh, cax=cax, label="failure rate")
     fig.suptitle(heading, fontsize=10.5, fontweight="bold", y=0.985)
     figure = heatmaps._finish(fig, None, None, heading)
@@ -312,8 +315,8 @@ def render_factors_html(doc: Mapping[str, Any]) -> str:
     for fmap in doc["maps"]:
         report = fmap["report"]
         png = small_multiples_png(
-            [(f"{fmap['x']} x {fmap['y']}", report)],
-            heading=f"Failure rate over {fmap['x']} and {fmap['y']} (every position pooled)",
+            [("every position pooled", report)],
+            heading=f"{fmap['x']} x {fmap['y']}",
             axis_labels=(fmap["x"], fmap["y"]),
         )
         parts.append(f"<h2>Map over {html.escape(fmap['x'])} x {html.escape(fmap['y'])}</h2>")
