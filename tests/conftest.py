@@ -26,6 +26,29 @@ import pytest
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.workspace import Grid
 
+
+def _import_the_drawing_stack() -> None:
+    """Import matplotlib's figure and Agg modules once, before any in-process pytester run.
+
+    pytester's in-process runs restore ``sys.modules`` afterwards, dropping every module first
+    imported inside them. A matplotlib submodule dropped that way (``matplotlib.patches``, say)
+    is imported again later as a new module while modules imported earlier keep the old one, and
+    matplotlib then rejects its own ``Rectangle`` as a clip path ("Invalid arguments to
+    set_clip_path"): a report test that ran after a plugin test in the same worker lost its
+    heatmaps. Importing the stack here keeps one copy for the whole session.
+    """
+    try:
+        import matplotlib
+    except ImportError:
+        return
+    matplotlib.use("Agg", force=False)
+    import matplotlib.backends.backend_agg
+    import matplotlib.figure
+
+
+_import_the_drawing_stack()
+
+
 SyntheticField = Callable[..., tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]]
 SyntheticRecords = Callable[..., list[RolloutRecord]]
 

@@ -58,3 +58,25 @@ def test_missing_matplotlib_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(PbsMissingExtraError, match=r"pytest-pbs\[report\]"):
         heatmaps.matplotlib_module()
+
+
+def test_figures_still_draw_after_an_in_process_pytest_run_that_drew(
+    pytester: pytest.Pytester, synthetic: tuple[Any, Any, dict]
+) -> None:
+    # An in-process pytester run drops the modules first imported inside it; matplotlib modules
+    # imported again afterwards must not be mixed with the dropped ones (tests/conftest.py
+    # imports the drawing stack up front for that reason).
+    heatmaps.cmap_hex("viridis", 0.5)
+    pytester.makepyfile(
+        """
+        from pytest_pbs.report.heatmaps import new_figure
+
+        def test_draw():
+            fig = new_figure(2, 2)
+            fig.add_subplot().imshow([[0, 1], [1, 0]])
+            fig.canvas.draw()
+        """
+    )
+    pytester.runpytest_inprocess("-p", "no:pbs", "-p", "no:xdist").assert_outcomes(passed=1)
+    _, _, report = synthetic
+    assert heatmaps.failure_rate_heatmap(report).png.startswith(PNG)
