@@ -88,8 +88,8 @@ def main() -> None:
         f"{args.alpha}; rejection rates (binomial standard error at 0.05 over {args.sims} runs: "
         f"{np.sqrt(0.05 * 0.95 / args.sims):.3f}).",
         "",
-        "| scenario | L | K | any | main | x position | factor p | any chi2 | main chi2 | "
-        "x position chi2 |",
+        "| scenario | L | K | any | main | by-position | factor p | any chi2 | main chi2 | "
+        "by-position chi2 |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for scenario in ("null", "local", "moved", "shift"):

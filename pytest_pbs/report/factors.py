@@ -123,7 +123,7 @@ def factor_summary_lines(doc: Mapping[str, Any]) -> list[str]:
         lines.append(
             f"  {effect['name']}: {verdict} (p={_fmt_p(effect['p'])}, Holm "
             f"{_fmt_p(effect['holm_p'])}; any p={_fmt_p(effect['any']['p'])}, main "
-            f"p={_fmt_p(effect['main']['p'])}, x position p={_fmt_p(effect['interaction']['p'])})"
+            f"p={_fmt_p(effect['main']['p'])}, by-position p={_fmt_p(effect['interaction']['p'])})"
         )
         lines.append(f"    FR by level: {frs}")
     depends = doc["depends_on"]
@@ -241,7 +241,7 @@ def _effects_table(doc: Mapping[str, Any]) -> str:
     rows = [
         "<table><tr><th class=l>factor</th><th class=l>levels</th><th>any: LR (df)</th>"
         "<th>any p</th><th>main: LR (df)</th><th>main p</th><th>factor p</th><th>Holm p</th>"
-        "<th>x position: LR (df)</th><th>x position p</th><th class=l>blind spot depends on it?"
+        "<th>by-position: LR (df)</th><th>by-position p</th><th class=l>blind spot depends on it?"
         "</th></tr>"
     ]
     for e in doc["effects"]:
@@ -300,7 +300,7 @@ def render_factors_html(doc: Mapping[str, Any]) -> str:
         _effects_table(doc),
         '<p class="muted">any: the factor changes the failure rate somewhere (strata = grid '
         "cells crossed with the other factors' levels; stratified permutation p). main: the same "
-        "log-odds shift everywhere (stratified permutation p). x position: the shift differs "
+        "log-odds shift everywhere (stratified permutation p). by-position: the shift differs "
         "between strata (conditional parametric bootstrap p). factor p = min(1, 2 min(any p, "
         "main p)), Holm across the factors. See docs/statistics.md.</p>",
     ]
