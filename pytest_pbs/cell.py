@@ -342,6 +342,9 @@ class PbsCell:
             factories share; see :class:`~pytest_pbs.rollout.FactoryCache`). The policy may be
             plain (``reset`` / ``select_action``) or batched (``reset_slot`` /
             ``select_actions``); at B > 1 a plain one is made once more per slot.
+            In a test with ``factors=`` the scene factory is called with the item's levels as
+            keyword arguments (``scene(**pbs_cell.factors)``), so every level combination
+            has scenes of its own; a factory that takes none of them is refused up front.
         horizon
             Maximum control steps per rollout; default the scene's ``horizon``.
         batch
