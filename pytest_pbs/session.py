@@ -202,6 +202,21 @@ class PbsSession:
             for r in self.results
             if (report_dir / f"{r.stem}.html").is_file()
         ]
+        for factor in self.factor_results:  # each test with factors= links its factors page
+            page = next((f for f in factor.files if f.name.endswith(".factors.html")), None)
+            if page is not None:
+                doc = factor.document
+                depends = ", ".join(doc["depends_on"]) or "none"
+                runs = sum(int(c["n_rollouts"]) for c in doc["combinations"])
+                pages.append(
+                    (
+                        {
+                            "test": f"{factor.group}: factors (depends on {depends})",
+                            "n_rollouts": runs,
+                        },
+                        page,
+                    )
+                )
         if len(pages) < 2:
             return None
         from pytest_pbs.report.html import write_index

@@ -72,6 +72,7 @@ def test_factor_items_seeds_and_reports(
     assert doc["depends_on"] == ["d"]
     assert [c["levels"] for c in doc["combinations"]] == [{"d": "a"}, {"d": "b"}]
     assert (out / "test_f__test_x.factors.html").is_file()
+    assert "test_f.py::test_x: factors (depends on d)" in (out / "index.html").read_text()
     for level in ("a", "b"):
         report = json.loads((out / f"test_f__test_x_d_{level}.report.json").read_text())
         assert report["levels"] == {"d": level}
