@@ -359,6 +359,22 @@ def test_batched_client_sends_one_request_per_round_with_per_slot_replanning() -
         assert [a[2] for a in actions[s]] == [100 * s] * 5 + [100 * s + 5] * 2  # own obs
 
 
+def test_the_client_says_which_slots_will_send_their_next_observation() -> None:
+    policy = BatchingChunkPolicy(chunk=10)
+    with (
+        OpenpiPolicyServer(policy, max_batch=8) as server,
+        RemotePolicy(server.uri, replan_steps=3) as client,
+    ):
+        assert client.reads_next_observation(0)  # a slot never asked for yet
+        client.reset_slot(0)
+        reads = []
+        for step in range(7):
+            reads.append(client.reads_next_observation(0))
+            client.select_actions({0: libero_like_observation(step)})
+    # a new chunk (observation sent) at steps 0, 3 and 6; the steps between read nothing
+    assert reads == [True, False, False, True, False, False, True]
+
+
 def test_server_batches_requests_of_separate_clients() -> None:
     policy = BatchingChunkPolicy(chunk=1)
     with OpenpiPolicyServer(policy, max_batch=4, max_wait_ms=300) as server:
