@@ -53,6 +53,7 @@ def sample_position(
     run_seed: int,
     feasible: Feasibility | None = None,
     sub_run: int = 0,
+    level: int = 0,
 ) -> Position | None:
     """Draw position ``k`` of cell ``(row, col)``: uniform in the cell, rejecting infeasible points.
 
@@ -71,6 +72,9 @@ def sample_position(
     sub_run
         Distinguishes independent draws for the same ``(cell, k)``, e.g. the second stage of an
         adaptive strategy; 0 for the plain uniform search.
+    level
+        Refinement level of the cell (``grid`` is then the level's grid, see
+        :mod:`pytest_pbs.core.leaves`); 0 for the search grid, whose entropy it leaves as it was.
 
     Returns
     -------
@@ -78,6 +82,8 @@ def sample_position(
         ``None`` when :data:`MAX_REJECTIONS` draws were all infeasible.
     """
     entropy = [run_seed, row, col, k] if sub_run == 0 else [run_seed, row, col, k, sub_run]
+    if level:
+        entropy.append(level)
     seq = np.random.SeedSequence(entropy)
     position_seq, rollout_seq = seq.spawn(2)
     rng = np.random.default_rng(position_seq)

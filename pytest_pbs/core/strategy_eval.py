@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from pytest_pbs.core.leaves import Partition, finest_counts
 from pytest_pbs.core.search.base import BoolGrid, IntGrid, SearchStrategy
+from pytest_pbs.core.search.refine import RefineStrategy
 from pytest_pbs.core.stats.metrics import localisation
 from pytest_pbs.core.stats.selection import SelectionRule
 from pytest_pbs.core.workspace import Grid
@@ -288,6 +290,68 @@ def simulate_search(
     return counts, failures
 
 
+def simulate_refined_search(
+    truth: FloatArray,
+    strategy: RefineStrategy,
+    grid: Grid,
+    budget: int,
+    *,
+    seed: int,
+    repeat: int,
+    feasible: BoolGrid | None = None,
+) -> tuple[Partition, IntGrid, IntGrid]:
+    """Run one simulated search of a refining strategy (:mod:`pytest_pbs.core.search.refine`).
+
+    Like :func:`simulate_search`, with each stage planned by
+    :meth:`~pytest_pbs.core.search.refine.RefineStrategy.plan_leaves`: a leaf's rollouts take
+    their position and outcome noise from the stream of the coarse cell the leaf lies in
+    (common random numbers with the flat strategies wherever a cell is sampled unsplit).
+
+    Returns
+    -------
+    tuple
+        The last stage's partition and the rollouts and failures per finest cell
+        (``N 2^depth`` a side).
+    """
+    alloc_rng = repeat_generators(seed, repeat)[0]
+    cells_rng = cell_generators(seed, repeat, grid.n_cells)
+    n = grid.n
+    depth = strategy.depth
+    h, w = truth.shape
+    mask = np.ones((n, n), dtype=bool) if feasible is None else np.asarray(feasible, dtype=bool)
+    size = n << depth
+    fine_n = np.zeros((size, size), dtype=np.int64)
+    fine_c = np.zeros((size, size), dtype=np.int64)
+    partition = Partition.flat(n, depth)
+    ws = grid.workspace
+    for stage in range(strategy.n_stages):
+        plan = strategy.plan_leaves(stage, budget, partition, fine_n, fine_c, mask, alloc_rng)
+        partition = plan.partition
+        xs: list[FloatArray] = []
+        ys: list[FloatArray] = []
+        us: list[FloatArray] = []
+        for leaf, count in zip(plan.leaves, plan.counts, strict=True):
+            if count <= 0:
+                continue
+            row, col = leaf.coarse()
+            noise = cells_rng[row * n + col].random((int(count), 3))
+            x0, x1, y0, y1 = leaf.bounds(grid)
+            xs.append(x0 + noise[:, 0] * (x1 - x0))
+            ys.append(y0 + noise[:, 1] * (y1 - y0))
+            us.append(noise[:, 2])
+        if not xs:
+            continue
+        x = np.concatenate(xs)
+        y = np.concatenate(ys)
+        fine_col = np.clip(np.floor((x - ws.xmin) / ((ws.xmax - ws.xmin) / w)), 0, w - 1)
+        fine_row = np.clip(np.floor((y - ws.ymin) / ((ws.ymax - ws.ymin) / h)), 0, h - 1)
+        failed = np.concatenate(us) < truth[fine_row.astype(np.int64), fine_col.astype(np.int64)]
+        new_n, new_c = finest_counts(grid, depth, x, y, failed)
+        fine_n += new_n
+        fine_c += new_c
+    return partition, fine_n, fine_c
+
+
 def simulate(
     truth: npt.ArrayLike,
     strategy: SearchStrategy,
@@ -346,6 +410,23 @@ def simulate(
     n_selected = np.zeros(repeats, dtype=np.int64)
     for repeat in range(repeats):
         rngs = repeat_generators(seed, repeat)
+        if isinstance(strategy, RefineStrategy) and select in (None, "mixture"):
+            partition, fine_n, fine_c = simulate_refined_search(
+                truth_map, strategy, grid, budget, seed=seed, repeat=repeat, feasible=feasible
+            )
+            chosen = strategy.select_leaves(
+                partition,
+                fine_n,
+                fine_c,
+                rngs[3],
+                max_window=max_window,
+                permutations=permutations,
+                alpha=alpha,
+            )
+            score = localisation(chosen.finest_selection(), reference)
+            metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
+            n_selected[repeat] = int(chosen.selected.sum())
+            continue
         counts, failures = simulate_search(
             truth_map, strategy, grid, budget, seed=seed, repeat=repeat, feasible=feasible
         )

@@ -19,6 +19,7 @@ from pytest_pbs.core.search.base import (
 )
 from pytest_pbs.core.search.mixture import MixtureFit, MixtureResult, fit_mixture, select_mixture
 from pytest_pbs.core.search.random_sampling import RandomStrategy
+from pytest_pbs.core.search.refine import RefineStrategy
 from pytest_pbs.core.search.sequential import SequentialStrategy
 from pytest_pbs.core.search.uniform import UniformStrategy
 from pytest_pbs.errors import PbsInputError
@@ -29,6 +30,7 @@ STRATEGIES: dict[str, Callable[[], StagedStrategy]] = {
     "random": RandomStrategy,
     "adaptive": AdaptiveStrategy,
     "sequential": SequentialStrategy,
+    "refine": RefineStrategy,
 }
 
 
@@ -55,6 +57,7 @@ __all__ = [
     "MixtureFit",
     "MixtureResult",
     "RandomStrategy",
+    "RefineStrategy",
     "SearchStrategy",
     "SequentialStrategy",
     "StagedStrategy",

@@ -1,0 +1,463 @@
+"""``refine``: locate the blind spot's edge below the search grid by 2 x 2 splits.
+
+Beyond the paper (docs/method.md §4, "anything better"). A 7 x 7 search cannot draw an edge
+finer than its cells, however it spends its rollouts: on the bundled policy's 14 x 14 ground
+truth the best possible 7 x 7 selection reaches F1 0.866. This strategy spends its later
+stages *inside* the coarse cells on the blind spot's boundary, split 2 x 2 (and split again
+where the budget allows), and selects at the finest resolution it sampled.
+
+Stage 0 is a uniform search over the coarse grid. Before each later stage the two-class
+binomial mixture of :func:`~pytest_pbs.core.search.mixture.fit_mixture` is fitted to the
+counts of the current leaves (earlier stages' rollouts are attributed to the leaf their
+position lies in, so splitting loses nothing); its two rates give the decision threshold
+``t = (p0 + p1) / 2``. A leaf's *ambiguity* is the posterior probability (Jeffreys prior) that
+its rate lies on the other side of ``t`` from where its counts put it. A leaf is on the
+boundary when it is ambiguous (above ``AMBIGUOUS``) or when its side of ``t`` differs from a
+4-neighbour's. Boundary leaves above the deepest level are split, most ambiguous first, as many
+as the stage budget gives ``min_per_child`` rollouts to each child, and the stage's rollouts go
+evenly to the new children. Where nothing can be split, the stage spreads its rollouts in
+proportion to the ambiguity, no leaf above ``cap`` times the even share.
+
+Selection: nothing unless the window scan on the coarse counts is significant at ``alpha``
+and the mixture's rates differ by at least ``MIN_GAP``; then the leaves whose observed rate
+is above ``t`` and whose coarse cell lies in or beside one of the scan's accepted windows.
+(Measured on the benchmark's maps: the mixture's own posterior > 1/2 over-selects on graded
+maps, where one failure is strong evidence against a near-zero background; depth 2 by default
+gave lower F1 than depth 1 on every 14 x 14 map, whose cells a depth-1 split already resolves.)
+
+The partition of a stage is a pure function of the earlier stages' records, the run seed and
+the budget, so every xdist worker replays the same splits.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.special import betainc
+
+from pytest_pbs.core.leaves import Leaf, Partition, finest_counts, level_grid
+from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.core.search.base import (
+    BoolGrid,
+    IntGrid,
+    StagedStrategy,
+    allocation_rng,
+    feasible_cells,
+    spread_evenly,
+    spread_proportional,
+)
+from pytest_pbs.core.search.mixture import MIN_GAP, fit_mixture
+from pytest_pbs.core.seeding import Feasibility, Position, sample_position
+from pytest_pbs.core.stats.selection import scan_counts
+from pytest_pbs.core.workspace import Grid
+from pytest_pbs.errors import PbsInputError
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Ambiguity ``min(r, 1 - r)`` above which a leaf counts as on the boundary.
+AMBIGUOUS = 0.05
+
+
+@dataclass(frozen=True)
+class LeafPlan:
+    """What one stage of ``refine`` samples.
+
+    Attributes
+    ----------
+    partition : Partition
+        The leaves after this stage's splits.
+    leaves : list of Leaf
+        Leaves that get rollouts this stage (canonical order).
+    counts : numpy.ndarray
+        New rollouts per entry of ``leaves``.
+    """
+
+    partition: Partition
+    leaves: list[Leaf]
+    counts: npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class LeafSelection:
+    """The selection of ``refine`` at mixed resolution.
+
+    Attributes
+    ----------
+    partition : Partition
+        The leaves sampled by the last stage.
+    leaves : list of Leaf
+        All leaves, canonical order.
+    counts, failures : numpy.ndarray
+        Rollouts and failures per leaf.
+    selected : numpy.ndarray
+        Boolean per leaf.
+    """
+
+    partition: Partition
+    leaves: list[Leaf]
+    counts: npt.NDArray[np.int64]
+    failures: npt.NDArray[np.int64]
+    selected: npt.NDArray[np.bool_]
+
+    def finest_selection(self) -> BoolGrid:
+        """The selection painted on the finest grid (``N 2^depth`` a side)."""
+        return np.asarray(self.partition.render(self.leaves, self.selected) > 0.5)
+
+
+class RefineStrategy(StagedStrategy):
+    """Uniform stage, then stages that split the boundary's cells 2 x 2 and sample inside.
+
+    Parameters
+    ----------
+    n_stages
+        Stages (>= 2); stage ``s >= 1`` may split leaves of level ``< depth``.
+    depth
+        Deepest level (1: cells of half the side; 2: a quarter).
+    first_fraction
+        Share of the budget of the uniform stage 0; the rest is split evenly over the later
+        stages (leftover rollouts one each to the first ones).
+    min_per_child
+        New rollouts each child of a split gets at least.
+    cap
+        Largest share of a stage without splits one leaf may take, in even shares.
+    """
+
+    name = "refine"
+    default_select = "mixture"
+    refines = True
+
+    def __init__(
+        self,
+        n_stages: int = 4,
+        depth: int = 1,
+        first_fraction: float = 0.4,
+        min_per_child: int = 4,
+        cap: float = 3.0,
+    ) -> None:
+        if n_stages < 2 or depth < 1 or not 0.0 < first_fraction < 1.0 or min_per_child < 1:
+            raise PbsInputError(
+                "refine strategy needs n_stages >= 2, depth >= 1, 0 < first_fraction < 1 and "
+                f"min_per_child >= 1, got {n_stages}, {depth}, {first_fraction}, {min_per_child}"
+            )
+        self.n_stages = n_stages
+        self.depth = depth
+        self.first_fraction = first_fraction
+        self.min_per_child = min_per_child
+        self.cap = cap
+
+    def check_budget(self, n_cells: int, budget: int) -> None:
+        """Stage 0 needs at least one rollout per cell."""
+        super().check_budget(n_cells, budget)
+        if math.floor(self.first_fraction * budget) < n_cells:
+            need = math.ceil(n_cells / self.first_fraction)
+            raise PbsInputError(
+                f"strategy 'refine' needs a budget of at least {need} rollouts (one per cell "
+                f"of N^2 = {n_cells} in its uniform first stage), got {budget}"
+            )
+
+    def stage_budgets(self, n_cells: int, budget: int) -> list[int]:
+        """``[floor(first_fraction * Q), rest split evenly over the later stages]``."""
+        first = math.floor(self.first_fraction * budget)
+        base, leftover = divmod(budget - first, self.n_stages - 1)
+        return [first] + [base + (1 if s < leftover else 0) for s in range(self.n_stages - 1)]
+
+    def stage_counts(
+        self,
+        stage: int,
+        budget: int,
+        counts: IntGrid,
+        failures: IntGrid,
+        feasible: BoolGrid,
+        rng: np.random.Generator,
+    ) -> IntGrid:
+        """Coarse view of a stage: only stage 0 (uniform) has one; use :meth:`plan_leaves`."""
+        self._check_stage(stage)
+        if stage != 0:
+            raise PbsInputError(
+                "strategy 'refine' samples below the grid after stage 0: use plan_leaves"
+            )
+        mask = np.asarray(feasible, dtype=bool)
+        return spread_evenly(self.stage_budgets(int(mask.sum()), budget)[0], mask, rng)
+
+    # -- the mixed-resolution plan -------------------------------------------------------
+
+    def plan_leaves(
+        self,
+        stage: int,
+        budget: int,
+        partition: Partition,
+        fine_counts: IntGrid,
+        fine_failures: IntGrid,
+        feasible: BoolGrid,
+        rng: np.random.Generator,
+    ) -> LeafPlan:
+        """Splits and rollouts of ``stage`` from the counts of the earlier stages.
+
+        Parameters
+        ----------
+        stage
+            ``0 .. n_stages - 1``.
+        budget
+            Total budget ``Q``.
+        partition
+            Leaves after the previous stage (:meth:`Partition.flat` for stage 0).
+        fine_counts, fine_failures
+            Rollouts and failures of the earlier stages per finest cell
+            (``N 2^depth`` a side; error outcomes excluded).
+        feasible
+            ``N x N`` feasible coarse cells; leaves of other cells get nothing.
+        rng
+            Source of remainder draws (:func:`allocation_rng` of ``(run seed, stage)``).
+        """
+        self._check_stage(stage)
+        mask = np.asarray(feasible, dtype=bool)
+        n = partition.n
+        size = self.stage_budgets(int(mask.sum()), budget)[stage]
+        if stage == 0:
+            coarse = spread_evenly(size, mask, rng)
+            flat = Partition.flat(n, self.depth)
+            leaves = flat.leaves()
+            return LeafPlan(
+                flat, leaves, np.array([coarse[leaf.coarse()] for leaf in leaves], dtype=np.int64)
+            )
+        leaves, index = partition.finest_leaf_index()
+        n_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_counts), minlength=len(leaves))
+        c_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_failures), minlength=len(leaves))
+        usable = np.array([bool(mask[leaf.coarse()]) for leaf in leaves])
+        fit = fit_mixture(n_leaf, c_leaf)
+        if fit is None or fit.p1 - fit.p0 < MIN_GAP:
+            return self._even(partition, leaves, usable, size, rng)
+        threshold = 0.5 * (fit.p0 + fit.p1)
+        ambiguity = side_ambiguity(n_leaf, c_leaf, threshold)
+        boundary = _label_boundary(c_leaf > threshold * n_leaf, index, len(leaves))
+        levels = np.array([leaf.level for leaf in leaves])
+        candidate = (
+            usable & (n_leaf > 0) & (levels < self.depth) & (boundary | (ambiguity > AMBIGUOUS))
+        )
+        room = size // (4 * self.min_per_child)
+        if candidate.any() and room > 0:
+            order = np.flatnonzero(candidate)
+            priority = ambiguity[order] + boundary[order]
+            chosen = order[np.argsort(-priority, kind="stable")][:room]
+            split = [leaves[i] for i in sorted(chosen)]
+            new_partition = partition.split(split)
+            children = [child for leaf in split for child in leaf.children()]
+            base, remainder = divmod(size, len(children))
+            counts = np.full(len(children), base, dtype=np.int64)
+            if remainder:
+                counts[rng.choice(len(children), size=remainder, replace=False)] += 1
+            return LeafPlan(new_partition, children, counts)
+        weights = np.where(usable, ambiguity, 0.0)
+        if not weights.sum() > 1e-12:
+            return self._even(partition, leaves, usable, size, rng)
+        return LeafPlan(partition, list(leaves), capped_proportional(size, weights, self.cap))
+
+    @staticmethod
+    def _even(
+        partition: Partition,
+        leaves: list[Leaf],
+        usable: npt.NDArray[np.bool_],
+        size: int,
+        rng: np.random.Generator,
+    ) -> LeafPlan:
+        return LeafPlan(partition, list(leaves), spread_evenly(size, usable, rng))
+
+    def replay(
+        self,
+        grid: Grid,
+        budget: int,
+        stage: int,
+        previous: Sequence[RolloutRecord],
+        run_seed: int,
+        feasible: BoolGrid,
+    ) -> LeafPlan:
+        """The plan of ``stage``, replaying the splits of stages ``1 .. stage - 1``.
+
+        Records carry their stage (``extra["stage"]``, 0 when absent); stage ``t`` is
+        planned from the records of stages ``< t`` only, as it was when it ran.
+        """
+        partition = Partition.flat(grid.n, self.depth)
+        stages = np.array([int(r.extra.get("stage", 0)) for r in previous if not r.is_error])
+        kept = [r for r in previous if not r.is_error]
+        xs = np.array([r.x for r in kept], dtype=np.float64)
+        ys = np.array([r.y for r in kept], dtype=np.float64)
+        failed = np.array([bool(r.failed) for r in kept], dtype=bool)
+        plan = LeafPlan(partition, [], np.zeros(0, dtype=np.int64))
+        for t in range(stage + 1):
+            before = stages < t
+            counts, fails = finest_counts(grid, self.depth, xs[before], ys[before], failed[before])
+            plan = self.plan_leaves(
+                t, budget, partition, counts, fails, feasible, allocation_rng(run_seed, t)
+            )
+            partition = plan.partition
+        return plan
+
+    def allocate(
+        self,
+        grid: Grid,
+        budget: int,
+        stage: int,
+        previous: Sequence[RolloutRecord],
+        run_seed: int,
+        feasible: Feasibility | None = None,
+    ) -> list[Position]:
+        """Seeded positions of ``stage``, drawn inside its leaves.
+
+        A leaf ``(level, row, col)``'s ``j``-th position is
+        ``sample_position(level grid, row, col, j, run_seed, feasible, sub_run=stage,
+        level=level)``, a pure function of the run seed, the leaf and ``j``; its ``row`` and
+        ``col`` are then the coarse cell's and its ``k`` counts the cell's positions of the
+        stage (leaves in canonical order), so each coarse cell keeps one test item.
+        """
+        self._check_stage(stage)
+        self.check_budget(grid.n_cells, budget)
+        mask = feasible_cells(grid, run_seed, feasible)
+        if not mask.any():
+            raise PbsInputError("no cell of the grid admits a feasible distractor placement")
+        plan = self.replay(grid, budget, stage, previous, run_seed, mask)
+        positions: list[Position] = []
+        next_k: dict[tuple[int, int], int] = {}
+        for leaf, count in zip(plan.leaves, plan.counts, strict=True):
+            sub = level_grid(grid, leaf.level)
+            row, col = leaf.coarse()
+            for j in range(int(count)):
+                drawn = sample_position(
+                    sub, leaf.row, leaf.col, j, run_seed, feasible, sub_run=stage, level=leaf.level
+                )
+                if drawn is None:
+                    continue
+                k = next_k.get((row, col), 0)
+                next_k[(row, col)] = k + 1
+                positions.append(Position(drawn.x, drawn.y, drawn.seed, k=k, row=row, col=col))
+        positions.sort(key=lambda p: (p.row, p.col, p.k))
+        return positions
+
+    def select_leaves(
+        self,
+        partition: Partition,
+        fine_counts: IntGrid,
+        fine_failures: IntGrid,
+        rng: np.random.Generator | None = None,
+        *,
+        max_window: int = 3,
+        permutations: int = 999,
+        alpha: float = 0.05,
+    ) -> LeafSelection:
+        """The ``mixture`` selection on the leaves, gated by the coarse window scan.
+
+        Parameters
+        ----------
+        partition
+            The last stage's leaves.
+        fine_counts, fine_failures
+            All rollouts and failures per finest cell.
+        rng
+            Source of the scan's permutations (``numpy.random.default_rng(0)`` if ``None``).
+        max_window, permutations, alpha
+            The coarse window scan (docs/method.md §3) that gates the selection.
+        """
+        leaves, index = partition.finest_leaf_index()
+        n_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_counts), minlength=len(leaves))
+        c_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_failures), minlength=len(leaves))
+        counts = n_leaf.astype(np.int64)
+        failures = c_leaf.astype(np.int64)
+        empty = np.zeros(len(leaves), dtype=bool)
+        coarse_n = _block_sum(np.asarray(fine_counts), partition.depth)
+        coarse_c = _block_sum(np.asarray(fine_failures), partition.depth)
+        scan = scan_counts(
+            coarse_n,
+            coarse_c,
+            max_window=max_window,
+            permutations=permutations,
+            alpha=alpha,
+            rng=rng if rng is not None else np.random.default_rng(0),
+        )
+        fit = fit_mixture(counts, failures)
+        if (
+            scan.permutations == 0
+            or scan.p_value > scan.alpha
+            or fit is None
+            or not fit.converged
+            or fit.p1 - fit.p0 < MIN_GAP
+        ):
+            return LeafSelection(partition, leaves, counts, failures, empty)
+        near = _dilate(np.asarray(scan.selected, dtype=bool))
+        in_window = np.array([bool(near[leaf.coarse()]) for leaf in leaves])
+        threshold = 0.5 * (fit.p0 + fit.p1)
+        keep = failures > threshold * counts
+        selected = keep & in_window & (counts > 0)
+        return LeafSelection(partition, leaves, counts, failures, selected)
+
+
+def side_ambiguity(counts: npt.ArrayLike, failures: npt.ArrayLike, threshold: float) -> FloatArray:
+    """Per leaf, the posterior probability that its rate lies on the other side of ``threshold``.
+
+    ``min(P(p > t), P(p <= t))`` under the Jeffreys posterior ``Beta(c + 1/2, n - c + 1/2)``:
+    1/2 for a leaf without rollouts, near 0 for one whose rate is settled.
+    """
+    n = np.asarray(counts, dtype=np.float64)
+    c = np.asarray(failures, dtype=np.float64)
+    below = betainc(c + 0.5, n - c + 0.5, float(np.clip(threshold, 1e-9, 1 - 1e-9)))
+    return np.asarray(np.minimum(below, 1.0 - below), dtype=np.float64)
+
+
+def capped_proportional(total: int, weights: npt.ArrayLike, cap: float) -> npt.NDArray[np.int64]:
+    """``total`` in proportion to ``weights``, no entry above ``cap`` times the even share.
+
+    The even share is ``total`` over the entries of positive weight; what a capped entry
+    cannot take goes to the others in proportion to their weights (largest-remainder
+    rounding, ties by index, as :func:`~pytest_pbs.core.search.base.spread_proportional`).
+    """
+    w = np.asarray(weights, dtype=np.float64).copy()
+    positive = int((w > 0).sum())
+    if total <= 0 or positive == 0:
+        return np.zeros(w.shape, dtype=np.int64)
+    limit = cap * total / positive
+    share = np.zeros(w.shape)
+    free = w > 0
+    left = float(total)
+    for _ in range(positive):
+        exact = np.where(free, w / w[free].sum() * left, 0.0)
+        over = free & (exact > limit)
+        if not over.any():
+            share += exact
+            break
+        share[over] = limit
+        left -= limit * int(over.sum())
+        free &= ~over
+        if not free.any():
+            break
+    return spread_proportional(total, share)
+
+
+def _label_boundary(
+    label: npt.NDArray[np.bool_], index: npt.NDArray[np.int64], n_leaves: int
+) -> npt.NDArray[np.bool_]:
+    """Leaves with a finest cell whose 4-neighbour lies in a leaf of the other label."""
+    fine = label[index]
+    edge = np.zeros(fine.shape, dtype=bool)
+    edge[1:, :] |= fine[1:, :] != fine[:-1, :]
+    edge[:-1, :] |= fine[:-1, :] != fine[1:, :]
+    edge[:, 1:] |= fine[:, 1:] != fine[:, :-1]
+    edge[:, :-1] |= fine[:, :-1] != fine[:, 1:]
+    return np.bincount(index.ravel(), weights=edge.ravel(), minlength=n_leaves) > 0
+
+
+def _dilate(mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    out = mask.copy()
+    out[1:, :] |= mask[:-1, :]
+    out[:-1, :] |= mask[1:, :]
+    out[:, 1:] |= mask[:, :-1]
+    out[:, :-1] |= mask[:, 1:]
+    return out
+
+
+def _block_sum(fine: npt.NDArray[np.int64], depth: int) -> npt.NDArray[np.int64]:
+    span = 1 << depth
+    size = fine.shape[0]
+    n = size // span
+    return np.asarray(fine, dtype=np.int64).reshape(n, span, n, span).sum(axis=(1, 3))
