@@ -371,6 +371,32 @@ def _error_rate_reason(
     return check_error_rate(n_errors, n_rollouts, max_error_rate)
 
 
+def _leaf_fields(
+    records: Sequence[RolloutRecord], settings: PbsSettings, grid: Grid
+) -> dict[str, Any]:
+    """The mixed-resolution report fields of a finished refining search (else none)."""
+    from pytest_pbs.core.analysis import permutation_rng
+    from pytest_pbs.core.leaves import leaves_report
+    from pytest_pbs.core.search.base import feasible_cells
+    from pytest_pbs.core.search.refine import RefineStrategy
+
+    strategy = get_strategy(settings.strategy)
+    if not isinstance(strategy, RefineStrategy):
+        return {}
+    selection = strategy.select_records(
+        grid,
+        settings.grid * settings.grid * settings.k,
+        records,
+        settings.seed,
+        feasible_cells(grid, settings.seed, settings.feasible),
+        permutation_rng(settings.seed),
+        max_window=settings.max_window,
+        permutations=settings.permutations,
+        alpha=settings.alpha,
+    )
+    return leaves_report(selection, grid)
+
+
 def evaluate(
     payloads: CellPayloads,
     *,
@@ -446,6 +472,8 @@ def evaluate(
     if control is not None:
         meta["control"] = control
     current = report_dict(analysis, meta=meta)
+    if stage_note is None and records:
+        current.update(_leaf_fields(records, settings, grid))
 
     reasons, gate, usage_errors = _gate(analysis, settings, current, baseline, compare_fail)
     reasons += _coverage_reasons(coverage, grid, bool(records))

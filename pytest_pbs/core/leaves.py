@@ -13,8 +13,9 @@ old, flat report as its level-0 case.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -191,6 +192,33 @@ class Partition:
         return per_leaf[finest]
 
 
+@dataclass(frozen=True)
+class LeafSelection:
+    """The selection of ``refine`` at mixed resolution.
+
+    Attributes
+    ----------
+    partition : Partition
+        The leaves sampled by the last stage.
+    leaves : list of Leaf
+        All leaves, canonical order.
+    counts, failures : numpy.ndarray
+        Rollouts and failures per leaf.
+    selected : numpy.ndarray
+        Boolean per leaf.
+    """
+
+    partition: Partition
+    leaves: list[Leaf]
+    counts: npt.NDArray[np.int64]
+    failures: npt.NDArray[np.int64]
+    selected: npt.NDArray[np.bool_]
+
+    def finest_selection(self) -> BoolArray:
+        """The selection painted on the finest grid (``N 2^depth`` a side)."""
+        return np.asarray(self.partition.render(self.leaves, self.selected) > 0.5)
+
+
 def finest_cells(grid: Grid, depth: int, x: npt.ArrayLike, y: npt.ArrayLike) -> IntArray:
     """Flat index (row-major) of the finest cell of each point, with the grid convention."""
     ws = grid.workspace
@@ -211,3 +239,149 @@ def finest_counts(
     counts = np.bincount(index, minlength=size * size).astype(np.int64)
     fails = np.bincount(index, weights=np.asarray(failed, dtype=np.float64), minlength=size * size)
     return counts.reshape(size, size), fails.astype(np.int64).reshape(size, size)
+
+
+def coarse_totals(
+    fine_counts: npt.ArrayLike, fine_failures: npt.ArrayLike, depth: int
+) -> tuple[IntArray, IntArray]:
+    """Finest-resolution rollouts and failures summed over each search-grid cell."""
+    span = 1 << depth
+    n_grid = np.asarray(fine_counts, dtype=np.int64)
+    c_grid = np.asarray(fine_failures, dtype=np.int64)
+    n = n_grid.shape[0] // span
+    return (
+        n_grid.reshape(n, span, n, span).sum(axis=(1, 3)),
+        c_grid.reshape(n, span, n, span).sum(axis=(1, 3)),
+    )
+
+
+@dataclass(frozen=True)
+class LeafRegion:
+    """One blind spot at mixed resolution: edge-connected selected leaves.
+
+    Attributes
+    ----------
+    id : int
+        1-based, by descending LLR.
+    leaves : tuple of Leaf
+        Its leaves (canonical order).
+    bounds : tuple of float
+        World ``(xmin, xmax, ymin, ymax)`` of its bounding box.
+    llr : float
+        LLR of the region against everything outside it (docs/method.md §3).
+    p_in, p_out : float
+        Failure rates inside and outside.
+    n_in, failures_in : int
+        Rollouts and failures inside.
+    """
+
+    id: int
+    leaves: tuple[Leaf, ...]
+    bounds: tuple[float, float, float, float]
+    llr: float
+    p_in: float
+    p_out: float
+    n_in: int
+    failures_in: int
+
+
+def leaf_regions(selection: LeafSelection, grid: Grid) -> list[LeafRegion]:
+    """The selection's regions: leaves sharing an edge (at the finest level) form one region.
+
+    Ordered by descending LLR (ties by the first leaf), numbered from 1.
+    """
+    from pytest_pbs.core.stats.llr import scan_llr
+    from pytest_pbs.core.stats.regions import connected_regions
+
+    _, index = selection.partition.finest_leaf_index()
+    total_n = int(selection.counts.sum())
+    total_c = int(selection.failures.sum())
+    found: list[LeafRegion] = []
+    for cells in connected_regions(selection.finest_selection()):
+        members = sorted({int(index[r, c]) for r, c in cells})
+        leaves = tuple(selection.leaves[i] for i in members)
+        n_in = int(selection.counts[members].sum())
+        c_in = int(selection.failures[members].sum())
+        boxes = [leaf.bounds(grid) for leaf in leaves]
+        n_out, c_out = total_n - n_in, total_c - c_in
+        found.append(
+            LeafRegion(
+                0,
+                leaves,
+                (
+                    min(b[0] for b in boxes),
+                    max(b[1] for b in boxes),
+                    min(b[2] for b in boxes),
+                    max(b[3] for b in boxes),
+                ),
+                float(scan_llr(c_in, n_in, total_c, total_n)),
+                c_in / n_in if n_in else 0.0,
+                c_out / n_out if n_out else 0.0,
+                n_in,
+                c_in,
+            )
+        )
+    found.sort(key=lambda region: (-region.llr, region.leaves[0]))
+    return [
+        LeafRegion(i + 1, r.leaves, r.bounds, r.llr, r.p_in, r.p_out, r.n_in, r.failures_in)
+        for i, r in enumerate(found)
+    ]
+
+
+def leaves_report(selection: LeafSelection, grid: Grid) -> dict[str, Any]:
+    """The mixed-resolution fields of a report: ``resolution``, ``leaves``, ``leaf_regions``.
+
+    ``leaves`` lists every leaf sampled (level, row, col in the level's grid, world bounds,
+    n, failures, fr, selected, region); ``leaf_regions`` the regions of :func:`leaf_regions`
+    with their leaves as ``[[level, row, col], ...]``. The report's ``cells`` and ``regions``
+    stay the search grid's (level 0), so readers of the flat contract are unaffected.
+    """
+    regions = leaf_regions(selection, grid)
+    region_of = {leaf: region.id for region in regions for leaf in region.leaves}
+    leaves: list[dict[str, Any]] = []
+    for i, leaf in enumerate(selection.leaves):
+        n = int(selection.counts[i])
+        c = int(selection.failures[i])
+        leaves.append(
+            {
+                "level": leaf.level,
+                "row": leaf.row,
+                "col": leaf.col,
+                "bounds": [float(v) for v in leaf.bounds(grid)],
+                "n": n,
+                "failures": c,
+                "fr": c / n if n else None,
+                "selected": bool(selection.selected[i]),
+                "region": region_of.get(leaf),
+            }
+        )
+    return {
+        "resolution": {
+            "depth": selection.partition.depth,
+            "finest_grid": selection.partition.size,
+            "max_level": max((leaf.level for leaf in selection.leaves), default=0),
+        },
+        "leaves": leaves,
+        "leaf_regions": [
+            {
+                "id": r.id,
+                "leaves": [[leaf.level, leaf.row, leaf.col] for leaf in r.leaves],
+                "bounds": [float(v) for v in r.bounds],
+                "llr": r.llr,
+                "p_in": r.p_in,
+                "p_out": r.p_out,
+                "n_in": r.n_in,
+                "failures_in": r.failures_in,
+            }
+            for r in regions
+        ],
+    }
+
+
+def leaves_from_report(report: Mapping[str, Any]) -> list[tuple[Leaf, dict[str, Any]]]:
+    """The report's leaves with their fields; a flat report's cells as level-0 leaves."""
+    if report.get("leaves"):
+        return [
+            (Leaf(int(e["level"]), int(e["row"]), int(e["col"])), dict(e)) for e in report["leaves"]
+        ]
+    return [(Leaf(0, int(e["row"]), int(e["col"])), dict(e)) for e in report.get("cells") or []]

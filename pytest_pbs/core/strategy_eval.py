@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from pytest_pbs.core.leaves import Partition, finest_counts
+from pytest_pbs.core.leaves import Partition, coarse_totals, finest_counts
 from pytest_pbs.core.search.base import BoolGrid, IntGrid, SearchStrategy
 from pytest_pbs.core.search.refine import RefineStrategy
 from pytest_pbs.core.stats.metrics import localisation
@@ -410,10 +410,25 @@ def simulate(
     n_selected = np.zeros(repeats, dtype=np.int64)
     for repeat in range(repeats):
         rngs = repeat_generators(seed, repeat)
-        if isinstance(strategy, RefineStrategy) and select in (None, "mixture"):
+        if isinstance(strategy, RefineStrategy):
             partition, fine_n, fine_c = simulate_refined_search(
                 truth_map, strategy, grid, budget, seed=seed, repeat=repeat, feasible=feasible
             )
+            if select not in (None, "mixture"):
+                coarse_n, coarse_c = coarse_totals(fine_n, fine_c, strategy.depth)
+                picked = strategy.select(
+                    coarse_n,
+                    coarse_c,
+                    select,
+                    rngs[3],
+                    max_window=max_window,
+                    permutations=permutations,
+                    alpha=alpha,
+                )
+                score = localisation(picked, reference)
+                metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
+                n_selected[repeat] = int(picked.sum())
+                continue
             chosen = strategy.select_leaves(
                 partition,
                 fine_n,

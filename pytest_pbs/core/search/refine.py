@@ -39,7 +39,14 @@ import numpy as np
 import numpy.typing as npt
 from scipy.special import betainc
 
-from pytest_pbs.core.leaves import Leaf, Partition, finest_counts, level_grid
+from pytest_pbs.core.leaves import (
+    Leaf,
+    LeafSelection,
+    Partition,
+    coarse_totals,
+    finest_counts,
+    level_grid,
+)
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.search.base import (
     BoolGrid,
@@ -79,33 +86,6 @@ class LeafPlan:
     partition: Partition
     leaves: list[Leaf]
     counts: npt.NDArray[np.int64]
-
-
-@dataclass(frozen=True)
-class LeafSelection:
-    """The selection of ``refine`` at mixed resolution.
-
-    Attributes
-    ----------
-    partition : Partition
-        The leaves sampled by the last stage.
-    leaves : list of Leaf
-        All leaves, canonical order.
-    counts, failures : numpy.ndarray
-        Rollouts and failures per leaf.
-    selected : numpy.ndarray
-        Boolean per leaf.
-    """
-
-    partition: Partition
-    leaves: list[Leaf]
-    counts: npt.NDArray[np.int64]
-    failures: npt.NDArray[np.int64]
-    selected: npt.NDArray[np.bool_]
-
-    def finest_selection(self) -> BoolGrid:
-        """The selection painted on the finest grid (``N 2^depth`` a side)."""
-        return np.asarray(self.partition.render(self.leaves, self.selected) > 0.5)
 
 
 class RefineStrategy(StagedStrategy):
@@ -336,6 +316,43 @@ class RefineStrategy(StagedStrategy):
         positions.sort(key=lambda p: (p.row, p.col, p.k))
         return positions
 
+    def select_records(
+        self,
+        grid: Grid,
+        budget: int,
+        records: Sequence[RolloutRecord],
+        run_seed: int,
+        feasible: BoolGrid,
+        rng: np.random.Generator | None = None,
+        *,
+        max_window: int = 3,
+        permutations: int = 999,
+        alpha: float = 0.05,
+    ) -> LeafSelection:
+        """The mixed-resolution selection of a finished search from all its records.
+
+        The last stage's partition is replayed from the records (each stage from the stages
+        before it, as when it ran), then :meth:`select_leaves` runs on every record.
+        """
+        plan = self.replay(grid, budget, self.n_stages - 1, records, run_seed, feasible)
+        kept = [r for r in records if not r.is_error]
+        fine_n, fine_c = finest_counts(
+            grid,
+            self.depth,
+            [r.x for r in kept],
+            [r.y for r in kept],
+            [bool(r.failed) for r in kept],
+        )
+        return self.select_leaves(
+            plan.partition,
+            fine_n,
+            fine_c,
+            rng,
+            max_window=max_window,
+            permutations=permutations,
+            alpha=alpha,
+        )
+
     def select_leaves(
         self,
         partition: Partition,
@@ -366,8 +383,7 @@ class RefineStrategy(StagedStrategy):
         counts = n_leaf.astype(np.int64)
         failures = c_leaf.astype(np.int64)
         empty = np.zeros(len(leaves), dtype=bool)
-        coarse_n = _block_sum(np.asarray(fine_counts), partition.depth)
-        coarse_c = _block_sum(np.asarray(fine_failures), partition.depth)
+        coarse_n, coarse_c = coarse_totals(fine_counts, fine_failures, partition.depth)
         scan = scan_counts(
             coarse_n,
             coarse_c,
@@ -454,10 +470,3 @@ def _dilate(mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
     out[:, 1:] |= mask[:, :-1]
     out[:, :-1] |= mask[:, 1:]
     return out
-
-
-def _block_sum(fine: npt.NDArray[np.int64], depth: int) -> npt.NDArray[np.int64]:
-    span = 1 << depth
-    size = fine.shape[0]
-    n = size // span
-    return np.asarray(fine, dtype=np.int64).reshape(n, span, n, span).sum(axis=(1, 3))
