@@ -9,8 +9,10 @@ from typing import Any
 import numpy as np
 
 from pytest_pbs.commands import refuse_output_onto_input
+from pytest_pbs.core.leaves import coarse_totals, leaves_report
 from pytest_pbs.core.search import STRATEGIES, get_strategy
 from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid
+from pytest_pbs.core.search.refine import RefineStrategy
 from pytest_pbs.core.stats.intervals import wilson_interval
 from pytest_pbs.core.stats.llr import cell_llr, set_llr
 from pytest_pbs.core.stats.moran import morans_i
@@ -27,6 +29,7 @@ from pytest_pbs.core.strategy_eval import (
     paired_difference,
     repeat_generators,
     simulate,
+    simulate_refined_search,
     simulate_search,
 )
 from pytest_pbs.core.workspace import Grid, Workspace
@@ -154,9 +157,28 @@ def run(args: argparse.Namespace) -> int:
         for strategy in strategies
     ]
     result = results[0]
-    counts, failures = simulate_search(
-        truth, strategies[0], grid, int(budget), seed=int(seed), repeat=0
-    )
+    first = strategies[0]
+    leaf_fields: dict[str, Any] = {}
+    if isinstance(first, RefineStrategy):
+        partition, fine_n, fine_c = simulate_refined_search(
+            truth, first, grid, int(budget), seed=int(seed), repeat=0
+        )
+        counts, failures = coarse_totals(fine_n, fine_c, first.depth)
+        if select in (None, MIXTURE_SELECTION):
+            chosen = first.select_leaves(
+                partition,
+                fine_n,
+                fine_c,
+                repeat_generators(int(seed), 0)[3],
+                max_window=max_window,
+                permutations=permutations,
+                alpha=alpha,
+            )
+            leaf_fields = leaves_report(chosen, grid)
+    else:
+        counts, failures = simulate_search(
+            truth, first, grid, int(budget), seed=int(seed), repeat=0
+        )
     selected = strategies[0].select(
         counts,
         failures,
@@ -180,6 +202,7 @@ def run(args: argparse.Namespace) -> int:
     )
     report = {
         **_run_report(grid, counts, failures, selected, result.selection, scan),
+        **leaf_fields,
         "simulate": {
             "truth": str(args.truth),
             "truth_shape": list(truth.shape),

@@ -165,6 +165,9 @@ def draw_regions(
     halo: list[patheffects.AbstractPathEffect] = [
         patheffects.withStroke(linewidth=5.5, foreground="#111111")
     ]
+    if _refined(report):
+        _draw_leaf_regions(ax, report, halo, label=label, fill=fill)
+        return
     for region in report.get("regions") or []:
         x0, x1, y0, y1 = (float(v) for v in region["bounds"])
         rect = Rectangle(
@@ -194,6 +197,106 @@ def draw_regions(
                 va="top",
                 zorder=6,
                 bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
+            )
+
+
+def _refined(report: Mapping[str, Any]) -> bool:
+    """Whether the report holds a mixed-resolution selection (leaves below the grid)."""
+    return bool(report.get("leaves")) and any(int(e["level"]) > 0 for e in report["leaves"])
+
+
+def _draw_leaf_regions(
+    ax: Axes,
+    report: Mapping[str, Any],
+    halo: list[Any],
+    *,
+    label: bool,
+    fill: bool,
+) -> None:
+    """Outline each leaf region along its leaves' outer edges, at the finest level sampled."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Rectangle
+
+    xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
+    size = int(report["resolution"]["finest_grid"])
+    depth = int(report["resolution"]["depth"])
+    dx, dy = (xmax - xmin) / size, (ymax - ymin) / size
+    for region in report.get("leaf_regions") or []:
+        inside = np.zeros((size, size), dtype=bool)
+        for level, row, col in region["leaves"]:
+            span = 1 << (depth - int(level))
+            inside[row * span : (row + 1) * span, col * span : (col + 1) * span] = True
+            if fill:
+                x0, y0 = xmin + col * span * dx, ymin + row * span * dy
+                ax.add_patch(
+                    Rectangle(
+                        (x0, y0), span * dx, span * dy, color=REGION_COLOR, alpha=0.18, zorder=3
+                    )
+                )
+        padded = np.pad(inside, 1)
+        segments = []
+        for r, c in zip(*np.nonzero(inside), strict=True):
+            x0, y0 = xmin + c * dx, ymin + r * dy
+            if not padded[r, c + 1]:  # row below (smaller y)
+                segments.append([(x0, y0), (x0 + dx, y0)])
+            if not padded[r + 2, c + 1]:
+                segments.append([(x0, y0 + dy), (x0 + dx, y0 + dy)])
+            if not padded[r + 1, c]:
+                segments.append([(x0, y0), (x0, y0 + dy)])
+            if not padded[r + 1, c + 2]:
+                segments.append([(x0 + dx, y0), (x0 + dx, y0 + dy)])
+        lines = LineCollection(segments, colors=REGION_COLOR, linewidths=3.0, zorder=5)
+        lines.set_path_effects(halo)
+        ax.add_collection(lines)
+        if label:
+            x0, _, _, y1 = (float(v) for v in region["bounds"])
+            ax.text(
+                x0,
+                y1,
+                f"R{region['id']}",
+                color="#111111",
+                fontsize=9,
+                fontweight="bold",
+                ha="left",
+                va="top",
+                zorder=6,
+                bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
+            )
+
+
+def _draw_leaf_rates(ax: Axes, report: Mapping[str, Any], colormap: Any, norm: Any) -> None:
+    """Paint the leaves below the grid with their own failure rate, over the coarse cells."""
+    from matplotlib.patches import Rectangle
+
+    for leaf in report["leaves"]:
+        if int(leaf["level"]) == 0:
+            continue
+        x0, x1, y0, y1 = (float(v) for v in leaf["bounds"])
+        fr = leaf.get("fr")
+        face = EMPTY_COLOR if fr is None else colormap(norm(float(fr)))
+        ax.add_patch(
+            Rectangle(
+                (x0, y0),
+                x1 - x0,
+                y1 - y0,
+                facecolor=face,
+                edgecolor="white",
+                linewidth=0.3,
+                zorder=2,
+            )
+        )
+        if fr is not None:
+            r, g, b, _ = colormap(norm(float(fr)))
+            dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
+            ax.text(
+                (x0 + x1) / 2,
+                (y0 + y1) / 2,
+                f"{100 * float(fr):.0f}%\n{int(leaf['n'])}",
+                ha="center",
+                va="center",
+                fontsize=5,
+                color="white" if dark else "#111111",
+                zorder=2.5,
             )
 
 
@@ -257,6 +360,7 @@ def _value_map(
     heading: str,
     title_meta: Mapping[str, Any] | None,
     text: Any,
+    leaf_rates: bool = False,
 ) -> Figure:
     mpl = matplotlib_module()
     xs, ys = _cell_edges(report)
@@ -275,8 +379,18 @@ def _value_map(
     )
     norm = mesh.norm
     n_side = int(report["grid"])
+    refined_cells: set[tuple[int, int]] = set()
+    if leaf_rates and _refined(report):
+        _draw_leaf_rates(ax, report, colormap, norm)
+        refined_cells = {
+            (int(e["row"]) >> int(e["level"]), int(e["col"]) >> int(e["level"]))
+            for e in report["leaves"]
+            if int(e["level"]) > 0
+        }
     for row in range(n_side):
         for col in range(n_side):
+            if (row, col) in refined_cells:
+                continue
             value = values[row, col]
             cx, cy = (xs[col] + xs[col + 1]) / 2, (ys[row] + ys[row + 1]) / 2
             if math.isnan(value):
@@ -325,6 +439,7 @@ def failure_rate_heatmap(
         heading="Failure rate per cell",
         title_meta=title_meta,
         text=lambda value, n: f"{100 * value:.0f}%\nn={n}",
+        leaf_rates=True,
     )
 
 
