@@ -14,13 +14,15 @@ position lies in, so splitting loses nothing); its two rates give the decision t
 its rate lies on the other side of ``t`` from where its counts put it. A leaf is on the
 boundary when it is ambiguous (above ``AMBIGUOUS``) or when its side of ``t`` differs from a
 4-neighbour's. Boundary leaves above the deepest level are split, most ambiguous first, as many
-as the stage budget gives ``min_per_child`` rollouts to each child, and the stage's rollouts go
-evenly to the new children. Where nothing can be split, the stage spreads its rollouts in
-proportion to the ambiguity, no leaf above ``cap`` times the even share.
+as the stage budget gives ``min_per_child`` rollouts to each child. Stage 1 gives all its
+rollouts evenly to the new children; later stages give each new child ``min_per_child`` and
+spread the rest over the other leaves in proportion to their ambiguity, no leaf above ``cap``
+times the even share (all of it so when nothing is left to split).
 
 Selection: nothing unless the window scan on the coarse counts is significant at ``alpha``
-and the mixture's rates differ by at least ``MIN_GAP``; then the leaves whose observed rate
-is above ``t`` and whose coarse cell lies in or beside one of the scan's accepted windows.
+and the mixture's rates differ by at least ``MIN_GAP``; then the leaves whose rate, with
+``smoothing`` pseudo-rollouts at the mean rate of the finest cells around the leaf, is above
+``t`` and whose coarse cell lies in or beside one of the scan's accepted windows.
 (Measured on the benchmark's maps: the mixture's own posterior > 1/2 over-selects on graded
 maps, where one failure is strong evidence against a near-zero background; depth 2 by default
 gave lower F1 than depth 1 on every 14 x 14 map, whose cells a depth-1 split already resolves.)
@@ -104,6 +106,9 @@ class RefineStrategy(StagedStrategy):
         New rollouts each child of a split gets at least.
     cap
         Largest share of a stage without splits one leaf may take, in even shares.
+    smoothing
+        Pseudo-rollouts, at the mean rate of the finest cells around a leaf, added to the
+        leaf's own counts when it is selected (0: the leaf's own rate alone).
     """
 
     name = "refine"
@@ -117,6 +122,7 @@ class RefineStrategy(StagedStrategy):
         first_fraction: float = 0.4,
         min_per_child: int = 4,
         cap: float = 3.0,
+        smoothing: float = 4.0,
     ) -> None:
         if n_stages < 2 or depth < 1 or not 0.0 < first_fraction < 1.0 or min_per_child < 1:
             raise PbsInputError(
@@ -128,6 +134,7 @@ class RefineStrategy(StagedStrategy):
         self.first_fraction = first_fraction
         self.min_per_child = min_per_child
         self.cap = cap
+        self.smoothing = smoothing
 
     def check_budget(self, n_cells: int, budget: int) -> None:
         """Stage 0 needs at least one rollout per cell."""
@@ -226,6 +233,10 @@ class RefineStrategy(StagedStrategy):
             split = [leaves[i] for i in sorted(chosen)]
             new_partition = partition.split(split)
             children = [child for leaf in split for child in leaf.children()]
+            if stage > 1:
+                return self._split_and_resolve(
+                    new_partition, leaves, children, chosen, usable, ambiguity, size, rng
+                )
             base, remainder = divmod(size, len(children))
             counts = np.full(len(children), base, dtype=np.int64)
             if remainder:
@@ -235,6 +246,35 @@ class RefineStrategy(StagedStrategy):
         if not weights.sum() > 1e-12:
             return self._even(partition, leaves, usable, size, rng)
         return LeafPlan(partition, list(leaves), capped_proportional(size, weights, self.cap))
+
+    def _split_and_resolve(
+        self,
+        partition: Partition,
+        leaves: list[Leaf],
+        children: list[Leaf],
+        chosen: npt.NDArray[np.int64],
+        usable: npt.NDArray[np.bool_],
+        ambiguity: FloatArray,
+        size: int,
+        rng: np.random.Generator,
+    ) -> LeafPlan:
+        """``min_per_child`` per new child, the rest to the unsplit leaves by ambiguity."""
+        split = set(chosen.tolist())
+        kept = [i for i in range(len(leaves)) if i not in split]
+        give = min(size, self.min_per_child * len(children))
+        weights = np.where(usable, ambiguity, 0.0)[kept]
+        if weights.sum() > 1e-12:
+            extra = capped_proportional(size - give, weights, self.cap)
+        else:
+            extra = np.zeros(len(kept), dtype=np.int64)
+        give = size - int(extra.sum())
+        base, remainder = divmod(give, len(children))
+        counts = np.full(len(children), base, dtype=np.int64)
+        if remainder:
+            counts[rng.choice(len(children), size=remainder, replace=False)] += 1
+        return LeafPlan(
+            partition, children + [leaves[i] for i in kept], np.concatenate([counts, extra])
+        )
 
     @staticmethod
     def _even(
@@ -404,7 +444,9 @@ class RefineStrategy(StagedStrategy):
         near = _dilate(np.asarray(scan.selected, dtype=bool))
         in_window = np.array([bool(near[leaf.coarse()]) for leaf in leaves])
         threshold = 0.5 * (fit.p0 + fit.p1)
-        keep = failures > threshold * counts
+        rate = np.where(counts > 0, failures / np.maximum(counts, 1), threshold)
+        prior = _neighbour_mean(rate, index, len(leaves))
+        keep = failures + self.smoothing * prior > threshold * (counts + self.smoothing)
         selected = keep & in_window & (counts > 0)
         return LeafSelection(partition, leaves, counts, failures, selected)
 
@@ -448,6 +490,30 @@ def capped_proportional(total: int, weights: npt.ArrayLike, cap: float) -> npt.N
         if not free.any():
             break
     return spread_proportional(total, share)
+
+
+def _neighbour_mean(
+    values: npt.NDArray[np.float64], index: npt.NDArray[np.int64], n_leaves: int
+) -> npt.NDArray[np.float64]:
+    """Per leaf, the mean of ``values`` over the finest cells bordering it from outside."""
+    field = values[index]
+    total = np.zeros(n_leaves)
+    count = np.zeros(n_leaves)
+    for axis in (0, 1):
+        for step in (1, -1):
+            own = index
+            other = np.roll(index, step, axis=axis)
+            other_value = np.roll(field, step, axis=axis)
+            valid = own != other
+            if axis == 0:
+                edge = slice(0, 1) if step == 1 else slice(-1, None)
+                valid[edge, :] = False
+            else:
+                edge = slice(0, 1) if step == 1 else slice(-1, None)
+                valid[:, edge] = False
+            total += np.bincount(own[valid], weights=other_value[valid], minlength=n_leaves)
+            count += np.bincount(own[valid], minlength=n_leaves)
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
 
 
 def _label_boundary(
