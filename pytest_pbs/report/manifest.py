@@ -36,11 +36,47 @@ _SPARE_DRAWS = 20
 MANIFEST_VERSION = 1
 
 
+def _leaf_regions(report: Mapping[str, Any]) -> list[dict[str, Any]] | None:
+    """A mixed-resolution report's regions with the coarse ``cells`` they touch, else None.
+
+    Each region keeps its ``leaves`` (``[[level, row, col], ...]``); its ``cells`` are the
+    search-grid cells those leaves lie in, so positions are drawn cell by cell as before and
+    kept only inside the region's leaves.
+    """
+    if not report.get("leaves") or not any(int(e["level"]) > 0 for e in report["leaves"]):
+        return None
+    regions = []
+    for region in report.get("leaf_regions") or []:
+        leaves = [(int(a), int(b), int(c)) for a, b, c in region["leaves"]]
+        cells = sorted({(row >> level, col >> level) for level, row, col in leaves})
+        regions.append({**region, "cells": [list(c) for c in cells], "leaves": leaves})
+    return regions
+
+
+def _leaf_boxes(
+    regions: Sequence[Mapping[str, Any]], grid: Grid
+) -> dict[tuple[int, int], list[tuple[float, float, float, float]]]:
+    """World bounds of the selected leaves, by the search-grid cell they lie in."""
+    boxes: dict[tuple[int, int], list[tuple[float, float, float, float]]] = {}
+    for region in regions:
+        for level, row, col in region["leaves"]:
+            bounds = Grid(grid.workspace, grid.n << level).cell_bounds(row, col)
+            boxes.setdefault((row >> level, col >> level), []).append(bounds)
+    return boxes
+
+
+def _inside(x: float, y: float, boxes: Sequence[tuple[float, float, float, float]]) -> bool:
+    return any(x0 <= x < x1 and y0 <= y < y1 for x0, x1, y0, y1 in boxes)
+
+
 def _region_cells(report: Mapping[str, Any]) -> list[tuple[int, int, int]]:
     """``(region id, row, col)`` of every region cell, in canonical order, each cell once."""
     seen: set[tuple[int, int]] = set()
     cells: list[tuple[int, int, int]] = []
-    for region in sorted(report.get("regions") or [], key=lambda r: int(r["id"])):
+    regions = _leaf_regions(report)
+    if regions is None:
+        regions = list(report.get("regions") or [])
+    for region in sorted(regions, key=lambda r: int(r["id"])):
         for row, col in sorted((int(r), int(c)) for r, c in region["cells"]):
             if (row, col) not in seen:
                 seen.add((row, col))
@@ -103,6 +139,8 @@ def build_manifest(
     )
     run_seed = int(seed if seed is not None else (report.get("seed") or 0))
     candidates = _region_cells(report)
+    leaf_regions = _leaf_regions(report)
+    boxes = _leaf_boxes(leaf_regions, grid) if leaf_regions is not None else {}
     # a cell whose first draws find no feasible point is left out and its share moves on
     usable = [
         (region, row, col)
@@ -120,9 +158,13 @@ def build_manifest(
         quota = quotas[(row, col)]
         drawn = 0
         k = 0
-        while drawn < quota and k < quota + _SPARE_DRAWS:
+        cell_boxes = boxes.get((row, col))
+        limit = quota + _SPARE_DRAWS if cell_boxes is None else 4 * quota + _SPARE_DRAWS
+        while drawn < quota and k < limit:
             position = _draw(grid, row, col, k, run_seed, feasible, draws)
-            if position is not None:
+            if position is not None and (
+                cell_boxes is None or _inside(position.x, position.y, cell_boxes)
+            ):
                 positions.append(
                     {
                         "id": len(positions) + 1,
@@ -137,17 +179,18 @@ def build_manifest(
                 )
                 drawn += 1
             k += 1
-        cells.append(
-            {
-                "row": row,
-                "col": col,
-                "region": region,
-                "bounds": list(grid.cell_bounds(row, col)),
-                "quota": drawn,
-                "collected": 0,
-                "missing": drawn,
-            }
-        )
+        entry: dict[str, Any] = {
+            "row": row,
+            "col": col,
+            "region": region,
+            "bounds": list(grid.cell_bounds(row, col)),
+            "quota": drawn,
+            "collected": 0,
+            "missing": drawn,
+        }
+        if cell_boxes is not None:
+            entry["leaf_bounds"] = [list(b) for b in cell_boxes]
+        cells.append(entry)
     regions = [
         {
             "id": int(r["id"]),
@@ -157,8 +200,11 @@ def build_manifest(
             "p_in": r.get("p_in"),
             "p_out": r.get("p_out"),
         }
-        for r in report.get("regions") or []
+        for r in (leaf_regions if leaf_regions is not None else report.get("regions") or [])
     ]
+    if leaf_regions is not None:
+        for entry, r in zip(regions, leaf_regions, strict=True):
+            entry["leaves"] = [list(leaf) for leaf in r["leaves"]]
     manifest: dict[str, Any] = {
         "kind": "pytest-pbs demo-collection manifest",
         "version": MANIFEST_VERSION,
