@@ -211,7 +211,8 @@ OPTIONS: tuple[OptionSpec, ...] = (
     ),
     OptionSpec(
         "strategy",
-        "search strategy: uniform (default; the paper's), random, adaptive or sequential; "
+        "search strategy: uniform (default; the paper's), random, adaptive, sequential or "
+        "refine (splits the blind spot's edge cells 2 x 2); "
         "multi-stage strategies run one stage per pytest run and need --pbs-report",
         _strategy,
         "uniform",
