@@ -119,7 +119,39 @@ def analyze_log(
         seed=seed,
     )
     meta = {"source": str(args.log), **{k: v for k, v in header_meta.items() if k == "test"}}
-    return report_dict(analysis, meta=meta), analysis, header, records
+    report = report_dict(analysis, meta=meta)
+    if header_meta.get("strategy") == "refine" and records:
+        k = int(setting("k"))  # type: ignore[call-overload]
+        window = int(setting("max_window"))  # type: ignore[call-overload]
+        report.update(_leaf_fields(records, grid, k, seed, (window, permutations, alpha)))
+    return report, analysis, header, records
+
+
+def _leaf_fields(
+    records: list[RolloutRecord], grid: Grid, k: int, seed: int, scan: tuple[int, int, float]
+) -> dict[str, object]:
+    """A refine log's mixed-resolution fields, replayed from its records' stages.
+
+    The splits depend only on cells with rollouts, so the replay needs no feasibility test.
+    """
+    import numpy as np
+
+    from pytest_pbs.core.analysis import permutation_rng
+    from pytest_pbs.core.leaves import leaves_report
+    from pytest_pbs.core.search.refine import RefineStrategy
+
+    selection = RefineStrategy().select_records(
+        grid,
+        grid.n * grid.n * k,
+        records,
+        seed,
+        np.ones((grid.n, grid.n), dtype=bool),
+        permutation_rng(seed),
+        max_window=scan[0],
+        permutations=scan[1],
+        alpha=scan[2],
+    )
+    return leaves_report(selection, grid)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from pytest_pbs.cli import main
 from pytest_pbs.core.files import read_json_document
 
 # Test double: a synthetic failure field whose hot spot's edges cut through grid cells.
@@ -57,6 +58,14 @@ def test_refine_runs_in_four_stages_identically_in_every_mode(pytester: pytest.P
         assert report["leaves"] == reports[0]["leaves"]
         assert report["leaf_regions"] == reports[0]["leaf_regions"]
     report = reports[0]
+    # `pytest-pbs analyze` on the rollout log replays the splits and reproduces the leaves
+    again = pytester.path / "again.json"
+    assert main(
+        ["analyze", str(pytester.path / "a" / f"{STEM}.rollouts.jsonl"), "--json", str(again)]
+    ) in (0, 1)
+    replayed = read_json_document(again, "report")
+    assert replayed["leaves"] == report["leaves"]
+    assert replayed["leaf_regions"] == report["leaf_regions"]
     assert report["resolution"]["max_level"] == 1
     levels = {leaf["level"] for leaf in report["leaves"]}
     assert levels == {0, 1}
