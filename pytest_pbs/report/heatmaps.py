@@ -166,7 +166,7 @@ def draw_regions(
         patheffects.withStroke(linewidth=5.5, foreground="#111111")
     ]
     if _refined(report):
-        _draw_leaf_regions(ax, report, halo, label=label, fill=fill)
+        _draw_leaf_regions(ax, report, label=label, fill=fill)
         return
     for region in report.get("regions") or []:
         x0, x1, y0, y1 = (float(v) for v in region["bounds"])
@@ -208,7 +208,6 @@ def _refined(report: Mapping[str, Any]) -> bool:
 def _draw_leaf_regions(
     ax: Axes,
     report: Mapping[str, Any],
-    halo: list[Any],
     *,
     label: bool,
     fill: bool,
@@ -245,9 +244,13 @@ def _draw_leaf_regions(
                 segments.append([(x0, y0), (x0, y0 + dy)])
             if not padded[r + 1, c + 2]:
                 segments.append([(x0 + dx, y0), (x0 + dx, y0 + dy)])
-        lines = LineCollection(segments, colors=REGION_COLOR, linewidths=3.0, zorder=5)
-        lines.set_path_effects(halo)
-        ax.add_collection(lines)
+        # the dark halo under the whole outline, then the colour: joints stay clean
+        for colour, width, z in (("#111111", 5.5, 5.0), (REGION_COLOR, 3.0, 5.1)):
+            ax.add_collection(
+                LineCollection(
+                    segments, colors=colour, linewidths=width, zorder=z, capstyle="projecting"
+                )
+            )
         if label:
             x0, _, _, y1 = (float(v) for v in region["bounds"])
             ax.text(
