@@ -400,11 +400,25 @@ def write_placement_guide(
     heatmaps.matplotlib_module()
     from matplotlib import patheffects
 
-    report_like = {
+    report_like: dict[str, Any] = {
         "grid": manifest["grid"],
         "workspace": manifest["workspace"],
         "regions": manifest["regions"],
     }
+    leaf_lists = [r["leaves"] for r in manifest["regions"] if r.get("leaves")]
+    if leaf_lists:  # a mixed-resolution manifest: outline the regions' own leaves
+        depth = max(int(leaf[0]) for leaves in leaf_lists for leaf in leaves)
+        report_like["resolution"] = {
+            "depth": depth,
+            "finest_grid": int(manifest["grid"]) << depth,
+            "max_level": depth,
+        }
+        report_like["leaves"] = [
+            {"level": int(a), "row": int(b), "col": int(c)}
+            for leaves in leaf_lists
+            for a, b, c in leaves
+        ]
+        report_like["leaf_regions"] = manifest["regions"]
     top_view = extent = None
     if scene is not None:
         top_view, extent = heatmaps.scene_top_view(scene, size)

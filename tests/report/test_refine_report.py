@@ -11,7 +11,12 @@ import pytest
 from pytest_pbs.cli import main
 from pytest_pbs.core.files import read_json_document
 from pytest_pbs.report import heatmaps
-from pytest_pbs.report.manifest import build_manifest, read_manifest, write_manifest
+from pytest_pbs.report.manifest import (
+    build_manifest,
+    read_manifest,
+    write_manifest,
+    write_placement_guide,
+)
 
 
 @pytest.fixture
@@ -66,3 +71,5 @@ def test_manifest_positions_lie_in_the_selected_leaves(
         x, y = position["x"], position["y"]
         assert any(x0 <= x < x1 and y0 <= y < y1 for x0, x1, y0, y1 in boxes), position
     assert read_manifest(write_manifest(manifest, tmp_path / "m.manifest.json")) is not None
+    guide = write_placement_guide(manifest, None, tmp_path / "m.placement.png")
+    assert guide.read_bytes().startswith(b"\x89PNG")
