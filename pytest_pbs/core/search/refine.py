@@ -3,8 +3,9 @@
 Beyond the paper (docs/method.md §4, "anything better"). A 7 x 7 search cannot draw an edge
 finer than its cells, however it spends its rollouts: on the bundled policy's 14 x 14 ground
 truth the best possible 7 x 7 selection reaches F1 0.866. This strategy spends its later
-stages *inside* the coarse cells on the blind spot's boundary, split 2 x 2 (and split again
-where the budget allows), and selects at the finest resolution it sampled.
+stages *inside* the coarse cells on the blind spot's boundary, split 2 x 2 (with ``depth=2``,
+split again where the budget gives each child ``min_per_child`` rollouts), and selects at the
+finest resolution it sampled. The registered ``refine`` uses ``depth=1``.
 
 Stage 0 is a uniform search over the coarse grid. Before each later stage the two-class
 binomial mixture of :func:`~pytest_pbs.core.search.mixture.fit_mixture` is fitted to the
@@ -24,8 +25,10 @@ and the mixture's rates differ by at least ``MIN_GAP``; then the leaves whose ra
 ``smoothing`` pseudo-rollouts at the mean rate of the finest cells around the leaf, is above
 ``t`` and whose coarse cell lies in or beside one of the scan's accepted windows.
 (Measured on the benchmark's maps: the mixture's own posterior > 1/2 over-selects on graded
-maps, where one failure is strong evidence against a near-zero background; depth 2 by default
-gave lower F1 than depth 1 on every 14 x 14 map, whose cells a depth-1 split already resolves.)
+maps, where one failure is strong evidence against a near-zero background. Depth 2 gave lower
+F1 than depth 1 on the 14 x 14 maps, whose cells a depth-1 split already resolves: 0.897
+against 0.910 on the bundled policy's map, 0.952 against 0.980 over the synthetic maps, in 20
+repeats with 199 permutations.)
 
 The partition of a stage is a pure function of the earlier stages' records, the run seed and
 the budget, so every xdist worker replays the same splits.
@@ -113,7 +116,6 @@ class RefineStrategy(StagedStrategy):
 
     name = "refine"
     default_select = "mixture"
-    refines = True
 
     def __init__(
         self,
