@@ -180,3 +180,15 @@ def test_refine_beats_the_grid_on_a_map_whose_edges_cut_cells():
     uniform = simulate(truth, get_strategy("uniform"), GRID, select="mixture", **common)
     assert refine.f1.mean() > uniform.f1.mean() + 0.05
     assert refine.f1.mean() > 0.85
+
+
+def test_depth_two_splits_again_and_keeps_every_rollout():
+    from pytest_pbs.core.strategy_eval import simulate_refined_search
+
+    truth = np.full((28, 28), 0.1)
+    truth[9:20, 5:17] = 0.8  # edges on the 28 x 28 grid, inside 14 x 14 cells
+    strategy = RefineStrategy(depth=2, n_stages=4)
+    partition, fine_n, _ = simulate_refined_search(truth, strategy, GRID, 980, seed=0, repeat=0)
+    levels = {leaf.level for leaf in partition.leaves()}
+    assert levels == {0, 1, 2}
+    assert fine_n.sum() == 980
