@@ -216,7 +216,8 @@ class RefineStrategy(StagedStrategy):
         leaves, index = partition.finest_leaf_index()
         n_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_counts), minlength=len(leaves))
         c_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_failures), minlength=len(leaves))
-        usable = np.array([bool(mask[leaf.coarse()]) for leaf in leaves])
+        # every leaf was sampled when it was made: one still without rollouts is infeasible
+        usable = np.array([bool(mask[leaf.coarse()]) for leaf in leaves]) & (n_leaf > 0)
         fit = fit_mixture(n_leaf, c_leaf)
         if fit is None or fit.p1 - fit.p0 < MIN_GAP:
             return self._even(partition, leaves, usable, size, rng)
