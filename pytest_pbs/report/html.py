@@ -255,6 +255,42 @@ def _regions_table(report: Mapping[str, Any]) -> str:
     )
 
 
+def _leaf_regions_table(report: Mapping[str, Any]) -> str:
+    """The regions below the grid (strategy ``refine``): the ones the figures outline."""
+    if "leaf_regions" not in report:
+        return ""
+    regions = report.get("leaf_regions") or []
+    finest = (report.get("resolution") or {}).get("finest_grid")
+    heading = (
+        f'<h2>Regions below the grid</h2><p class="muted">Leaves down to a {_e(finest)} x '
+        f"{_e(finest)} grid; the figures outline these. Leaves are L&lt;level&gt;:r&lt;row&gt;"
+        "c&lt;col&gt; in that level's grid.</p>"
+    )
+    if not regions:
+        return heading + '<p class="muted" id="leaf-regions">No region selected.</p>'
+    rows = []
+    for region in regions:
+        leaves = " ".join(
+            f"r{r}c{c}" if int(level) == 0 else f"L{level}:r{r}c{c}"
+            for level, r, c in region["leaves"]
+        )
+        n_in = region.get("n_in")
+        failures_in = region.get("failures_in")
+        counts = f" ({failures_in}/{n_in})" if n_in is not None else ""
+        rows.append(
+            f'<tr><td class="l"><span class="swatch" style="background:{heatmaps.REGION_COLOR}">'
+            f'</span>R{_e(region["id"])}</td><td class="l">{_e(leaves)}</td>'
+            f'<td class="l">{_e(_bounds(region["bounds"]))}</td>'
+            f"<td>{_num(region.get('llr'), 2)}</td>"
+            f"<td>{_pct(region.get('p_in'))}{_e(counts)}</td><td>{_pct(region.get('p_out'))}</td></tr>"
+        )
+    return heading + (
+        '<table id="leaf-regions"><thead><tr><th class="l">region</th><th class="l">leaves</th>'
+        '<th class="l">world bounds</th><th>LLR</th><th>p_in (failures/n)</th><th>p_out</th>'
+        "</tr></thead><tbody>" + "".join(rows) + "</tbody></table>"
+    )
+
+
 def _cells_table(report: Mapping[str, Any]) -> str:
     rows = []
     cells = sorted(
@@ -465,6 +501,7 @@ def render_html_report(
   {notes_html}
   <h2>Summary</h2>{_cards(report)}
   <h2>Regions</h2>{_regions_table(report)}
+  {_leaf_regions_table(report)}
  </div>
  <div class="where">{figure_html(where, report)}</div>
 </section>

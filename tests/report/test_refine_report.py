@@ -73,3 +73,12 @@ def test_manifest_positions_lie_in_the_selected_leaves(
     assert read_manifest(write_manifest(manifest, tmp_path / "m.manifest.json")) is not None
     guide = write_placement_guide(manifest, None, tmp_path / "m.placement.png")
     assert guide.read_bytes().startswith(b"\x89PNG")
+
+
+def test_html_lists_the_regions_below_the_grid(refined_report: dict[str, Any]) -> None:
+    from pytest_pbs.report.html import render_html_report
+
+    page = render_html_report(refined_report)
+    assert 'id="leaf-regions"' in page and "L1:r" in page
+    flat = {k: v for k, v in refined_report.items() if k not in ("leaves", "leaf_regions")}
+    assert "leaf-regions" not in render_html_report(flat)
