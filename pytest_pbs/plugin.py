@@ -670,7 +670,7 @@ class _Controller:
 
     @pytest.hookimpl
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:
-        from pytest_pbs.report.terminal import format_summary
+        from pytest_pbs.report.terminal import format_summary, leaf_region_lines
 
         state = self.state
         if not state.results and not state.usage_errors and not state.write_errors:
@@ -689,7 +689,7 @@ class _Controller:
                 gate=result.report.get("baseline"),
                 control=result.control,
             )
-            for line in text.splitlines():
+            for line in [*text.splitlines(), *leaf_region_lines(result.report)]:
                 terminalreporter.write_line(line)
             if result.stage_note:
                 terminalreporter.write_line(f"  {result.stage_note}", yellow=True)

@@ -132,3 +132,20 @@ def format_summary(
             lines.extend(f"    - {reason}" for reason in verdict.reasons)
     lines.append(f"  seed {analysis.seed}" + (f"; reproduce: {reproduce}" if reproduce else ""))
     return "\n".join(lines)
+
+
+def leaf_region_lines(report: Mapping[str, Any]) -> list[str]:
+    """Lines for the regions below the grid of a mixed-resolution report (else none)."""
+    if "leaf_regions" not in report:
+        return []
+    finest = (report.get("resolution") or {}).get("finest_grid")
+    regions = report.get("leaf_regions") or []
+    lines = [f"  below the grid (leaves down to {finest} x {finest}): {len(regions)} region(s)"]
+    for region in regions:
+        x0, x1, y0, y1 = region["bounds"]
+        lines.append(
+            f"  leaf region {region['id']}: {len(region['leaves'])} leaves  x [{x0:.3f}, "
+            f"{x1:.3f}] y [{y0:.3f}, {y1:.3f}]  LLR {region['llr']:.3f}  p_in "
+            f"{region['p_in']:.3f} vs p_out {region['p_out']:.3f}"
+        )
+    return lines

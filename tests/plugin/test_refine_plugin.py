@@ -49,6 +49,9 @@ def test_refine_runs_in_four_stages_identically_in_every_mode(pytester: pytest.P
         results = _run_all_stages(pytester, out, args)
         assert [r.ret for r in results] == [0, 0, 0, 1]  # the hot spot fails the last stage
         results[0].stdout.fnmatch_lines(["*stage 1 of 4 of strategy 'refine' done*"])
+        results[3].stdout.fnmatch_lines(
+            ["*below the grid (leaves down to 14 x 14): * region(s)", "*leaf region 1: *"]
+        )
         logs.append(_log(out / f"{STEM}.rollouts.jsonl"))
         report = read_json_document(out / f"{STEM}.report.json", "report")
         reports.append(report)
