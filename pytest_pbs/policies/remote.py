@@ -207,14 +207,21 @@ class LiberoObservationMapping:
     def for_scene(cls, scene: Any) -> LiberoObservationMapping:
         """The mapping for ``scene``: LIBERO's cameras where it has them, else its first camera
         as the image and its second (if any) as the wrist image; the state as the scene gives
-        it (8-d required for LIBERO scenes)."""
+        it (8-d required for LIBERO scenes).
+
+        Images of a scene that is not LIBERO's keep the scene's own ``image_size``: openpi's
+        224 px is what its LIBERO models read, while a checkpoint trained on this scene (served
+        with ``pytest-pbs serve``) reads the scene's frames, and a 224 px round trip would blur
+        them (its map would differ from the same checkpoint's in-process map)."""
         cameras = tuple(getattr(scene, "camera_names", ()) or ())
         libero = str(getattr(scene, "name", "")).startswith("libero")
         state_dim = 8 if libero else None
+        own_size = getattr(scene, "image_size", None)
+        size = cls.size if libero or not isinstance(own_size, int) else own_size
         if not cameras or "agentview" in cameras:
-            return cls(state_dim=state_dim)
+            return cls(size=size, state_dim=state_dim)
         wrist = cameras[1] if len(cameras) > 1 else "robot0_eye_in_hand"
-        return cls(image_camera=cameras[0], wrist_camera=wrist, state_dim=state_dim)
+        return cls(image_camera=cameras[0], wrist_camera=wrist, size=size, state_dim=state_dim)
 
     def _image(self, observation: Observation, camera: str, required: bool) -> np.ndarray:
         img = scene_image(observation, camera, required)
@@ -467,7 +474,10 @@ class RemotePolicy:
         :class:`~.oft.OftObservationMapping`).
     replan_steps
         Actions executed from each chunk before the next inference; ``"chunk"`` executes all
-        of it. Default per protocol: openpi 5 (its LIBERO client), vla-eval and OFT ``"chunk"``.
+        of it. Default: the ``action_horizon`` a server's metadata advertises (``pytest-pbs
+        serve`` sends the checkpoint's ``n_action_steps``, so a served checkpoint acts as it does
+        in-process), else per protocol: openpi 5 (its LIBERO client), vla-eval and OFT
+        ``"chunk"``.
     action_dim
         Expected action length (the chunk's last axis); ``None`` accepts any. A wider chunk is
         an error, never silently cut.
@@ -500,6 +510,8 @@ class RemotePolicy:
     ) -> None:
         self.protocol, self.address = parse_policy_address(uri)
         self.uri = uri
+        #: replan_steps left to its default: the server's advertised horizon may set it
+        self._replan_from_server = replan_steps is None
         if replan_steps is None:
             replan_steps = 5 if self.protocol == "openpi" else "chunk"
         if replan_steps != "chunk" and (
@@ -573,7 +585,21 @@ class RemotePolicy:
                 continue
             if self._metadata is None:
                 self._metadata = metadata
+                self._adopt_advertised_horizon(metadata)
             return metadata
+
+    def _adopt_advertised_horizon(self, metadata: Mapping[str, Any]) -> None:
+        """Execute as many actions per chunk as the server says its policy does.
+
+        Only when ``replan_steps`` was left to its default: otherwise the protocol's default
+        (openpi's 5) would run a checkpoint served by ``pytest-pbs serve`` (10 actions per chunk,
+        say) differently from the same checkpoint in-process, and its map would differ.
+        """
+        horizon = metadata.get("action_horizon")
+        if not self._replan_from_server or isinstance(horizon, bool):
+            return
+        if isinstance(horizon, int) and horizon >= 1:
+            self.replan_steps = horizon
 
     def _ensure_open(self, state: _Slot) -> None:
         if not state.open:

@@ -264,10 +264,22 @@ def test_no_pickle_on_the_wire(served, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(pickle, "Pickler", refuse)
     monkeypatch.setattr(pickle, "Unpickler", refuse)
     srv, _ = served
-    with RemotePolicy(srv.uri) as client:
+    with RemotePolicy(srv.uri, replan_steps=5) as client:
         for step in range(7):
             client.select_action(libero_observation(step))
     assert client.stats.inferences == 2
+
+
+def test_the_default_replanning_follows_the_advertised_action_horizon(served) -> None:
+    srv, policy = served  # its metadata says action_horizon = CHUNK
+    with RemotePolicy(srv.uri) as client:
+        for step in range(CHUNK + 1):
+            client.select_action(libero_observation(step))
+    assert client.replan_steps == CHUNK and policy.requests == 2  # steps 0 and CHUNK
+    with RemotePolicy(srv.uri, replan_steps=5) as client:  # said explicitly: kept
+        for step in range(CHUNK + 1):
+            client.select_action(libero_observation(step))
+    assert client.replan_steps == 5 and policy.requests == 2 + 3  # steps 0, 5, 10
 
 
 # ---------------------------------------------------------------------- local policies

@@ -69,17 +69,17 @@ def server_uri(request: pytest.FixtureRequest) -> Iterator[str]:
         proc.wait(timeout=30)
 
 
-def test_bundled_example_runs_against_the_server(server_uri: str, tmp_path: Path) -> None:
-    report = tmp_path / "report"
+def _run_example(tmp_path: Path, name: str, *args: str) -> tuple[Path, list[dict]]:
+    """Run the bundled example on a 2 x 2 grid; its report folder and rollout records."""
+    report = tmp_path / name
     run = subprocess.run(
         [
             sys.executable,
             "-m",
             "pytest",
             str(EXAMPLE),
-            f"--pbs-policy={server_uri}",
+            *args,
             "--pbs-grid=2",
-            "--pbs-k=1",
             "--pbs-permutations=99",
             f"--pbs-report={report}",
             "-p",
@@ -97,10 +97,31 @@ def test_bundled_example_runs_against_the_server(server_uri: str, tmp_path: Path
     assert "4 passed" in run.stdout, run.stdout[-3000:] + run.stderr[-3000:]
     (log,) = report.glob("*.rollouts.jsonl")
     lines = [json.loads(line) for line in log.read_text().splitlines()]
-    rollouts = [r for r in lines[1:] if "failed" in r]
+    return report, [r for r in lines[1:] if "failed" in r]
+
+
+def test_bundled_example_runs_against_the_server(server_uri: str, tmp_path: Path) -> None:
+    report, rollouts = _run_example(tmp_path, "report", f"--pbs-policy={server_uri}", "--pbs-k=1")
     assert len(rollouts) == 4
     errors = [r["error"] for r in rollouts if r.get("error") is not None]
     assert not errors, errors
     assert all(r["steps"] > 0 for r in rollouts)
     (summary,) = report.glob("*.report.json")
     assert json.loads(summary.read_text())["policy"] == server_uri  # the report names the server
+
+
+@pytest.mark.parametrize("server_uri", ["openpi"], indirect=True)
+def test_a_served_checkpoint_acts_as_it_does_in_process(server_uri: str, tmp_path: Path) -> None:
+    # pytest-pbs serve advertises the checkpoint's action horizon; a client left to its default
+    # replanning executes that many actions per chunk, so rollout by rollout the served
+    # checkpoint's outcomes and step counts are the in-process ones (openpi's default of 5 would
+    # replan twice as often and draw another map).
+    _, served = _run_example(tmp_path, "served", f"--pbs-policy={server_uri}", "--pbs-k=2")
+    _, local = _run_example(tmp_path, "local", "--pbs-k=2")
+    key = "cell", "k"
+    outcome = "x", "y", "failed", "steps", "error"
+    assert len(served) == len(local) == 8
+    by_rollout = {tuple(map(str, (r[f] for f in key))): r for r in local}
+    pairs = [(r, by_rollout[tuple(map(str, (r[f] for f in key)))]) for r in served]
+    for record, reference in pairs:
+        assert [record.get(f) for f in outcome] == [reference.get(f) for f in outcome]
