@@ -53,6 +53,8 @@ class CellPayload(TypedDict):
         index), checked with the test's own ``feasible=`` on the worker.
     rejected_by_feasible : bool
         The test's ``feasible=`` rejected every draw of the cell.
+    early_stage : int
+        Stage of ``--pbs-early-stop`` within this run (0 without early stop).
     """
 
     key: str
@@ -67,6 +69,7 @@ class CellPayload(TypedDict):
     top_view: TopViewJson | None
     demo_draws: list[list[float] | None] | None
     rejected_by_feasible: bool
+    early_stage: int
 
 
 class PbsCell:
@@ -100,6 +103,8 @@ class PbsCell:
         stage: int = 0,
         positions: list[Position] | None = None,
         feasible_cell: bool = True,
+        early_stage: int = 0,
+        k_range: tuple[int, int] | None = None,
     ) -> None:
         self.row = row
         self.col = col
@@ -107,6 +112,9 @@ class PbsCell:
         self.test_key = test_key
         self.arm = arm
         self.stage = stage
+        #: Stage of ``--pbs-early-stop`` and the rollout indices it runs (``None``: all K).
+        self.early_stage = early_stage
+        self._k_range = k_range
         self.labels: dict[str, str] = {}
         self._scene: Any = None
         #: Set when the test's ``feasible=`` rejected every draw of the cell.
@@ -147,13 +155,15 @@ class PbsCell:
     def _drawn(self) -> list[Position]:
         if self._positions is None:
             feasible = self.settings.feasible
+            first, end = self._k_range or (0, self.settings.k)
             self._positions = cell_positions(
                 self.grid,
                 self.row,
                 self.col,
-                self.settings.k,
+                end - first,
                 self.settings.seed,
                 None if feasible is None else self._checked(feasible),
+                first_k=first,
             )
             if not self._positions and feasible is not None:
                 self.rejected_by_feasible = True
@@ -497,6 +507,7 @@ class PbsCell:
             "records": [r.to_json() for r in self._merged()],
             "top_view": top_view,
             "demo_draws": draws,
+            "early_stage": self.early_stage,
         }
 
 

@@ -333,6 +333,7 @@ def _gate(
     current: dict[str, Any],
     baseline: Baseline | None,
     compare_fail: Sequence[FailExpression],
+    early_stop: Mapping[str, Any] | None = None,
 ) -> tuple[list[str], BaselineGate | None, list[str]]:
     """``(reasons, gate, usage errors)``: the thresholds, then the scan or the baseline gate."""
     thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
@@ -344,6 +345,8 @@ def _gate(
         )
         if m
     ]
+    if baseline is None and early_stop is not None and early_stop.get("stopped_at"):
+        return [r for r in [early_stop_reason(early_stop)] if r] + reasons, None, []
     if baseline is None:
         scan_reason = check_scan(analysis, thresholds.alpha)
         return ([scan_reason] if scan_reason else []) + reasons, None, []
@@ -359,6 +362,18 @@ def _gate(
     reasons.extend(m for e in compare_fail if (m := e.fails(dict(baseline.report), current)))
     current["baseline"] = _gate_json(gate, baseline.source)
     return reasons, gate, []
+
+
+def early_stop_reason(section: Mapping[str, Any]) -> str | None:
+    """The FAIL reason of a group-sequential scan that crossed its rejection boundary."""
+    if section.get("decision") != "fail" or not section.get("looks"):
+        return None
+    look = section["looks"][-1]
+    return (
+        f"significant blind spot: the early-stop scan's max LLR {look['statistic']:.3f} > "
+        f"{look['reject_boundary']:.3f} at stage {look['stage']} of {section['stages']} "
+        f"(alpha spent {look['alpha_spent']:.4g} of {section['alpha']:g})"
+    )
 
 
 def _error_rate_reason(
@@ -380,6 +395,7 @@ def evaluate(
     n_demos: int = 40,
     command: str | None = None,
     max_error_rate: float | None = None,
+    early_stop: Mapping[str, Any] | None = None,
 ) -> Evaluation:
     """Analyse one pbs test, gate it and build its report and manifest (no I/O).
 
@@ -400,6 +416,10 @@ def evaluate(
     max_error_rate
         Fail when more than this share of the rollouts (both arms) errored
         (``--pbs-max-error-rate``; None: not checked).
+    early_stop
+        The ``early_stop`` section of a ``--pbs-early-stop`` run
+        (:meth:`~pytest_pbs.early_stop.EarlyStopTracker.summary`): its decision replaces the
+        fixed-sample scan check, and it goes into the report.
 
     Returns
     -------
@@ -446,8 +466,12 @@ def evaluate(
     if control is not None:
         meta["control"] = control
     current = report_dict(analysis, meta=meta)
+    if early_stop is not None:
+        current["early_stop"] = dict(early_stop)
 
-    reasons, gate, usage_errors = _gate(analysis, settings, current, baseline, compare_fail)
+    reasons, gate, usage_errors = _gate(
+        analysis, settings, current, baseline, compare_fail, early_stop
+    )
     reasons += _coverage_reasons(coverage, grid, bool(records))
     error_reason = _error_rate_reason(analysis, control, max_error_rate)
     if error_reason:

@@ -96,6 +96,28 @@ def _seed(value: object, where: str, name: str) -> int:
     return _nonnegative_int(value, where, name)
 
 
+def _early_stop(value: object, where: str, name: str) -> int:
+    """``off`` / ``0`` -> 0, ``on`` (a bare flag) -> the default stages, or a stage count >= 2."""
+    from pytest_pbs.core.stats.sequential import DEFAULT_STAGES
+
+    if isinstance(value, bool):
+        return DEFAULT_STAGES if value else 0
+    text = str(value).strip().lower()
+    if text in ("off", "no", "false", "0"):
+        return 0
+    if text in ("on", "yes", "true"):
+        return DEFAULT_STAGES
+    try:
+        number = int(text)
+    except ValueError:
+        number = -1
+    if number < 2:
+        raise PbsInputError(
+            f"invalid {name} {value!r} from {where}: must be on, off or a number of stages >= 2"
+        )
+    return number
+
+
 def _select(value: object, where: str, name: str) -> SelectionRule:
     return SelectionRule.parse(value, where)
 
@@ -128,6 +150,9 @@ class OptionSpec:
         Placeholder shown in help.
     ini_type : type
         The plain type a TOML config may give besides a string (``int`` for ``pbs_grid = 3``).
+    const : str or None
+        The value of the bare flag (``--pbs-early-stop`` means ``on``); ``None``: a value is
+        required.
     """
 
     name: str
@@ -138,6 +163,7 @@ class OptionSpec:
     cli: bool = True
     metavar: str = "VALUE"
     ini_type: type = str
+    const: str | None = None
 
     @property
     def flag(self) -> str:
@@ -245,6 +271,17 @@ OPTIONS: tuple[OptionSpec, ...] = (
         cli=False,
         metavar="Q",
         ini_type=int,
+    ),
+    OptionSpec(
+        "early_stop",
+        "decide within one run in S stages (bare flag: 5; off by default): every cell gets its "
+        "first rollouts before any gets more, and the run stops once the verdict is settled "
+        "(group-sequential scan, alpha spent over the stages; later items skip as not needed)",
+        _early_stop,
+        0,
+        cli=False,
+        metavar="S",
+        const="on",
     ),
     OptionSpec(
         "batch",
@@ -444,8 +481,14 @@ def register_options(
         ``pbs_grid = 3`` as a number; the value is then validated as from the command line.
     """
     for spec in OPTIONS:
+        extra: dict[str, Any] = {} if spec.const is None else {"nargs": "?", "const": spec.const}
         addoption(
-            spec.flag, dest=f"pbs_{spec.name}", default=None, metavar=spec.metavar, help=spec.help
+            spec.flag,
+            dest=f"pbs_{spec.name}",
+            default=None,
+            metavar=spec.metavar,
+            help=spec.help,
+            **extra,
         )
         if typed_ini and spec.ini_type is not str:
             addini(spec.ini, help=spec.help, type=spec.ini_type | str, default=None)
@@ -509,6 +552,8 @@ class PbsSettings:
     batch : int
         Rollouts :meth:`PbsCell.run <pytest_pbs.cell.PbsCell.run>` steps in lockstep (an
         execution setting: not in :meth:`to_json`, the statistics never see it).
+    early_stop : int
+        Stages of ``--pbs-early-stop`` (0: off, the whole budget in one stage).
     feasible : callable or None
         Scene feasibility test for sampling positions.
     """
@@ -526,6 +571,7 @@ class PbsSettings:
     strategy: str = "uniform"
     max_rollouts: int = DEFAULT_MAX_ROLLOUTS
     batch: int = 1
+    early_stop: int = 0
     feasible: Feasibility | None = None
 
     def to_json(self) -> dict[str, Any]:
@@ -543,6 +589,7 @@ class PbsSettings:
             "max_llr": self.max_llr,
             "strategy": self.strategy,
             "max_rollouts": self.max_rollouts,
+            **({"early_stop": self.early_stop} if self.early_stop else {}),
         }
 
     @classmethod
@@ -561,6 +608,7 @@ class PbsSettings:
             max_llr=obj["max_llr"],
             strategy=obj.get("strategy", "uniform"),
             max_rollouts=obj.get("max_rollouts", DEFAULT_MAX_ROLLOUTS),
+            early_stop=obj.get("early_stop", 0),
         )
 
 
@@ -679,6 +727,25 @@ def _check_combination(
             f"{sources['grid']}, K from {sources['k']}), more than max_rollouts "
             f"{values['max_rollouts']:,}; pass --pbs-max-rollouts={budget} if you mean it"
         )
+    if values["early_stop"]:
+        where = sources["early_stop"]
+        if values["strategy"] != "uniform":
+            raise PbsInputError(
+                f"early stop (from {where}) of {test_name} runs the uniform search in stages "
+                f"within one run; strategy {values['strategy']!r} (from {sources['strategy']}) "
+                "has stages of its own: drop one of them"
+            )
+        if values["permutations"] <= 0:
+            raise PbsInputError(
+                f"early stop (from {where}) of {test_name} decides with the permutation scan, "
+                f"and permutations is 0 (from {sources['permutations']}): give R >= 1/alpha"
+            )
+        if values["max_fr"] is not None or values["max_llr"] is not None:
+            raise PbsInputError(
+                f"early stop (from {where}) of {test_name} decides on the scan alone; max_fr / "
+                "max_llr are thresholds on the whole run's numbers, which a stopped run does "
+                "not have: drop them or early stop"
+            )
     if random_seed and values["strategy"] != "uniform":
         from pytest_pbs.core.search import get_strategy
 

@@ -51,9 +51,13 @@ FACTORY_CACHE_KEY = pytest.StashKey[Any]()
 EXECUTOR_SETTINGS_KEY = pytest.StashKey[Any]()
 EXECUTOR_KEY = pytest.StashKey[Any]()
 EXECUTOR_START_KEY = pytest.StashKey[Any]()
+#: The folder of ``--pbs-early-stop``'s decision board (the controller makes and removes it).
+EARLY_DIR_KEY = pytest.StashKey[Path | None]()
 
 # The plugin parametrizes last (trylast), so its cell id is the last part of an item's id.
 _CELL_ITEM = re.compile(r"[\[-]r\d+c\d+(?:_control)?\]$")
+#: The part of an early-stop item's id before its cell: ``s2-r0c3`` is stage 2.
+_EARLY_STAGE = "s"
 _ERROR_PREFIX = "pytest-pbs:"
 
 
@@ -147,6 +151,13 @@ def pytest_configure(config: pytest.Config) -> None:
         config.stash[EXECUTOR_SETTINGS_KEY] = _executor_settings(config)
     except PbsInputError as exc:
         raise pytest.UsageError(f"{_ERROR_PREFIX} {exc}") from None
+    if _is_worker(config):
+        shipped_dir = config.workerinput.get("pbs_early_dir")  # type: ignore[attr-defined]
+        config.stash[EARLY_DIR_KEY] = None if shipped_dir is None else Path(shipped_dir)
+    else:
+        import tempfile
+
+        config.stash[EARLY_DIR_KEY] = Path(tempfile.mkdtemp(prefix="pytest-pbs-early-"))
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
         _start_executor(config)
@@ -168,6 +179,8 @@ class _XdistHooks:
         )
         node.workerinput["pbs_random_seed"] = session.random_seed
         node.workerinput["pbs_seed_was_random"] = session.seed_was_random
+        early = node.config.stash.get(EARLY_DIR_KEY, None)
+        node.workerinput["pbs_early_dir"] = None if early is None else str(early)
 
 
 def pytest_report_header(config: pytest.Config) -> str:
@@ -186,9 +199,11 @@ def _marker_kwargs(marker: pytest.Mark, test_name: str) -> dict[str, Any]:
     return kwargs
 
 
-def cell_id(row: int, col: int, arm: str) -> str:
-    """The plugin's part of an item id: ``r2c3`` (``r2c3_control`` in the control arm)."""
-    return f"r{row}c{col}" + ("_control" if arm == "control" else "")
+def cell_id(row: int, col: int, arm: str, early_stage: int = 0) -> str:
+    """The plugin's part of an item id: ``r2c3`` (``r2c3_control`` in the control arm;
+    ``s2-r2c3`` for stage 2 of ``--pbs-early-stop``)."""
+    stage = f"{_EARLY_STAGE}{early_stage}-" if early_stage else ""
+    return f"{stage}r{row}c{col}" + ("_control" if arm == "control" else "")
 
 
 # trylast: after @pytest.mark.parametrize, so the cell id is the last part of every item id
@@ -225,15 +240,47 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
                 )
         if journal is not None and journal.resume:
             _check_journal_headers(journal, name, settings)
+        if settings.early_stop:
+            _check_early_stop(config, name, gated)
     except PbsInputError as exc:
         raise pytest.Collector.CollectError(f"{_ERROR_PREFIX} {exc}") from None
     config.stash[SETTINGS_KEY][name] = settings
     arms = ["distractor", "control"] if config.getoption("pbs_control") else ["distractor"]
-    cells = [
-        (r, c, arm) for arm in arms for r in range(settings.grid) for c in range(settings.grid)
-    ]
-    ids = [cell_id(r, c, arm) for r, c, arm in cells]
+    cells: list[tuple[Any, ...]]
+    if settings.early_stop:
+        from pytest_pbs.core.stats.sequential import stage_bounds
+
+        # stage-major: every cell gets its first rollouts before any cell gets more
+        n_stages = len(stage_bounds(settings.k, settings.early_stop))
+        cells = [
+            (r, c, "distractor", stage)
+            for stage in range(1, n_stages + 1)
+            for r in range(settings.grid)
+            for c in range(settings.grid)
+        ]
+    else:
+        cells = [
+            (r, c, arm) for arm in arms for r in range(settings.grid) for c in range(settings.grid)
+        ]
+    ids = [cell_id(*cell) for cell in cells]
     metafunc.parametrize("pbs_cell", cells, ids=ids, indirect=True, scope="function")
+
+
+def _check_early_stop(config: pytest.Config, name: str, gated: bool) -> None:
+    """Refuse what ``--pbs-early-stop`` cannot run with (each message says why)."""
+    clash = None
+    if config.getoption("pbs_control"):
+        clash = "--pbs-control (the control arm is not staged)"
+    elif gated or config.getoption("pbs_compare") is not None:
+        clash = "--pbs-baseline / --pbs-compare (the baseline gate is not a sequential test)"
+    elif config.stash[EXECUTOR_SETTINGS_KEY].name != "process":
+        clash = "--pbs-executor=ray (its first item submits every cell of the test at once)"
+    elif config.getoption("pbs_resume"):
+        clash = "--pbs-resume (stages are decided within one run)"
+    if clash is not None:
+        raise PbsInputError(
+            f"early stop of {name} cannot be combined with {clash}: drop one of them"
+        )
 
 
 def _test_key(item: pytest.Item) -> str:
@@ -256,8 +303,11 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
         raise pytest.UsageError(
             f"{_ERROR_PREFIX} the pbs_cell fixture of {item.nodeid} needs @pytest.mark.pbs(...)"
         )
-    row, col, arm = request.param
-    cell = _make_cell(item, row, col, arm)
+    row, col, arm, *rest = request.param
+    early_stage = int(rest[0]) if rest else 0
+    if early_stage > 1:
+        _skip_if_settled(request.config, _test_key(item), early_stage)
+    cell = _make_cell(item, row, col, arm, early_stage)
     journal = request.config.stash.get(JOURNAL_KEY, None)
     if journal is not None:
         cell.attach_journal(journal.cell(cell.test_key, cell.settings.to_json(), arm, cell.stage))
@@ -270,11 +320,33 @@ def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
     return cell
 
 
-def _make_cell(item: pytest.Item, row: int, col: int, arm: str) -> PbsCell:
+def _skip_if_settled(config: pytest.Config, key: str, stage: int) -> None:
+    """Skip an early-stop item whose test's verdict an earlier stage settled.
+
+    Under xdist the item first waits (at most ``WAIT_SECONDS``) for the previous stage's
+    decision, so that what runs does not depend on ``-n``; in one process that decision is
+    already made when the item starts.
+    """
+    from pytest_pbs.early_stop import WAIT_SECONDS, DecisionBoard
+
+    root = config.stash.get(EARLY_DIR_KEY, None)
+    if root is None:
+        return
+    stopped = DecisionBoard(root).wait(key, stage, WAIT_SECONDS if _is_worker(config) else 0.0)
+    if stopped is not None:
+        pytest.skip(f"not needed: the early-stop verdict was settled at stage {stopped}")
+
+
+def _make_cell(item: pytest.Item, row: int, col: int, arm: str, early_stage: int = 0) -> PbsCell:
     """The :class:`PbsCell` of a cell item (its positions drawn lazily)."""
     definition = f"{item.parent.nodeid}::{getattr(item, 'originalname', item.name)}"  # type: ignore[union-attr]
     settings = item.config.stash[SETTINGS_KEY][definition]
     key = _test_key(item)
+    if early_stage:
+        from pytest_pbs.core.stats.sequential import stage_bounds
+
+        k_range = stage_bounds(settings.k, settings.early_stop)[early_stage - 1]
+        return PbsCell(row, col, settings, key, arm, early_stage=early_stage, k_range=k_range)
     if settings.strategy == "uniform":
         return PbsCell(row, col, settings, key, arm)
     plan = _stage_plan(item.config, key, settings)
@@ -299,8 +371,8 @@ def _plan_test(session: pytest.Session, key: str) -> list[Any]:
         param = callspec.params.get("pbs_cell") if callspec is not None else None
         if param is None or _test_key(item) != key:
             continue
-        row, col, arm = param
-        works.append(_make_cell(item, row, col, arm).work())
+        row, col, arm, *rest = param
+        works.append(_make_cell(item, row, col, arm, int(rest[0]) if rest else 0).work())
     return works
 
 
@@ -407,6 +479,11 @@ def _factory_cache(config: pytest.Config) -> Any:
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     _close_journal(config)
+    early = config.stash.get(EARLY_DIR_KEY, None)
+    if early is not None and not _is_worker(config):
+        import shutil
+
+        shutil.rmtree(early, ignore_errors=True)
     start = config.stash.get(EXECUTOR_START_KEY, None)
     if start is not None:
         start.close()  # its actors, and the cluster it started
@@ -558,9 +635,13 @@ class _Controller:
             self.state.usage_errors.append(error)
         payload = getattr(report, "pbs_cell", None)
         if payload is None or report.when != "call":
+            if report.when == "setup" and not report.passed:
+                self._early_mark(report.nodeid)
             return
         self.state.add(payload)
         self.progress.add(payload["records"])
+        if payload.get("early_stage"):
+            self._early_advance(payload["key"])
         reporter = self.config.pluginmanager.get_plugin("terminalreporter")
         if reporter is not None and self.config.get_verbosity() >= 0 and self.progress.due():
             # xdist's controller prints dots without tracking the line, so start a fresh one
@@ -569,10 +650,45 @@ class _Controller:
                 reporter.write("\n")
             reporter.write_line(self.progress.line())
 
+    def _early_mark(self, nodeid: str) -> bool:
+        """An early-stop stage item ended without a payload: count it as reported."""
+        parsed = _parse_cell_item(nodeid)
+        if parsed is None or not parsed[4]:
+            return False
+        key, row, col, _, stage = parsed
+        self.state.mark_early(key, stage, (row, col))
+        self._early_advance(key)
+        return True
+
+    def _early_advance(self, key: str) -> None:
+        """Decide the stages of ``key`` that are complete and publish the decisions."""
+        from pytest_pbs.early_stop import DecisionBoard
+
+        tracker = self.state.early.get(key)
+        root = self.config.stash.get(EARLY_DIR_KEY, None)
+        if tracker is None or root is None:
+            return
+        try:
+            changed = tracker.advance()
+        except Exception as exc:  # the run goes on at full budget; the error is reported
+            self.state.warnings.append(
+                f"pytest-pbs: the early-stop decision of {key} failed ({type(exc).__name__}: "
+                f"{exc}); the remaining stages run"
+            )
+            return
+        if changed:
+            DecisionBoard(root).publish(key, len(tracker.looks), tracker.stopped_at)
+
     @pytest.hookimpl(optionalhook=True)
     def pytest_handlecrashitem(self, crashitem: str, report: Any, sched: Any) -> None:
         """xdist lost a worker while it ran ``crashitem``: that cell's unfinished rollouts
         become "worker crashed" error outcomes, its finished ones come from the journal."""
+        if self._early_mark(crashitem):
+            self.state.warnings.append(
+                f"pytest-pbs: a worker crashed in {crashitem}; that stage's cell is reported "
+                "missing"
+            )
+            return
         payload, warning = _crash_payload(self.config, self.state, crashitem, report)
         if warning:
             self.state.warnings.append(warning)
@@ -673,6 +789,11 @@ class _Controller:
                 terminalreporter.write_line(line)
             if result.stage_note:
                 terminalreporter.write_line(f"  {result.stage_note}", yellow=True)
+            early = result.report.get("early_stop")
+            if early:
+                from pytest_pbs.report.terminal import early_stop_line
+
+                terminalreporter.write_line(f"  {early_stop_line(early)}", bold=True)
             for path in done.files:
                 terminalreporter.write_line(f"  wrote {path}")
         for warning in state.warnings:
@@ -791,7 +912,21 @@ def _close_journal(config: pytest.Config) -> None:
 
 
 # the plugin's own id part is the last one of an item's id (a user's id may look alike)
-_CELL_PARAM = re.compile(r"(?:^|-)r(\d+)c(\d+)(_control)?$")
+_CELL_PARAM = re.compile(r"(?:^|-)(?:s(\d+)-)?r(\d+)c(\d+)(_control)?$")
+
+
+def _parse_cell_item(nodeid: str) -> tuple[str, int, int, str, int] | None:
+    """``(test key, row, col, arm, early-stop stage)`` of a cell item's node id, or None."""
+    definition, _, params = nodeid.partition("[")
+    params = params.removesuffix("]")
+    found = _CELL_PARAM.search(params)
+    if found is None:
+        return None
+    rest = params[: found.start()]
+    key = f"{definition}[{rest}]" if rest else definition
+    stage = int(found.group(1)) if found.group(1) else 0
+    arm = "control" if found.group(4) else "distractor"
+    return key, int(found.group(2)), int(found.group(3)), arm, stage
 
 
 def _exit_reason(node: Any) -> str:
@@ -830,8 +965,8 @@ def _crash_payload(
         return None, None
     rest = params[: found.start()]
     key = f"{definition}[{rest}]" if rest else definition
-    row, col = int(found.group(1)), int(found.group(2))
-    arm = "control" if found.group(3) else "distractor"
+    row, col = int(found.group(2)), int(found.group(3))
+    arm = "control" if found.group(4) else "distractor"
     node = getattr(report, "node", None)
     reason = _exit_reason(node)
     others = state.payloads.get(key) or state.control_payloads.get(key) or {}

@@ -15,9 +15,10 @@ from pathlib import Path
 from pytest_pbs.cell import CellPayload, control_ignored_warning
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.core.regression import FailExpression
+from pytest_pbs.early_stop import EarlyStopTracker
 from pytest_pbs.emit import emit, report_stem
 from pytest_pbs.evaluation import Baseline, CellPayloads, Evaluation, evaluate, stage_of
-from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE
+from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE, PbsSettings
 from pytest_pbs.stages import completed_stages, stage_log_path
 
 __all__ = ["PbsSession", "PbsTestResult", "report_stem"]
@@ -70,6 +71,8 @@ class PbsSession:
         The index page, when several pbs tests wrote HTML reports.
     max_error_rate : float or None
         ``--pbs-max-error-rate``: more errored rollouts than this share fail a test.
+    early : dict
+        ``key -> EarlyStopTracker`` of the tests run with ``--pbs-early-stop``.
     results : list of PbsTestResult
         Filled by :meth:`finish`.
     random_seed : int
@@ -95,12 +98,30 @@ class PbsSession:
     seed_was_random: bool = False
     write_errors: list[str] = field(default_factory=list)
     max_error_rate: float | None = DEFAULT_MAX_ERROR_RATE
+    early: dict[str, EarlyStopTracker] = field(default_factory=dict)
+    _early_marks: dict[str, list[tuple[int, Cell]]] = field(default_factory=dict)
 
     def add(self, payload: CellPayload) -> None:
         """Store one cell payload (the last one wins for a cell reported twice)."""
+        if payload.get("early_stage"):
+            key = payload["key"]
+            if key not in self.early:
+                tracker = EarlyStopTracker(key, PbsSettings.from_json(payload["settings"]))
+                for stage, cell in self._early_marks.pop(key, []):
+                    tracker.mark(stage, cell)
+                self.early[key] = tracker
+            self.early[key].add(payload)
+            return
         store = self.control_payloads if payload.get("arm") == "control" else self.payloads
         cells = store.setdefault(payload["key"], {})
         cells[(int(payload["row"]), int(payload["col"]))] = payload
+
+    def mark_early(self, key: str, stage: int, cell: Cell) -> None:
+        """An early-stop stage item of ``key`` ended without a payload (setup error, skip)."""
+        if key in self.early:
+            self.early[key].mark(stage, cell)
+        else:
+            self._early_marks.setdefault(key, []).append((stage, cell))
 
     def _baseline_for(self, key: str) -> Baseline | None:
         if key in self.baselines:
@@ -113,8 +134,12 @@ class PbsSession:
         """Evaluate every pbs test, then write its files when ``report_dir`` is set."""
         self.results = []
         stems: set[str] = set()
-        for key in sorted(self.payloads):
-            payloads = CellPayloads(key, self.payloads[key], self.control_payloads.get(key, {}))
+        for key in sorted(set(self.payloads) | set(self.early)):
+            tracker = self.early.get(key)
+            if tracker is not None:
+                payloads = CellPayloads(key, tracker.merged())
+            else:
+                payloads = CellPayloads(key, self.payloads[key], self.control_payloads.get(key, {}))
             stem = report_stem(key)
             while stem in stems:
                 stem += "_"
@@ -144,8 +169,10 @@ class PbsSession:
         stage, n_stages = stage_of(payloads)
         if report_dir is not None and n_stages > 1 and stage == n_stages - 1:
             earlier = completed_stages(report_dir, stem, payloads.settings)
+        tracker = self.early.get(payloads.key)
         result = evaluate(
             payloads,
+            early_stop=None if tracker is None else tracker.summary(),
             baseline=self._baseline_for(payloads.key),
             compare_fail=self.compare_fail,
             earlier_stages=earlier,

@@ -444,6 +444,10 @@ def render_html_report(
         )
     if report.get("note"):
         notes.append(str(report["note"]))
+    if isinstance(report.get("early_stop"), Mapping):
+        from pytest_pbs.report.terminal import early_stop_line
+
+        notes.append(early_stop_line(report["early_stop"]))
     if rollouts is None:
         notes.append("rollout positions not available (no rollout log next to the report)")
     notes_html = "".join(f'<p class="muted">{_e(n)}</p>' for n in notes)

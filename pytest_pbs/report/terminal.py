@@ -132,3 +132,24 @@ def format_summary(
             lines.extend(f"    - {reason}" for reason in verdict.reasons)
     lines.append(f"  seed {analysis.seed}" + (f"; reproduce: {reproduce}" if reproduce else ""))
     return "\n".join(lines)
+
+
+def early_stop_line(section: Mapping[str, Any]) -> str:
+    """One line for the terminal and HTML: where the run stopped and with how many rollouts."""
+    stages, stopped = section["stages"], section.get("stopped_at")
+    used, budget = section["n_rollouts"], section["budget"]
+    share = f"{100 * used / budget:.0f}%" if budget else "-"
+    if stopped is None:
+        return (
+            f"early stop: not settled (the run ended after {len(section['looks'])} of {stages} "
+            f"decided stages, {used} of {budget} rollouts)"
+        )
+    word = {"fail": "FAIL", "pass": "PASS"}.get(section.get("decision") or "", "?")
+    early = "settled" if stopped < stages else "decided at the last stage"
+    text = (
+        f"early stop: {word} {early}: stage {stopped} of {stages}, {used} of {budget} rollouts "
+        f"({share} of the budget)"
+    )
+    if section.get("ignored_rollouts"):
+        text += f"; {section['ignored_rollouts']} rollouts that ran after it are not counted"
+    return text

@@ -1,0 +1,204 @@
+"""Mitigation rounds 1..R on the bundled policy: FR, in-region FR and region LLR per round.
+
+Each round is the real loop of ``scripts/mitigate.py`` (uncover -> manifest -> collect expert
+demonstrations inside the found regions -> LoRA fine-tune on top of the previous round's merged
+weights -> re-evaluate on fresh seeds); this script runs it with ``--rounds R`` and then reads
+every round's before/after report to print the table and draw the PNG. Two in-region figures per
+round: inside the region that round mitigated (the cells its demos were collected in), and
+inside round 1's region (the blind spot the loop started from), so a region that moves shows.
+
+    python benchmarks/mitigation_rounds.py [--rounds 3] [--k 10] [--demos 80] [--steps 600]
+    python benchmarks/mitigation_rounds.py --tabulate-only   # re-read a finished run
+
+Writes ``benchmarks/data/mitigation_rounds.json``, ``benchmarks/data/mitigation_rounds_output.txt``
+and ``docs/figures/mitigation_rounds.png``. CPU-heavy (about 5 minutes of two free cores per
+round at the defaults); run it under ``nice`` in the background.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "benchmarks" / "data"
+FIGURE = ROOT / "docs" / "figures" / "mitigation_rounds.png"
+
+
+def _report(folder: Path) -> dict[str, Any] | None:
+    found = sorted(folder.glob("*.report.json"))
+    return json.loads(found[0].read_text()) if found else None
+
+
+def _region(report: dict[str, Any]) -> list[tuple[int, int]]:
+    return sorted({(int(r), int(c)) for reg in report.get("regions", []) for r, c in reg["cells"]})
+
+
+def tabulate(work: Path, rounds: int) -> list[dict[str, Any]]:
+    """One row per evaluation (round 0 = the uncover run, round r = after r fine-tunes)."""
+    from pytest_pbs.mitigation.summary import split_failure_rate
+
+    first = _report(work / "round1" / "before")
+    if first is None:
+        raise SystemExit(f"mitigation_rounds: no uncover report under {work / 'round1'}")
+    first_region = _region(first)
+    rows: list[dict[str, Any]] = []
+    evaluations = [(0, first, first_region)]
+    for number in range(1, rounds + 1):
+        before = _report(work / f"round{number}" / "before") if number == 1 else evaluations[-1][1]
+        after = _report(work / f"round{number}" / "after")
+        if after is None or before is None:
+            break
+        evaluations.append((number, after, _region(before)))
+    for number, report, mitigated in evaluations:
+        inside, _ = split_failure_rate(report, mitigated)
+        inside_first, outside_first = split_failure_rate(report, first_region)
+        rows.append(
+            {
+                "round": number,
+                "fr": report["fr"],
+                "fr_in_mitigated_region": inside,
+                "mitigated_region_cells": len(mitigated),
+                "fr_in_round1_region": inside_first,
+                "fr_outside_round1_region": outside_first,
+                "region_llr": report.get("region_llr"),
+                "scan_p": report.get("scan_p"),
+                "verdict": (report.get("verdict") or {}).get("label"),
+                "regions_found": [len(r["cells"]) for r in report.get("regions", [])],
+                "n_rollouts": report.get("n_rollouts"),
+            }
+        )
+    return rows
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """The markdown table of ``rows``."""
+    lines = [
+        "| round | FR | in-region FR (region mitigated, cells) | FR in round-1 region | "
+        "FR outside round-1 region | region LLR | scan p | regions found (cells) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        lines.append(
+            f"| {row['round']} | {_fmt(row['fr'])} | {_fmt(row['fr_in_mitigated_region'])} "
+            f"({row['mitigated_region_cells']}) | {_fmt(row['fr_in_round1_region'])} | "
+            f"{_fmt(row['fr_outside_round1_region'])} | {_fmt(row['region_llr'], 1)} | "
+            f"{_fmt(row['scan_p'])} | {row['regions_found'] or 'none'} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict[str, Any]], path: Path) -> None:
+    """FR, in-region FR (left axis) and region LLR (right axis) against the round."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rounds = [row["round"] for row in rows]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    ax.plot(rounds, [row["fr"] for row in rows], "o-", label="FR (whole grid)")
+    ax.plot(
+        rounds,
+        [row["fr_in_mitigated_region"] for row in rows],
+        "s-",
+        label="FR in the region mitigated that round",
+    )
+    ax.plot(
+        rounds,
+        [row["fr_in_round1_region"] for row in rows],
+        "^--",
+        label="FR in round 1's region",
+    )
+    ax.set_xlabel("fine-tune rounds (0 = before any)")
+    ax.set_ylabel("failure rate")
+    ax.set_xticks(rounds)
+    ax.set_ylim(0, 1)
+    twin = ax.twinx()
+    twin.bar(rounds, [row["region_llr"] or 0.0 for row in rows], width=0.25, alpha=0.25, color="k")
+    twin.set_ylabel("region LLR (bars)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("Mitigation rounds on the bundled policy")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main() -> int:
+    """Run the loop (unless ``--tabulate-only``), then write the table, JSON and PNG."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--k", type=int, default=10, help="rollouts per cell of every PBS run")
+    parser.add_argument("--grid", type=int, default=7)
+    parser.add_argument("--demos", type=int, default=80, help="expert demonstrations per round")
+    parser.add_argument("--steps", type=int, default=600, help="LoRA steps per round")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=ROOT / ".pbs" / "mitigation_rounds")
+    parser.add_argument("--tabulate-only", action="store_true")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    if not args.tabulate_only:
+        command = [
+            sys.executable,
+            str(ROOT / "scripts" / "mitigate.py"),
+            f"--out={args.out}",
+            f"--rounds={args.rounds}",
+            f"--k={args.k}",
+            f"--grid={args.grid}",
+            f"--demos={args.demos}",
+            f"--steps={args.steps}",
+            f"--workers={args.workers}",
+        ]
+        print("mitigation_rounds: $", " ".join(command), flush=True)
+        code = subprocess.call(command, cwd=ROOT, env=dict(os.environ))
+        if code != 0:
+            print(f"mitigation_rounds: mitigate.py exited {code}; tabulating what exists")
+    wall = time.perf_counter() - start
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    rows = tabulate(args.out / "mitigation", args.rounds)
+    settings = {
+        "grid": args.grid,
+        "k": args.k,
+        "demos_per_round": args.demos,
+        "lora_steps_per_round": args.steps,
+        "rounds": args.rounds,
+    }
+    text = table(rows)
+    header = f"mitigation rounds, bundled ACT policy on the tabletop scene, {settings}\n" + (
+        ""
+        if args.tabulate_only
+        else f"wall {wall:.0f} s, CPU of the child processes "
+        f"{usage.ru_utime + usage.ru_stime:.0f} s, load at the end {os.getloadavg()}\n"
+    )
+    print(header + text, flush=True)
+    DATA.mkdir(parents=True, exist_ok=True)
+    payload = {"settings": settings, "rows": rows}
+    stage_file = args.out / "mitigation.json"
+    if stage_file.is_file():
+        payload["stage_seconds"] = json.loads(stage_file.read_text()).get("stage_seconds")
+    (DATA / "mitigation_rounds.json").write_text(json.dumps(payload, indent=1) + "\n")
+    if not args.tabulate_only:
+        (DATA / "mitigation_rounds_output.txt").write_text(header + text + "\n")
+    plot(rows, FIGURE)
+    print(f"mitigation_rounds: wrote {FIGURE.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,354 @@
+"""Early decision: the window scan as a group-sequential test (``--pbs-early-stop``).
+
+The run is cut into ``J`` stages (looks): stage ``j`` gives every cell its rollouts
+``k_{j-1} <= k < k_j`` (``k_j = ceil(j K / J)``), so every cell has its first ``k_j``
+rollouts before any cell gets more. After each stage the scan statistic ``T_j`` (the largest
+window LLR over the rollouts of stages ``1..j``, as in
+:func:`~pytest_pbs.core.stats.selection.window_llrs`) meets two boundaries:
+
+- **Reject (FAIL) when ``T_j > a_j``**, an alpha-spending boundary calibrated by permutation.
+  Under the null (failure labels exchangeable within each stage) the labels of stage ``i``
+  are permuted among its own rollouts, ``R`` times, each stage from its own seeded stream, so
+  the permuted paths of stages ``1..j`` are the same from whichever look one computes them.
+  Of the ``R + 1`` paths (the observed one among them) at most ``floor(alpha(t_j) (R + 1))``
+  may be rejected by look ``j`` (``t_j = k_j / K``); ``a_j`` leaves exactly that many, the
+  permuted paths rejected at earlier looks counted first. With one look this is the
+  fixed-sample rule ``(1 + #{T* >= T}) / (R + 1) <= alpha``. The spending function is
+  Pocock-type by default (``alpha ln(1 + (e - 1) t)``, Lan & DeMets), which spends early, or
+  O'Brien-Fleming-type (``2 - 2 Phi(z_{1-alpha/2} / sqrt t)``). The rejection boundaries
+  ignore the acceptance boundary (*non-binding* futility), so the false-alarm rate stays
+  ``<= alpha`` whatever the acceptance rule does.
+- **Accept (PASS) when ``T_j < b_j``**, a beta-spending futility boundary against a design
+  alternative: a 2x2 blind spot (one cell if ``W = 1``) ``rise`` above the pooled failure
+  rate, at a random position. ``M`` such paths are simulated on the run's own rollout counts
+  (per-stage uniform streams of the run seed, so every look replays the same paths), and
+  ``b_j`` leaves ``floor(beta(t_j) M)`` of them accepted by look ``j``, those accepted or
+  rejected at earlier looks (by those looks' boundaries) counted first: a blind spot of that
+  size is passed early with probability about ``beta`` at most.
+
+At the last look ``a_J`` decides alone. Everything is a pure function of the per-stage counts
+and the run seed, so the decision does not depend on ``-n`` or test order.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.stats import norm
+
+from pytest_pbs.core.stats.llr import scan_llr
+from pytest_pbs.core.stats.selection import (
+    block_sums,
+    permuted_cell_failures,
+    summed_area,
+    window_llrs,
+    window_shapes,
+)
+
+#: Second entropy word of the per-stage permutation streams (third word: the stage).
+EARLY_STOP_STREAM = 0xE5
+#: Second entropy word of the design-alternative maps of the acceptance boundary.
+ALTERNATIVE_STREAM = 0xE6
+#: Default number of stages.
+DEFAULT_STAGES = 5
+#: Default design rise of the acceptance boundary (the rise ``power`` calls the minimum).
+DEFAULT_RISE = 0.25
+#: Default total probability of early acceptance allowed against the design alternative.
+DEFAULT_BETA = 0.03
+SPENDING = ("pocock", "obf")
+_TIE = 1e-9
+
+
+def alpha_spent(t: float, alpha: float, spending: str = "pocock") -> float:
+    """Cumulative alpha spent by information fraction ``t`` in ``[0, 1]`` (Lan-DeMets).
+
+    ``pocock``: ``alpha ln(1 + (e - 1) t)``; ``obf``: ``2 - 2 Phi(z_{1 - alpha/2} / sqrt t)``.
+    Both equal ``alpha`` at ``t = 1``.
+    """
+    if t <= 0:
+        return 0.0
+    if t >= 1:
+        return alpha
+    if spending == "pocock":
+        return alpha * math.log(1.0 + (math.e - 1.0) * t)
+    if spending == "obf":
+        return float(2.0 - 2.0 * norm.cdf(norm.ppf(1.0 - alpha / 2.0) / math.sqrt(t)))
+    raise ValueError(f"unknown spending function {spending!r}; use one of {SPENDING}")
+
+
+def stage_bounds(k: int, stages: int) -> list[tuple[int, int]]:
+    """``[(k_start, k_end), ...]``: the rollout indices each stage gives every cell.
+
+    ``k_j = ceil(j K / J)``; stages that would be empty (``J > K``) are dropped.
+    """
+    ends = sorted({math.ceil(j * k / stages) for j in range(1, stages + 1)})
+    starts = [0, *ends[:-1]]
+    return [(a, b) for a, b in zip(starts, ends, strict=True) if b > a]
+
+
+@dataclass(frozen=True)
+class SequentialDesign:
+    """The group-sequential scan's settings.
+
+    Attributes
+    ----------
+    stages : int
+        Number of looks ``J`` (after :func:`stage_bounds`).
+    k : int
+        Full budget per cell ``K``.
+    alpha : float
+        Family-wise false-alarm level over all looks.
+    permutations : int
+        Permuted paths ``R``.
+    max_window : int
+        Largest window side of the scan.
+    spending : str
+        ``pocock`` or ``obf``.
+    rise : float
+        Design rise of the acceptance boundary.
+    beta : float
+        Total early-acceptance probability allowed against the design alternative (0: never
+        accept before the last look).
+    alternatives : int
+        Maps drawn under the design alternative at each look to place the acceptance boundary.
+    """
+
+    stages: int
+    k: int
+    alpha: float
+    permutations: int
+    max_window: int = 3
+    spending: str = "pocock"
+    rise: float = DEFAULT_RISE
+    beta: float = DEFAULT_BETA
+    alternatives: int = 400
+
+    @property
+    def bounds(self) -> list[tuple[int, int]]:
+        """Rollout indices of each stage (see :func:`stage_bounds`)."""
+        return stage_bounds(self.k, self.stages)
+
+
+@dataclass(frozen=True)
+class Look:
+    """One interim analysis.
+
+    Attributes
+    ----------
+    stage : int
+        1-based look.
+    k_per_cell : int
+        Rollouts per cell planned through this look (``k_j``).
+    n_rollouts : int
+        Rollouts with an outcome through this look.
+    statistic : float
+        ``T_j``, the largest window LLR.
+    reject_boundary : float
+        ``a_j`` (``inf``: no rejection possible at this look).
+    accept_boundary : float
+        ``b_j`` (``-inf``: no acceptance possible).
+    alpha_spent : float
+        Cumulative alpha spent by this look.
+    decision : str
+        ``"fail"``, ``"pass"`` or ``"continue"``.
+    """
+
+    stage: int
+    k_per_cell: int
+    n_rollouts: int
+    statistic: float
+    reject_boundary: float
+    accept_boundary: float
+    alpha_spent: float
+    decision: str
+
+
+def _stage_rng(seed: int, stage: int, stream: int = EARLY_STOP_STREAM) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, stream, stage]))
+
+
+def batch_maxima(
+    failures: npt.NDArray[np.int64], counts: npt.NDArray[np.int64], max_window: int
+) -> npt.NDArray[np.float64]:
+    """Largest window LLR of each failure map ``failures[m]`` (``(M, n, n)``) on ``counts``."""
+    n = counts.shape[0]
+    n_total = float(counts.sum())
+    c_total = failures.reshape(failures.shape[0], -1).sum(axis=1).astype(np.float64)
+    tn, tc = summed_area(counts), summed_area(failures)
+    best = np.zeros(failures.shape[0])
+    for h, w in window_shapes(n, max_window):
+        n_in = block_sums(tn, h, w).astype(np.float64)[None]
+        c_in = block_sums(tc, h, w)
+        llr = scan_llr(c_in, n_in, c_total[:, None, None], n_total)
+        best = np.maximum(best, llr.reshape(failures.shape[0], -1).max(axis=1))
+    return best
+
+
+def _alternative_paths(
+    stage_counts: Sequence[npt.NDArray[np.int64]],
+    p: float,
+    design: SequentialDesign,
+    seed: int,
+) -> list[npt.NDArray[np.int64]]:
+    """Cumulative failure maps, stage by stage, of ``design.alternatives`` paths under the
+    design alternative at background rate ``p``: a 2x2 window (one cell if ``W = 1``) at
+    ``p + rise`` at a position drawn per path. The uniforms behind every rollout come from
+    per-stage streams of the run seed, so a later look replays the same paths (at its own
+    ``p``)."""
+    m = design.alternatives
+    n = stage_counts[0].shape[0]
+    side = min(2, design.max_window, n)
+    where = _stage_rng(seed, 0, ALTERNATIVE_STREAM)
+    rows = where.integers(0, n - side + 1, m)
+    cols = where.integers(0, n - side + 1, m)
+    rates = np.full((m, n, n), min(max(p, 0.0), 1.0))
+    for dr in range(side):
+        for dc in range(side):
+            rates[np.arange(m), rows + dr, cols + dc] = min(1.0, p + design.rise)
+    paths: list[npt.NDArray[np.int64]] = []
+    total = np.zeros((m, n, n), dtype=np.int64)
+    for stage, counts in enumerate(stage_counts, start=1):
+        depth = int(counts.max()) if counts.size else 0
+        uniforms = _stage_rng(seed, stage, ALTERNATIVE_STREAM).random((m, n, n, depth))
+        used = np.arange(depth)[None, None, None, :] < counts[None, :, :, None]
+        total = total + ((uniforms < rates[..., None]) & used).sum(axis=3)
+        paths.append(total)
+    return paths
+
+
+def _above(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.bool_]:
+    """``values > boundary`` with ties within a relative ``1e-9`` counted as not above."""
+    if boundary == float("-inf"):
+        return np.ones(values.shape, dtype=bool)
+    if boundary == float("inf"):
+        return np.zeros(values.shape, dtype=bool)
+    return np.asarray(values > boundary + _TIE * max(1.0, abs(boundary)))
+
+
+def sequential_looks(
+    stage_counts: Sequence[tuple[npt.ArrayLike, npt.ArrayLike]],
+    design: SequentialDesign,
+    seed: int,
+) -> list[Look]:
+    """The looks of the stages observed so far, up to the first that decides.
+
+    Parameters
+    ----------
+    stage_counts
+        ``(counts, failures)`` per stage, each ``N x N``: the rollouts of that stage only
+        (error outcomes excluded).
+    design
+        The test's settings.
+    seed
+        Run seed (it seeds each stage's permutation stream).
+
+    Returns
+    -------
+    list of Look
+        One per stage given, stopping at the first ``"fail"`` or ``"pass"``; the last
+        stage of the design never answers ``"continue"``.
+    """
+    bounds = design.bounds
+    n_looks = len(bounds)
+    if len(stage_counts) > n_looks:
+        raise ValueError(f"{len(stage_counts)} stages given, the design has {n_looks}")
+    R = design.permutations
+    looks: list[Look] = []
+    counts_cum: npt.NDArray[np.int64] | None = None
+    fails_cum: npt.NDArray[np.int64] | None = None
+    perm_cum: npt.NDArray[np.int64] | None = None
+    rejected = np.zeros(R, dtype=bool)
+    stage_list: list[npt.NDArray[np.int64]] = []
+    for index, (counts, failures) in enumerate(stage_counts):
+        stage = index + 1
+        n_s = np.asarray(counts, dtype=np.int64)
+        c_s = np.asarray(failures, dtype=np.int64)
+        stage_list.append(n_s)
+        n = n_s.shape[0]
+        counts_cum = n_s.copy() if counts_cum is None else counts_cum + n_s
+        fails_cum = c_s.copy() if fails_cum is None else fails_cum + c_s
+        drawn = permuted_cell_failures(n_s, int(c_s.sum()), R, _stage_rng(seed, stage))
+        drawn = drawn.reshape(R, n, n)
+        perm_cum = drawn if perm_cum is None else perm_cum + drawn
+        statistic = float(window_llrs(counts_cum, fails_cum, design.max_window)[1].max())
+        t = bounds[index][1] / design.k
+        last = stage == n_looks
+        spent = alpha_spent(1.0 if last else t, design.alpha, design.spending)
+        allowed = math.floor(spent * (R + 1) + 1e-9) - 1 - int(rejected.sum())
+        reject_boundary = float("inf")
+        if R > 0 and allowed >= 0:
+            maxima = batch_maxima(perm_cum, counts_cum, design.max_window)
+            running = np.sort(maxima[~rejected])[::-1]
+            if allowed < running.size:
+                reject_boundary = float(running[allowed])
+                newly = (~rejected) & _above(maxima, reject_boundary)
+            else:
+                reject_boundary = float("-inf")
+                newly = ~rejected
+            rejected |= newly
+        fail = bool(_above(np.array([statistic]), reject_boundary)[0])
+        n_total = int(counts_cum.sum())
+        accept_boundary = float("-inf")
+        beta_spent = alpha_spent(t, design.beta, design.spending)
+        if not last and n_total > 0 and design.beta > 0 and design.alternatives > 0:
+            accept_boundary = _accept_boundary(
+                stage_list, looks, int(fails_cum.sum()) / n_total, beta_spent, design, seed
+            )
+        if fail:
+            decision = "fail"
+        elif last or statistic < accept_boundary:
+            decision = "pass"
+        else:
+            decision = "continue"
+        looks.append(
+            Look(
+                stage=stage,
+                k_per_cell=bounds[index][1],
+                n_rollouts=n_total,
+                statistic=statistic,
+                reject_boundary=reject_boundary,
+                accept_boundary=accept_boundary,
+                alpha_spent=spent,
+                decision=decision,
+            )
+        )
+        if decision != "continue":
+            break
+    return looks
+
+
+def _accept_boundary(
+    stage_counts: Sequence[npt.NDArray[np.int64]],
+    earlier: Sequence[Look],
+    p: float,
+    beta_spent: float,
+    design: SequentialDesign,
+    seed: int,
+) -> float:
+    """``b_j``: the value that leaves ``floor(beta(t_j) M)`` of the design alternative's
+    ``M`` paths accepted by this look, the paths accepted or rejected at earlier looks (by
+    those looks' own boundaries) counted first; ``-inf`` when no more may be accepted."""
+    m = design.alternatives
+    paths = _alternative_paths(stage_counts, p, design, seed)
+    running = np.ones(m, dtype=bool)
+    accepted = 0
+    cumulative_counts = np.zeros_like(stage_counts[0])
+    for look, (counts, failures) in enumerate(zip(stage_counts, paths, strict=True)):
+        cumulative_counts = cumulative_counts + counts
+        maxima = batch_maxima(failures, cumulative_counts, design.max_window)
+        if look < len(earlier):
+            done = earlier[look]
+            accept_now = running & (maxima < done.accept_boundary)
+            accepted += int(accept_now.sum())
+            running &= ~accept_now & ~_above(maxima, done.reject_boundary)
+            continue
+        allowed = math.floor(beta_spent * m + 1e-9) - accepted
+        values = np.sort(maxima[running])
+        if allowed <= 0 or values.size == 0:
+            return float("-inf")
+        return float(values[min(allowed, values.size - 1)])
+    return float("-inf")

@@ -1,0 +1,230 @@
+"""``--pbs-early-stop``: the stages of one pytest run, the controller's decisions and the board
+that tells every process whether a later stage is still needed.
+
+A test with early stop has one item per (stage, cell), stage-major (``s1-r0c0`` ...
+``s1-r6c6``, ``s2-r0c0`` ...): stage ``j`` runs every cell's rollouts ``k_{j-1} .. k_j - 1``
+(:func:`pytest_pbs.core.stats.sequential.stage_bounds`). The controller gathers each stage's
+payloads (:class:`EarlyStopTracker`); once every cell of a stage has reported it runs the
+group-sequential test (:func:`~pytest_pbs.core.stats.sequential.sequential_looks`) and
+publishes the result on the :class:`DecisionBoard`, a folder of one small JSON file per test.
+An item of stage ``j > 1`` reads the board before it runs: under xdist it waits there (bounded)
+until stage ``j - 1`` is decided, so what runs does not depend on ``-n``; once the verdict is
+settled the item is skipped as not needed. The statistics use the stages up to the one that
+decided and nothing after it, so the verdict cannot depend on ``-n`` or timing either.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pytest_pbs.core.files import atomic_write_text
+from pytest_pbs.core.stats.sequential import Look, SequentialDesign, sequential_looks
+from pytest_pbs.options import PbsSettings
+
+if TYPE_CHECKING:
+    from pytest_pbs.cell import CellPayload
+
+Cell = tuple[int, int]
+#: How long an xdist worker waits for the previous stage's decision before running anyway.
+WAIT_SECONDS = 900.0
+_POLL_SECONDS = 0.05
+
+
+def design_of(settings: PbsSettings) -> SequentialDesign:
+    """The group-sequential design of a test's settings (``early_stop`` stages)."""
+    return SequentialDesign(
+        stages=settings.early_stop,
+        k=settings.k,
+        alpha=settings.alpha,
+        permutations=settings.permutations,
+        max_window=settings.max_window,
+    )
+
+
+def stage_names(settings: PbsSettings) -> list[tuple[int, int]]:
+    """``(k_start, k_end)`` of every stage of the test (1-based stage ``j`` is index ``j - 1``)."""
+    return design_of(settings).bounds
+
+
+class DecisionBoard:
+    """One JSON file per test under ``root``: ``{"decided": j, "stopped_at": s or null}``.
+
+    The controller writes it (atomically) after each decided stage; any process reads it.
+    """
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    def _path(self, key: str) -> Path:
+        return self.root / (hashlib.sha1(key.encode()).hexdigest()[:20] + ".json")
+
+    def publish(self, key: str, decided: int, stopped_at: int | None) -> None:
+        """Record that stages ``1..decided`` of ``key`` are decided (and where it stopped)."""
+        text = json.dumps({"decided": decided, "stopped_at": stopped_at})
+        atomic_write_text(self._path(key), text)
+
+    def read(self, key: str) -> tuple[int, int | None]:
+        """``(decided, stopped_at)`` of ``key`` (``(0, None)`` before any decision)."""
+        try:
+            data = json.loads(self._path(key).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return 0, None
+        stopped = data.get("stopped_at")
+        return int(data.get("decided", 0)), None if stopped is None else int(stopped)
+
+    def wait(self, key: str, stage: int, timeout: float) -> int | None:
+        """The stage that settled ``key``'s verdict, if one before ``stage`` did.
+
+        Waits up to ``timeout`` seconds for stage ``stage - 1`` to be decided (0: no wait);
+        ``None`` when it was decided without stopping, or the wait ran out.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            decided, stopped = self.read(key)
+            if stopped is not None and stopped < stage:
+                return stopped
+            if decided >= stage - 1 or time.monotonic() >= deadline:
+                return None
+            time.sleep(_POLL_SECONDS)
+
+
+@dataclass
+class EarlyStopTracker:
+    """The controller's view of one early-stop test: each stage's payloads and decisions.
+
+    Attributes
+    ----------
+    key : str
+        Test id without the cell parameter.
+    settings : PbsSettings
+        The test's settings.
+    payloads : dict
+        ``stage -> {(row, col): payload}``.
+    reported : dict
+        ``stage -> cells`` whose item finished (with or without a payload).
+    looks : list of Look
+        The decided stages.
+    """
+
+    key: str
+    settings: PbsSettings
+    payloads: dict[int, dict[Cell, CellPayload]] = field(default_factory=dict)
+    reported: dict[int, set[Cell]] = field(default_factory=dict)
+    looks: list[Look] = field(default_factory=list)
+
+    @property
+    def stopped_at(self) -> int | None:
+        """The stage that settled the verdict, or ``None`` while undecided."""
+        if self.looks and self.looks[-1].decision != "continue":
+            return self.looks[-1].stage
+        return None
+
+    def add(self, payload: CellPayload) -> None:
+        """Store one stage item's payload (the last one wins for a cell reported twice)."""
+        stage = int(payload.get("early_stage", 0) or 0)
+        cell = (int(payload["row"]), int(payload["col"]))
+        self.payloads.setdefault(stage, {})[cell] = payload
+        self.reported.setdefault(stage, set()).add(cell)
+
+    def mark(self, stage: int, cell: Cell) -> None:
+        """A stage item finished without a payload (setup error, skipped)."""
+        self.reported.setdefault(stage, set()).add(cell)
+
+    def advance(self) -> bool:
+        """Decide every stage whose cells have all reported; True when a stage was decided."""
+        design = design_of(self.settings)
+        n_cells = self.settings.grid**2
+        before = len(self.looks)
+        while self.stopped_at is None:
+            stage = len(self.looks) + 1
+            if stage > len(design.bounds) or len(self.reported.get(stage, ())) < n_cells:
+                break
+            counts = [self._counts(s) for s in range(1, stage + 1)]
+            self.looks = sequential_looks(counts, design, self.settings.seed)
+        return len(self.looks) > before
+
+    def _counts(self, stage: int) -> tuple[np.ndarray, np.ndarray]:
+        n = self.settings.grid
+        counts = np.zeros((n, n), dtype=np.int64)
+        failures = np.zeros((n, n), dtype=np.int64)
+        for (row, col), payload in self.payloads.get(stage, {}).items():
+            for record in payload["records"]:
+                if record.get("error") is None:
+                    counts[row, col] += 1
+                    failures[row, col] += bool(record["failed"])
+        return counts, failures
+
+    def used_stages(self) -> int:
+        """Stages whose rollouts the statistics use: up to the deciding one, else all."""
+        if self.stopped_at is not None:
+            return self.stopped_at
+        return max(self.payloads, default=0)
+
+    def merged(self) -> dict[Cell, CellPayload]:
+        """One payload per cell: its records over the used stages (later stages ignored)."""
+        cells: dict[Cell, CellPayload] = {}
+        for stage in range(1, self.used_stages() + 1):
+            for cell, payload in sorted(self.payloads.get(stage, {}).items()):
+                if cell not in cells:
+                    merged = dict(payload)
+                    merged["records"] = list(payload["records"])
+                    cells[cell] = merged  # type: ignore[assignment]
+                else:
+                    cells[cell]["records"].extend(payload["records"])
+                    if cells[cell].get("top_view") is None and payload.get("top_view"):
+                        cells[cell]["top_view"] = payload["top_view"]
+        return cells
+
+    def ignored_rollouts(self) -> int:
+        """Rollouts that ran after the deciding stage (only when a wait ran out)."""
+        used = self.used_stages()
+        return sum(
+            len(p["records"])
+            for stage, cells in self.payloads.items()
+            if stage > used
+            for p in cells.values()
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """The report's ``early_stop`` section."""
+        design = design_of(self.settings)
+        budget = self.settings.grid**2 * self.settings.k
+        last = self.looks[-1] if self.looks else None
+        used = last.n_rollouts if last is not None else 0
+        return {
+            "stages": len(design.bounds),
+            "rollouts_per_cell": [b for _, b in design.bounds],
+            "stopped_at": self.stopped_at,
+            "decision": None if last is None else last.decision,
+            "n_rollouts": used,
+            "budget": budget,
+            "share_of_budget": used / budget if budget else None,
+            "ignored_rollouts": self.ignored_rollouts(),
+            "alpha": design.alpha,
+            "spending": design.spending,
+            "acceptance": {"rise": design.rise, "beta": design.beta, "window": 2},
+            "looks": [
+                {
+                    "stage": look.stage,
+                    "rollouts_per_cell": look.k_per_cell,
+                    "n_rollouts": look.n_rollouts,
+                    "statistic": look.statistic,
+                    "reject_boundary": _finite(look.reject_boundary),
+                    "accept_boundary": _finite(look.accept_boundary),
+                    "alpha_spent": look.alpha_spent,
+                    "decision": look.decision,
+                }
+                for look in self.looks
+            ],
+        }
+
+
+def _finite(value: float) -> float | None:
+    return value if np.isfinite(value) else None
