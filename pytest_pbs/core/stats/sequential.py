@@ -20,11 +20,11 @@ window LLR over the rollouts of stages ``1..j``, as in
   ``<= alpha`` whatever the acceptance rule does.
 - **Accept (PASS) when ``T_j < b_j``**, a beta-spending futility boundary against a design
   alternative: a 2x2 blind spot (one cell if ``W = 1``) ``rise`` above the pooled failure
-  rate, at a random position. ``M`` such paths are simulated on the run's own rollout counts
-  (per-stage uniform streams of the run seed, so every look replays the same paths), and
-  ``b_j`` leaves ``floor(beta(t_j) M)`` of them accepted by look ``j``, those accepted or
-  rejected at earlier looks (by those looks' boundaries) counted first: a blind spot of that
-  size is passed early with probability about ``beta`` at most.
+  rate, at a random position. ``M`` such paths run stage by stage beside the real one (each
+  stage's failures drawn on that stage's rollout counts at the look's pooled rate, from a
+  per-stage stream of the run seed), and ``b_j`` leaves ``floor(beta(t_j) M)`` of them
+  accepted by look ``j``, those accepted or rejected at earlier looks counted first: a blind
+  spot of that size is passed early with probability about ``beta`` at most.
 
 At the last look ``a_J`` decides alone. Everything is a pure function of the per-stage counts
 and the run seed, so the decision does not depend on ``-n`` or test order.
@@ -125,7 +125,7 @@ class SequentialDesign:
     spending: str = "pocock"
     rise: float = DEFAULT_RISE
     beta: float = DEFAULT_BETA
-    alternatives: int = 400
+    alternatives: int = 200
 
     @property
     def bounds(self) -> list[tuple[int, int]]:
@@ -188,36 +188,62 @@ def batch_maxima(
     return best
 
 
-def _alternative_paths(
-    stage_counts: Sequence[npt.NDArray[np.int64]],
-    p: float,
-    design: SequentialDesign,
-    seed: int,
-) -> list[npt.NDArray[np.int64]]:
-    """Cumulative failure maps, stage by stage, of ``design.alternatives`` paths under the
-    design alternative at background rate ``p``: a 2x2 window (one cell if ``W = 1``) at
-    ``p + rise`` at a position drawn per path. The uniforms behind every rollout come from
-    per-stage streams of the run seed, so a later look replays the same paths (at its own
-    ``p``)."""
-    m = design.alternatives
-    n = stage_counts[0].shape[0]
-    side = min(2, design.max_window, n)
-    where = _stage_rng(seed, 0, ALTERNATIVE_STREAM)
-    rows = where.integers(0, n - side + 1, m)
-    cols = where.integers(0, n - side + 1, m)
-    rates = np.full((m, n, n), min(max(p, 0.0), 1.0))
-    for dr in range(side):
-        for dc in range(side):
-            rates[np.arange(m), rows + dr, cols + dc] = min(1.0, p + design.rise)
-    paths: list[npt.NDArray[np.int64]] = []
-    total = np.zeros((m, n, n), dtype=np.int64)
-    for stage, counts in enumerate(stage_counts, start=1):
-        depth = int(counts.max()) if counts.size else 0
-        uniforms = _stage_rng(seed, stage, ALTERNATIVE_STREAM).random((m, n, n, depth))
-        used = np.arange(depth)[None, None, None, :] < counts[None, :, :, None]
-        total = total + ((uniforms < rates[..., None]) & used).sum(axis=3)
-        paths.append(total)
-    return paths
+def _common_total_maxima(
+    failures: npt.NDArray[np.int64], counts: npt.NDArray[np.int64], max_window: int
+) -> npt.NDArray[np.float64]:
+    """:func:`batch_maxima` for maps that share one failure total (permutations): the window
+    LLRs come from a table by (window size, failures inside), computed once per shape."""
+    n = counts.shape[0]
+    n_total = float(counts.sum())
+    c_total = int(failures[0].sum()) if failures.shape[0] else 0
+    tn, tc = summed_area(counts), summed_area(failures)
+    best = np.zeros(failures.shape[0])
+    k = np.arange(c_total + 1, dtype=np.float64)[None, :]
+    for h, w in window_shapes(n, max_window):
+        n_in = block_sums(tn, h, w)
+        sizes, index = np.unique(n_in, return_inverse=True)
+        table = scan_llr(k, sizes[:, None].astype(np.float64), float(c_total), n_total)
+        table = np.where(k > sizes[:, None], 0.0, table)
+        llr = table[index.reshape(n_in.shape)[None], block_sums(tc, h, w)]
+        best = np.maximum(best, llr.reshape(failures.shape[0], -1).max(axis=1))
+    return best
+
+
+@dataclass
+class _Alternatives:
+    """The design alternative's simulated paths, carried from look to look."""
+
+    rows: npt.NDArray[np.int64]
+    cols: npt.NDArray[np.int64]
+    side: int
+    failures: npt.NDArray[np.int64]
+    running: npt.NDArray[np.bool_]
+    accepted: int = 0
+
+    @classmethod
+    def start(cls, n: int, design: SequentialDesign, seed: int) -> _Alternatives:
+        m = design.alternatives
+        side = min(2, design.max_window, n)
+        where = _stage_rng(seed, 0, ALTERNATIVE_STREAM)
+        return cls(
+            rows=where.integers(0, n - side + 1, m),
+            cols=where.integers(0, n - side + 1, m),
+            side=side,
+            failures=np.zeros((m, n, n), dtype=np.int64),
+            running=np.ones(m, dtype=bool),
+        )
+
+    def add_stage(
+        self, counts: npt.NDArray[np.int64], p: float, rise: float, rng: np.random.Generator
+    ) -> None:
+        """This stage's failures of every path: rate ``p`` (the pooled FR at this look), the
+        path's window at ``p + rise``."""
+        m, n = self.failures.shape[0], counts.shape[0]
+        rates = np.full((m, n, n), min(max(p, 0.0), 1.0))
+        for dr in range(self.side):
+            for dc in range(self.side):
+                rates[np.arange(m), self.rows + dr, self.cols + dc] = min(1.0, p + rise)
+        self.failures += rng.binomial(np.broadcast_to(counts, rates.shape), rates)
 
 
 def _above(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.bool_]:
@@ -262,12 +288,11 @@ def sequential_looks(
     fails_cum: npt.NDArray[np.int64] | None = None
     perm_cum: npt.NDArray[np.int64] | None = None
     rejected = np.zeros(R, dtype=bool)
-    stage_list: list[npt.NDArray[np.int64]] = []
+    alternatives: _Alternatives | None = None
     for index, (counts, failures) in enumerate(stage_counts):
         stage = index + 1
         n_s = np.asarray(counts, dtype=np.int64)
         c_s = np.asarray(failures, dtype=np.int64)
-        stage_list.append(n_s)
         n = n_s.shape[0]
         counts_cum = n_s.copy() if counts_cum is None else counts_cum + n_s
         fails_cum = c_s.copy() if fails_cum is None else fails_cum + c_s
@@ -281,7 +306,7 @@ def sequential_looks(
         allowed = math.floor(spent * (R + 1) + 1e-9) - 1 - int(rejected.sum())
         reject_boundary = float("inf")
         if R > 0 and allowed >= 0:
-            maxima = batch_maxima(perm_cum, counts_cum, design.max_window)
+            maxima = _common_total_maxima(perm_cum, counts_cum, design.max_window)
             running = np.sort(maxima[~rejected])[::-1]
             if allowed < running.size:
                 reject_boundary = float(running[allowed])
@@ -293,11 +318,23 @@ def sequential_looks(
         fail = bool(_above(np.array([statistic]), reject_boundary)[0])
         n_total = int(counts_cum.sum())
         accept_boundary = float("-inf")
-        beta_spent = alpha_spent(t, design.beta, design.spending)
-        if not last and n_total > 0 and design.beta > 0 and design.alternatives > 0:
-            accept_boundary = _accept_boundary(
-                stage_list, looks, int(fails_cum.sum()) / n_total, beta_spent, design, seed
+        if design.beta > 0 and design.alternatives > 0 and not last:
+            if alternatives is None:
+                alternatives = _Alternatives.start(n, design, seed)
+            pooled = int(fails_cum.sum()) / n_total if n_total else 0.0
+            alternatives.add_stage(
+                n_s, pooled, design.rise, _stage_rng(seed, stage, ALTERNATIVE_STREAM)
             )
+            paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
+            beta_spent = alpha_spent(t, design.beta, design.spending)
+            allowed_pass = math.floor(beta_spent * design.alternatives + 1e-9)
+            allowed_pass -= alternatives.accepted
+            values = np.sort(paths[alternatives.running])
+            if allowed_pass > 0 and values.size and n_total > 0:
+                accept_boundary = float(values[min(allowed_pass, values.size - 1)])
+            passed_now = alternatives.running & (paths < accept_boundary)
+            alternatives.accepted += int(passed_now.sum())
+            alternatives.running &= ~passed_now & ~_above(paths, reject_boundary)
         if fail:
             decision = "fail"
         elif last or statistic < accept_boundary:
@@ -319,36 +356,3 @@ def sequential_looks(
         if decision != "continue":
             break
     return looks
-
-
-def _accept_boundary(
-    stage_counts: Sequence[npt.NDArray[np.int64]],
-    earlier: Sequence[Look],
-    p: float,
-    beta_spent: float,
-    design: SequentialDesign,
-    seed: int,
-) -> float:
-    """``b_j``: the value that leaves ``floor(beta(t_j) M)`` of the design alternative's
-    ``M`` paths accepted by this look, the paths accepted or rejected at earlier looks (by
-    those looks' own boundaries) counted first; ``-inf`` when no more may be accepted."""
-    m = design.alternatives
-    paths = _alternative_paths(stage_counts, p, design, seed)
-    running = np.ones(m, dtype=bool)
-    accepted = 0
-    cumulative_counts = np.zeros_like(stage_counts[0])
-    for look, (counts, failures) in enumerate(zip(stage_counts, paths, strict=True)):
-        cumulative_counts = cumulative_counts + counts
-        maxima = batch_maxima(failures, cumulative_counts, design.max_window)
-        if look < len(earlier):
-            done = earlier[look]
-            accept_now = running & (maxima < done.accept_boundary)
-            accepted += int(accept_now.sum())
-            running &= ~accept_now & ~_above(maxima, done.reject_boundary)
-            continue
-        allowed = math.floor(beta_spent * m + 1e-9) - accepted
-        values = np.sort(maxima[running])
-        if allowed <= 0 or values.size == 0:
-            return float("-inf")
-        return float(values[min(allowed, values.size - 1)])
-    return float("-inf")
