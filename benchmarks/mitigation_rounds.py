@@ -7,12 +7,15 @@ every round's before/after report to print the table and draw the PNG. Two in-re
 round: inside the region that round mitigated (the cells its demos were collected in), and
 inside round 1's region (the blind spot the loop started from), so a region that moves shows.
 
-    python benchmarks/mitigation_rounds.py [--rounds 3] [--k 10] [--demos 80] [--steps 600]
+    python benchmarks/mitigation_rounds.py [--rounds 3] [--k 6] [--demos 50] [--steps 200]
     python benchmarks/mitigation_rounds.py --tabulate-only   # re-read a finished run
 
 Writes ``benchmarks/data/mitigation_rounds.json``, ``benchmarks/data/mitigation_rounds_output.txt``
-and ``docs/figures/mitigation_rounds.png``. CPU-heavy (about 5 minutes of two free cores per
-round at the defaults); run it under ``nice`` in the background.
+and ``docs/figures/mitigation_rounds.png``. CPU-heavy (about 14 minutes per round at the
+defaults on this 2-core machine at load 6-8); run it under ``nice`` in the background. The
+loop runs with one torch thread (``OMP_NUM_THREADS=1`` unless set): on a shared machine a
+multi-threaded fine-tune crawled (100 LoRA steps in about 45 minutes at load 12, against 1.2
+steps/s with one thread).
 """
 
 from __future__ import annotations
@@ -144,10 +147,10 @@ def main() -> int:
     """Run the loop (unless ``--tabulate-only``), then write the table, JSON and PNG."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--k", type=int, default=10, help="rollouts per cell of every PBS run")
+    parser.add_argument("--k", type=int, default=6, help="rollouts per cell of every PBS run")
     parser.add_argument("--grid", type=int, default=7)
-    parser.add_argument("--demos", type=int, default=80, help="expert demonstrations per round")
-    parser.add_argument("--steps", type=int, default=600, help="LoRA steps per round")
+    parser.add_argument("--demos", type=int, default=50, help="expert demonstrations per round")
+    parser.add_argument("--steps", type=int, default=200, help="LoRA steps per round")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / ".pbs" / "mitigation_rounds")
     parser.add_argument("--tabulate-only", action="store_true")
@@ -166,7 +169,9 @@ def main() -> int:
             f"--workers={args.workers}",
         ]
         print("mitigation_rounds: $", " ".join(command), flush=True)
-        code = subprocess.call(command, cwd=ROOT, env=dict(os.environ))
+        env = dict(os.environ)
+        env.setdefault("OMP_NUM_THREADS", "1")
+        code = subprocess.call(command, cwd=ROOT, env=env)
         if code != 0:
             print(f"mitigation_rounds: mitigate.py exited {code}; tabulating what exists")
     wall = time.perf_counter() - start
