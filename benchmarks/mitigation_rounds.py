@@ -154,6 +154,9 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / ".pbs" / "mitigation_rounds")
     parser.add_argument("--tabulate-only", action="store_true")
+    parser.add_argument(
+        "--reuse", action="store_true", help="pass --reuse to mitigate.py (finished stages kept)"
+    )
     args = parser.parse_args()
     start = time.perf_counter()
     if not args.tabulate_only:
@@ -167,6 +170,7 @@ def main() -> int:
             f"--demos={args.demos}",
             f"--steps={args.steps}",
             f"--workers={args.workers}",
+            *(["--reuse"] if args.reuse else []),
         ]
         print("mitigation_rounds: $", " ".join(command), flush=True)
         env = dict(os.environ)

@@ -48,7 +48,14 @@ def _examples_module(name: str) -> Any:
 
 
 def pbs_run(out: Path, policy: Path, seed: int, args: argparse.Namespace) -> dict[str, Any]:
-    """The PBS search of the example test; returns its report (exit 0 or 1 both fine)."""
+    """The PBS search of the example test; returns its report (exit 0 or 1 both fine).
+
+    With ``--reuse``, a report already in ``out`` (a finished run of the same command) is
+    returned instead of running again."""
+    done = sorted(out.glob("*.report.json")) if args.reuse else []
+    if done:
+        print(f"mitigate: reusing {done[0]}", flush=True)
+        return dict(json.loads(done[0].read_text()), _stem=done[0].name[: -len(".report.json")])
     command = [
         sys.executable,
         "-m",
@@ -102,10 +109,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="reuse the finished stages of an earlier run into --out (reports, adapters, merged "
+        "weights) and run only the rest",
+    )
     args = parser.parse_args(argv)
 
     from pytest_pbs.mitigation.collect import collect_from_manifest
-    from pytest_pbs.mitigation.finetune import FinetuneSettings, finetune, save_merged
+    from pytest_pbs.mitigation.finetune import (
+        FinetuneSettings,
+        FinetuneSummary,
+        finetune,
+        save_merged,
+    )
     from pytest_pbs.mitigation.summary import mitigation_summary
     from pytest_pbs.report.mitigation_html import write_mitigation_html
     from pytest_pbs.sim import load_scene
@@ -133,14 +151,16 @@ def main(argv: list[str] | None = None) -> int:
         )
     policy, seed = args.policy, args.seed
     rounds: list[dict[str, Any]] = []
-    before = timed("uncover round 1", pbs_run, work / "round1" / "before", policy, seed, args)
+    before_dir = work / "round1" / "before"
+    before = timed("uncover round 1", pbs_run, before_dir, policy, seed, args)
     for number in range(1, args.rounds + 1):
         directory = work / f"round{number}"
         if not before.get("regions"):
             print("mitigate: no blind spot found: nothing to mitigate", flush=True)
             rounds.append({"round": number, "note": "no blind spot found", "before": before})
             break
-        manifest = directory / "before" / f"{before['_stem']}.manifest.json"
+        # the before run of round r > 1 is round r - 1's after run, and its manifest is there
+        manifest = before_dir / f"{before['_stem']}.manifest.json"
         scene = load_scene("tabletop", image_size=collect_demos.IMAGE_SIZE)
         collected = timed(
             f"collect demos round {number}",
@@ -162,15 +182,19 @@ def main(argv: list[str] | None = None) -> int:
             device=args.device,
         )
         adapter = directory / "adapter"
-        tuned = timed(
-            f"finetune round {number}",
-            finetune,
-            policy,
-            [directory / "demos"],
-            adapter,
-            settings,
-            original=[original],
-        )
+        if args.reuse and (adapter / "finetune_summary.json").is_file():
+            print(f"mitigate: reusing {adapter}", flush=True)
+            tuned = FinetuneSummary(**json.loads((adapter / "finetune_summary.json").read_text()))
+        else:
+            tuned = timed(
+                f"finetune round {number}",
+                finetune,
+                policy,
+                [directory / "demos"],
+                adapter,
+                settings,
+                original=[original],
+            )
         after = timed(
             f"re-evaluate round {number}",
             pbs_run,
@@ -197,10 +221,14 @@ def main(argv: list[str] | None = None) -> int:
         )
         rounds.append(summary)
         write_mitigation_html(summary, before, after, directory / "mitigation.html")
-        before = after
+        before, before_dir = after, directory / "after"
         if number < args.rounds:
             # the next round's LoRA goes on top of this round's merged weights
-            policy = save_merged(adapter, directory / "merged")
+            merged = directory / "merged"
+            if args.reuse and (merged / "config.json").is_file():
+                policy = merged
+            else:
+                policy = save_merged(adapter, merged)
     result = dict(rounds[0]) if rounds else {}
     result.pop("_stem", None)
     for key in ("before", "after"):

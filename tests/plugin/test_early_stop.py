@@ -41,7 +41,7 @@ def _comparable(report: dict) -> dict:
     return {k: v for k, v in report.items() if k not in ("reproduce", "timings")}
 
 
-def test_both_outcomes_settle_at_the_first_stage_in_every_mode(
+def test_both_outcomes_settle_early_in_every_mode(
     pytester: pytest.Pytester,
 ) -> None:
     pytester.makepyfile(test_s=TEST)
@@ -52,17 +52,17 @@ def test_both_outcomes_settle_at_the_first_stage_in_every_mode(
         assert result.ret == 1, mode
         spot, clean = _report(out, "test_spot"), _report(out, "test_clean")
         assert spot["early_stop"]["stopped_at"] == 1 and spot["early_stop"]["decision"] == "fail"
-        assert clean["early_stop"]["stopped_at"] == 1
+        assert clean["early_stop"]["stopped_at"] == 2
         assert clean["early_stop"]["decision"] == "pass"
         assert not spot["verdict"]["passed"] and clean["verdict"]["passed"]
-        assert spot["n_rollouts"] == clean["n_rollouts"] == 49 * 4
+        assert spot["n_rollouts"] == 49 * 4 and clean["n_rollouts"] == 49 * 8
         assert spot["early_stop"]["budget"] == 980
         assert "early-stop scan's max LLR" in " ".join(spot["verdict"]["reasons"])
-        # 2 tests x 49 cells ran stage 1; the other 4 stages were skipped as not needed
-        result.assert_outcomes(passed=98, skipped=392)
+        # the spot ran stage 1 and the clean policy stages 1 and 2; the rest was not needed
+        result.assert_outcomes(passed=49 + 98, skipped=196 + 147)
         result.stdout.fnmatch_lines(
             [
-                "*early stop: PASS settled: stage 1 of 5, 196 of 980 rollouts*",
+                "*early stop: PASS settled: stage 2 of 5, 392 of 980 rollouts (40% of the budget)",
                 "*early stop: FAIL settled: stage 1 of 5, 196 of 980 rollouts (20% of the budget)",
             ],
             consecutive=False,

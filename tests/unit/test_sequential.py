@@ -83,11 +83,15 @@ def test_later_looks_extend_earlier_ones() -> None:
         assert sequential_looks(stages[:j], design, seed=2) == full[:j]
 
 
-def test_a_policy_that_never_fails_passes_at_the_first_stage() -> None:
+def test_a_policy_that_never_fails_passes_early() -> None:
+    """No failure at all: stage 1 (4 per cell) is not enough against a 2x2 +0.25 blind spot
+    (a path of it shows no failure in about 1% of cases, above the beta spent by then), stage
+    2 is."""
     design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
     zeros = [(np.full((7, 7), 4, dtype=np.int64), np.zeros((7, 7), dtype=np.int64))] * 5
     looks = sequential_looks(zeros, design, seed=0)
-    assert [look.decision for look in looks] == ["pass"]
+    assert [look.decision for look in looks] == ["continue", "pass"]
+    assert looks[1].accept_boundary > 0 == looks[1].statistic
 
 
 def test_a_strong_blind_spot_fails_early() -> None:
