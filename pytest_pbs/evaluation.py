@@ -386,6 +386,39 @@ def _error_rate_reason(
     return check_error_rate(n_errors, n_rollouts, max_error_rate)
 
 
+def _leaf_fields(
+    records: Sequence[RolloutRecord], settings: PbsSettings, grid: Grid
+) -> dict[str, Any]:
+    """The mixed-resolution report fields of a finished refining search (else none)."""
+    from pytest_pbs.core.analysis import permutation_rng
+    from pytest_pbs.core.leaves import leaves_report
+    from pytest_pbs.core.search.base import feasible_cells
+    from pytest_pbs.core.search.refine import RefineStrategy
+
+    strategy = get_strategy(settings.strategy)
+    if not isinstance(strategy, RefineStrategy):
+        return {}
+    selection = strategy.select_records(
+        grid,
+        settings.grid * settings.grid * settings.k,
+        records,
+        settings.seed,
+        feasible_cells(grid, settings.seed, settings.feasible),
+        permutation_rng(settings.seed),
+        max_window=settings.max_window,
+        permutations=settings.permutations,
+        alpha=settings.alpha,
+    )
+    return leaves_report(selection, grid)
+
+
+def _level_seed(settings: PbsSettings, levels: Mapping[str, Any]) -> int:
+    """The seed a level combination drew its positions (and demo positions) from."""
+    from pytest_pbs.core.factors import level_indices, level_seed
+
+    return level_seed(settings.seed, level_indices(settings.factors, levels))
+
+
 def evaluate(
     payloads: CellPayloads,
     *,
@@ -462,12 +495,17 @@ def evaluate(
         "reproduce": command,
     }
     meta.update(_scene_meta(payloads.cells))
+    levels = next((dict(p["levels"]) for p in payloads.cells.values() if "levels" in p), None)
+    if levels is not None:  # one level combination of a test with factors
+        meta["levels"] = levels
     control = control_summary(payloads.control, grid)
     if control is not None:
         meta["control"] = control
     current = report_dict(analysis, meta=meta)
     if early_stop is not None:
         current["early_stop"] = dict(early_stop)
+    if stage_note is None and records:
+        current.update(_leaf_fields(records, settings, grid))
 
     reasons, gate, usage_errors = _gate(
         analysis, settings, current, baseline, compare_fail, early_stop
@@ -491,9 +529,11 @@ def evaluate(
             policy=current.get("policy"),
             feasible=settings.feasible,
             n_demos=n_demos,
-            seed=settings.seed,
+            seed=settings.seed if levels is None else _level_seed(settings, levels),
             draws=_demo_draws(payloads.cells),
         )
+        if levels is not None:
+            manifest["levels"] = levels
     return Evaluation(
         key=key,
         settings=settings,

@@ -242,6 +242,11 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
             _check_journal_headers(journal, name, settings)
         if settings.early_stop:
             _check_early_stop(config, name, gated)
+            if settings.factors:
+                raise PbsInputError(
+                    f"early stop of {name} cannot be combined with factors= (each level "
+                    "combination is a test of its own, compared at the end): drop one of them"
+                )
     except PbsInputError as exc:
         raise pytest.Collector.CollectError(f"{_ERROR_PREFIX} {exc}") from None
     config.stash[SETTINGS_KEY][name] = settings
@@ -263,6 +268,14 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
             (r, c, arm) for arm in arms for r in range(settings.grid) for c in range(settings.grid)
         ]
     ids = [cell_id(*cell) for cell in cells]
+    if settings.factors:
+        # one item per (level combination, cell); the cell id stays the last part of the id
+        from pytest_pbs.core.factors import level_combinations, level_id
+
+        combos = level_combinations(settings.factors)
+        metafunc.parametrize(
+            LEVELS_FIXTURE, combos, ids=[level_id(c) for c in combos], indirect=True
+        )
     metafunc.parametrize("pbs_cell", cells, ids=ids, indirect=True, scope="function")
 
 
@@ -295,8 +308,18 @@ def _test_key(item: pytest.Item) -> str:
     return f"{definition}[{rest}]" if rest else definition
 
 
+#: The internal fixture a test with ``factors=`` is parametrised over (its level combinations).
+LEVELS_FIXTURE = "_pbs_levels"
+
+
 @pytest.fixture
-def pbs_cell(request: pytest.FixtureRequest) -> PbsCell:
+def _pbs_levels(request: pytest.FixtureRequest) -> dict[str, Any]:
+    """The item's factor levels (``{}`` for a test without ``factors=``)."""
+    return dict(getattr(request, "param", {}))
+
+
+@pytest.fixture
+def pbs_cell(request: pytest.FixtureRequest, _pbs_levels: dict[str, Any]) -> PbsCell:
     """The grid cell this item of a pbs-marked test covers (see :class:`pytest_pbs.PbsCell`)."""
     item = request.node
     if not hasattr(request, "param"):
@@ -348,7 +371,9 @@ def _make_cell(item: pytest.Item, row: int, col: int, arm: str, early_stage: int
         k_range = stage_bounds(settings.k, settings.early_stop)[early_stage - 1]
         return PbsCell(row, col, settings, key, arm, early_stage=early_stage, k_range=k_range)
     if settings.strategy == "uniform":
-        return PbsCell(row, col, settings, key, arm)
+        callspec = getattr(item, "callspec", None)
+        levels = callspec.params.get(LEVELS_FIXTURE, {}) if callspec is not None else {}
+        return PbsCell(row, col, settings, key, arm, factors=levels)
     plan = _stage_plan(item.config, key, settings)
     return PbsCell(
         row,
@@ -766,7 +791,7 @@ class _Controller:
 
     @pytest.hookimpl
     def pytest_terminal_summary(self, terminalreporter: Any) -> None:
-        from pytest_pbs.report.terminal import format_summary
+        from pytest_pbs.report.terminal import format_summary, leaf_region_lines
 
         state = self.state
         if not state.results and not state.usage_errors and not state.write_errors:
@@ -785,7 +810,7 @@ class _Controller:
                 gate=result.report.get("baseline"),
                 control=result.control,
             )
-            for line in text.splitlines():
+            for line in [*text.splitlines(), *leaf_region_lines(result.report)]:
                 terminalreporter.write_line(line)
             if result.stage_note:
                 terminalreporter.write_line(f"  {result.stage_note}", yellow=True)
@@ -796,6 +821,16 @@ class _Controller:
                 terminalreporter.write_line(f"  {early_stop_line(early)}", bold=True)
             for path in done.files:
                 terminalreporter.write_line(f"  wrote {path}")
+        if state.factor_results:
+            from pytest_pbs.report.factors import factor_summary_lines
+
+        for factor in state.factor_results:
+            for line in factor_summary_lines(factor.document):
+                terminalreporter.write_line(line)
+            for path in factor.files:
+                terminalreporter.write_line(f"  wrote {path}")
+            for warning in factor.warnings:
+                terminalreporter.write_line(warning, yellow=True)
         for warning in state.warnings:
             terminalreporter.write_line(warning, yellow=True)
         if state.index is not None:
