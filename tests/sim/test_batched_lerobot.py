@@ -80,6 +80,26 @@ def test_b1_batched_path_is_identical_to_the_plain_path(bundled, scenes) -> None
     np.testing.assert_array_equal(np.array(ours), np.array(theirs))
 
 
+def test_frames_the_policy_does_not_read_are_not_rendered(bundled, scenes, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    blind = {"steps": 0}
+    real = scenes[0].step_without_images
+
+    def counting(action):  # type: ignore[no-untyped-def]
+        blind["steps"] += 1
+        return real(action)
+
+    monkeypatch.setattr(scenes[0], "step_without_images", counting)
+    drawn = run_rollouts(scenes[:1], PlainView(bundled), JOBS, horizon=25)  # renders every step
+    assert blind["steps"] == 0
+    lazy = run_rollouts(scenes[:1], bundled, JOBS, horizon=25)
+    assert [(r.failed, r.steps, r.error) for r in drawn] == [
+        (r.failed, r.steps, r.error) for r in lazy
+    ]
+    steps = sum(r.steps for r in lazy)
+    # one observation per chunk of 10 is read: the other nine steps are not drawn
+    assert steps - len(JOBS) * 3 <= blind["steps"] < steps
+
+
 def test_slots_keep_their_own_chunks(bundled, scenes) -> None:  # type: ignore[no-untyped-def]
     first = scenes[0].reset((-0.22, 0.22), 1)
     second = scenes[1].reset((0.1, -0.1), 2)
@@ -129,13 +149,42 @@ def test_loading_imports_only_the_checkpoints_policy_type() -> None:
         f"load_checkpoint({str(CHECKPOINT)!r})\n"
         "print(sorted(k for k in sys.modules if k.startswith('lerobot.policies.')"
         " and k.count('.') == 2))\n"
+        "print('transformers' in sys.modules, 'sklearn' in sys.modules)\n"
         "from lerobot.policies import DiffusionConfig\n"  # the package still works in full
-        "print('deferred', DiffusionConfig.__name__)\n"
+        "import lerobot.processor\n"
+        "print('deferred', DiffusionConfig.__name__, "
+        "lerobot.processor.TokenizerProcessorStep.__name__)\n"
     )
     env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1"}
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
     ).stdout
-    loaded = out.splitlines()[-2]
+    loaded = out.splitlines()[-3]
     assert "lerobot.policies.act" in loaded and "groot" not in loaded and "pi0" not in loaded
-    assert out.splitlines()[-1] == "deferred DiffusionConfig"
+    # ACT's processors need no tokenizer: lerobot.processor's names load one module at a time
+    assert out.splitlines()[-2] == "False False"
+    assert out.splitlines()[-1] == "deferred DiffusionConfig TokenizerProcessorStep"
+
+
+@pytest.mark.slow
+def test_a_processor_step_from_a_module_not_yet_imported_still_loads(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+    import shutil
+
+    checkpoint = tmp_path / "act"
+    shutil.copytree(CHECKPOINT, checkpoint)
+    post = checkpoint / "policy_postprocessor.json"
+    pipeline = json.loads(post.read_text())
+    # a step registered by lerobot.processor.gym_action_processor, which ACT never imports
+    pipeline["steps"].append({"registry_name": "numpy2torch_action_processor", "config": {}})
+    post.write_text(json.dumps(pipeline))
+    code = (
+        "from pytest_pbs.policies.lerobot_policy import load_checkpoint\n"
+        f"_, _, post = load_checkpoint({str(checkpoint)!r})\n"
+        "print([type(step).__name__ for step in post.steps][-1])\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    ).stdout
+    assert out.splitlines()[-1] == "Numpy2TorchActionProcessorStep"
