@@ -68,6 +68,7 @@ class DecisionBoard:
     def publish(self, key: str, decided: int, stopped_at: int | None) -> None:
         """Record that stages ``1..decided`` of ``key`` are decided (and where it stopped)."""
         text = json.dumps({"decided": decided, "stopped_at": stopped_at})
+        self.root.mkdir(parents=True, exist_ok=True)  # made by the first decision, not before
         atomic_write_text(self._path(key), text)
 
     def read(self, key: str) -> tuple[int, int | None]:

@@ -156,8 +156,12 @@ def pytest_configure(config: pytest.Config) -> None:
         config.stash[EARLY_DIR_KEY] = None if shipped_dir is None else Path(shipped_dir)
     else:
         import tempfile
+        import uuid
 
-        config.stash[EARLY_DIR_KEY] = Path(tempfile.mkdtemp(prefix="pytest-pbs-early-"))
+        # Only named here: the first early-stop decision creates it, so a run without early
+        # stop writes nothing there; removed at unconfigure.
+        early_dir = Path(tempfile.gettempdir()) / f"pytest-pbs-early-{uuid.uuid4().hex}"
+        config.stash[EARLY_DIR_KEY] = early_dir
     if not _is_worker(config):
         config.pluginmanager.register(_Controller(config), "pbs-controller")
         _start_executor(config)
