@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from typing import Any
 
@@ -21,7 +22,6 @@ from pytest_pbs.sim.libero import (  # noqa: E402
     SUITE_MAX_STEPS,
     ensure_libero_config,
     libero_tasks,
-    load_init_states,
 )
 
 try:
@@ -64,13 +64,23 @@ def test_suites_and_tasks() -> None:
 
 
 def test_init_states_load_without_torch() -> None:
-    assert importlib.util.find_spec("torch") is None  # the LIBERO venv has no torch at all
-    import libero.libero as libero_pkg
-
-    root = libero_pkg.get_libero_path("init_states")
-    name, _ = libero_tasks("libero_object")[3]
-    states = load_init_states(os.path.join(root, "libero_object", f"{name}.pruned_init"))
-    assert states.ndim == 2 and states.shape[0] == 50 and np.all(np.isfinite(states))
+    # The venv has torch (the trained LIBERO policy runs here), but the loader never imports it.
+    code = (
+        "import os, sys\n"
+        "from pytest_pbs.sim.libero import ensure_libero_config, libero_tasks, load_init_states\n"
+        "ensure_libero_config()\n"
+        "import libero.libero as libero_pkg\n"
+        "root = libero_pkg.get_libero_path('init_states')\n"
+        "name, _ = libero_tasks('libero_object')[3]\n"
+        "s = load_init_states(os.path.join(root, 'libero_object', name + '.pruned_init'))\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+        "print(s.shape[0], s.ndim, bool((s == s).all()))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["50", "2", "True"]
 
 
 def test_interface_and_observation(scene) -> None:

@@ -75,6 +75,10 @@ WORKSPACE_PAD = 0.10
 LANDED_ON_TOLERANCE = 0.01
 DRIFT_TOLERANCE = 0.02
 PUSH_TOLERANCE = 0.01
+#: Floor scenes (libero_object): the rectangle treated as the table, centre and half extents
+#: (metres; the robot's base stands at x = -0.66 there).
+FLOOR_CENTRE = (0.0, 0.0)
+FLOOR_HALF = (0.45, 0.45)
 #: Where a removed distractor waits: on the floor, beside the table, out of the cameras' view.
 PARKING_XY = (0.0, -1.5)
 _DROP = 0.005
@@ -199,6 +203,14 @@ class LiberoScene:
                 f"movable objects: {movable} (objects of interest: {sorted(targets)})"
             )
         self.distractor = distractor
+        # A pick-and-place task ("pick up the X and place it on/in the Y": libero_spatial,
+        # libero_object) names the object to pick first, then where it goes.
+        interest = list(inner.obj_of_interest)
+        pickable = (
+            len(interest) == 2 and interest[0] in movable and self.instruction.startswith("pick up")
+        )
+        self.pick_object: str | None = interest[0] if pickable else None
+        self.place_target: str | None = interest[1] if pickable else None
         self.distractor_candidates = tuple(candidates)
         self._distractor_present = True
         model = self._model
@@ -206,11 +218,7 @@ class LiberoScene:
         self._qpos_adr = int(model.jnt_qposadr[model.joint(self._joint).id])
         self._dof_adr = int(model.jnt_dofadr[model.joint(self._joint).id])
         self._others = [name for name in movable if name != distractor]
-        table = model.geom("table_collision")
-        table_pos = self._data.geom_xpos[table.id]
-        self._table_top = float(table_pos[2] + model.geom_size[table.id][2])
-        half = model.geom_size[table.id][:2]
-        centre = table_pos[:2]
+        half, centre = self._support_surface()
         self._table_rect = (
             float(centre[0] - half[0]),
             float(centre[0] + half[0]),
@@ -233,6 +241,24 @@ class LiberoScene:
     @property
     def _data(self) -> Any:
         return self.env.env.sim.data._data
+
+    def _support_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """The surface the objects stand on: the table's top, or the floor of a floor scene.
+
+        Sets ``_table_top``; returns the surface's half extents and its centre (xy). libero_object's
+        scenes have no table: the groceries stand on the floor, whose usable rectangle is taken
+        as :data:`FLOOR_HALF` around the robot's reach (the plane itself is unbounded).
+        """
+        model = self._model
+        try:
+            table = model.geom("table_collision")
+        except KeyError:
+            floor = model.geom("floor")
+            self._table_top = float(self._data.geom_xpos[floor.id][2])
+            return np.array(FLOOR_HALF), np.array(FLOOR_CENTRE)
+        pos = self._data.geom_xpos[table.id]
+        self._table_top = float(pos[2] + model.geom_size[table.id][2])
+        return np.asarray(model.geom_size[table.id][:2]), np.asarray(pos[:2])
 
     def _disable_costly_rendering(self) -> None:
         m = self._model
@@ -441,18 +467,31 @@ class LiberoScene:
         d = self._data
         return np.concatenate([d.qpos, d.qvel])
 
+    def object_box(self, name: str) -> tuple[float, float, float, float, float, float]:
+        """World AABB ``(xmin, xmax, ymin, ymax, zmin, zmax)`` of an object's collision geoms
+        in the current state (privileged)."""
+        return self._aabb(name)
+
     def expert(self) -> Policy:
-        """LIBERO ships no scripted expert (its demonstrations are human teleoperation).
+        """The scripted pick-and-place expert (:class:`~pytest_pbs.sim.libero.expert.LiberoExpert`).
+
+        It picks the task's first object of interest and puts it on (in) the second, reading
+        their true poses; tasks of another shape (open a drawer, turn on the stove) are refused.
 
         Raises
         ------
         PbsInputError
-            Always.
+            If the task is not a pick-and-place of one object onto (into) another.
         """
-        raise PbsInputError(
-            "the LIBERO scene has no scripted expert: LIBERO's demonstrations are "
-            "teleoperated; collect demos with a person or use LIBERO's datasets"
-        )
+        from pytest_pbs.sim.libero.expert import LiberoExpert
+
+        if self.pick_object is None or self.place_target is None:
+            raise PbsInputError(
+                f"the LIBERO expert does pick-and-place only; {self.suite} task {self.task_id} "
+                f"({self.instruction!r}) is not one (objects of interest: "
+                f"{list(self.env.env.obj_of_interest)}); use a libero_spatial or libero_object task"
+            )
+        return LiberoExpert(self)  # type: ignore[arg-type]
 
     def close(self) -> None:
         """Close the LIBERO environment and its renderers."""
