@@ -7,7 +7,7 @@ export PYOPENGL_PLATFORM ?= egl
 # matplotlib's config and font cache stay in the venv, not in ~/.config and ~/.cache.
 export MPLCONFIGDIR ?= $(CURDIR)/$(VENV)/.config/matplotlib
 
-.PHONY: setup test test-fast demo mitigate lint clean setup-libero test-libero check-install check-install-lerobot
+.PHONY: setup test test-fast demo mitigate lint clean setup-libero test-libero demo-libero check-install check-install-lerobot
 LIBERO_STAMP := .venv-libero/.pbs-libero-setup-done
 
 setup: $(STAMP)
@@ -33,6 +33,11 @@ $(LIBERO_STAMP): pyproject.toml requirements/libero.txt scripts/setup_libero.sh
 test-libero: setup-libero
 	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest tests/libero -q
 	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2 -q -p no:cacheprovider
+
+# The 7x7 PBS map of the bundled LIBERO policy (trained here, examples/libero/README.md);
+# PBS_LIBERO_K rollouts per cell (default 4). Report and manifest in pbs-report/libero/.
+demo-libero: setup-libero
+	bash scripts/demo_libero.sh
 
 # The built wheel, installed (not editable) into a throwaway venv with [sim], runs a user's
 # 3x3 PBS test from a temp folder under -n 2 (about 40 s; scripts/check_install.sh).

@@ -5,15 +5,19 @@ Runs from the LIBERO venv (``make setup-libero``; LIBERO pins robosuite 1.4.0, t
 is known when the test module is imported (and every xdist worker sees the same):
 
 ``PBS_LIBERO_SUITE`` (``libero_spatial``), ``PBS_LIBERO_TASK`` (0), ``PBS_LIBERO_DISTRACTOR``
-(the task's first non-target object), ``PBS_LIBERO_HORIZON`` (40 here; LIBERO's own is 220 for
-spatial), ``PBS_LIBERO_IMAGE_SIZE`` (128; openpi renders 256), ``PBS_LIBERO_CAMERAS``
-(``agentview``; pi0 wants ``agentview,robot0_eye_in_hand``), ``PBS_LIBERO_REPLAN`` (5).
+(the task's first non-target object), ``PBS_LIBERO_HORIZON`` (LIBERO's own: 220 for
+spatial), ``PBS_LIBERO_IMAGE_SIZE`` (64, the bundled policy's; openpi renders 256),
+``PBS_LIBERO_CAMERAS`` (``agentview``; pi0 wants ``agentview,robot0_eye_in_hand``),
+``PBS_LIBERO_REPLAN`` (5).
 
-``--pbs-policy=ws://HOST:PORT`` sends the observations to that openpi server (pi0 / pi0.5),
-``vla-eval://HOST:PORT`` to a vla-eval model server, ``http://HOST:PORT/act`` to an
-OpenVLA-OFT server (a LeRobot checkpoint ``PATH`` works too). Without it, a LIBERO-shaped
-stand-in (``libero_example.py``) is served on loopback by ``pytest_pbs.policies.serve`` and
-reached over openpi's protocol, so the whole path runs on CPU. The option is shared with
+Without ``--pbs-policy`` the policy under test is the bundled one,
+``checkpoints/act_libero_spatial0`` (LeRobot ACT trained here on scripted-expert demos of
+libero_spatial task 0 by ``train_libero_policy.py``; it reads ``agentview`` at 64 px and the
+8-d state). ``--pbs-policy=ws://HOST:PORT`` sends the observations to that openpi server
+(pi0 / pi0.5), ``vla-eval://HOST:PORT`` to a vla-eval model server, ``http://HOST:PORT/act``
+to an OpenVLA-OFT server, ``PATH`` to another LeRobot checkpoint, and ``reach-down`` to a
+LIBERO-shaped stand-in (``libero_example.py``, never solves the task) served on loopback by
+``pytest_pbs.policies.serve`` and reached over openpi's protocol. The option is shared with
 ``examples/conftest.py``.
 """
 
@@ -23,12 +27,18 @@ import contextlib
 import os
 from collections.abc import Iterator
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
-from libero_example import ReachDownPolicy  # type: ignore[import-not-found]
+from libero_example import ReachDownPolicy, settings  # type: ignore[import-not-found]
+
+#: The policy trained by ``train_libero_policy.py`` and shipped with the repository.
+BUNDLED_POLICY = Path(__file__).resolve().parent / "checkpoints" / "act_libero_spatial0"
+#: ``--pbs-policy`` value naming the loopback stand-in.
+STAND_IN = "reach-down"
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -38,14 +48,16 @@ def pytest_addoption(parser: pytest.Parser) -> None:
             "--pbs-policy",
             default=None,
             metavar="PATH|ws://H:P|vla-eval://H:P|http://H:P/act",
-            help="policy or policy server to test (default: a loopback openpi stand-in)",
+            help="policy or policy server to test (default: the bundled act_libero_spatial0; "
+            f"{STAND_IN!r}: a loopback openpi stand-in)",
         )
 
 
 @pytest.fixture(scope="session")
 def policy_factory(request: pytest.FixtureRequest) -> Iterator[Any]:
-    """A picklable factory of the policy: ``--pbs-policy`` if given, else an openpi client to a
-    loopback stand-in server started here (``pbs_cell.run`` builds the client once per worker)."""
+    """A picklable factory of the policy: the bundled checkpoint, ``--pbs-policy``, or for
+    ``reach-down`` an openpi client to a loopback stand-in server started here
+    (``pbs_cell.run`` builds the policy once per worker)."""
     from pytest_pbs.policies import open_policy
     from pytest_pbs.policies.remote import LiberoObservationMapping
 
@@ -53,6 +65,19 @@ def policy_factory(request: pytest.FixtureRequest) -> Iterator[Any]:
     replan = int(os.environ.get("PBS_LIBERO_REPLAN", "5"))
     server = None
     if spec is None:
+        if not (BUNDLED_POLICY / "config.json").is_file():
+            raise pytest.UsageError(
+                f"the bundled LIBERO policy is missing ({BUNDLED_POLICY}); train it with "
+                "examples/libero/train_libero_policy.py all, or pass --pbs-policy"
+            )
+        from pytest_pbs.sim import load_scene
+
+        # open_policy checks the checkpoint against one observation of the example's scene;
+        # one torch thread per process: pytest-xdist runs one worker per core.
+        scene = partial(load_scene, "libero", **settings())
+        yield partial(open_policy, str(BUNDLED_POLICY), scene=scene, num_threads=1)
+        return
+    if spec == STAND_IN:
         from pytest_pbs.policies.serve import OpenpiPolicyServer
 
         server = OpenpiPolicyServer(ReachDownPolicy(), metadata={"policy": "reach-down toy"})

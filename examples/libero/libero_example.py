@@ -42,7 +42,7 @@ def settings() -> dict[str, Any]:
         "suite": env.get("PBS_LIBERO_SUITE", "libero_spatial"),
         "task_id": int(env.get("PBS_LIBERO_TASK", "0")),
         "distractor": env.get("PBS_LIBERO_DISTRACTOR") or None,
-        "horizon": int(env.get("PBS_LIBERO_HORIZON", "40")),
-        "image_size": int(env.get("PBS_LIBERO_IMAGE_SIZE", "128")),
+        "horizon": int(env.get("PBS_LIBERO_HORIZON", "220")),
+        "image_size": int(env.get("PBS_LIBERO_IMAGE_SIZE", "64")),
         "cameras": cameras,
     }

@@ -34,7 +34,7 @@ except PbsMissingExtraError as exc:
     )
 
 REPO = Path(__file__).resolve().parents[2]
-_IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
+_IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "checkpoints")
 #: Variables that would point LIBERO, matplotlib or caches somewhere other than the home folder
 #: under test, or this process's own package in place of the checkout's.
 _CLEARED = ("LIBERO_CONFIG_PATH", "PYTHONPATH", "MPLCONFIGDIR", "HF_HOME", "TORCH_HOME")
@@ -87,6 +87,7 @@ def _run_example(checkout: Path, home: Path) -> subprocess.CompletedProcess[str]
             "--pbs-grid=2",
             "--pbs-k=1",
             "--pbs-permutations=0",
+            "--pbs-policy=reach-down",  # the stand-in: this checks paths, not a policy
             "-q",
         ],
         env=env,

@@ -1,0 +1,417 @@
+"""Train the bundled LIBERO policy: LeRobot's ACT (vision + state) on scripted-expert demos.
+
+The recipe (every stage seeded; see examples/libero/README.md for the numbers it gave):
+
+1. ``collect`` -- ``collect_libero_demos.py``: 50 successful expert episodes of libero_spatial
+   task 0 from init state 0, the other black bowl (the distractor) always out of the way,
+   ``agentview`` at 64 px, as a LeRobotDataset.
+2. ``export`` -- the dataset read back through lerobot's API into one ``.npz`` (uint8 images,
+   8-d states, 7-d actions, episode index, the dataset's normalisation stats).
+3. ``train`` -- ``lerobot.policies.act.ACTPolicy`` on CPU, small: ResNet-18 from scratch (no
+   pretrained weights offline), ``dim_model`` 128, one encoder layer of each, chunks of 20,
+   10 actions executed per chunk, L1 loss, AdamW, batch 16, 2,500 steps by default.
+4. ``package`` -- fp16 weights plus the pre/post-processors (the dataset stats) in a
+   ``save_pretrained`` folder, loaded offline with ``load_policy`` / ``--pbs-policy``
+   (``examples/train_policy.py``'s packaging, shared).
+5. ``evaluate`` -- held-out success: fresh placements from the demos' rule (another seed) and
+   the distractor removed.
+
+Run from the LIBERO venv (``make setup-libero``: LIBERO with torch and lerobot)::
+
+    MUJOCO_GL=egl .venv-libero/bin/python examples/libero/train_libero_policy.py all \\
+        --work .pbs/libero-train --out examples/libero/checkpoints/act_libero_spatial0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+
+from collect_libero_demos import (  # type: ignore[import-not-found]  # noqa: E402
+    CAMERA,
+    IMAGE_SIZE,
+    REPO_ID,
+    SUITE,
+    TASK_ID,
+    collect,
+    demo_placements,
+)
+from train_policy import _stats_from, package  # type: ignore[import-not-found]  # noqa: E402
+
+IMAGE_KEY = f"observation.images.{CAMERA}"
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+
+#: Model and optimisation settings of the bundled LIBERO checkpoint (CPU-sized).
+DEFAULTS: dict[str, Any] = {
+    "chunk_size": 20,
+    "n_action_steps": 10,
+    "dim_model": 128,
+    "n_heads": 8,
+    "dim_feedforward": 512,
+    "n_encoder_layers": 1,
+    "n_decoder_layers": 1,
+    "use_vae": False,
+    "dropout": 0.1,
+    "lr": 3e-4,
+    "weight_decay": 1e-4,
+    "batch_size": 16,
+    "steps": 2500,
+    "grad_clip": 10.0,
+}
+
+
+def collect_shards(work: Path, episodes: int, shards: int, seed: int = 0) -> list[Path]:
+    """Collect ``episodes`` demos as ``shards`` datasets at once (one process each, seeds
+    ``seed .. seed + shards - 1``, ``work/demos-<seed>``), each resumable on its own.
+
+    Parameters
+    ----------
+    work
+        Working folder.
+    episodes
+        Successful episodes in total (split evenly).
+    shards
+        Processes (one per core is the most that helps).
+    seed
+        Seed of the first shard.
+    """
+    import subprocess
+
+    roots = [work / f"demos-{seed + i}" for i in range(shards)]
+    per_shard = -(-episodes // shards)
+    script = HERE / "collect_libero_demos.py"
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                str(script),
+                *("--root", str(root), "--seed", str(seed + i)),
+                *("--episodes", str(per_shard), "--resume"),
+            ]
+        )
+        for i, root in enumerate(roots)
+    ]
+    codes = [p.wait() for p in procs]
+    if any(codes):
+        raise SystemExit(f"a collection shard failed (exit codes {codes}); rerun to resume")
+    return roots
+
+
+def merge_shards(roots: list[Path], out: Path, repo_id: str = REPO_ID) -> Path:
+    """One LeRobotDataset at ``out`` from the shard datasets (lerobot's ``aggregate_datasets``).
+
+    Parameters
+    ----------
+    roots
+        Shard dataset folders, in order.
+    out
+        The merged dataset's folder (must not exist).
+    repo_id
+        Repo id of the shards and of the merged dataset.
+    """
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    aggregate_datasets([repo_id] * len(roots), repo_id, roots=roots, aggr_root=out)
+    records = [json.loads((r / "pbs_collection.json").read_text()) for r in roots]
+    merged = {
+        "shards": records,
+        "episodes": sum(r["episodes"] for r in records),
+        "failed": sum(r["failed"] for r in records),
+        "rejected": sum(r["rejected"] for r in records),
+        "frames": sum(r.get("frames", 0) for r in records),
+    }
+    (out / "pbs_collection.json").write_text(json.dumps(merged, indent=1))
+    return out
+
+
+def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, Any]:
+    """Read the LeRobotDataset at ``root`` (lerobot's API) and save frames and stats to ``npz``.
+
+    Parameters
+    ----------
+    root
+        Dataset folder written by ``collect_libero_demos.py``.
+    npz
+        Output file (compressed).
+    repo_id
+        The dataset's repo id.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from pytest_pbs.mitigation.data import read_frames
+
+    dataset = LeRobotDataset(repo_id, root=root)
+    arrays = read_frames(root, repo_id)
+    stats: dict[str, np.ndarray] = {}
+    for key in (IMAGE_KEY, STATE_KEY, ACTION_KEY):
+        for name in ("mean", "std", "min", "max"):
+            stats[f"stats::{key}::{name}"] = np.asarray(dataset.meta.stats[key][name], np.float32)
+    npz.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        npz,
+        images=arrays.images[IMAGE_KEY],
+        states=arrays.states,
+        actions=arrays.actions,
+        episodes=arrays.episodes,
+        fps=np.int64(dataset.fps),
+        **stats,
+    )
+    return {"frames": arrays.n, "episodes": int(arrays.episodes.max()) + 1}
+
+
+def make_config(
+    image_hw: tuple[int, int], state_dim: int, action_dim: int, settings: dict[str, Any]
+) -> Any:
+    """The ACT configuration of the LIBERO policy (CPU, ResNet-18 from scratch).
+
+    Parameters
+    ----------
+    image_hw
+        ``agentview`` image ``(height, width)``.
+    state_dim, action_dim
+        8 and 7 for LIBERO.
+    settings
+        Values of :data:`DEFAULTS`, possibly overridden.
+    """
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    return ACTConfig(
+        input_features={
+            IMAGE_KEY: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw)),
+            STATE_KEY: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+        },
+        output_features={ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
+        chunk_size=settings["chunk_size"],
+        n_action_steps=settings["n_action_steps"],
+        dim_model=settings["dim_model"],
+        n_heads=settings["n_heads"],
+        dim_feedforward=settings["dim_feedforward"],
+        n_encoder_layers=settings["n_encoder_layers"],
+        n_decoder_layers=settings["n_decoder_layers"],
+        use_vae=settings["use_vae"],
+        dropout=settings["dropout"],
+        pretrained_backbone_weights=None,
+        optimizer_lr=settings["lr"],
+        optimizer_lr_backbone=settings["lr"],
+        optimizer_weight_decay=settings["weight_decay"],
+        device="cpu",
+        push_to_hub=False,
+    )
+
+
+def train(
+    npz: Path,
+    out: Path,
+    seed: int = 0,
+    settings: dict[str, Any] | None = None,
+    threads: int = 2,
+    log_every: int = 100,
+    max_seconds: float | None = None,
+) -> dict[str, Any]:
+    """Train ACT on CPU from ``npz``; write the raw fp32 policy to ``out`` (``save_pretrained``).
+
+    Parameters
+    ----------
+    npz
+        Output of :func:`export_arrays`.
+    out
+        Folder for ``policy.save_pretrained``.
+    seed
+        Seeds torch and the batch sampler.
+    settings
+        Overrides of :data:`DEFAULTS`.
+    threads
+        ``torch.set_num_threads``.
+    log_every
+        Print the loss every this many steps.
+    max_seconds
+        Safety stop: end early after this many seconds (the summary says so).
+    """
+    import torch
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.act.processor_act import make_act_pre_post_processors
+
+    cfg = dict(DEFAULTS, **(settings or {}))
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    rng = np.random.default_rng(seed)
+    data = np.load(npz)
+    images = torch.as_tensor(data["images"])  # N H W 3 uint8
+    states = torch.as_tensor(data["states"])
+    actions = torch.as_tensor(data["actions"])
+    episodes = data["episodes"]
+    n, height, width, _ = images.shape
+    chunk = cfg["chunk_size"]
+    ends = np.zeros(n, dtype=np.int64)
+    for ep in np.unique(episodes):
+        idx = np.flatnonzero(episodes == ep)
+        ends[idx] = idx[-1]
+    raw = np.arange(n)[:, None] + np.arange(chunk)[None, :]
+    chunk_index = torch.as_tensor(np.minimum(raw, ends[:, None]))
+    chunk_pad = torch.as_tensor(raw > ends[:, None])
+
+    config = make_config((int(height), int(width)), states.shape[1], actions.shape[1], cfg)
+    policy = ACTPolicy(config)
+    policy.train()
+    preprocessor, _ = make_act_pre_post_processors(config, dataset_stats=_stats_from(data))
+    optimizer = torch.optim.AdamW(
+        policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"]
+    )
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=cfg["steps"], eta_min=cfg["lr"] * 0.1
+    )
+    params = sum(p.numel() for p in policy.parameters())
+    print(f"ACT: {params / 1e6:.2f} M parameters, {n} frames, CPU x{threads}", flush=True)
+    start, cpu0 = time.perf_counter(), time.process_time()
+    losses: list[float] = []
+    batch_size = cfg["batch_size"]
+    step = 0
+    for step in range(1, cfg["steps"] + 1):
+        idx = torch.as_tensor(rng.integers(0, n, batch_size))
+        batch = {
+            IMAGE_KEY: images[idx].permute(0, 3, 1, 2).float() / 255.0,
+            STATE_KEY: states[idx],
+            ACTION_KEY: actions[chunk_index[idx]],
+            "action_is_pad": chunk_pad[idx],
+        }
+        loss, _ = policy.forward(preprocessor(batch))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg["grad_clip"])
+        optimizer.step()
+        scheduler.step()
+        losses.append(float(loss.detach()))
+        if step % log_every == 0 or step == cfg["steps"]:
+            wall = (time.perf_counter() - start) / step
+            cpu = (time.process_time() - cpu0) / step
+            loss_now = np.mean(losses[-log_every:])
+            print(
+                f"step {step:5d}  loss {loss_now:.4f}  {wall:.2f} s/step wall, {cpu:.2f} cpu",
+                flush=True,
+            )
+        if max_seconds is not None and time.perf_counter() - start > max_seconds:
+            print(f"stopping early at step {step} (--max-seconds {max_seconds})", flush=True)
+            break
+    out.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(out)
+    summary = {
+        "steps": step,
+        "planned_steps": cfg["steps"],
+        "seed": seed,
+        "device": "cpu",
+        "threads": threads,
+        "wall_time_s": round(time.perf_counter() - start, 1),
+        "cpu_time_s": round(time.process_time() - cpu0, 1),
+        "final_loss": float(np.mean(losses[-log_every:])),
+        "parameters": params,
+        "frames": int(n),
+        "episodes": len(np.unique(episodes)),
+        "settings": cfg,
+    }
+    (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def evaluate(checkpoint: Path, episodes: int = 20, seed: int = 12345) -> dict[str, Any]:
+    """Held-out success: the distractor out of the way (fresh draws of the demos' rule) and removed.
+
+    Parameters
+    ----------
+    checkpoint
+        The packaged checkpoint folder.
+    episodes
+        Rollouts per condition (the removed condition uses ``episodes // 2``: with init state
+        0 its only randomness is the policy's dropout-free forward pass, i.e. none).
+    seed
+        Seed of the held-out placement stream (the demos used 0).
+    """
+    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.sim import load_scene
+
+    scene = load_scene(
+        "libero", suite=SUITE, task_id=TASK_ID, cameras=(CAMERA,), image_size=IMAGE_SIZE
+    )
+    policy = load_policy(checkpoint, scene=scene, num_threads=1)
+    start, cpu0 = time.perf_counter(), time.process_time()
+    try:
+        draws = demo_placements(scene, seed)
+        far = [run_rollout(scene, policy, next(draws)[:2], seed=seed + i) for i in range(episodes)]
+        removed = [run_rollout(scene, policy, None, seed=seed + i) for i in range(2)]
+    finally:
+        scene.close()
+    return {
+        "success_distractor_out_of_the_way": sum(r.success for r in far) / len(far),
+        "out_of_the_way_episodes": len(far),
+        "success_distractor_removed": sum(r.success for r in removed) / len(removed),
+        "removed_episodes": len(removed),
+        "errors": [r.error for r in far + removed if r.error is not None],
+        "placements": [[r.x, r.y, bool(r.success)] for r in far],
+        "wall_s": round(time.perf_counter() - start, 1),
+        "cpu_s": round(time.process_time() - cpu0, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    stages = ["collect", "export", "train", "package", "evaluate", "all"]
+    parser.add_argument("stage", choices=stages)
+    parser.add_argument("--work", type=Path, default=Path(".pbs/libero-train"))
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--shards", type=int, default=2, help="collection processes")
+    parser.add_argument("--steps", type=int, default=DEFAULTS["steps"])
+    parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-seconds", type=float, default=None)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=HERE / "checkpoints" / "act_libero_spatial0")
+    args = parser.parse_args(argv)
+    from pytest_pbs.sim.libero import ensure_libero_config
+
+    ensure_libero_config()
+    root, npz, raw = args.work / "demos", args.work / "demos.npz", args.work / "raw"
+    if args.stage in ("collect", "all"):
+        if args.shards > 1:
+            roots = collect_shards(args.work, args.episodes, args.shards, args.seed)
+            merge_shards(roots, root)
+        else:
+            collect(root, args.episodes, seed=args.seed, resume=True)
+        record = json.loads((root / "pbs_collection.json").read_text())
+        print(
+            f"collected {record['episodes']} episodes ({record['failed']} failed), "
+            f"{record['frames']} frames"
+        )
+    if args.stage in ("export", "all"):
+        print(export_arrays(root, npz), flush=True)
+    if args.stage in ("train", "all"):
+        settings = {"steps": args.steps, "batch_size": args.batch_size}
+        print(train(npz, raw, args.seed, settings, args.threads, max_seconds=args.max_seconds))
+    if args.stage in ("package", "all"):
+        print(package(raw, npz, args.out))
+    if args.stage in ("evaluate", "all"):
+        result = evaluate(args.out, args.eval_episodes)
+        (args.out / "eval_summary.json").write_text(json.dumps(result, indent=1))
+        print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
