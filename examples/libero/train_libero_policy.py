@@ -221,7 +221,7 @@ def train(
     seed: int = 0,
     settings: dict[str, Any] | None = None,
     threads: int = 2,
-    log_every: int = 100,
+    log_every: int = 50,
     max_seconds: float | None = None,
 ) -> dict[str, Any]:
     """Train ACT on CPU from ``npz``; write the raw fp32 policy to ``out`` (``save_pretrained``).
@@ -328,7 +328,7 @@ def train(
     return summary
 
 
-def evaluate(checkpoint: Path, episodes: int = 20, seed: int = 12345) -> dict[str, Any]:
+def evaluate(checkpoint: Path, episodes: int = 10, seed: int = 12345) -> dict[str, Any]:
     """Held-out success: the distractor out of the way (fresh draws of the demos' rule) and removed.
 
     Parameters
@@ -336,8 +336,9 @@ def evaluate(checkpoint: Path, episodes: int = 20, seed: int = 12345) -> dict[st
     checkpoint
         The packaged checkpoint folder.
     episodes
-        Rollouts per condition (the removed condition uses ``episodes // 2``: with init state
-        0 its only randomness is the policy's dropout-free forward pass, i.e. none).
+        Rollouts with the distractor out of the way. With it removed, two rollouts: every
+        episode then starts from the same state (init state 0) and the policy is
+        deterministic, so more would repeat the first.
     seed
         Seed of the held-out placement stream (the demos used 0).
     """
@@ -381,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--max-seconds", type=float, default=None)
-    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--out", type=Path, default=HERE / "checkpoints" / "act_libero_spatial0")
     args = parser.parse_args(argv)
     from pytest_pbs.sim.libero import ensure_libero_config
