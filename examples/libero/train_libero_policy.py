@@ -380,6 +380,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shards", type=int, default=2, help="collection processes")
     parser.add_argument("--steps", type=int, default=DEFAULTS["steps"])
     parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
+    parser.add_argument("--lr", type=float, default=DEFAULTS["lr"])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--max-seconds", type=float, default=None)
     parser.add_argument("--eval-episodes", type=int, default=10)
@@ -403,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stage in ("export", "all"):
         print(export_arrays(root, npz), flush=True)
     if args.stage in ("train", "all"):
-        settings = {"steps": args.steps, "batch_size": args.batch_size}
+        settings = {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr}
         print(train(npz, raw, args.seed, settings, args.threads, max_seconds=args.max_seconds))
     if args.stage in ("package", "all"):
         print(package(raw, npz, args.out))
