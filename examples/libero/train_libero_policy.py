@@ -139,6 +139,19 @@ def merge_shards(roots: list[Path], out: Path, repo_id: str = REPO_ID) -> Path:
     return out
 
 
+#: Smallest action std the normaliser divides by. The expert's orientation deltas only hold
+#: the gripper's orientation: their std is 0.003-0.04, and divided by that their jitter would
+#: dominate ACT's L1 loss (measured: a loss floor near 0.5 with the position and gripper
+#: columns still unlearnt).
+ACTION_STD_FLOOR = 0.05
+
+
+def floor_action_std(stats: dict[str, np.ndarray]) -> None:
+    """Raise the action std of the stats (``stats::action::std``) to :data:`ACTION_STD_FLOOR`."""
+    key = f"stats::{ACTION_KEY}::std"
+    stats[key] = np.maximum(stats[key], ACTION_STD_FLOOR).astype(np.float32)
+
+
 def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, Any]:
     """Read the LeRobotDataset at ``root`` (lerobot's API) and save frames and stats to ``npz``.
 
@@ -161,6 +174,7 @@ def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, An
     for key in (IMAGE_KEY, STATE_KEY, ACTION_KEY):
         for name in ("mean", "std", "min", "max"):
             stats[f"stats::{key}::{name}"] = np.asarray(dataset.meta.stats[key][name], np.float32)
+    floor_action_std(stats)
     npz.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(
         npz,
@@ -223,6 +237,7 @@ def train(
     threads: int = 2,
     log_every: int = 50,
     max_seconds: float | None = None,
+    init: Path | None = None,
 ) -> dict[str, Any]:
     """Train ACT on CPU from ``npz``; write the raw fp32 policy to ``out`` (``save_pretrained``).
 
@@ -242,12 +257,18 @@ def train(
         Print the loss every this many steps.
     max_seconds
         Safety stop: end early after this many seconds (the summary says so).
+    init
+        A raw output of an earlier run to continue from (its weights; a fresh optimiser and
+        schedule); the summary records it.
     """
     import torch
     from lerobot.policies.act.modeling_act import ACTPolicy
     from lerobot.policies.act.processor_act import make_act_pre_post_processors
 
     cfg = dict(DEFAULTS, **(settings or {}))
+    previous = None
+    if init is not None:
+        previous = json.loads((init / "train_summary.json").read_text())
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
     rng = np.random.default_rng(seed)
@@ -268,6 +289,10 @@ def train(
 
     config = make_config((int(height), int(width)), states.shape[1], actions.shape[1], cfg)
     policy = ACTPolicy(config)
+    if init is not None:
+        from safetensors.torch import load_file
+
+        policy.load_state_dict(load_file(str(init / "model.safetensors")), strict=True)
     policy.train()
     preprocessor, _ = make_act_pre_post_processors(config, dataset_stats=_stats_from(data))
     optimizer = torch.optim.AdamW(
@@ -323,6 +348,7 @@ def train(
         "frames": int(n),
         "episodes": len(np.unique(episodes)),
         "settings": cfg,
+        "continued_from": None if init is None else previous,
     }
     (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
     return summary
@@ -383,6 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr", type=float, default=DEFAULTS["lr"])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--max-seconds", type=float, default=None)
+    parser.add_argument("--init", type=Path, default=None, help="continue from this raw output")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--out", type=Path, default=HERE / "checkpoints" / "act_libero_spatial0")
     args = parser.parse_args(argv)
@@ -405,7 +432,16 @@ def main(argv: list[str] | None = None) -> int:
         print(export_arrays(root, npz), flush=True)
     if args.stage in ("train", "all"):
         settings = {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr}
-        print(train(npz, raw, args.seed, settings, args.threads, max_seconds=args.max_seconds))
+        summary = train(
+            npz,
+            raw,
+            args.seed,
+            settings,
+            args.threads,
+            max_seconds=args.max_seconds,
+            init=args.init,
+        )
+        print(summary)
     if args.stage in ("package", "all"):
         print(package(raw, npz, args.out))
     if args.stage in ("evaluate", "all"):
