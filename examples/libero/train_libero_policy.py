@@ -133,7 +133,7 @@ def merge_shards(roots: list[Path], out: Path, repo_id: str = REPO_ID) -> Path:
         "episodes": sum(r["episodes"] for r in records),
         "failed": sum(r["failed"] for r in records),
         "rejected": sum(r["rejected"] for r in records),
-        "frames": sum(r.get("frames", 0) for r in records),
+        "frames": int(json.loads((out / "meta" / "info.json").read_text())["total_frames"]),
     }
     (out / "pbs_collection.json").write_text(json.dumps(merged, indent=1))
     return out
