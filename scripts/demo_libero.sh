@@ -14,7 +14,7 @@ if [ ! -f examples/libero/checkpoints/act_libero_spatial0/config.json ]; then
 fi
 start=$(date +%s)
 /usr/bin/time -f "make demo-libero: %e s wall, %U s user + %S s sys CPU (this process and its workers)" \
-  .venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=7 --pbs-k="$K" \
+  env PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" .venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=7 --pbs-k="$K" \
   --pbs-report=pbs-report/libero -p no:cacheprovider "$@"
 code=$?
 echo "make demo-libero: 7x7, K = $K, $(( $(date +%s) - start )) s wall; load: $(uptime | sed 's/.*load/load/')"
