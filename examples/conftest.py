@@ -36,6 +36,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         f"(default: the bundled {BUNDLED_POLICY.name})",
     )
     parser.getgroup("pbs").addoption(
+        "--pbs-policy-device",
+        default="cpu",
+        metavar="DEVICE",
+        help="torch device a checkpoint runs on in each worker, e.g. cuda (default cpu)",
+    )
+    parser.getgroup("pbs").addoption(
         "--pbs-factors",
         action="store_true",
         default=False,
@@ -70,5 +76,6 @@ def policy_factory(request: pytest.FixtureRequest, scene_factory: Any) -> Any:
     from pytest_pbs.policies import open_policy
 
     spec = request.config.getoption("--pbs-policy") or BUNDLED_POLICY
+    device = str(request.config.getoption("--pbs-policy-device"))
     # One torch thread per process: pytest-xdist runs one worker per core.
-    return partial(open_policy, str(spec), scene=scene_factory, num_threads=1)
+    return partial(open_policy, str(spec), scene=scene_factory, device=device, num_threads=1)
