@@ -706,6 +706,13 @@ def resolve_settings(
             random_seed = True
             continue
         values[spec.name] = spec.parse(raw, where, spec.name)
+    if values["early_stop"] and not sources["early_stop"].startswith("marker"):
+        # A run-wide --pbs-early-stop (or ini) leaves a test with stages of its own (its
+        # marker's strategy) or with factor axes at its full budget instead of failing it.
+        own_stages = sources["strategy"].startswith("marker") and values["strategy"] != "uniform"
+        if own_stages or marker_kwargs.get("factors"):
+            values["early_stop"] = 0
+            sources["early_stop"] = "the default"
     _check_combination(values, sources, test_name, random_seed)
     factors = parse_factors(
         marker_kwargs.get("factors"), f"marker argument factors= of {test_name}"

@@ -12,6 +12,7 @@ import re
 import secrets
 import shlex
 import threading
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -253,6 +254,12 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
                 )
     except PbsInputError as exc:
         raise pytest.Collector.CollectError(f"{_ERROR_PREFIX} {exc}") from None
+    if not settings.early_stop and _early_stop_run_wide(config):
+        warnings.warn(
+            f"pytest-pbs: {name} runs at its full budget: early stop does not apply to a test "
+            "with factor axes or a staged strategy of its own",
+            stacklevel=1,
+        )
     config.stash[SETTINGS_KEY][name] = settings
     arms = ["distractor", "control"] if config.getoption("pbs_control") else ["distractor"]
     cells: list[tuple[Any, ...]]
@@ -281,6 +288,11 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
             LEVELS_FIXTURE, combos, ids=[level_id(c) for c in combos], indirect=True
         )
     metafunc.parametrize("pbs_cell", cells, ids=ids, indirect=True, scope="function")
+
+
+def _early_stop_run_wide(config: pytest.Config) -> bool:
+    """Whether ``--pbs-early-stop`` or ini ``pbs_early_stop`` asks it of every test."""
+    return config.stash[SESSION_VALUES_KEY].get("early_stop") not in (None, "", 0, "0", False)
 
 
 def _check_early_stop(config: pytest.Config, name: str, gated: bool) -> None:

@@ -107,3 +107,42 @@ def test_refused_combinations_say_why(
     assert result.ret in (pytest.ExitCode.USAGE_ERROR, pytest.ExitCode.INTERRUPTED)
     text = result.stdout.lines + result.stderr.lines
     assert any(fnmatch.fnmatch(line, message) for line in text), "\n".join(text)
+
+
+FACTOR_TEST = """
+import pytest
+
+@pytest.mark.pbs(workspace=(0.0, 1.0, 0.0, 1.0), grid=2, k=4, factors={"light": [0.5, 1.0]})
+def test_levels(pbs_cell):
+    for p in pbs_cell.positions:
+        pbs_cell.record(p, failed=False)
+
+@pytest.mark.pbs(workspace=(0.0, 1.0, 0.0, 1.0), grid=2, k=4, strategy="sequential")
+def test_staged(pbs_cell):
+    for p in pbs_cell.positions:
+        pbs_cell.record(p, failed=False)
+"""
+
+
+def test_a_run_wide_early_stop_leaves_tests_with_their_own_stages_at_full_budget(
+    pytester: pytest.Pytester,
+) -> None:
+    # --pbs-early-stop on the command line meets a factor test and a staged-strategy test: both
+    # run as they would without it (one item per level and cell, resp. their own stage 1), each
+    # with a warning, instead of failing the collection of every test in the run.
+    pytester.makepyfile(test_f=FACTOR_TEST)
+    report = pytester.path / "report"
+    result = pytester.runpytest("-p", "no:xdist", "--pbs-early-stop", f"--pbs-report={report}")
+    result.assert_outcomes(passed=2 * 4 + 4)
+    result.stdout.fnmatch_lines(["*test_levels runs at its full budget*"])
+    result.stdout.fnmatch_lines(["*test_staged runs at its full budget*"])
+
+
+def test_early_stop_in_the_marker_of_a_factor_test_is_refused(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(
+        test_f=FACTOR_TEST.replace(
+            'factors={"light": [0.5, 1.0]})', 'factors={"light": [0.5, 1.0]}, early_stop=2)'
+        )
+    )
+    result = pytester.runpytest("-p", "no:xdist")
+    result.stdout.fnmatch_lines(["*early stop of*test_levels cannot be combined with factors=*"])
