@@ -23,6 +23,7 @@ import numpy as np
 from pytest_pbs.core.analysis import Analysis, analyze
 from pytest_pbs.core.factors import FACTOR_TAG, FactorSpec
 from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.core.regression import holm
 from pytest_pbs.core.stats.factors import FactorTest, factor_test
 from pytest_pbs.core.workspace import Grid, Workspace
 
@@ -33,7 +34,6 @@ __all__ = [
     "LevelRun",
     "LevelSummary",
     "analyze_factors",
-    "holm",
 ]
 
 
@@ -139,18 +139,6 @@ class FactorAnalysis:
     interacts: tuple[str, ...]
     maps: tuple[FactorMap, ...]
     alpha: float
-
-
-def holm(p_values: Sequence[float]) -> list[float]:
-    """Holm's step-down adjusted p-values (monotone, capped at 1), in the input order."""
-    order = sorted(range(len(p_values)), key=lambda i: p_values[i])
-    adjusted = [1.0] * len(p_values)
-    running = 0.0
-    m = len(p_values)
-    for rank, i in enumerate(order):
-        running = max(running, min(1.0, (m - rank) * p_values[i]))
-        adjusted[i] = running
-    return adjusted
 
 
 def _counts(runs: Sequence[LevelRun], grid: Grid) -> dict[int, tuple[np.ndarray, np.ndarray]]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pytest_pbs.core.analysis import analyze
-from pytest_pbs.core.factor_analysis import LevelRun, analyze_factors, holm
+from pytest_pbs.core.factor_analysis import LevelRun, analyze_factors
 from pytest_pbs.core.factors import (
     level_combinations,
     level_id,
@@ -15,6 +15,7 @@ from pytest_pbs.core.factors import (
     parse_factors,
 )
 from pytest_pbs.core.records import RolloutRecord
+from pytest_pbs.core.regression import holm
 from pytest_pbs.core.seeding import cell_positions
 from pytest_pbs.core.stats.factors import additive_deviance, factor_test, strata_deviance
 from pytest_pbs.core.workspace import Grid, Workspace
