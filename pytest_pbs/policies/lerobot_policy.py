@@ -461,6 +461,10 @@ def _defer_policies_package() -> None:
     _defer_package("lerobot.processor", per_name=True)
 
 
+def _own_modules_possible(kind: str) -> bool:
+    return kind.isidentifier() and kind != "groot"
+
+
 def _own_modules(kind: str) -> Any:
     """The policy class of type ``kind``, importing only that type's modules (or None).
 
@@ -470,7 +474,7 @@ def _own_modules(kind: str) -> Any:
     exists, ``processor_<type>`` (registers its processor steps). None where the layout
     differs or the type needs the factory's special cases (GR00T).
     """
-    if not kind.isidentifier() or kind == "groot":
+    if not _own_modules_possible(kind):
         return None
     _defer_policies_package()
     base = f"lerobot.policies.{kind}"
@@ -551,7 +555,10 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
 
     The policy is float32 and in eval mode; everything is loaded offline. Only the
     checkpoint's own policy type is imported where lerobot's layout allows it (lerobot's
-    factory, which imports every type, otherwise).
+    factory, which imports every type, otherwise), and with it the modules lerobot imports
+    only for names a loaded policy does not use stay off the path
+    (:mod:`pytest_pbs.policies.lean_imports`); should that load fail, it is undone and run
+    again with every import made the normal way.
 
     Raises
     ------
@@ -561,7 +568,29 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
     _require_lerobot()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     path = str(directory)
-    policy_class = _own_modules(_checkpoint_type(path))
+    kind = _checkpoint_type(path)
+    if _own_modules_possible(kind):
+        import sys
+
+        from pytest_pbs.policies.lean_imports import forget_modules_since, lean_imports
+
+        before = set(sys.modules)
+        standing: list[str] = []
+        try:
+            with lean_imports() as standing:
+                policy_class = _own_modules(kind)
+                if policy_class is not None:
+                    return _load_checkpoint(path, device, policy_class)
+        except Exception:
+            if not standing:
+                raise
+            # A module kept off the path was needed after all: forget what this load
+            # imported with stand-ins in place and load again the normal way.
+            forget_modules_since(before, ("lerobot",))
+    return _load_checkpoint(path, device, _own_modules(kind))
+
+
+def _load_checkpoint(path: str, device: str, policy_class: Any) -> tuple[Any, Any, Any]:
     import torch
     from lerobot.configs.policies import PreTrainedConfig
 
