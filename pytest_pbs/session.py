@@ -12,17 +12,19 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.cell import CellPayload, control_ignored_warning
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.core.regression import FailExpression
-from pytest_pbs.early_stop import EarlyStopTracker
 from pytest_pbs.emit import emit, report_stem
 from pytest_pbs.errors import PbsMissingExtraError
 from pytest_pbs.evaluation import Baseline, CellPayloads, Evaluation, evaluate, stage_of
 from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE, PbsSettings
 from pytest_pbs.stages import completed_stages, stage_log_path
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.early_stop import EarlyStopTracker
 
 __all__ = ["FactorResult", "PbsSession", "PbsTestResult", "report_stem"]
 
@@ -113,6 +115,9 @@ class PbsSession:
         if payload.get("early_stage"):
             key = payload["key"]
             if key not in self.early:
+                # imported here: its sequential design needs scipy.stats (0.4 s per process)
+                from pytest_pbs.early_stop import EarlyStopTracker
+
                 tracker = EarlyStopTracker(key, PbsSettings.from_json(payload["settings"]))
                 for stage, cell in self._early_marks.pop(key, []):
                     tracker.mark(stage, cell)

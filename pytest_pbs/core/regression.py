@@ -20,8 +20,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.special import gammaln
-from scipy.stats import binom, fisher_exact, hypergeom, norm
 
 from pytest_pbs.core.stats.selection import ScanResult, scan_counts
 from pytest_pbs.errors import PbsInputError
@@ -266,6 +264,8 @@ def rise_p_value(
     """
     if n_before == 0 or n_after == 0:
         return 1.0
+    from scipy.stats import fisher_exact, hypergeom  # scipy.stats: 0.7 s, only when gating
+
     if not mid_p:
         table = [[fail_after, n_after - fail_after], [fail_before, n_before - fail_before]]
         return float(fisher_exact(table, alternative="greater").pvalue)
@@ -278,6 +278,8 @@ def rise_min_p(fail_before: int, n_before: int, fail_after: int, n_after: int) -
     """Smallest one-sided Fisher p-value the margins allow (all failures as late as possible)."""
     if n_before == 0 or n_after == 0:
         return 1.0
+    from scipy.stats import hypergeom
+
     total, failed = n_before + n_after, fail_before + fail_after
     most = min(failed, n_after)
     if most == max(0, failed - n_before):
@@ -287,6 +289,8 @@ def rise_min_p(fail_before: int, n_before: int, fail_after: int, n_after: int) -
 
 def sign_test_p(worse: int, better: int) -> float:
     """Exact one-sided McNemar test: ``P(X >= worse)``, ``X ~ Bin(worse + better, 1/2)``."""
+    from scipy.stats import binom
+
     pairs = worse + better
     if pairs == 0:
         return 1.0
@@ -295,6 +299,8 @@ def sign_test_p(worse: int, better: int) -> float:
 
 def _log_choose(n: np.ndarray | int, k: np.ndarray | int) -> np.ndarray:
     n_a, k_a = np.asarray(n, dtype=np.float64), np.asarray(k, dtype=np.float64)
+    from scipy.special import gammaln  # scipy on use, not at plugin load
+
     return np.asarray(gammaln(n_a + 1) - gammaln(k_a + 1) - gammaln(n_a - k_a + 1))
 
 
@@ -354,6 +360,8 @@ def independent_contrast_p(
     q = [(c + 1) / (n + 2) for c, n in groups]
     variance = sum(r * (1 - r) / (n + 2) for r, (_, n) in zip(q, groups, strict=True))
     z = ((q[0] - q[1]) - (q[2] - q[3])) / math.sqrt(variance)
+    from scipy.stats import norm
+
     return float(norm.sf(z))
 
 

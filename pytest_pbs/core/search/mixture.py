@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import expit
 
 from pytest_pbs.core.stats.llr import scan_llr
 from pytest_pbs.core.stats.selection import ScanResult, scan_counts
@@ -131,6 +130,8 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
         l1 = l1 + np.log(weight)[:, None]
         l0 = cu * np.log(p0)[:, None] + (nu - cu) * np.log1p(-p0)[:, None]
         l0 = l0 + np.log1p(-weight)[:, None]
+        from scipy.special import expit  # scipy on use, not at plugin load
+
         resp = expit(l1 - l0)
         loglik = np.logaddexp(l1, l0).sum(axis=1)
         if step > 0:

@@ -42,7 +42,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import betainc
 
 from pytest_pbs.core.leaves import (
     Leaf,
@@ -462,6 +461,8 @@ def side_ambiguity(counts: npt.ArrayLike, failures: npt.ArrayLike, threshold: fl
     """
     n = np.asarray(counts, dtype=np.float64)
     c = np.asarray(failures, dtype=np.float64)
+    from scipy.special import betainc  # scipy on use, not at plugin load
+
     below = betainc(c + 0.5, n - c + 0.5, float(np.clip(threshold, 1e-9, 1 - 1e-9)))
     return np.asarray(np.minimum(below, 1.0 - below), dtype=np.float64)
 

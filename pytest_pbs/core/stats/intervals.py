@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import math
 
-from scipy.stats import norm
-
 
 def wilson_interval(failures: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
     """Wilson score interval of a binomial rate; ``None`` when ``n == 0``.
@@ -21,6 +19,8 @@ def wilson_interval(failures: int, n: int, confidence: float = 0.95) -> tuple[fl
     """
     if n <= 0:
         return None
+    from scipy.stats import norm  # scipy.stats takes 0.4 s to import: not at plugin load
+
     z = float(norm.ppf(0.5 + confidence / 2))
     p = failures / n
     denom = 1 + z * z / n

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import xlogy
 
 FloatArray = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike
@@ -27,6 +26,8 @@ def log_likelihood(k: ArrayLike, n: ArrayLike) -> FloatArray:
     n_arr = np.asarray(n, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         q = np.where(n_arr > 0, k_arr / np.where(n_arr > 0, n_arr, 1.0), 0.0)
+    from scipy.special import xlogy  # scipy on use, not at plugin load
+
     return np.asarray(xlogy(k_arr, q) + xlogy(n_arr - k_arr, 1.0 - q), dtype=np.float64)
 
 

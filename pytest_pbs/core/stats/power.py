@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.stats import binom
 
 from pytest_pbs.core.stats.llr import scan_llr
 
@@ -38,6 +37,8 @@ def _support(n: int, q: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.
     mean, without the points below ``1e-12`` of the mode."""
     spread = 8.0 * math.sqrt(n * q * (1 - q)) + 8.0
     values = np.arange(max(math.floor(n * q - spread), 0), min(math.ceil(n * q + spread), n) + 1)
+    from scipy.stats import binom  # scipy.stats takes 0.4 s to import: not at plugin load
+
     probs = binom.pmf(values, n, q)
     keep = probs >= 1e-12 * probs.max()
     values, probs = values[keep], probs[keep]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from scipy import ndimage
 
 _ROOK = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]])
 
@@ -19,6 +18,8 @@ def connected_regions(selected: npt.ArrayLike) -> list[list[tuple[int, int]]]:
         their first cell (row-major).
     """
     mask = np.asarray(selected, dtype=bool)
+    from scipy import ndimage  # imported on use, not at plugin load
+
     labels, count = ndimage.label(mask, structure=_ROOK)
     components: list[list[tuple[int, int]]] = []
     for label in range(1, count + 1):
