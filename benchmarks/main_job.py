@@ -38,6 +38,12 @@ Usage::
     python benchmarks/main_job.py --modes nW --batches 1,4,8,16 --repeats 3
     python benchmarks/main_job.py --modes fixed,raw --k 2 --against main --repeats 3
     python benchmarks/main_job.py --device cuda --workers 8,16 --modes nW,srv --batches 8,16
+    python benchmarks/main_job.py --modes fixed --pyc-cache /tmp/pbs-pyc   # bytecode cached
+
+Where ``PYTHONDONTWRITEBYTECODE`` is set, every process compiles all its modules from source
+(and pytest re-writes the asserts of every plugin's modules: pytest-pbs's, hypothesis's,
+anyio's) instead of reading cached bytecode as an ordinary install does; ``--pyc-cache DIR``
+measures with bytecode cached under ``DIR``.
 """
 
 from __future__ import annotations
@@ -179,9 +185,17 @@ def raw_loop(
     }
 
 
+#: ``--pyc-cache``: the folder children write their bytecode to (None: the environment's way).
+PYC_CACHE: Path | None = None
+
+
 def _env(tree: Path) -> dict[str, str]:
-    """The environment of a child measuring ``tree``: its code first on the path."""
+    """The environment of a child measuring ``tree``: its code first on the path (and with
+    ``--pyc-cache``, bytecode written under that folder and read back from it)."""
     env = dict(os.environ)
+    if PYC_CACHE is not None:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(PYC_CACHE)
     env["PYTHONPATH"] = os.pathsep.join([str(tree), *filter(None, [env.get("PYTHONPATH")])])
     return env
 
@@ -391,6 +405,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--repeats", type=int, default=1, help="interleaved runs of every mode; medians compared"
     )
+    parser.add_argument(
+        "--pyc-cache",
+        type=Path,
+        default=None,
+        help="children write bytecode under this folder (PYTHONPYCACHEPREFIX) instead of "
+        "compiling every module, and pytest re-writing every plugin module's asserts, in "
+        "each process as PYTHONDONTWRITEBYTECODE=1 makes them; untimed warm-up runs fill it",
+    )
     parser.add_argument("--raw-only", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--launched", type=float, default=0.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -405,6 +427,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     modes = set(args.modes.split(","))
+    global PYC_CACHE
+    if args.pyc_cache is not None:
+        PYC_CACHE = args.pyc_cache.resolve()
+    elif os.environ.get("PYTHONDONTWRITEBYTECODE"):
+        print(
+            "note: PYTHONDONTWRITEBYTECODE is set: every process compiles its modules afresh "
+            "(see --pyc-cache)",
+            flush=True,
+        )
     results: dict[str, Any] = {
         "grid": args.grid, "k": args.k, "seed": args.seed, "device": args.device,
     }  # fmt: skip
@@ -419,6 +450,10 @@ def main(argv: list[str] | None = None) -> int:
         runs.setdefault(key, []).append(res)
 
     try:
+        if PYC_CACHE is not None:  # fill the bytecode cache, untimed
+            for _label, tree in trees:
+                for w in (0, *workers):
+                    run_pytest(tree, 2, 1, args.seed, w, args.policy, 1, args.device)
         # Alternate the modes (and trees) run by run: this machine's speed drifts by 10-20%
         # over minutes (other tenants), so each one's median over interleaved runs is compared.
         for repeat in range(1, args.repeats + 1):
