@@ -30,6 +30,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -256,6 +257,12 @@ def train(
     threads: int | None = None,
     shard: bool = False,
     max_seconds: float | None = None,
+    time_budget: float | None = None,
+    shift: int = 0,
+    init: Path | None = None,
+    image_key: str = IMAGE_KEY,
+    config_factory: Callable[[tuple[int, int], int, int, str, dict[str, Any]], Any] | None = None,
+    defaults: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train ACT from the arrays in ``npz``; write the raw policy to ``out`` (``save_pretrained``).
 
@@ -280,6 +287,23 @@ def train(
         machines that return files of limited size); :func:`package` reads either form.
     max_seconds
         Safety stop: end training early after this many seconds (the summary says so).
+    time_budget
+        Fit the run into about this many seconds: after :data:`PROBE_STEPS` steps the speed
+        measured so far sets the number of steps (at most the planned ones) and the cosine
+        schedule is stretched or shrunk to it.
+    shift
+        Random-shift augmentation: each training image is padded by ``shift`` pixels (edge
+        replicated) and cropped back at a random offset (0: none).
+    init
+        A raw output of an earlier run to continue from (its weights; a fresh optimiser and
+        schedule); the summary records the earlier run's summary.
+    image_key
+        Feature name of the camera image in the policy's inputs.
+    config_factory
+        ``(image_hw, state_dim, action_dim, device, settings) -> ACTConfig``; default: this
+        scene's :func:`make_config`.
+    defaults
+        Settings that ``settings`` overrides (default :data:`DEFAULTS`).
 
     Returns
     -------
@@ -290,10 +314,14 @@ def train(
     from lerobot.policies.act.modeling_act import ACTPolicy
     from lerobot.policies.act.processor_act import make_act_pre_post_processors
 
-    cfg = dict(DEFAULTS, **(settings or {}))
+    cfg = dict(DEFAULTS if defaults is None else defaults, **(settings or {}))
+    previous = None if init is None else json.loads((init / "train_summary.json").read_text())
     torch.manual_seed(seed)
     if threads:
         torch.set_num_threads(threads)
+    if device.startswith("cuda"):
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
     rng = np.random.default_rng(seed)
     data = np.load(npz)
     images = torch.as_tensor(data["images"]).to(device)  # N H W 3 uint8
@@ -315,8 +343,15 @@ def train(
     chunk_index = torch.as_tensor(np.minimum(raw, ends[:, None])).to(device)
     chunk_pad = torch.as_tensor(pad).to(device)
 
-    config = make_config((int(height), int(width)), device, cfg)
+    if config_factory is None:
+        config = make_config((int(height), int(width)), device, cfg)
+    else:
+        config = config_factory(
+            (int(height), int(width)), states.shape[1], actions.shape[1], device, cfg
+        )
     policy = ACTPolicy(config)
+    if init is not None:
+        policy.load_state_dict(_raw_weights(init), strict=True)
     policy.to(device)
     policy.train()
     preprocessor, _ = make_act_pre_post_processors(config, dataset_stats=stats)
@@ -332,10 +367,16 @@ def train(
     start = time.perf_counter()
     losses: list[float] = []
     batch_size = cfg["batch_size"]
-    for step in range(1, cfg["steps"] + 1):
+    total = cfg["steps"]
+    step = 0
+    while step < total:
+        step += 1
         idx = torch.as_tensor(rng.integers(0, n, batch_size)).to(device)
+        frames = images[idx].permute(0, 3, 1, 2).float() / 255.0
+        if shift:
+            frames = random_shift(frames, shift, rng)
         batch = {
-            IMAGE_KEY: images[idx].permute(0, 3, 1, 2).float() / 255.0,
+            image_key: frames,
             STATE_KEY: states[idx],
             ACTION_KEY: actions[chunk_index[idx]],
             "action_is_pad": chunk_pad[idx],
@@ -348,7 +389,12 @@ def train(
         optimizer.step()
         scheduler.step()
         losses.append(float(loss.detach()))
-        if step % log_every == 0 or step == cfg["steps"]:
+        if time_budget is not None and step == PROBE_STEPS:
+            fitted = int(time_budget * step / (time.perf_counter() - start))
+            total = max(step, min(cfg["steps"], fitted))
+            scheduler.T_max = total
+            print(f"{total} steps fit the {time_budget:.0f} s budget", flush=True)
+        if step % log_every == 0 or step == total:
             rate = step / (time.perf_counter() - start)
             recent = float(np.mean(losses[-log_every:]))
             print(f"step {step:6d}  loss {recent:.4f}  {rate:.1f} steps/s", flush=True)
@@ -363,6 +409,8 @@ def train(
     summary = {
         "steps": step,
         "planned_steps": cfg["steps"],
+        "time_budget_s": time_budget,
+        "shift": shift,
         "batch_size": batch_size,
         "seed": seed,
         "device": device,
@@ -372,9 +420,56 @@ def train(
         "frames": int(n),
         "episodes": len(np.unique(episodes)),
         "settings": cfg,
+        "continued_from": previous,
     }
     (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+#: Steps timed before ``time_budget`` fixes the length of a run.
+PROBE_STEPS = 200
+
+
+def random_shift(frames: Any, pad: int, rng: np.random.Generator) -> Any:
+    """Each image of ``frames`` (B, C, H, W) padded by ``pad`` pixels (edges replicated) and
+    cropped back to H x W at an offset drawn from ``rng`` (the random-shift augmentation of
+    image-based imitation and RL).
+
+    Parameters
+    ----------
+    frames
+        Float image batch (a torch tensor).
+    pad
+        Largest shift in pixels.
+    rng
+        Source of the offsets (seeded with the run).
+    """
+    import torch
+
+    batch, _, height, width = frames.shape
+    padded = torch.nn.functional.pad(frames, (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.as_tensor(rng.integers(0, 2 * pad + 1, (batch, 2)), device=frames.device)
+    rows = offsets[:, 0, None] + torch.arange(height, device=frames.device)[None, :]
+    cols = offsets[:, 1, None] + torch.arange(width, device=frames.device)[None, :]
+    picked = padded[
+        torch.arange(batch, device=frames.device)[:, None, None],
+        :,
+        rows[:, :, None],
+        cols[:, None, :],
+    ]  # (B, H, W, C): the advanced indices come first
+    return picked.permute(0, 3, 1, 2)
+
+
+def _raw_weights(raw: Path) -> dict[str, Any]:
+    """fp32 weights of a raw training output: ``model.safetensors`` or its fp16 shards."""
+    from safetensors.torch import load_file
+
+    shards = sorted(raw.glob("shard-*.safetensors"))
+    files = shards or [raw / "model.safetensors"]
+    state: dict[str, Any] = {}
+    for file in files:
+        state.update(load_file(str(file)))
+    return {name: tensor.float() for name, tensor in state.items()}
 
 
 def _write_shards(policy: Any, out: Path, limit_bytes: int = 12_000_000) -> None:
@@ -408,25 +503,16 @@ def package(raw: Path, npz: Path, out: Path) -> Path:
     out
         The checkpoint folder to write (``examples/checkpoints/<name>``).
     """
-    import torch
+    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
     from lerobot.policies.act.processor_act import make_act_pre_post_processors
-    from safetensors.torch import load_file
 
-    shards = sorted(raw.glob("shard-*.safetensors"))
-    if shards:
-        # Weights that came back from the GPU machine in fp16 shards (its file-size limit).
-        state: dict[str, torch.Tensor] = {}
-        for shard in shards:
-            state.update(load_file(str(shard)))
-        from lerobot.configs.policies import PreTrainedConfig
-
-        config = PreTrainedConfig.from_pretrained(raw)
-        config.device = "cpu"
-        policy = ACTPolicy(config)
-        policy.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
-    else:
-        policy = ACTPolicy.from_pretrained(raw)
+    # Either form of raw output: fp32 ``model.safetensors`` or the fp16 shards that come back
+    # from the GPU machine (its file-size limit).
+    config = PreTrainedConfig.from_pretrained(raw)
+    config.device = "cpu"
+    policy = ACTPolicy(config)
+    policy.load_state_dict(_raw_weights(raw), strict=True)
     policy.config.device = "cpu"
     policy.to("cpu")
     policy.half()

@@ -7,9 +7,12 @@ The recipe (every stage seeded; see examples/libero/README.md for the numbers it
    ``agentview`` at 64 px, as a LeRobotDataset.
 2. ``export`` -- the dataset read back through lerobot's API into one ``.npz`` (uint8 images,
    8-d states, 7-d actions, episode index, the dataset's normalisation stats).
-3. ``train`` -- ``lerobot.policies.act.ACTPolicy`` on CPU, small: ResNet-18 from scratch (no
-   pretrained weights offline), ``dim_model`` 128, one encoder layer of each, chunks of 20,
-   10 actions executed per chunk, L1 loss, AdamW, batch 16, 2,500 steps by default.
+3. ``train`` -- ``lerobot.policies.act.ACTPolicy`` (``train --device cuda`` on a GPU machine):
+   ResNet-18 from scratch (no pretrained weights offline), ``dim_model`` 128, two encoder
+   layers and one decoder layer, chunks of 20, 10 actions executed per chunk, L1 loss, AdamW,
+   batch 64, random-shift augmentation of 4 px; ``--time-budget`` fits the step count to the
+   time there is (``--shard`` writes fp16 shards of <= 12 MB for machines that return small
+   files).
 4. ``package`` -- fp16 weights plus the pre/post-processors (the dataset stats) in a
    ``save_pretrained`` folder, loaded offline with ``load_policy`` / ``--pbs-policy``
    (``examples/train_policy.py``'s packaging, shared).
@@ -50,28 +53,30 @@ from collect_libero_demos import (  # type: ignore[import-not-found]  # noqa: E4
     collect,
     demo_placements,
 )
-from train_policy import _stats_from, package  # type: ignore[import-not-found]  # noqa: E402
+from train_policy import package  # type: ignore[import-not-found]  # noqa: E402
 
 IMAGE_KEY = f"observation.images.{CAMERA}"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 
-#: Model and optimisation settings of the bundled LIBERO checkpoint (CPU-sized).
+#: Model and optimisation settings of the bundled LIBERO checkpoint (trained on one GPU;
+#: ``--time-budget`` fits the step count to the time there is).
 DEFAULTS: dict[str, Any] = {
     "chunk_size": 20,
     "n_action_steps": 10,
     "dim_model": 128,
     "n_heads": 8,
     "dim_feedforward": 512,
-    "n_encoder_layers": 1,
+    "n_encoder_layers": 2,
     "n_decoder_layers": 1,
     "use_vae": False,
     "dropout": 0.1,
-    "lr": 3e-4,
+    "lr": 2e-4,
     "weight_decay": 1e-4,
-    "batch_size": 16,
-    "steps": 2500,
+    "batch_size": 64,
+    "steps": 40000,
     "grad_clip": 10.0,
+    "shift": 4,
 }
 
 
@@ -189,9 +194,13 @@ def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, An
 
 
 def make_config(
-    image_hw: tuple[int, int], state_dim: int, action_dim: int, settings: dict[str, Any]
+    image_hw: tuple[int, int],
+    state_dim: int,
+    action_dim: int,
+    device: str,
+    settings: dict[str, Any],
 ) -> Any:
-    """The ACT configuration of the LIBERO policy (CPU, ResNet-18 from scratch).
+    """The ACT configuration of the LIBERO policy (ResNet-18 from scratch: offline).
 
     Parameters
     ----------
@@ -199,6 +208,8 @@ def make_config(
         ``agentview`` image ``(height, width)``.
     state_dim, action_dim
         8 and 7 for LIBERO.
+    device
+        ``"cpu"`` or ``"cuda"``.
     settings
         Values of :data:`DEFAULTS`, possibly overridden.
     """
@@ -224,7 +235,7 @@ def make_config(
         optimizer_lr=settings["lr"],
         optimizer_lr_backbone=settings["lr"],
         optimizer_weight_decay=settings["weight_decay"],
-        device="cpu",
+        device=device,
         push_to_hub=False,
     )
 
@@ -234,12 +245,17 @@ def train(
     out: Path,
     seed: int = 0,
     settings: dict[str, Any] | None = None,
-    threads: int = 2,
-    log_every: int = 50,
+    device: str = "cpu",
+    threads: int | None = 2,
+    time_budget: float | None = None,
     max_seconds: float | None = None,
     init: Path | None = None,
+    shard: bool = False,
 ) -> dict[str, Any]:
-    """Train ACT on CPU from ``npz``; write the raw fp32 policy to ``out`` (``save_pretrained``).
+    """Train ACT on ``npz`` (CPU or CUDA); write the raw fp32 policy to ``out``.
+
+    The loop is the tabletop trainer's (:func:`train_policy.train`) with this task's
+    configuration, :data:`DEFAULTS` and the random-shift augmentation.
 
     Parameters
     ----------
@@ -248,110 +264,43 @@ def train(
     out
         Folder for ``policy.save_pretrained``.
     seed
-        Seeds torch and the batch sampler.
+        Seeds torch, the batch sampler and the augmentation.
     settings
         Overrides of :data:`DEFAULTS`.
+    device
+        ``"cpu"`` or ``"cuda"``.
     threads
-        ``torch.set_num_threads``.
-    log_every
-        Print the loss every this many steps.
+        ``torch.set_num_threads`` on CPU.
+    time_budget
+        Fit the run into about this many seconds (see :func:`train_policy.train`).
     max_seconds
         Safety stop: end early after this many seconds (the summary says so).
     init
-        A raw output of an earlier run to continue from (its weights; a fresh optimiser and
-        schedule); the summary records it.
+        A raw output of an earlier run to continue from.
+    shard
+        Write fp16 shards of at most 12 MB instead of the fp32 file (the GPU machine's
+        file-size limit); ``package`` reads either.
     """
-    import torch
-    from lerobot.policies.act.modeling_act import ACTPolicy
-    from lerobot.policies.act.processor_act import make_act_pre_post_processors
+    from train_policy import train as train_act  # type: ignore[import-not-found]
 
     cfg = dict(DEFAULTS, **(settings or {}))
-    previous = None
-    if init is not None:
-        previous = json.loads((init / "train_summary.json").read_text())
-    torch.manual_seed(seed)
-    torch.set_num_threads(threads)
-    rng = np.random.default_rng(seed)
-    data = np.load(npz)
-    images = torch.as_tensor(data["images"])  # N H W 3 uint8
-    states = torch.as_tensor(data["states"])
-    actions = torch.as_tensor(data["actions"])
-    episodes = data["episodes"]
-    n, height, width, _ = images.shape
-    chunk = cfg["chunk_size"]
-    ends = np.zeros(n, dtype=np.int64)
-    for ep in np.unique(episodes):
-        idx = np.flatnonzero(episodes == ep)
-        ends[idx] = idx[-1]
-    raw = np.arange(n)[:, None] + np.arange(chunk)[None, :]
-    chunk_index = torch.as_tensor(np.minimum(raw, ends[:, None]))
-    chunk_pad = torch.as_tensor(raw > ends[:, None])
-
-    config = make_config((int(height), int(width)), states.shape[1], actions.shape[1], cfg)
-    policy = ACTPolicy(config)
-    if init is not None:
-        from safetensors.torch import load_file
-
-        policy.load_state_dict(load_file(str(init / "model.safetensors")), strict=True)
-    policy.train()
-    preprocessor, _ = make_act_pre_post_processors(config, dataset_stats=_stats_from(data))
-    optimizer = torch.optim.AdamW(
-        policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"]
+    return train_act(  # type: ignore[no-any-return]
+        npz,
+        out,
+        device=device,
+        seed=seed,
+        settings=cfg,
+        log_every=250,
+        threads=threads,
+        shard=shard,
+        max_seconds=max_seconds,
+        time_budget=time_budget,
+        shift=cfg["shift"],
+        init=init,
+        image_key=IMAGE_KEY,
+        config_factory=make_config,
+        defaults=DEFAULTS,
     )
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimizer, T_max=cfg["steps"], eta_min=cfg["lr"] * 0.1
-    )
-    params = sum(p.numel() for p in policy.parameters())
-    print(f"ACT: {params / 1e6:.2f} M parameters, {n} frames, CPU x{threads}", flush=True)
-    start, cpu0 = time.perf_counter(), time.process_time()
-    losses: list[float] = []
-    batch_size = cfg["batch_size"]
-    step = 0
-    for step in range(1, cfg["steps"] + 1):
-        idx = torch.as_tensor(rng.integers(0, n, batch_size))
-        batch = {
-            IMAGE_KEY: images[idx].permute(0, 3, 1, 2).float() / 255.0,
-            STATE_KEY: states[idx],
-            ACTION_KEY: actions[chunk_index[idx]],
-            "action_is_pad": chunk_pad[idx],
-        }
-        loss, _ = policy.forward(preprocessor(batch))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg["grad_clip"])
-        optimizer.step()
-        scheduler.step()
-        losses.append(float(loss.detach()))
-        if step % log_every == 0 or step == cfg["steps"]:
-            wall = (time.perf_counter() - start) / step
-            cpu = (time.process_time() - cpu0) / step
-            loss_now = np.mean(losses[-log_every:])
-            print(
-                f"step {step:5d}  loss {loss_now:.4f}  {wall:.2f} s/step wall, {cpu:.2f} cpu",
-                flush=True,
-            )
-        if max_seconds is not None and time.perf_counter() - start > max_seconds:
-            print(f"stopping early at step {step} (--max-seconds {max_seconds})", flush=True)
-            break
-    out.mkdir(parents=True, exist_ok=True)
-    policy.save_pretrained(out)
-    summary = {
-        "steps": step,
-        "planned_steps": cfg["steps"],
-        "seed": seed,
-        "device": "cpu",
-        "threads": threads,
-        "wall_time_s": round(time.perf_counter() - start, 1),
-        "cpu_time_s": round(time.process_time() - cpu0, 1),
-        "final_loss": float(np.mean(losses[-log_every:])),
-        "parameters": params,
-        "frames": int(n),
-        "episodes": len(np.unique(episodes)),
-        "settings": cfg,
-        "continued_from": None if init is None else previous,
-    }
-    (out / "train_summary.json").write_text(json.dumps(summary, indent=1))
-    return summary
 
 
 def evaluate(checkpoint: Path, episodes: int = 10, seed: int = 12345) -> dict[str, Any]:
@@ -408,14 +357,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
     parser.add_argument("--lr", type=float, default=DEFAULTS["lr"])
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (the train stage)")
+    parser.add_argument(
+        "--time-budget", type=float, default=None, help="fit training into about this many s"
+    )
+    parser.add_argument("--shift", type=int, default=DEFAULTS["shift"])
+    parser.add_argument(
+        "--shard", action="store_true", help="write fp16 shards of <= 12 MB (GPU machine)"
+    )
     parser.add_argument("--max-seconds", type=float, default=None)
     parser.add_argument("--init", type=Path, default=None, help="continue from this raw output")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--out", type=Path, default=HERE / "checkpoints" / "act_libero_spatial0")
     args = parser.parse_args(argv)
-    from pytest_pbs.sim.libero import ensure_libero_config
+    if args.stage in ("collect", "evaluate", "all"):
+        from pytest_pbs.sim.libero import ensure_libero_config
 
-    ensure_libero_config()
+        ensure_libero_config()
     root, npz, raw = args.work / "demos", args.work / "demos.npz", args.work / "raw"
     if args.stage in ("collect", "all"):
         if args.shards > 1:
@@ -431,15 +389,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.stage in ("export", "all"):
         print(export_arrays(root, npz), flush=True)
     if args.stage in ("train", "all"):
-        settings = {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr}
+        settings = {
+            "steps": args.steps,
+            "batch_size": args.batch_size,
+            "lr": args.lr,
+            "shift": args.shift,
+        }
         summary = train(
             npz,
             raw,
             args.seed,
             settings,
-            args.threads,
+            device=args.device,
+            threads=args.threads,
+            time_budget=args.time_budget,
             max_seconds=args.max_seconds,
             init=args.init,
+            shard=args.shard,
         )
         print(summary)
     if args.stage in ("package", "all"):
