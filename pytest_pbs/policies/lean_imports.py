@@ -42,6 +42,7 @@ __all__ = [
     "OffPathModule",
     "forget_modules_since",
     "lean_imports",
+    "real_module",
     "top_level_names",
 ]
 
