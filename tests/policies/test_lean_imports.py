@@ -142,11 +142,12 @@ policy = lerobot_policy.load_policy(sys.argv[2], scene=scene, num_threads=1)
 observation = scene.reset((-0.22, 0.22), 1)
 actions = np.array([policy.select_action(observation) for _ in range(3)])
 loaded = [m for m in sys.argv[3].split(",") if m in sys.modules]
+left = [n for n, m in list(sys.modules.items()) if isinstance(m, lean.OffPathModule)]
 from lerobot.configs.train import TrainPipelineConfig
 import lerobot.policies.pretrained as pretrained
 same = getattr(pretrained.TrainPipelineConfig, "resolve", lambda: pretrained.TrainPipelineConfig)()
 print(json.dumps({"actions": actions.tobytes().hex(), "loaded": loaded, "calls": calls,
-                  "train_config": same is TrainPipelineConfig}))
+                  "train_config": same is TrainPipelineConfig, "left": left}))
 """
 
 
@@ -171,6 +172,7 @@ def test_bundled_policy_loads_lean_and_acts_as_with_every_import() -> None:
     lean = _load_in_subprocess("lean")
     normal = _load_in_subprocess("normal")
     assert lean["loaded"] == []  # datasets, pandas, torch._dynamo, ... never imported
+    assert lean["left"] == []  # no stand-in outlives the load
     assert set(normal["loaded"]) >= {"datasets", "pandas", "torch._dynamo"}  # type: ignore[arg-type]
     assert lean["actions"] == normal["actions"]
     assert lean["train_config"] is True and normal["train_config"] is True
