@@ -11,7 +11,11 @@ alarms on a flat field, power on a blind spot) early and full, the mean share of
 used, and the stage the runs stopped at. Seeded and reproducible; a script, not a test.
 
     python benchmarks/early_stop.py [--runs 1000] [--grid 7] [--k 20] [--base 0.15]
-        [--stages 5] [--spending pocock] [--rise 0.25] [--beta 0.03] [--out FILE]
+        [--stages 10] [--spending pocock] [--acceptance mixture] [--rise 0.3] [--beta 0.04]
+        [--alternatives 400] [--out FILE]
+
+The defaults are the plugin's (``--pbs-early-stop``); ``--stages 5 --acceptance scan --rise
+0.25 --beta 0.03 --alternatives 200`` is the design before the mixture acceptance.
 """
 
 from __future__ import annotations
@@ -25,7 +29,15 @@ from collections import Counter
 import numpy as np
 
 from pytest_pbs.core.stats.selection import scan_counts
-from pytest_pbs.core.stats.sequential import SequentialDesign, sequential_looks
+from pytest_pbs.core.stats.sequential import (
+    ACCEPTANCE,
+    DEFAULT_ACCEPTANCE,
+    DEFAULT_BETA,
+    DEFAULT_RISE,
+    DEFAULT_STAGES,
+    SequentialDesign,
+    sequential_looks,
+)
 
 
 def synthetic_stage_field(
@@ -54,7 +66,8 @@ def run_case(
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, round(lift * 1000)]))
     bounds = design.bounds
     budget = args.grid**2 * args.k
-    early_fail = full_fail = 0
+    early_fail = full_fail = passed_early = 0
+    lost: list[int] = []
     used: list[int] = []
     stops: Counter[int] = Counter()
     for run in range(args.runs):
@@ -62,6 +75,7 @@ def run_case(
         looks = sequential_looks(stages, design, seed=run)
         last = looks[-1]
         early_fail += last.decision == "fail"
+        passed_early += last.decision == "pass" and last.stage < len(bounds)
         used.append(last.n_rollouts)
         stops[last.stage] += 1
         counts = sum(s[0] for s in stages)
@@ -76,10 +90,17 @@ def run_case(
             max_steps=1,
         )
         full_fail += full.p_value <= args.alpha
+        lost.append(int(full.p_value <= args.alpha) - int(last.decision == "fail"))
     return {
         "early_fail": early_fail / args.runs,
         "full_fail": full_fail / args.runs,
+        # paired on the same fields: SE of (full - early)
+        "loss_se": float(np.std(lost, ddof=1)) / math.sqrt(args.runs) if args.runs > 1 else 0.0,
+        "passed_early": passed_early / args.runs,
         "budget_share": float(np.mean(used)) / budget,
+        "share_se": float(np.std(used, ddof=1)) / budget / math.sqrt(args.runs)
+        if args.runs > 1
+        else 0.0,
         "stops": stops,
     }
 
@@ -92,10 +113,12 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=20)
     parser.add_argument("--base", type=float, default=0.15)
     parser.add_argument("--lift", type=float, default=0.3)
-    parser.add_argument("--stages", type=int, default=5)
+    parser.add_argument("--stages", type=int, default=DEFAULT_STAGES)
     parser.add_argument("--spending", default="pocock")
-    parser.add_argument("--rise", type=float, default=0.25)
-    parser.add_argument("--beta", type=float, default=0.03)
+    parser.add_argument("--acceptance", choices=ACCEPTANCE, default=DEFAULT_ACCEPTANCE)
+    parser.add_argument("--rise", type=float, default=DEFAULT_RISE)
+    parser.add_argument("--beta", type=float, default=DEFAULT_BETA)
+    parser.add_argument("--alternatives", type=int, default=400)
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--permutations", type=int, default=999)
     parser.add_argument("--max-window", type=int, default=3)
@@ -111,6 +134,8 @@ def main() -> None:
         spending=args.spending,
         rise=args.rise,
         beta=args.beta,
+        alternatives=args.alternatives,
+        acceptance=args.acceptance,
     )
     wall, cpu = time.perf_counter(), time.process_time()
     rows = [("flat field", 0.0), (f"2x2 blind spot +{args.lift:g}", args.lift)]
@@ -119,20 +144,24 @@ def main() -> None:
     lines = [
         f"early stop, {args.grid}x{args.grid} grid, K = {args.k}, base FR {args.base:g}, "
         f"{len(design.bounds)} stages {design.bounds}, {args.spending} alpha spending, "
-        f"alpha {args.alpha:g}, R = {args.permutations}, acceptance against a 2x2 "
-        f"+{args.rise:g} spot with beta {args.beta:g}; {args.runs} runs per case",
-        "| case | fails (early stop) | fails (full budget) | mean share of budget used | "
+        f"alpha {args.alpha:g}, R = {args.permutations}, {args.acceptance} acceptance against "
+        f"a 2x2 +{args.rise:g} spot with beta {args.beta:g} (M = {args.alternatives}); "
+        f"{args.runs} runs per case",
+        "| case | fails (early stop) | fails (full budget) | full - early (paired SE) | "
+        "passed before the last stage | mean share of budget used | "
         "runs stopped at stage 1, 2, ... |",
-        "|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|",
     ]
     for (name, _), result in zip(rows, results, strict=True):
         stops = result["stops"]
         assert isinstance(stops, Counter)
         spread = ", ".join(str(stops.get(s, 0)) for s in range(1, len(design.bounds) + 1))
         se = math.sqrt(float(result["early_fail"]) * (1 - float(result["early_fail"])) / args.runs)
+        loss = float(result["full_fail"]) - float(result["early_fail"])
         lines.append(
             f"| {name} | {result['early_fail']:.3f} (SE {se:.3f}) | {result['full_fail']:.3f} | "
-            f"{result['budget_share']:.3f} | {spread} |"
+            f"{loss:+.3f} ({result['loss_se']:.3f}) | {result['passed_early']:.3f} | "
+            f"{result['budget_share']:.3f} (SE {result['share_se']:.3f}) | {spread} |"
         )
     lines.append(
         f"wall {wall:.0f} s, CPU {cpu:.0f} s, load {tuple(round(v, 1) for v in os.getloadavg())}"

@@ -210,7 +210,13 @@ class EarlyStopTracker:
             "ignored_rollouts": self.ignored_rollouts(),
             "alpha": design.alpha,
             "spending": design.spending,
-            "acceptance": {"rise": design.rise, "beta": design.beta, "window": 2},
+            "acceptance": {
+                "statistic": design.acceptance,
+                "rise": design.rise,
+                "beta": design.beta,
+                "window": 2,
+                "alternatives": design.alternatives,
+            },
             "looks": [
                 {
                     "stage": look.stage,
@@ -218,6 +224,7 @@ class EarlyStopTracker:
                     "n_rollouts": look.n_rollouts,
                     "statistic": look.statistic,
                     "reject_boundary": _finite(look.reject_boundary),
+                    "accept_statistic": _finite(look.accept_statistic),
                     "accept_boundary": _finite(look.accept_boundary),
                     "alpha_spent": look.alpha_spent,
                     "decision": look.decision,

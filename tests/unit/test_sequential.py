@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import norm
+from scipy.stats import binom, norm
 
 from pytest_pbs.core.stats.selection import critical_index, permutation_maxima, window_llrs
 from pytest_pbs.core.stats.sequential import (
@@ -15,6 +15,7 @@ from pytest_pbs.core.stats.sequential import (
     _stage_rng,
     alpha_spent,
     batch_maxima,
+    mixture_llr,
     sequential_looks,
     stage_bounds,
 )
@@ -59,6 +60,34 @@ def test_batch_maxima_equals_the_scan_window_by_window() -> None:
     np.testing.assert_allclose(batch_maxima(maps, counts, 3), expected, rtol=1e-12)
 
 
+def test_mixture_llr_equals_the_brute_force_likelihood_ratio() -> None:
+    """Reference: scipy's binomial pmf, cell by cell, averaged over the windows in float64."""
+    rng = np.random.default_rng(4)
+    counts = rng.integers(0, 6, (5, 5))
+    maps = np.stack([rng.binomial(counts, 0.25) for _ in range(4)] + [np.zeros((5, 5), int)])
+    rise, side = 0.3, 2
+    expected = []
+    for m in maps:
+        p = m.sum() / counts.sum()
+        ratios = []
+        for r0, c0 in itertools.product(range(5 - side + 1), repeat=2):
+            window = (slice(r0, r0 + side), slice(c0, c0 + side))
+            under_spot = binom.pmf(m[window], counts[window], p + rise).prod()
+            flat = binom.pmf(m[window], counts[window], p).prod()
+            ratios.append(under_spot / flat)
+        expected.append(math.log(np.mean(ratios)))
+    np.testing.assert_allclose(mixture_llr(maps, counts, rise, side), expected, rtol=1e-9)
+
+
+def test_mixture_llr_grows_with_the_failures_of_one_window() -> None:
+    counts = np.full((6, 6), 4, dtype=np.int64)
+    base = np.ones((6, 6), dtype=np.int64)
+    hot = base.copy()
+    hot[1:3, 1:3] = 3
+    values = mixture_llr(np.stack([base, hot]), counts, 0.3, 2)
+    assert values[1] > values[0]
+
+
 def test_one_stage_is_the_fixed_sample_scan() -> None:
     """J = 1: the rejection boundary is the permutation scan's critical LLR (same draws)."""
     rng = np.random.default_rng(0)
@@ -84,12 +113,22 @@ def test_later_looks_extend_earlier_ones() -> None:
 
 
 def test_a_policy_that_never_fails_passes_early() -> None:
-    """No failure at all: stage 1 (4 per cell) is not enough against a 2x2 +0.25 blind spot
-    (a path of it shows no failure in about 1% of cases, above the beta spent by then), stage
-    2 is."""
-    design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
+    """No failure at all in 4 rollouts per cell: a 2x2 +0.3 blind spot shows none in its 16
+    rollouts with probability 0.7 ** 16 = 0.3%, below the beta spent by stage 1 (1.2%), so the
+    mixture acceptance passes at stage 1. The scan acceptance against +0.25 with beta 0.03 (the
+    design before it) waits for stage 2: a +0.25 spot shows no failure in 1% of its paths,
+    above the 0.9% of beta spent by stage 1."""
     zeros = [(np.full((7, 7), 4, dtype=np.int64), np.zeros((7, 7), dtype=np.int64))] * 5
+    design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
     looks = sequential_looks(zeros, design, seed=0)
+    assert [look.decision for look in looks] == ["pass"]
+    assert looks[0].accept_statistic == pytest.approx(16 * math.log(0.7))
+    assert looks[0].accept_statistic < looks[0].accept_boundary
+    scan = SequentialDesign(
+        stages=5, k=20, alpha=0.05, permutations=199, rise=0.25, beta=0.03,
+        alternatives=200, acceptance="scan",
+    )  # fmt: skip
+    looks = sequential_looks(zeros, scan, seed=0)
     assert [look.decision for look in looks] == ["continue", "pass"]
     assert looks[1].accept_boundary > 0 == looks[1].statistic
 

@@ -54,12 +54,16 @@ EARLY_STOP_STREAM = 0xE5
 #: Second entropy word of the design-alternative maps of the acceptance boundary.
 ALTERNATIVE_STREAM = 0xE6
 #: Default number of stages.
-DEFAULT_STAGES = 5
-#: Default design rise of the acceptance boundary (the rise ``power`` calls the minimum).
-DEFAULT_RISE = 0.25
+DEFAULT_STAGES = 10
+#: Default design rise of the acceptance boundary: a 2x2 blind spot this much above the rest.
+DEFAULT_RISE = 0.3
 #: Default total probability of early acceptance allowed against the design alternative.
-DEFAULT_BETA = 0.03
+DEFAULT_BETA = 0.04
+#: Default acceptance statistic (see :func:`mixture_llr`).
+DEFAULT_ACCEPTANCE = "mixture"
 SPENDING = ("pocock", "obf")
+#: ``mixture``: the design alternative's likelihood ratio; ``scan``: the rejection statistic.
+ACCEPTANCE = ("mixture", "scan")
 _TIE = 1e-9
 
 
@@ -115,6 +119,9 @@ class SequentialDesign:
         accept before the last look).
     alternatives : int
         Maps drawn under the design alternative at each look to place the acceptance boundary.
+    acceptance : str
+        Statistic the acceptance boundary is set on: ``mixture`` (:func:`mixture_llr`, the
+        design alternative's likelihood ratio) or ``scan`` (the rejection statistic ``T_j``).
     """
 
     stages: int
@@ -125,7 +132,8 @@ class SequentialDesign:
     spending: str = "pocock"
     rise: float = DEFAULT_RISE
     beta: float = DEFAULT_BETA
-    alternatives: int = 200
+    alternatives: int = 400
+    acceptance: str = DEFAULT_ACCEPTANCE
 
     @property
     def bounds(self) -> list[tuple[int, int]]:
@@ -155,6 +163,9 @@ class Look:
         Cumulative alpha spent by this look.
     decision : str
         ``"fail"``, ``"pass"`` or ``"continue"``.
+    accept_statistic : float
+        The statistic the acceptance boundary is compared with (``T_j`` itself for the
+        ``scan`` acceptance, :func:`mixture_llr` for ``mixture``).
     """
 
     stage: int
@@ -165,6 +176,7 @@ class Look:
     accept_boundary: float
     alpha_spent: float
     decision: str
+    accept_statistic: float = float("nan")
 
 
 def _stage_rng(seed: int, stage: int, stream: int = EARLY_STOP_STREAM) -> np.random.Generator:
@@ -209,6 +221,51 @@ def _common_total_maxima(
     return best
 
 
+def mixture_llr(
+    failures: npt.NDArray[np.int64], counts: npt.NDArray[np.int64], rise: float, side: int
+) -> npt.NDArray[np.float64]:
+    """Log likelihood ratio of a ``side x side`` blind spot ``+rise`` at an unknown position.
+
+    For each map ``failures[m]`` (``(M, n, n)``) on ``counts``, with ``p`` its pooled failure
+    rate: the log of the mean, over every ``side x side`` window ``w``, of the likelihood
+    ratio of "the cells of ``w`` fail at ``p + rise``, the others at ``p``" against "every
+    cell fails at ``p``". With the position uniform over the windows this is the
+    Neyman-Pearson statistic of the design alternative against a flat field: small values
+    speak for the flat field.
+
+    Parameters
+    ----------
+    failures
+        Failure maps, ``(M, n, n)``.
+    counts
+        Rollouts per cell, ``(n, n)``.
+    rise
+        The blind spot's excess failure rate.
+    side
+        The blind spot's side in cells.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(M,)`` log likelihood ratios (``0`` when ``counts`` is empty).
+    """
+    m = failures.shape[0]
+    n_total = float(counts.sum())
+    if n_total <= 0:
+        return np.zeros(m)
+    c_total = failures.reshape(m, -1).sum(axis=1).astype(np.float64)
+    p = (c_total / n_total)[:, None, None]
+    q = np.minimum(p + rise, 1.0 - 1e-12)
+    n_in = block_sums(summed_area(counts), side, side).astype(np.float64)[None]
+    c_in = block_sums(summed_area(failures), side, side).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hits = np.where(c_in > 0, c_in * np.log(q / p), 0.0)
+    terms = hits + (n_in - c_in) * np.log((1.0 - q) / (1.0 - np.minimum(p, 1.0 - 1e-12)))
+    terms = terms.reshape(m, -1)
+    top = terms.max(axis=1, keepdims=True)
+    return np.asarray(top[:, 0] + np.log(np.exp(terms - top).mean(axis=1)), dtype=np.float64)
+
+
 @dataclass
 class _Alternatives:
     """The design alternative's simulated paths, carried from look to look."""
@@ -236,7 +293,7 @@ class _Alternatives:
     def add_stage(
         self, counts: npt.NDArray[np.int64], p: float, rise: float, rng: np.random.Generator
     ) -> None:
-        """This stage's failures of every path: rate ``p`` (the pooled FR at this look), the
+        """This stage's failures of every path: rate ``p`` (the background at this look), the
         path's window at ``p + rise``."""
         m, n = self.failures.shape[0], counts.shape[0]
         rates = np.full((m, n, n), min(max(p, 0.0), 1.0))
@@ -253,6 +310,35 @@ def _above(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.b
     if boundary == float("inf"):
         return np.zeros(values.shape, dtype=bool)
     return np.asarray(values > boundary + _TIE * max(1.0, abs(boundary)))
+
+
+def _most_extreme(
+    values: npt.NDArray[np.float64], running: npt.NDArray[np.bool_], allowed: int, largest: bool
+) -> tuple[float, npt.NDArray[np.bool_]]:
+    """The boundary at the ``allowed + 1``-th most extreme running value, and exactly those
+    ``allowed + 1`` paths (ties broken by index): ``allowed`` of the simulated paths plus the
+    observed path's slot stop here, whether the observed path crossed or not.
+
+    With fewer running paths than ``allowed + 1`` the boundary is ``-inf`` (``largest``) or
+    ``inf`` and every running path stops.
+    """
+    index = np.flatnonzero(running)
+    chosen = np.zeros(values.shape, dtype=bool)
+    if allowed >= index.size:
+        chosen[index] = True
+        return (float("-inf") if largest else float("inf")), chosen
+    order = index[np.argsort(-values[index] if largest else values[index], kind="stable")]
+    chosen[order[: allowed + 1]] = True
+    return float(values[order[allowed]]), chosen
+
+
+def _below(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.bool_]:
+    """``values < boundary`` with ties within a relative ``1e-9`` counted as not below."""
+    if boundary == float("inf"):
+        return np.ones(values.shape, dtype=bool)
+    if boundary == float("-inf"):
+        return np.zeros(values.shape, dtype=bool)
+    return np.asarray(values < boundary - _TIE * max(1.0, abs(boundary)))
 
 
 def sequential_looks(
@@ -307,37 +393,43 @@ def sequential_looks(
         reject_boundary = float("inf")
         if R > 0 and allowed >= 0:
             maxima = _common_total_maxima(perm_cum, counts_cum, design.max_window)
-            running = np.sort(maxima[~rejected])[::-1]
-            if allowed < running.size:
-                reject_boundary = float(running[allowed])
-                newly = (~rejected) & _above(maxima, reject_boundary)
-            else:
-                reject_boundary = float("-inf")
-                newly = ~rejected
+            reject_boundary, newly = _most_extreme(maxima, ~rejected, allowed, largest=True)
             rejected |= newly
         fail = bool(_above(np.array([statistic]), reject_boundary)[0])
         n_total = int(counts_cum.sum())
         accept_boundary = float("-inf")
+        accept_statistic = statistic
         if design.beta > 0 and design.alternatives > 0 and not last:
             if alternatives is None:
                 alternatives = _Alternatives.start(n, design, seed)
             pooled = int(fails_cum.sum()) / n_total if n_total else 0.0
+            background = pooled
+            if design.acceptance == "mixture":
+                # the background whose spot field has the observed pooled rate on average
+                background = max(0.0, pooled - alternatives.side**2 * design.rise / n**2)
             alternatives.add_stage(
-                n_s, pooled, design.rise, _stage_rng(seed, stage, ALTERNATIVE_STREAM)
+                n_s, background, design.rise, _stage_rng(seed, stage, ALTERNATIVE_STREAM)
             )
-            paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
+            if design.acceptance == "mixture":
+                side = alternatives.side
+                paths = mixture_llr(alternatives.failures, counts_cum, design.rise, side)
+                accept_statistic = float(
+                    mixture_llr(fails_cum[None], counts_cum, design.rise, side)[0]
+                )
+            else:
+                paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
             beta_spent = alpha_spent(t, design.beta, design.spending)
-            allowed_pass = math.floor(beta_spent * design.alternatives + 1e-9)
-            allowed_pass -= alternatives.accepted
-            values = np.sort(paths[alternatives.running])
-            if allowed_pass > 0 and values.size and n_total > 0:
-                accept_boundary = float(values[min(allowed_pass, values.size - 1)])
-            passed_now = alternatives.running & (paths < accept_boundary)
-            alternatives.accepted += int(passed_now.sum())
-            alternatives.running &= ~passed_now & ~_above(paths, reject_boundary)
+            allowed_pass = math.floor(beta_spent * (design.alternatives + 1) + 1e-9)
+            allowed_pass -= 1 + alternatives.accepted
+            if allowed_pass >= 0 and n_total > 0:
+                accept_boundary, passed_now = _most_extreme(
+                    paths, alternatives.running, allowed_pass, largest=False
+                )
+                alternatives.accepted += int(passed_now.sum())
+                alternatives.running &= ~passed_now
         if fail:
             decision = "fail"
-        elif last or statistic < accept_boundary:
+        elif last or bool(_below(np.array([accept_statistic]), accept_boundary)[0]):
             decision = "pass"
         else:
             decision = "continue"
@@ -350,6 +442,7 @@ def sequential_looks(
                 reject_boundary=reject_boundary,
                 accept_boundary=accept_boundary,
                 alpha_spent=spent,
+                accept_statistic=accept_statistic,
                 decision=decision,
             )
         )
