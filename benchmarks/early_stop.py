@@ -12,7 +12,7 @@ used, and the stage the runs stopped at. Seeded and reproducible; a script, not 
 
     python benchmarks/early_stop.py [--runs 1000] [--grid 7] [--k 20] [--base 0.15]
         [--stages 10] [--spending pocock] [--acceptance mixture] [--rise 0.3] [--beta 0.04]
-        [--alternatives 400] [--out FILE]
+        [--alternatives 200] [--out FILE]
 
 The defaults are the plugin's (``--pbs-early-stop``); ``--stages 5 --acceptance scan --rise
 0.25 --beta 0.03 --alternatives 200`` is the design before the mixture acceptance.
@@ -118,7 +118,7 @@ def main() -> None:
     parser.add_argument("--acceptance", choices=ACCEPTANCE, default=DEFAULT_ACCEPTANCE)
     parser.add_argument("--rise", type=float, default=DEFAULT_RISE)
     parser.add_argument("--beta", type=float, default=DEFAULT_BETA)
-    parser.add_argument("--alternatives", type=int, default=400)
+    parser.add_argument("--alternatives", type=int, default=200, help="M, for --acceptance scan")
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--permutations", type=int, default=999)
     parser.add_argument("--max-window", type=int, default=3)
@@ -145,7 +145,8 @@ def main() -> None:
         f"early stop, {args.grid}x{args.grid} grid, K = {args.k}, base FR {args.base:g}, "
         f"{len(design.bounds)} stages {design.bounds}, {args.spending} alpha spending, "
         f"alpha {args.alpha:g}, R = {args.permutations}, {args.acceptance} acceptance against "
-        f"a 2x2 +{args.rise:g} spot with beta {args.beta:g} (M = {args.alternatives}); "
+        f"a 2x2 +{args.rise:g} spot with beta {args.beta:g}"
+        f"{f' (M = {args.alternatives})' if args.acceptance == 'scan' else ''}; "
         f"{args.runs} runs per case",
         "| case | fails (early stop) | fails (full budget) | full - early (paired SE) | "
         "passed before the last stage | mean share of budget used | "

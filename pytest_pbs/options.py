@@ -276,7 +276,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
     ),
     OptionSpec(
         "early_stop",
-        "decide within one run in S stages (bare flag: 5; off by default): every cell gets its "
+        "decide within one run in S stages (bare flag: 10; off by default): every cell gets its "
         "first rollouts before any gets more, and the run stops once the verdict is settled "
         "(group-sequential scan, alpha spent over the stages; later items skip as not needed)",
         _early_stop,

@@ -55,15 +55,15 @@ def test_both_outcomes_settle_early_in_every_mode(
         assert clean["early_stop"]["stopped_at"] == 2
         assert clean["early_stop"]["decision"] == "pass"
         assert not spot["verdict"]["passed"] and clean["verdict"]["passed"]
-        assert spot["n_rollouts"] == 49 * 4 and clean["n_rollouts"] == 49 * 8
+        assert spot["n_rollouts"] == 49 * 2 and clean["n_rollouts"] == 49 * 4
         assert spot["early_stop"]["budget"] == 980
         assert "early-stop scan's max LLR" in " ".join(spot["verdict"]["reasons"])
         # the spot ran stage 1 and the clean policy stages 1 and 2; the rest was not needed
-        result.assert_outcomes(passed=49 + 98, skipped=196 + 147)
+        result.assert_outcomes(passed=49 + 98, skipped=441 + 392)
         result.stdout.fnmatch_lines(
             [
-                "*early stop: PASS settled: stage 2 of 5, 392 of 980 rollouts (40% of the budget)",
-                "*early stop: FAIL settled: stage 1 of 5, 196 of 980 rollouts (20% of the budget)",
+                "*early stop: PASS settled: stage 2 of 10, 196 of 980 rollouts (20% of the budget)",
+                "*early stop: FAIL settled: stage 1 of 10, 98 of 980 rollouts (10% of the budget)",
             ],
             consecutive=False,
         )

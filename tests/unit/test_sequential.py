@@ -113,17 +113,17 @@ def test_later_looks_extend_earlier_ones() -> None:
 
 
 def test_a_policy_that_never_fails_passes_early() -> None:
-    """No failure at all in 4 rollouts per cell: a 2x2 +0.3 blind spot shows none in its 16
-    rollouts with probability 0.7 ** 16 = 0.3%, below the beta spent by stage 1 (1.2%), so the
-    mixture acceptance passes at stage 1. The scan acceptance against +0.25 with beta 0.03 (the
-    design before it) waits for stage 2: a +0.25 spot shows no failure in 1% of its paths,
-    above the 0.9% of beta spent by stage 1."""
+    """No failure at all in 4 rollouts per cell: every window's likelihood ratio is
+    0.7 ** 16, so ``L = 16 ln 0.7 = -5.7 < ln 0.04``: the mixture acceptance passes at stage
+    1. The scan acceptance against +0.25 with beta 0.03 (the design before it) waits for
+    stage 2: a +0.25 spot shows no failure in 1% of its paths, above the 0.9% of beta spent
+    by stage 1."""
     zeros = [(np.full((7, 7), 4, dtype=np.int64), np.zeros((7, 7), dtype=np.int64))] * 5
     design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
     looks = sequential_looks(zeros, design, seed=0)
     assert [look.decision for look in looks] == ["pass"]
     assert looks[0].accept_statistic == pytest.approx(16 * math.log(0.7))
-    assert looks[0].accept_statistic < looks[0].accept_boundary
+    assert looks[0].accept_boundary == pytest.approx(math.log(0.04))
     scan = SequentialDesign(
         stages=5, k=20, alpha=0.05, permutations=199, rise=0.25, beta=0.03,
         alternatives=200, acceptance="scan",
@@ -152,3 +152,25 @@ def test_false_alarms_stay_at_alpha_by_simulation() -> None:
         stages = _stages(np.full((5, 5), 0.2), design.bounds, rng)
         fails += sequential_looks(stages, design, seed=run)[-1].decision == "fail"
     assert fails / runs <= alpha + 3 * math.sqrt(alpha * (1 - alpha) / runs)
+
+
+@pytest.mark.slow
+def test_the_design_alternative_passes_early_at_most_beta_by_simulation() -> None:
+    """Ville's bound with the pooled rate standing in for the background: fields with a 2x2
+    +0.3 blind spot at a random position (test double), rejection off (R = 9 allows none at
+    alpha 0.05), pass early at most beta + 3 standard errors of the time, while flat fields of
+    the same rate pass early far more often."""
+    beta, runs, n = 0.1, 300, 5
+    design = SequentialDesign(stages=4, k=12, alpha=0.05, permutations=9, rise=0.3, beta=beta)
+    rng = np.random.default_rng(11)
+    early = {0.0: 0, 0.3: 0}
+    for lift in early:
+        for run in range(runs):
+            rates = np.full((n, n), 0.15)
+            if lift:
+                row, col = rng.integers(0, n - 1, 2)
+                rates[row : row + 2, col : col + 2] += lift
+            looks = sequential_looks(_stages(rates, design.bounds, rng), design, seed=run)
+            early[lift] += looks[-1].decision == "pass" and looks[-1].stage < 4
+    assert early[0.3] / runs <= beta + 3 * math.sqrt(beta * (1 - beta) / runs)
+    assert early[0.0] / runs > 0.5

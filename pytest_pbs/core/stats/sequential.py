@@ -11,20 +11,30 @@ window LLR over the rollouts of stages ``1..j``, as in
   are permuted among its own rollouts, ``R`` times, each stage from its own seeded stream, so
   the permuted paths of stages ``1..j`` are the same from whichever look one computes them.
   Of the ``R + 1`` paths (the observed one among them) at most ``floor(alpha(t_j) (R + 1))``
-  may be rejected by look ``j`` (``t_j = k_j / K``); ``a_j`` leaves exactly that many, the
-  permuted paths rejected at earlier looks counted first. With one look this is the
-  fixed-sample rule ``(1 + #{T* >= T}) / (R + 1) <= alpha``. The spending function is
-  Pocock-type by default (``alpha ln(1 + (e - 1) t)``, Lan & DeMets), which spends early, or
-  O'Brien-Fleming-type (``2 - 2 Phi(z_{1-alpha/2} / sqrt t)``). The rejection boundaries
-  ignore the acceptance boundary (*non-binding* futility), so the false-alarm rate stays
-  ``<= alpha`` whatever the acceptance rule does.
-- **Accept (PASS) when ``T_j < b_j``**, a beta-spending futility boundary against a design
-  alternative: a 2x2 blind spot (one cell if ``W = 1``) ``rise`` above the pooled failure
-  rate, at a random position. ``M`` such paths run stage by stage beside the real one (each
-  stage's failures drawn on that stage's rollout counts at the look's pooled rate, from a
-  per-stage stream of the run seed), and ``b_j`` leaves ``floor(beta(t_j) M)`` of them
-  accepted by look ``j``, those accepted or rejected at earlier looks counted first: a blind
-  spot of that size is passed early with probability about ``beta`` at most.
+  may be rejected by look ``j`` (``t_j = k_j / K``): with ``D`` permuted paths stopped at
+  earlier looks, ``a_j`` is the ``(floor(alpha(t_j) (R + 1)) - D)``-th largest running
+  permuted value, and the paths at and above it stop whether or not the observed one crossed
+  (its slot is spent), which is the symmetric rule over all ``R + 1`` paths seen from the
+  observed one: by exchangeability it rejects by look ``j`` with probability at most
+  ``alpha(t_j)``. With one look this is the fixed-sample rule
+  ``(1 + #{T* >= T}) / (R + 1) <= alpha``. The spending function is Pocock-type by default
+  (``alpha ln(1 + (e - 1) t)``, Lan & DeMets), which spends early, or O'Brien-Fleming-type
+  (``2 - 2 Phi(z_{1-alpha/2} / sqrt t)``). The rejection boundaries ignore the acceptance
+  boundary (*non-binding* futility), so the false-alarm rate stays ``<= alpha`` whatever the
+  acceptance rule does.
+- **Accept (PASS) when ``L_j < ln beta``**, against a design alternative: a 2x2 blind spot
+  (one cell if ``W = 1``) ``rise`` above the rest at a uniformly drawn position. ``L_j`` is
+  :func:`mixture_llr`, the log likelihood ratio of that alternative against a flat field on
+  the rollouts of stages ``1..j``. Under the alternative ``exp(-L_j)`` (flat against the
+  alternative) is a nonnegative martingale with mean 1 over the looks, so by Ville's
+  inequality it ever reaches ``1 / beta`` with probability at most ``beta``: a blind spot of
+  the design size passes early with probability ``<= beta`` whatever the number of looks and
+  whichever look stops (exactly for a known background rate; the pooled rate stands in for
+  it, checked by simulation). Acceptance ignores rejection's boundaries and needs no spending.
+  The ``scan`` acceptance (the design before) sets ``b_j`` on ``T_j`` instead, from ``M``
+  paths simulated under the alternative at the look's pooled rate, by the rule of ``a_j``
+  from below with ``floor(beta(t_j) (M + 1))`` of ``M + 1`` paths allowed to pass by look
+  ``j``.
 
 At the last look ``a_J`` decides alone. Everything is a pure function of the per-stage counts
 and the run seed, so the decision does not depend on ``-n`` or test order.
@@ -118,10 +128,12 @@ class SequentialDesign:
         Total early-acceptance probability allowed against the design alternative (0: never
         accept before the last look).
     alternatives : int
-        Maps drawn under the design alternative at each look to place the acceptance boundary.
+        Maps drawn under the design alternative at each look to place the ``scan``
+        acceptance boundary (the ``mixture`` boundary needs none).
     acceptance : str
-        Statistic the acceptance boundary is set on: ``mixture`` (:func:`mixture_llr`, the
-        design alternative's likelihood ratio) or ``scan`` (the rejection statistic ``T_j``).
+        ``mixture``: pass when :func:`mixture_llr` ``< ln beta`` (Ville's inequality);
+        ``scan``: pass when ``T_j`` is below a beta-spending boundary placed on simulated
+        design-alternative paths.
     """
 
     stages: int
@@ -132,7 +144,7 @@ class SequentialDesign:
     spending: str = "pocock"
     rise: float = DEFAULT_RISE
     beta: float = DEFAULT_BETA
-    alternatives: int = 400
+    alternatives: int = 200
     acceptance: str = DEFAULT_ACCEPTANCE
 
     @property
@@ -268,7 +280,7 @@ def mixture_llr(
 
 @dataclass
 class _Alternatives:
-    """The design alternative's simulated paths, carried from look to look."""
+    """The design alternative's simulated paths of the ``scan`` acceptance, look to look."""
 
     rows: npt.NDArray[np.int64]
     cols: npt.NDArray[np.int64]
@@ -293,7 +305,7 @@ class _Alternatives:
     def add_stage(
         self, counts: npt.NDArray[np.int64], p: float, rise: float, rng: np.random.Generator
     ) -> None:
-        """This stage's failures of every path: rate ``p`` (the background at this look), the
+        """This stage's failures of every path: rate ``p`` (the pooled FR at this look), the
         path's window at ``p + rise``."""
         m, n = self.failures.shape[0], counts.shape[0]
         rates = np.full((m, n, n), min(max(p, 0.0), 1.0))
@@ -399,25 +411,18 @@ def sequential_looks(
         n_total = int(counts_cum.sum())
         accept_boundary = float("-inf")
         accept_statistic = statistic
-        if design.beta > 0 and design.alternatives > 0 and not last:
+        if design.beta > 0 and not last and n_total > 0 and design.acceptance == "mixture":
+            side = min(2, design.max_window, n)
+            accept_statistic = float(mixture_llr(fails_cum[None], counts_cum, design.rise, side)[0])
+            accept_boundary = math.log(design.beta)
+        elif design.beta > 0 and design.alternatives > 0 and not last:
             if alternatives is None:
                 alternatives = _Alternatives.start(n, design, seed)
             pooled = int(fails_cum.sum()) / n_total if n_total else 0.0
-            background = pooled
-            if design.acceptance == "mixture":
-                # the background whose spot field has the observed pooled rate on average
-                background = max(0.0, pooled - alternatives.side**2 * design.rise / n**2)
             alternatives.add_stage(
-                n_s, background, design.rise, _stage_rng(seed, stage, ALTERNATIVE_STREAM)
+                n_s, pooled, design.rise, _stage_rng(seed, stage, ALTERNATIVE_STREAM)
             )
-            if design.acceptance == "mixture":
-                side = alternatives.side
-                paths = mixture_llr(alternatives.failures, counts_cum, design.rise, side)
-                accept_statistic = float(
-                    mixture_llr(fails_cum[None], counts_cum, design.rise, side)[0]
-                )
-            else:
-                paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
+            paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
             beta_spent = alpha_spent(t, design.beta, design.spending)
             allowed_pass = math.floor(beta_spent * (design.alternatives + 1) + 1e-9)
             allowed_pass -= 1 + alternatives.accepted
