@@ -12,6 +12,7 @@ from scipy.stats import binom, norm
 from pytest_pbs.core.stats.selection import critical_index, permutation_maxima, window_llrs
 from pytest_pbs.core.stats.sequential import (
     SequentialDesign,
+    _most_extreme,
     _stage_rng,
     alpha_spent,
     batch_maxima,
@@ -86,6 +87,19 @@ def test_mixture_llr_grows_with_the_failures_of_one_window() -> None:
     hot[1:3, 1:3] = 3
     values = mixture_llr(np.stack([base, hot]), counts, 0.3, 2)
     assert values[1] > values[0]
+
+
+def test_a_look_stops_exactly_the_slots_it_spends_ties_included() -> None:
+    """``allowed + 1`` paths stop at a look (the observed one's slot goes to a simulated
+    path when the observed does not cross), ties broken by index, never more or fewer."""
+    values = np.array([5.0, 7.0, 7.0, 7.0, 1.0, 9.0])
+    running = np.array([True, True, True, True, True, False])
+    boundary, chosen = _most_extreme(values, running, 1, largest=True)
+    assert boundary == 7.0 and chosen.tolist() == [False, True, True, False, False, False]
+    boundary, chosen = _most_extreme(values, running, 0, largest=False)
+    assert boundary == 1.0 and chosen.tolist() == [False, False, False, False, True, False]
+    boundary, chosen = _most_extreme(values, running, 7, largest=True)
+    assert boundary == float("-inf") and chosen.tolist() == running.tolist()
 
 
 def test_one_stage_is_the_fixed_sample_scan() -> None:
