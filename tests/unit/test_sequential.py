@@ -7,14 +7,16 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import norm
+from scipy.stats import binom, norm
 
 from pytest_pbs.core.stats.selection import critical_index, permutation_maxima, window_llrs
 from pytest_pbs.core.stats.sequential import (
     SequentialDesign,
+    _most_extreme,
     _stage_rng,
     alpha_spent,
     batch_maxima,
+    mixture_llr,
     sequential_looks,
     stage_bounds,
 )
@@ -59,6 +61,47 @@ def test_batch_maxima_equals_the_scan_window_by_window() -> None:
     np.testing.assert_allclose(batch_maxima(maps, counts, 3), expected, rtol=1e-12)
 
 
+def test_mixture_llr_equals_the_brute_force_likelihood_ratio() -> None:
+    """Reference: scipy's binomial pmf, cell by cell, averaged over the windows in float64."""
+    rng = np.random.default_rng(4)
+    counts = rng.integers(0, 6, (5, 5))
+    maps = np.stack([rng.binomial(counts, 0.25) for _ in range(4)] + [np.zeros((5, 5), int)])
+    rise, side = 0.3, 2
+    expected = []
+    for m in maps:
+        p = m.sum() / counts.sum()
+        ratios = []
+        for r0, c0 in itertools.product(range(5 - side + 1), repeat=2):
+            window = (slice(r0, r0 + side), slice(c0, c0 + side))
+            under_spot = binom.pmf(m[window], counts[window], p + rise).prod()
+            flat = binom.pmf(m[window], counts[window], p).prod()
+            ratios.append(under_spot / flat)
+        expected.append(math.log(np.mean(ratios)))
+    np.testing.assert_allclose(mixture_llr(maps, counts, rise, side), expected, rtol=1e-9)
+
+
+def test_mixture_llr_grows_with_the_failures_of_one_window() -> None:
+    counts = np.full((6, 6), 4, dtype=np.int64)
+    base = np.ones((6, 6), dtype=np.int64)
+    hot = base.copy()
+    hot[1:3, 1:3] = 3
+    values = mixture_llr(np.stack([base, hot]), counts, 0.3, 2)
+    assert values[1] > values[0]
+
+
+def test_a_look_stops_exactly_the_slots_it_spends_ties_included() -> None:
+    """``allowed + 1`` paths stop at a look (the observed one's slot goes to a simulated
+    path when the observed does not cross), ties broken by index, never more or fewer."""
+    values = np.array([5.0, 7.0, 7.0, 7.0, 1.0, 9.0])
+    running = np.array([True, True, True, True, True, False])
+    boundary, chosen = _most_extreme(values, running, 1, largest=True)
+    assert boundary == 7.0 and chosen.tolist() == [False, True, True, False, False, False]
+    boundary, chosen = _most_extreme(values, running, 0, largest=False)
+    assert boundary == 1.0 and chosen.tolist() == [False, False, False, False, True, False]
+    boundary, chosen = _most_extreme(values, running, 7, largest=True)
+    assert boundary == float("-inf") and chosen.tolist() == running.tolist()
+
+
 def test_one_stage_is_the_fixed_sample_scan() -> None:
     """J = 1: the rejection boundary is the permutation scan's critical LLR (same draws)."""
     rng = np.random.default_rng(0)
@@ -84,12 +127,22 @@ def test_later_looks_extend_earlier_ones() -> None:
 
 
 def test_a_policy_that_never_fails_passes_early() -> None:
-    """No failure at all: stage 1 (4 per cell) is not enough against a 2x2 +0.25 blind spot
-    (a path of it shows no failure in about 1% of cases, above the beta spent by then), stage
-    2 is."""
-    design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
+    """No failure at all in 4 rollouts per cell: every window's likelihood ratio is
+    0.7 ** 16, so ``L = 16 ln 0.7 = -5.7 < ln 0.04``: the mixture acceptance passes at stage
+    1. The scan acceptance against +0.25 with beta 0.03 (the design before it) waits for
+    stage 2: a +0.25 spot shows no failure in 1% of its paths, above the 0.9% of beta spent
+    by stage 1."""
     zeros = [(np.full((7, 7), 4, dtype=np.int64), np.zeros((7, 7), dtype=np.int64))] * 5
+    design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
     looks = sequential_looks(zeros, design, seed=0)
+    assert [look.decision for look in looks] == ["pass"]
+    assert looks[0].accept_statistic == pytest.approx(16 * math.log(0.7))
+    assert looks[0].accept_boundary == pytest.approx(math.log(0.04))
+    scan = SequentialDesign(
+        stages=5, k=20, alpha=0.05, permutations=199, rise=0.25, beta=0.03,
+        alternatives=200, acceptance="scan",
+    )  # fmt: skip
+    looks = sequential_looks(zeros, scan, seed=0)
     assert [look.decision for look in looks] == ["continue", "pass"]
     assert looks[1].accept_boundary > 0 == looks[1].statistic
 
@@ -113,3 +166,25 @@ def test_false_alarms_stay_at_alpha_by_simulation() -> None:
         stages = _stages(np.full((5, 5), 0.2), design.bounds, rng)
         fails += sequential_looks(stages, design, seed=run)[-1].decision == "fail"
     assert fails / runs <= alpha + 3 * math.sqrt(alpha * (1 - alpha) / runs)
+
+
+@pytest.mark.slow
+def test_the_design_alternative_passes_early_at_most_beta_by_simulation() -> None:
+    """Ville's bound with the pooled rate standing in for the background: fields with a 2x2
+    +0.3 blind spot at a random position (test double), rejection off (R = 9 allows none at
+    alpha 0.05), pass early at most beta + 3 standard errors of the time, while flat fields of
+    the same rate pass early far more often."""
+    beta, runs, n = 0.1, 300, 5
+    design = SequentialDesign(stages=4, k=12, alpha=0.05, permutations=9, rise=0.3, beta=beta)
+    rng = np.random.default_rng(11)
+    early = {0.0: 0, 0.3: 0}
+    for lift in early:
+        for run in range(runs):
+            rates = np.full((n, n), 0.15)
+            if lift:
+                row, col = rng.integers(0, n - 1, 2)
+                rates[row : row + 2, col : col + 2] += lift
+            looks = sequential_looks(_stages(rates, design.bounds, rng), design, seed=run)
+            early[lift] += looks[-1].decision == "pass" and looks[-1].stage < 4
+    assert early[0.3] / runs <= beta + 3 * math.sqrt(beta * (1 - beta) / runs)
+    assert early[0.0] / runs > 0.5

@@ -11,20 +11,30 @@ window LLR over the rollouts of stages ``1..j``, as in
   are permuted among its own rollouts, ``R`` times, each stage from its own seeded stream, so
   the permuted paths of stages ``1..j`` are the same from whichever look one computes them.
   Of the ``R + 1`` paths (the observed one among them) at most ``floor(alpha(t_j) (R + 1))``
-  may be rejected by look ``j`` (``t_j = k_j / K``); ``a_j`` leaves exactly that many, the
-  permuted paths rejected at earlier looks counted first. With one look this is the
-  fixed-sample rule ``(1 + #{T* >= T}) / (R + 1) <= alpha``. The spending function is
-  Pocock-type by default (``alpha ln(1 + (e - 1) t)``, Lan & DeMets), which spends early, or
-  O'Brien-Fleming-type (``2 - 2 Phi(z_{1-alpha/2} / sqrt t)``). The rejection boundaries
-  ignore the acceptance boundary (*non-binding* futility), so the false-alarm rate stays
-  ``<= alpha`` whatever the acceptance rule does.
-- **Accept (PASS) when ``T_j < b_j``**, a beta-spending futility boundary against a design
-  alternative: a 2x2 blind spot (one cell if ``W = 1``) ``rise`` above the pooled failure
-  rate, at a random position. ``M`` such paths run stage by stage beside the real one (each
-  stage's failures drawn on that stage's rollout counts at the look's pooled rate, from a
-  per-stage stream of the run seed), and ``b_j`` leaves ``floor(beta(t_j) M)`` of them
-  accepted by look ``j``, those accepted or rejected at earlier looks counted first: a blind
-  spot of that size is passed early with probability about ``beta`` at most.
+  may be rejected by look ``j`` (``t_j = k_j / K``): with ``D`` permuted paths stopped at
+  earlier looks, ``a_j`` is the ``(floor(alpha(t_j) (R + 1)) - D)``-th largest running
+  permuted value, and the paths at and above it stop whether or not the observed one crossed
+  (its slot is spent), which is the symmetric rule over all ``R + 1`` paths seen from the
+  observed one: by exchangeability it rejects by look ``j`` with probability at most
+  ``alpha(t_j)``. With one look this is the fixed-sample rule
+  ``(1 + #{T* >= T}) / (R + 1) <= alpha``. The spending function is Pocock-type by default
+  (``alpha ln(1 + (e - 1) t)``, Lan & DeMets), which spends early, or O'Brien-Fleming-type
+  (``2 - 2 Phi(z_{1-alpha/2} / sqrt t)``). The rejection boundaries ignore the acceptance
+  boundary (*non-binding* futility), so the false-alarm rate stays ``<= alpha`` whatever the
+  acceptance rule does.
+- **Accept (PASS) when ``L_j < ln beta``**, against a design alternative: a 2x2 blind spot
+  (one cell if ``W = 1``) ``rise`` above the rest at a uniformly drawn position. ``L_j`` is
+  :func:`mixture_llr`, the log likelihood ratio of that alternative against a flat field on
+  the rollouts of stages ``1..j``. Under the alternative ``exp(-L_j)`` (flat against the
+  alternative) is a nonnegative martingale with mean 1 over the looks, so by Ville's
+  inequality it ever reaches ``1 / beta`` with probability at most ``beta``: a blind spot of
+  the design size passes early with probability ``<= beta`` whatever the number of looks and
+  whichever look stops (exactly for a known background rate; the pooled rate stands in for
+  it, checked by simulation). Acceptance ignores rejection's boundaries and needs no spending.
+  The ``scan`` acceptance (the design before) sets ``b_j`` on ``T_j`` instead, from ``M``
+  paths simulated under the alternative at the look's pooled rate, by the rule of ``a_j``
+  from below with ``floor(beta(t_j) (M + 1))`` of ``M + 1`` paths allowed to pass by look
+  ``j``.
 
 At the last look ``a_J`` decides alone. Everything is a pure function of the per-stage counts
 and the run seed, so the decision does not depend on ``-n`` or test order.
@@ -54,12 +64,16 @@ EARLY_STOP_STREAM = 0xE5
 #: Second entropy word of the design-alternative maps of the acceptance boundary.
 ALTERNATIVE_STREAM = 0xE6
 #: Default number of stages.
-DEFAULT_STAGES = 5
-#: Default design rise of the acceptance boundary (the rise ``power`` calls the minimum).
-DEFAULT_RISE = 0.25
+DEFAULT_STAGES = 10
+#: Default design rise of the acceptance boundary: a 2x2 blind spot this much above the rest.
+DEFAULT_RISE = 0.3
 #: Default total probability of early acceptance allowed against the design alternative.
-DEFAULT_BETA = 0.03
+DEFAULT_BETA = 0.04
+#: Default acceptance statistic (see :func:`mixture_llr`).
+DEFAULT_ACCEPTANCE = "mixture"
 SPENDING = ("pocock", "obf")
+#: ``mixture``: the design alternative's likelihood ratio; ``scan``: the rejection statistic.
+ACCEPTANCE = ("mixture", "scan")
 _TIE = 1e-9
 
 
@@ -114,7 +128,12 @@ class SequentialDesign:
         Total early-acceptance probability allowed against the design alternative (0: never
         accept before the last look).
     alternatives : int
-        Maps drawn under the design alternative at each look to place the acceptance boundary.
+        Maps drawn under the design alternative at each look to place the ``scan``
+        acceptance boundary (the ``mixture`` boundary needs none).
+    acceptance : str
+        ``mixture``: pass when :func:`mixture_llr` ``< ln beta`` (Ville's inequality);
+        ``scan``: pass when ``T_j`` is below a beta-spending boundary placed on simulated
+        design-alternative paths.
     """
 
     stages: int
@@ -126,6 +145,7 @@ class SequentialDesign:
     rise: float = DEFAULT_RISE
     beta: float = DEFAULT_BETA
     alternatives: int = 200
+    acceptance: str = DEFAULT_ACCEPTANCE
 
     @property
     def bounds(self) -> list[tuple[int, int]]:
@@ -155,6 +175,9 @@ class Look:
         Cumulative alpha spent by this look.
     decision : str
         ``"fail"``, ``"pass"`` or ``"continue"``.
+    accept_statistic : float
+        The statistic the acceptance boundary is compared with (``T_j`` itself for the
+        ``scan`` acceptance, :func:`mixture_llr` for ``mixture``).
     """
 
     stage: int
@@ -165,6 +188,7 @@ class Look:
     accept_boundary: float
     alpha_spent: float
     decision: str
+    accept_statistic: float = float("nan")
 
 
 def _stage_rng(seed: int, stage: int, stream: int = EARLY_STOP_STREAM) -> np.random.Generator:
@@ -209,9 +233,54 @@ def _common_total_maxima(
     return best
 
 
+def mixture_llr(
+    failures: npt.NDArray[np.int64], counts: npt.NDArray[np.int64], rise: float, side: int
+) -> npt.NDArray[np.float64]:
+    """Log likelihood ratio of a ``side x side`` blind spot ``+rise`` at an unknown position.
+
+    For each map ``failures[m]`` (``(M, n, n)``) on ``counts``, with ``p`` its pooled failure
+    rate: the log of the mean, over every ``side x side`` window ``w``, of the likelihood
+    ratio of "the cells of ``w`` fail at ``p + rise``, the others at ``p``" against "every
+    cell fails at ``p``". With the position uniform over the windows this is the
+    Neyman-Pearson statistic of the design alternative against a flat field: small values
+    speak for the flat field.
+
+    Parameters
+    ----------
+    failures
+        Failure maps, ``(M, n, n)``.
+    counts
+        Rollouts per cell, ``(n, n)``.
+    rise
+        The blind spot's excess failure rate.
+    side
+        The blind spot's side in cells.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(M,)`` log likelihood ratios (``0`` when ``counts`` is empty).
+    """
+    m = failures.shape[0]
+    n_total = float(counts.sum())
+    if n_total <= 0:
+        return np.zeros(m)
+    c_total = failures.reshape(m, -1).sum(axis=1).astype(np.float64)
+    p = (c_total / n_total)[:, None, None]
+    q = np.minimum(p + rise, 1.0 - 1e-12)
+    n_in = block_sums(summed_area(counts), side, side).astype(np.float64)[None]
+    c_in = block_sums(summed_area(failures), side, side).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hits = np.where(c_in > 0, c_in * np.log(q / p), 0.0)
+    terms = hits + (n_in - c_in) * np.log((1.0 - q) / (1.0 - np.minimum(p, 1.0 - 1e-12)))
+    terms = terms.reshape(m, -1)
+    top = terms.max(axis=1, keepdims=True)
+    return np.asarray(top[:, 0] + np.log(np.exp(terms - top).mean(axis=1)), dtype=np.float64)
+
+
 @dataclass
 class _Alternatives:
-    """The design alternative's simulated paths, carried from look to look."""
+    """The design alternative's simulated paths of the ``scan`` acceptance, look to look."""
 
     rows: npt.NDArray[np.int64]
     cols: npt.NDArray[np.int64]
@@ -253,6 +322,35 @@ def _above(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.b
     if boundary == float("inf"):
         return np.zeros(values.shape, dtype=bool)
     return np.asarray(values > boundary + _TIE * max(1.0, abs(boundary)))
+
+
+def _most_extreme(
+    values: npt.NDArray[np.float64], running: npt.NDArray[np.bool_], allowed: int, largest: bool
+) -> tuple[float, npt.NDArray[np.bool_]]:
+    """The boundary at the ``allowed + 1``-th most extreme running value, and exactly those
+    ``allowed + 1`` paths (ties broken by index): ``allowed`` of the simulated paths plus the
+    observed path's slot stop here, whether the observed path crossed or not.
+
+    With fewer running paths than ``allowed + 1`` the boundary is ``-inf`` (``largest``) or
+    ``inf`` and every running path stops.
+    """
+    index = np.flatnonzero(running)
+    chosen = np.zeros(values.shape, dtype=bool)
+    if allowed >= index.size:
+        chosen[index] = True
+        return (float("-inf") if largest else float("inf")), chosen
+    order = index[np.argsort(-values[index] if largest else values[index], kind="stable")]
+    chosen[order[: allowed + 1]] = True
+    return float(values[order[allowed]]), chosen
+
+
+def _below(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.bool_]:
+    """``values < boundary`` with ties within a relative ``1e-9`` counted as not below."""
+    if boundary == float("inf"):
+        return np.ones(values.shape, dtype=bool)
+    if boundary == float("-inf"):
+        return np.zeros(values.shape, dtype=bool)
+    return np.asarray(values < boundary - _TIE * max(1.0, abs(boundary)))
 
 
 def sequential_looks(
@@ -307,18 +405,17 @@ def sequential_looks(
         reject_boundary = float("inf")
         if R > 0 and allowed >= 0:
             maxima = _common_total_maxima(perm_cum, counts_cum, design.max_window)
-            running = np.sort(maxima[~rejected])[::-1]
-            if allowed < running.size:
-                reject_boundary = float(running[allowed])
-                newly = (~rejected) & _above(maxima, reject_boundary)
-            else:
-                reject_boundary = float("-inf")
-                newly = ~rejected
+            reject_boundary, newly = _most_extreme(maxima, ~rejected, allowed, largest=True)
             rejected |= newly
         fail = bool(_above(np.array([statistic]), reject_boundary)[0])
         n_total = int(counts_cum.sum())
         accept_boundary = float("-inf")
-        if design.beta > 0 and design.alternatives > 0 and not last:
+        accept_statistic = statistic
+        if design.beta > 0 and not last and n_total > 0 and design.acceptance == "mixture":
+            side = min(2, design.max_window, n)
+            accept_statistic = float(mixture_llr(fails_cum[None], counts_cum, design.rise, side)[0])
+            accept_boundary = math.log(design.beta)
+        elif design.beta > 0 and design.alternatives > 0 and not last:
             if alternatives is None:
                 alternatives = _Alternatives.start(n, design, seed)
             pooled = int(fails_cum.sum()) / n_total if n_total else 0.0
@@ -327,17 +424,17 @@ def sequential_looks(
             )
             paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
             beta_spent = alpha_spent(t, design.beta, design.spending)
-            allowed_pass = math.floor(beta_spent * design.alternatives + 1e-9)
-            allowed_pass -= alternatives.accepted
-            values = np.sort(paths[alternatives.running])
-            if allowed_pass > 0 and values.size and n_total > 0:
-                accept_boundary = float(values[min(allowed_pass, values.size - 1)])
-            passed_now = alternatives.running & (paths < accept_boundary)
-            alternatives.accepted += int(passed_now.sum())
-            alternatives.running &= ~passed_now & ~_above(paths, reject_boundary)
+            allowed_pass = math.floor(beta_spent * (design.alternatives + 1) + 1e-9)
+            allowed_pass -= 1 + alternatives.accepted
+            if allowed_pass >= 0 and n_total > 0:
+                accept_boundary, passed_now = _most_extreme(
+                    paths, alternatives.running, allowed_pass, largest=False
+                )
+                alternatives.accepted += int(passed_now.sum())
+                alternatives.running &= ~passed_now
         if fail:
             decision = "fail"
-        elif last or statistic < accept_boundary:
+        elif last or bool(_below(np.array([accept_statistic]), accept_boundary)[0]):
             decision = "pass"
         else:
             decision = "continue"
@@ -350,6 +447,7 @@ def sequential_looks(
                 reject_boundary=reject_boundary,
                 accept_boundary=accept_boundary,
                 alpha_spent=spent,
+                accept_statistic=accept_statistic,
                 decision=decision,
             )
         )
