@@ -311,7 +311,11 @@ def train(
         Training summary (steps, wall time, final loss, parameters).
     """
     import torch
-    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    from pytest_pbs.policies.lerobot_policy import import_policy_class
+
+    # ACT's own modules only (a GPU machine's transformers or a missing PyAV do not matter).
+    ACTPolicy = import_policy_class("act")
     from lerobot.policies.act.processor_act import make_act_pre_post_processors
 
     cfg = dict(DEFAULTS if defaults is None else defaults, **(settings or {}))

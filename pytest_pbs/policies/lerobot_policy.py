@@ -44,6 +44,7 @@ from pytest_pbs.policies.base import Observation, Policy, SlotErrors
 __all__ = [
     "LeRobotPolicy",
     "adapter_base_path",
+    "import_policy_class",
     "load_adapter_for_inference",
     "load_checkpoint",
     "load_policy",
@@ -588,6 +589,42 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
             # imported with stand-ins in place and load again the normal way.
             forget_modules_since(before, ("lerobot",))
     return _load_checkpoint(path, device, _own_modules(kind))
+
+
+def import_policy_class(kind: str) -> Any:
+    """The LeRobot policy class of type ``kind`` (e.g. ``"act"``), imported as
+    :func:`load_checkpoint` imports it: that type's own modules, with the modules lerobot needs
+    only for other purposes kept off the path, else lerobot's factory.
+
+    For training code on a machine whose other lerobot dependencies differ (a GPU box with
+    another transformers, no PyAV): importing ``lerobot.policies.act.modeling_act`` directly
+    runs ``lerobot.policies``'s ``__init__``, which imports every policy type.
+
+    Parameters
+    ----------
+    kind
+        The policy type, as in a checkpoint's ``config.json``.
+    """
+    _require_lerobot()
+    if _own_modules_possible(kind):
+        import sys
+
+        from pytest_pbs.policies.lean_imports import forget_modules_since, lean_imports
+
+        before = set(sys.modules)
+        try:
+            with lean_imports():
+                policy_class = _own_modules(kind)
+            if policy_class is not None:
+                return policy_class
+        except Exception:
+            forget_modules_since(before, ("lerobot",))
+        policy_class = _own_modules(kind)
+        if policy_class is not None:
+            return policy_class
+    from lerobot.policies.factory import get_policy_class
+
+    return get_policy_class(kind)
 
 
 def _load_checkpoint(path: str, device: str, policy_class: Any) -> tuple[Any, Any, Any]:

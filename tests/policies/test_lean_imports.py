@@ -188,3 +188,33 @@ def test_a_failed_lean_load_is_undone_and_loaded_the_normal_way() -> None:
     assert failed_once["calls"] == [True, False]  # second try: no stand-in left anywhere
     assert failed_once["actions"] == normal["actions"]
     assert "datasets" in failed_once["loaded"]  # type: ignore[operator]
+
+
+_TRAINING_SCRIPT = """
+import json, sys
+from pytest_pbs.policies.lerobot_policy import import_policy_class
+from pytest_pbs.policies.lean_imports import OffPathModule
+policy_class = import_policy_class("act")
+from lerobot.policies.act.modeling_act import ACTPolicy
+loaded = [m for m in sys.argv[1].split(",") if m in sys.modules]
+left = [n for n, m in list(sys.modules.items()) if isinstance(m, OffPathModule)]
+print(json.dumps({"same": policy_class is ACTPolicy, "loaded": loaded, "left": left,
+                  "groot": "lerobot.policies.groot" in sys.modules}))
+"""
+
+
+@pytest.mark.slow
+def test_training_code_imports_act_alone() -> None:
+    """``import_policy_class`` (the trainers' import) gives lerobot's own ``ACTPolicy`` with
+    no other policy type (GR00T: transformers) and none of the off-path modules imported."""
+    pytest.importorskip("lerobot")
+    env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run(
+        [sys.executable, "-c", _TRAINING_SCRIPT, ",".join(HEAVY)],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+    ).stdout
+    result = json.loads(out.splitlines()[-1])
+    assert result == {"same": True, "loaded": [], "left": [], "groot": False}
