@@ -43,5 +43,7 @@ def test_policy(pbs_cell):
 """
     )
     result = pytester.runpytest("-p", "no:xdist", "--pbs-report=out", "--pbs-permutations=99")
-    result.stdout.fnmatch_lines(["*verdict: PASS (underpowered: a 2x2 blind spot needs*"])
+    result.stdout.fnmatch_lines(
+        ["*verdict: PASS (underpowered: no 2x2 blind spot above FR 0.50, however strong, is seen*"]
+    )
     result.stdout.fnmatch_lines(["*power: at FR 0.50 and 2 rollouts per cell, the smallest rise*"])

@@ -54,6 +54,14 @@ def test_power_status() -> None:
     assert ok.rise_1cell is not None and ok.rise_1cell > ok.rise_2x2
     few = power_figures(np.full((7, 7), 5), np.ones((7, 7), dtype=int), 6.2)
     assert few is not None and few.status == "underpowered" and "2x2" in (few.reason or "")
+    # Two rollouts a cell on a 3 x 3 grid: no rise reaches 80% power, and the reason says so
+    # (not "needs no rise", which read as if any spot would be seen).
+    # (the LIBERO example's 3 x 3, K = 2 run: 6 feasible cells, 2 failures of 12).
+    feasible = np.array([[2, 2, 2], [0, 0, 0], [2, 2, 2]])
+    hopeless = power_figures(feasible, np.array([[1, 0, 1], [0, 0, 0], [0, 0, 0]]), 6.2)
+    assert hopeless is not None and hopeless.rise_2x2 is None
+    assert hopeless.status == "underpowered"
+    assert "no 2x2 blind spot above FR 0.17, however strong, is seen" in (hopeless.reason or "")
     always = power_figures(counts, counts, 6.2)
     assert always is not None and always.status == "inconclusive"
     assert "failed in 100.0%" in (always.reason or "")

@@ -152,10 +152,13 @@ def power_figures(
         reason = "no permutation scan ran, so no blind spot could be detected"
     elif rises[1] is None or rises[1] > REFERENCE_RISE:
         status = "underpowered"
-        seen = "no rise" if rises[1] is None else f"+{rises[1]:.2f}"
+        if rises[1] is None:
+            needs = f"no 2x2 blind spot above FR {fr:.2f}, however strong, is seen"
+        else:
+            needs = f"a 2x2 blind spot needs +{rises[1]:.2f} above FR {fr:.2f} to be seen"
         reason = (
-            f"a 2x2 blind spot needs {seen} above FR {fr:.2f} to be seen with 80% power at "
-            f"{per_cell:.0f} rollouts per cell; a +{REFERENCE_RISE:.2f} one could have been missed"
+            f"{needs} with 80% power at {per_cell:.0f} rollouts per cell; "
+            f"a +{REFERENCE_RISE:.2f} one could have been missed"
         )
     return PowerFigures(
         fr=fr,
