@@ -30,7 +30,6 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -111,92 +110,6 @@ def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, An
 
 
 # ---------------------------------------------------------------------------------- train
-def stub_missing_modules() -> list[str]:
-    """Let ``lerobot.policies.act`` import on a machine without lerobot's optional data stack.
-
-    Importing ACT drags in every policy config of lerobot's package (transformers, diffusers,
-    datasets, av, pandas, ...), none of which ACT training from arrays uses. On a bare GPU box
-    this installs a last-resort import hook that hands out an empty placeholder module for any
-    top-level package that is *not installed*; installed packages are imported as usual. Call it
-    after importing torch and before importing lerobot. Returns the list it stubbed (filled in
-    as imports happen). Not used on a machine with the full environment.
-    """
-    import importlib.abc
-    import importlib.machinery
-    import importlib.util
-    import types
-
-    import torch  # noqa: F401  (torch's own optional imports must see the real world first)
-
-    stubbed: list[str] = []
-
-    class _Meta(type):
-        def __getattr__(cls, name: str) -> Any:
-            if name.startswith("__"):
-                raise AttributeError(name)
-            return _Placeholder
-
-    class _Placeholder(metaclass=_Meta):
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            pass
-
-        def __call__(self, *args: Any, **kwargs: Any) -> Any:
-            return _Placeholder()
-
-        def __getattr__(self, name: str) -> Any:
-            if name.startswith("__"):
-                raise AttributeError(name)
-            return _Placeholder()
-
-    class _Module(types.ModuleType):
-        def __getattr__(self, name: str) -> Any:
-            if name.startswith("__"):
-                raise AttributeError(name)
-            value = _Meta(name, (_Placeholder,), {})
-            setattr(self, name, value)
-            return value
-
-    class _Finder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-        def find_spec(self, fullname: str, path: Any, target: Any = None) -> Any:
-            top = fullname.split(".")[0]
-            if top in ("lerobot", "torch", "numpy", "draccus", "safetensors"):
-                return None
-            if not _imported_by_lerobot():
-                # Other packages probe optional modules (pandas asks for pytz, say) and must
-                # see them missing, not a placeholder.
-                return None
-            if fullname == top:
-                stubbed.append(top)
-            return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
-
-        def create_module(self, spec: Any) -> Any:
-            module = _Module(spec.name)
-            module.__path__ = []
-            return module
-
-        def exec_module(self, module: Any) -> None:
-            pass
-
-    def _imported_by_lerobot() -> bool:
-        frame = sys._getframe(2)
-        while frame is not None:
-            name = str(frame.f_globals.get("__name__", ""))
-            if not name.startswith(("importlib", "_frozen_importlib")) and name != __name__:
-                return name.split(".")[0] == "lerobot"
-            frame = frame.f_back  # type: ignore[assignment]
-        return False
-
-    sys.meta_path.append(_Finder())
-    # ``lerobot.policies/__init__`` imports every policy (GR00T, pi0, SmolVLA ...), and those
-    # need whole model stacks; a bare package object lets ``lerobot.policies.act`` import alone.
-    spec = importlib.util.find_spec("lerobot")
-    if spec is not None and spec.origin is not None and "lerobot.policies" not in sys.modules:
-        policies = types.ModuleType("lerobot.policies")
-        policies.__path__ = [str(Path(spec.origin).parent / "policies")]
-        sys.modules["lerobot.policies"] = policies
-    return stubbed
-
-
 def _stats_from(data: Any) -> dict[str, dict[str, Any]]:
     import torch
 
@@ -208,8 +121,15 @@ def _stats_from(data: Any) -> dict[str, dict[str, Any]]:
     return stats
 
 
-def make_config(image_hw: tuple[int, int], device: str, settings: dict[str, Any]) -> Any:
-    """The ACT configuration of the bundled policy (no pretrained backbone: offline).
+def make_config(
+    image_hw: tuple[int, int],
+    device: str,
+    settings: dict[str, Any],
+    image_key: str = IMAGE_KEY,
+    state_dim: int = 4,
+    action_dim: int = 4,
+) -> Any:
+    """The ACT configuration of a policy trained here (no pretrained backbone: offline).
 
     Parameters
     ----------
@@ -218,17 +138,21 @@ def make_config(image_hw: tuple[int, int], device: str, settings: dict[str, Any]
     device
         ``"cpu"`` or ``"cuda"``.
     settings
-        Values of :data:`DEFAULTS`, possibly overridden.
+        Values of :data:`DEFAULTS` (or a scene's own defaults), possibly overridden.
+    image_key
+        Feature name of the camera image.
+    state_dim, action_dim
+        Sizes of the state and the action (4 and 4 for the tabletop, 8 and 7 for LIBERO).
     """
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.act.configuration_act import ACTConfig
 
     return ACTConfig(
         input_features={
-            IMAGE_KEY: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw)),
-            STATE_KEY: PolicyFeature(type=FeatureType.STATE, shape=(4,)),
+            image_key: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw)),
+            STATE_KEY: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
         },
-        output_features={ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+        output_features={ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
         chunk_size=settings["chunk_size"],
         n_action_steps=settings["n_action_steps"],
         dim_model=settings["dim_model"],
@@ -261,7 +185,6 @@ def train(
     shift: int = 0,
     init: Path | None = None,
     image_key: str = IMAGE_KEY,
-    config_factory: Callable[[tuple[int, int], int, int, str, dict[str, Any]], Any] | None = None,
     defaults: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train ACT from the arrays in ``npz``; write the raw policy to ``out`` (``save_pretrained``).
@@ -299,9 +222,6 @@ def train(
         schedule); the summary records the earlier run's summary.
     image_key
         Feature name of the camera image in the policy's inputs.
-    config_factory
-        ``(image_hw, state_dim, action_dim, device, settings) -> ACTConfig``; default: this
-        scene's :func:`make_config`.
     defaults
         Settings that ``settings`` overrides (default :data:`DEFAULTS`).
 
@@ -347,12 +267,14 @@ def train(
     chunk_index = torch.as_tensor(np.minimum(raw, ends[:, None])).to(device)
     chunk_pad = torch.as_tensor(pad).to(device)
 
-    if config_factory is None:
-        config = make_config((int(height), int(width)), device, cfg)
-    else:
-        config = config_factory(
-            (int(height), int(width)), states.shape[1], actions.shape[1], device, cfg
-        )
+    config = make_config(
+        (int(height), int(width)),
+        device,
+        cfg,
+        image_key=image_key,
+        state_dim=int(states.shape[1]),
+        action_dim=int(actions.shape[1]),
+    )
     policy = ACTPolicy(config)
     if init is not None:
         policy.load_state_dict(_raw_weights(init), strict=True)
@@ -582,11 +504,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--shard", action="store_true", help="fp16 shards (GPU machine)")
     parser.add_argument("--max-seconds", type=float, default=None)
-    parser.add_argument(
-        "--stub-missing",
-        action="store_true",
-        help="placeholder modules for lerobot's uninstalled optional deps (bare GPU machine)",
-    )
     parser.add_argument("--raw", type=Path, default=None, help="raw training output folder")
     parser.add_argument("--npz", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=Path("examples/checkpoints/act_tabletop"))
@@ -594,8 +511,6 @@ def main(argv: list[str] | None = None) -> int:
     root = args.work / "demos"
     npz = args.npz or args.work / "demos.npz"
     raw = args.raw or args.work / "raw"
-    if args.stub_missing:
-        stubbed = stub_missing_modules()
     if args.stage in ("collect", "all"):
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from collect_demos import collect
@@ -617,8 +532,6 @@ def main(argv: list[str] | None = None) -> int:
             max_seconds=args.max_seconds,
         )
         print(summary)
-        if args.stub_missing:
-            print(f"placeholder modules (not installed here): {sorted(set(stubbed))}")
     if args.stage in ("package", "all"):
         print(package(raw, npz, args.out))
     if args.stage in ("evaluate", "all"):

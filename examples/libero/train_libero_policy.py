@@ -193,53 +193,6 @@ def export_arrays(root: Path, npz: Path, repo_id: str = REPO_ID) -> dict[str, An
     return {"frames": arrays.n, "episodes": int(arrays.episodes.max()) + 1}
 
 
-def make_config(
-    image_hw: tuple[int, int],
-    state_dim: int,
-    action_dim: int,
-    device: str,
-    settings: dict[str, Any],
-) -> Any:
-    """The ACT configuration of the LIBERO policy (ResNet-18 from scratch: offline).
-
-    Parameters
-    ----------
-    image_hw
-        ``agentview`` image ``(height, width)``.
-    state_dim, action_dim
-        8 and 7 for LIBERO.
-    device
-        ``"cpu"`` or ``"cuda"``.
-    settings
-        Values of :data:`DEFAULTS`, possibly overridden.
-    """
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.policies.act.configuration_act import ACTConfig
-
-    return ACTConfig(
-        input_features={
-            IMAGE_KEY: PolicyFeature(type=FeatureType.VISUAL, shape=(3, *image_hw)),
-            STATE_KEY: PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
-        },
-        output_features={ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
-        chunk_size=settings["chunk_size"],
-        n_action_steps=settings["n_action_steps"],
-        dim_model=settings["dim_model"],
-        n_heads=settings["n_heads"],
-        dim_feedforward=settings["dim_feedforward"],
-        n_encoder_layers=settings["n_encoder_layers"],
-        n_decoder_layers=settings["n_decoder_layers"],
-        use_vae=settings["use_vae"],
-        dropout=settings["dropout"],
-        pretrained_backbone_weights=None,
-        optimizer_lr=settings["lr"],
-        optimizer_lr_backbone=settings["lr"],
-        optimizer_weight_decay=settings["weight_decay"],
-        device=device,
-        push_to_hub=False,
-    )
-
-
 def train(
     npz: Path,
     out: Path,
@@ -254,8 +207,8 @@ def train(
 ) -> dict[str, Any]:
     """Train ACT on ``npz`` (CPU or CUDA); write the raw fp32 policy to ``out``.
 
-    The loop is the tabletop trainer's (:func:`train_policy.train`) with this task's
-    configuration, :data:`DEFAULTS` and the random-shift augmentation.
+    The loop and the configuration are the tabletop trainer's (:func:`train_policy.train`)
+    with this task's camera key, :data:`DEFAULTS` and the random-shift augmentation.
 
     Parameters
     ----------
@@ -298,7 +251,6 @@ def train(
         shift=cfg["shift"],
         init=init,
         image_key=IMAGE_KEY,
-        config_factory=make_config,
         defaults=DEFAULTS,
     )
 

@@ -32,9 +32,9 @@ import json
 import os
 import types
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -49,6 +49,8 @@ __all__ = [
     "load_checkpoint",
     "load_policy",
 ]
+
+_T = TypeVar("_T")
 
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
@@ -571,24 +573,37 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
     path = str(directory)
     kind = _checkpoint_type(path)
     if _own_modules_possible(kind):
-        import sys
-
-        from pytest_pbs.policies.lean_imports import forget_modules_since, lean_imports
-
-        before = set(sys.modules)
-        standing: list[str] = []
-        try:
-            with lean_imports() as standing:
-                policy_class = _own_modules(kind)
-                if policy_class is not None:
-                    return _load_checkpoint(path, device, policy_class)
-        except Exception:
-            if not standing:
-                raise
-            # A module kept off the path was needed after all: forget what this load
-            # imported with stand-ins in place and load again the normal way.
-            forget_modules_since(before, ("lerobot",))
+        loaded = _lean_attempt(
+            lambda: (
+                None
+                if (policy_class := _own_modules(kind)) is None
+                else _load_checkpoint(path, device, policy_class)
+            )
+        )
+        if loaded is not None:
+            return loaded
     return _load_checkpoint(path, device, _own_modules(kind))
+
+
+def _lean_attempt(action: Callable[[], _T | None]) -> _T | None:
+    """``action()`` with the off-path modules standing in (:func:`lean_imports`); None where it
+    gave None, or where it raised with stand-ins in place: then what it imported of lerobot is
+    forgotten, so that the caller's normal-import retry starts clean."""
+    import sys
+
+    from pytest_pbs.policies.lean_imports import forget_modules_since, lean_imports
+
+    before = set(sys.modules)
+    standing: list[str] = []
+    try:
+        with lean_imports() as standing:
+            return action()
+    except Exception:
+        if not standing:
+            raise
+        # A module kept off the path was needed after all.
+        forget_modules_since(before, ("lerobot",))
+        return None
 
 
 def import_policy_class(kind: str) -> Any:
@@ -607,19 +622,7 @@ def import_policy_class(kind: str) -> Any:
     """
     _require_lerobot()
     if _own_modules_possible(kind):
-        import sys
-
-        from pytest_pbs.policies.lean_imports import forget_modules_since, lean_imports
-
-        before = set(sys.modules)
-        try:
-            with lean_imports():
-                policy_class = _own_modules(kind)
-            if policy_class is not None:
-                return policy_class
-        except Exception:
-            forget_modules_since(before, ("lerobot",))
-        policy_class = _own_modules(kind)
+        policy_class = _lean_attempt(lambda: _own_modules(kind)) or _own_modules(kind)
         if policy_class is not None:
             return policy_class
     from lerobot.policies.factory import get_policy_class
