@@ -187,6 +187,10 @@ def raw_loop(
 
 #: ``--pyc-cache``: the folder children write their bytecode to (None: the environment's way).
 PYC_CACHE: Path | None = None
+#: ``--timeline``: each pytest run records its processes' phases (``timeline_plugin``).
+TIMELINE = False
+#: ``--without-plugin``: pytest plugins every pytest run blocks (``-p no:NAME``).
+BLOCKED_PLUGINS: list[str] = []
 
 
 def _env(tree: Path) -> dict[str, str]:
@@ -200,14 +204,15 @@ def _env(tree: Path) -> dict[str, str]:
     return env
 
 
-def _timed(command: list[str], tree: Path, extra_cpu: Any = None) -> tuple[float, float, int, str]:
+def _timed(
+    command: list[str], tree: Path, extra_env: dict[str, str] | None = None
+) -> tuple[float, float, int, str]:
     """Wall time, CPU time (user + system of the child and its waited-for descendants), exit
-    code and output of ``command`` run in ``tree``."""
+    code and output of ``command`` run in ``tree`` (``extra_env`` added to its environment)."""
+    env = {**_env(tree), **(extra_env or {})}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    proc = subprocess.run(
-        command, cwd=tree, env=_env(tree), capture_output=True, text=True, check=False
-    )
+    proc = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -289,12 +294,25 @@ def run_pytest(
         ]
         if device != "cpu":
             command.append(f"--pbs-policy-device={device}")
+        for name in BLOCKED_PLUGINS:
+            command += ["-p", f"no:{name}"]
+        extra_env: dict[str, str] = {}
+        timeline_dir = Path(report_dir) / "timeline"
+        if TIMELINE:
+            timeline_dir.mkdir()
+            command += ["-p", "timeline_plugin"]
+            extra_env = {
+                "PBS_TIMELINE_DIR": str(timeline_dir),
+                "PBS_TIMELINE_T0": repr(time.time()),
+                "PYTHONPATH": os.pathsep.join([str(tree), str(Path(__file__).resolve().parent)]),
+            }
         cpu_before = extra_cpu() if extra_cpu else 0.0
-        wall, cpu, code, output = _timed(command, tree)
+        wall, cpu, code, output = _timed(command, tree, extra_env)
         if extra_cpu:
             cpu += extra_cpu() - cpu_before
         reports = sorted(Path(report_dir).glob("*.report.json"))
         report = json.loads(reports[0].read_text()) if reports else {}
+        timeline = _timeline_summary(timeline_dir) if TIMELINE else None
         rollouts = sorted(Path(report_dir).glob("*.rollouts.jsonl"))
         outcomes = []
         if rollouts:
@@ -321,7 +339,49 @@ def run_pytest(
             for r in report.get("regions", [])
         ],
         "outcomes": outcomes,
+        **({"timeline": timeline} if timeline else {}),
     }
+
+
+def _timeline_summary(folder: Path) -> dict[str, Any]:
+    """Where a pytest run's wall time went, from ``timeline_plugin``'s marks: the workers'
+    start, their first and last test, the controller's end of session (analysis and reports)
+    and the wait for the workers to exit; every process's phases under ``processes``."""
+    from timeline_plugin import summarize
+
+    rows = summarize(folder)
+    workers = [r for r in rows if r["process"] != "controller"] or rows
+    controller = rows[0] if rows and rows[0]["process"] == "controller" else {}
+
+    def span(key: str, pick: Any) -> float | None:
+        values = [r[key] for r in workers if key in r]
+        return pick(values) if values else None
+
+    return {
+        "first_test_s": span("first_test", min),
+        "all_testing_s": span("first_test", max),
+        "last_test_done_s": span("last_test_done", max),
+        "first_worker_done_s": span("last_test_done", min),
+        "controller_session_finish_s": controller.get("session_finish"),
+        "workers_down_s": controller.get("workers_down"),
+        "controller_exit_s": controller.get("exit"),
+        "processes": rows,
+    }
+
+
+def _timeline_line(timeline: dict[str, Any]) -> str:
+    """One line of :func:`_timeline_summary`: seconds since launch of each phase."""
+    names = [
+        ("first_test_s", "first test"),
+        ("all_testing_s", "all workers testing"),
+        ("first_worker_done_s", "first worker done"),
+        ("last_test_done_s", "last test done"),
+        ("controller_session_finish_s", "controller's session end"),
+        ("workers_down_s", "workers down"),
+        ("controller_exit_s", "exit"),
+    ]
+    parts = [f"{label} {timeline[key]:.2f}" for key, label in names if timeline.get(key)]
+    return "timeline (s since launch): " + ", ".join(parts)
 
 
 def _raw_run(args: argparse.Namespace, tree: Path, batch: int) -> dict[str, Any]:
@@ -413,6 +473,21 @@ def main(argv: list[str] | None = None) -> int:
         "compiling every module, and pytest re-writing every plugin module's asserts, in "
         "each process as PYTHONDONTWRITEBYTECODE=1 makes them; untimed warm-up runs fill it",
     )
+    parser.add_argument(
+        "--timeline",
+        action="store_true",
+        help="record when every pytest process reached each phase (benchmarks/timeline_plugin.py)"
+        " and print where each run's wall time went",
+    )
+    parser.add_argument(
+        "--without-plugin",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="block this pytest plugin in every pytest run (-p no:NAME), e.g. hypothesispytest: "
+        "hypothesis (a dev requirement, not the product's) imports all of itself at session end "
+        "in every process",
+    )
     parser.add_argument("--raw-only", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--launched", type=float, default=0.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -427,7 +502,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     modes = set(args.modes.split(","))
-    global PYC_CACHE
+    global PYC_CACHE, TIMELINE
+    TIMELINE = bool(args.timeline)
+    BLOCKED_PLUGINS[:] = list(args.without_plugin)
     if args.pyc_cache is not None:
         PYC_CACHE = args.pyc_cache.resolve()
     elif os.environ.get("PYTHONDONTWRITEBYTECODE"):
@@ -510,6 +587,8 @@ def main(argv: list[str] | None = None) -> int:
                             f"exit {res['exit_code']}  ({_load()})",
                             flush=True,
                         )
+                        if res.get("timeline"):
+                            print(f"      {_timeline_line(res['timeline'])}", flush=True)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     for key, measured in runs.items():

@@ -7,10 +7,27 @@ import pytest
 
 from pytest_pbs.core.analysis import analyze
 from pytest_pbs.core.records import RolloutRecord
-from pytest_pbs.core.stats.power import detectable_rise, detection_probability, power_figures
+from pytest_pbs.core.stats.power import (
+    binomial_pmf,
+    detectable_rise,
+    detection_probability,
+    power_figures,
+)
 from pytest_pbs.core.stats.selection import scan_counts
 from pytest_pbs.core.verdict import Verdict, power_line, verdict_label
 from pytest_pbs.core.workspace import Grid, Workspace
+
+
+@pytest.mark.parametrize("n", [1, 4, 37, 980, 20000])
+@pytest.mark.parametrize("q", [0.0, 1e-4, 0.15, 0.5, 0.97, 1.0])
+def test_binomial_pmf_matches_scipy(n: int, q: float) -> None:
+    from scipy.stats import binom
+
+    values = np.arange(n + 1)
+    expected = binom.pmf(values, n, q)
+    got = binomial_pmf(values, n, q)
+    assert np.allclose(got, expected, rtol=1e-9, atol=1e-300)
+    assert got.sum() == pytest.approx(1.0, abs=1e-9)
 
 
 def test_detection_probability_matches_simulation_of_the_window_llr() -> None:

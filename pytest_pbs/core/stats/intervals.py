@@ -19,9 +19,11 @@ def wilson_interval(failures: int, n: int, confidence: float = 0.95) -> tuple[fl
     """
     if n <= 0:
         return None
-    from scipy.stats import norm  # scipy.stats takes 0.4 s to import: not at plugin load
+    # ndtri is the normal quantile scipy.stats.norm.ppf evaluates; scipy.special imports in
+    # a third of scipy.stats's time, which every run's analysis would pay for this one number
+    from scipy.special import ndtri
 
-    z = float(norm.ppf(0.5 + confidence / 2))
+    z = float(ndtri(0.5 + confidence / 2))
     p = failures / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom

@@ -32,14 +32,24 @@ ALMOST_EVERYWHERE = 0.02
 _MAX_SUPPORT = 400
 
 
+def binomial_pmf(values: npt.NDArray[np.int64], n: int, q: float) -> npt.NDArray[np.float64]:
+    """``P(Bin(n, q) = v)`` for each ``v`` of ``values``, from log-gamma (the pmf of
+    ``scipy.stats.binom`` to about 1e-13 relative; it saves every run's analysis the 0.4-0.6 s
+    import of ``scipy.stats``)."""
+    from scipy.special import gammaln, xlog1py, xlogy  # scipy on use, not at plugin load
+
+    k = np.asarray(values, dtype=np.float64)
+    log_pmf = gammaln(n + 1.0) - gammaln(k + 1.0) - gammaln(n - k + 1.0)
+    log_pmf += xlogy(k, q) + xlog1py(n - k, -q)
+    return np.asarray(np.exp(log_pmf), dtype=np.float64)
+
+
 def _support(n: int, q: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Values and probabilities of ``Bin(n, q)`` within 8 standard deviations (+8) of the
     mean, without the points below ``1e-12`` of the mode."""
     spread = 8.0 * math.sqrt(n * q * (1 - q)) + 8.0
     values = np.arange(max(math.floor(n * q - spread), 0), min(math.ceil(n * q + spread), n) + 1)
-    from scipy.stats import binom  # scipy.stats takes 0.4 s to import: not at plugin load
-
-    probs = binom.pmf(values, n, q)
+    probs = binomial_pmf(values, n, q)
     keep = probs >= 1e-12 * probs.max()
     values, probs = values[keep], probs[keep]
     if values.size > _MAX_SUPPORT:
