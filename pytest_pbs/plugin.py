@@ -291,8 +291,9 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
 
 
 def _early_stop_run_wide(config: pytest.Config) -> bool:
-    """Whether ``--pbs-early-stop`` or ini ``pbs_early_stop`` asks it of every test."""
-    return config.stash[SESSION_VALUES_KEY].get("early_stop") not in (None, "", 0, "0", False)
+    """Whether ``--pbs-early-stop`` or ini ``pbs_early_stop`` asks it of every test (the
+    session values are parsed by the option's own parser: a stage count, 0 for off)."""
+    return bool(config.stash[SESSION_VALUES_KEY].get("early_stop"))
 
 
 def _check_early_stop(config: pytest.Config, name: str, gated: bool) -> None:

@@ -146,3 +146,13 @@ def test_early_stop_in_the_marker_of_a_factor_test_is_refused(pytester: pytest.P
     )
     result = pytester.runpytest("-p", "no:xdist")
     result.stdout.fnmatch_lines(["*early stop of*test_levels cannot be combined with factors=*"])
+
+
+def test_early_stop_switched_off_in_the_ini_warns_no_test(pytester: pytest.Pytester) -> None:
+    # ini pbs_early_stop = off is parsed by the option's own parser (0 stages): the factor and
+    # staged-strategy tests are not told that early stop passed them by
+    pytester.makeini("[pytest]\npbs_early_stop = off\n")
+    pytester.makepyfile(test_f=FACTOR_TEST)
+    result = pytester.runpytest("-p", "no:xdist", f"--pbs-report={pytester.path / 'report'}")
+    result.assert_outcomes(passed=2 * 4 + 4)
+    assert "full budget" not in result.stdout.str()
