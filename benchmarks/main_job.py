@@ -78,6 +78,7 @@ def raw_loop(
     batch: int = 1,
     launched: float = 0.0,
     device: str = "cpu",
+    shard: tuple[int, int] = (0, 1),
 ) -> dict[str, Any]:
     """Run the main job's rollouts in a plain loop; return counts and the time split.
 
@@ -95,6 +96,9 @@ def raw_loop(
         cost before the first rollout is measured from it.
     device
         Torch device of the policy.
+    shard
+        ``(i, n)``: only the cells whose index (row-major) is ``i`` modulo ``n`` (``--raw-shards``
+        runs ``n`` such processes at once, as ``-n n`` runs workers, without pytest).
     """
     t_imports = time.perf_counter()
     from pytest_pbs.core.seeding import cell_positions
@@ -117,6 +121,8 @@ def raw_loop(
     startup: dict[str, float] = {}
     for row in range(grid_n):
         for col in range(grid_n):
+            if (row * grid_n + col) % shard[1] != shard[0]:
+                continue
             positions = cell_positions(grid, row, col, k, seed, feasibility.is_feasible)
             if not startup and positions:
                 now = time.perf_counter()
@@ -304,7 +310,9 @@ def run_pytest(
             extra_env = {
                 "PBS_TIMELINE_DIR": str(timeline_dir),
                 "PBS_TIMELINE_T0": repr(time.time()),
-                "PYTHONPATH": os.pathsep.join([str(tree), str(Path(__file__).resolve().parent)]),
+                "PYTHONPATH": os.pathsep.join(
+                    [str(Path(__file__).resolve().parent), _env(tree)["PYTHONPATH"]]
+                ),
             }
         cpu_before = extra_cpu() if extra_cpu else 0.0
         wall, cpu, code, output = _timed(command, tree, extra_env)
@@ -385,29 +393,74 @@ def _timeline_line(timeline: dict[str, Any]) -> str:
 
 
 def _raw_run(args: argparse.Namespace, tree: Path, batch: int) -> dict[str, Any]:
-    """The raw loop in a fresh process (interpreter start and imports included)."""
+    """The raw loop in a fresh process (interpreter start and imports included); with
+    ``--raw-shards N``, N such processes at once, each on every N-th cell, summed."""
+    shards = max(int(args.raw_shards), 1)
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "raw.json"
-        command = [
-            sys.executable,
-            str(Path(__file__).resolve()),
-            f"--grid={args.grid}",
-            f"--k={args.k}",
-            f"--seed={args.seed}",
-            f"--policy={args.policy}",
-            f"--batches={batch}",
-            f"--device={args.device}",
-            f"--raw-only={out}",
-            f"--launched={time.time()!r}",
+        outs = [Path(tmp) / f"raw{i}.json" for i in range(shards)]
+        commands = [
+            [
+                sys.executable,
+                str(Path(__file__).resolve()),
+                f"--grid={args.grid}",
+                f"--k={args.k}",
+                f"--seed={args.seed}",
+                f"--policy={args.policy}",
+                f"--batches={batch}",
+                f"--device={args.device}",
+                f"--raw-only={out}",
+                f"--launched={time.time()!r}",
+                f"--shard={i}/{shards}",
+            ]
+            for i, out in enumerate(outs)
         ]
-        wall, cpu, code, output = _timed(command, tree)
-        if code != 0:
-            raise RuntimeError(f"raw loop failed:\n{output[-3000:]}")
-        raw: dict[str, Any] = json.loads(out.read_text())
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        children = [
+            subprocess.Popen(
+                command, cwd=tree, env=_env(tree), stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT, text=True,
+            )  # fmt: skip
+            for command in commands
+        ]
+        outputs = [child.communicate()[0] for child in children]
+        wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        for child, output in zip(children, outputs, strict=True):
+            if child.returncode != 0:
+                raise RuntimeError(f"raw loop failed:\n{output[-3000:]}")
+        parts: list[dict[str, Any]] = [json.loads(out.read_text()) for out in outs]
+    raw = parts[0]
+    if shards > 1:
+        raw = _sum_shards(parts)
     raw["wall_s"] = round(wall, 2)
-    raw["cpu_s"] = round(cpu, 2)
+    raw["cpu_s"] = round(
+        (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), 2
+    )
     raw["rollouts_per_s"] = round(raw["rollouts"] / wall, 2)
     return raw
+
+
+def _sum_shards(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One raw result from the shards' (counts and time splits summed; each shard's loop time
+    and start-up kept under ``shards``)."""
+    total: dict[str, Any] = {"batch": parts[0]["batch"], "startup_s": parts[0]["startup_s"]}
+    for key in ("rollouts", "n_rollouts", "errors", "failures", "steps"):
+        total[key] = sum(int(p[key]) for p in parts)
+    n = total["rollouts"] - total["errors"]
+    total["fr"] = total["failures"] / n if n else None
+    split = {k: round(sum(p["split_s"][k] for p in parts), 2) for k in parts[0]["split_s"]}
+    whole = sum(split.values()) or 1.0
+    total["split_s"] = split
+    total["split_fraction"] = {k: round(v / whole, 3) for k, v in split.items()}
+    total["outcomes"] = sorted(o for p in parts for o in p["outcomes"])
+    calls = sum(p["policy_calls_per_rollout"] * p["rollouts"] for p in parts)
+    total["policy_calls_per_rollout"] = round(calls / max(total["rollouts"], 1), 2)
+    total["shards"] = [
+        {"in_process_s": p["in_process_s"], "setup_s": p["setup_s"], "split_s": p["split_s"]}
+        for p in parts
+    ]
+    return total
 
 
 def _median(measured: list[dict[str, Any]]) -> dict[str, Any]:
@@ -488,6 +541,15 @@ def main(argv: list[str] | None = None) -> int:
         "hypothesis (a dev requirement, not the product's) imports all of itself at session end "
         "in every process",
     )
+    parser.add_argument(
+        "--raw-shards",
+        type=int,
+        default=1,
+        metavar="N",
+        help="raw mode: N processes at once, each on every N-th cell (the -n N split of the "
+        "work without pytest: what the processes slow each other down by)",
+    )
+    parser.add_argument("--shard", default="0/1", help=argparse.SUPPRESS)
     parser.add_argument("--raw-only", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--launched", type=float, default=0.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -495,9 +557,11 @@ def main(argv: list[str] | None = None) -> int:
     workers = [int(w) for w in str(args.workers).split(",") if w]
 
     if args.raw_only is not None:  # the child process of the raw measurement
+        index, count = (int(v) for v in str(args.shard).split("/"))
         result = raw_loop(
-            args.grid, args.k, args.seed, args.policy, batches[0], args.launched, args.device
-        )
+            args.grid, args.k, args.seed, args.policy, batches[0], args.launched, args.device,
+            (index, count),
+        )  # fmt: skip
         args.raw_only.write_text(json.dumps(result))
         return 0
 
@@ -558,6 +622,9 @@ def main(argv: list[str] | None = None) -> int:
                             f"before first rollout {raw['startup_s']}  ({_load()})",
                             flush=True,
                         )
+                        for i, part in enumerate(raw.get("shards", [])):
+                            print(f"      shard {i}: loop {part['in_process_s']} s, setup "
+                                  f"{part['setup_s']} s, split {part['split_s']}", flush=True)  # fmt: skip
                     plan = [("n0", 0)] if "n0" in modes else []
                     plan += [("nW", w) for w in workers if "nW" in modes]
                     plan += [("srv", w) for w in workers if "srv" in modes]
