@@ -652,6 +652,7 @@ class _Controller:
         self.saved_id: str | None = None
         self.exit_code = 0
         self.progress = Progress()
+        self._warm_up: threading.Thread | None = None
         try:
             self._load_gates()
         except PbsInputError as exc:
@@ -746,6 +747,12 @@ class _Controller:
     def pytest_xdist_node_collection_finished(self, node: Any, ids: list[str]) -> None:
         # every worker collects the same items; count them once
         self.progress.total_cells = sum(bool(_CELL_ITEM.search(i)) for i in ids)
+        if self.progress.total_cells and self._warm_up is None:
+            # the workers run the rollouts: meanwhile the idle controller imports what its
+            # session end (the one part of the run no worker shares) would import first
+            from pytest_pbs.session import warm_up_session_end
+
+            self._warm_up = warm_up_session_end(_report_dir(self.config) is not None)
 
     @pytest.hookimpl
     def pytest_collectreport(self, report: pytest.CollectReport) -> None:
@@ -756,6 +763,8 @@ class _Controller:
     @pytest.hookimpl(tryfirst=True)
     def pytest_sessionfinish(self, session: pytest.Session, exitstatus: int) -> None:
         config = self.config
+        if self._warm_up is not None:
+            self._warm_up.join(timeout=60)
         report_dir = _report_dir(config)
         command = "pytest " + " ".join(shlex.quote(a) for a in config.invocation_params.args)
         results = self.state.finish(report_dir, command)

@@ -9,6 +9,9 @@ I/O here.
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +29,7 @@ from pytest_pbs.stages import completed_stages, stage_log_path
 if TYPE_CHECKING:  # pragma: no cover
     from pytest_pbs.early_stop import EarlyStopTracker
 
-__all__ = ["FactorResult", "PbsSession", "PbsTestResult", "report_stem"]
+__all__ = ["FactorResult", "PbsSession", "PbsTestResult", "report_stem", "warm_up_session_end"]
 
 Cell = tuple[int, int]
 
@@ -354,3 +357,39 @@ def _write_error(report_dir: Path | None, key: str, exc: OSError) -> str:
         "intact: free space or make the directory writable, then rerun the same command with "
         "--pbs-resume (no finished rollout runs again)"
     )
+
+
+def warm_up_session_end(with_reports: bool) -> threading.Thread:
+    """Import what the session end imports on first use, in a background thread.
+
+    The controller of a pytest-xdist run is idle while its workers run the rollouts, and what
+    it does after the last one is the only part of the run no worker shares: the statistics'
+    scipy modules and, with reports, matplotlib (its modules, font cache and first text
+    drawing) would cost about 1 s there. Imports only, plus one drawing of a small off-screen
+    figure that no one sees; whatever fails here (matplotlib missing, say) fails again where
+    it is needed and is reported there. Join the thread before the session end uses them.
+
+    Parameters
+    ----------
+    with_reports
+        The run writes reports (``--pbs-report``): warm matplotlib as well.
+    """
+
+    def warm() -> None:
+        # the regions' labelling; the scan's log-likelihoods, the power and the intervals
+        for name in ("scipy.ndimage", "scipy.special"):
+            with contextlib.suppress(Exception):
+                importlib.import_module(name)
+        if not with_reports:
+            return
+        with contextlib.suppress(Exception):
+            from pytest_pbs.report import heatmaps, html, terminal  # noqa: F401  (imports only)
+
+            figure = heatmaps.new_figure(1.0, 1.0)
+            figure.text(0.5, 0.5, "pbs", fontsize=8, fontweight="bold")
+            figure.add_axes((0.1, 0.1, 0.8, 0.8)).imshow([[0.0, 1.0]], interpolation="bilinear")
+            figure.canvas.draw()
+
+    thread = threading.Thread(target=warm, name="pbs-warm-up-session-end", daemon=True)
+    thread.start()
+    return thread

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -24,3 +25,36 @@ def test_the_plugin_imports_no_scipy_torch_or_matplotlib() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
     ).stdout
     assert out.strip().splitlines()[-1] == "[]"
+
+
+_WARMED = ("scipy.special", "scipy.ndimage", "matplotlib", "matplotlib.backends.backend_agg")
+
+
+def _modules_after_warm_up(with_reports: bool) -> tuple[list[str], list[str]]:
+    """Which of ``_WARMED`` a fresh process has before and after the warm-up thread ran."""
+    code = (
+        "import json, sys\n"
+        "from pytest_pbs.session import warm_up_session_end\n"
+        f"names = {_WARMED!r}\n"
+        "before = [m for m in names if m in sys.modules]\n"
+        f"warm_up_session_end({with_reports}).join(timeout=60)\n"
+        "print(json.dumps([before, [m for m in names if m in sys.modules]]))\n"
+    )
+    # matplotlib's font cache where make puts it, unless the caller says otherwise
+    mpl = str(REPO / ".venv" / ".config" / "matplotlib")
+    env = {"MPLCONFIGDIR": mpl, **os.environ, "PYTHONPATH": str(REPO)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    ).stdout
+    before, after = json.loads(out.strip().splitlines()[-1])
+    return before, after
+
+
+def test_the_warm_up_imports_what_the_session_end_needs() -> None:
+    # the xdist controller runs it while the workers roll out: the statistics' scipy modules,
+    # and matplotlib's when reports are written, are in place when the last cell comes in
+    before, after = _modules_after_warm_up(True)
+    assert before == []
+    assert after == list(_WARMED)
+    _, without_reports = _modules_after_warm_up(False)
+    assert without_reports == ["scipy.special", "scipy.ndimage"]
