@@ -49,6 +49,7 @@ from pytest_pbs.sim.base import (
     top_view_pixels,
 )
 from pytest_pbs.sim.expert import TabletopExpert
+from pytest_pbs.sim.rendering import SharedContextRenderer
 
 __all__ = ["DISTRACTORS", "TabletopLayout", "TabletopScene", "default_scene_path"]
 
@@ -145,8 +146,8 @@ def _close_live_scenes() -> None:
         scene.close()
 
 
-def _new_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
-    renderer = mujoco.Renderer(model, height, width)
+def _new_renderer(model: mujoco.MjModel, height: int, width: int) -> SharedContextRenderer:
+    renderer = SharedContextRenderer(model, height, width)
     if not _EXIT_HOOK:
         # mujoco's EGL backend registers eglTerminate at its first context; atexit runs hooks
         # last-in first-out, so ours, registered after it, closes the renderers first.
@@ -234,8 +235,8 @@ class TabletopScene:
                 raise PbsInputError(
                     f"unknown camera {camera!r} for scene 'tabletop'; valid: front, wrist"
                 )
-        self._renderer: mujoco.Renderer | None = None
-        self._top_renderers: dict[int, mujoco.Renderer] = {}
+        self._renderer: SharedContextRenderer | None = None
+        self._top_renderers: dict[int, SharedContextRenderer] = {}
         self.render_time_total = 0.0
         self._seed = 0
 
@@ -580,7 +581,7 @@ class TabletopScene:
         return TabletopExpert(self)
 
     def close(self) -> None:
-        """Release the renderers (their GL contexts)."""
+        """Release the renderers (and the shared GL context with the process's last one)."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
