@@ -418,9 +418,13 @@ def _raw_run(args: argparse.Namespace, tree: Path, batch: int) -> dict[str, Any]
         start = time.perf_counter()
         children = [
             subprocess.Popen(
-                command, cwd=tree, env=_env(tree), stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT, text=True,
-            )  # fmt: skip
+                command,
+                cwd=tree,
+                env=_env(tree),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
             for command in commands
         ]
         outputs = [child.communicate()[0] for child in children]
@@ -434,9 +438,7 @@ def _raw_run(args: argparse.Namespace, tree: Path, batch: int) -> dict[str, Any]
     if shards > 1:
         raw = _sum_shards(parts)
     raw["wall_s"] = round(wall, 2)
-    raw["cpu_s"] = round(
-        (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), 2
-    )
+    raw["cpu_s"] = round((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), 2)
     raw["rollouts_per_s"] = round(raw["rollouts"] / wall, 2)
     return raw
 
@@ -512,7 +514,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu", help="torch device of the policy (cuda)")
     parser.add_argument("--server-batch", type=int, default=64, help="serve --max-batch")
     parser.add_argument(
-        "--against", default=None, help="also measure this git revision's tree, interleaved"
+        "--against",
+        default=None,
+        help="also measure this git revision's tree (or this folder's), interleaved",
     )
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
     parser.add_argument(
@@ -583,7 +587,9 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, list[dict[str, Any]]] = {}
     scratch = Path(tempfile.mkdtemp(prefix="pbs-main-job-"))
     trees: list[tuple[str, Path]] = [("", REPO)]
-    if args.against:
+    if args.against and Path(args.against).is_dir():  # a tree on disk (no git where it runs)
+        trees.insert(0, (f"{args.against}:", Path(args.against).resolve()))
+    elif args.against:
         trees.insert(0, (f"{args.against}:", _export(args.against, scratch / "against")))
 
     def note(key: str, res: dict[str, Any]) -> None:
@@ -623,8 +629,11 @@ def main(argv: list[str] | None = None) -> int:
                             flush=True,
                         )
                         for i, part in enumerate(raw.get("shards", [])):
-                            print(f"      shard {i}: loop {part['in_process_s']} s, setup "
-                                  f"{part['setup_s']} s, split {part['split_s']}", flush=True)  # fmt: skip
+                            print(
+                                f"      shard {i}: loop {part['in_process_s']} s, setup "
+                                f"{part['setup_s']} s, split {part['split_s']}",
+                                flush=True,
+                            )
                     plan = [("n0", 0)] if "n0" in modes else []
                     plan += [("nW", w) for w in workers if "nW" in modes]
                     plan += [("srv", w) for w in workers if "srv" in modes]
