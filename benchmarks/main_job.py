@@ -39,11 +39,20 @@ Usage::
     python benchmarks/main_job.py --modes fixed,raw --k 2 --against main --repeats 3
     python benchmarks/main_job.py --device cuda --workers 8,16 --modes nW,srv --batches 8,16
     python benchmarks/main_job.py --modes fixed --pyc-cache /tmp/pbs-pyc   # bytecode cached
+    python benchmarks/main_job.py --k 4 --modes n0,nW --batches 8 --timeline  # phases per process
+    python benchmarks/main_job.py --modes raw --batches 16 --raw-shards 16 --device cuda
 
 Where ``PYTHONDONTWRITEBYTECODE`` is set, every process compiles all its modules from source
 (and pytest re-writes the asserts of every plugin's modules: pytest-pbs's, hypothesis's,
 anyio's) instead of reading cached bytecode as an ordinary install does; ``--pyc-cache DIR``
 measures with bytecode cached under ``DIR``.
+
+``--timeline`` loads ``benchmarks/timeline_plugin.py`` into every pytest process and prints,
+per run, when the workers started testing, finished, and when the controller's session end
+and the workers' exit came; ``--raw-shards N`` runs the raw loop in N processes at once (each
+on every N-th cell), the ``-n N`` split of the work without pytest; ``--without-plugin NAME``
+blocks a pytest plugin in every run (``hypothesispytest``: a dev requirement that imports all
+of hypothesis at session end in every process).
 """
 
 from __future__ import annotations
