@@ -32,7 +32,7 @@ from pytest_pbs.options import (
     resolve_settings,
 )
 from pytest_pbs.report.progress import Progress
-from pytest_pbs.session import PbsSession
+from pytest_pbs.session import PbsSession, release_xdist_workers, skip_collections_at_exit
 
 SESSION_KEY = pytest.StashKey[PbsSession]()
 SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
@@ -147,6 +147,7 @@ def pytest_configure(config: pytest.Config) -> None:
         seed_was_random=seed_was_random,
     )
     config.stash[TOP_VIEWS_SENT_KEY] = set()
+    skip_collections_at_exit()
     try:
         _configure_reliability(config)
         config.stash[EXECUTOR_SETTINGS_KEY] = _executor_settings(config)
@@ -763,11 +764,17 @@ class _Controller:
     @pytest.hookimpl(tryfirst=True)
     def pytest_sessionfinish(self, session: pytest.Session, exitstatus: int) -> None:
         config = self.config
+        # every worker is done: they exit while the reports below are written
+        releasing = release_xdist_workers(config) if self.progress.total_cells else None
         if self._warm_up is not None:
             self._warm_up.join(timeout=60)
         report_dir = _report_dir(config)
         command = "pytest " + " ".join(shlex.quote(a) for a in config.invocation_params.args)
-        results = self.state.finish(report_dir, command)
+        try:
+            results = self.state.finish(report_dir, command)
+        finally:
+            if releasing is not None:  # before xdist's own teardown runs
+                releasing.join()
         name = config.getoption("pbs_save")
         if results and (name is not None or config.getoption("pbs_autosave")):
             from pytest_pbs.store import RunStore

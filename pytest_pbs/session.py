@@ -5,11 +5,19 @@ a cell reported twice (a rerun) keeps its last payload, so nothing is doubled. A
 each test is evaluated (:func:`pytest_pbs.evaluation.evaluate`, pure) and its files written
 (:func:`pytest_pbs.emit.emit`); reading earlier stages and removing their logs is the only other
 I/O here.
+
+The session end is the one part of an xdist run no worker shares, so what the processes do
+around it is here too: :func:`warm_up_session_end` (the controller imports its session end's
+modules while the workers roll out), :func:`release_xdist_workers` (the workers exit while the
+controller writes the reports, not after) and :func:`skip_collections_at_exit` (every process
+ends without the interpreter's last collections over the session's objects).
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import gc
 import importlib
 import threading
 from collections.abc import Mapping, Sequence
@@ -393,3 +401,50 @@ def warm_up_session_end(with_reports: bool) -> threading.Thread:
     thread = threading.Thread(target=warm, name="pbs-warm-up-session-end", daemon=True)
     thread.start()
     return thread
+
+
+def release_xdist_workers(config: Any) -> threading.Thread | None:
+    """Let pytest-xdist's workers exit now, in a background thread; join it before returning.
+
+    When the controller's session end begins, every worker has sent its last report and only
+    waits to be told to exit, which xdist does after the last ``pytest_sessionfinish`` hook, so
+    each worker's own exit (the interpreter's teardown of torch and its scenes, about 0.5 s)
+    used to follow the controller's analysis and reports. Called at the start of the session
+    end, the two overlap. This is xdist's own teardown (``NodeManager.teardown_nodes``: exit,
+    join, kill after its timeout) run earlier; xdist's call to it later finds no worker left.
+
+    Parameters
+    ----------
+    config
+        The controller's pytest config.
+
+    Returns
+    -------
+    threading.Thread or None
+        The thread tearing the workers down (None without xdist workers, or where this xdist
+        has no such teardown).
+    """
+    dsession = config.pluginmanager.getplugin("dsession")
+    teardown = getattr(getattr(dsession, "nodemanager", None), "teardown_nodes", None)
+    if not callable(teardown):
+        return None
+    thread = threading.Thread(target=teardown, name="pbs-release-xdist-workers", daemon=True)
+    thread.start()
+    return thread
+
+
+_EXIT_FREEZE: list[bool] = []
+
+
+def skip_collections_at_exit() -> None:
+    """At interpreter exit, skip the garbage collections over every object alive then.
+
+    A process that has imported torch spends about 0.3 s of its exit in the interpreter's
+    final collections, walking objects that are about to be freed with the process anyway.
+    ``gc.freeze()`` in an ``atexit`` hook moves them out of the collector's reach just before
+    that: the exit hooks registered after this one (the scenes' GL contexts, mujoco's EGL)
+    still run first, and only the process's end is affected. Registered once per process.
+    """
+    if not _EXIT_FREEZE:
+        atexit.register(gc.freeze)
+        _EXIT_FREEZE.append(True)

@@ -48,6 +48,7 @@ __all__ = [
     "load_adapter_for_inference",
     "load_checkpoint",
     "load_policy",
+    "read_policy_config",
 ]
 
 _T = TypeVar("_T")
@@ -630,12 +631,41 @@ def import_policy_class(kind: str) -> Any:
     return get_policy_class(kind)
 
 
-def _load_checkpoint(path: str, device: str, policy_class: Any) -> tuple[Any, Any, Any]:
-    import torch
+def read_policy_config(path: str | os.PathLike[str]) -> Any:
+    """A checkpoint folder's ``config.json`` as its LeRobot config (``ACTConfig``, ...).
+
+    The same object as ``PreTrainedConfig.from_pretrained(path)`` (tested), decoded by the
+    same draccus decoders; that method goes through ``draccus.parse`` to apply command-line
+    overrides, which builds a full argument parser first, every field's help text read from
+    the source with ``inspect``: 0.2 s of each worker's start. Where draccus cannot decode the
+    file directly (another lerobot or draccus), ``from_pretrained`` reads it.
+
+    Raises
+    ------
+    Exception
+        Whatever ``from_pretrained`` raises for a folder it cannot read.
+    """
     from lerobot.configs.policies import PreTrainedConfig
 
     try:
-        config = PreTrainedConfig.from_pretrained(path)
+        from draccus.options import config_type
+        from draccus.parsers.decoding import decode
+
+        raw = json.loads((Path(path) / "config.json").read_text(encoding="utf-8"))
+        with config_type("json"):
+            config = decode(PreTrainedConfig, raw)
+        if isinstance(config, PreTrainedConfig):
+            return config
+    except Exception:  # from_pretrained below reads it, or says what is wrong
+        pass
+    return PreTrainedConfig.from_pretrained(str(path))
+
+
+def _load_checkpoint(path: str, device: str, policy_class: Any) -> tuple[Any, Any, Any]:
+    import torch
+
+    try:
+        config = read_policy_config(path)
     except Exception as exc:
         raise PbsInputError(
             f"{path!r} is not a loadable LeRobot checkpoint: config.json could not be "

@@ -179,3 +179,40 @@ def test_init_exports_maps_names_to_submodules_only_for_import_only_inits(tmp_pa
     busy.write_text("from .core import A\nREGISTRY = {}\n")
     assert _init_exports(str(busy)) == {}  # anything else: the whole __init__ runs on demand
     assert _init_exports(str(tmp_path / "missing.py")) == {}
+
+
+@needs_checkpoint
+@pytest.mark.parametrize(
+    "folder",
+    [CHECKPOINT, CHECKPOINT.parents[1] / "libero" / "checkpoints" / "act_libero_spatial0"],
+    ids=["tabletop", "libero"],
+)
+def test_policy_config_is_the_one_from_pretrained_reads(folder: Path) -> None:
+    # read_policy_config decodes config.json with draccus directly, skipping the argument
+    # parser PreTrainedConfig.from_pretrained builds: the object must be the same.
+    pytest.importorskip("lerobot")
+    from pytest_pbs.policies.lerobot_policy import import_policy_class, read_policy_config
+
+    import_policy_class("act")  # registers ACTConfig, as loading a checkpoint does first
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = read_policy_config(folder)
+    assert type(config).__name__ == "ACTConfig"
+    assert config == PreTrainedConfig.from_pretrained(str(folder))
+
+
+@needs_checkpoint
+def test_policy_config_that_draccus_cannot_decode_fails_as_from_pretrained_does(
+    tmp_path: Path,
+) -> None:
+    pytest.importorskip("lerobot")
+    from pytest_pbs.policies.lerobot_policy import load_checkpoint
+
+    folder = tmp_path / "ckpt"
+    folder.mkdir()
+    raw = json.loads((CHECKPOINT / "config.json").read_text())
+    raw["chunk_size"] = "many"  # not an int
+    (folder / "config.json").write_text(json.dumps(raw))
+    with pytest.raises(PbsInputError, match=r"config\.json could not be parsed") as info:
+        load_checkpoint(folder)
+    assert "chunk_size" in str(info.value) or "many" in str(info.value)
