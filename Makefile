@@ -7,6 +7,12 @@ export PYOPENGL_PLATFORM ?= egl
 # matplotlib's config and font cache stay in the venv, not in ~/.config and ~/.cache.
 export MPLCONFIGDIR ?= $(CURDIR)/$(VENV)/.config/matplotlib
 
+# The package's bytecode, refreshed before each run: where PYTHONDONTWRITEBYTECODE is set (some
+# CI and sandbox machines set it) Python never caches it itself, and every pytest process (the
+# controller, each xdist worker, each subprocess test) compiled the package from source, 0.6 s
+# of CPU each. compileall rewrites only what changed, into pytest_pbs/__pycache__.
+BYTECODE = $(PY) -m compileall -q pytest_pbs
+
 .PHONY: setup test test-fast demo mitigate lint clean setup-libero test-libero demo-libero check-install check-install-lerobot
 LIBERO_STAMP := .venv-libero/.pbs-libero-setup-done
 
@@ -19,6 +25,7 @@ $(STAMP): pyproject.toml requirements/runtime.txt requirements/dev.txt requireme
 # PBS_REQUIRE_ALL=1: a test that would skip (no browser, no checkpoint, a missing extra) fails.
 # tests/libero runs in its own venv (test-libero); check-install tries the built wheel.
 test: setup setup-libero
+	$(BYTECODE)
 	$(VENV)/bin/lint-imports
 	PBS_REQUIRE_ALL=1 $(PY) -m pytest -n 2 -q --ignore=tests/libero
 	$(MAKE) check-install
@@ -51,14 +58,17 @@ check-install-lerobot: setup
 
 # Pure and plugin tests only (seconds).
 test-fast: setup
+	$(BYTECODE)
 	$(PY) -m pytest -n 2 -q -m "not sim and not slow"
 
 # The main job: pytest --pbs-grid=7 on the bundled example scene and policy.
 demo: setup
+	$(BYTECODE)
 	bash scripts/demo.sh
 
 # Uncover -> manifest -> collect -> LoRA fine-tune -> re-evaluate on fresh seeds (docs/mitigation.md).
 mitigate: setup
+	$(BYTECODE)
 	$(PY) scripts/mitigate.py $(MITIGATE_ARGS)
 
 lint: setup
@@ -69,3 +79,4 @@ lint: setup
 
 clean:
 	rm -rf pbs-report .pytest_cache .mypy_cache .ruff_cache
+	find pytest_pbs -name __pycache__ -prune -exec rm -rf {} +

@@ -45,7 +45,8 @@ Usage::
 Where ``PYTHONDONTWRITEBYTECODE`` is set, every process compiles all its modules from source
 (and pytest re-writes the asserts of every plugin's modules: pytest-pbs's, hypothesis's,
 anyio's) instead of reading cached bytecode as an ordinary install does; ``--pyc-cache DIR``
-measures with bytecode cached under ``DIR``.
+measures with bytecode cached under ``DIR``. Without it, each tree's package is compiled first
+(``compileall``, as ``make demo`` does; ``--no-compileall`` leaves it to every process).
 
 ``--timeline`` loads ``benchmarks/timeline_plugin.py`` into every pytest process and prints,
 per run, when the workers started testing, finished, and when the controller's session end
@@ -562,6 +563,12 @@ def main(argv: list[str] | None = None) -> int:
         help="raw mode: N processes at once, each on every N-th cell (the -n N split of the "
         "work without pytest: what the processes slow each other down by)",
     )
+    parser.add_argument(
+        "--no-compileall",
+        action="store_true",
+        help="without --pyc-cache, do not compile each tree's package first as make does "
+        "(where PYTHONDONTWRITEBYTECODE is set, every process then compiles it from source)",
+    )
     parser.add_argument("--shard", default="0/1", help=argparse.SUPPRESS)
     parser.add_argument("--raw-only", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--launched", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -600,6 +607,12 @@ def main(argv: list[str] | None = None) -> int:
         trees.insert(0, (f"{args.against}:", Path(args.against).resolve()))
     elif args.against:
         trees.insert(0, (f"{args.against}:", _export(args.against, scratch / "against")))
+
+    if PYC_CACHE is None and not args.no_compileall:
+        for _label, tree in trees:  # as make demo does before it runs pytest
+            subprocess.run(
+                [sys.executable, "-m", "compileall", "-q", "pytest_pbs"], cwd=tree, check=True
+            )
 
     def note(key: str, res: dict[str, Any]) -> None:
         res["load"] = os.getloadavg()[0]
