@@ -9,7 +9,9 @@ if [ ! -f examples/conftest.py ] || [ ! -d examples/checkpoints ]; then
   echo "It is trained by examples/train_policy.py; nothing is faked in its place."
   exit 1
 fi
-.venv/bin/python -m pytest --pbs-grid=7 examples/ -n 2 --pbs-report=pbs-report -p no:cacheprovider
+# --pbs-batch=16: 16 scenes in lockstep per worker, one batched policy call per step (the same
+# outcomes as one at a time, in about 60% of the time)
+.venv/bin/python -m pytest --pbs-grid=7 examples/ -n 2 --pbs-batch=16 --pbs-report=pbs-report -p no:cacheprovider
 code=$?
 case $code in
   0) echo "make demo: run complete, verdict PASS (no positional blind spot above the thresholds)";;
