@@ -83,9 +83,11 @@ def preload_llvm_users() -> None:
     """Import triton (when installed) before the first offscreen GL context exists.
 
     Mesa's software EGL renderer and triton each bring an LLVM; once EGL has rendered, importing
-    triton (which ``torchvision.ops``, hence LeRobot's ACT, imports) crashes the process with a
-    segmentation fault. Loaded in this order both work. About 0.4 s, paid once per process and
-    only where torch's triton is installed.
+    triton crashes the process with a segmentation fault. Loaded in this order both work. ACT's
+    own load no longer imports triton (``torch._dynamo``, which ``torchvision.ops`` pulled in,
+    stays off its path: :mod:`pytest_pbs.policies.lean_imports`), but other policies' code
+    (``torch.compile``, transformers) may. About 0.08 s with bytecode cached, paid once per
+    process and only where torch's triton is installed.
     """
     if os.environ.get("MUJOCO_GL", "egl") == "egl" and importlib.util.find_spec("triton"):
         importlib.import_module("triton")
