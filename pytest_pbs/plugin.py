@@ -32,7 +32,12 @@ from pytest_pbs.options import (
     resolve_settings,
 )
 from pytest_pbs.report.progress import Progress
-from pytest_pbs.session import PbsSession, release_xdist_workers, skip_collections_at_exit
+from pytest_pbs.session import (
+    PbsSession,
+    release_xdist_workers,
+    skip_collections_at_exit,
+    warm_up_session_end,
+)
 
 SESSION_KEY = pytest.StashKey[PbsSession]()
 SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
@@ -751,8 +756,6 @@ class _Controller:
         if self.progress.total_cells and self._warm_up is None:
             # the workers run the rollouts: meanwhile the idle controller imports what its
             # session end (the one part of the run no worker shares) would import first
-            from pytest_pbs.session import warm_up_session_end
-
             self._warm_up = warm_up_session_end(_report_dir(self.config) is not None)
 
     @pytest.hookimpl

@@ -37,7 +37,15 @@ from pytest_pbs.stages import completed_stages, stage_log_path
 if TYPE_CHECKING:  # pragma: no cover
     from pytest_pbs.early_stop import EarlyStopTracker
 
-__all__ = ["FactorResult", "PbsSession", "PbsTestResult", "report_stem", "warm_up_session_end"]
+__all__ = [
+    "FactorResult",
+    "PbsSession",
+    "PbsTestResult",
+    "release_xdist_workers",
+    "report_stem",
+    "skip_collections_at_exit",
+    "warm_up_session_end",
+]
 
 Cell = tuple[int, int]
 
@@ -404,7 +412,8 @@ def warm_up_session_end(with_reports: bool) -> threading.Thread:
 
 
 def release_xdist_workers(config: Any) -> threading.Thread | None:
-    """Let pytest-xdist's workers exit now, in a background thread; join it before returning.
+    """Let pytest-xdist's workers exit now, in a background thread the caller joins before
+    xdist's own session end runs.
 
     When the controller's session end begins, every worker has sent its last report and only
     waits to be told to exit, which xdist does after the last ``pytest_sessionfinish`` hook, so
