@@ -5,13 +5,19 @@ B scenes in lockstep then holds B contexts and switches between them for every f
 sixteen workers on one GPU hold 16 B contexts, among which the driver time-slices the GPU.
 A :class:`SharedContextRenderer` draws the same pictures (the same MuJoCo calls: ``MjvScene``,
 ``MjrContext``, ``mjr_render``, ``mjr_readPixels`` into MuJoCo's offscreen framebuffer) with one
-context for every renderer of its thread and image size; each renderer keeps its own
-``MjrContext`` (the model's meshes and textures, its own framebuffer) inside it, selected
-before each frame.
+context for every renderer of its thread and image size. Inside it, renderers of the same
+model (byte for byte, as ``mj_saveModel`` writes it: the B scenes of one factory) share one
+``MjrContext`` (the model's meshes, textures and offscreen framebuffer), selected before each
+frame; a renderer reads its frame back before the next one draws.
 
 The images are byte-identical to ``mujoco.Renderer``'s (a test compares them). On this
 project's 2-core machine (Mesa llvmpipe) a 64 x 64 frame costs 0.30 ms instead of 0.54 ms
 when eight scenes take turns.
+
+A renderer also sizes its geom buffer (``MjvScene``) to the model instead of
+``mujoco.Renderer``'s fixed 10,000 geoms: of the 25 ms a tabletop renderer took to make, the
+buffer's allocation was 17 ms and its ``MjrContext`` 7 ms. A frame that fills the buffer is
+drawn again with a larger one, so no geom is ever dropped.
 
 A renderer renders in the thread that made it (OpenGL contexts are current in one thread at a
 time); the context is freed when the last renderer using it is closed.
@@ -20,6 +26,7 @@ time); the context is freed when the last renderer using it is closed.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import threading
 from typing import Any
 
@@ -27,13 +34,38 @@ import mujoco
 import numpy as np
 from mujoco import gl_context
 
-__all__ = ["SharedContextRenderer"]
+__all__ = ["MAX_GEOM", "SharedContextRenderer", "initial_max_geom", "model_fingerprint"]
 
 _OFFSCREEN = mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value
+#: ``mujoco.Renderer``'s geom buffer, the most a renderer grows its own to.
+MAX_GEOM = 10000
+
+
+def initial_max_geom(model: mujoco.MjModel) -> int:
+    """A geom buffer size for ``model``: room for each of its geoms and sites twice over.
+
+    Those are what ``mjv_updateScene`` draws with the default visual options (tendons, flexes
+    and skins add a few each); a frame that needs more grows the buffer
+    (:meth:`SharedContextRenderer.update_scene`).
+    """
+    parts = model.ngeom + model.nsite + model.ntendon + model.nflex + model.nskin
+    return int(min(MAX_GEOM, max(64, 2 * parts)))
+
+
+def model_fingerprint(model: mujoco.MjModel) -> bytes:
+    """A digest of everything in ``model`` (its ``mj_saveModel`` bytes): equal for models
+    compiled from the same description, different when any field differs."""
+    buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return hashlib.blake2b(buffer.tobytes(), digest_size=16).digest()
 
 
 class _SharedContext:
-    """One OpenGL context and the number of renderers using it."""
+    """One OpenGL context, the number of renderers using it, and their ``MjrContext`` by model.
+
+    One thread uses it (the key of :data:`_CONTEXTS` holds the thread), so its ``MjrContext``
+    table needs no lock.
+    """
 
     def __init__(self, width: int, height: int) -> None:
         from pytest_pbs.sim import preload_llvm_users
@@ -42,6 +74,26 @@ class _SharedContext:
         factory = gl_context.GLContext
         self.gl: Any = factory(width, height) if factory is not None else None
         self.users = 0
+        self._mjr: dict[bytes, list[Any]] = {}  # fingerprint -> [MjrContext, renderers]
+
+    def mjr_context(self, model: mujoco.MjModel, fingerprint: bytes) -> Any:
+        """The ``MjrContext`` of ``model`` in this context (made on first use); current here."""
+        entry = self._mjr.get(fingerprint)
+        if entry is None:
+            made = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+            entry = self._mjr[fingerprint] = [made, 0]
+        entry[1] += 1
+        return entry[0]
+
+    def release_mjr(self, fingerprint: bytes) -> None:
+        """One renderer less on ``fingerprint``'s ``MjrContext``: freed with the last one."""
+        entry = self._mjr.get(fingerprint)
+        if entry is None:
+            return
+        entry[1] -= 1
+        if entry[1] <= 0:
+            del self._mjr[fingerprint]
+            entry[0].free()
 
     def make_current(self) -> None:
         if self.gl is not None:
@@ -89,7 +141,8 @@ class SharedContextRenderer:
         Image size in pixels (at most the model's offscreen buffer,
         ``<visual><global offwidth offheight>``).
     max_geom
-        Most geoms one frame can hold.
+        Most geoms the first frame can hold (default :func:`initial_max_geom`); the buffer
+        grows, up to :data:`MAX_GEOM`, when a frame fills it.
 
     Raises
     ------
@@ -98,7 +151,7 @@ class SharedContextRenderer:
     """
 
     def __init__(
-        self, model: mujoco.MjModel, height: int, width: int, *, max_geom: int = 10000
+        self, model: mujoco.MjModel, height: int, width: int, *, max_geom: int | None = None
     ) -> None:
         buffer_width, buffer_height = model.vis.global_.offwidth, model.vis.global_.offheight
         if width > buffer_width or height > buffer_height:
@@ -109,13 +162,15 @@ class SharedContextRenderer:
             )
         self._model = model
         self._height, self._width = int(height), int(width)
-        self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
+        self._max_geom = initial_max_geom(model) if max_geom is None else int(max_geom)
+        self._scene = mujoco.MjvScene(model, maxgeom=self._max_geom)
         self._option = mujoco.MjvOption()
         self._rect = mujoco.MjrRect(0, 0, self._width, self._height)
+        self._fingerprint = model_fingerprint(model)
         self._key, self._context = _acquire(self._width, self._height)
         try:
             self._context.make_current()
-            self._mjr: Any = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+            self._mjr: Any = self._context.mjr_context(model, self._fingerprint)
             mujoco.mjr_setBuffer(_OFFSCREEN, self._mjr)
         except BaseException:
             _release(self._key, self._context)
@@ -139,9 +194,15 @@ class SharedContextRenderer:
             mujoco.mjv_defaultFreeCamera(model, view)
         else:
             view.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        mujoco.mjv_updateScene(
-            model, data, self._option, None, view, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
-        )
+        while True:
+            mujoco.mjv_updateScene(
+                model, data, self._option, None, view, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
+            )
+            if self._scene.ngeom < self._max_geom or self._max_geom >= MAX_GEOM:
+                return
+            # full: geoms may have been left out, so draw the frame again with room for them
+            self._max_geom = min(MAX_GEOM, 4 * self._max_geom)
+            self._scene = mujoco.MjvScene(model, maxgeom=self._max_geom)
 
     def render(self) -> np.ndarray:
         """The frame of the last :meth:`update_scene`, ``height x width x 3`` ``uint8``.
@@ -154,7 +215,7 @@ class SharedContextRenderer:
         if self._mjr is None:
             raise RuntimeError("render cannot be called after close.")
         self._context.make_current()
-        # the context holds several renderers' framebuffers: bind this one's
+        # the context may hold other models' MjrContexts: bind this renderer's framebuffer
         mujoco.mjr_setBuffer(_OFFSCREEN, self._mjr)
         out = np.empty((self._height, self._width, 3), dtype=np.uint8)
         mujoco.mjr_render(self._rect, self._scene, self._mjr)
@@ -164,11 +225,12 @@ class SharedContextRenderer:
         return out
 
     def close(self) -> None:
-        """Free this renderer's MuJoCo context; the shared OpenGL context goes with the last."""
+        """Let go of the shared contexts: its model's ``MjrContext`` and the OpenGL context are
+        freed with the last renderer using them."""
         if self._mjr is None:
             return
         self._context.make_current()
-        self._mjr.free()
+        self._context.release_mjr(self._fingerprint)
         self._mjr = None
         _release(self._key, self._context)
 

@@ -31,7 +31,10 @@ def test_frames_are_byte_identical_to_mujoco_renderer_with_scenes_taking_turns()
     own = {(i, s): mujoco.Renderer(sc.model, *s) for i, sc in enumerate(scenes) for s in sizes}  # type: ignore[attr-defined]
     shared = {key: SharedContextRenderer(scenes[key[0]].model, *key[1]) for key in own}  # type: ignore[attr-defined]
     try:
-        assert len([k for k in rendering._CONTEXTS if k[0] == threading.get_ident()]) == 2
+        mine = [c for k, c in rendering._CONTEXTS.items() if k[0] == threading.get_ident()]
+        assert len(mine) == 2
+        # the four scenes' models are equal: one MjrContext per image size serves them all
+        assert [len(c._mjr) for c in mine] == [1, 1]
         rng = np.random.default_rng(0)
         turns = [(i, sizes[j]) for i, j in [(3, 0), (0, 1), (2, 0), (1, 1), (0, 0), (3, 1)]]
         for _ in range(3):
@@ -75,3 +78,64 @@ def test_a_closed_renderer_refuses_to_render_and_an_oversized_image_is_refused()
         other.update_scene(scene.data, camera="nope")  # type: ignore[attr-defined]
     other.close()
     scene.close()  # type: ignore[attr-defined]
+
+
+def test_a_geom_buffer_too_small_for_a_frame_grows_and_the_frame_loses_no_geom() -> None:
+    import mujoco
+
+    from pytest_pbs.sim.rendering import MAX_GEOM, SharedContextRenderer, initial_max_geom
+
+    (scene,) = _scenes(1)
+    model, data = scene.model, scene.data  # type: ignore[attr-defined]
+    assert model.ngeom < initial_max_geom(model) < MAX_GEOM  # sized to the model, not 10,000
+    own = mujoco.Renderer(model, 48, 48)
+    small = SharedContextRenderer(model, 48, 48, max_geom=2)  # far fewer than the frame draws
+    try:
+        for camera in ("front", "top"):
+            own.update_scene(data, camera=camera)
+            small.update_scene(data, camera=camera)
+            assert small._scene.maxgeom > 2  # grown
+            assert small._scene.ngeom == own.scene.ngeom > 2
+            assert np.array_equal(small.render(), own.render()), camera
+    finally:
+        own.close()
+        small.close()
+        scene.close()  # type: ignore[attr-defined]
+
+
+def test_models_that_differ_get_their_own_mujoco_context_and_the_same_frames() -> None:
+    import mujoco
+
+    from pytest_pbs.sim import load_scene, rendering
+    from pytest_pbs.sim.rendering import SharedContextRenderer, model_fingerprint
+
+    plain, turned = (
+        load_scene("tabletop", cameras=()),
+        load_scene("tabletop", cameras=(), camera_yaw=20.0),
+    )
+    for scene in (plain, turned):
+        scene.reset((-0.1, 0.0), seed=3)  # type: ignore[attr-defined]
+    models = [plain.model, turned.model]  # type: ignore[attr-defined]
+    assert model_fingerprint(models[0]) == model_fingerprint(
+        load_scene("tabletop", cameras=()).model
+    )  # type: ignore[attr-defined]
+    assert model_fingerprint(models[0]) != model_fingerprint(models[1])
+    own = [mujoco.Renderer(m, 40, 40) for m in models]
+    shared = [SharedContextRenderer(m, 40, 40) for m in models]
+    try:
+        (context,) = [
+            c for k, c in rendering._CONTEXTS.items() if k[:2] == (threading.get_ident(), 40)
+        ]
+        assert len(context._mjr) == 2
+        for _ in range(2):  # taking turns between the two models' contexts
+            for scene, mine, theirs in zip((plain, turned), shared, own, strict=True):
+                mine.update_scene(scene.data, camera="front")  # type: ignore[attr-defined]
+                theirs.update_scene(scene.data, camera="front")  # type: ignore[attr-defined]
+                assert np.array_equal(mine.render(), theirs.render())
+        shared[1].close()
+        assert len(context._mjr) == 1  # the turned model's context went with its renderer
+    finally:
+        for renderer in [*own, *shared]:
+            renderer.close()
+        plain.close()  # type: ignore[attr-defined]
+        turned.close()  # type: ignore[attr-defined]
