@@ -14,10 +14,11 @@ The images are byte-identical to ``mujoco.Renderer``'s (a test compares them). O
 project's 2-core machine (Mesa llvmpipe) a 64 x 64 frame costs 0.30 ms instead of 0.54 ms
 when eight scenes take turns.
 
-A renderer also sizes its geom buffer (``MjvScene``) to the model instead of
-``mujoco.Renderer``'s fixed 10,000 geoms: of the 25 ms a tabletop renderer took to make, the
-buffer's allocation was 17 ms and its ``MjrContext`` 7 ms. A frame that fills the buffer is
-drawn again with a larger one, so no geom is ever dropped.
+A renderer also sizes its geom buffer (``MjvScene``) to the model (1,000 geoms for the
+tabletop, :func:`initial_max_geom`) instead of ``mujoco.Renderer``'s fixed 10,000: of the 25 ms
+a tabletop renderer took to make, that allocation was 17 ms and its ``MjrContext`` 7 ms. A
+frame that uses more than half of it is drawn again in a buffer four times larger, so no geom
+is ever left out.
 
 A renderer renders in the thread that made it (OpenGL contexts are current in one thread at a
 time); the context is freed when the last renderer using it is closed.
@@ -42,14 +43,19 @@ MAX_GEOM = 10000
 
 
 def initial_max_geom(model: mujoco.MjModel) -> int:
-    """A geom buffer size for ``model``: room for each of its geoms and sites twice over.
+    """A geom buffer size for ``model``: 1,000, or four per element it may draw when more.
 
-    Those are what ``mjv_updateScene`` draws with the default visual options (tendons, flexes
-    and skins add a few each); a frame that needs more grows the buffer
-    (:meth:`SharedContextRenderer.update_scene`).
+    ``mjv_updateScene`` draws, with the default visual options, a geom per geom, site,
+    rangefinder sensor and tendon wrap, and a few per skin and flex. A frame that uses more
+    than half the buffer is drawn again in one four times larger
+    (:meth:`SharedContextRenderer.update_scene`); only one that fills it makes MuJoCo warn,
+    as ``mujoco.Renderer`` would at its own limit.
     """
-    parts = model.ngeom + model.nsite + model.ntendon + model.nflex + model.nskin
-    return int(min(MAX_GEOM, max(64, 2 * parts)))
+    parts = (
+        model.ngeom + model.nsite + model.nsensor + model.nwrap + model.ntendon
+        + model.nflex + model.nskin
+    )  # fmt: skip
+    return int(min(MAX_GEOM, max(1000, 4 * parts)))
 
 
 def model_fingerprint(model: mujoco.MjModel) -> bytes:
@@ -198,9 +204,10 @@ class SharedContextRenderer:
             mujoco.mjv_updateScene(
                 model, data, self._option, None, view, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
             )
-            if self._scene.ngeom < self._max_geom or self._max_geom >= MAX_GEOM:
+            # more than half full: grow before a frame needs more than there is (a full
+            # buffer may have left geoms out), and draw this frame again in the larger one
+            if 2 * self._scene.ngeom <= self._max_geom or self._max_geom >= MAX_GEOM:
                 return
-            # full: geoms may have been left out, so draw the frame again with room for them
             self._max_geom = min(MAX_GEOM, 4 * self._max_geom)
             self._scene = mujoco.MjvScene(model, maxgeom=self._max_geom)
 

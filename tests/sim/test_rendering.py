@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -80,27 +81,37 @@ def test_a_closed_renderer_refuses_to_render_and_an_oversized_image_is_refused()
     scene.close()  # type: ignore[attr-defined]
 
 
-def test_a_geom_buffer_too_small_for_a_frame_grows_and_the_frame_loses_no_geom() -> None:
+def test_a_geom_buffer_too_small_for_a_frame_grows_and_the_frame_loses_no_geom(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import mujoco
 
     from pytest_pbs.sim.rendering import MAX_GEOM, SharedContextRenderer, initial_max_geom
 
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its full-buffer warning to MUJOCO_LOG.TXT here
     (scene,) = _scenes(1)
     model, data = scene.model, scene.data  # type: ignore[attr-defined]
-    assert model.ngeom < initial_max_geom(model) < MAX_GEOM  # sized to the model, not 10,000
+    assert initial_max_geom(model) == 1000 < MAX_GEOM  # the tabletop: far from 1,000 geoms
     own = mujoco.Renderer(model, 48, 48)
-    small = SharedContextRenderer(model, 48, 48, max_geom=2)  # far fewer than the frame draws
+    small = SharedContextRenderer(model, 48, 48, max_geom=2)  # fewer than one frame draws
+    half = SharedContextRenderer(model, 48, 48, max_geom=2 * model.ngeom - 1)  # > half used
     try:
         for camera in ("front", "top"):
             own.update_scene(data, camera=camera)
-            small.update_scene(data, camera=camera)
-            assert small._scene.maxgeom > 2  # grown
-            assert small._scene.ngeom == own.scene.ngeom > 2
-            assert np.array_equal(small.render(), own.render()), camera
+            for renderer in (small, half):
+                renderer.update_scene(data, camera=camera)
+                assert renderer._scene.ngeom == own.scene.ngeom > 2
+                assert 2 * renderer._scene.ngeom <= renderer._scene.maxgeom  # grown
+                assert np.array_equal(renderer.render(), own.render()), camera
     finally:
-        own.close()
-        small.close()
+        for renderer in (own, small, half):
+            renderer.close()
         scene.close()  # type: ignore[attr-defined]
+    # only the buffer that was full made MuJoCo warn
+    assert (
+        "visual geom buffer is full. Increase maxgeom above 2."
+        in (tmp_path / "MUJOCO_LOG.TXT").read_text()
+    )
 
 
 def test_models_that_differ_get_their_own_mujoco_context_and_the_same_frames() -> None:
