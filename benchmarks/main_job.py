@@ -37,7 +37,7 @@ Usage::
     python benchmarks/main_job.py --k 4 --modes n0,nW          # the K = 4 job, -n 0 vs -n 2
     python benchmarks/main_job.py --modes nW --batches 1,4,8,16 --repeats 3
     python benchmarks/main_job.py --modes fixed,raw --k 2 --against main --repeats 3
-    python benchmarks/main_job.py --device cuda --workers 8,16 --modes nW,srv --batches 16,20 --server-batch 256
+    python benchmarks/main_job.py --device cuda --workers 8,16 --modes nW,srv --batches 16,20
     python benchmarks/main_job.py --modes fixed --pyc-cache /tmp/pbs-pyc   # bytecode cached
     python benchmarks/main_job.py --k 4 --modes n0,nW --batches 8 --timeline  # phases per process
     python benchmarks/main_job.py --modes raw --batches 16 --raw-shards 16 --device cuda
