@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import threading
+from dataclasses import dataclass
 from typing import Any
 
 import mujoco
@@ -66,6 +67,14 @@ def model_fingerprint(model: mujoco.MjModel) -> bytes:
     return hashlib.blake2b(buffer.tobytes(), digest_size=16).digest()
 
 
+@dataclass
+class _ModelContext:
+    """One model's ``MjrContext`` inside a shared OpenGL context, and its renderers' count."""
+
+    mjr: Any
+    users: int = 0
+
+
 class _SharedContext:
     """One OpenGL context, the number of renderers using it, and their ``MjrContext`` by model.
 
@@ -80,26 +89,26 @@ class _SharedContext:
         factory = gl_context.GLContext
         self.gl: Any = factory(width, height) if factory is not None else None
         self.users = 0
-        self._mjr: dict[bytes, list[Any]] = {}  # fingerprint -> [MjrContext, renderers]
+        self._mjr: dict[bytes, _ModelContext] = {}  # by model_fingerprint
 
     def mjr_context(self, model: mujoco.MjModel, fingerprint: bytes) -> Any:
         """The ``MjrContext`` of ``model`` in this context (made on first use); current here."""
         entry = self._mjr.get(fingerprint)
         if entry is None:
             made = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
-            entry = self._mjr[fingerprint] = [made, 0]
-        entry[1] += 1
-        return entry[0]
+            entry = self._mjr[fingerprint] = _ModelContext(made)
+        entry.users += 1
+        return entry.mjr
 
     def release_mjr(self, fingerprint: bytes) -> None:
         """One renderer less on ``fingerprint``'s ``MjrContext``: freed with the last one."""
         entry = self._mjr.get(fingerprint)
         if entry is None:
             return
-        entry[1] -= 1
-        if entry[1] <= 0:
+        entry.users -= 1
+        if entry.users <= 0:
             del self._mjr[fingerprint]
-            entry[0].free()
+            entry.mjr.free()
 
     def make_current(self) -> None:
         if self.gl is not None:
@@ -168,8 +177,8 @@ class SharedContextRenderer:
             )
         self._model = model
         self._height, self._width = int(height), int(width)
-        self._max_geom = initial_max_geom(model) if max_geom is None else int(max_geom)
-        self._scene = mujoco.MjvScene(model, maxgeom=self._max_geom)
+        size = initial_max_geom(model) if max_geom is None else int(max_geom)
+        self._scene = mujoco.MjvScene(model, maxgeom=size)
         self._option = mujoco.MjvOption()
         self._rect = mujoco.MjrRect(0, 0, self._width, self._height)
         self._fingerprint = model_fingerprint(model)
@@ -206,10 +215,10 @@ class SharedContextRenderer:
             )
             # more than half full: grow before a frame needs more than there is (a full
             # buffer may have left geoms out), and draw this frame again in the larger one
-            if 2 * self._scene.ngeom <= self._max_geom or self._max_geom >= MAX_GEOM:
+            size = self._scene.maxgeom
+            if 2 * self._scene.ngeom <= size or size >= MAX_GEOM:
                 return
-            self._max_geom = min(MAX_GEOM, 4 * self._max_geom)
-            self._scene = mujoco.MjvScene(model, maxgeom=self._max_geom)
+            self._scene = mujoco.MjvScene(model, maxgeom=min(MAX_GEOM, 4 * size))
 
     def render(self) -> np.ndarray:
         """The frame of the last :meth:`update_scene`, ``height x width x 3`` ``uint8``.
