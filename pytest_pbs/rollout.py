@@ -18,10 +18,11 @@ shown in the report, and never raised to the caller. Errors are isolated per slo
 from __future__ import annotations
 
 import contextlib
+import gc
 import pickle
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -472,6 +473,35 @@ def factory_key(factory: object, what: str = "factory") -> bytes:
         ) from None
 
 
+#: Whether this process has frozen its objects once (:func:`long_lived_allocations`).
+_FROZEN: list[bool] = []
+
+
+@contextlib.contextmanager
+def long_lived_allocations() -> Iterator[None]:
+    """Build what lives as long as the process without the cyclic collector walking it.
+
+    A policy's first load imports torch and its model code and allocates the weights: about a
+    million objects that stay alive until the process ends. Meanwhile the collector runs a full
+    collection each time the tracked objects have grown by a quarter, five times for the bundled
+    ACT checkpoint, walking every object built so far: 0.4 s of a 2.3 s load on one core.
+    Inside this block the collector is paused. On leaving the first such block of a process,
+    every object alive is frozen (:func:`gc.freeze`), so later collections walk only what was
+    allocated after it (the rollouts' objects). Once per process: a test session that builds
+    policies in many in-process runs freezes only what was alive at the first.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if not _FROZEN:
+            gc.freeze()
+            _FROZEN.append(True)
+        if was_enabled:
+            gc.enable()
+
+
 class FactoryCache:
     """Scenes and policies built once per process from picklable zero-argument factories.
 
@@ -496,7 +526,8 @@ class FactoryCache:
         """``n`` scenes from ``factory`` (made on first need, then reused)."""
         made = self._scenes.setdefault(factory_key(factory, "scene="), [])
         while len(made) < n:
-            made.append(factory())
+            with long_lived_allocations():
+                made.append(factory())
             self.built["scene"] += 1
         return made[:n]
 
@@ -507,7 +538,8 @@ class FactoryCache:
         :class:`~pytest_pbs.policies.base.PolicyPerSlot` making one more instance per slot."""
         key = factory_key(factory, "policy=")
         if key not in self._policies:
-            self._policies[key] = factory()
+            with long_lived_allocations():
+                self._policies[key] = factory()
             self.built["policy"] += 1
         policy = self._policies[key]
         if slots <= 1 or isinstance(policy, BatchedPolicy):

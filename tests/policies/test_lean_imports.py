@@ -13,6 +13,7 @@ import pytest
 from pytest_pbs.policies.lean_imports import (
     Deferred,
     OffPathModule,
+    defines_at_top_level,
     forget_modules_since,
     lean_imports,
     top_level_names,
@@ -218,3 +219,18 @@ def test_training_code_imports_act_alone() -> None:
     ).stdout
     result = json.loads(out.splitlines()[-1])
     assert result == {"same": True, "loaded": [], "left": [], "groot": False}
+
+
+def test_defines_at_top_level_scans_and_parses_only_what_the_scan_misses(tmp_path: Path) -> None:
+    module = tmp_path / "synthetic_module.py"
+    module.write_text(
+        "import json as codec\n"
+        "LIMIT: int = 3\n"
+        "async def fetch():\n    pass\n"
+        "class Holder:\n    def inner(self):\n        pass\n"
+    )
+    assert defines_at_top_level(module, ("fetch", "Holder", "LIMIT"))  # found by the scan
+    assert defines_at_top_level(module, ("codec", "Holder"))  # the import: the parse's answer
+    assert not defines_at_top_level(module, ("inner",))  # a method, not a module name
+    assert not defines_at_top_level(module, ("Holder", "absent"))
+    assert not defines_at_top_level(tmp_path / "missing.py", ("anything",))

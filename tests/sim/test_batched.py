@@ -339,3 +339,46 @@ def test_end_episode_reaches_a_batched_policy_without_end_slot(scenes) -> None: 
     policy = SyntheticBatchedWithEpisodeHook()
     run_rollouts(scenes[:2], policy, [RolloutJob(None, s) for s in range(3)], horizon=2)
     assert policy.outcomes == [EpisodeOutcome(False, 2, None)] * 3
+
+
+def test_factory_cache_builds_with_the_collector_paused_and_freezes_once() -> None:
+    # A fresh interpreter: freezing the suite's own process would keep its garbage for good.
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(
+        """
+        import gc
+        from functools import partial
+
+        from pytest_pbs.rollout import FactoryCache
+
+        seen = []
+
+        class SyntheticPolicy:
+            def __init__(self):
+                seen.append(gc.isenabled())
+                self.cycle = [self]  # a long-lived cycle, as torch's modules have
+
+        def synthetic_scene(tag):
+            seen.append(gc.isenabled())
+            return tag
+
+        before = gc.get_freeze_count()
+        cache = FactoryCache()
+        cache.policy(SyntheticPolicy, 1)
+        after_policy = gc.get_freeze_count()
+        cache.scenes(partial(synthetic_scene, "a"), 2)
+        after_scenes = gc.get_freeze_count()
+        gc.disable()  # a caller's own choice is kept
+        cache.scenes(partial(synthetic_scene, "b"), 1)
+        kept_disabled = not gc.isenabled()
+        gc.enable()
+        print(seen, before, after_policy > before, after_scenes == after_policy, kept_disabled)
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True
+    ).stdout.split()
+    assert out == ["[False,", "False,", "False,", "False]", "0", "True", "True", "True"]
