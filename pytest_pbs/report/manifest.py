@@ -429,8 +429,17 @@ def write_placement_guide(
     heatmaps.draw_regions(ax, report_like, fill=True)
     _zoom_to_regions(ax, manifest, extent)
     halo = [patheffects.withStroke(linewidth=2.5, foreground="white")]
+    if positions:  # one collection for every marker: 40 one-point scatters took 0.1 s to draw
+        ax.scatter(
+            [p["x"] for p in positions],
+            [p["y"] for p in positions],
+            s=36,
+            marker="o",
+            c="#ffdd00",
+            edgecolors="black",
+            zorder=7,
+        )
     for p in positions:
-        ax.scatter([p["x"]], [p["y"]], s=36, marker="o", c="#ffdd00", edgecolors="black", zorder=7)
         ax.annotate(
             str(p["id"]),
             (p["x"], p["y"]),
