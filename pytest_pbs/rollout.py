@@ -525,10 +525,11 @@ class FactoryCache:
     def scenes(self, factory: Callable[[], Scene], n: int) -> list[Scene]:
         """``n`` scenes from ``factory`` (made on first need, then reused)."""
         made = self._scenes.setdefault(factory_key(factory, "scene="), [])
-        while len(made) < n:
+        if len(made) < n:
             with long_lived_allocations():
-                made.append(factory())
-            self.built["scene"] += 1
+                while len(made) < n:
+                    made.append(factory())
+                    self.built["scene"] += 1
         return made[:n]
 
     def policy(

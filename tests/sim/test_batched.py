@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 
 import numpy as np
@@ -350,6 +351,7 @@ def test_factory_cache_builds_with_the_collector_paused_and_freezes_once() -> No
     script = textwrap.dedent(
         """
         import gc
+        import json
         from functools import partial
 
         from pytest_pbs.rollout import FactoryCache
@@ -375,10 +377,11 @@ def test_factory_cache_builds_with_the_collector_paused_and_freezes_once() -> No
         cache.scenes(partial(synthetic_scene, "b"), 1)
         kept_disabled = not gc.isenabled()
         gc.enable()
-        print(seen, before, after_policy > before, after_scenes == after_policy, kept_disabled)
+        frozen_once = after_policy > before and after_scenes == after_policy
+        print(json.dumps({"seen": seen, "frozen_once": frozen_once, "kept": kept_disabled}))
         """
     )
     out = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, check=True
-    ).stdout.split()
-    assert out == ["[False,", "False,", "False,", "False]", "0", "True", "True", "True"]
+    ).stdout
+    assert json.loads(out) == {"seen": [False] * 4, "frozen_once": True, "kept": True}
