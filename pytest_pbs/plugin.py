@@ -23,6 +23,7 @@ from pytest_pbs.cell import PbsCell
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.journal import JournalContext, JournalError, JournalMismatch
+from pytest_pbs.lifetime import skip_collections_at_exit
 from pytest_pbs.options import (
     MARKER_HELP,
     OPTIONS,
@@ -32,12 +33,7 @@ from pytest_pbs.options import (
     resolve_settings,
 )
 from pytest_pbs.report.progress import Progress
-from pytest_pbs.session import (
-    PbsSession,
-    release_xdist_workers,
-    skip_collections_at_exit,
-    warm_up_session_end,
-)
+from pytest_pbs.session import PbsSession, release_xdist_workers, warm_up_session_end
 
 SESSION_KEY = pytest.StashKey[PbsSession]()
 SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()

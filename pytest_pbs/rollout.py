@@ -18,11 +18,10 @@ shown in the report, and never raised to the caller. Errors are isolated per slo
 from __future__ import annotations
 
 import contextlib
-import gc
 import pickle
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -31,6 +30,7 @@ import numpy as np
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.deadline import RolloutDeadline, RolloutTimeout, default_timeout
 from pytest_pbs.errors import PbsInputError
+from pytest_pbs.lifetime import long_lived_allocations
 from pytest_pbs.policies.base import (
     BatchedPolicy,
     EpisodeOutcome,
@@ -471,35 +471,6 @@ def factory_key(factory: object, what: str = "factory") -> bytes:
             "module-level function or class, or functools.partial of one, e.g. "
             'functools.partial(load_scene, "tabletop")'
         ) from None
-
-
-#: Whether this process has frozen its objects once (:func:`long_lived_allocations`).
-_FROZEN: list[bool] = []
-
-
-@contextlib.contextmanager
-def long_lived_allocations() -> Iterator[None]:
-    """Build what lives as long as the process without the cyclic collector walking it.
-
-    A policy's first load imports torch and its model code and allocates the weights: about a
-    million objects that stay alive until the process ends. Meanwhile the collector runs a full
-    collection each time the tracked objects have grown by a quarter, five times for the bundled
-    ACT checkpoint, walking every object built so far: 0.4 s of a 2.3 s load on one core.
-    Inside this block the collector is paused. On leaving the first such block of a process,
-    every object alive is frozen (:func:`gc.freeze`), so later collections walk only what was
-    allocated after it (the rollouts' objects). Once per process: a test session that builds
-    policies in many in-process runs freezes only what was alive at the first.
-    """
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if not _FROZEN:
-            gc.freeze()
-            _FROZEN.append(True)
-        if was_enabled:
-            gc.enable()
 
 
 class FactoryCache:

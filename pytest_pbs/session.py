@@ -9,15 +9,13 @@ I/O here.
 The session end is the one part of an xdist run no worker shares, so what the processes do
 around it is here too: :func:`warm_up_session_end` (the controller imports its session end's
 modules while the workers roll out), :func:`release_xdist_workers` (the workers exit while the
-controller writes the reports, not after) and :func:`skip_collections_at_exit` (every process
-ends without the interpreter's last collections over the session's objects).
+controller writes the reports, not after); what every process does about its own long-lived
+objects is in :mod:`pytest_pbs.lifetime`.
 """
 
 from __future__ import annotations
 
-import atexit
 import contextlib
-import gc
 import importlib
 import threading
 from collections.abc import Mapping, Sequence
@@ -43,7 +41,6 @@ __all__ = [
     "PbsTestResult",
     "release_xdist_workers",
     "report_stem",
-    "skip_collections_at_exit",
     "warm_up_session_end",
 ]
 
@@ -440,20 +437,3 @@ def release_xdist_workers(config: Any) -> threading.Thread | None:
     thread = threading.Thread(target=teardown, name="pbs-release-xdist-workers", daemon=True)
     thread.start()
     return thread
-
-
-_EXIT_FREEZE: list[bool] = []
-
-
-def skip_collections_at_exit() -> None:
-    """At interpreter exit, skip the garbage collections over every object alive then.
-
-    A process that has imported torch spends about 0.3 s of its exit in the interpreter's
-    final collections, walking objects that are about to be freed with the process anyway.
-    ``gc.freeze()`` in an ``atexit`` hook moves them out of the collector's reach just before
-    that: the exit hooks registered after this one (the scenes' GL contexts, mujoco's EGL)
-    still run first, and only the process's end is affected. Registered once per process.
-    """
-    if not _EXIT_FREEZE:
-        atexit.register(gc.freeze)
-        _EXIT_FREEZE.append(True)

@@ -42,6 +42,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
+from pytest_pbs.lifetime import long_lived_allocations
 from pytest_pbs.policies.base import Observation, Policy
 from pytest_pbs.policies.openpi_io import packb, unpackb
 from pytest_pbs.policies.remote import BATCH_KEY
@@ -594,9 +595,9 @@ def load_served_policy(
     if os.path.isdir(spec) or spec.startswith("lerobot:"):
         from pytest_pbs.policies.lerobot_policy import load_policy
 
-        return LeRobotChunkInfer(
-            load_policy(spec, device=device, num_threads=num_threads), chunk_size
-        )
+        with long_lived_allocations():  # kept until the server stops
+            loaded = load_policy(spec, device=device, num_threads=num_threads)
+        return LeRobotChunkInfer(loaded, chunk_size)
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
         hint = " (no such folder)" if not Path(spec).exists() else ""
@@ -607,7 +608,8 @@ def load_served_policy(
         factory = getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as exc:
         raise PbsInputError(f"policy {spec!r}: cannot import it ({exc})") from None
-    policy = factory()
+    with long_lived_allocations():
+        policy = factory()
     if (
         chunk_size is not None
         and isinstance(policy, Policy)

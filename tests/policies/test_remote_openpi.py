@@ -4,6 +4,7 @@ client's handshake errors, chunk checks, float64 state, retries, timeouts, batch
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
@@ -469,6 +470,33 @@ def test_served_checkpoint_batches_to_the_same_chunks() -> None:
     )
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     assert "max diff batch-vs-single" in run.stdout
+
+
+_COLLECTOR_CHECK = """
+import gc, json
+from pytest_pbs.policies.serve import load_served_policy
+
+seen = []
+
+def synthetic_factory():
+    seen.append(gc.isenabled())
+    return object()
+
+before = gc.get_freeze_count()
+load_served_policy("__main__:synthetic_factory")
+print(json.dumps({"seen": seen, "frozen": gc.get_freeze_count() > before,
+                  "enabled_after": gc.isenabled()}))
+"""
+
+
+def test_the_served_policy_is_built_with_the_collector_paused_then_frozen() -> None:
+    # A fresh interpreter: freezing the suite's own process would keep its garbage for good.
+    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
+    run = subprocess.run(
+        [sys.executable, "-c", _COLLECTOR_CHECK], capture_output=True, text=True, env=env
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert json.loads(run.stdout) == {"seen": [False], "frozen": True, "enabled_after": True}
 
 
 # ---------------------------------------------------------------------- the CLI
