@@ -4,8 +4,14 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.pbs-setup-done
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
-# matplotlib's config and font cache stay in the venv, not in ~/.config and ~/.cache.
+# What the libraries cache or keep stays in the venv, not in the home folder: matplotlib's
+# config and font cache, Mesa's compiled shaders (software OpenGL), Hugging Face's caches
+# (LeRobotDataset loads convert parquet files to arrow files there), libpysal's data folder
+# (made when esda is imported).
 export MPLCONFIGDIR ?= $(CURDIR)/$(VENV)/.config/matplotlib
+export MESA_SHADER_CACHE_DIR ?= $(CURDIR)/$(VENV)/.cache/mesa_shader_cache
+export HF_HOME ?= $(CURDIR)/$(VENV)/.cache/huggingface
+export XDG_DATA_HOME ?= $(CURDIR)/$(VENV)/.local/share
 
 # The package's bytecode, refreshed before each run: where PYTHONDONTWRITEBYTECODE is set (some
 # CI and sandbox machines set it) Python never caches it itself, and every pytest process (the

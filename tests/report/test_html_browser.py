@@ -64,8 +64,16 @@ def _chromium(tmp_path: Path, *args: str) -> str:
             "installs Debian's chromium); none is downloaded at test time"
         )
     profile = tmp_path / "chromium-profile"
+    # Chromium keeps crash-report settings in XDG_CONFIG_HOME and dconf's in XDG_CACHE_HOME
+    # whatever its profile folder: both under the test's folder, not the home folder.
+    env = {
+        **os.environ,
+        "XDG_CONFIG_HOME": str(tmp_path / "xdg-config"),
+        "XDG_CACHE_HOME": str(tmp_path / "xdg-cache"),
+    }
     result = subprocess.run(
         [CHROMIUM, *FLAGS, f"--user-data-dir={profile}", *args],
+        env=env,
         capture_output=True,
         text=True,
         timeout=120,
