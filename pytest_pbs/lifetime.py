@@ -14,7 +14,7 @@ differently.
 - :func:`skip_collections_at_exit`: every pytest-pbs process registers it once, an ``atexit``
   hook that freezes what is alive at the end instead of collecting it.
 
-Both act once per process; :func:`state` says whether they have.
+Both act once per process.
 """
 
 from __future__ import annotations
@@ -25,31 +25,18 @@ import gc
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-__all__ = ["LifetimeState", "long_lived_allocations", "skip_collections_at_exit", "state"]
+__all__ = ["long_lived_allocations", "skip_collections_at_exit"]
 
 
 @dataclass
-class LifetimeState:
-    """What this process has done already (each at most once).
-
-    Attributes
-    ----------
-    frozen_after_first_build : bool
-        :func:`long_lived_allocations` has frozen the objects alive after a first build.
-    exit_hook_registered : bool
-        :func:`skip_collections_at_exit` has registered its ``atexit`` hook.
-    """
+class _Done:
+    """What this process has done already (each at most once)."""
 
     frozen_after_first_build: bool = False
     exit_hook_registered: bool = False
 
 
-_STATE = LifetimeState()
-
-
-def state() -> LifetimeState:
-    """This process's :class:`LifetimeState` (the live object, not a copy)."""
-    return _STATE
+_STATE = _Done()
 
 
 @contextlib.contextmanager

@@ -159,8 +159,16 @@ def _module_file(name: str) -> str | None:
 def top_level_names(path: str | Path) -> set[str]:
     """Names a module file binds at its top level (defs, classes, assignments, imports)."""
     try:
-        tree = ast.parse(Path(path).read_text())
-    except (OSError, SyntaxError, ValueError, UnicodeDecodeError):
+        return _names_bound_in(Path(path).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return set()
+
+
+def _names_bound_in(source: str) -> set[str]:
+    """:func:`top_level_names` of a module's source text (empty where it does not parse)."""
+    try:
+        tree = ast.parse(source)
+    except (SyntaxError, ValueError):
         return set()
     names: set[str] = set()
     for node in tree.body:
@@ -179,8 +187,8 @@ def defines_at_top_level(path: str | Path, names: tuple[str, ...]) -> bool:
     """Whether the module file ``path`` binds every one of ``names`` at its top level.
 
     A line-start ``def``/``class``/assignment of the name settles it without parsing; only
-    when some name is bound otherwise (an import, say) is the file parsed
-    (:func:`top_level_names`). Parsing lerobot's ``datasets/utils.py`` and the other modules
+    when some name is bound otherwise (an import, say) is the source parsed, as
+    :func:`top_level_names` does. Parsing lerobot's ``datasets/utils.py`` and the other modules
     of :data:`OFF_PATH` took 90 ms of every policy load; the scan takes 4 ms.
     """
     try:
@@ -197,7 +205,7 @@ def defines_at_top_level(path: str | Path, names: tuple[str, ...]) -> bool:
             re.MULTILINE,
         )
     ]
-    return not unseen or set(unseen) <= top_level_names(path)
+    return not unseen or set(unseen) <= _names_bound_in(source)
 
 
 def _stand_in(name: str, names: tuple[str, ...]) -> OffPathModule | None:
