@@ -2,6 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.pbs-setup-done
+LIBERO_STAMP := .venv-libero/.pbs-libero-setup-done
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 # What the libraries cache or keep stays in the venv, not in the home folder: matplotlib's
@@ -13,15 +14,25 @@ export MESA_SHADER_CACHE_DIR ?= $(CURDIR)/$(VENV)/.cache/mesa_shader_cache
 export HF_HOME ?= $(CURDIR)/$(VENV)/.cache/huggingface
 export XDG_DATA_HOME ?= $(CURDIR)/$(VENV)/.local/share
 
-# The package's bytecode, refreshed before each run: where PYTHONDONTWRITEBYTECODE is set (some
-# CI and sandbox machines set it) Python never caches it itself, and every pytest process (the
-# controller, each xdist worker, each subprocess test) compiled the package from source, 0.6 s
-# of CPU each. compileall rewrites only what changed, into pytest_pbs/__pycache__.
-BYTECODE = $(PY) -m compileall -q pytest_pbs
+# The bytecode every process reads, written before the runs (scripts/write_bytecode.py): where
+# PYTHONDONTWRITEBYTECODE is set (many CI and container images set it) neither Python nor
+# pytest caches any, and every pytest process (the controller, each xdist worker, each
+# subprocess test) compiled the package and re-wrote the asserts of every plugin's modules
+# (pytest-pbs, xdist, hypothesis, anyio) and test module from source: 0.55 s of CPU each.
+# Written again when a source or the venv changes; the files go to the __pycache__ folders.
+BYTECODE := $(VENV)/.pbs-bytecode-done
+LIBERO_BYTECODE := .venv-libero/.pbs-bytecode-done
+SOURCES := $(shell find pytest_pbs examples tests -name '*.py' -not -path '*/__pycache__/*')
+
+$(BYTECODE): $(STAMP) $(SOURCES) scripts/write_bytecode.py
+	$(PY) scripts/write_bytecode.py examples tests && touch $@ \
+	  || echo "[bytecode] not all written (above)"
+
+$(LIBERO_BYTECODE): $(LIBERO_STAMP) $(SOURCES) scripts/write_bytecode.py
+	.venv-libero/bin/python scripts/write_bytecode.py tests/libero examples/libero && touch $@ \
+	  || echo "[bytecode] not all written (above)"
 
 .PHONY: setup test test-fast demo mitigate lint clean setup-libero test-libero demo-libero check-install check-install-lerobot
-LIBERO_STAMP := .venv-libero/.pbs-libero-setup-done
-
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml requirements/runtime.txt requirements/dev.txt requirements/lock.txt scripts/setup_venv.sh
@@ -30,8 +41,7 @@ $(STAMP): pyproject.toml requirements/runtime.txt requirements/dev.txt requireme
 # The whole suite, simulator, slow, browser and LIBERO tests included (CI runs this).
 # PBS_REQUIRE_ALL=1: a test that would skip (no browser, no checkpoint, a missing extra) fails.
 # tests/libero runs in its own venv (test-libero); check-install tries the built wheel.
-test: setup setup-libero
-	$(BYTECODE)
+test: setup setup-libero $(BYTECODE)
 	$(VENV)/bin/lint-imports
 	PBS_REQUIRE_ALL=1 $(PY) -m pytest -n 2 -q --ignore=tests/libero
 	$(MAKE) check-install
@@ -43,13 +53,13 @@ setup-libero: $(LIBERO_STAMP)
 $(LIBERO_STAMP): pyproject.toml requirements/libero.txt scripts/setup_libero.sh
 	bash scripts/setup_libero.sh
 
-test-libero: setup-libero
+test-libero: setup-libero $(LIBERO_BYTECODE)
 	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest tests/libero -q
 	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2 -q -p no:cacheprovider
 
 # The 7x7 PBS map of the bundled LIBERO policy (trained here, examples/libero/README.md);
 # PBS_LIBERO_K rollouts per cell (default 4). Report and manifest in pbs-report/libero/.
-demo-libero: setup-libero
+demo-libero: setup-libero $(LIBERO_BYTECODE)
 	bash scripts/demo_libero.sh
 
 # The built wheel, installed (not editable) into a throwaway venv with [sim], runs a user's
@@ -63,18 +73,15 @@ check-install-lerobot: setup
 	bash scripts/check_install.sh --lerobot
 
 # Pure and plugin tests only (seconds).
-test-fast: setup
-	$(BYTECODE)
+test-fast: setup $(BYTECODE)
 	$(PY) -m pytest -n 2 -q -m "not sim and not slow"
 
 # The main job: pytest --pbs-grid=7 on the bundled example scene and policy.
-demo: setup
-	$(BYTECODE)
+demo: setup $(BYTECODE)
 	bash scripts/demo.sh
 
 # Uncover -> manifest -> collect -> LoRA fine-tune -> re-evaluate on fresh seeds (docs/mitigation.md).
-mitigate: setup
-	$(BYTECODE)
+mitigate: setup $(BYTECODE)
 	$(PY) scripts/mitigate.py $(MITIGATE_ARGS)
 
 lint: setup
@@ -84,5 +91,5 @@ lint: setup
 	$(VENV)/bin/mypy
 
 clean:
-	rm -rf pbs-report .pytest_cache .mypy_cache .ruff_cache
+	rm -rf pbs-report .pytest_cache .mypy_cache .ruff_cache $(BYTECODE) $(LIBERO_BYTECODE)
 	find pytest_pbs -name __pycache__ -prune -exec rm -rf {} +

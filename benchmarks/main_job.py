@@ -45,8 +45,10 @@ Usage::
 Where ``PYTHONDONTWRITEBYTECODE`` is set, every process compiles all its modules from source
 (and pytest re-writes the asserts of every plugin's modules: pytest-pbs's, hypothesis's,
 anyio's) instead of reading cached bytecode as an ordinary install does; ``--pyc-cache DIR``
-measures with bytecode cached under ``DIR``. Without it, each tree's package is compiled first
-(``compileall``, as ``make demo`` does; ``--no-compileall`` leaves it to every process).
+measures with bytecode cached under ``DIR``. Without it, each tree's bytecode is written first
+(``scripts/write_bytecode.py examples``, as ``make demo`` does: the package's, and pytest's
+rewritten modules; a tree without that script gets ``compileall`` of the package;
+``--no-compileall`` leaves it all to every process).
 
 ``--timeline`` loads ``benchmarks/timeline_plugin.py`` into every pytest process and prints,
 per run, when the workers started testing, finished, and when the controller's session end
@@ -566,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--no-compileall",
         action="store_true",
-        help="without --pyc-cache, do not compile each tree's package first as make does "
+        help="without --pyc-cache, do not write each tree's bytecode first as make does "
         "(where PYTHONDONTWRITEBYTECODE is set, every process then compiles it from source)",
     )
     parser.add_argument("--shard", default="0/1", help=argparse.SUPPRESS)
@@ -610,9 +612,12 @@ def main(argv: list[str] | None = None) -> int:
 
     if PYC_CACHE is None and not args.no_compileall:
         for _label, tree in trees:  # as make demo does before it runs pytest
-            subprocess.run(
-                [sys.executable, "-m", "compileall", "-q", "pytest_pbs"], cwd=tree, check=True
-            )
+            writer = tree / "scripts" / "write_bytecode.py"
+            if writer.is_file():
+                command = [sys.executable, str(writer), "examples"]
+            else:  # a tree from before that script
+                command = [sys.executable, "-m", "compileall", "-q", "pytest_pbs"]
+            subprocess.run(command, cwd=tree, env=_env(tree), check=True, stdout=subprocess.DEVNULL)
 
     def note(key: str, res: dict[str, Any]) -> None:
         res["load"] = os.getloadavg()[0]

@@ -58,3 +58,41 @@ def test_the_warm_up_imports_what_the_session_end_needs() -> None:
     assert after == list(_WARMED)
     _, without_reports = _modules_after_warm_up(False)
     assert without_reports == ["scipy.special", "scipy.ndimage"]
+
+
+def _modules_pytest_rewrote(extra_env: dict[str, str]) -> list[str]:
+    """The modules a ``pytest --collect-only examples`` process (with every module of
+    ``pytest_pbs`` imported by ``scripts/write_bytecode.py`` as a plugin) re-wrote from source
+    instead of reading its cached rewritten bytecode, from pytest's own debug trace."""
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO / "scripts"), str(REPO)]),
+        "PYTEST_DEBUG": "1",
+        **extra_env,
+    }
+    command = [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider"]
+    command += ["-p", "write_bytecode", "examples"]
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    return [
+        line.strip()
+        for line in done.stderr.splitlines()
+        if "rewriting " in line and "early skip" not in line and "conftest file" not in line
+    ]
+
+
+def test_written_bytecode_leaves_a_pytest_process_nothing_to_rewrite() -> None:
+    # Where PYTHONDONTWRITEBYTECODE is set pytest caches none of the modules it rewrites (every
+    # plugin's, each test module): make writes that bytecode first, or every process re-wrote
+    # all of it (0.55 s of CPU before its first test).
+    subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "write_bytecode.py"), "examples"],
+        cwd=REPO, check=True, capture_output=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+    )  # fmt: skip
+    rewritten = _modules_pytest_rewrote({"PYTHONDONTWRITEBYTECODE": "1"})
+    assert rewritten == []
+    # the trace does name what pytest re-writes: with the bytecode looked for elsewhere, all
+    control = _modules_pytest_rewrote(
+        {"PYTHONDONTWRITEBYTECODE": "1", "PYTHONPYCACHEPREFIX": "/nonexistent-pbs"}
+    )
+    assert any("pytest_pbs/plugin.py" in line for line in control)
