@@ -68,7 +68,10 @@ def main(folders: list[str]) -> int:
         0 when every step wrote what it could, else the first failed collection's exit code.
     """
     compileall.compile_dir(str(REPO / "pytest_pbs"), quiet=1)
-    env = {key: value for key, value in os.environ.items() if key != "PYTHONDONTWRITEBYTECODE"}
+    # Bytecode writing on; and no PBS_REQUIRE_ALL (make test's strict mode), under which the
+    # LIBERO example's skip outside its venv would stop the collection.
+    dropped = ("PYTHONDONTWRITEBYTECODE", "PBS_REQUIRE_ALL")
+    env = {key: value for key, value in os.environ.items() if key not in dropped}
     path = [str(REPO / "scripts"), env.get("PYTHONPATH", "")]
     env["PYTHONPATH"] = os.pathsep.join(filter(None, path))
     worst = 0

@@ -64,8 +64,9 @@ def _modules_pytest_rewrote(extra_env: dict[str, str]) -> list[str]:
     """The modules a ``pytest --collect-only examples`` process (with every module of
     ``pytest_pbs`` imported by ``scripts/write_bytecode.py`` as a plugin) re-wrote from source
     instead of reading its cached rewritten bytecode, from pytest's own debug trace."""
+    # without make test's PBS_REQUIRE_ALL: the LIBERO example skips outside its own venv
     env = {
-        **os.environ,
+        **{key: value for key, value in os.environ.items() if key != "PBS_REQUIRE_ALL"},
         "PYTHONPATH": os.pathsep.join([str(REPO / "scripts"), str(REPO)]),
         "PYTEST_DEBUG": "1",
         **extra_env,
@@ -85,10 +86,11 @@ def test_written_bytecode_leaves_a_pytest_process_nothing_to_rewrite() -> None:
     # Where PYTHONDONTWRITEBYTECODE is set pytest caches none of the modules it rewrites (every
     # plugin's, each test module): make writes that bytecode first, or every process re-wrote
     # all of it (0.55 s of CPU before its first test).
-    subprocess.run(
+    written = subprocess.run(
         [sys.executable, str(REPO / "scripts" / "write_bytecode.py"), "examples"],
-        cwd=REPO, check=True, capture_output=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+        cwd=REPO, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
     )  # fmt: skip
+    assert written.returncode == 0, written.stdout[-2000:] + written.stderr[-3000:]
     rewritten = _modules_pytest_rewrote({"PYTHONDONTWRITEBYTECODE": "1"})
     assert rewritten == []
     # the trace does name what pytest re-writes: with the bytecode looked for elsewhere, all
