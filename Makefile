@@ -72,7 +72,7 @@ check-install: setup
 check-install-lerobot: setup
 	bash scripts/check_install.sh --lerobot
 
-# Pure and plugin tests only (seconds).
+# Pure and plugin tests only, no simulator or slow ones (about 2 min on 2 cores).
 test-fast: setup $(BYTECODE)
 	$(PY) -m pytest -n 2 -q -m "not sim and not slow"
 
