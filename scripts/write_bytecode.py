@@ -10,10 +10,10 @@ is already there, though, whatever the variable says; this script writes it:
 
 1. ``compileall`` of ``pytest_pbs/`` (the bytecode ``pytest-pbs serve``, the CLI and other
    processes without pytest read);
-2. per folder given, one ``pytest --collect-only`` with writing on and this file as a plugin,
-   which imports every module of ``pytest_pbs`` through pytest's import hook, so pytest writes
-   its rewritten bytecode (``__pycache__/*-pytest-*.pyc``) of the package, of the plugins and
-   of the folder's tests.
+2. per folder given, one ``pytest --collect-only`` with writing on, so pytest writes its
+   rewritten bytecode (``__pycache__/*-pytest-*.pyc``) of the plugins and of the folder's
+   tests; the first also loads this file as a plugin, which imports every module of
+   ``pytest_pbs`` through pytest's import hook.
 
 Each folder is collected in a process of its own (test modules of two folders may share a
 name). Both steps only add missing or stale files; run it again after the sources change::
@@ -75,15 +75,17 @@ def main(folders: list[str]) -> int:
     path = [str(REPO / "scripts"), env.get("PYTHONPATH", "")]
     env["PYTHONPATH"] = os.pathsep.join(filter(None, path))
     worst = 0
-    for folder in folders or ["examples"]:
+    for index, folder in enumerate(folders or ["examples"]):
         # The same `python -m pytest` from the repository root as `make demo` and `make test`
         # run: which modules pytest rewrites depends on what is on sys.path (the editable
         # install's egg-info in the root lists the package's files).
         command = [sys.executable, "-m", "pytest", "--collect-only", "-qq"]
-        command += ["-p", "no:cacheprovider", "-p", "write_bytecode", folder]
+        command += ["-p", "no:cacheprovider", folder]
+        if index == 0:  # the package's modules once; later folders would only read them back
+            command += ["-p", "write_bytecode"]
         done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
         lines = [line for line in done.stdout.splitlines() if line.startswith("[bytecode]")]
-        print(*(f"{line} (collecting {folder})" for line in lines), sep="\n")
+        print(*lines, f"[bytecode] {folder}: collected", sep="\n")
         # 5: nothing collected. A failed collection shows again in the run itself.
         if done.returncode not in (0, 5):
             print(done.stdout[-3000:], done.stderr[-3000:], sep="\n", file=sys.stderr)
