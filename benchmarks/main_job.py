@@ -116,7 +116,7 @@ def raw_loop(
     from pytest_pbs.core.seeding import cell_positions
     from pytest_pbs.core.workspace import Grid
     from pytest_pbs.policies.lerobot_policy import load_policy
-    from pytest_pbs.rollout import rollout_jobs, run_rollouts
+    from pytest_pbs.run.rollout import rollout_jobs, run_rollouts
     from pytest_pbs.sim import load_scene
 
     start = time.perf_counter()

@@ -4,7 +4,7 @@ Two measurements, each printed side by side:
 
 - ``scaling``: the bundled policy on the bundled scene, every cell of a ``G x G`` grid at K
   rollouts, submitted to a local loopback Ray cluster through
-  :class:`pytest_pbs.executors.ray_executor.RayExecutor` with 1, 2, ... actors. Each count runs
+  :class:`pytest_pbs.run.executors.ray_executor.RayExecutor` with 1, 2, ... actors. Each count runs
   the job twice on the same actors and times the second (actors warm: scene and policy
   built); throughput is rollouts per second, printed with its ratio to linear scaling
   ``thr(n) / (n * thr(1))``.
@@ -96,10 +96,10 @@ def scaling(actor_counts: list[int], grid_n: int, k: int, seed: int, batch: int)
     """Throughput of the executor with each actor count (warm actors, second of two runs)."""
     from pytest_pbs.core.seeding import cell_positions
     from pytest_pbs.core.workspace import Grid
-    from pytest_pbs.executors import CellWork, ExecutorSettings
-    from pytest_pbs.executors.ray_executor import LOOPBACK_ENV, RayExecutor
     from pytest_pbs.policies.lerobot_policy import load_policy
-    from pytest_pbs.rollout import rollout_jobs
+    from pytest_pbs.run.executors import CellWork, ExecutorSettings
+    from pytest_pbs.run.executors.ray_executor import LOOPBACK_ENV, RayExecutor
+    from pytest_pbs.run.rollout import rollout_jobs
     from pytest_pbs.sim import load_scene
 
     os.environ.setdefault(LOOPBACK_ENV, "0")

@@ -23,7 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
-from pytest_pbs.rollout import RolloutJob, run_rollout, run_rollouts
+from pytest_pbs.run.rollout import RolloutJob, run_rollout, run_rollouts
 from pytest_pbs.sim.expert import SceneExperts
 from pytest_pbs.sim.tabletop import SUBSTEPS, TabletopScene
 

@@ -27,7 +27,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np
 
-from pytest_pbs.datasets import RecordSummary, record_episodes
+from pytest_pbs.mitigation.datasets import RecordSummary, record_episodes
 from pytest_pbs.sim import load_scene
 from pytest_pbs.sim.tabletop import TabletopLayout, TabletopScene
 

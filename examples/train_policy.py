@@ -473,7 +473,7 @@ def evaluate(checkpoint: Path, episodes: int = 50, seed: int = 12345) -> dict[st
     from collect_demos import IMAGE_SIZE, demo_placements
 
     from pytest_pbs.policies.lerobot_policy import load_policy
-    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.run.rollout import run_rollout
     from pytest_pbs.sim import load_scene
 
     scene = load_scene("tabletop", image_size=IMAGE_SIZE)

@@ -8,18 +8,21 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from pytest_pbs.cell import PbsCell
+from pytest_pbs import _moved
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.options import PbsSettings
+from pytest_pbs.run.cell import PbsCell
 
 if TYPE_CHECKING:  # pragma: no cover
     from pytest_pbs.policies import open_policy
     from pytest_pbs.policies.lerobot_policy import load_policy
-    from pytest_pbs.rollout import RolloutResult, run_rollout
+    from pytest_pbs.run.rollout import RolloutResult, run_rollout
     from pytest_pbs.sim import load_scene
 
 __version__ = "0.1.0"
+
+_moved.install()  # the module paths of 0.1 that moved (pytest_pbs._moved)
 
 __all__ = [
     "PbsCell",
@@ -36,8 +39,8 @@ __all__ = [
 ]
 
 _LAZY = {
-    "RolloutResult": "pytest_pbs.rollout",
-    "run_rollout": "pytest_pbs.rollout",
+    "RolloutResult": "pytest_pbs.run.rollout",
+    "run_rollout": "pytest_pbs.run.rollout",
     "load_scene": "pytest_pbs.sim",
     "load_policy": "pytest_pbs.policies.lerobot_policy",
     "open_policy": "pytest_pbs.policies",

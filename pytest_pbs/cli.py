@@ -48,7 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    from pytest_pbs.store import PbsStoreWarning
+    from pytest_pbs.results.store import PbsStoreWarning
 
     def show(message: Any, category: Any, *rest: Any, **options: Any) -> None:
         if issubclass(category, PbsStoreWarning):

@@ -403,7 +403,7 @@ SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
     SessionOptionSpec(
         "rollout_timeout",
         "a rollout run with run_rollout that takes longer than S seconds becomes an error "
-        "outcome (SIGALRM in the worker's main thread; see pytest_pbs.deadline for the limits)",
+        "outcome (SIGALRM in the worker's main thread; see pytest_pbs.run.deadline for the limits)",
         metavar="S",
         ini=True,
     ),
@@ -552,7 +552,7 @@ class PbsSettings:
     max_rollouts : int
         Ceiling on the budget (a guard against typos).
     batch : int
-        Rollouts :meth:`PbsCell.run <pytest_pbs.cell.PbsCell.run>` steps in lockstep (an
+        Rollouts :meth:`PbsCell.run <pytest_pbs.run.cell.PbsCell.run>` steps in lockstep (an
         execution setting: not in :meth:`to_json`, the statistics never see it).
     early_stop : int
         Stages of ``--pbs-early-stop`` (0: off, the whole budget in one stage).

@@ -184,7 +184,7 @@ def collect(
         The collection record also written to ``root/pbs_collection.json``.
     """
     from pytest_pbs.core.files import atomic_write_text
-    from pytest_pbs.datasets import record_episodes
+    from pytest_pbs.mitigation.datasets import record_episodes
 
     meta_path = root / META
     previous: dict[str, Any] = {}
@@ -278,7 +278,7 @@ def measure_expert(n: int, suite: str = SUITE, task_id: int = TASK_ID) -> dict[s
     suite, task_id
         The LIBERO task.
     """
-    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.run.rollout import run_rollout
 
     scene = load_scene("libero", suite=suite, task_id=task_id, cameras=(), init_state=None)
     expert = scene.expert()

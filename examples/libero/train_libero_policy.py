@@ -270,7 +270,7 @@ def evaluate(checkpoint: Path, episodes: int = 10, seed: int = 12345) -> dict[st
         Seed of the held-out placement stream (the demos used 0).
     """
     from pytest_pbs.policies.lerobot_policy import load_policy
-    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.run.rollout import run_rollout
     from pytest_pbs.sim import load_scene
 
     scene = load_scene(

@@ -17,7 +17,7 @@ from pytest_pbs.core.regression import (
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import parse_option
 from pytest_pbs.report.json_report import read_reports
-from pytest_pbs.store import RunStore
+from pytest_pbs.results.store import RunStore
 
 #: Cells with a raw rise p-value above this are summarised, not listed.
 _SHOW_P = 0.1

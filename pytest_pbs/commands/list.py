@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from pytest_pbs.core.defaults import DEFAULT_STORE
-from pytest_pbs.store import RunStore
+from pytest_pbs.results.store import RunStore
 
 HELP = "list the runs saved with --pbs-save / --pbs-autosave"
 

@@ -117,8 +117,8 @@ def run(args: argparse.Namespace) -> int:
     """Render what was asked; 0 on success."""
     from pytest_pbs.core.defaults import DEFAULT_DEMOS
     from pytest_pbs.core.topview import TopView
-    from pytest_pbs.emit import VisualInputs, read_top_view, write_visuals
     from pytest_pbs.report.manifest import build_manifest
+    from pytest_pbs.results.emit import VisualInputs, read_top_view, write_visuals
 
     if not (args.html or args.manifest or args.placement):
         raise PbsInputError("nothing to write: pass --html OUT.html, --manifest or --placement")

@@ -83,7 +83,7 @@ def collect_from_manifest(
     log
         Receives one progress line per position.
     """
-    from pytest_pbs.datasets import record_episodes
+    from pytest_pbs.mitigation.datasets import record_episodes
     from pytest_pbs.report.manifest import mark_collected, read_manifest, write_manifest
 
     path = Path(manifest_path)

@@ -12,10 +12,18 @@ sixteen. :func:`as_batched` gives any policy the batched interface.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from pytest_pbs.core.interfaces import (
+    BatchedPolicy,
+    EpisodeHooks,
+    EpisodeOutcome,
+    Observation,
+    Policy,
+    SlotErrors,
+    select_each,
+)
 
 __all__ = [
     "BatchedPolicy",
@@ -29,142 +37,6 @@ __all__ = [
     "as_batched",
     "select_each",
 ]
-
-#: An observation dictionary, LeRobot-style keys (see :mod:`pytest_pbs.sim.base`).
-Observation = dict[str, Any]
-
-
-@runtime_checkable
-class Policy(Protocol):
-    """A closed-loop controller: observation in, one action out.
-
-    Methods
-    -------
-    reset()
-        Clear any internal state (action queues, recurrent state) before a new episode.
-    select_action(observation)
-        The next action as a 1-D float array in the scene's action format.
-    """
-
-    def reset(self) -> None:
-        """Prepare for a new episode."""
-        ...
-
-    def select_action(self, observation: Observation) -> np.ndarray:
-        """Return the next action for ``observation``."""
-        ...
-
-
-@dataclass(frozen=True)
-class EpisodeOutcome:
-    """How an episode ended, as handed to ``end_episode`` / ``end_slot`` hooks.
-
-    Attributes
-    ----------
-    success : bool
-        The scene reported success.
-    steps : int
-        Control steps taken.
-    error : str or None
-        ``"<ExceptionType>: <message>"`` for an error outcome, else ``None``.
-    """
-
-    success: bool
-    steps: int
-    error: str | None = None
-
-
-@runtime_checkable
-class EpisodeHooks(Protocol):
-    """Optional on any policy: told how each episode ended.
-
-    Remote protocols that keep an episode on the server (vla-eval's ``episode_end``) implement
-    it; the rollout runner calls it after the last step when the policy has it.
-    """
-
-    def end_episode(self, outcome: EpisodeOutcome) -> None:
-        """The episode started by the last ``reset()`` ended with ``outcome``."""
-        ...
-
-
-@runtime_checkable
-class BatchedPolicy(Protocol):
-    """B rollouts in lockstep, one slot each.
-
-    Methods
-    -------
-    reset_slot(slot)
-        A new episode starts in ``slot``: forget that slot's state (action queue, history).
-    select_actions(observations)
-        One action per slot of ``observations`` (slot -> observation), as slot -> 1-D array.
-        Only slots whose episode is running are passed; each slot's answer must depend on
-        that slot's observations only (never on which other slots share the call).
-
-    A policy may also define ``end_slot(slot, outcome)`` (called with an
-    :class:`EpisodeOutcome` when a slot's episode ends), ``bind_scene(slot, scene)`` (called
-    once per slot before its first episode, for policies that read privileged scene state),
-    ``max_slots`` (an int capping B, or None) and ``sync_period`` (an int: the runner starts
-    episodes only on lockstep ticks that are multiples of it, so that a chunking policy's
-    slots need a new chunk on the same ticks; a freed slot then waits at most
-    ``sync_period - 1`` ticks) and ``reads_next_observation(slot)`` (False when the next
-    call will answer that slot without looking at its observation, e.g. from a chunk's
-    queue: the runner then steps a scene that has ``step_without_images`` with it, so the
-    frame is never rendered). A policy that can tell which slots failed
-    raises :class:`SlotErrors`; any other exception fails every slot of the call.
-    """
-
-    def reset_slot(self, slot: int) -> None:
-        """A new episode starts in ``slot``."""
-        ...
-
-    def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
-        """Return one action per slot of ``observations``."""
-        ...
-
-
-class SlotErrors(Exception):
-    """Some slots of a batched call failed; the others have their actions.
-
-    Parameters
-    ----------
-    errors
-        Slot -> the exception that slot's observation raised.
-    actions
-        Slot -> action, for the slots that succeeded.
-    """
-
-    def __init__(
-        self, errors: Mapping[int, BaseException], actions: Mapping[int, np.ndarray]
-    ) -> None:
-        self.errors = dict(errors)
-        self.actions = dict(actions)
-        first = next(iter(self.errors.items()), None)
-        detail = "" if first is None else f" (slot {first[0]}: {first[1]})"
-        super().__init__(f"{len(self.errors)} slot(s) failed{detail}")
-
-
-def select_each(
-    policies: Mapping[int, Policy], observations: Mapping[int, Observation]
-) -> dict[int, np.ndarray]:
-    """Ask each slot's own policy for its action; raise :class:`SlotErrors` if any failed.
-
-    Parameters
-    ----------
-    policies
-        Slot -> the plain policy running that slot's episode.
-    observations
-        Slot -> observation.
-    """
-    actions: dict[int, np.ndarray] = {}
-    errors: dict[int, BaseException] = {}
-    for slot, observation in observations.items():
-        try:
-            actions[slot] = policies[slot].select_action(observation)
-        except Exception as exc:
-            errors[slot] = exc
-    if errors:
-        raise SlotErrors(errors, actions)
-    return actions
 
 
 def _end_episode(policy: object, outcome: EpisodeOutcome) -> None:

@@ -41,8 +41,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from pytest_pbs.core.lifetime import long_lived_allocations
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
-from pytest_pbs.lifetime import long_lived_allocations
 from pytest_pbs.policies.base import Observation, Policy
 from pytest_pbs.policies.openpi_io import packb, unpackb
 from pytest_pbs.policies.remote import BATCH_KEY

@@ -14,130 +14,31 @@ Coordinates are in the scene's world frame, in metres; ``(x, y)`` is a position 
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
-
 import numpy as np
 
-from pytest_pbs.core.workspace import Workspace
+from pytest_pbs.core.interfaces import (
+    STATE_KEY,
+    TASK_KEY,
+    Observation,
+    PlacementRejected,
+    Scene,
+    SimulationError,
+    image_key,
+)
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.policies.base import Observation, Policy
 
 __all__ = [
+    "STATE_KEY",
+    "TASK_KEY",
     "Observation",
     "PlacementRejected",
     "Scene",
     "SimulationError",
+    "check_factor_range",
     "image_key",
+    "orbit_camera",
     "top_view_pixels",
 ]
-
-#: Key of the proprioceptive state in an observation.
-STATE_KEY = "observation.state"
-#: Key of the task instruction in an observation.
-TASK_KEY = "task"
-
-
-def image_key(camera: str) -> str:
-    """The observation key of camera ``camera``'s image, ``"observation.images.<camera>"``."""
-    return f"observation.images.{camera}"
-
-
-class PlacementRejected(PbsInputError):
-    """The distractor did not stay where it was put (it slid, tipped or landed on an object).
-
-    Raised by :meth:`Scene.reset`; the rollout runner records it as an error outcome.
-    """
-
-
-class SimulationError(RuntimeError):
-    """The simulator reached an invalid state (non-finite values, unstable contacts).
-
-    Raised by :meth:`Scene.step`; the rollout runner records it as an error outcome.
-    """
-
-
-@runtime_checkable
-class Scene(Protocol):
-    """A manipulation task with one movable, task-irrelevant distractor object.
-
-    Attributes
-    ----------
-    name : str
-        Registry name of the scene (``"tabletop"``, ``"robosuite-lift"``).
-    instruction : str
-        The task instruction given to the policy (also ``observation["task"]``).
-    workspace : Workspace
-        The distractor workspace Omega (world frame, metres). Not every point of it is feasible:
-        see :meth:`is_feasible`.
-    horizon : int
-        Default maximum number of control steps of a rollout.
-    camera_names : tuple of str
-        Cameras rendered into every observation as ``observation.images.<camera>``.
-    action_dim : int
-        Length of the action vector :meth:`step` expects.
-    control_hz : float
-        Control steps per simulated second.
-    """
-
-    name: str
-    instruction: str
-    workspace: Workspace
-    horizon: int
-    camera_names: tuple[str, ...]
-    action_dim: int
-    control_hz: float
-
-    def is_feasible(self, x: float, y: float) -> bool:
-        """Whether the distractor may be placed at ``(x, y)``: deterministic, seed-independent."""
-        ...
-
-    def reset(self, distractor_xy: tuple[float, float] | None, seed: int) -> Observation:
-        """Start an episode with the distractor at ``distractor_xy`` (``None``: removed).
-
-        Raises
-        ------
-        PlacementRejected
-            If the distractor did not stay where it was placed after settling.
-        """
-        ...
-
-    def step(self, action: np.ndarray) -> tuple[Observation, bool]:
-        """Apply one control step; return the new observation and whether the episode ended.
-
-        A scene may also define ``step_without_images(action)``: the same step with an
-        observation without camera images, which the rollout runner uses for the steps whose
-        observation the policy will not read (``reads_next_observation``).
-        """
-        ...
-
-    def success(self) -> bool:
-        """Whether the task is accomplished in the current state."""
-        ...
-
-    def top_view(self, size: int = 512) -> np.ndarray:
-        """A ``uint8`` ``size x size x 3`` image of the table seen from above.
-
-        Image right is +x and image up is +y; :meth:`top_view_extent` gives the world rectangle
-        it covers, so ``imshow(img, extent=scene.top_view_extent())`` puts world coordinates on
-        the axes.
-        """
-        ...
-
-    def top_view_extent(self) -> tuple[float, float, float, float]:
-        """World rectangle ``(xmin, xmax, ymin, ymax)`` covered by :meth:`top_view`."""
-        ...
-
-    def world_to_top_view_pixels(self, x: float, y: float, size: int = 512) -> tuple[float, float]:
-        """Pixel coordinates ``(column, row)`` of world point ``(x, y)`` in :meth:`top_view`."""
-        ...
-
-    def expert(self) -> Policy:
-        """A fresh scripted expert for this scene (uses privileged simulator state)."""
-        ...
-
-    def close(self) -> None:
-        """Release renderers and simulator resources."""
-        ...
 
 
 def top_view_pixels(

@@ -13,7 +13,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from pytest_pbs.policies.base import Observation, Policy, select_each
+from pytest_pbs.core.interfaces import Observation, Policy, select_each
 from pytest_pbs.sim.base import STATE_KEY
 
 __all__ = ["PrivilegedTabletop", "SceneExperts", "TabletopExpert"]

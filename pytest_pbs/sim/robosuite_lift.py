@@ -26,9 +26,9 @@ import numpy as np
 from robosuite.environments.manipulation.lift import Lift
 from robosuite.models.objects import BoxObject
 
+from pytest_pbs.core.interfaces import Observation, Policy
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.policies.base import Observation, Policy
 from pytest_pbs.sim.base import (
     STATE_KEY,
     TASK_KEY,

@@ -35,9 +35,9 @@ from typing import Self
 import mujoco
 import numpy as np
 
+from pytest_pbs.core.interfaces import Observation, Policy
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.policies.base import Observation, Policy
 from pytest_pbs.sim.base import (
     STATE_KEY,
     TASK_KEY,

@@ -22,7 +22,7 @@ from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.report.json_report import read_report, report_dict, write_report
 from pytest_pbs.report.terminal import format_summary
-from pytest_pbs.store import RunStore, machine_id
+from pytest_pbs.results.store import RunStore, machine_id
 
 WS = Workspace(0.0, 1.0, 0.0, 1.0)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pytest_pbs.executors.ray_executor import LOOPBACK_ENV
+from pytest_pbs.run.executors.ray_executor import LOOPBACK_ENV
 
 
 @pytest.fixture

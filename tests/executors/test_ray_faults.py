@@ -14,8 +14,8 @@ from synthetic_slow import SyntheticBatchedPolicy, SyntheticSlowScene
 
 from pytest_pbs.core.seeding import cell_positions
 from pytest_pbs.core.workspace import Grid, Workspace
-from pytest_pbs.executors import CellWork, ExecutorSettings
-from pytest_pbs.rollout import rollout_jobs, run_rollouts
+from pytest_pbs.run.executors import CellWork, ExecutorSettings
+from pytest_pbs.run.rollout import rollout_jobs, run_rollouts
 
 pytestmark = pytest.mark.slow
 
@@ -55,7 +55,7 @@ def test_a_node_removed_mid_run_loses_nothing(ray_env: Path) -> None:
     ray = pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
-    from pytest_pbs.executors.ray_executor import RayExecutor
+    from pytest_pbs.run.executors.ray_executor import RayExecutor
 
     cluster = Cluster(
         initialize_head=True,

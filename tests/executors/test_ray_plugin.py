@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.executors import ExecutorSettings, executor_settings
+from pytest_pbs.run.executors import ExecutorSettings, executor_settings
 
 HERE = Path(__file__).resolve().parent
 
@@ -65,7 +65,7 @@ def test_settings_are_validated_naming_their_source() -> None:
 
 def test_a_missing_ray_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     from pytest_pbs.errors import PbsMissingExtraError
-    from pytest_pbs.executors.ray_executor import import_ray
+    from pytest_pbs.run.executors.ray_executor import import_ray
 
     monkeypatch.setitem(__import__("sys").modules, "ray", None)
     with pytest.raises(PbsMissingExtraError, match=r"pytest-pbs\[ray\]"):

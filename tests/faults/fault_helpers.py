@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pytest_pbs.journal import read_journal_file
+from pytest_pbs.run.journal import read_journal_file
 
 REPO = Path(__file__).resolve().parents[2]
 GRID = 4
@@ -40,7 +40,7 @@ import time
 import numpy as np
 import pytest
 
-from pytest_pbs.rollout import run_rollout
+from pytest_pbs.run.rollout import run_rollout
 
 FAULT = os.environ.get("PBS_FAULT", "")
 FAULT_CELL = tuple(int(v) for v in os.environ.get("PBS_FAULT_CELL", "1,2").split(","))

@@ -10,10 +10,10 @@ import pytest
 
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.workspace import Workspace
-from pytest_pbs.emit import emit, report_stem
-from pytest_pbs.evaluation import CellPayloads, evaluate
 from pytest_pbs.options import PbsSettings
-from pytest_pbs.session import PbsSession
+from pytest_pbs.results.emit import emit, report_stem
+from pytest_pbs.results.evaluation import CellPayloads, evaluate
+from pytest_pbs.results.session import PbsSession
 
 pytest.importorskip("matplotlib")
 

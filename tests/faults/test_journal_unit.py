@@ -14,15 +14,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from pytest_pbs.cell import PbsCell
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.verdict import check_error_rate
 from pytest_pbs.core.workspace import Workspace
-from pytest_pbs.deadline import RolloutDeadline, RolloutTimeout, rollout_deadline
-from pytest_pbs.emit import report_stem
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.evaluation import CellPayloads, evaluate
-from pytest_pbs.journal import (
+from pytest_pbs.options import PbsSettings, parse_session_float
+from pytest_pbs.policies.weights import check_weight_files
+from pytest_pbs.results.emit import report_stem
+from pytest_pbs.results.evaluation import CellPayloads, evaluate
+from pytest_pbs.run.cell import PbsCell
+from pytest_pbs.run.deadline import RolloutDeadline, RolloutTimeout, rollout_deadline
+from pytest_pbs.run.journal import (
     JournalContext,
     JournalMismatch,
     JournalWriter,
@@ -32,9 +34,7 @@ from pytest_pbs.journal import (
     read_journal,
     read_journal_file,
 )
-from pytest_pbs.options import PbsSettings, parse_session_float
-from pytest_pbs.policies.weights import check_weight_files
-from pytest_pbs.rollout import run_rollout
+from pytest_pbs.run.rollout import run_rollout
 
 KEY = "tests/test_x.py::test_policy[a-b]"
 SETTINGS = PbsSettings(Workspace(0.0, 1.0, 0.0, 1.0), grid=3, k=4, seed=5, permutations=0)
@@ -194,7 +194,7 @@ def test_crash_payload_keeps_finished_and_errors_the_rest(tmp_path: Path) -> Non
 _FSIZE_SCRIPT = """
 import resource, signal, sys
 from pathlib import Path
-from pytest_pbs.journal import JournalError, JournalWriter
+from pytest_pbs.run.journal import JournalError, JournalWriter
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (2000, 2000))
 writer = JournalWriter(Path(sys.argv[1]), {"run": "r", "test": "t"})
@@ -322,7 +322,7 @@ class _StubbornPolicy:
 
 
 def test_hung_rollout_is_an_error_after_the_limit() -> None:
-    from pytest_pbs import deadline
+    from pytest_pbs.run import deadline
 
     deadline.set_default_timeout(0.2)
     try:

@@ -8,7 +8,7 @@ import pytest
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError  # noqa: E402
-from pytest_pbs.rollout import run_rollout  # noqa: E402
+from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 from pytest_pbs.sim import load_scene  # noqa: E402
 from pytest_pbs.sim.libero import ensure_libero_config  # noqa: E402
 

@@ -16,7 +16,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.slow]
 # Not ``pytest.importorskip("libero.libero")``: importing LIBERO before pytest_pbs.sim.libero
 # has pointed LIBERO_CONFIG_PATH at this venv reads (or prompts for) ~/.libero/config.yaml.
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError  # noqa: E402
-from pytest_pbs.rollout import run_rollout  # noqa: E402
+from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 from pytest_pbs.sim import PlacementRejected, Scene, load_scene  # noqa: E402
 from pytest_pbs.sim.libero import (  # noqa: E402
     SUITE_MAX_STEPS,

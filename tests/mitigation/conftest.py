@@ -12,7 +12,7 @@ import pytest
 def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two scripted-expert episodes of the tabletop scene as a LeRobotDataset."""
     pytest.importorskip("lerobot")
-    from pytest_pbs.datasets import record_episodes
+    from pytest_pbs.mitigation.datasets import record_episodes
     from pytest_pbs.sim import load_scene
 
     scene = load_scene("tabletop")

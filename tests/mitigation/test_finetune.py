@@ -185,7 +185,7 @@ def test_load_policy_accepts_an_adapter_folder(
 ) -> None:
     from pytest_pbs.mitigation.finetune import FinetuneSettings, finetune
     from pytest_pbs.policies.lerobot_policy import load_policy
-    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.run.rollout import run_rollout
     from pytest_pbs.sim import load_scene
 
     out = tmp_path / "adapter"

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pytest_pbs.cell import PbsCell
 from pytest_pbs.core.topview import TopView
 from pytest_pbs.core.workspace import Workspace
-from pytest_pbs.emit import emit, read_top_view
-from pytest_pbs.evaluation import CellPayloads, evaluate
 from pytest_pbs.options import PbsSettings
+from pytest_pbs.results.emit import emit, read_top_view
+from pytest_pbs.results.evaluation import CellPayloads, evaluate
+from pytest_pbs.run.cell import PbsCell
 
 
 def synthetic_failure(x: float, y: float, seed: int) -> bool:

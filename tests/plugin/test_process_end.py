@@ -88,7 +88,7 @@ def test_the_exit_hook_freezes_the_heap_after_the_later_hooks() -> None:
     code = (
         "import atexit, gc\n"
         "atexit.register(lambda: print('frozen at exit:', gc.get_freeze_count() > 0))\n"
-        "from pytest_pbs.lifetime import skip_collections_at_exit\n"
+        "from pytest_pbs.core.lifetime import skip_collections_at_exit\n"
         "before = atexit._ncallbacks()\n"
         "skip_collections_at_exit()\n"
         "skip_collections_at_exit()\n"

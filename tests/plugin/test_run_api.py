@@ -250,10 +250,10 @@ class SyntheticIdle:
 
 
 def _arms(loop_ignoring_the_flag: bool) -> tuple[dict, dict]:  # type: ignore[type-arg]
-    from pytest_pbs.cell import PbsCell
     from pytest_pbs.core.workspace import Workspace
     from pytest_pbs.options import PbsSettings
-    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.run.cell import PbsCell
+    from pytest_pbs.run.rollout import run_rollout
 
     settings = PbsSettings(workspace=Workspace(0.0, 1.0, 0.0, 1.0), grid=2, k=4, seed=1)
     arms: dict[str, dict] = {"distractor": {}, "control": {}}  # type: ignore[type-arg]
@@ -273,7 +273,7 @@ def _arms(loop_ignoring_the_flag: bool) -> tuple[dict, dict]:  # type: ignore[ty
 
 
 def test_a_control_arm_copying_the_treatment_is_warned_about() -> None:
-    from pytest_pbs.cell import control_ignored_warning
+    from pytest_pbs.run.cell import control_ignored_warning
 
     treatment, control = _arms(loop_ignoring_the_flag=True)
     warning = control_ignored_warning("test_x", treatment, control)

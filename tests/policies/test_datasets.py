@@ -43,7 +43,7 @@ def test_expert_episodes_round_trip(small_scene, tmp_path: Path) -> None:  # typ
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from pytest_pbs.core.seeding import Position
-    from pytest_pbs.datasets import record_episodes
+    from pytest_pbs.mitigation.datasets import record_episodes
 
     root = tmp_path / "demos"
     placements = [(-0.22, 0.22, 5), Position(x=0.15, y=0.2, seed=7, k=0), None]
@@ -68,7 +68,7 @@ def test_expert_episodes_round_trip(small_scene, tmp_path: Path) -> None:  # typ
 
 
 def test_failed_episodes_are_not_kept(small_scene, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    from pytest_pbs.datasets import record_episodes
+    from pytest_pbs.mitigation.datasets import record_episodes
 
     summary = record_episodes(
         small_scene, [(-0.22, 0.22, 1)], tmp_path / "none", policy=_Hold(), horizon=5
@@ -78,7 +78,7 @@ def test_failed_episodes_are_not_kept(small_scene, tmp_path: Path) -> None:  # t
 
 
 def test_existing_root_is_refused(small_scene, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    from pytest_pbs.datasets import record_episodes
+    from pytest_pbs.mitigation.datasets import record_episodes
 
     with pytest.raises(PbsInputError, match="exists already"):
         record_episodes(small_scene, [None], tmp_path)

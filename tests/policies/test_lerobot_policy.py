@@ -104,7 +104,7 @@ def bundled(scene64):  # type: ignore[no-untyped-def]
 @needs_checkpoint
 def test_shipped_checkpoint_loads_offline_and_acts(bundled, scene64) -> None:  # type: ignore[no-untyped-def]
     from pytest_pbs.policies import Policy
-    from pytest_pbs.rollout import run_rollout
+    from pytest_pbs.run.rollout import run_rollout
 
     assert isinstance(bundled, Policy)
     assert bundled.input_shapes == {

@@ -27,7 +27,7 @@ from pytest_pbs.policies.serve import (  # noqa: E402
     OpenpiPolicyServer,
     from_openpi_observation,
 )
-from pytest_pbs.rollout import run_rollout  # noqa: E402
+from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 
 CHUNK = 10
 

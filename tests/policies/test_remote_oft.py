@@ -16,7 +16,7 @@ from pytest_pbs.policies.codecs import json_dumps, json_loads  # noqa: E402
 from pytest_pbs.policies.oft import OftObservationMapping, oft_libero_gripper  # noqa: E402
 from pytest_pbs.policies.openpi_io import WireFormatError  # noqa: E402
 from pytest_pbs.policies.remote import RemotePolicy, RemotePolicyError  # noqa: E402
-from pytest_pbs.rollout import run_rollout  # noqa: E402
+from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 
 
 def observation(step: float = 0.0, task: str = "put the bowl on the plate") -> dict[str, Any]:

@@ -22,7 +22,7 @@ from pytest_pbs.policies.codecs import pack_frame, unpack_frame  # noqa: E402
 from pytest_pbs.policies.openpi_io import WireFormatError  # noqa: E402
 from pytest_pbs.policies.remote import RemoteBatchError, RemotePolicy, RemotePolicyError  # noqa: E402
 from pytest_pbs.policies.vla_eval import VlaEvalObservationMapping  # noqa: E402
-from pytest_pbs.rollout import run_rollout  # noqa: E402
+from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 
 
 def observation(step: float = 0.0, task: str = "pick up the bowl") -> dict[str, Any]:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pytest_pbs.cli import main
-from pytest_pbs.store import RunStore
+from pytest_pbs.results.store import RunStore
 
 SCHEMAS = ("report", "manifest", "rollout-log", "stored-run")
 

@@ -19,7 +19,13 @@ from pytest_pbs.policies.base import (
     SlotErrors,
     as_batched,
 )
-from pytest_pbs.rollout import RolloutJob, RolloutResult, rollout_jobs, run_rollout, run_rollouts
+from pytest_pbs.run.rollout import (
+    RolloutJob,
+    RolloutResult,
+    rollout_jobs,
+    run_rollout,
+    run_rollouts,
+)
 from pytest_pbs.sim.base import STATE_KEY
 from pytest_pbs.sim.expert import SceneExperts
 
@@ -301,7 +307,7 @@ class SyntheticClosable:
 def test_factory_cache_shares_equal_factories_and_closes_everything() -> None:
     from functools import partial
 
-    from pytest_pbs.rollout import FactoryCache, factory_key
+    from pytest_pbs.run.rollout import FactoryCache, factory_key
 
     cache = FactoryCache()
     first = cache.scenes(partial(SyntheticClosable, "a"), 2)
@@ -354,7 +360,7 @@ def test_factory_cache_builds_with_the_collector_paused_and_freezes_once() -> No
         import json
         from functools import partial
 
-        from pytest_pbs.rollout import FactoryCache
+        from pytest_pbs.run.rollout import FactoryCache
 
         seen = []
 

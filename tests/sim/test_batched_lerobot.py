@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pytest_pbs.policies.base import BatchedPolicy, SlotErrors
-from pytest_pbs.rollout import RolloutJob, run_rollouts
+from pytest_pbs.run.rollout import RolloutJob, run_rollouts
 
 # torch's compiler stack (triton) crashes if first imported after Mesa rendered in the process
 with contextlib.suppress(ImportError):

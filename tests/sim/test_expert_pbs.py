@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 EXPERT_TEST = """
 import pytest
-from pytest_pbs.rollout import run_rollout
+from pytest_pbs.run.rollout import run_rollout
 from pytest_pbs.sim import load_scene
 
 SCENE = load_scene("tabletop", cameras=())

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from pytest_pbs.rollout import run_rollout
+from pytest_pbs.run.rollout import run_rollout
 from pytest_pbs.sim import PlacementRejected, Scene, load_scene
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]

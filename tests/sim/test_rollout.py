@@ -7,7 +7,7 @@ import pytest
 
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.rollout import RolloutResult, run_rollout
+from pytest_pbs.run.rollout import RolloutResult, run_rollout
 
 pytestmark = pytest.mark.sim
 

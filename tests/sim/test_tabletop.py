@@ -8,7 +8,7 @@ import pytest
 from pytest_pbs.core.seeding import sample_position
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.rollout import run_rollout
+from pytest_pbs.run.rollout import run_rollout
 from pytest_pbs.sim import PlacementRejected, Scene, load_scene
 from pytest_pbs.sim.tabletop import TabletopLayout, TabletopScene
 

@@ -23,7 +23,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pytest_pbs.policies.base import Observation
+from pytest_pbs.core.interfaces import Observation
 from pytest_pbs.sim.base import STATE_KEY
 
 __all__ = ["LiberoExpert", "PrivilegedLibero", "axis_angle_to_matrix"]

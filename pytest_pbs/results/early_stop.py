@@ -29,7 +29,7 @@ from pytest_pbs.core.stats.sequential import Look, SequentialDesign, sequential_
 from pytest_pbs.options import PbsSettings
 
 if TYPE_CHECKING:
-    from pytest_pbs.cell import CellPayload
+    from pytest_pbs.core.payload import CellPayload
 
 Cell = tuple[int, int]
 #: How long an xdist worker waits for the previous stage's decision before running anyway.

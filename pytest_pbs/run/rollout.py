@@ -27,10 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from pytest_pbs.core.lifetime import long_lived_allocations
 from pytest_pbs.core.seeding import Position
-from pytest_pbs.deadline import RolloutDeadline, RolloutTimeout, default_timeout
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.lifetime import long_lived_allocations
 from pytest_pbs.policies.base import (
     BatchedPolicy,
     EpisodeOutcome,
@@ -40,6 +39,7 @@ from pytest_pbs.policies.base import (
     SlotErrors,
     as_batched,
 )
+from pytest_pbs.run.deadline import RolloutDeadline, RolloutTimeout, default_timeout
 from pytest_pbs.sim.base import STATE_KEY, Scene
 
 __all__ = [

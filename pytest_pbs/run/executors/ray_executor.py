@@ -2,8 +2,8 @@
 
 Each actor (:class:`RolloutActor`) reserves ``--pbs-ray-cpus`` CPUs and ``--pbs-ray-gpus``
 GPUs, builds the scene (B of them at ``--pbs-batch=B``) and the policy from the test's
-factories once, keeps them in its own :class:`~pytest_pbs.rollout.FactoryCache`, and runs
-one cell's jobs per call with :func:`~pytest_pbs.rollout.run_rollouts`: the very call a
+factories once, keeps them in its own :class:`~pytest_pbs.run.rollout.FactoryCache`, and runs
+one cell's jobs per call with :func:`~pytest_pbs.run.rollout.run_rollouts`: the very call a
 pytest process makes under ``-n 0`` or ``-n 2``, so the outcomes are the same rollout by
 rollout.
 
@@ -34,8 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
-from pytest_pbs.executors import CellOutcome, CellWork, ExecutorSettings
-from pytest_pbs.rollout import FactoryCache, RolloutJob, RolloutResult, factory_key
+from pytest_pbs.run.executors import CellOutcome, CellWork, ExecutorSettings
+from pytest_pbs.run.rollout import FactoryCache, RolloutJob, RolloutResult, factory_key
 
 __all__ = ["LOOPBACK_ENV", "RayExecutor", "RolloutActor", "import_ray"]
 
@@ -93,7 +93,7 @@ class RolloutActor:
             The factories' pickles (by reference: unpickled here, once ``paths`` are on
             ``sys.path``, so the test's own modules import).
         jobs, horizon, batch
-            As for :func:`~pytest_pbs.rollout.run_rollouts` with ``batch`` scenes.
+            As for :func:`~pytest_pbs.run.rollout.run_rollouts` with ``batch`` scenes.
         want_view
             Render the scene's top view too.
         paths
@@ -107,7 +107,7 @@ class RolloutActor:
         """
         from pytest_pbs.core.defaults import TOP_VIEW_SIZE
         from pytest_pbs.core.topview import TopView
-        from pytest_pbs.rollout import run_rollouts
+        from pytest_pbs.run.rollout import run_rollouts
 
         for path in paths:
             if path not in sys.path:
@@ -175,7 +175,7 @@ def _lost_outcome(task: _Task, reason: str) -> CellOutcome:
 
 
 class RayExecutor:
-    """Runs whole tests' cells on Ray actors (the :class:`~pytest_pbs.executors.Executor`
+    """Runs whole tests' cells on Ray actors (the :class:`~pytest_pbs.run.executors.Executor`
     protocol).
 
     Parameters
@@ -341,7 +341,7 @@ class RayExecutor:
         scene, policy
             The test's picklable factories.
         horizon, batch
-            As for :meth:`PbsCell.run <pytest_pbs.cell.PbsCell.run>`.
+            As for :meth:`PbsCell.run <pytest_pbs.run.cell.PbsCell.run>`.
         plan
             ``plan(test_key)``: the work of every cell item of the test, in run order.
 

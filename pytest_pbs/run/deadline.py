@@ -4,7 +4,7 @@ A watchdog thread cannot stop a MuJoCo step or a policy call, and Python cannot 
 so the limit is a real-time interval timer (``signal.setitimer(ITIMER_REAL)``) whose ``SIGALRM``
 handler raises :class:`RolloutTimeout` in the main thread, from inside whatever Python code the
 rollout is running (a policy's ``select_action``, a socket wait, ``time.sleep``, the step loop).
-:func:`pytest_pbs.rollout.run_rollout` turns it into an error outcome.
+:func:`pytest_pbs.run.rollout.run_rollout` turns it into an error outcome.
 
 Limits (documented, not hidden):
 
@@ -113,7 +113,7 @@ class RolloutDeadline:
 @contextmanager
 def rollout_deadline(seconds: float | None = None) -> Iterator[None]:
     """Raise :class:`RolloutTimeout` in the body once ``seconds`` (default the process-wide
-    limit) have passed: for rollouts written without :func:`pytest_pbs.rollout.run_rollout`."""
+    limit) have passed: for rollouts written without :func:`pytest_pbs.run.rollout.run_rollout`."""
     deadline = RolloutDeadline(seconds)
     deadline.start()
     try:

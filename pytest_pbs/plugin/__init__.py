@@ -1,7 +1,7 @@
 """The pytest plugin: options -> settings, pbs tests -> one item per cell, records -> session.
 
 Only translation between pytest and the core lives here; the statistics run in
-:mod:`pytest_pbs.core` through :class:`pytest_pbs.session.PbsSession`.
+:mod:`pytest_pbs.core` through :class:`pytest_pbs.results.session.PbsSession`.
 """
 
 from __future__ import annotations
@@ -19,11 +19,9 @@ from typing import Any
 
 import pytest
 
-from pytest_pbs.cell import PbsCell
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
+from pytest_pbs.core.lifetime import skip_collections_at_exit
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.journal import JournalContext, JournalError, JournalMismatch
-from pytest_pbs.lifetime import skip_collections_at_exit
 from pytest_pbs.options import (
     MARKER_HELP,
     OPTIONS,
@@ -33,7 +31,9 @@ from pytest_pbs.options import (
     resolve_settings,
 )
 from pytest_pbs.report.progress import Progress
-from pytest_pbs.session import PbsSession, release_xdist_workers, warm_up_session_end
+from pytest_pbs.results.session import PbsSession, release_xdist_workers, warm_up_session_end
+from pytest_pbs.run.cell import PbsCell
+from pytest_pbs.run.journal import JournalContext, JournalError, JournalMismatch
 
 SESSION_KEY = pytest.StashKey[PbsSession]()
 SESSION_VALUES_KEY = pytest.StashKey[Mapping[str, Any]]()
@@ -369,7 +369,7 @@ def _skip_if_settled(config: pytest.Config, key: str, stage: int) -> None:
     decision, so that what runs does not depend on ``-n``; in one process that decision is
     already made when the item starts.
     """
-    from pytest_pbs.early_stop import WAIT_SECONDS, DecisionBoard
+    from pytest_pbs.results.early_stop import WAIT_SECONDS, DecisionBoard
 
     root = config.stash.get(EARLY_DIR_KEY, None)
     if root is None:
@@ -407,7 +407,7 @@ def _make_cell(item: pytest.Item, row: int, col: int, arm: str, early_stage: int
 
 
 def _plan_test(session: pytest.Session, key: str) -> list[Any]:
-    """The :class:`~pytest_pbs.executors.CellWork` of every cell item of test ``key`` in this
+    """The :class:`~pytest_pbs.run.executors.CellWork` of every cell item of test ``key`` in this
     session, in run order (what an executor submits when the test's first item runs)."""
     works = []
     for item in session.items:
@@ -422,7 +422,7 @@ def _plan_test(session: pytest.Session, key: str) -> list[Any]:
 
 def _executor_settings(config: pytest.Config) -> Any:
     """``--pbs-executor`` and the ``--pbs-ray-*`` options, validated (command line > ini)."""
-    from pytest_pbs.executors import executor_settings
+    from pytest_pbs.run.executors import executor_settings
 
     raw: dict[str, tuple[object, str]] = {}
     for name in ("executor", "ray_address", "ray_cpus", "ray_gpus", "ray_actors"):
@@ -459,7 +459,7 @@ class _ExecutorStart:
         self._thread.start()
 
     def _start(self) -> None:
-        from pytest_pbs.executors.ray_executor import RayExecutor
+        from pytest_pbs.run.executors.ray_executor import RayExecutor
 
         settings, temp, roots = self._args
         try:
@@ -512,10 +512,10 @@ def pytest_runtestloop(session: pytest.Session) -> None:
 
 
 def _factory_cache(config: pytest.Config) -> Any:
-    """The worker process's :class:`~pytest_pbs.rollout.FactoryCache` (made on first use)."""
+    """The worker process's :class:`~pytest_pbs.run.rollout.FactoryCache` (made on first use)."""
     cache = config.stash.get(FACTORY_CACHE_KEY, None)
     if cache is None:
-        from pytest_pbs.rollout import FactoryCache
+        from pytest_pbs.run.rollout import FactoryCache
 
         cache = config.stash[FACTORY_CACHE_KEY] = FactoryCache()
     return cache
@@ -543,8 +543,8 @@ def _report_dir(config: pytest.Config) -> Path | None:
 
 def _stage_plan(config: pytest.Config, key: str, settings: PbsSettings) -> Any:
     """The (cached) plan of this run's stage of a search strategy for test ``key``."""
-    from pytest_pbs.emit import report_stem
-    from pytest_pbs.stages import plan_stage
+    from pytest_pbs.results.emit import report_stem
+    from pytest_pbs.results.stages import plan_stage
 
     plans = config.stash.setdefault(PLANS_KEY, {})
     if key not in plans:
@@ -589,9 +589,9 @@ def _load_baselines(config: pytest.Config) -> dict[str, Any]:
     cached = config.stash.get(BASELINES_KEY, None)
     if cached is not None:
         return cached
-    from pytest_pbs.evaluation import Baseline
     from pytest_pbs.report.json_report import read_reports
-    from pytest_pbs.store import RunStore
+    from pytest_pbs.results.evaluation import Baseline
+    from pytest_pbs.results.store import RunStore
 
     baselines: dict[str, Any] = {}
     baseline = config.getoption("pbs_baseline")
@@ -614,7 +614,7 @@ def _load_baselines(config: pytest.Config) -> dict[str, Any]:
 
 def _check_baselines(config: pytest.Config, definition: str, settings: PbsSettings) -> None:
     """Refuse at collection a baseline from another grid or workspace, or a malformed one."""
-    from pytest_pbs.evaluation import check_baseline_fits
+    from pytest_pbs.results.evaluation import check_baseline_fits
 
     baselines = _load_baselines(config)
     matching = [
@@ -707,7 +707,7 @@ class _Controller:
 
     def _early_advance(self, key: str) -> None:
         """Decide the stages of ``key`` that are complete and publish the decisions."""
-        from pytest_pbs.early_stop import DecisionBoard
+        from pytest_pbs.results.early_stop import DecisionBoard
 
         tracker = self.state.early.get(key)
         root = self.config.stash.get(EARLY_DIR_KEY, None)
@@ -776,7 +776,7 @@ class _Controller:
                 releasing.join()
         name = config.getoption("pbs_save")
         if results and (name is not None or config.getoption("pbs_autosave")):
-            from pytest_pbs.store import RunStore
+            from pytest_pbs.results.store import RunStore
 
             try:
                 saved = RunStore(Path(config.getoption("pbs_store"))).save(
@@ -886,13 +886,14 @@ class _Controller:
 # ---------------------------------------------------------------- journal, resume, crashes
 def _configure_reliability(config: pytest.Config) -> None:
     """The journal of this process, ``--pbs-rollout-timeout``, ``--pbs-max-error-rate`` and
-    ``--pbs-allow-pickle`` (see :mod:`pytest_pbs.journal` and :mod:`pytest_pbs.deadline`)."""
+    ``--pbs-allow-pickle`` (see :mod:`pytest_pbs.run.journal` and
+    :mod:`pytest_pbs.run.deadline`)."""
     import os
     import uuid
 
-    from pytest_pbs.deadline import set_default_timeout
     from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE, parse_session_float
     from pytest_pbs.policies.weights import ALLOW_PICKLE_ENV
+    from pytest_pbs.run.deadline import set_default_timeout
 
     def raw(name: str) -> tuple[Any, str]:
         value = config.getoption(f"pbs_{name}")
@@ -947,7 +948,7 @@ def _configure_reliability(config: pytest.Config) -> None:
 
 def _resume_note(report_dir: Path) -> str:
     """What ``--pbs-resume`` found in the report directory's journals."""
-    from pytest_pbs.journal import read_journal_file
+    from pytest_pbs.run.journal import read_journal_file
 
     files = [read_journal_file(p) for p in sorted(report_dir.glob("*.journal/*.jsonl"))]
     done = sum(not e.record.is_error for f in files for e in f.entries)
@@ -959,7 +960,7 @@ def _resume_note(report_dir: Path) -> str:
 
 
 def _check_journal_headers(journal: JournalContext, name: str, settings: PbsSettings) -> None:
-    from pytest_pbs.journal import check_settings, journal_headers
+    from pytest_pbs.run.journal import check_settings, journal_headers
 
     for path, header in journal_headers(journal.root, name):
         if header.get("run") != journal.run:
@@ -1022,7 +1023,7 @@ def _crash_payload(
     config: pytest.Config, state: PbsSession, nodeid: str, report: Any
 ) -> tuple[Any, str | None]:
     """The payload of a crashed cell item (or None) and a warning when it cannot be built."""
-    from pytest_pbs.journal import crash_payload, journal_dir, read_journal
+    from pytest_pbs.run.journal import crash_payload, journal_dir, read_journal
 
     definition, _, params = nodeid.partition("[")
     params = params.removesuffix("]")

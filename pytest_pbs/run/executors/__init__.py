@@ -1,11 +1,11 @@
-"""Executors: who runs the rollouts of :meth:`PbsCell.run <pytest_pbs.cell.PbsCell.run>`.
+"""Executors: who runs the rollouts of :meth:`PbsCell.run <pytest_pbs.run.cell.PbsCell.run>`.
 
 The default (``--pbs-executor=process``) runs a cell's rollouts in the pytest process that
 runs its item (the xdist worker under ``-n N``). Another executor takes the work of a whole
 test at once: when the first pbs item of a test calls ``run``, every cell of that test is
 submitted (positions and seeds are a pure function of the settings, the cell and k), and
 each item then only collects its own cell's outcomes. The protocol is "submit all positions
-of all cells of a test, then collect per cell"; :mod:`pytest_pbs.executors.ray_executor`
+of all cells of a test, then collect per cell"; :mod:`pytest_pbs.run.executors.ray_executor`
 implements it on Ray actors.
 
 Nothing here imports Ray; :func:`executor_settings` only validates the options.
@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from pytest_pbs.errors import PbsInputError
 
 if TYPE_CHECKING:
-    from pytest_pbs.rollout import RolloutJob, RolloutResult
+    from pytest_pbs.run.rollout import RolloutJob, RolloutResult
 
 __all__ = [
     "EXECUTORS",

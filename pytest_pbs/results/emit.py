@@ -1,7 +1,8 @@
 """Write one evaluated pbs test's files: rollout log, report JSON, HTML, manifest, placement guide.
 
 :func:`emit` is the only place the plugin and ``pytest-pbs report`` turn an
-:class:`~pytest_pbs.evaluation.Evaluation` into files, so both write the same set the same way.
+:class:`~pytest_pbs.results.evaluation.Evaluation` into files, so both write the same set the
+same way.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ from pytest_pbs.core.files import atomic_write_bytes, exclusive_lock
 from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
 from pytest_pbs.core.topview import TopView
 from pytest_pbs.errors import PbsMissingExtraError
-from pytest_pbs.evaluation import Evaluation
 from pytest_pbs.report.json_report import write_report
-from pytest_pbs.stages import stage_log_path
+from pytest_pbs.results.evaluation import Evaluation
+from pytest_pbs.results.stages import stage_log_path
 
 __all__ = ["Emitted", "VisualInputs", "emit", "read_top_view", "report_stem", "write_visuals"]
 
@@ -68,7 +69,7 @@ def emit(
     Parameters
     ----------
     result
-        What :func:`pytest_pbs.evaluation.evaluate` returned.
+        What :func:`pytest_pbs.results.evaluation.evaluate` returned.
     report_dir
         Output folder (created).
     stem

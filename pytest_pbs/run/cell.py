@@ -5,78 +5,29 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import TYPE_CHECKING, Any, NotRequired, TypedDict
+from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
 from pytest_pbs.core.factors import level_id, level_indices, level_seed
+from pytest_pbs.core.payload import CellPayload, control_ignored_warning
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.seeding import Position, cell_positions
 from pytest_pbs.core.topview import TopView, TopViewJson
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.journal import CellJournal
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
+from pytest_pbs.run.journal import CellJournal
 
 if TYPE_CHECKING:
-    from pytest_pbs.executors import CellWork, Executor
-    from pytest_pbs.rollout import FactoryCache, RolloutResult
+    from pytest_pbs.run.executors import CellWork, Executor
+    from pytest_pbs.run.rollout import FactoryCache, RolloutResult
 
-__all__ = ["CellPayload", "PbsCell", "control_ignored_warning"]
-
-
-class CellPayload(TypedDict):
-    """What one cell item sends from the worker to the controller (a plain, serialisable dict).
-
-    Attributes
-    ----------
-    key : str
-        Test id without the cell parameter.
-    row, col : int
-        The cell.
-    settings : dict
-        :meth:`PbsSettings.to_json` of the test.
-    arm : str
-        ``"distractor"`` or ``"control"``.
-    stage : int
-        Stage of a multi-stage search strategy.
-    labels : dict
-        ``scene``, ``policy``, ``instruction`` labels.
-    feasible : bool
-        False when the scene admits no distractor placement in the cell.
-    records : list of dict
-        :meth:`RolloutRecord.to_json` of every rollout.
-    top_view : TopViewJson or None
-        The scene's top view, rendered by the worker from the scene the test used (sent once
-        per worker and test).
-    demo_draws : list or None
-        The cell's demo-position draws for the manifest (``[x, y, seed]`` or ``None`` per draw
-        index), checked with the test's own ``feasible=`` on the worker.
-    rejected_by_feasible : bool
-        The test's ``feasible=`` rejected every draw of the cell.
-    early_stage : int
-        Stage of ``--pbs-early-stop`` within this run (0 without early stop).
-    levels : dict, optional
-        The item's factor levels (only for a test with ``factors=``).
-    factor_group : str, optional
-        The test key without the level part: the keys of one group are its level combinations.
-    """
-
-    key: str
-    row: int
-    col: int
-    settings: dict[str, Any]
-    arm: str
-    stage: int
-    labels: dict[str, str]
-    feasible: bool
-    records: list[dict[str, Any]]
-    top_view: TopViewJson | None
-    demo_draws: list[list[float] | None] | None
-    rejected_by_feasible: bool
-    early_stage: int
-    levels: NotRequired[dict[str, Any]]
-    factor_group: NotRequired[str]
+__all__ = [
+    "CellPayload",
+    "PbsCell",
+    "control_ignored_warning",
+]  # the first and last from core.payload
 
 
 class PbsCell:
@@ -349,7 +300,7 @@ class PbsCell:
             Picklable zero-argument factories, e.g. ``functools.partial(load_scene,
             "tabletop")`` and ``functools.partial(load_policy, PATH, num_threads=1)``. Each
             worker process builds them once and reuses them across cells and tests (equal
-            factories share; see :class:`~pytest_pbs.rollout.FactoryCache`). The policy may be
+            factories share; see :class:`~pytest_pbs.run.rollout.FactoryCache`). The policy may be
             plain (``reset`` / ``select_action``) or batched (``reset_slot`` /
             ``select_actions``); at B > 1 a plain one is made once more per slot.
             In a test with ``factors=`` the scene factory is called with the item's levels as
@@ -374,7 +325,7 @@ class PbsCell:
             If a factory is not a picklable zero-argument callable, or the policy does not
             fit the scene's observations.
         """
-        from pytest_pbs.rollout import FactoryCache, rollout_jobs, run_rollouts
+        from pytest_pbs.run.rollout import FactoryCache, rollout_jobs, run_rollouts
 
         where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
         scene = self._levelled(scene, where)
@@ -439,8 +390,8 @@ class PbsCell:
 
     def work(self) -> CellWork:
         """This cell's rollouts as an executor takes them (one job per position)."""
-        from pytest_pbs.executors import CellWork
-        from pytest_pbs.rollout import rollout_jobs
+        from pytest_pbs.run.executors import CellWork
+        from pytest_pbs.run.rollout import rollout_jobs
 
         jobs = rollout_jobs(self.positions, distractor=self.distractor_present)
         return CellWork(self.test_key, self.row, self.col, self.arm, tuple(jobs))
@@ -454,7 +405,7 @@ class PbsCell:
         size: int,
     ) -> list[RolloutResult]:
         """:meth:`run` through ``self.executor``: the first cell of a test submits them all."""
-        from pytest_pbs.rollout import factory_key
+        from pytest_pbs.run.rollout import factory_key
 
         assert self.executor is not None
         try:
@@ -572,53 +523,3 @@ class PbsCell:
             "demo_draws": draws,
             "early_stage": self.early_stage,
         }
-
-
-def control_ignored_warning(
-    key: str,
-    treatment: Mapping[tuple[int, int], CellPayload],
-    control: Mapping[tuple[int, int], CellPayload],
-) -> str | None:
-    """A warning when the control arm repeats the treatment arm rollout by rollout.
-
-    The control arm of ``--pbs-control`` runs the same seeds with the distractor removed
-    (``pbs_cell.distractor_present`` is False; :meth:`PbsCell.run` removes it itself). A test
-    that loops over positions and ignores the flag runs the distractor in both arms, and its
-    "control" is a copy: every rollout with the same outcome, error and steps.
-
-    Parameters
-    ----------
-    key
-        The test.
-    treatment, control
-        The two arms' payloads by cell.
-
-    Returns
-    -------
-    str or None
-        The warning, or None when the arms differ somewhere (or there is no control arm).
-    """
-
-    def rollouts(payload: CellPayload) -> list[tuple[Any, ...]]:
-        return sorted(
-            (r.get("k"), r.get("seed"), r.get("failed"), r.get("error"), r.get("steps"))
-            for r in payload["records"]
-        )
-
-    compared = 0
-    for cell, payload in control.items():
-        other = treatment.get(cell)
-        if other is None:
-            continue
-        mine, theirs = rollouts(payload), rollouts(other)
-        if mine != theirs:
-            return None
-        compared += len(mine)
-    if compared == 0:
-        return None
-    return (
-        f"pytest-pbs: the control arm of {key} repeats the distractor arm rollout by rollout "
-        f"({compared} rollouts, same outcomes and steps): the test seems to ignore "
-        "pbs_cell.distractor_present, so both arms ran with the distractor; remove it when "
-        "the flag is False, or let pbs_cell.run(scene=..., policy=...) run the rollouts"
-    )

@@ -2,15 +2,15 @@
 
 Payloads arrive through the test reports (serialised across pytest-xdist), one per cell item;
 a cell reported twice (a rerun) keeps its last payload, so nothing is doubled. At session end
-each test is evaluated (:func:`pytest_pbs.evaluation.evaluate`, pure) and its files written
-(:func:`pytest_pbs.emit.emit`); reading earlier stages and removing their logs is the only other
-I/O here.
+each test is evaluated (:func:`pytest_pbs.results.evaluation.evaluate`, pure) and its files
+written (:func:`pytest_pbs.results.emit.emit`); reading earlier stages and removing their logs
+is the only other I/O here.
 
 The session end is the one part of an xdist run no worker shares, so what the processes do
 around it is here too: :func:`warm_up_session_end` (the controller imports its session end's
 modules while the workers roll out), :func:`release_xdist_workers` (the workers exit while the
 controller writes the reports, not after); what every process does about its own long-lived
-objects is in :mod:`pytest_pbs.lifetime`.
+objects is in :mod:`pytest_pbs.core.lifetime`.
 """
 
 from __future__ import annotations
@@ -23,17 +23,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pytest_pbs.cell import CellPayload, control_ignored_warning
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
+from pytest_pbs.core.payload import CellPayload, control_ignored_warning
 from pytest_pbs.core.regression import FailExpression
-from pytest_pbs.emit import emit, report_stem
 from pytest_pbs.errors import PbsMissingExtraError
-from pytest_pbs.evaluation import Baseline, CellPayloads, Evaluation, evaluate, stage_of
 from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE, PbsSettings
-from pytest_pbs.stages import completed_stages, stage_log_path
+from pytest_pbs.results.emit import emit, report_stem
+from pytest_pbs.results.evaluation import Baseline, CellPayloads, Evaluation, evaluate, stage_of
+from pytest_pbs.results.stages import completed_stages, stage_log_path
 
 if TYPE_CHECKING:  # pragma: no cover
-    from pytest_pbs.early_stop import EarlyStopTracker
+    from pytest_pbs.results.early_stop import EarlyStopTracker
 
 __all__ = [
     "FactorResult",
@@ -132,7 +132,7 @@ class PbsSession:
             key = payload["key"]
             if key not in self.early:
                 # imported here: its sequential design needs scipy.stats (0.4 s per process)
-                from pytest_pbs.early_stop import EarlyStopTracker
+                from pytest_pbs.results.early_stop import EarlyStopTracker
 
                 tracker = EarlyStopTracker(key, PbsSettings.from_json(payload["settings"]))
                 for stage, cell in self._early_marks.pop(key, []):

@@ -72,7 +72,7 @@ class JournalError(OSError):
 
 def journal_dir(root: Path, key: str) -> Path:
     """The journal folder of test ``key`` under ``root`` (the report directory): named after
-    the report files' stem (:func:`pytest_pbs.emit.report_stem`, which sits above this room,
+    the report files' stem (:func:`pytest_pbs.results.emit.report_stem`, which sits above this room,
     hence the same rule spelled here; a unit test keeps the two equal)."""
     path, _, name = key.partition("::")
     module = Path(path).name.removesuffix(".py")
@@ -408,7 +408,7 @@ class JournalContext:
 
 @dataclass
 class CellJournal:
-    """What one :class:`~pytest_pbs.cell.PbsCell` calls: plan, append, and resume look-ups."""
+    """What one :class:`~pytest_pbs.run.cell.PbsCell` calls: plan, append, and resume look-ups."""
 
     context: JournalContext
     key: str
@@ -496,7 +496,7 @@ def crash_payload(
     Returns
     -------
     dict or None
-        A :class:`~pytest_pbs.cell.CellPayload`-shaped dict, or None when not even the test's
+        A :class:`~pytest_pbs.run.cell.CellPayload`-shaped dict, or None when not even the test's
         settings are known (the cell is then reported missing).
     """
     files = [f for f in files if f.test == key]

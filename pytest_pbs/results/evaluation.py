@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
-from pytest_pbs.cell import CellPayload
 from pytest_pbs.core.analysis import Analysis, analyze
+from pytest_pbs.core.payload import CellPayload
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.regression import (
     BaselineGate,
@@ -451,7 +451,7 @@ def evaluate(
         (``--pbs-max-error-rate``; None: not checked).
     early_stop
         The ``early_stop`` section of a ``--pbs-early-stop`` run
-        (:meth:`~pytest_pbs.early_stop.EarlyStopTracker.summary`): its decision replaces the
+        (:meth:`~pytest_pbs.results.early_stop.EarlyStopTracker.summary`): its decision replaces the
         fixed-sample scan check, and it goes into the report.
 
     Returns
