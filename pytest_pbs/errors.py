@@ -11,9 +11,10 @@ class PbsInputError(ValueError):
 class PbsMissingExtraError(ImportError):
     """An optional dependency (a pip extra of pytest-pbs) is not installed."""
 
-    def __init__(self, module: str, extra: str) -> None:
-        super().__init__(
-            f"{module} is not installed; install it with: pip install 'pytest-pbs[{extra}]'"
-        )
+    def __init__(
+        self, module: str, extra: str | None = None, *, install: str | None = None
+    ) -> None:
+        how = install if install is not None else f"pip install 'pytest-pbs[{extra}]'"
+        super().__init__(f"{module} is not installed; install it with: {how}")
         self.module = module
         self.extra = extra

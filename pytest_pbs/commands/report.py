@@ -94,15 +94,13 @@ def load_input(
 
 def _scene(name: str | None) -> Any:
     """The scene named by ``--scene`` (None for ``none`` or when not given)."""
-    from pytest_pbs.sim import SCENES, load_scene
+    from pytest_pbs.sim import preload_llvm_users, resolve_scene
 
     if name is None or name.lower() == "none":
         return None
-    if name not in SCENES:
-        raise PbsInputError(
-            f"--scene {name!r}: unknown scene; valid: {', '.join(sorted(SCENES))}, none"
-        )
-    return load_scene(name)
+    constructor = resolve_scene(name, "--scene (or give none)")
+    preload_llvm_users()
+    return constructor()
 
 
 def _outputs(args: argparse.Namespace) -> list[tuple[str, str | None]]:

@@ -1,8 +1,10 @@
-"""Scenes: the :class:`Scene` protocol and a registry of backends, imported lazily.
+"""Scenes: the :class:`Scene` protocol, the backends, and the registry that names them.
 
-``load_scene("tabletop")`` (the native MuJoCo default), ``load_scene("robosuite-lift")`` and
-``load_scene("libero", suite=..., task_id=..., distractor=...)`` import mujoco / robosuite /
-LIBERO only when called.
+``load_scene("tabletop")`` (the native MuJoCo default), ``load_scene("robosuite-lift")``,
+``load_scene("libero", suite=..., task_id=..., distractor=...)``, a user's scene registered
+under the ``pytest_pbs.scenes`` entry-point group, or ``load_scene("mypkg.scenes:MyTable")``
+(:mod:`pytest_pbs.sim.registry`) import mujoco / robosuite / LIBERO / the user's module only
+when called.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ import importlib.util
 import os
 from typing import Any
 
-from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.sim.base import (
     Observation,
     PlacementRejected,
@@ -20,62 +21,60 @@ from pytest_pbs.sim.base import (
     SimulationError,
     image_key,
 )
+from pytest_pbs.sim.registry import (
+    ENTRY_POINT_GROUP,
+    SCENES,
+    SceneEntry,
+    register_scene,
+    registered_scenes,
+    resolve_scene,
+    scene_spec,
+)
 
 __all__ = [
+    "ENTRY_POINT_GROUP",
     "SCENES",
     "Observation",
     "PlacementRejected",
     "Scene",
+    "SceneEntry",
     "SimulationError",
     "image_key",
     "load_scene",
+    "register_scene",
+    "registered_scenes",
+    "resolve_scene",
+    "scene_spec",
 ]
 
 # Offscreen rendering needs a headless GL backend, chosen when mujoco is first imported; set the
 # default here too, so that importing this package before mujoco is enough.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-#: Registry: scene name -> (module, class name, third-party modules it needs).
-SCENES: dict[str, tuple[str, str, tuple[str, ...]]] = {
-    "tabletop": ("pytest_pbs.sim.tabletop", "TabletopScene", ("mujoco",)),
-    "robosuite-lift": (
-        "pytest_pbs.sim.robosuite_lift",
-        "RobosuiteLiftScene",
-        ("mujoco", "robosuite"),
-    ),
-    # LIBERO (robosuite 1.4.0) lives in its own venv (`make setup-libero`); the backend itself
-    # raises the error that says so.
-    "libero": ("pytest_pbs.sim.libero", "LiberoScene", ()),
-}
-
 
 def load_scene(name: str, **kwargs: Any) -> Scene:
-    """Build the scene registered as ``name``.
+    """Build the scene registered as ``name`` (or addressed as ``"module:Class"``).
 
     Parameters
     ----------
     name
-        One of :data:`SCENES` (``"tabletop"``, ``"robosuite-lift"``).
+        A name of :data:`SCENES` (``"tabletop"``, ``"robosuite-lift"``, ``"libero"``, or one
+        a distribution registers under the ``pytest_pbs.scenes`` entry-point group, or one
+        :func:`register_scene` added), or ``"module:Class"``.
     **kwargs
         Passed to the scene's constructor.
 
     Raises
     ------
     PbsInputError
-        If ``name`` is not a registered scene.
+        If ``name`` is not a known scene.
     PbsMissingExtraError
-        If the simulator the scene needs is not installed (extra ``sim``).
+        If the simulator the scene needs is not installed (extra ``sim`` for the tabletop,
+        ``robosuite`` for robosuite-lift).
     """
-    if name not in SCENES:
-        valid = ", ".join(sorted(SCENES))
-        raise PbsInputError(f"unknown scene {name!r}; valid scenes: {valid}")
-    module_name, class_name, needs = SCENES[name]
-    for dependency in needs:
-        if importlib.util.find_spec(dependency) is None:
-            raise PbsMissingExtraError(dependency, extra="sim")
+    constructor = resolve_scene(name)
     preload_llvm_users()
-    module = importlib.import_module(module_name)
-    scene: Scene = getattr(module, class_name)(**kwargs)
+    scene: Scene = constructor(**kwargs)  # type: ignore[assignment]
     return scene
 
 

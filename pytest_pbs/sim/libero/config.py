@@ -24,17 +24,17 @@ __all__ = ["CONFIG_ENV", "ensure_libero_config", "import_libero", "point_libero_
 #: The environment variable LIBERO reads its config folder from.
 CONFIG_ENV = "LIBERO_CONFIG_PATH"
 
+#: LIBERO pins robosuite 1.4.0 (the [robosuite] extra has 1.5.1), so there is no pip extra
+#: for it: its own venv, made by the repository's set-up (requirements/libero.txt).
 _INSTALL_HINT = (
-    "the LIBERO scene needs the LIBERO environment, which lives in its own venv (LIBERO pins "
-    "robosuite 1.4.0; the main .venv has 1.5.1): run `make setup-libero` and use "
-    ".venv-libero/bin/python -m pytest"
+    "`make setup-libero` in a clone of pytest-pbs (LIBERO pins robosuite 1.4.0, so it lives "
+    "in its own venv, .venv-libero, from requirements/libero.txt; docs/libero.md), then run "
+    "pytest with .venv-libero/bin/python"
 )
 
 
 def _missing(module: str) -> PbsMissingExtraError:
-    error = PbsMissingExtraError(module, extra="libero")
-    error.args = (f"{error.args[0]}; {_INSTALL_HINT}",)
-    return error
+    return PbsMissingExtraError(module, install=_INSTALL_HINT)
 
 
 def _venv_config_dir() -> Path:
