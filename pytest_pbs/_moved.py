@@ -1,7 +1,8 @@
 """The module paths of release 0.1 that moved, kept importable for one release.
 
 ``pytest_pbs.rollout``, ``pytest_pbs.cell``, ``pytest_pbs.session``... moved into the rooms
-named after where their code runs (``run/``, ``results/``, ``mitigation/``, ``core/``). An
+named after where their code runs (``run/``, ``results/``, ``mitigation/``, ``core/``); the
+remote-policy transports and codecs into ``policies/remote/``. An
 import of an old path returns the module at its new path, the same object (so attributes,
 ``isinstance`` and patching behave as before). The aliases go in the next release: import
 the new paths.
@@ -30,6 +31,11 @@ MOVED: dict[str, str] = {
     "pytest_pbs.early_stop": "pytest_pbs.results.early_stop",
     "pytest_pbs.datasets": "pytest_pbs.mitigation.datasets",
     "pytest_pbs.lifetime": "pytest_pbs.core.lifetime",
+    "pytest_pbs.policies.transport": "pytest_pbs.policies.remote.transport",
+    "pytest_pbs.policies.oft": "pytest_pbs.policies.remote.oft",
+    "pytest_pbs.policies.vla_eval": "pytest_pbs.policies.remote.vla_eval",
+    "pytest_pbs.policies.openpi_io": "pytest_pbs.policies.remote.openpi_wire",
+    "pytest_pbs.policies.codecs": "pytest_pbs.policies.remote.codecs",
 }
 
 

@@ -26,8 +26,8 @@ __all__ = [
 ]
 
 _LAZY = {
-    "load_policy": "pytest_pbs.policies.lerobot_policy",
-    "LeRobotPolicy": "pytest_pbs.policies.lerobot_policy",
+    "load_policy": "pytest_pbs.policies.lerobot",
+    "LeRobotPolicy": "pytest_pbs.policies.lerobot",
     "RemotePolicy": "pytest_pbs.policies.remote",
 }
 
@@ -95,7 +95,7 @@ def open_policy(
             if getattr(scene, "action_dim", None) is not None:
                 remote.setdefault("action_dim", int(scene.action_dim))
         return RemotePolicy(text, **remote)
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     return load_policy(text, device=device, scene=scene, num_threads=num_threads)
 

@@ -20,33 +20,35 @@ pytest workers or machines share one model. A client that sees ``capabilities.ba
 send several observations in one request (``{"__pbs_batch__": [obs, ...]}``, answered
 ``{"__pbs_batch__": [answer or {"error": traceback}, ...]}``); plain openpi clients never do.
 
-Observations in openpi's LIBERO format (``observation/image``, ``observation/wrist_image``,
-mirrored, 224 px) reach a policy trained on a scene's own camera keys under those keys
-(un-mirrored and resized), or fail with a message naming the keys expected and arrived.
+What is served (openpi's ``infer`` over a plain policy or a LeRobot checkpoint) and the
+observation conversion live in :mod:`.served`.
 """
 
 from __future__ import annotations
 
-import importlib
 import logging
-import os
 import queue
 import threading
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping
 from concurrent.futures import Future
-from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
-from pytest_pbs.core.lifetime import long_lived_allocations
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
-from pytest_pbs.policies.base import Observation, Policy
-from pytest_pbs.policies.openpi_io import packb, unpackb
-from pytest_pbs.policies.remote import BATCH_KEY
-from pytest_pbs.policies.transport import resize_bilinear
+from pytest_pbs.policies.base import Policy
+from pytest_pbs.policies.remote.openpi import BATCH_KEY
+from pytest_pbs.policies.remote.openpi_wire import packb, unpackb
+from pytest_pbs.policies.served import (
+    InferPolicy,
+    LeRobotChunkInfer,
+    LocalPolicyInfer,
+    fit_observation,
+    from_openpi_observation,
+    load_served_policy,
+)
 
 __all__ = [
     "InferPolicy",
@@ -59,220 +61,6 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
-
-#: openpi's LIBERO image keys, after :func:`from_openpi_observation`, in camera order.
-_LIBERO_IMAGES = ("observation.images.image", "observation.images.wrist_image")
-
-
-@runtime_checkable
-class InferPolicy(Protocol):
-    """openpi's policy interface: one observation in, a dict with ``"actions"`` out."""
-
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
-        """Answer one observation (server format) with ``{"actions": H x action_dim, ...}``."""
-        ...
-
-
-def from_openpi_observation(obs: Mapping[str, Any]) -> Observation:
-    """openpi-style keys -> the scenes' LeRobot-style keys.
-
-    ``observation/state`` -> ``observation.state``; ``observation/<name>`` holding an
-    ``H x W x 3`` array -> ``observation.images.<name>``; ``prompt`` -> ``task``; other keys
-    are kept as they are.
-    """
-    out: Observation = {}
-    for key, value in obs.items():
-        if key == "prompt":
-            out["task"] = value
-        elif key.startswith("observation/"):
-            name = key.split("/", 1)[1]
-            if isinstance(value, np.ndarray) and value.ndim == 3 and name != "state":
-                out[f"observation.images.{name}"] = value
-            else:
-                out[f"observation.{name}"] = value
-        else:
-            out[key] = value
-    return out
-
-
-def _shape_of(value: Any) -> tuple[int, ...]:
-    return tuple(np.asarray(value).shape)
-
-
-def fit_observation(obs: Observation, input_shapes: Mapping[str, Sequence[int]]) -> Observation:
-    """Give a policy the keys it was trained on (``input_shapes``: images as ``C, H, W``).
-
-    Keys the policy reads that arrived as they are stay as they are. Camera keys it reads that
-    did not arrive are filled, in order, from openpi's LIBERO images (``observation/image``,
-    then ``observation/wrist_image``), un-mirrored (openpi's LIBERO client sends the upright
-    image mirrored) and resized to the policy's ``H x W``.
-
-    Raises
-    ------
-    PbsInputError
-        If a key the policy reads is still missing, or a shape differs; the message lists the
-        keys and shapes the policy expects and those that arrived.
-    """
-    out = dict(obs)
-    visual = [k for k, s in input_shapes.items() if len(s) == 3]
-    missing_cams = [k for k in visual if k not in out]
-    sources = [k for k in _LIBERO_IMAGES if k in out and k not in input_shapes]
-    for key, source in zip(missing_cams, sources, strict=False):
-        image = np.asarray(out.pop(source))[:, ::-1]
-        _, height, width = (int(n) for n in input_shapes[key])
-        out[key] = resize_bilinear(np.ascontiguousarray(image), height, width)
-    problems = []
-    for key, shape in input_shapes.items():
-        if key not in out:
-            problems.append(f"{key} missing")
-            continue
-        got = _shape_of(out[key])
-        if key in visual and len(got) == 3:
-            got = (got[2], got[0], got[1])
-        if got != tuple(int(n) for n in shape):
-            problems.append(f"{key} is {got}, expected {tuple(shape)}")
-    if problems:
-        expected = {k: tuple(int(n) for n in s) for k, s in input_shapes.items()}
-        arrived = {k: _shape_of(v) for k, v in sorted(obs.items()) if k != "task"}
-        raise PbsInputError(
-            "the served policy cannot read this observation: "
-            + "; ".join(problems)
-            + f". It expects {expected} (images as C, H, W); arrived (after openpi -> scene "
-            f"key renaming): {arrived} (images as H, W, C)"
-        )
-    return out
-
-
-class LocalPolicyInfer:
-    """Wrap a plain :class:`Policy` as an openpi-style ``infer``.
-
-    Parameters
-    ----------
-    policy
-        The policy.
-    chunk_size
-        Actions per answer: ``select_action`` is called this many times on the observation
-        (for an ACT-like policy with ``reset_each_request``, that is its own action chunk).
-    reset_each_request
-        Call ``policy.reset()`` before every answer (stateless serving, as openpi's servers
-        are); otherwise only once per connection.
-    convert
-        Server observation -> what ``policy.select_action`` reads; default
-        :func:`from_openpi_observation`, then :func:`fit_observation` when the policy
-        declares ``input_shapes``.
-    """
-
-    def __init__(
-        self,
-        policy: Policy,
-        chunk_size: int = 1,
-        reset_each_request: bool = False,
-        convert: Callable[[Mapping[str, Any]], Observation] | None = None,
-    ) -> None:
-        if chunk_size < 1:
-            raise PbsInputError(f"chunk_size must be >= 1, got {chunk_size}")
-        self.policy = policy
-        self.chunk_size = int(chunk_size)
-        self.reset_each_request = bool(reset_each_request)
-        self.convert = convert or _default_convert(policy)
-        own = getattr(policy, "metadata", None)
-        self.metadata: dict[str, Any] = dict(own) if isinstance(own, Mapping) else {}
-
-    def reset(self) -> None:
-        """A new connection (episode stream) starts."""
-        self.policy.reset()
-
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
-        """``{"actions": chunk_size x action_dim}`` from the wrapped policy."""
-        observation = self.convert(obs)
-        if self.reset_each_request:
-            self.policy.reset()
-        actions = [
-            np.asarray(self.policy.select_action(observation), dtype=np.float64).reshape(-1)
-            for _ in range(self.chunk_size)
-        ]
-        return {"actions": np.stack(actions)}
-
-
-def _default_convert(policy: Any) -> Callable[[Mapping[str, Any]], Observation]:
-    shapes = getattr(policy, "input_shapes", None)
-    if not isinstance(shapes, Mapping):
-        return from_openpi_observation
-    frozen = {str(k): tuple(int(n) for n in v) for k, v in shapes.items()}
-    return lambda obs: fit_observation(from_openpi_observation(obs), frozen)
-
-
-class LeRobotChunkInfer:
-    """A LeRobot checkpoint as an openpi-style policy that batches: each answer is the
-    policy's own action chunk (``n_action_steps`` actions), stateless, as openpi serves.
-
-    Parameters
-    ----------
-    policy
-        A :class:`~pytest_pbs.policies.lerobot_policy.LeRobotPolicy`.
-    chunk_size
-        Actions per answer; default the checkpoint's ``n_action_steps``.
-    """
-
-    def __init__(self, policy: Any, chunk_size: int | None = None) -> None:
-        import torch
-
-        self._torch = torch
-        self.policy = policy
-        config = policy.policy.config
-        steps = int(getattr(config, "n_action_steps", 1) or 1)
-        self.chunk_size = int(chunk_size or steps)
-        self.input_shapes: dict[str, tuple[int, ...]] = dict(policy.input_shapes)
-        self._chunked = hasattr(policy.policy, "predict_action_chunk")
-        if not self._chunked and self.chunk_size != 1:
-            raise PbsInputError(
-                f"policy {policy.path!r} predicts no action chunks; serve it with chunk_size=1"
-            )
-        self.metadata: dict[str, Any] = {
-            "policy_type": str(getattr(config, "type", "")),
-            "action_dim": int(policy.action_dim),
-            "action_horizon": self.chunk_size,
-        }
-
-    def _tensors(self, observations: list[Observation]) -> dict[str, Any]:
-        torch = self._torch
-        batch: dict[str, Any] = {}
-        for key, shape in self.input_shapes.items():
-            values = [np.asarray(o[key]) for o in observations]
-            if len(shape) == 3:
-                stacked = torch.from_numpy(np.ascontiguousarray(np.stack(values)))
-                if stacked.shape[-1] in (1, 3, 4) and stacked.shape[1] not in (1, 3, 4):
-                    stacked = stacked.permute(0, 3, 1, 2)
-                tensor = stacked.to(torch.float32)
-                if values[0].dtype == np.uint8:
-                    tensor = tensor / 255.0
-                batch[key] = tensor
-            else:
-                batch[key] = torch.from_numpy(np.stack(values).astype(np.float32))
-        batch["task"] = [str(o.get("task", "")) for o in observations]
-        return batch
-
-    def infer_batch(self, observations: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        """One forward pass for all ``observations`` (server format)."""
-        torch = self._torch
-        converted = [
-            fit_observation(from_openpi_observation(o), self.input_shapes) for o in observations
-        ]
-        inner = self.policy.policy
-        with torch.inference_mode():
-            batch = self.policy.preprocessor(self._tensors(converted))
-            inner.reset()
-            if self._chunked:
-                chunk = inner.predict_action_chunk(batch)[:, : self.chunk_size]
-            else:
-                chunk = inner.select_action(batch)[:, None]
-            actions = self.policy.postprocessor(chunk)
-        array = np.asarray(actions.to("cpu", torch.float32).numpy())
-        return [{"actions": array[i]} for i in range(len(observations))]
-
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
-        """One observation (a batch of one)."""
-        return self.infer_batch([obs])[0]
 
 
 class _Request:
@@ -576,44 +364,3 @@ class OpenpiPolicyServer:
 
 def _format(exc: BaseException) -> str:
     return "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
-
-
-def load_served_policy(
-    spec: str,
-    device: str = "cpu",
-    chunk_size: int | None = None,
-    num_threads: int | None = None,
-) -> InferPolicy | Policy:
-    """What ``pytest-pbs serve`` serves: a LeRobot checkpoint folder (``PATH``) or the return
-    value of ``MODULE:CALLABLE`` (an openpi-style or plain policy).
-
-    Raises
-    ------
-    PbsInputError
-        If ``spec`` is neither an existing folder nor an importable ``MODULE:CALLABLE``.
-    """
-    if os.path.isdir(spec) or spec.startswith("lerobot:"):
-        from pytest_pbs.policies.lerobot_policy import load_policy
-
-        with long_lived_allocations():  # kept until the server stops
-            loaded = load_policy(spec, device=device, num_threads=num_threads)
-        return LeRobotChunkInfer(loaded, chunk_size)
-    module_name, sep, attr = spec.partition(":")
-    if not sep or not module_name or not attr:
-        hint = " (no such folder)" if not Path(spec).exists() else ""
-        raise PbsInputError(
-            f"policy {spec!r}{hint}: expected a LeRobot checkpoint folder or MODULE:CALLABLE"
-        )
-    try:
-        factory = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as exc:
-        raise PbsInputError(f"policy {spec!r}: cannot import it ({exc})") from None
-    with long_lived_allocations():
-        policy = factory()
-    if (
-        chunk_size is not None
-        and isinstance(policy, Policy)
-        and not isinstance(policy, InferPolicy)
-    ):
-        return LocalPolicyInfer(policy, chunk_size=chunk_size)
-    return policy  # type: ignore[no-any-return]

@@ -347,7 +347,7 @@ def _serve_bundled(kind: str, checkpoint: str) -> None:
     importing torchvision after MuJoCo's EGL renderer has crashed a process), until killed."""
     import signal
 
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     chunks = scene_policy_model(load_policy(checkpoint, num_threads=1), chunk=10)
     server: loopback_vla_eval_server | loopback_oft_server

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pytest_pbs.policies.lean_imports import (
+from pytest_pbs.policies.lerobot.imports import (
     Deferred,
     OffPathModule,
     defines_at_top_level,
@@ -123,23 +123,23 @@ needs_checkpoint = pytest.mark.skipif(
 _SCRIPT = """
 import json, sys
 import numpy as np
-import pytest_pbs.policies.lean_imports as lean
-from pytest_pbs.policies import lerobot_policy
+import pytest_pbs.policies.lerobot.imports as lean
+from pytest_pbs.policies.lerobot import loading
 mode = sys.argv[1]
 if mode == "normal":
     lean.OFF_PATH.clear()
 calls = []
 if mode == "fails":
-    real = lerobot_policy._load_checkpoint
+    real = loading._load_checkpoint
     def failing_once(*args):
         calls.append(any(isinstance(m, lean.OffPathModule) for m in list(sys.modules.values())))
         if len(calls) == 1:
             raise RuntimeError("a wrong guess")
         return real(*args)
-    lerobot_policy._load_checkpoint = failing_once
+    loading._load_checkpoint = failing_once
 from pytest_pbs.sim import load_scene
 scene = load_scene("tabletop", image_size=64)
-policy = lerobot_policy.load_policy(sys.argv[2], scene=scene, num_threads=1)
+policy = loading.load_policy(sys.argv[2], scene=scene, num_threads=1)
 observation = scene.reset((-0.22, 0.22), 1)
 actions = np.array([policy.select_action(observation) for _ in range(3)])
 loaded = [m for m in sys.argv[3].split(",") if m in sys.modules]
@@ -193,8 +193,8 @@ def test_a_failed_lean_load_is_undone_and_loaded_the_normal_way() -> None:
 
 _TRAINING_SCRIPT = """
 import json, sys
-from pytest_pbs.policies.lerobot_policy import import_policy_class
-from pytest_pbs.policies.lean_imports import OffPathModule
+from pytest_pbs.policies.lerobot import import_policy_class
+from pytest_pbs.policies.lerobot.imports import OffPathModule
 policy_class = import_policy_class("act")
 from lerobot.policies.act.modeling_act import ACTPolicy
 loaded = [m for m in sys.argv[1].split(",") if m in sys.modules]

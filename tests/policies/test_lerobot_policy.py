@@ -17,7 +17,7 @@ IMAGE_SIZE = 64
 
 
 def test_missing_path_is_named(tmp_path: Path) -> None:
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     missing = tmp_path / "nope"
     with pytest.raises(PbsInputError, match="does not exist") as info:
@@ -26,7 +26,7 @@ def test_missing_path_is_named(tmp_path: Path) -> None:
 
 
 def test_file_is_not_a_checkpoint(tmp_path: Path) -> None:
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     file = tmp_path / "model.pt"
     file.write_bytes(b"")
@@ -35,14 +35,14 @@ def test_file_is_not_a_checkpoint(tmp_path: Path) -> None:
 
 
 def test_folder_without_config_is_not_a_checkpoint(tmp_path: Path) -> None:
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     with pytest.raises(PbsInputError, match=r"not a LeRobot checkpoint: it has no config\.json"):
         load_policy(tmp_path)
 
 
 def test_config_without_type_is_rejected(tmp_path: Path) -> None:
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     (tmp_path / "config.json").write_text(json.dumps({"hidden_size": 3}))
     with pytest.raises(PbsInputError, match="no 'type'"):
@@ -50,7 +50,7 @@ def test_config_without_type_is_rejected(tmp_path: Path) -> None:
 
 
 def test_checkpoint_without_processors_is_rejected(tmp_path: Path) -> None:
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     (tmp_path / "config.json").write_text(json.dumps({"type": "act"}))
     (tmp_path / "model.safetensors").write_bytes(b"")
@@ -59,7 +59,7 @@ def test_checkpoint_without_processors_is_rejected(tmp_path: Path) -> None:
 
 
 def test_missing_lerobot_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from pytest_pbs.policies import lerobot_policy
+    from pytest_pbs.policies import lerobot
 
     for name in ("config.json", "model.safetensors", "policy_preprocessor.json"):
         (tmp_path / name).write_text(json.dumps({"type": "act"}))
@@ -71,7 +71,7 @@ def test_missing_lerobot_names_the_extra(tmp_path: Path, monkeypatch: pytest.Mon
         lambda name, *a: None if name == "lerobot" else real(name, *a),
     )
     with pytest.raises(PbsMissingExtraError, match=r"pytest-pbs\[lerobot\]"):
-        lerobot_policy.load_policy(tmp_path)
+        lerobot.load_policy(tmp_path)
 
 
 # ---------------------------------------------------------------------- shipped checkpoint
@@ -94,7 +94,7 @@ def scene64():  # type: ignore[no-untyped-def]
 @pytest.fixture(scope="module")
 def bundled(scene64):  # type: ignore[no-untyped-def]
     pytest.importorskip("lerobot")
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
 
     os.environ["HF_HUB_OFFLINE"] = "1"
     return load_policy(CHECKPOINT, scene=scene64, num_threads=1)
@@ -167,7 +167,7 @@ def test_missing_camera_key_names_both_sides(bundled, scene64) -> None:  # type:
 
 
 def test_init_exports_maps_names_to_submodules_only_for_import_only_inits(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from pytest_pbs.policies.lerobot_policy import _init_exports
+    from pytest_pbs.policies.lerobot.imports import init_exports as _init_exports
 
     plain = tmp_path / "plain.py"
     plain.write_text(
@@ -191,7 +191,7 @@ def test_policy_config_is_the_one_from_pretrained_reads(folder: Path) -> None:
     # read_policy_config decodes config.json with draccus directly, skipping the argument
     # parser PreTrainedConfig.from_pretrained builds: the object must be the same.
     pytest.importorskip("lerobot")
-    from pytest_pbs.policies.lerobot_policy import import_policy_class, read_policy_config
+    from pytest_pbs.policies.lerobot import import_policy_class, read_policy_config
 
     import_policy_class("act")  # registers ACTConfig, as loading a checkpoint does first
     from lerobot.configs.policies import PreTrainedConfig
@@ -206,7 +206,7 @@ def test_policy_config_that_draccus_cannot_decode_fails_as_from_pretrained_does(
     tmp_path: Path,
 ) -> None:
     pytest.importorskip("lerobot")
-    from pytest_pbs.policies.lerobot_policy import load_checkpoint
+    from pytest_pbs.policies.lerobot import load_checkpoint
 
     folder = tmp_path / "ckpt"
     folder.mkdir()

@@ -13,7 +13,6 @@ msgpack = pytest.importorskip("msgpack")
 pytest.importorskip("websockets")
 
 from pytest_pbs.errors import PbsInputError  # noqa: E402
-from pytest_pbs.policies.openpi_io import WireFormatError, packb, unpackb  # noqa: E402
 from pytest_pbs.policies.remote import (  # noqa: E402
     LiberoObservationMapping,
     RemotePolicy,
@@ -22,6 +21,7 @@ from pytest_pbs.policies.remote import (  # noqa: E402
     resize_with_pad,
     to_openpi_observation,
 )
+from pytest_pbs.policies.remote.openpi_wire import WireFormatError, packb, unpackb  # noqa: E402
 from pytest_pbs.policies.serve import (  # noqa: E402
     LocalPolicyInfer,
     OpenpiPolicyServer,

@@ -12,10 +12,10 @@ json_numpy = pytest.importorskip("json_numpy")
 from loopback_servers import loopback_counting_model, loopback_oft_server  # noqa: E402
 
 from pytest_pbs.policies import EpisodeOutcome, open_policy  # noqa: E402
-from pytest_pbs.policies.codecs import json_dumps, json_loads  # noqa: E402
-from pytest_pbs.policies.oft import OftObservationMapping, oft_libero_gripper  # noqa: E402
-from pytest_pbs.policies.openpi_io import WireFormatError  # noqa: E402
 from pytest_pbs.policies.remote import RemotePolicy, RemotePolicyError  # noqa: E402
+from pytest_pbs.policies.remote.codecs import json_dumps, json_loads  # noqa: E402
+from pytest_pbs.policies.remote.oft import OftObservationMapping, oft_libero_gripper  # noqa: E402
+from pytest_pbs.policies.remote.openpi_wire import WireFormatError  # noqa: E402
 from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 
 

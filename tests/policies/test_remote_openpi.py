@@ -22,7 +22,6 @@ pytest.importorskip("websockets")
 
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.policies import EpisodeOutcome, open_policy
-from pytest_pbs.policies.openpi_io import packb, unpackb
 from pytest_pbs.policies.remote import (
     LiberoObservationMapping,
     RemoteBatchError,
@@ -31,6 +30,7 @@ from pytest_pbs.policies.remote import (
     RemotePolicyError,
     parse_policy_address,
 )
+from pytest_pbs.policies.remote.openpi_wire import packb, unpackb
 from pytest_pbs.policies.serve import (
     LocalPolicyInfer,
     OpenpiPolicyServer,
@@ -428,7 +428,7 @@ def test_local_policy_metadata_is_forwarded_too() -> None:
 # ---------------------------------------------------------------------- the bundled checkpoint
 _BATCH_CHECK = """
 import numpy as np
-from pytest_pbs.policies.lerobot_policy import load_policy
+from pytest_pbs.policies.lerobot import load_policy
 from pytest_pbs.policies.remote import to_openpi_observation
 from pytest_pbs.policies.serve import load_served_policy
 

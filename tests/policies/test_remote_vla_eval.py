@@ -18,10 +18,10 @@ from loopback_servers import (  # noqa: E402
 )
 
 from pytest_pbs.policies import EpisodeOutcome, open_policy  # noqa: E402
-from pytest_pbs.policies.codecs import pack_frame, unpack_frame  # noqa: E402
-from pytest_pbs.policies.openpi_io import WireFormatError  # noqa: E402
 from pytest_pbs.policies.remote import RemoteBatchError, RemotePolicy, RemotePolicyError  # noqa: E402
-from pytest_pbs.policies.vla_eval import VlaEvalObservationMapping  # noqa: E402
+from pytest_pbs.policies.remote.codecs import pack_frame, unpack_frame  # noqa: E402
+from pytest_pbs.policies.remote.openpi_wire import WireFormatError  # noqa: E402
+from pytest_pbs.policies.remote.vla_eval import VlaEvalObservationMapping  # noqa: E402
 from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 
 

@@ -3,23 +3,29 @@
 A *transport* is one connection to one policy server in one protocol (openpi websocket,
 vla-eval websocket, OpenVLA-OFT HTTP). :class:`~pytest_pbs.policies.remote.RemotePolicy`
 holds one transport per rollout slot and does the rest (observation mapping, action chunks,
-replanning, retries) the same way for all of them.
+replanning, retries) the same way for all of them. Every call that waits on the server is
+given the request's :class:`~pytest_pbs.policies.remote.receive.Deadline`.
 """
 
 from __future__ import annotations
 
 import importlib.util
 from collections.abc import Mapping
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.policies.base import EpisodeOutcome
 
+if TYPE_CHECKING:
+    from pytest_pbs.policies.remote.receive import Deadline
+
 __all__ = [
     "ConnectionLost",
     "RemotePolicyError",
+    "RemoteProtocolError",
+    "RemoteTimeout",
     "Transport",
     "resize_with_pad",
 ]
@@ -30,6 +36,17 @@ class RemotePolicyError(RuntimeError):
 
     The message always names the server's address.
     """
+
+
+class RemoteProtocolError(RemotePolicyError):
+    """The policy server answered something its protocol does not allow (a chunk that is not
+    numbers, a timing or a capability of the wrong type); the message names the server and the
+    field."""
+
+
+class RemoteTimeout(RemotePolicyError):
+    """A request to the policy server ran out of its deadline (the whole request's, not one
+    read's)."""
 
 
 class ConnectionLost(Exception):
@@ -47,9 +64,14 @@ class Transport(Protocol):
 
     address: str
 
-    def open(self) -> dict[str, Any]:
-        """Connect and shake hands; return the server's metadata (openpi's first frame,
-        vla-eval's ``hello`` reply, ``{}`` over HTTP).
+    @property
+    def connected(self) -> bool:
+        """Whether a connection is open (a closed one is reopened before the next request)."""
+        ...
+
+    def open(self, deadline: Deadline) -> dict[str, Any]:
+        """Connect and shake hands within ``deadline``; return the server's metadata (openpi's
+        first frame, vla-eval's ``hello`` reply, ``{}`` over HTTP).
 
         Raises
         ------
@@ -60,8 +82,9 @@ class Transport(Protocol):
         """
         ...
 
-    def request(self, observation: Mapping[str, Any]) -> dict[str, Any]:
-        """One round trip: an observation in the server's format -> ``{"actions": ...}``.
+    def request(self, observation: Mapping[str, Any], deadline: Deadline) -> dict[str, Any]:
+        """One round trip within ``deadline``: an observation in the server's format ->
+        ``{"actions": ...}``.
 
         Raises
         ------
@@ -72,8 +95,9 @@ class Transport(Protocol):
         """
         ...
 
-    def start_episode(self, task: str) -> None:
-        """A new episode begins (a no-op where the protocol has no such message)."""
+    def start_episode(self, task: str, seed: int | None) -> None:
+        """A new episode begins, with the rollout's seed (a no-op where the protocol has no
+        such message)."""
         ...
 
     def end_episode(self, outcome: EpisodeOutcome) -> None:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from pytest_pbs.errors import PbsMissingExtraError
-from pytest_pbs.policies.openpi_io import WireFormatError
+from pytest_pbs.policies.remote.openpi_wire import WireFormatError
 
 __all__ = [
     "VLA_EVAL_PROTOCOL_VERSION",
@@ -173,8 +173,11 @@ def unpack_frame(data: bytes) -> tuple[str, dict[str, Any], int]:
         raise WireFormatError(f"vla-eval frame without {missing} (keys: {sorted(map(str, raw))})")
     if raw["type"] not in FRAME_TYPES:
         raise WireFormatError(f"unknown vla-eval frame type {raw['type']!r}")
+    seq = raw["seq"]
+    if isinstance(seq, bool) or not isinstance(seq, int):
+        raise WireFormatError(f"a vla-eval frame's seq is an integer, got {seq!r}")
     payload = raw["payload"] if isinstance(raw["payload"], dict) else {"value": raw["payload"]}
-    return str(raw["type"]), payload, int(raw["seq"])
+    return str(raw["type"]), payload, seq
 
 
 # ---------------------------------------------------------------------- json-numpy (OFT)

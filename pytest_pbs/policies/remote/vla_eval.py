@@ -16,29 +16,48 @@ One vla-eval model server serves many models behind one protocol. Frames are msg
 4. ``episode_end`` (``{"metrics": {"success"}, "steps", "error"}``) closes it;
 5. a failure inside the server is an ``error`` frame (``{"error": "..."}``); the connection
    stays open, so that error is an error outcome of this rollout and the next one goes on.
+
+``episode_start``'s payload is a free-form episode config (vla-eval's runners send the task
+there); this client adds the rollout's ``"seed"`` beside ``"task"``, for a model server that
+samples to seed its episode with (vla-eval's own servers do not read it). A connection that
+breaks mid-episode is reopened and the episode started again with ``episode_start`` (the
+server's episode state went with the old connection).
 """
 
 from __future__ import annotations
 
 import importlib.metadata
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from pytest_pbs.errors import PbsMissingExtraError
 from pytest_pbs.policies.base import EpisodeOutcome, Observation
-from pytest_pbs.policies.codecs import VLA_EVAL_PROTOCOL_VERSION, pack_frame, unpack_frame
-from pytest_pbs.policies.openpi_io import WireFormatError
-from pytest_pbs.policies.transport import (
+from pytest_pbs.policies.remote.codecs import (
+    VLA_EVAL_PROTOCOL_VERSION,
+    pack_frame,
+    unpack_frame,
+)
+from pytest_pbs.policies.remote.openpi_wire import WireFormatError
+from pytest_pbs.policies.remote.receive import (
+    DEFAULT_MAX_FRAME_BYTES,
+    Deadline,
+    receive,
+    websocket_connect,
+    websocket_frame,
+)
+from pytest_pbs.policies.remote.transport import (
     ConnectionLost,
     RemotePolicyError,
+    RemoteProtocolError,
     resize_with_pad,
     scene_image,
 )
 
-__all__ = ["VlaEvalObservationMapping", "VlaEvalTransport"]
+__all__ = ["ServerErrorFrame", "VlaEvalObservationMapping", "VlaEvalTransport"]
+
+_R = TypeVar("_R")
 
 #: LIBERO scene cameras and the names vla-eval's LIBERO benchmark sends them under.
 LIBERO_CAMERAS = {"agentview": "agentview", "robot0_eye_in_hand": "wrist"}
@@ -102,6 +121,10 @@ class VlaEvalObservationMapping:
         return payload
 
 
+class ServerErrorFrame(RemotePolicyError):
+    """The server answered with an ``error`` frame (its connection stays open)."""
+
+
 class VlaEvalTransport:
     """One vla-eval websocket connection.
 
@@ -109,16 +132,21 @@ class VlaEvalTransport:
     ----------
     address
         ``ws://host:port`` of the model server.
-    timeout
-        Seconds to wait for the ``hello`` reply and for each action.
+    max_frame_bytes
+        The largest frame read from the server.
     """
 
-    def __init__(self, address: str, timeout: float = 120.0) -> None:
+    def __init__(self, address: str, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES) -> None:
         self.address = address
-        self.timeout = float(timeout)
+        self.max_frame_bytes = int(max_frame_bytes)
         self._conn: Any = None
         self._seq = 0
         self.metadata: dict[str, Any] = {}
+
+    @property
+    def connected(self) -> bool:
+        """Whether a connection is open."""
+        return self._conn is not None
 
     def _send(self, kind: str, payload: dict[str, Any]) -> int:
         from websockets.exceptions import ConnectionClosed
@@ -134,50 +162,38 @@ class VlaEvalTransport:
             raise ConnectionLost(f"connection closed: {exc}") from exc
         return self._seq
 
-    def _recv(self, what: str) -> tuple[str, dict[str, Any], int]:
-        from websockets.exceptions import ConnectionClosed
-
-        try:
-            data = self._conn.recv(timeout=self.timeout)
-        except TimeoutError:
-            self.close()
-            raise RemotePolicyError(
-                f"vla-eval server at {self.address} sent no {what} within {self.timeout:g} s"
-            ) from None
-        except (ConnectionClosed, OSError) as exc:
-            self.close()
-            raise ConnectionLost(f"connection closed: {exc}") from exc
+    def _frame(self, deadline: Deadline) -> tuple[str, dict[str, Any], int]:
+        """The next frame, decoded (a text or unreadable frame is out of protocol)."""
+        data = websocket_frame(self._conn, deadline, "frame")
         if isinstance(data, str):
-            raise RemotePolicyError(
+            raise RemoteProtocolError(
                 f"vla-eval server at {self.address} sent a text frame ({data[:200]!r}); "
                 "vla-eval frames are binary msgpack"
             )
         try:
             return unpack_frame(data)
         except WireFormatError as exc:
-            raise RemotePolicyError(f"vla-eval server at {self.address}: {exc}") from exc
+            raise RemoteProtocolError(f"vla-eval server at {self.address}: {exc}") from exc
 
-    def open(self) -> dict[str, Any]:
+    def _receive(
+        self,
+        deadline: Deadline,
+        what: str,
+        accept: Callable[[tuple[str, dict[str, Any], int]], _R | None],
+    ) -> _R:
+        """:func:`receive` on this connection; closed after anything but an ``error`` frame
+        (the stream's state is unknown then: the next request reconnects)."""
+        try:
+            return receive(self._frame, deadline, what, accept)
+        except ServerErrorFrame:
+            raise
+        except (ConnectionLost, RemotePolicyError):
+            self.close()
+            raise
+
+    def open(self, deadline: Deadline) -> dict[str, Any]:
         """Connect and exchange ``hello`` frames; the server's reply is the metadata."""
-        try:
-            from websockets.exceptions import InvalidHandshake, InvalidURI
-            from websockets.sync.client import connect
-        except ModuleNotFoundError as exc:
-            raise PbsMissingExtraError("websockets", extra="remote") from exc
-        try:
-            self._conn = connect(
-                self.address,
-                compression=None,
-                max_size=None,
-                open_timeout=self.timeout,
-                ping_interval=None,
-            ).__enter__()
-        except (InvalidHandshake, InvalidURI) as exc:
-            raise RemotePolicyError(
-                f"vla-eval server at {self.address} refused the websocket handshake: {exc}"
-            ) from exc
-        except OSError as exc:
-            raise ConnectionLost(str(exc) or type(exc).__name__) from exc
+        self._conn = websocket_connect(self.address, deadline, self.max_frame_bytes)
         self._seq = 0
         try:
             self._send(
@@ -187,7 +203,7 @@ class VlaEvalTransport:
                     "protocol_version": VLA_EVAL_PROTOCOL_VERSION,
                 },
             )
-            kind, payload, _ = self._recv("hello reply")
+            kind, payload, _ = self._receive(deadline, "hello reply", lambda frame: frame)
         except ConnectionLost as exc:
             raise RemotePolicyError(
                 f"vla-eval server at {self.address} closed the connection during the hello "
@@ -209,28 +225,37 @@ class VlaEvalTransport:
         self.metadata = payload
         return payload
 
-    def start_episode(self, task: str) -> None:
-        """Send ``episode_start``."""
-        self._send("episode_start", {"task": {"name": task}})
+    def start_episode(self, task: str, seed: int | None) -> None:
+        """Send ``episode_start`` (with the rollout's seed, where there is one)."""
+        config: dict[str, Any] = {"task": {"name": task}}
+        if seed is not None:
+            config["seed"] = int(seed)
+        self._send("episode_start", config)
 
-    def request(self, observation: Mapping[str, Any]) -> dict[str, Any]:
-        """Send one ``observation`` frame, return the ``action`` payload of the same seq."""
+    def request(self, observation: Mapping[str, Any], deadline: Deadline) -> dict[str, Any]:
+        """Send one ``observation`` frame, return the ``action`` payload of the same seq.
+
+        Late answers to earlier observations are skipped, within the same deadline.
+        """
         seq = self._send("observation", dict(observation))
-        while True:
-            kind, payload, answer_seq = self._recv("action")
+
+        def accept(frame: tuple[str, dict[str, Any], int]) -> dict[str, Any] | None:
+            kind, payload, answer_seq = frame
             if kind == "error":
-                message = payload.get("error", payload)
-                raise RemotePolicyError(
-                    f"error in the vla-eval server at {self.address}: {message}"
+                raise ServerErrorFrame(
+                    f"error in the vla-eval server at {self.address}: "
+                    f"{payload.get('error', payload)}"
                 )
             if kind == "action" and answer_seq == seq:
                 return payload
-            if kind == "action" and answer_seq < seq:
-                continue  # a late answer to an earlier observation: skip it
-            raise RemotePolicyError(
+            if kind == "action" and isinstance(answer_seq, int) and answer_seq < seq:
+                return None  # a late answer to an earlier observation: skip it
+            raise RemoteProtocolError(
                 f"vla-eval server at {self.address} answered observation {seq} with {kind!r} "
-                f"(seq {answer_seq})"
+                f"(seq {answer_seq!r})"
             )
+
+        return self._receive(deadline, "action", accept)
 
     def end_episode(self, outcome: EpisodeOutcome) -> None:
         """Send ``episode_end`` with the outcome."""
