@@ -55,14 +55,18 @@ class Policy(Protocol):
 
     Methods
     -------
-    reset()
+    reset(seed=None)
         Clear any internal state (action queues, recurrent state) before a new episode.
+        ``seed`` is the rollout's seed: a policy that samples draws this episode's randomness
+        from it, so the same rollout gives the same actions in every run, whatever runs beside
+        it. A policy that does not sample may define ``reset(self)`` without it (the runner
+        calls such a reset without the seed).
     select_action(observation)
         The next action as a 1-D float array in the scene's action format.
     """
 
-    def reset(self) -> None:
-        """Prepare for a new episode."""
+    def reset(self, seed: int | None = None) -> None:
+        """Prepare for a new episode seeded ``seed`` (``None``: no seed given)."""
         ...
 
     def select_action(self, observation: Observation) -> np.ndarray:
@@ -108,8 +112,12 @@ class BatchedPolicy(Protocol):
 
     Methods
     -------
-    reset_slot(slot)
+    reset_slot(slot, seed=None)
         A new episode starts in ``slot``: forget that slot's state (action queue, history).
+        ``seed`` is that rollout's seed; a policy that samples draws the slot's randomness from
+        it alone (a generator per slot, never one shared by the batch), so a slot's actions do
+        not depend on its batch mates. Optional for policies that do not sample
+        (``reset_slot(self, slot)`` is called without it).
     select_actions(observations)
         One action per slot of ``observations`` (slot -> observation), as slot -> 1-D array.
         Only slots whose episode is running are passed; each slot's answer must depend on
@@ -128,8 +136,8 @@ class BatchedPolicy(Protocol):
     raises :class:`SlotErrors`; any other exception fails every slot of the call.
     """
 
-    def reset_slot(self, slot: int) -> None:
-        """A new episode starts in ``slot``."""
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """A new episode seeded ``seed`` starts in ``slot``."""
         ...
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:

@@ -7,11 +7,18 @@ Any LeRobot ``PreTrainedPolicy`` fits through a thin adapter (``reset()`` and
 observations of B rollouts stepped in lockstep (one *slot* each) in one call, which is what
 makes a policy on a GPU pay: one forward pass costs about the same for one observation as for
 sixteen. :func:`as_batched` gives any policy the batched interface.
+
+A rollout's seed reaches the policy through ``reset(seed=...)`` / ``reset_slot(slot, seed)``;
+:func:`reset_policy` and :func:`reset_policy_slot` call a policy written without the seed
+argument (one that does not sample) the old way.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -35,8 +42,42 @@ __all__ = [
     "SerialSlots",
     "SlotErrors",
     "as_batched",
+    "reset_policy",
+    "reset_policy_slot",
     "select_each",
+    "takes_seed",
 ]
+
+
+@functools.lru_cache(maxsize=256)
+def _function_takes_seed(function: Callable[..., Any]) -> bool:
+    try:
+        parameters = inspect.signature(function).parameters.values()
+    except (TypeError, ValueError):  # a builtin without a signature
+        return False
+    return any(p.name == "seed" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
+
+
+def takes_seed(method: Callable[..., Any]) -> bool:
+    """Whether ``method`` (a policy's ``reset`` or ``reset_slot``) accepts ``seed=``."""
+    return _function_takes_seed(getattr(method, "__func__", method))
+
+
+def reset_policy(policy: Any, seed: int | None) -> None:
+    """``policy.reset(seed=seed)``, or ``policy.reset()`` where it takes no seed."""
+    if seed is not None and takes_seed(policy.reset):
+        policy.reset(seed=seed)
+    else:
+        policy.reset()
+
+
+def reset_policy_slot(policy: Any, slot: int, seed: int | None) -> None:
+    """``policy.reset_slot(slot, seed=seed)``, or ``policy.reset_slot(slot)`` where it takes no
+    seed."""
+    if seed is not None and takes_seed(policy.reset_slot):
+        policy.reset_slot(slot, seed=seed)
+    else:
+        policy.reset_slot(slot)
 
 
 def _end_episode(policy: object, outcome: EpisodeOutcome) -> None:
@@ -66,9 +107,10 @@ class SerialSlots:
     def __repr__(self) -> str:
         return f"SerialSlots({self.policy!r})"
 
-    def reset_slot(self, slot: int) -> None:
-        """Reset the wrapped policy for the episode starting in ``slot``."""
-        self.policy.reset()
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """Reset the wrapped policy (with ``seed`` where it takes one) for the episode
+        starting in ``slot``."""
+        reset_policy(self.policy, seed)
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
         """The wrapped policy's action for each (in practice: the one) slot."""
@@ -106,9 +148,10 @@ class PolicyPerSlot:
             self.policies[slot] = self.factory()
         return self.policies[slot]
 
-    def reset_slot(self, slot: int) -> None:
-        """Reset (making it first if needed) the slot's own instance."""
-        self._policy(slot).reset()
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """Reset (making it first if needed) the slot's own instance, with ``seed`` where it
+        takes one."""
+        reset_policy(self._policy(slot), seed)
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
         """Each slot's instance answers its own observation."""

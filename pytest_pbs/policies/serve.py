@@ -6,7 +6,7 @@ it. Protocol (openpi-client 0.1.2, openpi's ``WebsocketPolicyServer``):
 
 1. on connect the server sends one binary msgpack **metadata** map: the served policy's own
    ``metadata`` (openpi's clients read e.g. ``reset_pose`` from it), then what this server
-   adds (``capabilities``: ``batch``, ``max_batch``, ``max_wait_ms``; the policy's
+   adds (``capabilities``: ``batch``, ``max_batch``, ``max_wait_ms``, ``seed``; the policy's
    ``observation_keys``);
 2. each binary msgpack observation gets one binary msgpack answer with ``"actions"`` (an
    ``H x action_dim`` ``float32`` chunk) and ``"server_timing": {"infer_ms", "prev_total_ms"}``;
@@ -19,6 +19,9 @@ most ``max_wait_ms``, run as one batch where the policy can (``infer_batch``), s
 pytest workers or machines share one model. A client that sees ``capabilities.batch`` may also
 send several observations in one request (``{"__pbs_batch__": [obs, ...]}``, answered
 ``{"__pbs_batch__": [answer or {"error": traceback}, ...]}``); plain openpi clients never do.
+Where ``capabilities.seed`` is true (a LeRobot checkpoint), an observation may carry
+``"__pbs_seed__": [seed, chunk index]``: its chunk then samples what that chunk of an episode
+seeded ``seed`` samples in-process.
 
 What is served (openpi's ``infer`` over a plain policy or a LeRobot checkpoint) and the
 observation conversion live in :mod:`.served`.
@@ -221,6 +224,7 @@ class OpenpiPolicyServer:
             "max_batch": int(max_batch),
             "max_wait_ms": float(max_wait_ms),
             "infer_batch": callable(getattr(self.policy, "infer_batch", None)),
+            "seed": getattr(self.policy, "takes_seed", False) is True,
         }
         self.requests = 0
         self.infer_time = 0.0

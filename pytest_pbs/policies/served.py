@@ -19,6 +19,7 @@ import numpy as np
 from pytest_pbs.core.lifetime import long_lived_allocations
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.policies.base import Observation, Policy
+from pytest_pbs.policies.remote.openpi import SEED_KEY
 from pytest_pbs.policies.remote.transport import resize_bilinear
 
 __all__ = [
@@ -184,19 +185,21 @@ class LeRobotChunkInfer:
         Actions per answer; default the checkpoint's ``n_action_steps``.
     """
 
-    def __init__(self, policy: Any, chunk_size: int | None = None) -> None:
-        import torch
+    #: Observations may carry ``__pbs_seed__`` (the server advertises ``capabilities.seed``).
+    takes_seed = True
 
-        self._torch = torch
+    def __init__(self, policy: Any, chunk_size: int | None = None) -> None:
         self.policy = policy
         config = policy.policy.config
         steps = int(getattr(config, "n_action_steps", 1) or 1)
         self.chunk_size = int(chunk_size or steps)
         self.input_shapes: dict[str, tuple[int, ...]] = dict(policy.input_shapes)
-        self._chunked = hasattr(policy.policy, "predict_action_chunk")
-        if not self._chunked and self.chunk_size != 1:
+        self._stateless = policy.max_slots is None
+        if not self._stateless and self.chunk_size != 1:
             raise PbsInputError(
-                f"policy {policy.path!r} predicts no action chunks; serve it with chunk_size=1"
+                f"policy {policy.path!r} keeps its own episode state (temporal ensembling or an "
+                "observation history) and answers one action at a time; serve it with "
+                "chunk_size=1"
             )
         self.metadata: dict[str, Any] = {
             "policy_type": str(getattr(config, "type", "")),
@@ -204,45 +207,46 @@ class LeRobotChunkInfer:
             "action_horizon": self.chunk_size,
         }
 
-    def _tensors(self, observations: list[Observation]) -> dict[str, Any]:
-        torch = self._torch
-        batch: dict[str, Any] = {}
-        for key, shape in self.input_shapes.items():
-            values = [np.asarray(o[key]) for o in observations]
-            if len(shape) == 3:
-                stacked = torch.from_numpy(np.ascontiguousarray(np.stack(values)))
-                if stacked.shape[-1] in (1, 3, 4) and stacked.shape[1] not in (1, 3, 4):
-                    stacked = stacked.permute(0, 3, 1, 2)
-                tensor = stacked.to(torch.float32)
-                if values[0].dtype == np.uint8:
-                    tensor = tensor / 255.0
-                batch[key] = tensor
-            else:
-                batch[key] = torch.from_numpy(np.stack(values).astype(np.float32))
-        batch["task"] = [str(o.get("task", "")) for o in observations]
-        return batch
-
     def infer_batch(self, observations: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        """One forward pass for all ``observations`` (server format)."""
-        torch = self._torch
+        """One forward pass for all ``observations`` (server format); an observation's
+        ``__pbs_seed__`` (``[seed, chunk index]``) fixes what its chunk samples."""
+        streams = [_stream(o) for o in observations]
         converted = [
             fit_observation(from_openpi_observation(o), self.input_shapes) for o in observations
         ]
-        inner = self.policy.policy
-        with torch.inference_mode():
-            batch = self.policy.preprocessor(self._tensors(converted))
-            inner.reset()
-            if self._chunked:
-                chunk = inner.predict_action_chunk(batch)[:, : self.chunk_size]
-            else:
-                chunk = inner.select_action(batch)[:, None]
-            actions = self.policy.postprocessor(chunk)
-        array = np.asarray(actions.to("cpu", torch.float32).numpy())
-        return [{"actions": array[i]} for i in range(len(observations))]
+        if not self._stateless:
+            return [self._one_step(o, stream) for o, stream in zip(converted, streams, strict=True)]
+        chunks = self.policy.predict_chunks(converted, streams, steps=self.chunk_size)
+        return [{"actions": np.asarray(chunk, dtype=np.float32)} for chunk in chunks]
+
+    def _one_step(self, observation: Observation, stream: tuple[int, int] | None) -> dict[str, Any]:
+        self.policy.reset(None if stream is None else stream[0])
+        action = np.asarray(self.policy.select_action(observation), dtype=np.float32)
+        return {"actions": action[None]}
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """One observation (a batch of one)."""
         return self.infer_batch([obs])[0]
+
+
+def _stream(obs: dict[str, Any]) -> tuple[int, int] | None:
+    """An observation's ``__pbs_seed__`` (taken out of it), checked.
+
+    Raises
+    ------
+    PbsInputError
+        If it is not two integers.
+    """
+    value = obs.pop(SEED_KEY, None)
+    if value is None:
+        return None
+    if (
+        not isinstance(value, (list, tuple))
+        or len(value) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    ):
+        raise PbsInputError(f"{SEED_KEY} must be [seed, chunk index] (two integers), got {value!r}")
+    return int(value[0]), int(value[1])
 
 
 def load_served_policy(

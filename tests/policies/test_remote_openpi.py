@@ -102,6 +102,7 @@ def test_first_frame_forwards_the_policys_own_metadata(chunk_server) -> None:
         "max_batch": 1,
         "max_wait_ms": 0.0,
         "infer_batch": False,
+        "seed": False,  # a plain policy: only a LeRobot checkpoint takes per-request seeds
     }
 
 

@@ -141,6 +141,22 @@ def test_a_rollout_is_one_episode_with_one_observation_per_step() -> None:
     assert all(a.shape == (7,) for a in actions)
 
 
+def test_the_rollout_seed_goes_out_with_episode_start() -> None:
+    with (
+        loopback_vla_eval_server(loopback_counting_model()) as server,
+        RemotePolicy(server.uri) as client,
+    ):
+        client.reset(seed=42)
+        client.select_action(observation())
+        client.reset_slot(3, seed=7)
+        client.select_actions({3: observation(task="other")})
+    starts = [p for k, p in server.frames if k == "episode_start"]
+    assert starts == [
+        {"task": {"name": "pick up the bowl"}, "seed": 42},
+        {"task": {"name": "other"}, "seed": 7},
+    ]
+
+
 def test_an_error_frame_is_an_error_outcome_and_the_connection_stays() -> None:
     with (
         loopback_vla_eval_server(loopback_counting_model()) as server,

@@ -5,15 +5,16 @@ Observations come from a scene as numpy arrays with LeRobot keys (``observation.
 into the batch the policy's pre-processor expects (images as ``float32`` ``C x H x W`` in
 ``[0, 1]``) and returns the post-processed action as ``float64``.
 
-For chunking policies (``n_action_steps > 1``, no temporal ensembling) the adapter keeps the
-action queue itself and runs the pre/post-processors once per chunk rather than every step;
-the actions are the same ones ``policy.select_action`` would return.
-
-It is also a :class:`~pytest_pbs.policies.base.BatchedPolicy`: ``select_actions`` stacks the
-observations of every slot whose action queue ran dry into one batch, runs one forward pass
-(``predict_action_chunk``) and keeps each slot's chunk in that slot's own queue. Policies
-that keep state across calls (temporal ensembling, observation history ``n_obs_steps > 1``)
-cannot share one forward pass between episodes: for them ``max_slots`` is 1.
+:class:`LeRobotPolicy` is a :class:`~pytest_pbs.policies.base.BatchedPolicy` (and, through
+the same code, a plain policy): each slot keeps its own action queue, observation history and
+seed; ``select_actions`` stacks the observations of every slot whose queue ran dry into one
+batch, runs one forward pass and the pre/post-processors once per chunk, and keeps each slot's
+chunk in that slot's queue. What a forward pass samples comes from per-slot generators seeded
+by the rollout's seed (:mod:`.sampling`), so a slot's actions depend on its own seed and
+observations only: batched or not, whatever its batch mates. Policies that keep their own
+episode state inside lerobot (temporal ensembling, another type's observation history) run
+through lerobot's ``select_action``, one episode at a time (``max_slots`` 1), with torch's
+global generator seeded per episode.
 """
 
 from __future__ import annotations
@@ -21,12 +22,14 @@ from __future__ import annotations
 import os
 from collections import deque
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.policies.base import Observation, SlotErrors
+from pytest_pbs.policies.lerobot.sampling import SeededPerSlot, chunk_generator, sampler_for
 
 __all__ = ["LeRobotPolicy"]
 
@@ -87,27 +90,15 @@ class LeRobotPolicy:
         }
         action = config.output_features.get("action")
         self.action_dim = int(action.shape[0]) if action is not None else -1
+        self._sampler = sampler_for(policy, device)
         steps = getattr(config, "n_action_steps", 1)
-        ensembling = getattr(config, "temporal_ensemble_coeff", None) is not None
-        self._chunked = (
-            isinstance(steps, int)
-            and steps > 1
-            and not ensembling
-            and hasattr(policy, "predict_action_chunk")
-        )
-        self._n_action_steps = int(steps) if self._chunked else 1
-        self._queue: deque[np.ndarray] = deque()
+        chunked = isinstance(steps, int) and steps > 1 and self._sampler is not None
+        self._n_action_steps = int(steps) if chunked else 1
         self.inference_calls = 0
-        history = getattr(config, "n_obs_steps", 1)
-        self._batchable = (
-            hasattr(policy, "predict_action_chunk")
-            and not ensembling
-            and (history is None or int(history) <= 1)
-        )
-        self.max_slots: int | None = None if self._batchable else 1
+        self.max_slots: int | None = None if self._sampler is not None else 1
         # Slots started on the same tick run out of actions together and share a forward pass.
-        self.sync_period = self._n_action_steps if self._batchable else 1
-        self._slot_queues: dict[int, deque[np.ndarray]] = {}
+        self.sync_period = self._n_action_steps
+        self._slots: dict[int, _SlotState] = {}
 
     def __repr__(self) -> str:
         kind = getattr(self.policy.config, "type", type(self.policy).__name__)
@@ -166,10 +157,18 @@ class LeRobotPolicy:
             )
 
     # ------------------------------------------------------------------ policy interface
-    def reset(self) -> None:
-        """Clear the action queue (and the wrapped policy's state) before an episode."""
-        self._queue.clear()
-        self.policy.reset()
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: clear the action queue (and the wrapped policy's state).
+
+        Parameters
+        ----------
+        seed
+            The rollout's seed: what the policy samples in this episode follows from it alone
+            (:mod:`.sampling`); a policy run unbatched through lerobot's own ``select_action``
+            (temporal ensembling, another type's observation history) has torch's global
+            generator seeded with it. ``None``: drawn from torch's global generator.
+        """
+        self.reset_slot(_PLAIN, seed)
 
     def _batch(self, observation: Observation) -> dict[str, Any]:
         torch = self._torch
@@ -195,43 +194,41 @@ class LeRobotPolicy:
     def select_action(self, observation: Observation) -> np.ndarray:
         """The next action for ``observation`` as a 1-D ``float64`` array.
 
+        The same action :meth:`select_actions` gives a slot with the same seed and
+        observations (one code path).
+
         Raises
         ------
         PbsInputError
             If the observation lacks a key the policy reads or a shape differs.
         """
-        if self._queue:
-            return self._queue.popleft()
-        torch = self._torch
-        batch = self.preprocessor(self._batch(observation))
-        with torch.inference_mode():
-            if self._chunked:
-                chunk = self.policy.predict_action_chunk(batch)[:, : self._n_action_steps]
-            else:
-                chunk = self.policy.select_action(batch)[:, None]
-            self.inference_calls += 1
-            actions = self.postprocessor(chunk)
-        array = np.asarray(actions.to("cpu", torch.float64).numpy()).reshape(-1, actions.shape[-1])
-        self._queue.extend(array[1:])
-        return array[0]
+        try:
+            return self.select_actions({_PLAIN: observation})[_PLAIN]
+        except SlotErrors as exc:
+            raise exc.errors[_PLAIN] from None
 
     # ------------------------------------------------------------------ batched interface
     def reads_next_observation(self, slot: int) -> bool:
         """Whether the next :meth:`select_actions` call reads ``slot``'s observation.
 
-        Only when that slot's action queue is empty (a new chunk is needed); otherwise its
+        Only when that slot's action queue is empty (a new chunk is needed), or when the
+        policy keeps an observation history (every step's observation is kept); otherwise its
         next action comes from the queue and the observation is not looked at, so the
         rollout runner lets the scene skip rendering it.
         """
-        if not self._batchable:
-            return not self._queue
-        return not self._slot_queues.get(slot)
+        state = self._slots.get(slot)
+        history = 1 if self._sampler is None else self._sampler.history
+        return state is None or not state.queue or history > 1
 
-    def reset_slot(self, slot: int) -> None:
-        """Start a new episode in ``slot``: empty that slot's action queue."""
-        if not self._batchable:
-            self.reset()
-        self._slot_queues[slot] = deque()
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """Start a new episode in ``slot``, seeded ``seed`` (see :meth:`reset`)."""
+        torch = self._torch
+        if seed is None:
+            seed = int(torch.randint(0, 2**62, (1,)))
+        if self._sampler is None:
+            self.policy.reset()
+            torch.manual_seed(int(seed))
+        self._slots[slot] = _SlotState(seed=int(seed))
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
         """One action per slot; one batched forward pass for the slots whose queue is empty.
@@ -242,57 +239,165 @@ class LeRobotPolicy:
             Naming the slots whose observation does not fit the policy (the others get
             their actions), or every slot that needed the forward pass if it failed.
         """
-        if not self._batchable:
-            actions: dict[int, np.ndarray] = {}
-            errors: dict[int, BaseException] = {}
-            for slot, observation in observations.items():
-                try:
-                    actions[slot] = self.select_action(observation)
-                except Exception as exc:
-                    errors[slot] = exc
-            if errors:
-                raise SlotErrors(errors, actions)
-            return actions
-        errors = {}
-        needed: dict[int, dict[str, Any]] = {}
-        for slot, observation in observations.items():
-            if self._slot_queues.get(slot):
-                continue
-            try:
-                self.check_observation(observation, where=f"the scene of slot {slot}")
-                needed[slot] = self._batch(observation)
-            except Exception as exc:
-                errors[slot] = exc
+        for slot in observations:
+            if slot not in self._slots:
+                self.reset_slot(slot)
+        if self._sampler is None:
+            return self._select_unbatched(observations)
+        errors: dict[int, BaseException] = {}
+        self._observe(observations, errors)
+        needed = [s for s in observations if s not in errors and not self._slots[s].queue]
         if needed:
             try:
-                chunks = self._forward(list(needed.values()))
+                chunks = self._forward(needed)
             except Exception as exc:
                 errors.update(dict.fromkeys(needed, exc))
             else:
                 for slot, chunk in zip(needed, chunks, strict=True):
-                    self._slot_queues[slot] = deque(chunk)
+                    self._slots[slot].queue.extend(chunk)
+                    self._slots[slot].chunks += 1
         actions = {
-            slot: self._slot_queues[slot].popleft() for slot in observations if slot not in errors
+            slot: self._slots[slot].queue.popleft() for slot in observations if slot not in errors
         }
         if errors:
             raise SlotErrors(errors, actions)
         return actions
 
-    def _forward(self, frames: list[dict[str, Any]]) -> np.ndarray:
-        """Stack single-observation frames into a batch; the post-processed chunks,
-        ``(len(frames), n_action_steps, action_dim)`` as ``float64``."""
+    def _observe(
+        self, observations: Mapping[int, Observation], errors: dict[int, BaseException]
+    ) -> None:
+        """Preprocess (as one batch) the observations a forward pass will read, and add each
+        to its slot's history."""
+        assert self._sampler is not None
+        history = self._sampler.history
+        frames: dict[int, dict[str, Any]] = {}
+        for slot, observation in observations.items():
+            if history == 1 and self._slots[slot].queue:
+                continue
+            try:
+                where = "the scene" if slot == _PLAIN else f"the scene of slot {slot}"
+                self.check_observation(observation, where=where)
+                frames[slot] = self._batch(observation)
+            except Exception as exc:
+                errors[slot] = exc
+        if not frames:
+            return
+        try:
+            prepared = self.preprocessor(_stack(self._torch, list(frames.values())))
+            rows = self._sampler.frames(prepared, len(frames))
+        except Exception as exc:
+            errors.update(dict.fromkeys(frames, exc))
+            return
+        for slot, row in zip(frames, rows, strict=True):
+            kept = self._slots[slot].history
+            if kept is None or kept.maxlen != history:
+                kept = self._slots[slot].history = deque(maxlen=history)
+            while len(kept) < history - 1:  # the first observation stands in for the past
+                kept.append(row)
+            kept.append(row)
+
+    def _forward(self, slots: list[int]) -> np.ndarray:
+        """One forward pass for ``slots`` (their histories, their chunks' generators); the
+        post-processed chunks, ``(len(slots), n_action_steps, action_dim)`` as ``float64``."""
+        states = [self._slots[s] for s in slots]
+        histories = [state.history for state in states if state.history is not None]
+        generators = [chunk_generator(state.seed, state.chunks) for state in states]
+        return self._chunks(histories, generators, self._n_action_steps)
+
+    def _chunks(self, histories: list[deque[Any]], generators: list[Any], steps: int) -> np.ndarray:
+        assert self._sampler is not None
         torch = self._torch
-        batch: dict[str, Any] = {}
-        for key in frames[0]:
-            values = [frame[key] for frame in frames]
-            batch[key] = values if key == "task" else torch.stack(values)
-        batch = self.preprocessor(batch)
         with torch.inference_mode():
-            chunk = self.policy.predict_action_chunk(batch)[:, : self._n_action_steps]
-            self.inference_calls += 1
-            actions = self.postprocessor(chunk)
+            chunk = self._sampler.predict(histories, generators)
+            per_slot = isinstance(self._sampler, SeededPerSlot)
+            self.inference_calls += len(histories) if per_slot else 1
+            actions = self.postprocessor(chunk[:, :steps])
         array = np.asarray(actions.to("cpu", torch.float64).numpy())
-        return array.reshape(len(frames), -1, array.shape[-1])
+        return array.reshape(len(histories), -1, array.shape[-1])
+
+    def predict_chunks(
+        self,
+        observations: list[Observation],
+        streams: list[tuple[int, int] | None] | None = None,
+        steps: int | None = None,
+    ) -> np.ndarray:
+        """The action chunks of fresh episodes at ``observations``, in one forward pass
+        (what ``pytest-pbs serve`` answers: no state kept between calls).
+
+        Parameters
+        ----------
+        observations
+            One observation per chunk.
+        streams
+            ``(seed, chunk index)`` of each chunk: its draws are those chunk ``index`` of an
+            episode seeded ``seed`` makes in :meth:`select_actions`. ``None`` (for all or for
+            one): a seed drawn from torch's global generator, index 0.
+        steps
+            Actions per chunk (default ``n_action_steps``; at most what the policy predicts).
+
+        Raises
+        ------
+        PbsInputError
+            If an observation does not fit the policy.
+        """
+        if self._sampler is None:
+            raise PbsInputError(
+                f"policy {self.path!r} keeps its own episode state (temporal ensembling or an "
+                "observation history): it answers one episode at a time, not stateless chunks"
+            )
+        for i, observation in enumerate(observations):
+            self.check_observation(observation, where=f"observation {i}")
+        torch = self._torch
+        given = streams if streams is not None else [None] * len(observations)
+        picked = [s if s is not None else (int(torch.randint(0, 2**62, (1,))), 0) for s in given]
+        prepared = self.preprocessor(_stack(torch, [self._batch(o) for o in observations]))
+        rows = self._sampler.frames(prepared, len(observations))
+        history = self._sampler.history
+        histories = [deque([row] * history, maxlen=history) for row in rows]
+        generators = [chunk_generator(seed, index) for seed, index in picked]
+        return self._chunks(histories, generators, steps or self._n_action_steps)
+
+    def _select_unbatched(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
+        """lerobot's own ``select_action`` (policies that keep their own episode state: one
+        episode at a time)."""
+        torch = self._torch
+        actions: dict[int, np.ndarray] = {}
+        errors: dict[int, BaseException] = {}
+        for slot, observation in observations.items():
+            try:
+                batch = self.preprocessor(self._batch(observation))
+                with torch.inference_mode():
+                    action = self.postprocessor(self.policy.select_action(batch))
+                    self.inference_calls += 1
+                actions[slot] = np.asarray(action.to("cpu", torch.float64).numpy()).reshape(-1)
+            except Exception as exc:
+                errors[slot] = exc
+        if errors:
+            raise SlotErrors(errors, actions)
+        return actions
+
+
+#: The slot :meth:`LeRobotPolicy.select_action` runs its episode in (apart from the runner's).
+_PLAIN = -1
+
+
+@dataclass
+class _SlotState:
+    """One slot's episode: its seed, chunks asked for so far, action queue and history."""
+
+    seed: int
+    chunks: int = 0
+    queue: deque[np.ndarray] = field(default_factory=deque)
+    history: deque[dict[str, Any]] | None = None
+
+
+def _stack(torch: Any, frames: list[dict[str, Any]]) -> dict[str, Any]:
+    """Single-observation frames as one batch (tasks as a list)."""
+    batch: dict[str, Any] = {}
+    for key in frames[0]:
+        values = [frame[key] for frame in frames]
+        batch[key] = values if key == "task" else torch.stack(values)
+    return batch
 
 
 def _is_visual(feature: Any) -> bool:

@@ -28,7 +28,11 @@ from pytest_pbs.policies.base import EpisodeOutcome, Observation, SlotErrors
 from pytest_pbs.policies.remote import oft, vla_eval
 from pytest_pbs.policies.remote.address import parse_policy_address, query_option
 from pytest_pbs.policies.remote.answers import action_chunk, server_seconds
-from pytest_pbs.policies.remote.openpi import LiberoObservationMapping, OpenpiTransport
+from pytest_pbs.policies.remote.openpi import (
+    SEED_KEY,
+    LiberoObservationMapping,
+    OpenpiTransport,
+)
 from pytest_pbs.policies.remote.receive import DEFAULT_MAX_FRAME_BYTES, Deadline
 from pytest_pbs.policies.remote.transport import (
     ConnectionLost,
@@ -114,6 +118,7 @@ class _Slot:
     episode_started: bool = False
     task: str = ""
     seed: int | None = None
+    chunks: int = 0
 
 
 def _replan(replan_steps: int | Literal["chunk"] | None, protocol: str) -> int | None:
@@ -211,6 +216,7 @@ class RemotePolicy:
         self._batch_transport: OpenpiTransport | None = None
         self._metadata: dict[str, Any] | None = None
         self._max_batch = 1
+        self._sends_seed = False
         self._pool: ThreadPoolExecutor | None = None
         self._warned_short = False
 
@@ -287,6 +293,7 @@ class RemotePolicy:
                 "integer >= 1"
             )
         self._max_batch = max_batch if self.protocol == "openpi" else 1
+        self._sends_seed = self.protocol == "openpi" and caps.get("seed") is True
         self._adopt_advertised_horizon(metadata)
         self._metadata = dict(metadata)
 
@@ -370,7 +377,7 @@ class RemotePolicy:
         deadline = Deadline(self.timeout, self.server)
         start = time.perf_counter()
         response = self._with_retries(
-            state, lambda: state.transport.request(request, deadline), deadline
+            state, lambda: state.transport.request(self._seeded(state, request), deadline), deadline
         )
         self._count(response, time.perf_counter() - start)
         return response
@@ -406,8 +413,16 @@ class RemotePolicy:
             )
             self._warned_short = True
 
+    def _seeded(self, state: _Slot, request: Mapping[str, Any]) -> Mapping[str, Any]:
+        """``request`` with the slot's ``[seed, chunk index]`` where the server takes one
+        (``pytest-pbs serve``'s ``capabilities.seed``)."""
+        if not self._sends_seed or state.seed is None:
+            return request
+        return {**request, SEED_KEY: [state.seed, state.chunks]}
+
     def _queue(self, state: _Slot, chunk: np.ndarray) -> None:
         state.queue.extend(chunk if self.replan_steps is None else chunk[: self.replan_steps])
+        state.chunks += 1
 
     def _start_episode(self, state: _Slot, observation: Observation) -> None:
         if not state.episode_started:
@@ -452,6 +467,7 @@ class RemotePolicy:
         state.queue.clear()
         state.episode_started = False
         state.seed = None if seed is None else int(seed)
+        state.chunks = 0
 
     def end_slot(self, slot: int, outcome: EpisodeOutcome) -> None:
         """The episode in ``slot`` ended with ``outcome``."""
@@ -541,7 +557,8 @@ class RemotePolicy:
         out: dict[int, dict[str, Any] | Exception] = {}
         for i in range(0, len(slots), batch):
             part = slots[i : i + batch]
-            out.update(self._one_batch(state, {s: requests[s] for s in part}))
+            seeded = {s: dict(self._seeded(self._slots[s], requests[s])) for s in part}
+            out.update(self._one_batch(state, seeded))
         return out
 
     def _one_batch(

@@ -10,6 +10,7 @@ this protocol too, and batches (:data:`BATCH_KEY`).
 
 openpi's messages carry no seed: its server calls ``policy.infer(obs)`` and draws the sampling
 noise from the server's own generator, so a rollout's seed cannot reach an openpi policy.
+``pytest-pbs serve`` takes one (:data:`SEED_KEY`) and says so in its metadata.
 
 :class:`LiberoObservationMapping` builds what openpi's LIBERO clients send
 (``observation/image``, ``observation/wrist_image`` 224 x 224 ``uint8``, ``observation/state``
@@ -42,7 +43,13 @@ from pytest_pbs.policies.remote.transport import (
     scene_image,
 )
 
-__all__ = ["BATCH_KEY", "LiberoObservationMapping", "OpenpiTransport", "to_openpi_observation"]
+__all__ = [
+    "BATCH_KEY",
+    "SEED_KEY",
+    "LiberoObservationMapping",
+    "OpenpiTransport",
+    "to_openpi_observation",
+]
 
 #: Observation keys of the scenes (LeRobot naming, see :mod:`pytest_pbs.core.interfaces`).
 _STATE = "observation.state"
@@ -51,6 +58,11 @@ _TASK = "task"
 #: The key of a batched request / answer to ``pytest-pbs serve`` (an extension of openpi's
 #: protocol, used only when the server's metadata says ``capabilities.batch``).
 BATCH_KEY = "__pbs_batch__"
+#: The key of a request's ``[seed, chunk index]`` to ``pytest-pbs serve`` (sent only where the
+#: server's metadata says ``capabilities.seed``): the chunk samples what chunk ``index`` of the
+#: episode seeded ``seed`` samples in-process, so a served sampling checkpoint acts as it does
+#: in-process.
+SEED_KEY = "__pbs_seed__"
 
 
 @dataclass(frozen=True)
