@@ -15,10 +15,18 @@ from pathlib import Path
 
 from pytest_pbs.errors import PbsInputError
 
-__all__ = ["ALLOW_PICKLE_ENV", "PICKLE_SUFFIXES", "check_weight_files", "pickle_allowed"]
+__all__ = [
+    "ALLOW_PICKLE_ENV",
+    "PICKLE_SUFFIXES",
+    "WEIGHT_FILES",
+    "check_weight_files",
+    "pickle_allowed",
+]
 
 #: Environment variable that allows pickle-based weights (``1``); ``--pbs-allow-pickle`` sets it.
 ALLOW_PICKLE_ENV = "PYTEST_PBS_ALLOW_PICKLE"
+#: The safetensors weight files of a checkpoint and of a LoRA adapter folder.
+WEIGHT_FILES = ("model.safetensors", "adapter_model.safetensors")
 #: Suffixes of pickle-based weight files.
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
 
@@ -48,7 +56,9 @@ def check_weight_files(directory: Path, allow_pickle: bool | None = None) -> Non
     """
     if not directory.is_dir() or pickle_allowed(allow_pickle):
         return
-    if any(directory.glob("*.safetensors")):
+    # the weights' own file: another .safetensors (a processor's state) does not count, or an
+    # adapter folder with adapter_model.bin and a copy of the processors would pass
+    if any((directory / name).is_file() for name in WEIGHT_FILES):
         return
     pickles = sorted(
         p.name for p in directory.iterdir() if p.is_file() and p.suffix in PICKLE_SUFFIXES

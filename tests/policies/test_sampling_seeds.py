@@ -21,17 +21,18 @@ pytest.importorskip("lerobot")
 with contextlib.suppress(ImportError):
     import torchvision.ops  # noqa: F401
 
-from pytest_pbs.policies.base import SlotErrors  # noqa: E402
-from pytest_pbs.policies.lerobot import LeRobotPolicy, load_checkpoint, load_policy  # noqa: E402
-from pytest_pbs.policies.lerobot.sampling import (  # noqa: E402
-    DiffusionChunks,
-    SeededPerSlot,
-    chunk_generator,
-)
-from synthetic_policies import (  # noqa: E402
+from synthetic_policies import (
     IMAGE_KEY,
     synthetic_noisy_policy,
     untrained_diffusion_checkpoint,
+)
+
+from pytest_pbs.policies.base import SlotErrors
+from pytest_pbs.policies.lerobot import LeRobotPolicy, load_checkpoint, load_policy
+from pytest_pbs.policies.lerobot.sampling import (
+    DiffusionChunks,
+    SeededPerSlot,
+    chunk_generator,
 )
 
 REPO = Path(__file__).resolve().parents[2]

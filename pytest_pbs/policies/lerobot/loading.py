@@ -24,6 +24,7 @@ from pytest_pbs.policies.lerobot.checkpoint import (
     PREPROCESSOR_FILE,
     checkpoint_dir,
     checkpoint_type,
+    review_pipeline_files,
 )
 from pytest_pbs.policies.lerobot.imports import (
     defer_policies_package,
@@ -144,8 +145,11 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
     Raises
     ------
     PbsInputError
-        If the folder's config cannot be parsed.
+        If the folder's config cannot be parsed, or a processor pipeline names anything but
+        registered steps (:func:`~.checkpoint.review_pipeline_file`: checked before lerobot
+        reads it).
     """
+    review_pipeline_files(directory)
     _require_lerobot()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     path = str(directory)
