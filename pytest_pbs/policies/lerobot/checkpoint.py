@@ -144,6 +144,9 @@ def review_pipeline_file(path: Path) -> None:
 
 
 def review_pipeline_files(directory: str | os.PathLike[str]) -> None:
-    """:func:`review_pipeline_file` on a checkpoint's pre- and post-processor files."""
+    """:func:`review_pipeline_file` on a checkpoint's pre- and post-processor files (those it
+    has: a missing one is :func:`checkpoint_dir`'s error, or lerobot's)."""
     for name in (PREPROCESSOR_FILE, POSTPROCESSOR_FILE):
-        review_pipeline_file(Path(directory) / name)
+        path = Path(directory) / name
+        if path.exists():
+            review_pipeline_file(path)

@@ -149,8 +149,8 @@ def load_checkpoint(directory: str | os.PathLike[str], device: str = "cpu") -> t
         registered steps (:func:`~.checkpoint.review_pipeline_file`: checked before lerobot
         reads it).
     """
-    review_pipeline_files(directory)
     _require_lerobot()
+    review_pipeline_files(directory)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     path = str(directory)
     kind = checkpoint_type(path)
