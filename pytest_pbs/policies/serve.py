@@ -10,8 +10,9 @@ it. Protocol (openpi-client 0.1.2, openpi's ``WebsocketPolicyServer``):
    ``observation_keys``);
 2. each binary msgpack observation gets one binary msgpack answer with ``"actions"`` (an
    ``H x action_dim`` ``float32`` chunk) and ``"server_timing": {"infer_ms", "prev_total_ms"}``;
-3. an exception is sent as a **text** frame (the traceback), then the connection is closed with
-   code 1011;
+3. an exception is sent as a **text** frame, then the connection is closed with code 1011
+   (openpi sends its traceback there; this server sends one line, the exception's type and
+   message with absolute paths cut, and logs the traceback: :mod:`.serve_safety`);
 4. ``GET /healthz`` answers 200, as openpi's server does.
 
 Requests from all clients go through one queue: up to ``max_batch`` of them, gathered for at
@@ -23,6 +24,10 @@ Where ``capabilities.seed`` is true (a LeRobot checkpoint), an observation may c
 ``"__pbs_seed__": [seed, chunk index]``: its chunk then samples what that chunk of an episode
 seeded ``seed`` samples in-process.
 
+Frames are bounded by what an observation of the served policy needs (``max_frame_bytes``,
+default :func:`~.serve_safety.frame_limit`). The server binds 127.0.0.1 unless told otherwise
+and has no authentication: whoever reaches its port can run inferences.
+
 What is served (openpi's ``infer`` over a plain policy or a LeRobot checkpoint) and the
 observation conversion live in :mod:`.served`.
 """
@@ -33,7 +38,6 @@ import logging
 import queue
 import threading
 import time
-import traceback
 from collections.abc import Mapping
 from concurrent.futures import Future
 from typing import Any
@@ -44,6 +48,7 @@ from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.policies.base import Policy
 from pytest_pbs.policies.remote.openpi import BATCH_KEY
 from pytest_pbs.policies.remote.openpi_wire import packb, unpackb
+from pytest_pbs.policies.serve_safety import client_error, frame_limit
 from pytest_pbs.policies.served import (
     InferPolicy,
     LeRobotChunkInfer,
@@ -152,6 +157,41 @@ class _Batcher:
                 return
 
 
+def _as_infer_policy(policy: InferPolicy | Policy, chunk_size: int) -> InferPolicy:
+    if isinstance(policy, InferPolicy):
+        return policy
+    if isinstance(policy, Policy):
+        return LocalPolicyInfer(policy, chunk_size=chunk_size)
+    raise PbsInputError(
+        f"cannot serve {type(policy).__name__}: it has neither infer() nor reset()/select_action()"
+    )
+
+
+def _metadata(
+    policy: InferPolicy,
+    extra: Mapping[str, Any] | None,
+    shapes: Mapping[str, Any] | None,
+    max_batch: int,
+    max_wait_ms: float,
+) -> dict[str, Any]:
+    """The first frame: the policy's own metadata, ``extra``, what this server adds."""
+    own = getattr(policy, "metadata", None)
+    metadata: dict[str, Any] = dict(own) if isinstance(own, Mapping) else {}
+    metadata.update(extra or {})
+    if shapes is not None:
+        metadata.setdefault(
+            "observation_keys", {str(k): [int(n) for n in v] for k, v in shapes.items()}
+        )
+    metadata["capabilities"] = {
+        "batch": True,
+        "max_batch": int(max_batch),
+        "max_wait_ms": float(max_wait_ms),
+        "infer_batch": callable(getattr(policy, "infer_batch", None)),
+        "seed": getattr(policy, "takes_seed", False) is True,
+    }
+    return metadata
+
+
 def _float32_answer(answer: dict[str, Any]) -> dict[str, Any]:
     out = dict(answer)
     if "actions" in out:
@@ -178,6 +218,9 @@ class OpenpiPolicyServer:
         Most requests run as one batch (1: one at a time).
     max_wait_ms
         How long the first request of a batch waits for others.
+    max_frame_bytes
+        The largest frame read from a client; default what ``max_batch`` observations of the
+        policy need (:func:`~.serve_safety.frame_limit`).
 
     Examples
     --------
@@ -194,38 +237,24 @@ class OpenpiPolicyServer:
         chunk_size: int = 1,
         max_batch: int = 1,
         max_wait_ms: float = 0.0,
+        max_frame_bytes: int | None = None,
     ) -> None:
-        if isinstance(policy, InferPolicy):
-            self.policy: InferPolicy = policy
-        elif isinstance(policy, Policy):
-            self.policy = LocalPolicyInfer(policy, chunk_size=chunk_size)
-        else:
-            raise PbsInputError(
-                f"cannot serve {type(policy).__name__}: it has neither infer() nor "
-                "reset()/select_action()"
-            )
+        self.policy = _as_infer_policy(policy, chunk_size)
         if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
             raise PbsInputError(f"max_batch must be an integer >= 1, got {max_batch!r}")
         if not max_wait_ms >= 0:
             raise PbsInputError(f"max_wait_ms must be >= 0, got {max_wait_ms!r}")
-        self.host = host
-        own = getattr(self.policy, "metadata", None)
-        self.metadata: dict[str, Any] = dict(own) if isinstance(own, Mapping) else {}
-        self.metadata.update(metadata or {})
         shapes = getattr(self.policy, "input_shapes", None) or getattr(
             getattr(self.policy, "policy", None), "input_shapes", None
         )
-        if isinstance(shapes, Mapping):
-            self.metadata.setdefault(
-                "observation_keys", {str(k): [int(n) for n in v] for k, v in shapes.items()}
-            )
-        self.metadata["capabilities"] = {
-            "batch": True,
-            "max_batch": int(max_batch),
-            "max_wait_ms": float(max_wait_ms),
-            "infer_batch": callable(getattr(self.policy, "infer_batch", None)),
-            "seed": getattr(self.policy, "takes_seed", False) is True,
-        }
+        shapes = shapes if isinstance(shapes, Mapping) else None
+        limit = frame_limit(shapes, max_batch) if max_frame_bytes is None else max_frame_bytes
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+            raise PbsInputError(f"max_frame_bytes must be an integer >= 1, got {limit!r}")
+        self.host = host
+        self.max_batch = max_batch
+        self.max_frame_bytes = limit
+        self.metadata = _metadata(self.policy, metadata, shapes, max_batch, max_wait_ms)
         self.requests = 0
         self.infer_time = 0.0
         self._count_lock = threading.Lock()
@@ -239,7 +268,7 @@ class OpenpiPolicyServer:
             host,
             port,
             compression=None,
-            max_size=None,
+            max_size=limit,
             process_request=self._health,
             ping_interval=None,
         )
@@ -280,6 +309,43 @@ class OpenpiPolicyServer:
                 answer["server_timing"] = {"infer_ms": infer_s * 1000.0}
         return out
 
+    def _reply(self, message: bytes | str, prev_total_ms: float | None) -> dict[str, Any]:
+        """The answer to one client frame (raises for a request out of protocol or failed)."""
+        if isinstance(message, str):
+            raise PbsInputError(
+                "received a text frame; openpi clients send binary msgpack observations"
+            )
+        obs = unpackb(message)
+        if not isinstance(obs, dict):
+            raise PbsInputError(f"observation must be a map, got {type(obs).__name__}")
+        if BATCH_KEY in obs:
+            items = obs[BATCH_KEY]
+            if not isinstance(items, list) or not all(isinstance(o, dict) for o in items):
+                raise PbsInputError(f"{BATCH_KEY} must be a list of observation maps")
+            if len(items) > self.max_batch:
+                raise PbsInputError(
+                    f"a batch of {len(items)} observations; this server takes at most "
+                    f"max_batch={self.max_batch} per request"
+                )
+            answers = self._answer(items)
+            return {
+                BATCH_KEY: [
+                    a if isinstance(a, dict) else {"error": self._failed(a)} for a in answers
+                ]
+            }
+        (answer,) = self._answer([obs])
+        if isinstance(answer, Exception):
+            raise answer
+        if prev_total_ms is not None:
+            answer["server_timing"]["prev_total_ms"] = prev_total_ms
+        return answer
+
+    @staticmethod
+    def _failed(exc: BaseException) -> str:
+        """Log ``exc`` with its traceback; what the client is told of it."""
+        _log.warning("policy server: inference failed", exc_info=exc)
+        return client_error(exc)
+
     def _handle(self, conn: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
@@ -295,44 +361,16 @@ class OpenpiPolicyServer:
             try:
                 message = conn.recv()
             except ConnectionClosed:
-                return
+                return  # closed, or a frame over max_frame_bytes (code 1009)
             start = time.perf_counter()
             try:
-                if isinstance(message, str):
-                    raise PbsInputError(
-                        "received a text frame; openpi clients send binary msgpack observations"
-                    )
-                obs = unpackb(message)
-                if not isinstance(obs, dict):
-                    raise PbsInputError(f"observation must be a map, got {type(obs).__name__}")
-                if BATCH_KEY in obs:
-                    items = obs[BATCH_KEY]
-                    if not isinstance(items, list) or not all(isinstance(o, dict) for o in items):
-                        raise PbsInputError(f"{BATCH_KEY} must be a list of observation maps")
-                    answers = self._answer(items)
-                    reply: dict[str, Any] = {
-                        BATCH_KEY: [
-                            a if isinstance(a, dict) else {"error": _format(a)} for a in answers
-                        ]
-                    }
-                else:
-                    (answer,) = self._answer([obs])
-                    if isinstance(answer, Exception):
-                        raise answer
-                    reply = answer
-                    if prev_total_ms is not None:
-                        reply["server_timing"]["prev_total_ms"] = prev_total_ms
-                conn.send(packb(reply))
+                conn.send(packb(self._reply(message, prev_total_ms)))
             except ConnectionClosed:
                 return
             except Exception as exc:
-                _log.info("policy server: inference failed: %s", exc)
                 try:
-                    conn.send(_format(exc))
-                    conn.close(
-                        code=1011,
-                        reason="Internal server error. Traceback included in previous frame.",
-                    )
+                    conn.send(self._failed(exc))
+                    conn.close(code=1011, reason="Internal server error (see the previous frame).")
                 except ConnectionClosed:
                     pass
                 return
@@ -364,7 +402,3 @@ class OpenpiPolicyServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-
-def _format(exc: BaseException) -> str:
-    return "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))

@@ -208,6 +208,13 @@ def websocket_frame(conn: Any, deadline: Deadline, what: str) -> bytes | str:
             raise RemotePolicyError(
                 f"{deadline.server} sent an oversized frame: {exc.__cause__}"
             ) from exc
+        closed = exc.rcvd
+        if closed is not None and closed.code == 1009:  # "message too big": not worth a retry
+            raise RemotePolicyError(
+                f"{deadline.server} refused the request as too large (websocket close 1009: "
+                f"{closed.reason or 'message too big'}); a pytest-pbs server takes larger "
+                "frames with --max-frame-mb"
+            ) from exc
         raise ConnectionLost(f"connection closed: {exc}") from exc
     except OSError as exc:
         raise ConnectionLost(f"connection broke: {exc}") from exc
