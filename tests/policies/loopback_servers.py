@@ -125,6 +125,8 @@ class loopback_vla_eval_server:
 
     ``model(obs, state, task)`` gets the observation payload, its state and instruction.
     ``drop_after`` closes every connection after that many observations (to test reconnects).
+    ``stale_every`` (seconds): answer each observation with nothing but ``action`` frames of
+    the previous seq, one every that many seconds, for ever (a server stuck behind).
     """
 
     def __init__(
@@ -132,12 +134,16 @@ class loopback_vla_eval_server:
         model: Callable[[dict[str, Any], np.ndarray, str], np.ndarray],
         protocol_version: int = 1,
         drop_after: int | None = None,
+        stale_every: float | None = None,
     ) -> None:
         from websockets.sync.server import serve
 
         self.model = model
         self.protocol_version = protocol_version
         self.drop_after = drop_after
+        self.stale_every = stale_every
+        self.stale_sent = 0
+        self._stopped = threading.Event()
         self.frames: list[tuple[str, dict[str, Any]]] = []
         self.connections = 0
         self.observations = 0
@@ -181,6 +187,9 @@ class loopback_vla_eval_server:
                     if self.drop_after is not None and seen_here > self.drop_after:
                         conn.close()
                         return
+                    if self.stale_every is not None:
+                        self._flood_stale(conn, seq)
+                        return
                     try:
                         if not buffer:
                             state = np.asarray(payload.get("states", payload.get("state")))
@@ -195,7 +204,21 @@ class loopback_vla_eval_server:
         except ConnectionClosed:
             return
 
+    def _flood_stale(self, conn: Any, seq: int) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        stale = vla_frame("action", {"actions": np.zeros(7, dtype=np.float32)}, seq - 1)
+        assert self.stale_every is not None
+        while not self._stopped.wait(self.stale_every):
+            try:
+                conn.send(stale)
+            except ConnectionClosed:
+                return
+            with self._lock:
+                self.stale_sent += 1
+
     def stop(self) -> None:
+        self._stopped.set()
         self._server.shutdown()
         self._thread.join(timeout=5)
 
@@ -283,6 +306,74 @@ class loopback_oft_server:
         self._thread.join(timeout=5)
 
     def __enter__(self) -> loopback_oft_server:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class loopback_trickling_oft_server:
+    """An OpenVLA-OFT ``/act`` stand-in that reads the request, then answers a valid chunk one
+    byte every ``every`` seconds (headers included): no single read waits long, the whole
+    answer takes minutes."""
+
+    def __init__(self, every: float = 0.5) -> None:
+        import socket
+
+        self.every = every
+        self.bytes_sent = 0
+        self._stopped = threading.Event()
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self._listener.getsockname()[1])
+        self.uri = f"http://127.0.0.1:{self.port}/act"
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        self._listener.settimeout(0.2)
+        while not self._stopped.is_set():
+            try:
+                conn, _ = self._listener.accept()
+            except TimeoutError:
+                continue
+            with conn:
+                self._trickle(conn)
+
+    def _trickle(self, conn: Any) -> None:
+        import json_numpy
+
+        data = b""
+        while b"\r\n\r\n" not in data:
+            data += conn.recv(65536)
+        head, _, body = data.partition(b"\r\n\r\n")
+        length = int(
+            next(h for h in head.split(b"\r\n") if h.lower().startswith(b"content-length")).split(
+                b":"
+            )[1]
+        )
+        while len(body) < length:
+            body += conn.recv(65536)
+        answer = json_numpy.dumps([np.zeros(7, dtype=np.float32)] * 8).encode()
+        reply = (
+            b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+            + f"Content-Length: {len(answer)}\r\n\r\n".encode()
+            + answer
+        )
+        for i in range(len(reply)):
+            if self._stopped.wait(self.every):
+                return
+            try:
+                conn.sendall(reply[i : i + 1])
+            except OSError:
+                return
+            self.bytes_sent += 1
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self._thread.join(timeout=5)
+        self._listener.close()
+
+    def __enter__(self) -> loopback_trickling_oft_server:
         return self
 
     def __exit__(self, *exc: object) -> None:
