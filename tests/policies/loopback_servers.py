@@ -229,6 +229,66 @@ class loopback_vla_eval_server:
         self.stop()
 
 
+# ---------------------------------------------------------------------- openpi
+def _openpi_default(obj: Any) -> Any:
+    """openpi-client's msgpack_numpy encoding of an array (bin keys)."""
+    if isinstance(obj, np.ndarray):
+        return {
+            b"__ndarray__": True,
+            b"data": obj.tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
+    raise TypeError(type(obj).__name__)
+
+
+def _openpi_hook(obj: dict[Any, Any]) -> Any:
+    if b"__ndarray__" in obj:
+        return np.frombuffer(obj[b"data"], dtype=np.dtype(obj[b"dtype"])).reshape(obj[b"shape"])
+    return obj
+
+
+class loopback_openpi_server:
+    """An openpi websocket server on 127.0.0.1 whose answers the test writes: the metadata
+    frame first, then ``answer(observation)`` (any map, packed as openpi's msgpack_numpy
+    does, malformed on purpose where the test wants it) for each observation."""
+
+    def __init__(
+        self, answer: Callable[[dict[str, Any]], Any], metadata: dict[str, Any] | None = None
+    ) -> None:
+        from websockets.sync.server import serve
+
+        self.answer = answer
+        self.metadata = metadata or {}
+        self._server = serve(self._handle, "127.0.0.1", 0, compression=None, max_size=None)
+        self.port = int(self._server.socket.getsockname()[1])
+        self.uri = f"ws://127.0.0.1:{self.port}"
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self._thread.start()
+
+    def _handle(self, conn: Any) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            conn.send(msgpack.packb(self.metadata, default=_openpi_default, use_bin_type=True))
+            for raw in conn:
+                obs = msgpack.unpackb(raw, object_hook=_openpi_hook, raw=False)
+                reply = self.answer(obs)
+                conn.send(msgpack.packb(reply, default=_openpi_default, use_bin_type=True))
+        except ConnectionClosed:
+            return
+
+    def stop(self) -> None:
+        self._server.shutdown()
+        self._thread.join(timeout=5)
+
+    def __enter__(self) -> loopback_openpi_server:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
 # ---------------------------------------------------------------------- OpenVLA-OFT
 class loopback_oft_server:
     """An OpenVLA-OFT ``/act`` server on 127.0.0.1 (HTTP/1.1 keep-alive): json-numpy request
