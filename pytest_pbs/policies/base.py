@@ -7,18 +7,11 @@ Any LeRobot ``PreTrainedPolicy`` fits through a thin adapter (``reset()`` and
 observations of B rollouts stepped in lockstep (one *slot* each) in one call, which is what
 makes a policy on a GPU pay: one forward pass costs about the same for one observation as for
 sixteen. :func:`as_batched` gives any policy the batched interface.
-
-A rollout's seed reaches the policy through ``reset(seed=...)`` / ``reset_slot(slot, seed)``;
-:func:`reset_policy` and :func:`reset_policy_slot` call a policy written without the seed
-argument (one that does not sample) the old way.
 """
 
 from __future__ import annotations
 
-import functools
-import inspect
 from collections.abc import Callable, Mapping
-from typing import Any
 
 import numpy as np
 
@@ -29,6 +22,7 @@ from pytest_pbs.core.interfaces import (
     Observation,
     Policy,
     SlotErrors,
+    accepts_seed,
     select_each,
 )
 
@@ -42,42 +36,15 @@ __all__ = [
     "SerialSlots",
     "SlotErrors",
     "as_batched",
-    "reset_policy",
-    "reset_policy_slot",
     "select_each",
-    "takes_seed",
 ]
 
 
-@functools.lru_cache(maxsize=256)
-def _function_takes_seed(function: Callable[..., Any]) -> bool:
-    try:
-        parameters = inspect.signature(function).parameters.values()
-    except (TypeError, ValueError):  # a builtin without a signature
-        return False
-    return any(p.name == "seed" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
-
-
-def takes_seed(method: Callable[..., Any]) -> bool:
-    """Whether ``method`` (a policy's ``reset`` or ``reset_slot``) accepts ``seed=``."""
-    return _function_takes_seed(getattr(method, "__func__", method))
-
-
-def reset_policy(policy: Any, seed: int | None) -> None:
-    """``policy.reset(seed=seed)``, or ``policy.reset()`` where it takes no seed."""
-    if seed is not None and takes_seed(policy.reset):
+def _reset(policy: Policy, seed: int | None, takes_seed: bool) -> None:
+    if takes_seed:
         policy.reset(seed=seed)
     else:
-        policy.reset()
-
-
-def reset_policy_slot(policy: Any, slot: int, seed: int | None) -> None:
-    """``policy.reset_slot(slot, seed=seed)``, or ``policy.reset_slot(slot)`` where it takes no
-    seed."""
-    if seed is not None and takes_seed(policy.reset_slot):
-        policy.reset_slot(slot, seed=seed)
-    else:
-        policy.reset_slot(slot)
+        policy.reset()  # type: ignore[call-arg]  # a policy that does not sample
 
 
 def _end_episode(policy: object, outcome: EpisodeOutcome) -> None:
@@ -103,14 +70,15 @@ class SerialSlots:
 
     def __init__(self, policy: Policy) -> None:
         self.policy = policy
+        self._takes_seed = accepts_seed(policy.reset)
 
     def __repr__(self) -> str:
         return f"SerialSlots({self.policy!r})"
 
     def reset_slot(self, slot: int, seed: int | None = None) -> None:
-        """Reset the wrapped policy (with ``seed`` where it takes one) for the episode
-        starting in ``slot``."""
-        reset_policy(self.policy, seed)
+        """Reset the wrapped policy for the episode starting in ``slot`` (with ``seed``
+        where its ``reset`` takes one)."""
+        _reset(self.policy, seed, self._takes_seed)
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
         """The wrapped policy's action for each (in practice: the one) slot."""
@@ -139,6 +107,7 @@ class PolicyPerSlot:
     def __init__(self, factory: Callable[[], Policy], first: Policy | None = None) -> None:
         self.factory = factory
         self.policies: dict[int, Policy] = {} if first is None else {0: first}
+        self._takes_seed: dict[int, bool] = {}
 
     def __repr__(self) -> str:
         return f"PolicyPerSlot({self.factory!r}, {len(self.policies)} made)"
@@ -149,9 +118,12 @@ class PolicyPerSlot:
         return self.policies[slot]
 
     def reset_slot(self, slot: int, seed: int | None = None) -> None:
-        """Reset (making it first if needed) the slot's own instance, with ``seed`` where it
-        takes one."""
-        reset_policy(self._policy(slot), seed)
+        """Reset (making it first if needed) the slot's own instance, with ``seed`` where its
+        ``reset`` takes one."""
+        policy = self._policy(slot)
+        if slot not in self._takes_seed:
+            self._takes_seed[slot] = accepts_seed(policy.reset)
+        _reset(policy, seed, self._takes_seed[slot])
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
         """Each slot's instance answers its own observation."""

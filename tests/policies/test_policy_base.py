@@ -6,13 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from pytest_pbs.policies.base import (
-    PolicyPerSlot,
-    SerialSlots,
-    reset_policy,
-    reset_policy_slot,
-    takes_seed,
-)
+from pytest_pbs.core.interfaces import accepts_seed
+from pytest_pbs.policies.base import PolicyPerSlot, SerialSlots
 
 
 class synthetic_seeded_policy:
@@ -43,10 +38,10 @@ class synthetic_old_style_policy:
         return np.zeros(2)
 
 
-def test_takes_seed_reads_the_signature() -> None:
-    assert takes_seed(synthetic_seeded_policy().reset)
-    assert not takes_seed(synthetic_old_style_policy().reset)
-    assert takes_seed(lambda **kwargs: None)
+def test_accepts_seed_reads_the_signature() -> None:
+    assert accepts_seed(synthetic_seeded_policy().reset)
+    assert not accepts_seed(synthetic_old_style_policy().reset)
+    assert accepts_seed(lambda **kwargs: None)
 
 
 def test_wrappers_pass_the_seed_where_the_policy_takes_it() -> None:
@@ -66,9 +61,8 @@ def test_wrappers_pass_the_seed_where_the_policy_takes_it() -> None:
 def test_old_style_resets_are_called_without_the_seed() -> None:
     old = synthetic_old_style_policy()
     SerialSlots(old).reset_slot(0, seed=3)
-    reset_policy(old, 4)
-    reset_policy(old, None)
-    assert old.resets == 3
-    batched = SerialSlots(synthetic_old_style_policy())
-    reset_policy_slot(batched, 0, 9)  # SerialSlots takes a seed and drops it for this policy
-    assert batched.policy.resets == 1  # type: ignore[attr-defined]
+    per_slot = PolicyPerSlot(synthetic_old_style_policy)
+    per_slot.reset_slot(0, seed=4)
+    per_slot.reset_slot(0)
+    assert old.resets == 1
+    assert per_slot.policies[0].resets == 2  # type: ignore[attr-defined]
