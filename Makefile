@@ -80,9 +80,17 @@ test-fast: setup $(BYTECODE)
 demo: setup $(BYTECODE)
 	bash scripts/demo.sh
 
-# Uncover -> manifest -> collect -> LoRA fine-tune -> re-evaluate on fresh seeds (docs/mitigation.md).
+# Uncover -> manifest -> collect -> LoRA fine-tune -> re-evaluate on fresh seeds, on the bundled
+# policy (docs/mitigation.md): its original-style demos first (replayed in the fine-tune), then
+# `pytest-pbs mitigate` on the example test. MITIGATE_ARGS adds options (e.g. --rounds 2).
+MITIGATE_OUT ?= pbs-report
 mitigate: setup $(BYTECODE)
-	$(PY) scripts/mitigate.py $(MITIGATE_ARGS)
+	[ -f $(MITIGATE_OUT)/mitigation/original/meta/info.json ] || $(PY) examples/collect_demos.py \
+	  --root $(MITIGATE_OUT)/mitigation/original --episodes 150 --seed 1000
+	$(VENV)/bin/pytest-pbs mitigate examples/test_bundled_policy.py \
+	  --policy examples/checkpoints/act_tabletop --out $(MITIGATE_OUT) \
+	  --original $(MITIGATE_OUT)/mitigation/original --scene tabletop --scene-arg image_size=64 \
+	  $(MITIGATE_ARGS)
 
 lint: setup
 	$(VENV)/bin/lint-imports

@@ -1,9 +1,10 @@
 """Mitigation rounds 1..R on the bundled policy: FR, in-region FR and region LLR per round.
 
-Each round is the real loop of ``scripts/mitigate.py`` (uncover -> manifest -> collect expert
-demonstrations inside the found regions -> LoRA fine-tune on top of the previous round's merged
-weights -> re-evaluate on fresh seeds); this script runs it with ``--rounds R`` and then reads
-every round's before/after report to print the table and draw the PNG. Two in-region figures per
+Each round is the real loop of ``make mitigate``, i.e. ``pytest-pbs mitigate`` (uncover ->
+manifest -> collect expert demonstrations inside the found regions -> LoRA fine-tune on top of
+the previous round's merged weights -> re-evaluate on fresh seeds); this script runs it with
+``--rounds R`` and then reads every round's before/after report to print the table and draw
+the PNG. Two in-region figures per
 round: inside the region that round mitigated (the cells its demos were collected in), and
 inside round 1's region (the blind spot the loop started from), so a region that moves shows.
 
@@ -155,29 +156,29 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=ROOT / ".pbs" / "mitigation_rounds")
     parser.add_argument("--tabulate-only", action="store_true")
     parser.add_argument(
-        "--reuse", action="store_true", help="pass --reuse to mitigate.py (finished stages kept)"
+        "--reuse",
+        action="store_true",
+        help="pass --reuse to pytest-pbs mitigate (finished stages kept)",
     )
     args = parser.parse_args()
     start = time.perf_counter()
     if not args.tabulate_only:
+        # what `make mitigate MITIGATE_OUT=... MITIGATE_ARGS=...` runs
         command = [
-            sys.executable,
-            str(ROOT / "scripts" / "mitigate.py"),
-            f"--out={args.out}",
-            f"--rounds={args.rounds}",
-            f"--k={args.k}",
-            f"--grid={args.grid}",
-            f"--demos={args.demos}",
-            f"--steps={args.steps}",
-            f"--workers={args.workers}",
-            *(["--reuse"] if args.reuse else []),
+            "make",
+            "-s",
+            "mitigate",
+            f"MITIGATE_OUT={args.out}",
+            f"MITIGATE_ARGS=--rounds={args.rounds} --k={args.k} --grid={args.grid} "
+            f"--demos={args.demos} --steps={args.steps} --workers={args.workers}"
+            + (" --reuse" if args.reuse else ""),
         ]
         print("mitigation_rounds: $", " ".join(command), flush=True)
         env = dict(os.environ)
         env.setdefault("OMP_NUM_THREADS", "1")
         code = subprocess.call(command, cwd=ROOT, env=env)
         if code != 0:
-            print(f"mitigation_rounds: mitigate.py exited {code}; tabulating what exists")
+            print(f"mitigation_rounds: make mitigate exited {code}; tabulating what exists")
     wall = time.perf_counter() - start
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     rows = tabulate(args.out / "mitigation", args.rounds)

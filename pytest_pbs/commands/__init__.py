@@ -56,3 +56,21 @@ def refuse_output_onto_input(
                     f"{option} {output} and {other} {second} name the same file; give each "
                     "output its own file"
                 )
+
+
+def scene_kwargs(pairs: Iterable[str], option: str = "--scene-arg") -> dict[str, object]:
+    """``KEY=VALUE`` pairs of a scene option as constructor arguments (ints and floats cast)."""
+    kwargs: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key.strip():
+            raise PbsInputError(f"invalid {option} {pair!r}: expected KEY=VALUE")
+        value: object = raw
+        for cast in (int, float):
+            try:
+                value = cast(raw)
+                break
+            except ValueError:
+                continue
+        kwargs[key.strip()] = value
+    return kwargs

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from pytest_pbs.commands import scene_kwargs
 from pytest_pbs.errors import PbsInputError
 
 HELP = "collect scripted-expert demonstrations at a demo-collection manifest's positions"
@@ -25,23 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _scene_kwargs(pairs: list[str]) -> dict[str, object]:
-    kwargs: dict[str, object] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or not key.strip():
-            raise PbsInputError(f"invalid --scene-arg {pair!r}: expected KEY=VALUE")
-        value: object = raw
-        for cast in (int, float):
-            try:
-                value = cast(raw)
-                break
-            except ValueError:
-                continue
-        kwargs[key.strip()] = value
-    return kwargs
-
-
 def run(args: argparse.Namespace) -> int:
     """Collect; 0 when nothing is missing afterwards, 1 when some positions yielded no success."""
     from pytest_pbs.mitigation.collect import collect_from_manifest
@@ -54,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
         name = read_manifest(args.manifest).get("scene")
         if not name:
             raise PbsInputError(f"{args.manifest}: the manifest names no scene")
-        scene = load_scene(str(name), **_scene_kwargs(args.scene_arg))
+        scene = load_scene(str(name), **scene_kwargs(args.scene_arg))
     summary = collect_from_manifest(
         args.manifest, args.out, attempts=args.attempts, horizon=args.horizon, scene=scene
     )

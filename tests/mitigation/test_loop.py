@@ -1,4 +1,5 @@
-"""The whole mitigation loop (``scripts/mitigate.py``) on a 3 x 3 grid: real runs, few steps.
+"""The whole mitigation loop (``pytest-pbs mitigate``, as ``make mitigate`` runs it) on a 3 x 3
+grid: real runs, few steps.
 
 Uncover with the bundled policy, build the manifest, collect expert demos at its positions,
 LoRA fine-tune for a handful of steps, re-evaluate on fresh seeds, and write
@@ -25,19 +26,36 @@ def test_mitigation_loop_on_a_3x3_grid(tmp_path: Path) -> None:
     pytest.importorskip("lerobot")
     pytest.importorskip("peft")
     out = tmp_path / "report"
+    original = out / "mitigation" / "original"
+    collect = [
+        sys.executable,
+        str(ROOT / "examples" / "collect_demos.py"),
+        f"--root={original}",
+        "--episodes=4",
+        "--seed=1000",
+    ]
+    done = subprocess.run(collect, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     command = [
         sys.executable,
-        str(ROOT / "scripts" / "mitigate.py"),
+        "-m",
+        "pytest_pbs.cli",
+        "mitigate",
+        str(ROOT / "examples" / "test_bundled_policy.py"),
+        f"--policy={ROOT / 'examples' / 'checkpoints' / 'act_tabletop'}",
         f"--out={out}",
+        f"--original={original}",
+        "--scene=tabletop",
+        "--scene-arg=image_size=64",
         "--grid=3",
         "--k=8",
         "--demos=6",
-        "--original-episodes=4",
         "--steps=10",
         "--batch-size=8",
         "--workers=2",
     ]
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    # from a folder outside the repository, as an installed wheel runs it
+    done = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
     summary = json.loads((out / "mitigation.json").read_text())
