@@ -188,89 +188,127 @@ def record_episodes(
         If ``root`` exists already or a placement is malformed.
     """
     _require_lerobot()
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from pytest_pbs.sim.base import PlacementRejected, SimulationError
 
-    root_path = Path(root)
-    dataset: Any = None
-    if root_path.exists():
-        if not resume:
-            raise PbsInputError(f"dataset root {root_path} exists already; choose a new folder")
-        if not (root_path / "meta" / "info.json").is_file():
-            raise PbsInputError(f"{root_path} exists but is not a LeRobotDataset; cannot resume")
-        dataset = LeRobotDataset(repo_id, root=root_path)
-    if policy is None:
-        demonstrator: Policy = scene.expert()
-    elif callable(policy) and not hasattr(policy, "select_action"):
-        demonstrator = policy()
-    else:
-        demonstrator = policy  # type: ignore[assignment]
+    recorder = _Recorder(scene, Path(root), repo_id, fps, resume)
+    demonstrator = _demonstrator(scene, policy)
     limit = int(scene.horizon if horizon is None else horizon)
-    rate = round(scene.control_hz) if fps is None else int(fps)
-
-    kept = failed = rejected = frames = 0
-    kept_placements: list[tuple[float | None, float | None, int]] = []
     start = time.perf_counter()
     try:
         for index, item in enumerate(placements):
-            if max_episodes is not None and kept >= max_episodes:
+            if max_episodes is not None and recorder.kept >= max_episodes:
                 break
             xy, seed = _resolve_placement(item, index)  # type: ignore[arg-type]
-            episode: list[dict[str, Any]] = []
             try:
-                observation = scene.reset(xy, seed)
-                demonstrator.reset()
-                for _ in range(limit):
-                    action = np.asarray(demonstrator.select_action(observation), dtype=np.float32)
-                    if not np.all(np.isfinite(action)):
-                        raise SimulationError(f"non-finite action {action.tolist()}")
-                    frame: dict[str, Any] = {
-                        image_key(c): np.asarray(observation[image_key(c)], dtype=np.uint8)
-                        for c in scene.camera_names
-                    }
-                    frame[STATE_KEY] = np.asarray(observation[STATE_KEY], dtype=np.float32)
-                    frame[ACTION_KEY] = action.reshape(-1)
-                    frame[TASK_KEY] = str(observation.get(TASK_KEY, scene.instruction))
-                    episode.append(frame)
-                    observation, done = scene.step(action)
-                    if done:
-                        break
-                success = bool(scene.success())
+                episode = _play_episode(scene, demonstrator, xy, seed, limit)
             except (PlacementRejected, SimulationError, FloatingPointError):
-                rejected += 1
-                if progress is not None:
-                    progress(kept, failed, rejected)
-                continue
-            if not success or not episode:
-                failed += 1
-                if progress is not None:
-                    progress(kept, failed, rejected)
-                continue
-            if dataset is None:
-                first = {k: v for k, v in episode[0].items() if k != TASK_KEY}
-                features = dataset_features(scene, first)
-                dataset = LeRobotDataset.create(
-                    repo_id, rate, root=root_path, features=features, use_videos=False
-                )
-            for frame in episode:
-                dataset.add_frame(frame)
-            dataset.save_episode()
-            kept += 1
-            frames += len(episode)
-            kept_placements.append((None, None, seed) if xy is None else (xy[0], xy[1], seed))
+                recorder.rejected += 1
+            else:
+                recorder.add(episode, xy, seed)
             if progress is not None:
-                progress(kept, failed, rejected)
+                progress(recorder.kept, recorder.failed, recorder.rejected)
     finally:
-        if dataset is not None and hasattr(dataset, "finalize"):
-            dataset.finalize()
-    return RecordSummary(
-        root=root_path,
-        repo_id=repo_id,
-        episodes_kept=kept,
-        episodes_failed=failed,
-        episodes_rejected=rejected,
-        frames=frames,
-        wall_time=time.perf_counter() - start,
-        placements=kept_placements,
-    )
+        recorder.finalize()
+    return recorder.summary(time.perf_counter() - start)
+
+
+def _demonstrator(scene: Scene, policy: Policy | Callable[[], Policy] | None) -> Policy:
+    """The policy that demonstrates: given, made by a factory, or the scene's expert."""
+    if policy is None:
+        return scene.expert()
+    if callable(policy) and not hasattr(policy, "select_action"):
+        return policy()  # type: ignore[no-any-return]
+    return policy  # type: ignore[return-value]
+
+
+def _play_episode(
+    scene: Scene,
+    demonstrator: Policy,
+    xy: tuple[float, float] | None,
+    seed: int,
+    limit: int,
+) -> list[dict[str, Any]] | None:
+    """One episode's frames, or None when it did not succeed (a rejected placement or an
+    unstable simulation raises)."""
+    from pytest_pbs.sim.base import SimulationError
+
+    episode: list[dict[str, Any]] = []
+    observation = scene.reset(xy, seed)
+    demonstrator.reset()
+    for _ in range(limit):
+        action = np.asarray(demonstrator.select_action(observation), dtype=np.float32)
+        if not np.all(np.isfinite(action)):
+            raise SimulationError(f"non-finite action {action.tolist()}")
+        frame: dict[str, Any] = {
+            image_key(c): np.asarray(observation[image_key(c)], dtype=np.uint8)
+            for c in scene.camera_names
+        }
+        frame[STATE_KEY] = np.asarray(observation[STATE_KEY], dtype=np.float32)
+        frame[ACTION_KEY] = action.reshape(-1)
+        frame[TASK_KEY] = str(observation.get(TASK_KEY, scene.instruction))
+        episode.append(frame)
+        observation, done = scene.step(action)
+        if done:
+            break
+    return episode if episode and scene.success() else None
+
+
+class _Recorder:
+    """The dataset being written (created with the first kept episode) and the counts."""
+
+    def __init__(
+        self, scene: Scene, root: Path, repo_id: str, fps: int | None, resume: bool
+    ) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        self.scene, self.root, self.repo_id = scene, root, repo_id
+        self.rate = round(scene.control_hz) if fps is None else int(fps)
+        self.dataset: Any = None
+        if root.exists():
+            if not resume:
+                raise PbsInputError(f"dataset root {root} exists already; choose a new folder")
+            if not (root / "meta" / "info.json").is_file():
+                raise PbsInputError(f"{root} exists but is not a LeRobotDataset; cannot resume")
+            self.dataset = LeRobotDataset(repo_id, root=root)
+        self.kept = self.failed = self.rejected = self.frames = 0
+        self.placements: list[tuple[float | None, float | None, int]] = []
+
+    def add(
+        self, episode: list[dict[str, Any]] | None, xy: tuple[float, float] | None, seed: int
+    ) -> None:
+        """Keep a successful episode (count a failed one)."""
+        if episode is None:
+            self.failed += 1
+            return
+        if self.dataset is None:
+            from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+            first = {k: v for k, v in episode[0].items() if k != TASK_KEY}
+            features = dataset_features(self.scene, first)
+            self.dataset = LeRobotDataset.create(
+                self.repo_id, self.rate, root=self.root, features=features, use_videos=False
+            )
+        for frame in episode:
+            self.dataset.add_frame(frame)
+        self.dataset.save_episode()
+        self.kept += 1
+        self.frames += len(episode)
+        self.placements.append((None, None, seed) if xy is None else (xy[0], xy[1], seed))
+
+    def finalize(self) -> None:
+        """Close the dataset's files (lerobot writes its parquet footers here)."""
+        if self.dataset is not None and hasattr(self.dataset, "finalize"):
+            self.dataset.finalize()
+
+    def summary(self, wall_time: float) -> RecordSummary:
+        """What was recorded."""
+        return RecordSummary(
+            root=self.root,
+            repo_id=self.repo_id,
+            episodes_kept=self.kept,
+            episodes_failed=self.failed,
+            episodes_rejected=self.rejected,
+            frames=self.frames,
+            wall_time=wall_time,
+            placements=self.placements,
+        )

@@ -166,20 +166,69 @@ def finetune(
     policy, preprocessor, postprocessor = load_base_for_training(base, settings.device)
 
     import torch
-    from peft import LoraConfig
 
     torch.manual_seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
+    frames, weights, n_demo, n_original = _training_frames(datasets, original, settings.mix)
+    _check_cameras(policy, frames)
+    sampler = ChunkSampler(frames, int(getattr(policy.config, "chunk_size", 1)), weights)
+    policy.config.pretrained_path = base
+    peft_model = _wrap_with_lora(policy, settings)
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    n_trainable = sum(p.numel() for p in trainable)
+    n_total = sum(p.numel() for p in policy.parameters())
+    log(
+        f"finetune: LoRA r={settings.rank} alpha={settings.alpha} on "
+        f"{list(settings.target_modules)}: {n_trainable} trainable of {n_total} parameters; "
+        f"{n_demo} demo frames + {n_original} original frames (mix {settings.mix})"
+    )
+    start = time.perf_counter()
+    losses = _train(policy, preprocessor, sampler, trainable, settings, rng, log)
+    wall = time.perf_counter() - start
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    peft_model.save_pretrained(str(out_dir))
+    policy.config.use_peft = True
+    policy.config.save_pretrained(out_dir)
+    preprocessor.save_pretrained(out_dir)
+    postprocessor.save_pretrained(out_dir)
+    summary = FinetuneSummary(
+        out=str(out_dir),
+        base=str(base),
+        trainable_parameters=int(n_trainable),
+        total_parameters=int(n_total),
+        demo_frames=n_demo,
+        original_frames=n_original,
+        first_loss=float(np.mean(losses[:50])),
+        final_loss=float(np.mean(losses[-50:])),
+        wall_time=round(wall, 2),
+        settings={**asdict(settings), "target_modules": list(settings.target_modules)},
+    )
+    (out_dir / "finetune_summary.json").write_text(json.dumps(asdict(summary), indent=1) + "\n")
+    return summary
+
+
+def _training_frames(
+    datasets: Sequence[str | os.PathLike[str]],
+    original: Sequence[str | os.PathLike[str]],
+    mix: float,
+) -> tuple[FrameArrays, np.ndarray, int, int]:
+    """The demonstrations' frames and, at share ``mix``, the original data's; the sampling
+    weight of every frame and both counts."""
     demos = FrameArrays.concatenate([read_frames(d) for d in datasets])
     parts = [demos]
-    weights = np.full(demos.n, (1.0 - settings.mix) / demos.n)
+    weights = np.full(demos.n, (1.0 - mix) / demos.n)
     n_original = 0
-    if settings.mix > 0:
+    if mix > 0:
         old = FrameArrays.concatenate([read_frames(d) for d in original])
         n_original = old.n
         parts.append(old)
-        weights = np.concatenate([weights, np.full(old.n, settings.mix / old.n)])
-    frames = FrameArrays.concatenate(parts)
+        weights = np.concatenate([weights, np.full(old.n, mix / old.n)])
+    return FrameArrays.concatenate(parts), weights, demos.n, n_original
+
+
+def _check_cameras(policy: Any, frames: FrameArrays) -> None:
+    """Refuse datasets whose cameras or image sizes are not what the policy reads."""
     expected = {k for k in policy.config.input_features if k.startswith("observation.images.")}
     if expected != set(frames.images):
         raise PbsInputError(
@@ -194,10 +243,12 @@ def finetune(
                 f"the policy reads {key} of shape {want} but the datasets hold {have}: record "
                 "the demonstrations with the policy's image size"
             )
-    chunk = int(getattr(policy.config, "chunk_size", 1))
-    sampler = ChunkSampler(frames, chunk, weights)
 
-    policy.config.pretrained_path = base
+
+def _wrap_with_lora(policy: Any, settings: FinetuneSettings) -> Any:
+    """LeRobot's own ``wrap_with_peft`` with the settings' LoRA; the peft model."""
+    from peft import LoraConfig
+
     lora = LoraConfig(
         r=settings.rank,
         lora_alpha=settings.alpha,
@@ -205,20 +256,26 @@ def finetune(
         lora_dropout=settings.dropout,
     )
     try:
-        peft_model = policy.wrap_with_peft(peft_config=lora)
+        return policy.wrap_with_peft(peft_config=lora)
     except ValueError as exc:
         raise PbsInputError(
             f"cannot put LoRA on {policy.config.type} with target modules "
             f"{list(settings.target_modules)}: {exc}"
         ) from None
-    trainable = [p for p in policy.parameters() if p.requires_grad]
-    n_trainable = sum(p.numel() for p in trainable)
-    n_total = sum(p.numel() for p in policy.parameters())
-    log(
-        f"finetune: LoRA r={settings.rank} alpha={settings.alpha} on "
-        f"{list(settings.target_modules)}: {n_trainable} trainable of {n_total} parameters; "
-        f"{demos.n} demo frames + {n_original} original frames (mix {settings.mix})"
-    )
+
+
+def _train(
+    policy: Any,
+    preprocessor: Any,
+    sampler: ChunkSampler,
+    trainable: list[Any],
+    settings: FinetuneSettings,
+    rng: np.random.Generator,
+    log: Any,
+) -> list[float]:
+    """AdamW on the policy's own training loss; the loss of every step."""
+    import torch
+
     optimizer = torch.optim.AdamW(trainable, lr=settings.lr)
     policy.train()
     losses: list[float] = []
@@ -237,28 +294,7 @@ def finetune(
                 f"finetune: step {step}/{settings.steps} loss {np.mean(losses[-100:]):.4f} "
                 f"({rate:.1f} steps/s)"
             )
-    wall = time.perf_counter() - start
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    peft_model.save_pretrained(str(out_dir))
-    policy.config.use_peft = True
-    policy.config.save_pretrained(out_dir)
-    preprocessor.save_pretrained(out_dir)
-    postprocessor.save_pretrained(out_dir)
-    summary = FinetuneSummary(
-        out=str(out_dir),
-        base=str(base),
-        trainable_parameters=int(n_trainable),
-        total_parameters=int(n_total),
-        demo_frames=demos.n,
-        original_frames=n_original,
-        first_loss=float(np.mean(losses[:50])),
-        final_loss=float(np.mean(losses[-50:])),
-        wall_time=round(wall, 2),
-        settings={**asdict(settings), "target_modules": list(settings.target_modules)},
-    )
-    (out_dir / "finetune_summary.json").write_text(json.dumps(asdict(summary), indent=1) + "\n")
-    return summary
+    return losses
 
 
 def save_merged(adapter: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
