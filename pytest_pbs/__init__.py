@@ -9,7 +9,9 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from pytest_pbs import _moved
+from pytest_pbs.core.interfaces import BatchedPolicy, Observation, Policy, Scene
 from pytest_pbs.core.seeding import Position
+from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.run.cell import PbsCell
@@ -25,12 +27,17 @@ __version__ = "0.1.0"
 _moved.install()  # the module paths of 0.1 that moved (pytest_pbs._moved)
 
 __all__ = [
+    "BatchedPolicy",
+    "Observation",
     "PbsCell",
     "PbsInputError",
     "PbsMissingExtraError",
     "PbsSettings",
+    "Policy",
     "Position",
     "RolloutResult",
+    "Scene",
+    "Workspace",
     "__version__",
     "load_policy",
     "load_scene",
