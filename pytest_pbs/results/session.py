@@ -6,18 +6,13 @@ each test is evaluated (:func:`pytest_pbs.results.evaluation.evaluate`, pure) an
 written (:func:`pytest_pbs.results.emit.emit`); reading earlier stages and removing their logs
 is the only other I/O here.
 
-The session end is the one part of an xdist run no worker shares, so what the processes do
-around it is here too: :func:`warm_up_session_end` (the controller imports its session end's
-modules while the workers roll out), :func:`release_xdist_workers` (the workers exit while the
-controller writes the reports, not after); what every process does about its own long-lived
-objects is in :mod:`pytest_pbs.core.lifetime`.
+What the session end is told before the first payload arrives (the baselines, the error
+limit, the manifest's demos) is a frozen :class:`SessionSettings`, apart from what it gathers
+and finds (:class:`PbsSession`).
 """
 
 from __future__ import annotations
 
-import contextlib
-import importlib
-import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,9 +34,8 @@ __all__ = [
     "FactorResult",
     "PbsSession",
     "PbsTestResult",
-    "release_xdist_workers",
+    "SessionSettings",
     "report_stem",
-    "warm_up_session_end",
 ]
 
 Cell = tuple[int, int]
@@ -66,40 +60,50 @@ class PbsTestResult:
     stem: str = ""
 
 
-@dataclass
-class PbsSession:
-    """Payloads of every pbs test seen in this session, by test key.
+@dataclass(frozen=True)
+class SessionSettings:
+    """What the session end is told before the first payload arrives (fixed for the run).
 
     Attributes
     ----------
-    run_seed : int
-        The session's seed (markers may override it per test).
+    baselines : dict
+        ``key -> Baseline`` to gate against; key ``"*"`` applies to a lone test.
+    compare_fail : tuple of FailExpression
+        Thresholds on the change against the baseline.
+    n_demos : int
+        Demonstrations the manifest asks for (``--pbs-demos``).
+    max_error_rate : float or None
+        ``--pbs-max-error-rate``: more errored rollouts than this share fail a test.
+    """
+
+    baselines: Mapping[str, Baseline] = field(default_factory=dict)
+    compare_fail: tuple[FailExpression, ...] = ()
+    n_demos: int = DEFAULT_DEMOS
+    max_error_rate: float | None = DEFAULT_MAX_ERROR_RATE
+
+
+@dataclass
+class PbsSession:
+    """Payloads of every pbs test seen in this session, by test key, and what became of them.
+
+    Attributes
+    ----------
+    settings : SessionSettings
+        The baselines, thresholds and limits (fixed for the run).
     payloads : dict
         ``key -> {(row, col): payload}`` of the distractor arm.
     control_payloads : dict
         The same for the control arm (distractor removed, same seeds).
-    baselines : dict
-        ``key -> Baseline`` to gate against; key ``"*"`` applies to a lone test.
-    compare_fail : list of FailExpression
-        Thresholds on the change against the baseline.
     usage_errors : list of str
         pytest-pbs usage errors (they make the exit code 4).
-    n_demos : int
-        Demonstrations the manifest asks for (``--pbs-demos``).
     warnings : list of str
         Problems that did not stop the run (e.g. no matplotlib for the HTML report).
     index : Path or None
         The index page, when several pbs tests wrote HTML reports.
-    max_error_rate : float or None
-        ``--pbs-max-error-rate``: more errored rollouts than this share fail a test.
     early : dict
         ``key -> EarlyStopTracker`` of the tests run with ``--pbs-early-stop``.
     results : list of PbsTestResult
         Filled by :meth:`finish`.
-    random_seed : int
-        The session's one draw for every ``seed="random"`` (the controller's, sent to workers).
-    seed_was_random : bool
-        Whether ``--pbs-seed`` / ``pbs_seed`` was ``random``.
     write_errors : list of str
         Tests whose evaluation or files failed (each isolated from the others; they fail the
         session).
@@ -108,20 +112,14 @@ class PbsSession:
         level combinations).
     """
 
-    run_seed: int
+    settings: SessionSettings = field(default_factory=SessionSettings)
     payloads: dict[str, dict[Cell, CellPayload]] = field(default_factory=dict)
     control_payloads: dict[str, dict[Cell, CellPayload]] = field(default_factory=dict)
-    baselines: dict[str, Baseline] = field(default_factory=dict)
-    compare_fail: list[FailExpression] = field(default_factory=list)
     usage_errors: list[str] = field(default_factory=list)
     results: list[PbsTestResult] = field(default_factory=list)
-    n_demos: int = DEFAULT_DEMOS
     warnings: list[str] = field(default_factory=list)
     index: Path | None = None
-    random_seed: int = 0
-    seed_was_random: bool = False
     write_errors: list[str] = field(default_factory=list)
-    max_error_rate: float | None = DEFAULT_MAX_ERROR_RATE
     early: dict[str, EarlyStopTracker] = field(default_factory=dict)
     _early_marks: dict[str, list[tuple[int, Cell]]] = field(default_factory=dict)
     factor_results: list[FactorResult] = field(default_factory=list)
@@ -152,10 +150,11 @@ class PbsSession:
             self._early_marks.setdefault(key, []).append((stage, cell))
 
     def _baseline_for(self, key: str) -> Baseline | None:
-        if key in self.baselines:
-            return self.baselines[key]
-        if "*" in self.baselines and len(self.payloads) == 1:
-            return self.baselines["*"]
+        baselines = self.settings.baselines
+        if key in baselines:
+            return baselines[key]
+        if "*" in baselines and len(self.payloads) == 1:
+            return baselines["*"]
         return None
 
     def finish(self, report_dir: Path | None, command: str | None = None) -> list[PbsTestResult]:
@@ -203,11 +202,11 @@ class PbsSession:
             payloads,
             early_stop=None if tracker is None else tracker.summary(),
             baseline=self._baseline_for(payloads.key),
-            compare_fail=self.compare_fail,
+            compare_fail=self.settings.compare_fail,
             earlier_stages=earlier,
-            n_demos=self.n_demos,
+            n_demos=self.settings.n_demos,
             command=command,
-            max_error_rate=self.max_error_rate,
+            max_error_rate=self.settings.max_error_rate,
         )
         self.usage_errors.extend(result.usage_errors)
         ignored = control_ignored_warning(payloads.key, payloads.cells, payloads.control)
@@ -370,70 +369,3 @@ def _write_error(report_dir: Path | None, key: str, exc: OSError) -> str:
         "intact: free space or make the directory writable, then rerun the same command with "
         "--pbs-resume (no finished rollout runs again)"
     )
-
-
-def warm_up_session_end(with_reports: bool) -> threading.Thread:
-    """Import what the session end imports on first use, in a background thread.
-
-    The controller of a pytest-xdist run is idle while its workers run the rollouts, and what
-    it does after the last one is the only part of the run no worker shares: the statistics'
-    scipy modules and, with reports, matplotlib (its modules, font cache and first text
-    drawing) would cost about 1 s there. Imports only, plus one drawing of a small off-screen
-    figure that no one sees; whatever fails here (matplotlib missing, say) fails again where
-    it is needed and is reported there. Join the thread before the session end uses them.
-
-    Parameters
-    ----------
-    with_reports
-        The run writes reports (``--pbs-report``): warm matplotlib as well.
-    """
-
-    def warm() -> None:
-        # the regions' labelling; the scan's log-likelihoods, the power and the intervals
-        for name in ("scipy.ndimage", "scipy.special"):
-            with contextlib.suppress(Exception):
-                importlib.import_module(name)
-        if not with_reports:
-            return
-        with contextlib.suppress(Exception):
-            from pytest_pbs.report import heatmaps, html, terminal  # noqa: F401  (imports only)
-
-            figure = heatmaps.new_figure(1.0, 1.0)
-            figure.text(0.5, 0.5, "pbs", fontsize=8, fontweight="bold")
-            figure.add_axes((0.1, 0.1, 0.8, 0.8)).imshow([[0.0, 1.0]], interpolation="bilinear")
-            figure.canvas.draw()
-
-    thread = threading.Thread(target=warm, name="pbs-warm-up-session-end", daemon=True)
-    thread.start()
-    return thread
-
-
-def release_xdist_workers(config: Any) -> threading.Thread | None:
-    """Let pytest-xdist's workers exit now, in a background thread the caller joins before
-    xdist's own session end runs.
-
-    When the controller's session end begins, every worker has sent its last report and only
-    waits to be told to exit, which xdist does after the last ``pytest_sessionfinish`` hook, so
-    each worker's own exit (the interpreter's teardown of torch and its scenes, about 0.5 s)
-    used to follow the controller's analysis and reports. Called at the start of the session
-    end, the two overlap. This is xdist's own teardown (``NodeManager.teardown_nodes``: exit,
-    join, kill after its timeout) run earlier; xdist's call to it later finds no worker left.
-
-    Parameters
-    ----------
-    config
-        The controller's pytest config.
-
-    Returns
-    -------
-    threading.Thread or None
-        The thread tearing the workers down (None without xdist workers, or where this xdist
-        has no such teardown).
-    """
-    dsession = config.pluginmanager.getplugin("dsession")
-    teardown = getattr(getattr(dsession, "nodemanager", None), "teardown_nodes", None)
-    if not callable(teardown):
-        return None
-    thread = threading.Thread(target=teardown, name="pbs-release-xdist-workers", daemon=True)
-    thread.start()
-    return thread

@@ -61,7 +61,7 @@ def _assert_escaped(page: str) -> None:
 
 
 def test_report_and_index_escape_labels_test_ids_instructions_and_errors(tmp_path: Path) -> None:
-    session = PbsSession(run_seed=0)
+    session = PbsSession()
     for name in ("one", "two"):
         key = f"test_evil.py::test_{name}[{EVIL}]"
         for payload in _payloads(key).cells.values():

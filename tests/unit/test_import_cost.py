@@ -34,7 +34,7 @@ def _modules_after_warm_up(with_reports: bool) -> tuple[list[str], list[str]]:
     """Which of ``_WARMED`` a fresh process has before and after the warm-up thread ran."""
     code = (
         "import json, sys\n"
-        "from pytest_pbs.results.session import warm_up_session_end\n"
+        "from pytest_pbs.plugin.xdist import warm_up_session_end\n"
         f"names = {_WARMED!r}\n"
         "before = [m for m in names if m in sys.modules]\n"
         f"warm_up_session_end({with_reports}).join(timeout=60)\n"

@@ -1,132 +1,30 @@
-"""Every pytest-pbs option, defined once and shared by the plugin and the CLI.
+"""The per-test options: one value per pbs test, resolved marker > command line > ini > default.
 
 Each option has a command-line flag (``--pbs-grid``), an ini key (``pbs_grid``), possibly a
 marker argument (``@pytest.mark.pbs(grid=...)``) and a CLI flag of ``pytest-pbs analyze``
 (``--grid``). Values are validated with the place they came from, so an error says e.g.
 "invalid grid '0' from marker argument grid= of test_x: must be an integer >= 1".
-Precedence: marker > command line > ini > default.
+:func:`resolve_settings` combines them into one test's :class:`PbsSettings`.
 """
 
 from __future__ import annotations
 
 import math
-import secrets
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from pytest_pbs.core.defaults import DEFAULT_DEMOS, DEFAULT_STORE
 from pytest_pbs.core.factors import FactorSpec, parse_factors
 from pytest_pbs.core.seeding import Feasibility
 from pytest_pbs.core.stats.selection import SelectionRule
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
+from pytest_pbs.options import values as parse
 
 #: Default ceiling on one test's budget grid^2 x K (a guard against typos such as grid=10000).
 DEFAULT_MAX_ROLLOUTS = 200_000
 #: The most cells per side; far above any useful grid, below what exhausts memory in collection.
 MAX_GRID = 200
-
-
-def _positive_int(value: object, where: str, name: str) -> int:
-    if isinstance(value, bool):
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 1")
-    try:
-        number = int(str(value).strip()) if not isinstance(value, int) else value
-    except ValueError:
-        raise PbsInputError(
-            f"invalid {name} {value!r} from {where}: must be an integer >= 1"
-        ) from None
-    if number < 1:
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 1")
-    return number
-
-
-def _nonnegative_int(value: object, where: str, name: str) -> int:
-    if isinstance(value, bool):
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 0")
-    try:
-        number = int(str(value).strip()) if not isinstance(value, int) else value
-    except ValueError:
-        raise PbsInputError(
-            f"invalid {name} {value!r} from {where}: must be an integer >= 0"
-        ) from None
-    if number < 0:
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be an integer >= 0")
-    return number
-
-
-def _float(value: object, where: str, name: str) -> float:
-    if isinstance(value, bool):
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be a number")
-    try:
-        number = float(str(value).strip()) if not isinstance(value, (int, float)) else float(value)
-    except ValueError:
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be a number") from None
-    if not math.isfinite(number):
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be a finite number")
-    return number
-
-
-def _probability(value: object, where: str, name: str) -> float:
-    number = _float(value, where, name)
-    if not 0.0 < number < 1.0:
-        raise PbsInputError(
-            f"invalid {name} {value!r} from {where}: must lie strictly between 0 and 1"
-        )
-    return number
-
-
-def _nonnegative_float(value: object, where: str, name: str) -> float:
-    number = _float(value, where, name)
-    if number < 0:
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be >= 0")
-    return number
-
-
-def _bounded_rate(value: object, where: str, name: str) -> float:
-    number = _float(value, where, name)
-    if not 0.0 <= number <= 1.0:
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must lie in [0, 1]")
-    return number
-
-
-def _seed(value: object, where: str, name: str) -> int:
-    if isinstance(value, str) and value.strip().lower() == "random":
-        return secrets.randbits(32)
-    return _nonnegative_int(value, where, name)
-
-
-def _early_stop(value: object, where: str, name: str) -> int:
-    """``off`` / ``0`` -> 0, ``on`` (a bare flag) -> the default stages, or a stage count >= 2."""
-    from pytest_pbs.core.stats.sequential import DEFAULT_STAGES
-
-    if isinstance(value, bool):
-        return DEFAULT_STAGES if value else 0
-    text = str(value).strip().lower()
-    if text in ("off", "no", "false", "0"):
-        return 0
-    if text in ("on", "yes", "true"):
-        return DEFAULT_STAGES
-    try:
-        number = int(text)
-    except ValueError:
-        number = -1
-    if number < 2:
-        raise PbsInputError(
-            f"invalid {name} {value!r} from {where}: must be on, off or a number of stages >= 2"
-        )
-    return number
-
-
-def _select(value: object, where: str, name: str) -> SelectionRule:
-    return SelectionRule.parse(value, where)
-
-
-def _strategy(value: object, where: str, name: str) -> str:
-    from pytest_pbs.core.search import get_strategy
-
-    return get_strategy(str(value), where).name
 
 
 @dataclass(frozen=True)
@@ -184,12 +82,17 @@ class OptionSpec:
 
 OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec(
-        "grid", "grid cells per side N (default 7)", _positive_int, 7, metavar="N", ini_type=int
+        "grid",
+        "grid cells per side N (default 7)",
+        parse.positive_int,
+        7,
+        metavar="N",
+        ini_type=int,
     ),
     OptionSpec(
         "k",
         "rollouts per cell K (default 20)",
-        _positive_int,
+        parse.positive_int,
         20,
         cli=False,
         metavar="K",
@@ -199,7 +102,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         "seed",
         "run seed (default 0; 'random' draws one and prints it); seeds positions, rollouts and "
         "permutations",
-        _seed,
+        parse.seed,
         0,
         metavar="S",
         ini_type=int,
@@ -207,7 +110,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec(
         "alpha",
         "family-wise error level of the scan (default 0.05)",
-        _probability,
+        parse.probability,
         0.05,
         metavar="A",
         ini_type=float,
@@ -215,7 +118,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec(
         "permutations",
         "label permutations of the scan (default 999; 0 skips it)",
-        _nonnegative_int,
+        parse.nonnegative_int,
         999,
         marker=False,
         metavar="R",
@@ -224,14 +127,14 @@ OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec(
         "select",
         "cell selection: significant (default), mixture, kneedle or top:M",
-        _select,
+        parse.selection,
         SelectionRule("significant"),
         metavar="RULE",
     ),
     OptionSpec(
         "max_window",
         "largest scan window side W in cells (default 3)",
-        _positive_int,
+        parse.positive_int,
         3,
         metavar="W",
         ini_type=int,
@@ -241,7 +144,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         "search strategy: uniform (default; the paper's), random, adaptive, sequential or "
         "refine (splits the blind spot's edge cells 2 x 2); "
         "multi-stage strategies run one stage per pytest run and need --pbs-report",
-        _strategy,
+        parse.strategy,
         "uniform",
         cli=False,
         metavar="NAME",
@@ -249,7 +152,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec(
         "max_fr",
         "fail when the overall failure rate exceeds this",
-        _bounded_rate,
+        parse.bounded_rate,
         None,
         cli=False,
         metavar="FR",
@@ -258,7 +161,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
     OptionSpec(
         "max_llr",
         "fail when the region LLR exceeds this",
-        _nonnegative_float,
+        parse.nonnegative_float,
         None,
         cli=False,
         metavar="LLR",
@@ -268,7 +171,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         "max_rollouts",
         f"refuse a test whose budget grid^2 x K exceeds this many rollouts (default "
         f"{DEFAULT_MAX_ROLLOUTS:,}); raise it when you mean it",
-        _positive_int,
+        parse.positive_int,
         DEFAULT_MAX_ROLLOUTS,
         cli=False,
         metavar="Q",
@@ -279,7 +182,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         "decide within one run in S stages (bare flag: 10; off by default): every cell gets its "
         "first rollouts before any gets more, and the run stops once the verdict is settled "
         "(group-sequential scan, alpha spent over the stages; later items skip as not needed)",
-        _early_stop,
+        parse.early_stop,
         0,
         cli=False,
         metavar="S",
@@ -289,7 +192,7 @@ OPTIONS: tuple[OptionSpec, ...] = (
         "batch",
         "rollouts pbs_cell.run steps in lockstep per worker, one batched policy call per step "
         "(default 1); outcomes do not depend on it",
-        _positive_int,
+        parse.positive_int,
         1,
         cli=False,
         metavar="B",
@@ -307,228 +210,6 @@ MARKER_HELP = (
     + "): search the distractor workspace for positional blind spots; the test runs once per "
     "grid cell with the pbs_cell fixture"
 )
-
-
-@dataclass(frozen=True)
-class SessionOptionSpec:
-    """A session-wide option (one value for the whole pytest run, not per test).
-
-    Attributes
-    ----------
-    name : str
-        ``config.getoption`` destination without the ``pbs_`` prefix, e.g. ``"report"``.
-    help : str
-        Help text.
-    kind : str
-        ``"value"`` (takes an argument), ``"optional"`` (argument optional, ``""`` when bare),
-        ``"flag"`` (no argument) or ``"append"`` (repeatable).
-    default : object
-        Value when not given.
-    metavar : str
-        Placeholder shown in help.
-    ini : bool
-        Whether an ini key ``pbs_<name>`` may set it (command line wins).
-    """
-
-    name: str
-    help: str
-    kind: str = "value"
-    default: Any = None
-    metavar: str = "VALUE"
-    ini: bool = False
-
-    @property
-    def flag(self) -> str:
-        """The pytest command-line flag, e.g. ``--pbs-compare-fail``."""
-        return "--pbs-" + self.name.replace("_", "-")
-
-
-SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
-    SessionOptionSpec(
-        "report",
-        "write <stem>.report.json, <stem>.rollouts.jsonl, HTML and manifest per pbs test into DIR",
-        metavar="DIR",
-        ini=True,
-    ),
-    SessionOptionSpec(
-        "baseline",
-        "gate against an earlier report (a .report.json, or a directory of them): fail only on "
-        "a new blind spot or a significant rise inside a known one",
-        metavar="REPORT",
-    ),
-    SessionOptionSpec(
-        "save",
-        f"save this run's reports into the store ({DEFAULT_STORE}/), optionally named",
-        kind="optional",
-        metavar="NAME",
-    ),
-    SessionOptionSpec("autosave", f"save every run into the store ({DEFAULT_STORE}/)", kind="flag"),
-    SessionOptionSpec(
-        "compare",
-        "gate against a stored run (the latest by default), like --pbs-baseline",
-        kind="optional",
-        metavar="ID",
-    ),
-    SessionOptionSpec(
-        "compare_fail",
-        "fail when a field rose too much against the baseline or stored run, e.g. fr:+0.05 or "
-        "region_llr:+20%% (repeatable)",
-        kind="append",
-        default=[],
-        metavar="EXPR",
-    ),
-    SessionOptionSpec(
-        "store",
-        f"directory of the run store (default {DEFAULT_STORE})",
-        default=DEFAULT_STORE,
-        metavar="DIR",
-    ),
-    SessionOptionSpec(
-        "demos",
-        f"demonstrations the demo-collection manifest asks for (default {DEFAULT_DEMOS})",
-        metavar="N",
-    ),
-    SessionOptionSpec(
-        "control",
-        "also run every cell's seeds with the distractor removed (pbs_cell.distractor_present is "
-        "False there) and report both arms side by side",
-        kind="flag",
-    ),
-    SessionOptionSpec(
-        "resume",
-        "reuse every rollout journaled in the --pbs-report directory by an interrupted run with "
-        "the same settings, and run only the missing ones",
-        kind="flag",
-    ),
-    SessionOptionSpec(
-        "rollout_timeout",
-        "a rollout run with run_rollout that takes longer than S seconds becomes an error "
-        "outcome (SIGALRM in the worker's main thread; see pytest_pbs.run.deadline for the limits)",
-        metavar="S",
-        ini=True,
-    ),
-    SessionOptionSpec(
-        "max_error_rate",
-        "fail the session when more than this share of a test's rollouts ended in an error "
-        "(default 0.1), whatever the blind-spot verdict",
-        default=None,
-        metavar="RATE",
-        ini=True,
-    ),
-    SessionOptionSpec(
-        "allow_pickle",
-        "let load_policy load pickle-based weight files (.bin, .pt, .pth, .ckpt): only for "
-        "checkpoints you trust, since unpickling runs code",
-        kind="flag",
-    ),
-    SessionOptionSpec(
-        "executor",
-        "where pbs_cell.run's rollouts run: 'process' (the pytest process or xdist worker, "
-        "default) or 'ray' (actors on a Ray cluster, see --pbs-ray-address)",
-        metavar="NAME",
-        ini=True,
-    ),
-    SessionOptionSpec(
-        "ray_address",
-        "the Ray cluster of --pbs-executor=ray: 'local' (start one on this machine's cores, "
-        "default), 'auto' (join the one 'ray start' made) or ray://HOST:PORT",
-        metavar="ADDRESS",
-        ini=True,
-    ),
-    SessionOptionSpec(
-        "ray_cpus",
-        "CPUs each Ray rollout actor reserves (default 1; fractions allowed)",
-        metavar="N",
-        ini=True,
-    ),
-    SessionOptionSpec(
-        "ray_gpus",
-        "GPUs each Ray rollout actor reserves (default 0; fractions such as 0.25 share a GPU)",
-        metavar="N",
-        ini=True,
-    ),
-    SessionOptionSpec(
-        "ray_actors",
-        "Ray rollout actors to start (default: as many as the cluster's CPUs and GPUs fit)",
-        metavar="N",
-        ini=True,
-    ),
-)
-
-#: Default of --pbs-max-error-rate: more errored rollouts than this share fail the session.
-DEFAULT_MAX_ERROR_RATE = 0.1
-
-
-def parse_session_float(value: object, where: str, name: str, *, rate: bool) -> float:
-    """Validate a session-wide number: a rate in [0, 1], or a positive number of seconds."""
-    number = _bounded_rate(value, where, name) if rate else _float(value, where, name)
-    if not rate and number <= 0:
-        raise PbsInputError(f"invalid {name} {value!r} from {where}: must be > 0 seconds")
-    return number
-
-
-def register_options(
-    addoption: Callable[..., Any], addini: Callable[..., Any], *, typed_ini: bool = False
-) -> None:
-    """Declare every ``--pbs-*`` flag and ini key, per-test and session-wide, in one place.
-
-    Parameters
-    ----------
-    addoption
-        ``parser.getgroup("pbs").addoption`` (pytest's argparse-like signature).
-    addini
-        ``parser.addini``.
-    typed_ini
-        Declare ini keys as ``int | str`` etc. (pytest >= 9.2), so that a TOML config may give
-        ``pbs_grid = 3`` as a number; the value is then validated as from the command line.
-    """
-    for spec in OPTIONS:
-        extra: dict[str, Any] = {} if spec.const is None else {"nargs": "?", "const": spec.const}
-        addoption(
-            spec.flag,
-            dest=f"pbs_{spec.name}",
-            default=None,
-            metavar=spec.metavar,
-            help=spec.help,
-            **extra,
-        )
-        if typed_ini and spec.ini_type is not str:
-            addini(spec.ini, help=spec.help, type=spec.ini_type | str, default=None)
-        else:
-            addini(spec.ini, help=spec.help, default=None)
-    for session_spec in SESSION_OPTIONS:
-        dest = f"pbs_{session_spec.name}"
-        if session_spec.kind == "flag":
-            addoption(session_spec.flag, dest=dest, action="store_true", help=session_spec.help)
-        elif session_spec.kind == "append":
-            addoption(
-                session_spec.flag,
-                dest=dest,
-                action="append",
-                default=[],
-                metavar=session_spec.metavar,
-                help=session_spec.help,
-            )
-        elif session_spec.kind == "optional":
-            addoption(
-                session_spec.flag,
-                dest=dest,
-                nargs="?",
-                const="",
-                default=None,
-                metavar=session_spec.metavar,
-                help=session_spec.help,
-            )
-        else:
-            addoption(
-                session_spec.flag,
-                dest=dest,
-                default=session_spec.default,
-                metavar=session_spec.metavar,
-                help=session_spec.help,
-            )
-        if session_spec.ini:
-            addini(f"pbs_{session_spec.name}", help=session_spec.help, default=None)
 
 
 @dataclass(frozen=True)
@@ -620,10 +301,6 @@ class PbsSettings:
         )
 
 
-def _is_random(raw: object) -> bool:
-    return isinstance(raw, str) and raw.strip().lower() == "random"
-
-
 def resolve_settings(
     marker_kwargs: Mapping[str, Any],
     command_line: Mapping[str, Any],
@@ -696,7 +373,7 @@ def resolve_settings(
             sources[spec.name] = "the default"
             continue
         sources[spec.name] = where
-        if spec.name == "seed" and _is_random(raw):
+        if spec.name == "seed" and parse.is_random(raw):
             if session_random_seed is None:
                 raise PbsInputError(
                     f"seed 'random' from {where} cannot be drawn here: give an integer seed"
@@ -792,7 +469,7 @@ def _check_combination(
 
 def parse_positive_int(value: object, where: str, name: str) -> int:
     """Validate an integer >= 1 (for session-wide options outside :data:`OPTIONS`)."""
-    return _positive_int(value, where, name)
+    return parse.positive_int(value, where, name)
 
 
 def parse_option(name: str, raw: object, where: str) -> Any:
