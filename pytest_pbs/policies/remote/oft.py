@@ -238,12 +238,10 @@ class _Connection(http.client.HTTPConnection):
         super().__init__(host, port, **kwargs)
         self.response_class = self._response  # type: ignore[assignment]
 
-    def _response(self, sock: socket.socket, method: str | None = None) -> Any:
+    def _response(self, sock: socket.socket, *args: Any, **kwargs: Any) -> Any:
         assert self.deadline is not None  # set by OftTransport._post
-        return http.client.HTTPResponse(
-            _DeadlineSocket(sock, self.deadline, self.limit),  # type: ignore[arg-type]
-            method=method,
-        )
+        timed = _DeadlineSocket(sock, self.deadline, self.limit)
+        return http.client.HTTPResponse(timed, *args, **kwargs)  # type: ignore[arg-type]
 
 
 class _TlsConnection(_Connection, http.client.HTTPSConnection):
