@@ -87,17 +87,22 @@ def open_policy(
             "ws://HOST:PORT (openpi), vla-eval://HOST:PORT or http://HOST:PORT/act (OpenVLA-OFT)"
         )
     if text.startswith(SERVER_SCHEMES):
-        from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
-
-        if scene is not None:
-            if text.startswith(("ws://", "wss://")):
-                remote.setdefault("mapping", LiberoObservationMapping.for_scene(scene))
-            if getattr(scene, "action_dim", None) is not None:
-                remote.setdefault("action_dim", int(scene.action_dim))
-        return RemotePolicy(text, **remote)
+        return _open_remote(text, scene, remote)
     from pytest_pbs.policies.lerobot import load_policy
 
     return load_policy(text, device=device, scene=scene, num_threads=num_threads)
+
+
+def _open_remote(address: str, scene: Any, remote: dict[str, Any]) -> Any:
+    """A :class:`RemotePolicy` for ``address``, its mapping and action length from ``scene``."""
+    from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
+
+    if scene is not None:
+        if address.startswith(("ws://", "wss://")):
+            remote.setdefault("mapping", LiberoObservationMapping.for_scene(scene))
+        if getattr(scene, "action_dim", None) is not None:
+            remote.setdefault("action_dim", int(scene.action_dim))
+    return RemotePolicy(address, **remote)
 
 
 def __getattr__(name: str) -> Any:
