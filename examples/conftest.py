@@ -42,6 +42,13 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="torch device a checkpoint runs on in each worker, e.g. cuda (default cpu)",
     )
     parser.getgroup("pbs").addoption(
+        "--pbs-domain-shift",
+        default=None,
+        metavar="NAME",
+        help="run the scene under a domain shift (robot, robot-strong: a 'real' stand-in for "
+        "checking trial sheets without a robot; default none)",
+    )
+    parser.getgroup("pbs").addoption(
         "--pbs-factors",
         action="store_true",
         default=False,
@@ -61,11 +68,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 @pytest.fixture(scope="session")
-def scene_factory() -> Any:
+def scene_factory(request: pytest.FixtureRequest) -> Any:
     """The scene every rollout runs in, as a picklable factory (built once per worker and slot)."""
     from pytest_pbs.sim import load_scene
 
-    return partial(load_scene, "tabletop", image_size=IMAGE_SIZE)
+    shift = request.config.getoption("--pbs-domain-shift")
+    if shift is None:
+        return partial(load_scene, "tabletop", image_size=IMAGE_SIZE)
+    return partial(load_scene, "tabletop", image_size=IMAGE_SIZE, domain_shift=shift)
 
 
 @pytest.fixture(scope="session")

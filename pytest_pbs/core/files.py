@@ -29,7 +29,14 @@ from pytest_pbs.errors import PbsInputError
 
 #: Kinds of document with a schema in ``pytest_pbs/schemas/``.
 DocumentKind = Literal[
-    "report", "manifest", "stored-run", "rollout-header", "rollout-record", "factors"
+    "report",
+    "manifest",
+    "stored-run",
+    "rollout-header",
+    "rollout-record",
+    "factors",
+    "trial-plan",
+    "real-results",
 ]
 
 
@@ -49,6 +56,8 @@ _NOUN: dict[str, str] = {
     "rollout-header": "rollout log header",
     "rollout-record": "rollout log line",
     "factors": "factors JSON",
+    "trial-plan": "real-trial plan",
+    "real-results": "real-trial results",
 }
 
 

@@ -444,6 +444,7 @@ def render_html_report(
     title_meta: Mapping[str, Any] | None = None,
     log_name: str | None = None,
     top_view_size: int = 512,
+    side_panel: str | None = None,
 ) -> str:
     """The HTML report of one pbs test, as a string (see :func:`write_html_report`)."""
     meta = _meta(report, title_meta)
@@ -514,7 +515,8 @@ def render_html_report(
 largest cell LLR or the scan's critical LLR. Selected regions are outlined in
 <span class="swatch" style="background:{heatmaps.REGION_COLOR}"></span>cyan everywhere.
 Hover a cell for its counts and Wilson 95% interval.</p>
-<div class="figs" id="heatmaps">{figure_html(fr_map, report)}{figure_html(llr_map, report)}</div>
+<div class="figs" id="heatmaps">{figure_html(fr_map, report)}{side_panel or ""}
+{figure_html(llr_map, report)}</div>
 <h2>Cells</h2>
 <p class="muted">Sorted by LLR, then failure rate; selected cells in bold.</p>
 {_cells_table(report)}
@@ -537,6 +539,7 @@ def write_html_report(
     scene: Scene | TopView | None = None,
     title_meta: Mapping[str, Any] | None = None,
     log_name: str | None = None,
+    side_panel: str | None = None,
 ) -> Path:
     """Write the self-contained HTML report of one pbs test.
 
@@ -557,6 +560,8 @@ def write_html_report(
         report's fields of the same name.
     log_name
         Name of the rollout log, shown in the reproduce commands.
+    side_panel
+        An HTML fragment shown beside the failure-rate map (``pytest-pbs real``'s panel).
 
     Returns
     -------
@@ -569,7 +574,12 @@ def write_html_report(
         If matplotlib (extra ``report``) is not installed.
     """
     text = render_html_report(
-        report, rollouts=rollouts, scene=scene, title_meta=title_meta, log_name=log_name
+        report,
+        rollouts=rollouts,
+        scene=scene,
+        title_meta=title_meta,
+        log_name=log_name,
+        side_panel=side_panel,
     )
     return atomic_write_text(Path(path), text)
 

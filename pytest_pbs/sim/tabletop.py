@@ -38,6 +38,7 @@ import numpy as np
 from pytest_pbs.core.interfaces import Observation, Policy
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
+from pytest_pbs.sim import domain_shift as shifting
 from pytest_pbs.sim.base import (
     STATE_KEY,
     TASK_KEY,
@@ -180,6 +181,8 @@ class TabletopScene:
         Factor on the front camera's distance from that point (1: the MJCF's 0.75 m).
     light
         Factor on the light's diffuse and ambient intensity (1: as in the MJCF).
+    domain_shift
+        A preset name or a :class:`~pytest_pbs.sim.domain_shift.DomainShift` (default off).
 
     Notes
     -----
@@ -207,6 +210,7 @@ class TabletopScene:
         camera_pitch: float = 0.0,
         camera_distance: float = 1.0,
         light: float = 1.0,
+        domain_shift: str | shifting.DomainShift | None = None,
     ) -> None:
         self.layout = layout if layout is not None else TabletopLayout()
         self.horizon = int(horizon)
@@ -225,7 +229,7 @@ class TabletopScene:
                 f"${SCENES_DIR_ENV} to a folder holding tabletop.xml"
             )
         with importlib.resources.as_file(resource) as path:
-            self.model = mujoco.MjModel.from_xml_path(str(path))
+            self.model, self._action_noise = shifting.build_model(path, domain_shift)
         self.distractor = str(distractor)
         self._apply_factors(float(camera_yaw), float(camera_pitch), float(camera_distance), light)
         self.data = mujoco.MjData(self.model)
@@ -401,7 +405,7 @@ class TabletopScene:
             If the distractor (or the target) moved while settling.
         """
         lay = self.layout
-        self._seed = int(seed)
+        self._seed = self._action_noise.start_episode(seed)
         rng = np.random.default_rng(self._seed)
         if distractor_xy is not None:
             dx, dy = float(distractor_xy[0]), float(distractor_xy[1])
@@ -475,7 +479,7 @@ class TabletopScene:
         if not np.all(np.isfinite(a)):
             raise SimulationError(f"non-finite action {a.tolist()}")
         d = self.data
-        d.ctrl[:3] = np.clip(a[:3], self._hand_ctrl_low, self._hand_ctrl_high)
+        d.ctrl[:3] = self._action_noise.apply(a[:3], self._hand_ctrl_low, self._hand_ctrl_high)
         grip = min(max(a[3], -1.0), 1.0)
         d.ctrl[3:5] = FINGER_OPEN * (1.0 - grip) / 2.0
         mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
