@@ -71,24 +71,23 @@ class DomainShift:
     action_noise: float = 0.0
 
 
-#: Presets: ``"robot"`` a mild shift, ``"robot-strong"`` the same with a dimmer, warmer light
-#: (the bundled policy reads colour: the light is what moves its failures most).
+#: Presets: ``"robot"`` a mild shift (camera, a faint table texture, control noise);
+#: ``"robot-strong"`` adds a slightly dimmer, warmer light and a plainer checker (the bundled
+#: policy reads colour: light and texture move its failures most).
 SHIFTS: dict[str, DomainShift] = {
     "robot": DomainShift(
         name="robot",
         camera_offset=(0.01, -0.01, 0.005),
         camera_yaw=2.0,
-        light=0.95,
-        light_tint=(1.0, 0.98, 0.95),
-        table_texture=((0.55, 0.45, 0.35), (0.6, 0.5, 0.4)),
+        table_texture=((0.55, 0.45, 0.35), (0.57, 0.47, 0.37)),
         action_noise=0.002,
     ),
     "robot-strong": DomainShift(
         name="robot-strong",
         camera_offset=(0.01, -0.01, 0.005),
         camera_yaw=2.0,
-        light=0.85,
-        light_tint=(1.0, 0.95, 0.85),
+        light=0.95,
+        light_tint=(1.0, 0.98, 0.95),
         table_texture=((0.55, 0.45, 0.35), (0.6, 0.5, 0.4)),
         action_noise=0.002,
     ),

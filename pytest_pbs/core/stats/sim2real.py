@@ -203,6 +203,7 @@ def ppi_rate(
     *,
     lam: float | None = None,
     pseudo: float = 1.0,
+    shrink: bool = True,
 ) -> RateEstimate:
     """The prediction-powered failure rate of a region, with its CLT interval.
 
@@ -222,6 +223,11 @@ def ppi_rate(
         Weight of each of four pseudo-pairs ``(y, f)`` in {0, 1}^2 added for the interval (its
         centre and variance); ``0`` is ``ppi_py``'s ``ppi_mean_ci`` exactly. The point estimate
         and the tuning of ``lam`` never use them.
+    shrink
+        Shrink the tuned ``lam`` by ``max(0, 1 - 1 / (n r**2))``, ``r`` the correlation of
+        ``y`` and ``f`` over the ``n`` pairs (a positive-part Stein factor): a weight tuned on
+        a few pairs is noisy, and where simulation and reality do not agree its noise alone
+        would widen the interval past the real trials' own. ``False`` is PPI++ as published.
 
     Returns
     -------
@@ -240,6 +246,9 @@ def ppi_rate(
     wy, wf, w = _weighted_moments(ys, fs, pseudo)
     # tuned on the real pairs alone: pseudo-pairs would pull it towards 1 where f barely varies
     weight = _tuned_lambda(ys, fs, np.ones_like(ys), unl) if lam is None else float(lam)
+    if lam is None and shrink:
+        r = pearson_r(ys, fs) if ys.size > 2 else None
+        weight *= 0.0 if r is None else max(0.0, 1.0 - 1.0 / (ys.size * r * r + 1e-300))
     sim_mean = float(unl.mean()) if unl.size else 0.0
     estimate = weight * sim_mean + float(np.mean(ys - weight * fs))
     rect = wy - weight * wf
