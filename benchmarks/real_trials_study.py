@@ -191,12 +191,12 @@ def _print_rows(label: str, rows: list[dict]) -> None:
     )
     print("|" + "---|" * 14)
     for row in rows:
-        se = lambda c: math.sqrt(c * (1 - c) / row["repeats"])  # noqa: E731
         cov = [row[f"coverage_{m}"] for m in ("ppi", "ppi-finite", "real-only")]
+        ses = [math.sqrt(c * (1 - c) / row["repeats"]) for c in cov]
         print(
             f"| {row['scenario']} | {row['stratum']} | {row['n']} | {row['truth']:.3f} | "
             f"{row['pair_r']:.2f} | {row['lam']:.2f} | "
-            + " | ".join(f"{c:.3f} ± {se(c):.3f}" for c in cov)
+            + " | ".join(f"{c:.3f} ± {se:.3f}" for c, se in zip(cov, ses, strict=True))
             + f" | {row['width_ppi']:.3f} | {row['width_real-only']:.3f} | "
             f"{row['width_ppi'] / row['width_real-only']:.2f} | "
             f"{row['equal_width_real_trials']:.1f} | {100 * row['saved']:+.0f}% |"
@@ -247,8 +247,10 @@ def run_sheet(args: argparse.Namespace) -> int:
     with out.open("w", newline="") as stream:
         csv.writer(stream, lineterminator="\n").writerows(rows)
     wall, used = time.perf_counter() - started, time.process_time() - cpu
-    print(f"ran {len(rows) - 1} trials on the '{args.shift}' stand-in: {wall:.0f} s wall, "
-          f"{used:.0f} s CPU; wrote {out}")
+    print(
+        f"ran {len(rows) - 1} trials on the '{args.shift}' stand-in: {wall:.0f} s wall, "
+        f"{used:.0f} s CPU; wrote {out}"
+    )
     return 0
 
 

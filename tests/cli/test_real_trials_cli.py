@@ -50,7 +50,9 @@ def _fill(folder: Path, outcome_of: dict[str, str]) -> Path:
     return path
 
 
-def test_trials_then_real(synthetic_report: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_trials_then_real(
+    synthetic_report: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "sheet"
     assert main(["trials", str(tmp_path), "--n", "24", "--out", str(out), "--seed", "2"]) == 0
     for name in ("trials.sheet.html", "trials.placement.png", "trials.csv", "trials.plan.json"):
@@ -139,8 +141,16 @@ def test_real_refuses_a_plan_of_another_report(
 def test_trials_needs_a_blind_spot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     lines = [{"header": {"grid": 3, "workspace": [0, 1, 0, 1], "seed": 1}}]
     for k in range(90):
-        lines.append({"x": (k % 9) / 9 + 0.01, "y": (k // 9) / 10 + 0.01, "failed": False,
-                      "seed": k, "cell": [(k // 9) * 3 // 10, (k % 9) // 3], "k": k})
+        lines.append(
+            {
+                "x": (k % 9) / 9 + 0.01,
+                "y": (k // 9) / 10 + 0.01,
+                "failed": False,
+                "seed": k,
+                "cell": [(k // 9) * 3 // 10, (k % 9) // 3],
+                "k": k,
+            }
+        )
     log = tmp_path / "flat.rollouts.jsonl"
     log.write_text("".join(json.dumps(obj) + "\n" for obj in lines))
     report = tmp_path / "flat.report.json"

@@ -22,9 +22,11 @@ def _episode(scene, steps: int = 6) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_off_is_the_mjcf_model_unchanged() -> None:
-    with load_scene("tabletop", image_size=32) as plain, load_scene(
-        "tabletop", image_size=32, domain_shift=None
-    ) as off, load_scene("tabletop", image_size=32, domain_shift="none") as named:
+    with (
+        load_scene("tabletop", image_size=32) as plain,
+        load_scene("tabletop", image_size=32, domain_shift=None) as off,
+        load_scene("tabletop", image_size=32, domain_shift="none") as named,
+    ):
         a, b, c = _episode(plain), _episode(off), _episode(named)
         for other in (b, c):
             assert np.array_equal(a[0], other[0]) and np.array_equal(a[1], other[1])
@@ -34,9 +36,10 @@ def test_off_is_the_mjcf_model_unchanged() -> None:
 
 @pytest.mark.parametrize("name", sorted(SHIFTS))
 def test_shift_changes_the_view_and_the_control_reproducibly(name: str) -> None:
-    with load_scene("tabletop", image_size=32) as plain, load_scene(
-        "tabletop", image_size=32, domain_shift=name
-    ) as shifted:
+    with (
+        load_scene("tabletop", image_size=32) as plain,
+        load_scene("tabletop", image_size=32, domain_shift=name) as shifted,
+    ):
         image, state = _episode(plain)
         shifted_image, shifted_state = _episode(shifted)
         assert not np.array_equal(image, shifted_image)

@@ -46,7 +46,7 @@ def test_ppi_matches_ppi_py(case: int) -> None:
         low, high = ppi_py.ppi_mean_ci(y, f, f_sim, alpha=0.1, lam=lam)
         point = ppi_py.ppi_mean_pointestimate(y, f, f_sim, lam=lam)
         assert mine.estimate == pytest.approx(float(np.squeeze(point)), abs=1e-12)
-        if 0 < float(np.squeeze(low)) and float(np.squeeze(high)) < 1:
+        if float(np.squeeze(low)) > 0 and float(np.squeeze(high)) < 1:
             assert mine.low == pytest.approx(float(np.squeeze(low)), abs=1e-12)
             assert mine.high == pytest.approx(float(np.squeeze(high)), abs=1e-12)
 
@@ -153,7 +153,9 @@ def _pairs(
     ("n", "p_sim", "p_real", "agree"),
     [(20, 0.55, 0.8, 0.7), (20, 0.05, 0.3, 0.3), (40, 0.3, 0.3, 0.0), (12, 0.5, 0.9, 0.9)],
 )
-def test_intervals_cover_at_nominal_level(n: int, p_sim: float, p_real: float, agree: float) -> None:
+def test_intervals_cover_at_nominal_level(
+    n: int, p_sim: float, p_real: float, agree: float
+) -> None:
     rng = np.random.default_rng([n, int(100 * p_sim), int(100 * agree)])
     repeats = 2000
     hits = {"ppi": 0, "finite": 0}
