@@ -71,12 +71,20 @@ class DomainShift:
     action_noise: float = 0.0
 
 
-#: Presets: ``"robot"`` a mild shift (camera, a faint table texture, control noise);
-#: ``"robot-strong"`` adds a slightly dimmer, warmer light and a plainer checker (the bundled
-#: policy reads colour: light and texture move its failures most).
+#: Presets, measured on the bundled policy (``docs/measurements.md``): ``"robot"`` moves the
+#: front camera by about 7 mm and 1 degree and adds 2 mm of control noise; ``"robot-texture"``
+#: moves it twice as far and puts a faint checker on the table; ``"robot-strong"`` adds a
+#: slightly dimmer, warmer light and a plainer checker. The policy reads colour: texture and
+#: light move its failures more than the camera does.
 SHIFTS: dict[str, DomainShift] = {
     "robot": DomainShift(
         name="robot",
+        camera_offset=(0.005, -0.005, 0.003),
+        camera_yaw=1.0,
+        action_noise=0.002,
+    ),
+    "robot-texture": DomainShift(
+        name="robot-texture",
         camera_offset=(0.01, -0.01, 0.005),
         camera_yaw=2.0,
         table_texture=((0.55, 0.45, 0.35), (0.57, 0.47, 0.37)),

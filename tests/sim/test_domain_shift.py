@@ -47,7 +47,7 @@ def test_shift_changes_the_view_and_the_control_reproducibly(name: str) -> None:
         again_image, again_state = _episode(shifted)
         assert np.array_equal(shifted_image, again_image)
         assert np.array_equal(shifted_state, again_state)
-        assert shifted.model.ntex == 1
+        assert shifted.model.ntex == (SHIFTS[name].table_texture is not None)
         # placement is physics only: the same positions are feasible
         for xy in [(0.1, 0.05), (-0.2, 0.2), (0.0, -0.12)]:
             assert plain.is_feasible(*xy) == shifted.is_feasible(*xy)
