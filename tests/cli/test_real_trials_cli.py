@@ -13,8 +13,33 @@ import pytest
 from pytest_pbs.cli import main
 from pytest_pbs.core import real_trials
 from pytest_pbs.core.files import read_json_document
-from pytest_pbs.core.records import read_rollout_log
+from pytest_pbs.core.records import RolloutRecord, read_rollout_log
 from pytest_pbs.errors import PbsInputError
+
+
+def synthetic_plan(n: int = 10) -> real_trials.TrialPlan:
+    """Test double: a plan drawn from a synthetic 3 x 3 map whose centre cell is the region."""
+    records = [
+        RolloutRecord(
+            x=c / 3 + 0.1,
+            y=r / 3 + 0.1,
+            failed=(r, c) == (1, 1) and k % 2 == 0,
+            seed=100 * (3 * r + c) + k,
+            cell=(r, c),
+            k=k,
+        )
+        for r in range(3)
+        for c in range(3)
+        for k in range(8)
+    ]
+    report = {
+        "grid": 3,
+        "workspace": [0, 1, 0, 1],
+        "n_rollouts": 72,
+        "fr": 4 / 72,
+        "regions": [{"cells": [[1, 1]]}],
+    }
+    return real_trials.build_plan(report, records, total=n, seed=1)
 
 
 @pytest.fixture
@@ -98,10 +123,8 @@ def test_trials_then_real(
     assert "already holds outcomes" in capsys.readouterr().err
 
 
-def test_bad_rows_are_each_named(synthetic_report: Path, tmp_path: Path) -> None:
-    out = tmp_path / "sheet"
-    assert main(["trials", str(synthetic_report), "--n", "10", "--out", str(out)]) == 0
-    plan = real_trials.read_plan(out / "trials.plan.json")
+def test_bad_rows_are_each_named() -> None:
+    plan = synthetic_plan()
     first, second = plan.trials[0], plan.trials[1]
     text = (
         "trial_id,code,outcome,note\n"
@@ -123,6 +146,18 @@ def test_bad_rows_are_each_named(synthetic_report: Path, tmp_path: Path) -> None
         real_trials.parse_outcomes("trial_id,result\nT01,1\n", plan, "t.csv")
 
 
+def test_the_plan_is_reproducible_and_stratified() -> None:
+    plan = synthetic_plan(8)
+    assert plan == synthetic_plan(8)
+    assert plan.sim_counts == {"region": (8, 4), "outside": (64, 0)}
+    # Neyman's split at the planning rates 0.5 and 0.1 (0 raised to the floor): 0.5 / 0.8 of 8
+    assert sum(t.stratum == "region" for t in plan.trials) == 5
+    assert all((t.stratum == "region") == (t.cell == (1, 1)) for t in plan.trials)
+    with pytest.raises(PbsInputError, match="only 8 simulated rollouts"):
+        synthetic_plan(40)
+
+
+@pytest.mark.slow
 def test_real_refuses_a_plan_of_another_report(
     synthetic_report: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -138,6 +173,7 @@ def test_real_refuses_a_plan_of_another_report(
     assert "drawn from another report" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_trials_needs_a_blind_spot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     lines = [{"header": {"grid": 3, "workspace": [0, 1, 0, 1], "seed": 1}}]
     for k in range(90):

@@ -33,6 +33,7 @@ def test_tuned_ppi_matches_the_hand_computed_case() -> None:
     assert est.estimate == pytest.approx(0.448 * 0.3 + 0.6 - 0.448 * 0.4)
 
 
+@pytest.mark.slow  # importing ppi_py (numba, scikit-learn) takes seconds
 @pytest.mark.parametrize("case", range(8))
 def test_ppi_matches_ppi_py(case: int) -> None:
     ppi_py = pytest.importorskip("ppi_py")
