@@ -1,13 +1,15 @@
 """Real trials on a stand-in robot: coverage, width and trials saved by PPI, measured.
 
-The "real" robot is the tabletop scene under a domain shift (``domain_shift="robot"`` or
-``"robot-strong"``: camera offset, table texture, control noise, light), whose own exhaustive
-map is the truth. Both maps are runs of the bundled example at the same run seed, so every
-simulated rollout has a "real" twin at the same position and seed::
+The "real" robot is the tabletop scene under a domain shift (``domain_shift="robot"``,
+``"robot-texture"`` or ``"robot-strong"``: camera offset, control noise, table texture,
+light), whose own exhaustive map is the truth. Every map is a run of the bundled example at the
+same run seed (7 x 7, K = 20), so every simulated rollout has a "real" twin at the same
+position and seed. The four maps are kept in ``benchmarks/data/real_standin/<name>/``; they
+were made with::
 
     pytest examples/test_bundled_policy.py -n 2 --pbs-batch=16 --pbs-report=pbs-report/example
     pytest examples/test_bundled_policy.py -n 2 --pbs-batch=16 --pbs-domain-shift=robot \\
-        --pbs-report=pbs-report/robot
+        --pbs-report=pbs-report/robot          # and so for robot-texture, robot-strong
 
 Two subcommands:
 
@@ -33,8 +35,8 @@ Two subcommands:
 
 Usage::
 
-    nice -n 10 python benchmarks/real_trials_study.py study --real pbs-report/robot \\
-        --real pbs-report/robot-strong --repeats 2000
+    nice -n 10 python benchmarks/real_trials_study.py study --repeats 2000 \\
+        --json benchmarks/data/real_trials_study.json > benchmarks/data/real_trials_study_output.txt
     nice -n 10 python benchmarks/real_trials_study.py run-sheet pbs-report/example/trials \\
         --shift robot
 """
@@ -53,6 +55,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "benchmarks" / "data" / "real_standin"
 sys.path.insert(0, str(REPO))
 
 from pytest_pbs.core.stats import sim2real  # noqa: E402
@@ -206,7 +209,7 @@ def _print_rows(label: str, rows: list[dict]) -> None:
 def study(args: argparse.Namespace) -> int:
     """Run the simulation study over every real map given."""
     results = []
-    for real_dir in args.real:
+    for real_dir in args.real or [DATA / n for n in ("robot", "robot-strong", "robot-texture")]:
         cells, region = load_pairs(args.sim, real_dir)
         rows = []
         started, cpu = time.perf_counter(), time.process_time()
@@ -259,8 +262,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     s = sub.add_parser("study", help="the simulation study")
-    s.add_argument("--sim", type=Path, default=REPO / "pbs-report" / "example")
-    s.add_argument("--real", type=Path, action="append", required=True)
+    s.add_argument("--sim", type=Path, default=DATA / "example", help="the simulated map")
+    s.add_argument(
+        "--real",
+        type=Path,
+        action="append",
+        help="a stand-in's map (repeatable; default robot, robot-strong, robot-texture)",
+    )
     s.add_argument("--n", type=int, nargs="+", default=[10, 20, 40])
     s.add_argument("--repeats", type=int, default=2000)
     s.add_argument("--alpha", type=float, default=0.05)

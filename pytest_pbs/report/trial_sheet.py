@@ -4,7 +4,8 @@ Four files in one folder, written atomically:
 
 ``trials.sheet.html``
     The printable sheet: how to run the trials, the placement guide picture, and one row per
-    trial in run order (id, blinding code, distractor position in the scene's frame, seed).
+    trial in run order (id, blinding code, distractor position in the scene's frame, seed);
+    no cell names, which a reader of the report could map to the blind spot.
 ``trials.placement.png``
     The placement guide alone: the table from above with every trial's numbered position.
 ``trials.csv``
@@ -115,8 +116,7 @@ def _rows(plan: TrialPlan) -> str:
     for number, trial in enumerate(plan.trials, start=1):
         rows.append(
             f"<tr><td>{number}</td><td class='l'>{trial.id}</td><td class='l'><b>{trial.code}"
-            f"</b></td><td>{trial.x:+.4f}</td><td>{trial.y:+.4f}</td>"
-            f"<td>r{trial.cell[0]}c{trial.cell[1]}</td><td>{trial.seed}</td>"
+            f"</b></td><td>{trial.x:+.4f}</td><td>{trial.y:+.4f}</td><td>{trial.seed}</td>"
             "<td class='box'></td><td class='note'></td></tr>"
         )
     return "".join(rows)
@@ -126,16 +126,11 @@ def sheet_html(plan: TrialPlan, png: bytes) -> str:
     """The printable sheet as one self-contained HTML page."""
     meta: Mapping[str, Any] = plan.meta
     e = html.escape
-    who = " · ".join(
-        str(v)
-        for v in (
-            meta.get("scene"),
-            meta.get("policy"),
-            meta.get("source"),
-            f"plan seed {meta['seed']}",
-        )
-        if v
-    )
+    policy = meta.get("policy")
+    if policy and ("/" in str(policy) or "\\" in str(policy)):
+        policy = Path(str(policy)).name  # a checkpoint folder: its name, not a machine path
+    parts = (meta.get("scene"), policy, meta.get("source"), f"plan seed {meta['seed']}")
+    who = " · ".join(str(v) for v in parts if v)
     generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     task = e(str(meta.get("instruction") or "the task"))
     picture = base64.b64encode(png).decode("ascii")
@@ -156,7 +151,7 @@ def sheet_html(plan: TrialPlan, png: bytes) -> str:
 </ol>
 <img alt="placement guide" src="data:image/png;base64,{picture}">
 <table><thead><tr><th>#</th><th class="l">trial</th><th class="l">code</th><th>x (m)</th>
-<th>y (m)</th><th>cell</th><th>seed</th><th>outcome</th><th class="l">note</th></tr></thead>
+<th>y (m)</th><th>seed</th><th>outcome</th><th class="l">note</th></tr></thead>
 <tbody>{_rows(plan)}</tbody></table>
 </body></html>
 """

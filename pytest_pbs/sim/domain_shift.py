@@ -72,7 +72,7 @@ class DomainShift:
 
 
 #: Presets, measured on the bundled policy (``docs/measurements.md``): ``"robot"`` moves the
-#: front camera by about 7 mm and 1 degree and adds 2 mm of control noise; ``"robot-texture"``
+#: front camera by about 8 mm and 1 degree and adds 2 mm of control noise; ``"robot-texture"``
 #: moves it twice as far and puts a faint checker on the table; ``"robot-strong"`` adds a
 #: slightly dimmer, warmer light and a plainer checker. The policy reads colour: texture and
 #: light move its failures more than the camera does.

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,7 @@ def test_trials_then_real(
     assert len({t.code for t in plan.trials}) == 24
     sheet = (out / "trials.sheet.html").read_text()
     assert "region" not in sheet and "sim_failed" not in sheet  # the sheet stays blind
+    assert not re.search(r"r[0-9]c[0-9]", sheet)  # nor names cells
     # every trial is a rollout of the log, with its position, seed and outcome
     _, records = read_rollout_log(tmp_path / "map.rollouts.jsonl")
     by_seed = {r.seed: r for r in records}
