@@ -76,6 +76,7 @@ def _fill(folder: Path, outcome_of: dict[str, str]) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_trials_then_real(
     synthetic_report: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -89,7 +90,8 @@ def test_trials_then_real(
     assert len({t.code for t in plan.trials}) == 24
     sheet = (out / "trials.sheet.html").read_text()
     assert "region" not in sheet and "sim_failed" not in sheet  # the sheet stays blind
-    assert not re.search(r"r[0-9]c[0-9]", sheet)  # nor names cells
+    text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", sheet)
+    assert not re.search(r"r[0-9]c[0-9]", text)  # nor names cells
     # every trial is a rollout of the log, with its position, seed and outcome
     _, records = read_rollout_log(tmp_path / "map.rollouts.jsonl")
     by_seed = {r.seed: r for r in records}
