@@ -122,6 +122,13 @@ def test_trials_then_real(
     assert document["pending"] == ["T20", "T21"]
     assert document["strata"]["region"]["done"] + document["strata"]["outside"]["done"] == 22
     assert 'id="real-panel"' in html.read_text()
+    # two REPORT CSV pairs (policies or rounds): their agreement is added
+    assert (
+        main(["real", str(synthetic_report), str(filled), str(synthetic_report), str(filled)]) == 0
+    )
+    assert "across 2 reports: Pearson r = None, MMRV = 0.0" in capsys.readouterr().out
+    assert main(["real", str(synthetic_report)]) == 2
+    assert "give REPORT CSV pairs" in capsys.readouterr().err
     # the same sheet again would replace filled outcomes: refused without --force
     assert main(["trials", str(synthetic_report), "--n", "24", "--out", str(out)]) == 2
     assert "already holds outcomes" in capsys.readouterr().err
