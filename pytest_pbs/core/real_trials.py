@@ -345,7 +345,7 @@ def parse_outcomes(text: str, plan: TrialPlan, where: str) -> list[Outcome]:
         an outcome other than 0, 1 or empty, a trial given twice, a blinding code that is not
         the trial's.
     """
-    rows = list(csv.reader(io.StringIO(text)))
+    rows = list(csv.reader(io.StringIO(text.removeprefix("\ufeff"))))  # a spreadsheet's BOM
     columns = _header(rows, where)
     by_id = {t.id: t for t in plan.trials}
     seen: dict[str, int] = {}

@@ -153,6 +153,9 @@ def test_bad_rows_are_each_named() -> None:
     assert f"t.csv:4: outcome 'yes' of trial {second.id} must be 1 (failed)" in message
     assert f"t.csv:5: trial {first.id} appears again (first at line 2)" in message
     assert f"t.csv:6: code 'WRNG' is not trial {plan.trials[2].id}'s code" in message
+    saved = "\ufefftrial_id,code,outcome,note\r\n" + f"{first.id},{first.code},1,\r\n"
+    (parsed,) = real_trials.parse_outcomes(saved, plan, "excel.csv")
+    assert parsed.failed is True and parsed.line == 2
     with pytest.raises(PbsInputError, match="lacks outcome"):
         real_trials.parse_outcomes("trial_id,result\nT01,1\n", plan, "t.csv")
 
