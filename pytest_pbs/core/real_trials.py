@@ -186,6 +186,44 @@ def _strata(
     }
 
 
+def _draw_trials(
+    strata: Mapping[str, Sequence[RolloutRecord]],
+    wanted: Mapping[str, int],
+    rng: np.random.Generator,
+) -> list[Trial]:
+    """Sample each stratum's rollouts without replacement, shuffle, number and code them."""
+    chosen: list[tuple[str, RolloutRecord]] = []
+    for stratum in STRATA:
+        pool = strata[stratum]
+        if wanted[stratum] > len(pool):
+            raise PbsInputError(
+                f"{wanted[stratum]} trials asked of stratum {stratum!r}, which has only "
+                f"{len(pool)} simulated rollouts to pair them with; ask for fewer trials"
+            )
+        picks = rng.choice(len(pool), wanted[stratum], replace=False)
+        chosen += [(stratum, pool[int(i)]) for i in sorted(picks)]
+    order = rng.permutation(len(chosen))
+    codes = _codes(len(chosen), rng)
+    width = max(2, len(str(len(chosen))))
+    trials = []
+    for rank, index in enumerate(order, start=1):
+        stratum, record = chosen[int(index)]
+        assert record.cell is not None and record.seed is not None
+        trials.append(
+            Trial(
+                f"T{rank:0{width}d}",
+                codes[rank - 1],
+                stratum,
+                record.x,
+                record.y,
+                record.cell,
+                record.seed,
+                bool(record.failed),
+            )
+        )
+    return trials
+
+
 def build_plan(
     report: Mapping[str, Any],
     records: Sequence[RolloutRecord],
@@ -231,36 +269,7 @@ def build_plan(
     except ValueError as exc:
         raise PbsInputError(f"cannot size the trials: {exc}") from None
     wanted = {"region": plan.n_region, "outside": plan.n_outside}
-    rng = np.random.default_rng([int(seed), _PLAN_STREAM])
-    chosen: list[tuple[str, RolloutRecord]] = []
-    for stratum in STRATA:
-        pool = strata[stratum]
-        if wanted[stratum] > len(pool):
-            raise PbsInputError(
-                f"{wanted[stratum]} trials asked of stratum {stratum!r}, which has only "
-                f"{len(pool)} simulated rollouts to pair them with; ask for fewer trials"
-            )
-        picks = rng.choice(len(pool), wanted[stratum], replace=False)
-        chosen += [(stratum, pool[int(i)]) for i in sorted(picks)]
-    order = rng.permutation(len(chosen))
-    codes = _codes(len(chosen), rng)
-    width = max(2, len(str(len(chosen))))
-    trials = []
-    for rank, index in enumerate(order, start=1):
-        stratum, record = chosen[int(index)]
-        assert record.cell is not None and record.seed is not None
-        trials.append(
-            Trial(
-                f"T{rank:0{width}d}",
-                codes[rank - 1],
-                stratum,
-                record.x,
-                record.y,
-                record.cell,
-                record.seed,
-                bool(record.failed),
-            )
-        )
+    trials = _draw_trials(strata, wanted, np.random.default_rng([int(seed), _PLAN_STREAM]))
     meta = {
         "source": source,
         "test": report.get("test"),
