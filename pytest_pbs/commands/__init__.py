@@ -5,7 +5,7 @@ Helpers shared by the commands live here; :mod:`pytest_pbs.cli` lists only the s
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from pytest_pbs.errors import PbsInputError
@@ -56,6 +56,24 @@ def refuse_output_onto_input(
                     f"{option} {output} and {other} {second} name the same file; give each "
                     "output its own file"
                 )
+
+
+def write_json_option(
+    option: str, path: str | Path, document: Mapping[str, object], what: str
+) -> None:
+    """Write ``document`` as the JSON file an output option names.
+
+    Raises
+    ------
+    PbsInputError
+        Naming the option, the path and ``what`` was to be written, when it cannot be written.
+    """
+    from pytest_pbs.report.json_report import write_report
+
+    try:
+        write_report(Path(path), document)
+    except OSError as exc:
+        raise PbsInputError(f"{option} {path}: cannot write {what} ({exc})") from None
 
 
 def scene_kwargs(pairs: Iterable[str], option: str = "--scene-arg") -> dict[str, object]:

@@ -4,17 +4,16 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
-from pytest_pbs.commands import refuse_output_onto_input
+from pytest_pbs.commands import refuse_output_onto_input, write_json_option
 from pytest_pbs.core.analysis import Analysis, analyze
 from pytest_pbs.core.records import LogHeader, RolloutRecord, read_rollout_log
 from pytest_pbs.core.stats.selection import check_permutations
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import OPTIONS, parse_option
-from pytest_pbs.report.json_report import report_dict, write_report
+from pytest_pbs.report.json_report import report_dict
 from pytest_pbs.report.terminal import format_summary
 
 HELP = "analyse a JSON Lines rollout log and write a report JSON"
@@ -159,10 +158,7 @@ def run(args: argparse.Namespace) -> int:
     refuse_output_onto_input([("ROLLOUTS.jsonl", args.log)], [("--json", args.json)])
     report, analysis, _, _ = analyze_log(args)
     if args.json:
-        try:
-            write_report(Path(args.json), report)
-        except OSError as exc:
-            raise PbsInputError(f"--json {args.json}: cannot write the report ({exc})") from None
+        write_json_option("--json", args.json, report, "the report")
     if not args.quiet:
         print(format_summary(str(args.log), analysis))
         if args.json:

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from pytest_pbs.commands import refuse_output_onto_input
+from pytest_pbs.commands import refuse_output_onto_input, write_json_option
 from pytest_pbs.core.leaves import coarse_totals, leaves_report
 from pytest_pbs.core.search import STRATEGIES, get_strategy
-from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid
+from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid, SearchStrategy
 from pytest_pbs.core.search.refine import RefineStrategy
 from pytest_pbs.core.stats.intervals import wilson_interval
 from pytest_pbs.core.stats.llr import cell_llr, set_llr
@@ -24,6 +24,8 @@ from pytest_pbs.core.stats.selection import (
     scan_counts,
 )
 from pytest_pbs.core.strategy_eval import (
+    FloatArray,
+    ScanOptions,
     SimulationResult,
     load_truth,
     paired_difference,
@@ -35,7 +37,6 @@ from pytest_pbs.core.strategy_eval import (
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import parse_option
-from pytest_pbs.report.json_report import write_report
 
 HELP = "evaluate a search strategy on a truth map of failure probabilities (Monte Carlo)"
 
@@ -115,9 +116,23 @@ def _parse_select(value: str | None) -> SelectionRule | str | None:
     return SelectionRule.parse(value, "--select")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the simulation; 0 on success."""
-    refuse_output_onto_input([("--truth", args.truth)], [("--json", args.json)])
+@dataclass(frozen=True)
+class _Inputs:
+    """The command's validated arguments."""
+
+    truth: FloatArray
+    grid: Grid
+    budget: int
+    repeats: int
+    seed: int
+    delta: float
+    strategies: tuple[SearchStrategy, ...]
+    select: SelectionRule | str | None
+    scan: ScanOptions
+
+
+def _parse_inputs(args: argparse.Namespace) -> _Inputs:
+    """Validate every argument (in the order of the options' help) and read the truth map."""
     grid_n = parse_option("grid", args.grid, "--grid")
     workspace = Workspace.from_sequence(args.workspace, where="--workspace")
     budget = _positive_int(args.budget, "budget", "--budget")
@@ -136,77 +151,59 @@ def run(args: argparse.Namespace) -> int:
     if not np.isfinite(delta):
         raise PbsInputError(f"invalid delta {args.delta!r} from --delta: must be finite")
     names = [name.strip() for name in str(args.strategy).split(",")]
-    strategies = [get_strategy(name, "--strategy") for name in names]
+    strategies = tuple(get_strategy(name, "--strategy") for name in names)
     select = _parse_select(args.select)
-    truth = load_truth(args.truth)
-    grid = Grid(workspace, int(grid_n))
+    return _Inputs(
+        truth=load_truth(args.truth),
+        grid=Grid(workspace, int(grid_n)),
+        budget=int(budget),
+        repeats=int(repeats),
+        seed=int(seed),
+        delta=delta,
+        strategies=strategies,
+        select=select,
+        scan={"max_window": max_window, "permutations": permutations, "alpha": alpha},
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the simulation; 0 on success."""
+    refuse_output_onto_input([("--truth", args.truth)], [("--json", args.json)])
+    inputs = _parse_inputs(args)
     results = [
         simulate(
-            truth,
+            inputs.truth,
             strategy,
-            grid,
-            budget=int(budget),
-            delta=delta,
-            repeats=int(repeats),
-            seed=int(seed),
-            select=select,
-            max_window=max_window,
-            permutations=permutations,
-            alpha=alpha,
+            inputs.grid,
+            budget=inputs.budget,
+            delta=inputs.delta,
+            repeats=inputs.repeats,
+            seed=inputs.seed,
+            select=inputs.select,
+            **inputs.scan,
         )
-        for strategy in strategies
+        for strategy in inputs.strategies
     ]
+    report = _simulation_report(str(args.truth), inputs, results)
+    if args.json:
+        write_json_option("--json", args.json, report, "the results")
+    if not args.quiet:
+        _print_summary(results, args.truth, args.json)
+    return 0
+
+
+def _simulation_report(
+    truth: str, inputs: _Inputs, results: list[SimulationResult]
+) -> dict[str, Any]:
+    """The results JSON: the report fields of repeat 0 of the first strategy, then the
+    metrics of every strategy and their paired differences to the first."""
     result = results[0]
-    first = strategies[0]
-    leaf_fields: dict[str, Any] = {}
-    if isinstance(first, RefineStrategy):
-        partition, fine_n, fine_c = simulate_refined_search(
-            truth, first, grid, int(budget), seed=int(seed), repeat=0
-        )
-        counts, failures = coarse_totals(fine_n, fine_c, first.depth)
-        if select in (None, MIXTURE_SELECTION):
-            chosen = first.select_leaves(
-                partition,
-                fine_n,
-                fine_c,
-                repeat_generators(int(seed), 0)[3],
-                max_window=max_window,
-                permutations=permutations,
-                alpha=alpha,
-            )
-            leaf_fields = leaves_report(chosen, grid)
-    else:
-        counts, failures = simulate_search(
-            truth, first, grid, int(budget), seed=int(seed), repeat=0
-        )
-    selected = strategies[0].select(
-        counts,
-        failures,
-        select,
-        repeat_generators(int(seed), 0)[3],
-        max_window=max_window,
-        permutations=permutations,
-        alpha=alpha,
-    )
-    scan = (
-        scan_counts(
-            counts,
-            failures,
-            max_window=max_window,
-            permutations=permutations,
-            alpha=alpha,
-            rng=repeat_generators(int(seed), 0)[3],
-        )
-        if permutations > 0
-        else None
-    )
     report = {
-        **_run_report(grid, counts, failures, selected, result.selection, scan),
-        **leaf_fields,
+        **_first_search_fields(inputs, result.selection),
         "simulate": {
-            "truth": str(args.truth),
-            "truth_shape": list(truth.shape),
-            "seed": int(seed),
+            "truth": truth,
+            "truth_shape": list(inputs.truth.shape),
+            "seed": inputs.seed,
             "report_fields_from_repeat": 0,
             "common_random_numbers": True,
             **result.to_json(),
@@ -222,23 +219,48 @@ def run(args: argparse.Namespace) -> int:
             }
             for other in results[1:]
         }
-    if args.json:
-        try:
-            write_report(Path(args.json), report)
-        except OSError as exc:
-            raise PbsInputError(f"--json {args.json}: cannot write the results ({exc})") from None
-    if not args.quiet:
-        for one in results:
-            print(_format(one, args.truth))
-        for other in results[1:]:
-            diff = paired_difference(other.f1, result.f1)
-            print(
-                f"  f1 {other.strategy} - {result.strategy}: {diff['mean']:+.3f} ± "
-                f"{diff['se']:.3f} (SE of the paired differences, common random numbers)"
-            )
-        if args.json:
-            print(f"  results written to {args.json}")
-    return 0
+    return report
+
+
+def _first_search_fields(inputs: _Inputs, selection: str) -> dict[str, Any]:
+    """The docs/method.md §6 report fields (and a refining search's leaves) of repeat 0 of the
+    first strategy."""
+    first, grid, seed, select = inputs.strategies[0], inputs.grid, inputs.seed, inputs.select
+    leaf_fields: dict[str, Any] = {}
+    if isinstance(first, RefineStrategy):
+        partition, fine_n, fine_c = simulate_refined_search(
+            inputs.truth, first, grid, inputs.budget, seed=seed, repeat=0
+        )
+        counts, failures = coarse_totals(fine_n, fine_c, first.depth)
+        if select in (None, MIXTURE_SELECTION):
+            rng = repeat_generators(seed, 0)[3]
+            chosen = first.select_leaves(partition, fine_n, fine_c, rng, **inputs.scan)
+            leaf_fields = leaves_report(chosen, grid)
+    else:
+        counts, failures = simulate_search(
+            inputs.truth, first, grid, inputs.budget, seed=seed, repeat=0
+        )
+    selected = first.select(counts, failures, select, repeat_generators(seed, 0)[3], **inputs.scan)
+    scan = (
+        scan_counts(counts, failures, **inputs.scan, rng=repeat_generators(seed, 0)[3])
+        if inputs.scan["permutations"] > 0
+        else None
+    )
+    return {**_run_report(grid, counts, failures, selected, selection, scan), **leaf_fields}
+
+
+def _print_summary(results: list[SimulationResult], truth: str, json_path: str | None) -> None:
+    result = results[0]
+    for one in results:
+        print(_format(one, truth))
+    for other in results[1:]:
+        diff = paired_difference(other.f1, result.f1)
+        print(
+            f"  f1 {other.strategy} - {result.strategy}: {diff['mean']:+.3f} ± "
+            f"{diff['se']:.3f} (SE of the paired differences, common random numbers)"
+        )
+    if json_path:
+        print(f"  results written to {json_path}")
 
 
 def _format(result: SimulationResult, truth: str) -> str:
@@ -268,36 +290,7 @@ def _run_report(
     with the command's W / R / alpha, when permutations run)."""
     llr = cell_llr(failures, counts)
     total_n, total_c = int(counts.sum()), int(failures.sum())
-    regions: list[dict[str, Any]] = []
-    region_of: dict[tuple[int, int], int] = {}
-    components = []
-    for cells in connected_regions(selected):
-        mask = np.zeros(counts.shape, dtype=bool)
-        for cell in cells:
-            mask[cell] = True
-        components.append((set_llr(mask, failures, counts), cells, mask))
-    components.sort(key=lambda item: (-item[0], item[1][0]))
-    for index, (value, cells, mask) in enumerate(components, start=1):
-        n_in, c_in = int(counts[mask].sum()), int(failures[mask].sum())
-        bounds = [grid.cell_bounds(r, c) for r, c in cells]
-        regions.append(
-            {
-                "id": index,
-                "cells": [[r, c] for r, c in cells],
-                "bounds": [
-                    min(b[0] for b in bounds),
-                    max(b[1] for b in bounds),
-                    min(b[2] for b in bounds),
-                    max(b[3] for b in bounds),
-                ],
-                "llr": value,
-                "p_in": c_in / n_in if n_in else 0.0,
-                "p_out": (total_c - c_in) / (total_n - n_in) if total_n > n_in else 0.0,
-                "n_in": n_in,
-                "failures_in": c_in,
-            }
-        )
-        region_of.update({cell: index for cell in cells})
+    regions, region_of = _regions(grid, counts, failures, selected)
     moran = morans_i(llr, counts > 0)
     return {
         "grid": grid.n,
@@ -330,6 +323,45 @@ def _run_report(
         ],
         "regions": regions,
     }
+
+
+def _regions(
+    grid: Grid, counts: IntGrid, failures: IntGrid, selected: BoolGrid
+) -> tuple[list[dict[str, Any]], dict[tuple[int, int], int]]:
+    """The report's regions (connected selected cells, largest LLR first, ids from 1) and the
+    region id of each of their cells."""
+    total_n, total_c = int(counts.sum()), int(failures.sum())
+    regions: list[dict[str, Any]] = []
+    region_of: dict[tuple[int, int], int] = {}
+    components = []
+    for cells in connected_regions(selected):
+        mask = np.zeros(counts.shape, dtype=bool)
+        for cell in cells:
+            mask[cell] = True
+        components.append((set_llr(mask, failures, counts), cells, mask))
+    components.sort(key=lambda item: (-item[0], item[1][0]))
+    for index, (value, cells, mask) in enumerate(components, start=1):
+        n_in, c_in = int(counts[mask].sum()), int(failures[mask].sum())
+        bounds = [grid.cell_bounds(r, c) for r, c in cells]
+        regions.append(
+            {
+                "id": index,
+                "cells": [[r, c] for r, c in cells],
+                "bounds": [
+                    min(b[0] for b in bounds),
+                    max(b[1] for b in bounds),
+                    min(b[2] for b in bounds),
+                    max(b[3] for b in bounds),
+                ],
+                "llr": value,
+                "p_in": c_in / n_in if n_in else 0.0,
+                "p_out": (total_c - c_in) / (total_n - n_in) if total_n > n_in else 0.0,
+                "n_in": n_in,
+                "failures_in": c_in,
+            }
+        )
+        region_of.update({cell: index for cell in cells})
+    return regions, region_of
 
 
 def _listed(interval: tuple[float, float] | None) -> list[float] | None:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -35,7 +35,7 @@ from pytest_pbs.core.search.base import BoolGrid, IntGrid, SearchStrategy
 from pytest_pbs.core.search.refine import RefineStrategy
 from pytest_pbs.core.stats.metrics import localisation
 from pytest_pbs.core.stats.selection import SelectionRule
-from pytest_pbs.core.workspace import Grid
+from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 
 FloatArray = npt.NDArray[np.float64]
@@ -259,7 +259,6 @@ def simulate_search(
     alloc_rng = repeat_generators(seed, repeat)[0]
     cells_rng = cell_generators(seed, repeat, grid.n_cells)
     n = grid.n
-    h, w = truth.shape
     mask = np.ones((n, n), dtype=bool) if feasible is None else np.asarray(feasible, dtype=bool)
     counts = np.zeros((n, n), dtype=np.int64)
     failures = np.zeros((n, n), dtype=np.int64)
@@ -279,15 +278,25 @@ def simulate_search(
         rows, cols = np.divmod(cells, n)
         x = ws.xmin + (cols + noise[:, 0]) * grid.dx
         y = ws.ymin + (rows + noise[:, 1]) * grid.dy
-        fine_col = np.clip(np.floor((x - ws.xmin) / ((ws.xmax - ws.xmin) / w)), 0, w - 1)
-        fine_row = np.clip(np.floor((y - ws.ymin) / ((ws.ymax - ws.ymin) / h)), 0, h - 1)
-        p = truth[fine_row.astype(np.int64), fine_col.astype(np.int64)]
-        failed = noise[:, 2] < p
+        failed = noise[:, 2] < _truth_at(truth, grid.workspace, x, y)
         counts += new
         failures += (
             np.bincount(cells, weights=failed, minlength=n * n).astype(np.int64).reshape(n, n)
         )
     return counts, failures
+
+
+def _truth_at(truth: FloatArray, workspace: Workspace, x: FloatArray, y: FloatArray) -> FloatArray:
+    """The truth map's failure probability at each position ``(x, y)``.
+
+    The truth cell of a position follows the grid convention on the map's own ``H x W`` grid:
+    ``col = floor((x - xmin) / (width / W))``, clipped to ``0 .. W - 1`` (rows likewise).
+    """
+    h, w = truth.shape
+    ws = workspace
+    fine_col = np.clip(np.floor((x - ws.xmin) / ((ws.xmax - ws.xmin) / w)), 0, w - 1)
+    fine_row = np.clip(np.floor((y - ws.ymin) / ((ws.ymax - ws.ymin) / h)), 0, h - 1)
+    return truth[fine_row.astype(np.int64), fine_col.astype(np.int64)]
 
 
 def simulate_refined_search(
@@ -317,13 +326,11 @@ def simulate_refined_search(
     cells_rng = cell_generators(seed, repeat, grid.n_cells)
     n = grid.n
     depth = strategy.depth
-    h, w = truth.shape
     mask = np.ones((n, n), dtype=bool) if feasible is None else np.asarray(feasible, dtype=bool)
     size = n << depth
     fine_n = np.zeros((size, size), dtype=np.int64)
     fine_c = np.zeros((size, size), dtype=np.int64)
     partition = Partition.flat(n, depth)
-    ws = grid.workspace
     for stage in range(strategy.n_stages):
         plan = strategy.plan_leaves(stage, budget, partition, fine_n, fine_c, mask, alloc_rng)
         partition = plan.partition
@@ -343,13 +350,94 @@ def simulate_refined_search(
             continue
         x = np.concatenate(xs)
         y = np.concatenate(ys)
-        fine_col = np.clip(np.floor((x - ws.xmin) / ((ws.xmax - ws.xmin) / w)), 0, w - 1)
-        fine_row = np.clip(np.floor((y - ws.ymin) / ((ws.ymax - ws.ymin) / h)), 0, h - 1)
-        failed = np.concatenate(us) < truth[fine_row.astype(np.int64), fine_col.astype(np.int64)]
+        failed = np.concatenate(us) < _truth_at(truth, grid.workspace, x, y)
         new_n, new_c = finest_counts(grid, depth, x, y, failed)
         fine_n += new_n
         fine_c += new_c
     return partition, fine_n, fine_c
+
+
+class ScanOptions(TypedDict):
+    """The window scan of the ``significant`` and ``mixture`` selections (docs/method.md §3)."""
+
+    max_window: int
+    permutations: int
+    alpha: float
+
+
+@dataclass(frozen=True)
+class _Evaluation:
+    """What every repeat of one :func:`simulate` shares; :meth:`selection` runs one repeat."""
+
+    truth: FloatArray
+    strategy: SearchStrategy
+    grid: Grid
+    budget: int
+    seed: int
+    select: SelectionRule | str | None
+    feasible: BoolGrid | None
+    scan: ScanOptions
+
+    def result(self, reference: BoolGrid, repeats: int, delta: float) -> SimulationResult:
+        """Localisation of the selection of each of ``repeats`` searches against ``reference``."""
+        metrics = np.zeros((4, repeats))
+        n_selected = np.zeros(repeats, dtype=np.int64)
+        for repeat in range(repeats):
+            picked, n_selected[repeat] = self.selection(repeat)
+            score = localisation(picked, reference)
+            metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
+        return SimulationResult(
+            strategy=self.strategy.name,
+            selection=str(self.select) if self.select is not None else self.strategy.default_select,
+            budget=self.budget,
+            grid=self.grid.n,
+            delta=delta,
+            reference_cells=int(reference.sum()),
+            precision=metrics[0],
+            recall=metrics[1],
+            f1=metrics[2],
+            iou=metrics[3],
+            selected_cells=n_selected,
+        )
+
+    def selection(self, repeat: int) -> tuple[BoolGrid, int]:
+        """The selection of one simulated search (coarse, or finest for leaves) and its size
+        (selected search cells, or leaves)."""
+        if isinstance(self.strategy, RefineStrategy):
+            return self._refined_selection(self.strategy, repeat)
+        counts, failures = simulate_search(
+            self.truth,
+            self.strategy,
+            self.grid,
+            self.budget,
+            seed=self.seed,
+            repeat=repeat,
+            feasible=self.feasible,
+        )
+        picked = self._select(counts, failures, repeat)
+        return picked, int(picked.sum())
+
+    def _refined_selection(self, strategy: RefineStrategy, repeat: int) -> tuple[BoolGrid, int]:
+        partition, fine_n, fine_c = simulate_refined_search(
+            self.truth,
+            strategy,
+            self.grid,
+            self.budget,
+            seed=self.seed,
+            repeat=repeat,
+            feasible=self.feasible,
+        )
+        if self.select not in (None, "mixture"):
+            picked = self._select(*coarse_totals(fine_n, fine_c, strategy.depth), repeat)
+            return picked, int(picked.sum())
+        chosen = strategy.select_leaves(
+            partition, fine_n, fine_c, repeat_generators(self.seed, repeat)[3], **self.scan
+        )
+        return chosen.finest_selection(), int(chosen.selected.sum())
+
+    def _select(self, counts: IntGrid, failures: IntGrid, repeat: int) -> BoolGrid:
+        rng = repeat_generators(self.seed, repeat)[3]
+        return self.strategy.select(counts, failures, self.select, rng, **self.scan)
 
 
 def simulate(
@@ -405,68 +493,6 @@ def simulate(
     n_feasible = grid.n_cells if feasible is None else int(np.asarray(feasible).sum())
     strategy.check_budget(n_feasible, budget)
     reference = reference_region(truth_map, delta)
-    rule_name = str(select) if select is not None else strategy.default_select
-    metrics = np.zeros((4, repeats))
-    n_selected = np.zeros(repeats, dtype=np.int64)
-    for repeat in range(repeats):
-        rngs = repeat_generators(seed, repeat)
-        if isinstance(strategy, RefineStrategy):
-            partition, fine_n, fine_c = simulate_refined_search(
-                truth_map, strategy, grid, budget, seed=seed, repeat=repeat, feasible=feasible
-            )
-            if select not in (None, "mixture"):
-                coarse_n, coarse_c = coarse_totals(fine_n, fine_c, strategy.depth)
-                picked = strategy.select(
-                    coarse_n,
-                    coarse_c,
-                    select,
-                    rngs[3],
-                    max_window=max_window,
-                    permutations=permutations,
-                    alpha=alpha,
-                )
-                score = localisation(picked, reference)
-                metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
-                n_selected[repeat] = int(picked.sum())
-                continue
-            chosen = strategy.select_leaves(
-                partition,
-                fine_n,
-                fine_c,
-                rngs[3],
-                max_window=max_window,
-                permutations=permutations,
-                alpha=alpha,
-            )
-            score = localisation(chosen.finest_selection(), reference)
-            metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
-            n_selected[repeat] = int(chosen.selected.sum())
-            continue
-        counts, failures = simulate_search(
-            truth_map, strategy, grid, budget, seed=seed, repeat=repeat, feasible=feasible
-        )
-        selected = strategy.select(
-            counts,
-            failures,
-            select,
-            rngs[3],
-            max_window=max_window,
-            permutations=permutations,
-            alpha=alpha,
-        )
-        score = localisation(selected, reference)
-        metrics[:, repeat] = (score.precision, score.recall, score.f1, score.iou)
-        n_selected[repeat] = int(selected.sum())
-    return SimulationResult(
-        strategy=strategy.name,
-        selection=rule_name,
-        budget=budget,
-        grid=grid.n,
-        delta=float(delta),
-        reference_cells=int(reference.sum()),
-        precision=metrics[0],
-        recall=metrics[1],
-        f1=metrics[2],
-        iou=metrics[3],
-        selected_cells=n_selected,
-    )
+    scan: ScanOptions = {"max_window": max_window, "permutations": permutations, "alpha": alpha}
+    evaluation = _Evaluation(truth_map, strategy, grid, budget, seed, select, feasible, scan)
+    return evaluation.result(reference, repeats, float(delta))

@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.interfaces import Scene
 
 
 @dataclass(frozen=True)
@@ -83,63 +86,75 @@ def collect_from_manifest(
     log
         Receives one progress line per position.
     """
-    from pytest_pbs.mitigation.datasets import record_episodes
     from pytest_pbs.report.manifest import mark_collected, read_manifest, write_manifest
 
     path = Path(manifest_path)
     manifest = read_manifest(path)
-    if scene is None:
-        name = manifest.get("scene")
-        if not name:
-            raise PbsInputError(
-                f"{path}: the manifest names no scene, so it cannot be collected in simulation; "
-                "on a real robot, record with lerobot-record at its positions (see "
-                "docs/mitigation.md)"
-            )
-        from pytest_pbs.sim import load_scene
-
-        scene = load_scene(str(name))
+    scene = scene if scene is not None else _manifest_scene(manifest, path)
     if attempts < 1:
         raise PbsInputError(f"invalid attempts {attempts}: must be >= 1")
     out_dir = Path(out)
     positions = manifest.get("positions", [])
     pending = [p for p in positions if not p.get("collected")]
     already = len(positions) - len(pending)
-    collected = tried = 0
+    tried = 0
     unsuccessful: list[int] = []
     start = time.perf_counter()
     for number, position in enumerate(pending, start=1):
-        success = False
-        for attempt in range(attempts):
-            seed = attempt_seed(int(position["seed"]), attempt)
-            summary = record_episodes(
-                scene,
-                [(float(position["x"]), float(position["y"]), seed)],
-                out_dir,
-                horizon=horizon,
-                resume=True,
-            )
-            tried += 1
-            if summary.episodes_kept:
-                success = True
-                break
+        success, episodes = _demonstrate(scene, position, out_dir, attempts, horizon)
+        tried += episodes
         if success:
-            collected += 1
             manifest = mark_collected(manifest, [int(position["id"])])
             write_manifest(manifest, path)
         else:
             unsuccessful.append(int(position["id"]))
         outcome = "ok" if success else f"no success in {attempts} attempts"
-        log(
-            f"collect: position {number}/{len(pending)} (id {position['id']}, "
-            f"x {position['x']:.3f} y {position['y']:.3f}): {outcome}"
-        )
+        log(f"collect: position {number}/{len(pending)} {_where(position)}: {outcome}")
     return CollectSummary(
         dataset=str(out_dir),
-        collected=collected,
+        collected=len(pending) - len(unsuccessful),
         already=already,
         unsuccessful=unsuccessful,
         missing=int(manifest.get("missing", 0)),
         attempts=tried,
         wall_time=round(time.perf_counter() - start, 2),
     )
+
+
+def _manifest_scene(manifest: Mapping[str, Any], path: Path) -> Scene:
+    """The scene the manifest names, loaded; a manifest of a real robot names none."""
+    name = manifest.get("scene")
+    if not name:
+        raise PbsInputError(
+            f"{path}: the manifest names no scene, so it cannot be collected in simulation; "
+            "on a real robot, record with lerobot-record at its positions (see "
+            "docs/mitigation.md)"
+        )
+    from pytest_pbs.sim import load_scene
+
+    return load_scene(str(name))
+
+
+def _demonstrate(
+    scene: Scene, position: Mapping[str, Any], out: Path, attempts: int, horizon: int | None
+) -> tuple[bool, int]:
+    """Run the expert at one manifest position until an episode succeeds (it is kept in the
+    dataset ``out``), at most ``attempts`` times; whether one did, and the episodes run."""
+    from pytest_pbs.mitigation.datasets import record_episodes
+
+    for attempt in range(attempts):
+        seed = attempt_seed(int(position["seed"]), attempt)
+        summary = record_episodes(
+            scene,
+            [(float(position["x"]), float(position["y"]), seed)],
+            out,
+            horizon=horizon,
+            resume=True,
+        )
+        if summary.episodes_kept:
+            return True, attempt + 1
+    return False, attempts
+
+
+def _where(position: Mapping[str, Any]) -> str:
+    return f"(id {position['id']}, x {position['x']:.3f} y {position['y']:.3f})"

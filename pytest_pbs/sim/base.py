@@ -14,7 +14,10 @@ Coordinates are in the scene's world frame, in metres; ``(x, y)`` is a position 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+import numpy.typing as npt
 
 from pytest_pbs.core.interfaces import (
     STATE_KEY,
@@ -26,6 +29,11 @@ from pytest_pbs.core.interfaces import (
     image_key,
 )
 from pytest_pbs.errors import PbsInputError
+
+if TYPE_CHECKING:
+    import mujoco
+
+FloatArray = npt.NDArray[np.float64]
 
 __all__ = [
     "STATE_KEY",
@@ -118,23 +126,12 @@ def orbit_camera(
     """
     import mujoco
 
-    for name, value in (
-        ("camera_yaw", yaw),
-        ("camera_pitch", pitch),
-        ("camera_distance", distance),
-    ):
+    for name, value in zip(CAMERA_LIMITS, (yaw, pitch, distance), strict=True):
         check_factor_range(scene, name, value, *CAMERA_LIMITS[name])
     if (yaw, pitch, distance) == (0.0, 0.0, 1.0):
         return
     m: mujoco.MjModel = model  # type: ignore[assignment]
-    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    if cam < 0:
-        raise PbsInputError(f"scene {scene!r} has no camera {camera!r} to move")
-    if int(m.cam_bodyid[cam]) != 0:
-        raise PbsInputError(
-            f"camera {camera!r} of scene {scene!r} rides on a body: only a world-fixed camera "
-            "can be moved by camera_yaw / camera_pitch / camera_distance"
-        )
+    cam = _world_fixed_camera(m, camera, scene)
     pos = np.array(m.cam_pos[cam], dtype=float)
     rot = np.zeros(9)
     mujoco.mju_quat2Mat(rot, m.cam_quat[cam])
@@ -142,22 +139,52 @@ def orbit_camera(
     if forward[2] >= -1e-6 or pos[2] <= plane_z:
         raise PbsInputError(f"camera {camera!r} of scene {scene!r} does not look down at the table")
     look_at = pos + forward * ((plane_z - pos[2]) / forward[2])
+    new_pos = _orbited(pos, look_at, yaw, pitch, distance)
+    m.cam_pos[cam] = new_pos
+    m.cam_quat[cam] = _looking_at(new_pos, look_at)
+
+
+def _world_fixed_camera(model: mujoco.MjModel, camera: str, scene: str) -> int:
+    """The id of ``camera``, which must exist and be fixed to the world body."""
+    import mujoco
+
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam < 0:
+        raise PbsInputError(f"scene {scene!r} has no camera {camera!r} to move")
+    if int(model.cam_bodyid[cam]) != 0:
+        raise PbsInputError(
+            f"camera {camera!r} of scene {scene!r} rides on a body: only a world-fixed camera "
+            "can be moved by camera_yaw / camera_pitch / camera_distance"
+        )
+    return int(cam)
+
+
+def _orbited(
+    pos: FloatArray, look_at: FloatArray, yaw: float, pitch: float, distance: float
+) -> FloatArray:
+    """``pos`` turned ``yaw`` degrees about the vertical through ``look_at``, raised ``pitch``
+    degrees and moved ``distance`` times as far from it."""
     offset = pos - look_at
     length = float(np.linalg.norm(offset))
     azimuth = np.arctan2(offset[1], offset[0]) + np.radians(yaw)
     elevation = np.arcsin(offset[2] / length) + np.radians(pitch)
-    new_pos = look_at + length * distance * np.array(
+    return look_at + length * distance * np.array(
         [
             np.cos(elevation) * np.cos(azimuth),
             np.cos(elevation) * np.sin(azimuth),
             np.sin(elevation),
         ]
     )
-    z_axis = (new_pos - look_at) / np.linalg.norm(new_pos - look_at)
+
+
+def _looking_at(pos: FloatArray, look_at: FloatArray) -> FloatArray:
+    """The quaternion of a camera at ``pos`` looking at ``look_at``, image up towards +z."""
+    import mujoco
+
+    z_axis = (pos - look_at) / np.linalg.norm(pos - look_at)
     x_axis = np.cross(-z_axis, [0.0, 0.0, 1.0])
     x_axis /= np.linalg.norm(x_axis)
     y_axis = np.cross(z_axis, x_axis)
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.column_stack([x_axis, y_axis, z_axis]).reshape(-1))
-    m.cam_pos[cam] = new_pos
-    m.cam_quat[cam] = quat
+    return quat

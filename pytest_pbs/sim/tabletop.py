@@ -80,6 +80,23 @@ def default_scene_path() -> Traversable:
     return importlib.resources.files("pytest_pbs").joinpath("scenes", "tabletop.xml")
 
 
+def _scene_file(xml_path: str | os.PathLike[str] | None) -> Traversable:
+    """The scene's MJCF: ``xml_path``, else :func:`default_scene_path`; it must exist."""
+    resource = Path(xml_path) if xml_path is not None else default_scene_path()
+    if not resource.is_file():
+        if xml_path is not None:
+            where = "xml_path="
+        elif os.environ.get(SCENES_DIR_ENV):
+            where = f"${SCENES_DIR_ENV}"
+        else:
+            where = "the pytest_pbs package data; reinstall pytest-pbs"
+        raise PbsInputError(
+            f"scene file {resource} not found (from {where}); pass xml_path= or set "
+            f"${SCENES_DIR_ENV} to a folder holding tabletop.xml"
+        )
+    return resource
+
+
 @dataclass(frozen=True)
 class TabletopLayout:
     """Fixed geometry of the tabletop scene (world frame, metres); must match the MJCF.
@@ -216,19 +233,7 @@ class TabletopScene:
         self.horizon = int(horizon)
         self.camera_names = tuple(cameras)
         self.image_size = int(image_size)
-        resource = Path(xml_path) if xml_path is not None else default_scene_path()
-        if not resource.is_file():
-            if xml_path is not None:
-                where = "xml_path="
-            elif os.environ.get(SCENES_DIR_ENV):
-                where = f"${SCENES_DIR_ENV}"
-            else:
-                where = "the pytest_pbs package data; reinstall pytest-pbs"
-            raise PbsInputError(
-                f"scene file {resource} not found (from {where}); pass xml_path= or set "
-                f"${SCENES_DIR_ENV} to a folder holding tabletop.xml"
-            )
-        with importlib.resources.as_file(resource) as path:
+        with importlib.resources.as_file(_scene_file(xml_path)) as path:
             self.model, self._action_noise = shifting.build_model(path, domain_shift)
         self.distractor = str(distractor)
         self._apply_factors(float(camera_yaw), float(camera_pitch), float(camera_distance), light)
@@ -244,17 +249,12 @@ class TabletopScene:
         self.render_time_total = 0.0
         self._seed = 0
 
-        m = self.model
-        self._target_qadr = int(m.jnt_qposadr[m.joint("target").id])
+        m, qpos = self.model, self.model.jnt_qposadr
+        self._target_qadr = int(qpos[m.joint("target").id])
         self._target_vadr = int(m.jnt_dofadr[m.joint("target").id])
-        self._distractor_qadr = int(m.jnt_qposadr[m.joint("distractor").id])
-        self._distractor_vadr = int(m.jnt_dofadr[m.joint("distractor").id])
-        self._hand_qadr = [
-            int(m.jnt_qposadr[m.joint(n).id]) for n in ("hand_x", "hand_y", "hand_z")
-        ]
-        self._finger_qadr = [
-            int(m.jnt_qposadr[m.joint(n).id]) for n in ("finger_left", "finger_right")
-        ]
+        self._distractor_qadr = int(qpos[m.joint("distractor").id])
+        self._hand_qadr = [int(qpos[m.joint(n).id]) for n in ("hand_x", "hand_y", "hand_z")]
+        self._finger_qadr = [int(qpos[m.joint(n).id]) for n in ("finger_left", "finger_right")]
         self._hand_ctrl_low = m.actuator_ctrlrange[:3, 0].copy()
         self._hand_ctrl_high = m.actuator_ctrlrange[:3, 1].copy()
         self._bowl_mocap = int(m.body_mocapid[m.body("bowl").id])

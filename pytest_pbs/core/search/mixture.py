@@ -108,16 +108,11 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
     if m < 2 or c[used].sum() == 0 or c[used].sum() == n[used].sum():
         return None
     nu, cu = n[used], c[used]
-    order = np.argsort(-(cu / nu), kind="stable")
-    sizes = [1 << i for i in range(max(1, m // 2).bit_length())]
-    member = np.zeros((len(sizes), m))
-    for row, size in enumerate(sizes):
-        member[row, order[:size]] = 1.0
-    resp = member
+    sizes, resp = _starts(nu, cu)
     min_weight = 1.0 / (2 * m)
-    loglik = np.full(len(sizes), -np.inf)
-    previous = np.full(len(sizes), -np.inf)
-    change = np.full(len(sizes), np.inf)
+    loglik: FloatArray = np.full(len(sizes), -np.inf)
+    previous: FloatArray = np.full(len(sizes), -np.inf)
+    change: FloatArray = np.full(len(sizes), np.inf)
     step = 0
     for step in range(_EM_MAX_ITERATIONS + 1):
         # M step (from the starting memberships on step 0), then E step.
@@ -126,14 +121,7 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
         p0 = np.clip(((1 - resp) @ cu) / np.maximum((1 - resp) @ nu, _EPS), _EPS, 1 - _EPS)
         if step == 0:
             weight = np.asarray(sizes, dtype=np.float64) / m
-        l1 = cu * np.log(p1)[:, None] + (nu - cu) * np.log1p(-p1)[:, None]
-        l1 = l1 + np.log(weight)[:, None]
-        l0 = cu * np.log(p0)[:, None] + (nu - cu) * np.log1p(-p0)[:, None]
-        l0 = l0 + np.log1p(-weight)[:, None]
-        from scipy.special import expit  # scipy on use, not at plugin load
-
-        resp = expit(l1 - l0)
-        loglik = np.logaddexp(l1, l0).sum(axis=1)
+        resp, loglik = _e_step(nu, cu, p0, p1, weight)
         if step > 0:
             change = np.abs(loglik - previous)
             if (change < _EM_TOLERANCE * np.maximum(1.0, np.abs(loglik))).all():
@@ -154,6 +142,31 @@ def fit_mixture(counts: npt.ArrayLike, failures: npt.ArrayLike) -> MixtureFit | 
         converged=bool(change[best] < _EM_TOLERANCE * max(1.0, abs(float(loglik[best])))),
         iterations=step,
     )
+
+
+def _starts(nu: FloatArray, cu: FloatArray) -> tuple[list[int], FloatArray]:
+    """EM's starting memberships, one row per start: the top ``1, 2, 4, ...`` cells by rate
+    (up to half of the cells) in the blind-spot class."""
+    m = nu.size
+    order = np.argsort(-(cu / nu), kind="stable")
+    sizes = [1 << i for i in range(max(1, m // 2).bit_length())]
+    member = np.zeros((len(sizes), m))
+    for row, size in enumerate(sizes):
+        member[row, order[:size]] = 1.0
+    return sizes, member
+
+
+def _e_step(
+    nu: FloatArray, cu: FloatArray, p0: FloatArray, p1: FloatArray, weight: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Each start's posterior memberships and marginal log-likelihood under its rates."""
+    l1 = cu * np.log(p1)[:, None] + (nu - cu) * np.log1p(-p1)[:, None]
+    l1 = l1 + np.log(weight)[:, None]
+    l0 = cu * np.log(p0)[:, None] + (nu - cu) * np.log1p(-p0)[:, None]
+    l0 = l0 + np.log1p(-weight)[:, None]
+    from scipy.special import expit  # scipy on use, not at plugin load
+
+    return expit(l1 - l0), np.logaddexp(l1, l0).sum(axis=1)
 
 
 def mixture_selection(

@@ -203,18 +203,11 @@ class RefineStrategy(StagedStrategy):
         """
         self._check_stage(stage)
         mask = np.asarray(feasible, dtype=bool)
-        n = partition.n
         size = self.stage_budgets(int(mask.sum()), budget)[stage]
         if stage == 0:
-            coarse = spread_evenly(size, mask, rng)
-            flat = Partition.flat(n, self.depth)
-            leaves = flat.leaves()
-            return LeafPlan(
-                flat, leaves, np.array([coarse[leaf.coarse()] for leaf in leaves], dtype=np.int64)
-            )
+            return self._uniform_plan(partition.n, size, mask, rng)
         leaves, index = partition.finest_leaf_index()
-        n_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_counts), minlength=len(leaves))
-        c_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_failures), minlength=len(leaves))
+        n_leaf, c_leaf = _leaf_totals(index, fine_counts, fine_failures, len(leaves))
         # every leaf was sampled when it was made: one still without rollouts is infeasible
         usable = np.array([bool(mask[leaf.coarse()]) for leaf in leaves]) & (n_leaf > 0)
         fit = fit_mixture(n_leaf, c_leaf)
@@ -223,31 +216,65 @@ class RefineStrategy(StagedStrategy):
         threshold = 0.5 * (fit.p0 + fit.p1)
         ambiguity = side_ambiguity(n_leaf, c_leaf, threshold)
         boundary = _label_boundary(c_leaf > threshold * n_leaf, index, len(leaves))
-        levels = np.array([leaf.level for leaf in leaves])
-        candidate = (
-            usable & (n_leaf > 0) & (levels < self.depth) & (boundary | (ambiguity > AMBIGUOUS))
-        )
-        room = size // (4 * self.min_per_child)
-        if candidate.any() and room > 0:
-            order = np.flatnonzero(candidate)
-            priority = ambiguity[order] + boundary[order]
-            chosen = order[np.argsort(-priority, kind="stable")][:room]
-            split = [leaves[i] for i in sorted(chosen)]
-            new_partition = partition.split(split)
-            children = [child for leaf in split for child in leaf.children()]
-            if stage > 1:
-                return self._split_and_resolve(
-                    new_partition, leaves, children, chosen, usable, ambiguity, size, rng
-                )
-            base, remainder = divmod(size, len(children))
-            counts = np.full(len(children), base, dtype=np.int64)
-            if remainder:
-                counts[rng.choice(len(children), size=remainder, replace=False)] += 1
-            return LeafPlan(new_partition, children, counts)
+        chosen = self._splits(leaves, usable, ambiguity, boundary, size)
+        if chosen.size:
+            return self._split_plan(stage, partition, leaves, chosen, usable, ambiguity, size, rng)
         weights = np.where(usable, ambiguity, 0.0)
         if not weights.sum() > 1e-12:
             return self._even(partition, leaves, usable, size, rng)
         return LeafPlan(partition, list(leaves), capped_proportional(size, weights, self.cap))
+
+    def _uniform_plan(
+        self, n: int, size: int, feasible: BoolGrid, rng: np.random.Generator
+    ) -> LeafPlan:
+        """Stage 0: ``size`` rollouts spread evenly over the feasible coarse cells, unsplit."""
+        coarse = spread_evenly(size, feasible, rng)
+        flat = Partition.flat(n, self.depth)
+        leaves = flat.leaves()
+        return LeafPlan(
+            flat, leaves, np.array([coarse[leaf.coarse()] for leaf in leaves], dtype=np.int64)
+        )
+
+    def _splits(
+        self,
+        leaves: list[Leaf],
+        usable: npt.NDArray[np.bool_],
+        ambiguity: FloatArray,
+        boundary: npt.NDArray[np.bool_],
+        size: int,
+    ) -> npt.NDArray[np.int64]:
+        """Indices of the boundary leaves to split, most ambiguous first, as many as ``size``
+        gives ``min_per_child`` rollouts to each child (none when nothing may split)."""
+        levels = np.array([leaf.level for leaf in leaves])
+        candidate = usable & (levels < self.depth) & (boundary | (ambiguity > AMBIGUOUS))
+        room = size // (4 * self.min_per_child)
+        if not candidate.any() or room <= 0:
+            return np.zeros(0, dtype=np.int64)
+        order = np.flatnonzero(candidate)
+        priority = ambiguity[order] + boundary[order]
+        return order[np.argsort(-priority, kind="stable")][:room]
+
+    def _split_plan(
+        self,
+        stage: int,
+        partition: Partition,
+        leaves: list[Leaf],
+        chosen: npt.NDArray[np.int64],
+        usable: npt.NDArray[np.bool_],
+        ambiguity: FloatArray,
+        size: int,
+        rng: np.random.Generator,
+    ) -> LeafPlan:
+        """Split the ``chosen`` leaves: stage 1 gives all of ``size`` evenly to the children,
+        later stages :meth:`_split_and_resolve`."""
+        split = [leaves[i] for i in sorted(chosen)]
+        new_partition = partition.split(split)
+        children = [child for leaf in split for child in leaf.children()]
+        if stage > 1:
+            return self._split_and_resolve(
+                new_partition, leaves, children, chosen, usable, ambiguity, size, rng
+            )
+        return LeafPlan(new_partition, children, _spread_over(size, len(children), rng))
 
     def _split_and_resolve(
         self,
@@ -269,11 +296,7 @@ class RefineStrategy(StagedStrategy):
             extra = capped_proportional(size - give, weights, self.cap)
         else:
             extra = np.zeros(len(kept), dtype=np.int64)
-        give = size - int(extra.sum())
-        base, remainder = divmod(give, len(children))
-        counts = np.full(len(children), base, dtype=np.int64)
-        if remainder:
-            counts[rng.choice(len(children), size=remainder, replace=False)] += 1
+        counts = _spread_over(size - int(extra.sum()), len(children), rng)
         return LeafPlan(
             partition, children + [leaves[i] for i in kept], np.concatenate([counts, extra])
         )
@@ -420,8 +443,7 @@ class RefineStrategy(StagedStrategy):
             The coarse window scan (docs/method.md §3) that gates the selection.
         """
         leaves, index = partition.finest_leaf_index()
-        n_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_counts), minlength=len(leaves))
-        c_leaf = np.bincount(index.ravel(), weights=np.ravel(fine_failures), minlength=len(leaves))
+        n_leaf, c_leaf = _leaf_totals(index, fine_counts, fine_failures, len(leaves))
         counts = n_leaf.astype(np.int64)
         failures = c_leaf.astype(np.int64)
         empty = np.zeros(len(leaves), dtype=bool)
@@ -494,6 +516,27 @@ def capped_proportional(total: int, weights: npt.ArrayLike, cap: float) -> npt.N
         if not free.any():
             break
     return spread_proportional(total, share)
+
+
+def _leaf_totals(
+    index: npt.NDArray[np.int64], fine_counts: IntGrid, fine_failures: IntGrid, n_leaves: int
+) -> tuple[FloatArray, FloatArray]:
+    """Rollouts and failures per leaf, summed over its finest cells (``index``: each finest
+    cell's leaf)."""
+    flat = index.ravel()
+    n_leaf = np.bincount(flat, weights=np.ravel(fine_counts), minlength=n_leaves)
+    c_leaf = np.bincount(flat, weights=np.ravel(fine_failures), minlength=n_leaves)
+    return np.asarray(n_leaf, dtype=np.float64), np.asarray(c_leaf, dtype=np.float64)
+
+
+def _spread_over(total: int, n: int, rng: np.random.Generator) -> npt.NDArray[np.int64]:
+    """``total`` rollouts over ``n`` new children: ``total // n`` each, the remainder one each
+    to distinct children drawn by ``rng``."""
+    base, remainder = divmod(total, n)
+    counts = np.full(n, base, dtype=np.int64)
+    if remainder:
+        counts[rng.choice(n, size=remainder, replace=False)] += 1
+    return counts
 
 
 def _neighbour_mean(
