@@ -20,6 +20,7 @@ records of earlier stages may arrive in any order (e.g. from xdist workers).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
@@ -367,6 +368,33 @@ class StagedStrategy:
             permutations=permutations,
             alpha=alpha,
         )
+
+
+class UniformFirstStrategy(StagedStrategy):
+    """A strategy whose stage 0 is uniform and whose later stages share the rest of the budget.
+
+    Stage 0 gets ``floor(first_fraction * Q)``; the rest is split evenly over the
+    ``n_stages - 1`` later stages, the leftover ``r`` rollouts one each to the first ``r`` of
+    them. Subclasses set ``n_stages`` and ``first_fraction``.
+    """
+
+    first_fraction: float = 0.5
+
+    def check_budget(self, n_cells: int, budget: int) -> None:
+        """Stage 0 needs at least one rollout per cell."""
+        super().check_budget(n_cells, budget)
+        if math.floor(self.first_fraction * budget) < n_cells:
+            need = math.ceil(n_cells / self.first_fraction)
+            raise PbsInputError(
+                f"strategy {self.name!r} needs a budget of at least {need} rollouts (one per "
+                f"cell of N^2 = {n_cells} in its uniform first stage), got {budget}"
+            )
+
+    def stage_budgets(self, n_cells: int, budget: int) -> list[int]:
+        """``[floor(first_fraction * Q), rest split evenly over the later stages]``."""
+        first = math.floor(self.first_fraction * budget)
+        base, leftover = divmod(budget - first, self.n_stages - 1)
+        return [first] + [base + (1 if s < leftover else 0) for s in range(self.n_stages - 1)]
 
 
 def _require_int(value: object, name: str) -> None:

@@ -36,7 +36,6 @@ the budget, so every xdist worker replays the same splits.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -55,7 +54,7 @@ from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.search.base import (
     BoolGrid,
     IntGrid,
-    StagedStrategy,
+    UniformFirstStrategy,
     allocation_rng,
     feasible_cells,
     spread_evenly,
@@ -92,7 +91,7 @@ class LeafPlan:
     counts: npt.NDArray[np.int64]
 
 
-class RefineStrategy(StagedStrategy):
+class RefineStrategy(UniformFirstStrategy):
     """Uniform stage, then stages that split the boundary's cells 2 x 2 and sample inside.
 
     Parameters
@@ -136,22 +135,6 @@ class RefineStrategy(StagedStrategy):
         self.min_per_child = min_per_child
         self.cap = cap
         self.smoothing = smoothing
-
-    def check_budget(self, n_cells: int, budget: int) -> None:
-        """Stage 0 needs at least one rollout per cell."""
-        super().check_budget(n_cells, budget)
-        if math.floor(self.first_fraction * budget) < n_cells:
-            need = math.ceil(n_cells / self.first_fraction)
-            raise PbsInputError(
-                f"strategy 'refine' needs a budget of at least {need} rollouts (one per cell "
-                f"of N^2 = {n_cells} in its uniform first stage), got {budget}"
-            )
-
-    def stage_budgets(self, n_cells: int, budget: int) -> list[int]:
-        """``[floor(first_fraction * Q), rest split evenly over the later stages]``."""
-        first = math.floor(self.first_fraction * budget)
-        base, leftover = divmod(budget - first, self.n_stages - 1)
-        return [first] + [base + (1 if s < leftover else 0) for s in range(self.n_stages - 1)]
 
     def stage_counts(
         self,

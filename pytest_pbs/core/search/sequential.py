@@ -12,14 +12,12 @@ get nothing more; boundary and noisy cells get the rest. The final selection is 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from pytest_pbs.core.search.base import (
     BoolGrid,
     IntGrid,
-    StagedStrategy,
+    UniformFirstStrategy,
     spread_evenly,
     spread_proportional,
 )
@@ -27,14 +25,14 @@ from pytest_pbs.core.search.mixture import fit_mixture
 from pytest_pbs.errors import PbsInputError
 
 
-class SequentialStrategy(StagedStrategy):
+class SequentialStrategy(UniformFirstStrategy):
     """Uniform first stage, then ambiguity-driven stages, then the ``mixture`` selection.
 
-    Stage budgets: stage 0 gets ``floor(first_fraction * Q)``; the rest is split evenly over
-    the ``n_stages - 1`` later stages, the leftover ``r`` rollouts one each to the first ``r``
-    of them. Within a stage, rollouts are spread in proportion to the ambiguity weights with
-    largest-remainder rounding (ties by row-major index); when every weight is zero (or the
-    model has no blind-spot class) the stage is spread evenly like ``uniform``.
+    Stage budgets are those of :class:`~pytest_pbs.core.search.base.UniformFirstStrategy`
+    (``floor(first_fraction * Q)`` in stage 0, the rest split evenly). Within a stage,
+    rollouts are spread in proportion to the ambiguity weights with largest-remainder rounding
+    (ties by row-major index); when every weight is zero (or the model has no blind-spot
+    class) the stage is spread evenly like ``uniform``.
 
     Parameters
     ----------
@@ -55,22 +53,6 @@ class SequentialStrategy(StagedStrategy):
             )
         self.n_stages = n_stages
         self.first_fraction = first_fraction
-
-    def check_budget(self, n_cells: int, budget: int) -> None:
-        """Stage 0 needs at least one rollout per cell."""
-        super().check_budget(n_cells, budget)
-        if math.floor(self.first_fraction * budget) < n_cells:
-            need = math.ceil(n_cells / self.first_fraction)
-            raise PbsInputError(
-                f"strategy 'sequential' needs a budget of at least {need} rollouts (one per "
-                f"cell of N^2 = {n_cells} in its uniform first stage), got {budget}"
-            )
-
-    def stage_budgets(self, n_cells: int, budget: int) -> list[int]:
-        """``[floor(first_fraction * Q), rest split evenly over the later stages]``."""
-        first = math.floor(self.first_fraction * budget)
-        base, leftover = divmod(budget - first, self.n_stages - 1)
-        return [first] + [base + (1 if s < leftover else 0) for s in range(self.n_stages - 1)]
 
     def stage_counts(
         self,
