@@ -8,6 +8,7 @@ from typing import Any
 
 from pytest_pbs.commands import refuse_output_onto_input, write_json_option
 from pytest_pbs.core.analysis import Analysis, analyze
+from pytest_pbs.core.documents import LeafFieldsJson
 from pytest_pbs.core.records import LogHeader, RolloutRecord, read_rollout_log
 from pytest_pbs.core.stats.selection import check_permutations
 from pytest_pbs.core.workspace import Grid, Workspace
@@ -128,7 +129,7 @@ def analyze_log(
 
 def _leaf_fields(
     records: list[RolloutRecord], grid: Grid, k: int, seed: int, scan: tuple[int, int, float]
-) -> dict[str, object]:
+) -> LeafFieldsJson:
     """A refine log's mixed-resolution fields, replayed from its records' stages.
 
     The splits depend only on cells with rollouts, so the replay needs no feasibility test.

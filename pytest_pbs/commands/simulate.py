@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from pytest_pbs.commands import refuse_output_onto_input, write_json_option
+from pytest_pbs.core.documents import MapFieldsJson, RegionJson
 from pytest_pbs.core.leaves import coarse_totals, leaves_report
 from pytest_pbs.core.search import STRATEGIES, get_strategy
 from pytest_pbs.core.search.base import MIXTURE_SELECTION, BoolGrid, IntGrid, SearchStrategy
@@ -194,11 +195,11 @@ def run(args: argparse.Namespace) -> int:
 
 def _simulation_report(
     truth: str, inputs: _Inputs, results: list[SimulationResult]
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """The results JSON: the report fields of repeat 0 of the first strategy, then the
     metrics of every strategy and their paired differences to the first."""
     result = results[0]
-    report = {
+    report: dict[str, object] = {
         **_first_search_fields(inputs, result.selection),
         "simulate": {
             "truth": truth,
@@ -222,11 +223,11 @@ def _simulation_report(
     return report
 
 
-def _first_search_fields(inputs: _Inputs, selection: str) -> dict[str, Any]:
+def _first_search_fields(inputs: _Inputs, selection: str) -> dict[str, object]:
     """The docs/method.md §6 report fields (and a refining search's leaves) of repeat 0 of the
     first strategy."""
     first, grid, seed, select = inputs.strategies[0], inputs.grid, inputs.seed, inputs.select
-    leaf_fields: dict[str, Any] = {}
+    leaf_fields: Mapping[str, object] = {}
     if isinstance(first, RefineStrategy):
         partition, fine_n, fine_c = simulate_refined_search(
             inputs.truth, first, grid, inputs.budget, seed=seed, repeat=0
@@ -285,7 +286,7 @@ def _run_report(
     selected: BoolGrid,
     selection: str,
     scan: ScanResult | None,
-) -> dict[str, Any]:
+) -> MapFieldsJson:
     """The docs/method.md §6 report fields of one simulated search (``scan``: its window scan
     with the command's W / R / alpha, when permutations run)."""
     llr = cell_llr(failures, counts)
@@ -327,11 +328,11 @@ def _run_report(
 
 def _regions(
     grid: Grid, counts: IntGrid, failures: IntGrid, selected: BoolGrid
-) -> tuple[list[dict[str, Any]], dict[tuple[int, int], int]]:
+) -> tuple[list[RegionJson], dict[tuple[int, int], int]]:
     """The report's regions (connected selected cells, largest LLR first, ids from 1) and the
     region id of each of their cells."""
     total_n, total_c = int(counts.sum()), int(failures.sum())
-    regions: list[dict[str, Any]] = []
+    regions: list[RegionJson] = []
     region_of: dict[tuple[int, int], int] = {}
     components = []
     for cells in connected_regions(selected):

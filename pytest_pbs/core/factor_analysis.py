@@ -16,15 +16,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TypedDict
 
 import numpy as np
 
 from pytest_pbs.core.analysis import Analysis, analyze
-from pytest_pbs.core.factors import FACTOR_TAG, FactorSpec
+from pytest_pbs.core.factors import FACTOR_TAG, FactorSpec, Level, Levels
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.regression import holm
 from pytest_pbs.core.stats.factors import FactorTest, factor_test
+from pytest_pbs.core.stats.selection import SelectionRule
 from pytest_pbs.core.workspace import Grid, Workspace
 
 __all__ = [
@@ -51,7 +52,7 @@ class LevelRun:
         Its test key (names its report files).
     """
 
-    levels: Mapping[str, Any]
+    levels: Levels
     records: tuple[RolloutRecord, ...]
     key: str = ""
 
@@ -68,7 +69,7 @@ class LevelSummary:
         The blind-spot analysis of its rollouts (map, scan, regions).
     """
 
-    level: Any
+    level: Level
     analysis: Analysis
 
 
@@ -170,7 +171,7 @@ def _table(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``S x L`` table: strata = (other factors' levels, cell), columns = ``factor``'s levels."""
     others = [s for s in specs if s.name != factor.name]
-    strata: dict[tuple[Any, ...], int] = {}
+    strata: dict[tuple[Level, ...], int] = {}
     for run in runs:
         strata.setdefault(tuple(run.levels[s.name] for s in others), len(strata))
     n_cells = next(iter(counts.values()))[0].size
@@ -185,12 +186,25 @@ def _table(
     return n, f
 
 
-def _factor_map(runs: Sequence[LevelRun], x: FactorSpec, y: FactorSpec, **scan: Any) -> FactorMap:
+class _AnalysisOptions(TypedDict):
+    """The keyword arguments of :func:`~pytest_pbs.core.analysis.analyze` every map shares."""
+
+    select: SelectionRule | str
+    max_window: int
+    alpha: float
+    permutations: int
+    seed: int
+
+
+def _factor_map(
+    runs: Sequence[LevelRun], x: FactorSpec, y: FactorSpec, scan: _AnalysisOptions
+) -> FactorMap:
     """The analysis over ``x`` x ``y`` levels: each rollout placed at its levels' cell centre."""
 
     def edges(spec: FactorSpec) -> tuple[float, float]:
-        step = (spec.levels[-1] - spec.levels[0]) / (len(spec.levels) - 1)
-        return spec.levels[0] - step / 2, spec.levels[-1] + step / 2
+        first, last = float(spec.levels[0]), float(spec.levels[-1])  # continuous: floats
+        step = (last - first) / (len(spec.levels) - 1)
+        return first - step / 2, last + step / 2
 
     (x0, x1), (y0, y1) = edges(x), edges(y)
     grid = Grid(Workspace(x0, x1, y0, y1), len(x.levels))
@@ -213,7 +227,7 @@ def analyze_factors(
     alpha: float = 0.05,
     permutations: int = 999,
     seed: int = 0,
-    select: Any = "significant",
+    select: SelectionRule | str = "significant",
     max_window: int = 3,
     analyses: Mapping[str, Analysis] | None = None,
 ) -> FactorAnalysis:
@@ -238,7 +252,7 @@ def analyze_factors(
     -------
     FactorAnalysis
     """
-    scan = {
+    scan: _AnalysisOptions = {
         "select": select,
         "max_window": max_window,
         "alpha": alpha,
@@ -274,7 +288,7 @@ def analyze_factors(
     )
     continuous = [s for s in specs if s.kind == "continuous"]
     maps = tuple(
-        _factor_map(runs, a, b, **scan)
+        _factor_map(runs, a, b, scan)
         for i, a in enumerate(continuous)
         for b in continuous[i + 1 :]
         if len(a.levels) == len(b.levels)

@@ -18,7 +18,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from itertools import product
-from typing import Any
+from typing import TypedDict, TypeGuard
 
 import numpy as np
 
@@ -27,6 +27,8 @@ from pytest_pbs.errors import PbsInputError
 __all__ = [
     "FACTOR_TAG",
     "FactorSpec",
+    "FactorSpecJson",
+    "Level",
     "Levels",
     "level_combinations",
     "level_id",
@@ -40,8 +42,19 @@ FACTOR_TAG = 0x50425346  # "PBSF"
 MAX_LEVELS = 50
 MAX_COMBINATIONS = 200
 
+#: One level of a factor: a JSON scalar (continuous factors' levels are floats).
+Level = str | int | float | bool
 #: One level combination: factor name -> level value.
-Levels = Mapping[str, Any]
+Levels = Mapping[str, Level]
+
+
+class FactorSpecJson(TypedDict):
+    """:meth:`FactorSpec.to_json`: how a factor travels in settings and reports."""
+
+    name: str
+    kind: str
+    levels: list[Level]
+
 
 _NAME_OK = "letters, digits and underscores, not starting with a digit"
 
@@ -62,28 +75,30 @@ class FactorSpec:
 
     name: str
     kind: str
-    levels: tuple[Any, ...]
+    levels: tuple[Level, ...]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> FactorSpecJson:
         """``{"name", "kind", "levels"}``."""
         return {"name": self.name, "kind": self.kind, "levels": list(self.levels)}
 
     @classmethod
-    def from_json(cls, obj: Mapping[str, Any]) -> FactorSpec:
+    def from_json(cls, obj: FactorSpecJson) -> FactorSpec:
         """Inverse of :meth:`to_json`."""
         return cls(str(obj["name"]), str(obj["kind"]), tuple(obj["levels"]))
 
-    def index(self, value: Any) -> int:
+    def index(self, value: Level) -> int:
         """Index of level ``value`` (continuous levels match within 1e-9)."""
         for i, level in enumerate(self.levels):
             if level == value or (
-                self.kind == "continuous" and math.isclose(level, value, abs_tol=1e-9)
+                self.kind == "continuous"
+                and not isinstance(value, str)
+                and math.isclose(float(level), value, abs_tol=1e-9)
             ):
                 return i
         raise PbsInputError(f"{value!r} is not a level of factor {self.name!r}: {self.levels}")
 
 
-def _number(value: object) -> bool:
+def _number(value: object) -> TypeGuard[int | float | np.integer | np.floating]:
     return (
         isinstance(value, (int, float, np.integer, np.floating))
         and not isinstance(value, (bool, np.bool_))
@@ -91,8 +106,8 @@ def _number(value: object) -> bool:
     )
 
 
-def _categorical(name: str, raw: Sequence[Any], where: str) -> FactorSpec:
-    levels: list[Any] = []
+def _categorical(name: str, raw: Sequence[object], where: str) -> FactorSpec:
+    levels: list[Level] = []
     for value in raw:
         if isinstance(value, np.generic):
             value = value.item()
@@ -116,14 +131,12 @@ def _categorical(name: str, raw: Sequence[Any], where: str) -> FactorSpec:
     return FactorSpec(name, "categorical", tuple(levels))
 
 
-def _continuous(name: str, raw: tuple[Any, ...], where: str) -> FactorSpec:
+def _continuous(name: str, raw: tuple[object, ...], where: str) -> FactorSpec:
     lo, hi, count = raw
-    for label, value in (("lo", lo), ("hi", hi)):
-        if not _number(value):
-            raise PbsInputError(
-                f"factor {name!r} ({where}): {label} {value!r} of (lo, hi, levels) is not a "
-                "finite number"
-            )
+    if not _number(lo):
+        raise _not_a_bound(name, where, "lo", lo)
+    if not _number(hi):
+        raise _not_a_bound(name, where, "hi", hi)
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 2:
         raise PbsInputError(
             f"factor {name!r} ({where}): levels {count!r} of (lo, hi, levels) must be an integer "
@@ -139,6 +152,12 @@ def _continuous(name: str, raw: tuple[Any, ...], where: str) -> FactorSpec:
         )
     values = np.linspace(float(lo), float(hi), int(count))
     return FactorSpec(name, "continuous", tuple(round(float(v), 12) for v in values))
+
+
+def _not_a_bound(name: str, where: str, label: str, value: object) -> PbsInputError:
+    return PbsInputError(
+        f"factor {name!r} ({where}): {label} {value!r} of (lo, hi, levels) is not a finite number"
+    )
 
 
 def parse_factors(raw: object, where: str) -> tuple[FactorSpec, ...]:
@@ -195,13 +214,13 @@ def parse_factors(raw: object, where: str) -> tuple[FactorSpec, ...]:
     return tuple(specs)
 
 
-def level_combinations(specs: Sequence[FactorSpec]) -> list[dict[str, Any]]:
+def level_combinations(specs: Sequence[FactorSpec]) -> list[dict[str, Level]]:
     """Every level combination, the first factor varying slowest (``[{}]`` without factors)."""
     names = [s.name for s in specs]
     return [dict(zip(names, values, strict=True)) for values in product(*(s.levels for s in specs))]
 
 
-def _level_text(value: Any) -> str:
+def _level_text(value: object) -> str:
     if isinstance(value, float):
         return f"{value:g}"
     return str(value)

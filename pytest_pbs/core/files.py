@@ -20,12 +20,15 @@ import functools
 import json
 import os
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from importlib import resources
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import IO, TYPE_CHECKING, Any, Literal, Protocol, TypedDict, cast, overload
 
 from pytest_pbs.errors import PbsInputError
+
+if TYPE_CHECKING:
+    from contextlib import AbstractContextManager
 
 #: Kinds of document with a schema in ``pytest_pbs/schemas/``.
 DocumentKind = Literal[
@@ -61,8 +64,15 @@ _NOUN: dict[str, str] = {
 }
 
 
-@contextlib.contextmanager
-def atomic_writer(path: str | Path, mode: Literal["w", "wb"] = "w") -> Iterator[IO[Any]]:
+@overload
+def atomic_writer(
+    path: str | Path, mode: Literal["w"] = "w"
+) -> AbstractContextManager[IO[str]]: ...
+@overload
+def atomic_writer(path: str | Path, mode: Literal["wb"]) -> AbstractContextManager[IO[bytes]]: ...
+def atomic_writer(
+    path: str | Path, mode: Literal["w", "wb"] = "w"
+) -> AbstractContextManager[IO[str] | IO[bytes]]:
     """Open a unique temporary file beside ``path``; on success it replaces ``path``.
 
     Parameters
@@ -72,12 +82,17 @@ def atomic_writer(path: str | Path, mode: Literal["w", "wb"] = "w") -> Iterator[
     mode
         ``"w"`` for UTF-8 text, ``"wb"`` for bytes.
 
-    Yields
-    ------
-    file object
-        The open temporary file. When the ``with`` block raises, the temporary file is
-        removed and ``path`` is left untouched.
+    Returns
+    -------
+    context manager
+        Entered, it gives the open temporary file. When the ``with`` block raises, the
+        temporary file is removed and ``path`` is left untouched.
     """
+    return _atomic_stream(path, mode)
+
+
+@contextlib.contextmanager
+def _atomic_stream(path: str | Path, mode: Literal["w", "wb"]) -> Iterator[IO[str] | IO[bytes]]:
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     descriptor, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
@@ -177,7 +192,7 @@ def create_text_exclusively(path: str | Path, text: str) -> Path:
     return target
 
 
-def write_json_document(path: str | Path, data: Mapping[str, Any], *, indent: int = 2) -> Path:
+def write_json_document(path: str | Path, data: Mapping[str, object], *, indent: int = 2) -> Path:
     """Write ``data`` as indented JSON (no NaN or infinity) atomically.
 
     Raises
@@ -205,8 +220,55 @@ def schema(kind: DocumentKind) -> dict[str, Any]:
     return loaded
 
 
+class _SchemaError(Protocol):
+    """What :func:`validate_document` reads of a ``jsonschema.ValidationError``."""
+
+    message: str
+    validator: object  # the schema keyword that failed, e.g. "required"
+    absolute_path: Sequence[str | int]
+
+
+class _Validator(Protocol):
+    def iter_errors(self, instance: object) -> Iterator[_SchemaError]: ...
+
+
+class _GridCell(TypedDict):
+    row: int
+    col: int
+
+
+class _CellsOnGrid(TypedDict):
+    """A validated report's or manifest's grid and cells (their schemas require both)."""
+
+    grid: int
+    cells: list[_GridCell]
+
+
+class _Region(TypedDict):
+    cells: list[list[int]]
+
+
+class _CountedCell(TypedDict):
+    row: int
+    col: int
+    n: int
+    failures: int
+
+
+class _ReportCells(TypedDict):
+    """What :func:`_check_report_cells` reads of a validated report."""
+
+    grid: int
+    cells: list[_CountedCell]
+    regions: list[_Region]
+
+
+class _StoredRun(TypedDict):
+    tests: dict[str, _ReportCells]
+
+
 @functools.cache
-def _validator(kind: DocumentKind) -> Any:
+def _validator(kind: DocumentKind) -> _Validator:
     import jsonschema  # type: ignore[import-untyped]
     import referencing
 
@@ -216,7 +278,7 @@ def _validator(kind: DocumentKind) -> Any:
     return jsonschema.Draft202012Validator(schema(kind), registry=registry)
 
 
-def _field(path: Any) -> str:
+def _field(path: Iterable[str | int]) -> str:
     """``cells[3].row`` from a jsonschema error path."""
     text = ""
     for part in path:
@@ -259,35 +321,37 @@ def validate_document(data: object, kind: DocumentKind, where: str) -> None:
             f"{what}{more}"
         )
     prefix = f"{where}: not a valid pytest-pbs {_NOUN[kind]}"
+    # the schema passed: the document has the keys and types these checks read
     if kind == "report":
-        _check_report_cells(data, prefix)  # type: ignore[arg-type]
+        _check_report_cells(cast(_ReportCells, data), prefix)
     elif kind == "stored-run":
-        for key, report in data["tests"].items():  # type: ignore[index]
+        for key, report in cast(_StoredRun, data)["tests"].items():
             _check_report_cells(report, f"{prefix}: test {key!r}")
     elif kind == "manifest":
-        _check_cells_in_grid(data, "cells", prefix)  # type: ignore[arg-type]
+        _check_cells_in_grid(cast(_CellsOnGrid, data), prefix)
 
 
-def _check_cells_in_grid(data: Mapping[str, Any], key: str, where: str) -> None:
+def _check_cells_in_grid(data: _CellsOnGrid | _ReportCells, where: str) -> None:
     n = int(data["grid"])
     seen: set[tuple[int, int]] = set()
-    for index, cell in enumerate(data[key]):
+    cells: Sequence[_GridCell] = data["cells"]
+    for index, cell in enumerate(cells):
         for axis in ("row", "col"):
             if cell[axis] >= n:
                 raise PbsInputError(
-                    f"{where}: field {key}[{index}].{axis}: {cell[axis]} is outside the "
+                    f"{where}: field cells[{index}].{axis}: {cell[axis]} is outside the "
                     f"{n} x {n} grid (valid 0 .. {n - 1})"
                 )
         pair = (cell["row"], cell["col"])
         if pair in seen:
             raise PbsInputError(
-                f"{where}: field {key}[{index}]: cell r{pair[0]}c{pair[1]} is listed twice"
+                f"{where}: field cells[{index}]: cell r{pair[0]}c{pair[1]} is listed twice"
             )
         seen.add(pair)
 
 
-def _check_report_cells(report: Mapping[str, Any], where: str) -> None:
-    _check_cells_in_grid(report, "cells", where)
+def _check_report_cells(report: _ReportCells, where: str) -> None:
+    _check_cells_in_grid(report, where)
     n = int(report["grid"])
     for index, cell in enumerate(report["cells"]):
         if cell["failures"] > cell["n"]:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -48,7 +48,7 @@ __all__ = [
 ]
 
 #: An observation dictionary, LeRobot-style keys (see :mod:`pytest_pbs.sim.base`).
-Observation = dict[str, Any]
+Observation = dict[str, np.ndarray | str]
 
 
 @runtime_checkable

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from pytest_pbs.core.documents import LeafFieldsJson, LeafJson
 from pytest_pbs.core.workspace import Grid
 from pytest_pbs.errors import PbsInputError
 
@@ -328,7 +329,7 @@ def leaf_regions(selection: LeafSelection, grid: Grid) -> list[LeafRegion]:
     ]
 
 
-def leaves_report(selection: LeafSelection, grid: Grid) -> dict[str, Any]:
+def leaves_report(selection: LeafSelection, grid: Grid) -> LeafFieldsJson:
     """The mixed-resolution fields of a report: ``resolution``, ``leaves``, ``leaf_regions``.
 
     ``leaves`` lists every leaf sampled (level, row, col in the level's grid, world bounds,
@@ -338,7 +339,7 @@ def leaves_report(selection: LeafSelection, grid: Grid) -> dict[str, Any]:
     """
     regions = leaf_regions(selection, grid)
     region_of = {leaf: region.id for region in regions for leaf in region.leaves}
-    leaves: list[dict[str, Any]] = []
+    leaves: list[LeafJson] = []
     for i, leaf in enumerate(selection.leaves):
         n = int(selection.counts[i])
         c = int(selection.failures[i])
@@ -378,7 +379,7 @@ def leaves_report(selection: LeafSelection, grid: Grid) -> dict[str, Any]:
     }
 
 
-def leaves_from_report(report: Mapping[str, Any]) -> list[tuple[Leaf, dict[str, Any]]]:
+def leaves_from_report(report: Mapping[str, Any]) -> list[tuple[Leaf, dict[str, object]]]:
     """The report's leaves with their fields; a flat report's cells as level-0 leaves."""
     if report.get("leaves"):
         return [

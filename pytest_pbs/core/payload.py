@@ -7,8 +7,9 @@ importing the worker side (``pytest_pbs.run``) that makes them.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, NotRequired, TypedDict
+from typing import NotRequired, TypedDict
 
+from pytest_pbs.core.factors import Level
 from pytest_pbs.core.topview import TopViewJson
 
 __all__ = ["CellPayload", "control_ignored_warning"]
@@ -54,17 +55,17 @@ class CellPayload(TypedDict):
     key: str
     row: int
     col: int
-    settings: dict[str, Any]
+    settings: dict[str, object]
     arm: str
     stage: int
     labels: dict[str, str]
     feasible: bool
-    records: list[dict[str, Any]]
+    records: list[dict[str, object]]
     top_view: TopViewJson | None
     demo_draws: list[list[float] | None] | None
     rejected_by_feasible: bool
     early_stage: int
-    levels: NotRequired[dict[str, Any]]
+    levels: NotRequired[dict[str, Level]]
     factor_group: NotRequired[str]
 
 
@@ -93,7 +94,7 @@ def control_ignored_warning(
         The warning, or None when the arms differ somewhere (or there is no control arm).
     """
 
-    def rollouts(payload: CellPayload) -> list[tuple[Any, ...]]:
+    def rollouts(payload: CellPayload) -> list[tuple[object, ...]]:
         return sorted(
             (r.get("k"), r.get("seed"), r.get("failed"), r.get("error"), r.get("steps"))
             for r in payload["records"]

@@ -44,7 +44,7 @@ class RolloutRecord:
     steps : int or None
         Control steps the rollout ran.
     extra : dict
-        Any further JSON-serialisable fields (kept in the log as they are).
+        Further JSON-serialisable fields (kept in the log as they are).
     """
 
     x: float
@@ -62,9 +62,9 @@ class RolloutRecord:
         """Whether this is an error outcome."""
         return self.error is not None
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         """The record as one log object."""
-        obj: dict[str, Any] = {"x": self.x, "y": self.y, "failed": self.failed}
+        obj: dict[str, object] = {"x": self.x, "y": self.y, "failed": self.failed}
         if self.seed is not None:
             obj["seed"] = self.seed
         if self.cell is not None:
@@ -128,7 +128,7 @@ class RolloutRecord:
         )
 
 
-def _optional_int(obj: Mapping[str, Any], key: str, where: str) -> int | None:
+def _optional_int(obj: Mapping[str, object], key: str, where: str) -> int | None:
     value = obj.get(key)
     if value is None:
         return None
@@ -158,9 +158,9 @@ class LogHeader:
     seed: int | None = None
     meta: Mapping[str, Any] = field(default_factory=dict)
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         """The header as the log's first line object."""
-        body: dict[str, Any] = dict(self.meta)
+        body: dict[str, object] = dict(self.meta)
         if self.workspace is not None:
             body["workspace"] = list(self.workspace.as_tuple())
         if self.grid is not None:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -110,6 +110,33 @@ def reference_region(truth: npt.ArrayLike, delta: float) -> BoolGrid:
     return region
 
 
+class MetricSummary(TypedDict):
+    """One metric over the repeats: mean, population std and standard error of the mean."""
+
+    mean: float
+    std: float
+    se: float
+
+
+class SimulationJson(TypedDict):
+    """:meth:`SimulationResult.to_json`: the settings, each metric's summary and the
+    per-repeat values."""
+
+    strategy: str
+    selection: str
+    budget: int
+    grid: int
+    delta: float
+    repeats: int
+    reference_cells: int
+    precision: MetricSummary
+    recall: MetricSummary
+    f1: MetricSummary
+    iou: MetricSummary
+    mean_selected_cells: float
+    per_repeat: dict[str, list[float]]
+
+
 @dataclass(frozen=True)
 class SimulationResult:
     """Localisation metrics of one strategy over repeated simulated searches.
@@ -151,7 +178,7 @@ class SimulationResult:
         """Number of repeats."""
         return int(self.f1.size)
 
-    def summary(self) -> dict[str, dict[str, float]]:
+    def summary(self) -> dict[str, MetricSummary]:
         """``{metric: {"mean": ..., "std": ..., "se": ...}}`` for precision, recall, f1, iou.
 
         ``std`` is the population standard deviation over the repeats (``ddof=0``); ``se`` the
@@ -175,8 +202,9 @@ class SimulationResult:
             "iou": self.iou,
         }
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> SimulationJson:
         """JSON-serialisable summary with per-repeat values."""
+        summary = self.summary()
         return {
             "strategy": self.strategy,
             "selection": self.selection,
@@ -185,7 +213,10 @@ class SimulationResult:
             "delta": self.delta,
             "repeats": self.repeats,
             "reference_cells": self.reference_cells,
-            **self.summary(),
+            "precision": summary["precision"],
+            "recall": summary["recall"],
+            "f1": summary["f1"],
+            "iou": summary["iou"],
             "mean_selected_cells": float(self.selected_cells.mean()),
             "per_repeat": {
                 **{name: values.tolist() for name, values in self.metrics().items()},

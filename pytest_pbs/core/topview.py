@@ -11,13 +11,13 @@ from __future__ import annotations
 import base64
 import zlib
 from dataclasses import dataclass
-from typing import Any, TypedDict
+from typing import Protocol, TypedDict
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError
 
-__all__ = ["TopView", "TopViewJson"]
+__all__ = ["TopView", "TopViewJson", "TopViewSource"]
 
 
 class TopViewJson(TypedDict):
@@ -26,6 +26,22 @@ class TopViewJson(TypedDict):
     shape: list[int]
     extent: list[float]
     zlib_b64: str
+
+
+class TopViewSource(Protocol):
+    """A scene that draws its table from above (the members :meth:`TopView.from_scene` uses)."""
+
+    def top_view(self, size: int = 512) -> np.ndarray:
+        """``size x size x 3`` ``uint8`` image, right = +x, up = +y."""
+        ...
+
+    def top_view_extent(self) -> tuple[float, float, float, float]:
+        """World rectangle ``(xmin, xmax, ymin, ymax)`` the image covers."""
+        ...
+
+    def reset(self, distractor_xy: tuple[float, float] | None, seed: int) -> object:
+        """Start an episode (``None``: the distractor removed)."""
+        ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,7 +70,7 @@ class TopView:
         object.__setattr__(self, "extent", (x0, x1, y0, y1))
 
     @classmethod
-    def from_scene(cls, scene: Any, size: int = 512) -> TopView:
+    def from_scene(cls, scene: TopViewSource, size: int = 512) -> TopView:
         """Render ``scene``'s top view (``top_view(size)`` and ``top_view_extent()``).
 
         A scene that was never reset renders black (its state was never forwarded): it is then
@@ -77,7 +93,7 @@ class TopView:
         }
 
     @classmethod
-    def from_json(cls, obj: TopViewJson | dict[str, Any]) -> TopView:
+    def from_json(cls, obj: TopViewJson) -> TopView:
         """Decode :meth:`to_json`'s output.
 
         Raises

@@ -12,13 +12,14 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError
 
 if TYPE_CHECKING:
+    from pytest_pbs.core.documents import ManifestPositionJson
     from pytest_pbs.core.interfaces import Scene
 
 
@@ -66,7 +67,7 @@ def collect_from_manifest(
     *,
     attempts: int = 3,
     horizon: int | None = None,
-    scene: Any = None,
+    scene: Scene | None = None,
     log: Callable[[str], None] = print,
 ) -> CollectSummary:
     """Run the scene's scripted expert at every manifest position not yet collected.
@@ -121,7 +122,7 @@ def collect_from_manifest(
     )
 
 
-def _manifest_scene(manifest: Mapping[str, Any], path: Path) -> Scene:
+def _manifest_scene(manifest: Mapping[str, object], path: Path) -> Scene:
     """The scene the manifest names, loaded; a manifest of a real robot names none."""
     name = manifest.get("scene")
     if not name:
@@ -136,7 +137,7 @@ def _manifest_scene(manifest: Mapping[str, Any], path: Path) -> Scene:
 
 
 def _demonstrate(
-    scene: Scene, position: Mapping[str, Any], out: Path, attempts: int, horizon: int | None
+    scene: Scene, position: ManifestPositionJson, out: Path, attempts: int, horizon: int | None
 ) -> tuple[bool, int]:
     """Run the expert at one manifest position until an episode succeeds (it is kept in the
     dataset ``out``), at most ``attempts`` times; whether one did, and the episodes run."""
@@ -156,5 +157,5 @@ def _demonstrate(
     return False, attempts
 
 
-def _where(position: Mapping[str, Any]) -> str:
+def _where(position: ManifestPositionJson) -> str:
     return f"(id {position['id']}, x {position['x']:.3f} y {position['y']:.3f})"

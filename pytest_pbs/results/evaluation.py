@@ -388,7 +388,7 @@ def _error_rate_reason(
 
 def _leaf_fields(
     records: Sequence[RolloutRecord], settings: PbsSettings, grid: Grid
-) -> dict[str, Any]:
+) -> Mapping[str, object]:
     """The mixed-resolution report fields of a finished refining search (else none)."""
     from pytest_pbs.core.analysis import permutation_rng
     from pytest_pbs.core.leaves import leaves_report
