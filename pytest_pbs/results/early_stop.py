@@ -48,11 +48,6 @@ def design_of(settings: PbsSettings) -> SequentialDesign:
     )
 
 
-def stage_names(settings: PbsSettings) -> list[tuple[int, int]]:
-    """``(k_start, k_end)`` of every stage of the test (1-based stage ``j`` is index ``j - 1``)."""
-    return design_of(settings).bounds
-
-
 class DecisionBoard:
     """One JSON file per test under ``root``: ``{"decided": j, "stopped_at": s or null}``.
 

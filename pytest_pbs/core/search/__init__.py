@@ -15,7 +15,6 @@ from pytest_pbs.core.search.base import (
     StagedStrategy,
     allocation_rng,
     counts_from_records,
-    selection_rng,
 )
 from pytest_pbs.core.search.mixture import MixtureFit, MixtureResult, fit_mixture, select_mixture
 from pytest_pbs.core.search.random_sampling import RandomStrategy
@@ -67,5 +66,4 @@ __all__ = [
     "fit_mixture",
     "get_strategy",
     "select_mixture",
-    "selection_rng",
 ]

@@ -39,8 +39,6 @@ BoolGrid = npt.NDArray[np.bool_]
 
 #: Second entropy word of the allocation stream (remainder draws, random cell draws).
 ALLOCATION_STREAM = 0xA110C
-#: Second entropy word of the selection stream (permutations of a selection rule).
-SELECTION_STREAM = 0x5E1EC
 
 #: Selection used when none is given: the paper's ``top:7`` (M = 7 on the 7 x 7 grid).
 PAPER_SELECTION = "top:7"
@@ -51,11 +49,6 @@ MIXTURE_SELECTION = "mixture"
 def allocation_rng(run_seed: int, stage: int) -> np.random.Generator:
     """The generator a strategy's :meth:`~SearchStrategy.stage_counts` uses at ``stage``."""
     return np.random.default_rng(np.random.SeedSequence([run_seed, ALLOCATION_STREAM, stage]))
-
-
-def selection_rng(run_seed: int) -> np.random.Generator:
-    """The generator of a selection rule's permutations for a run seeded ``run_seed``."""
-    return np.random.default_rng(np.random.SeedSequence([run_seed, SELECTION_STREAM]))
 
 
 @runtime_checkable
