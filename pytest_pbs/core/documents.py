@@ -43,17 +43,22 @@ class CellJson(TypedDict):
     outcomes: NotRequired[list[list[int]]]
 
 
-class RegionJson(TypedDict):
-    """One blind spot on the search grid (``regions[i]``): edge-connected selected cells."""
+class _BlindSpotJson(TypedDict):
+    """What a region and a leaf region both say of their blind spot."""
 
     id: int
-    cells: list[list[int]]
     bounds: list[float]
     llr: float
     p_in: float
     p_out: float
     n_in: NotRequired[int]
     failures_in: NotRequired[int]
+
+
+class RegionJson(_BlindSpotJson):
+    """One blind spot on the search grid (``regions[i]``): edge-connected selected cells."""
+
+    cells: list[list[int]]
 
 
 class MapFieldsJson(TypedDict):
@@ -97,18 +102,11 @@ class LeafJson(TypedDict):
     region: int | None
 
 
-class LeafRegionJson(TypedDict):
+class LeafRegionJson(_BlindSpotJson):
     """One blind spot at mixed resolution (``leaf_regions[i]``), leaves as
     ``[level, row, col]``."""
 
-    id: int
     leaves: list[list[int]]
-    bounds: list[float]
-    llr: float
-    p_in: float
-    p_out: float
-    n_in: NotRequired[int]
-    failures_in: NotRequired[int]
 
 
 class LeafFieldsJson(TypedDict):

@@ -1,15 +1,8 @@
-"""The scene interface a policy, the rollout runner and the plugin talk to.
+"""The scene interface a policy, the rollout runner and the plugin talk to, and what scenes share.
 
-Observations follow LeRobot's naming so that a LeRobot policy reads them as they are:
-
-``"observation.state"``
-    1-D ``float32`` proprioception (never the object positions).
-``"observation.images.<camera>"``
-    ``uint8`` array ``H x W x 3`` for every camera in :attr:`Scene.camera_names`.
-``"task"``
-    The task instruction (a ``str``).
-
-Coordinates are in the scene's world frame, in metres; ``(x, y)`` is a position on the table.
+The interface (the :class:`Scene` protocol, the observation keys, the world-frame coordinates)
+is :mod:`pytest_pbs.core.interfaces`, re-exported here; this module adds the helpers the
+scenes have in common: top-view pixels, factor ranges and moving a fixed camera.
 """
 
 from __future__ import annotations
