@@ -20,7 +20,8 @@ Coordinates are in the scene's world frame, in metres; ``(x, y)`` is a position 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import inspect
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -41,6 +42,7 @@ __all__ = [
     "Scene",
     "SimulationError",
     "SlotErrors",
+    "accepts_seed",
     "image_key",
     "select_each",
 ]
@@ -55,14 +57,18 @@ class Policy(Protocol):
 
     Methods
     -------
-    reset()
-        Clear any internal state (action queues, recurrent state) before a new episode.
+    reset(seed=None)
+        Clear any internal state (action queues, recurrent state) before a new episode. The
+        runner passes the rollout's seed: a policy that samples seeds its own generator
+        from it, so that the same seed gives the same rollout in any process. A policy that
+        does not sample may define ``reset(self)`` without it (the runner then calls
+        ``reset()``).
     select_action(observation)
         The next action as a 1-D float array in the scene's action format.
     """
 
-    def reset(self) -> None:
-        """Prepare for a new episode."""
+    def reset(self, seed: int | None = None) -> None:
+        """Prepare for a new episode (``seed``: the rollout's seed, for a sampling policy)."""
         ...
 
     def select_action(self, observation: Observation) -> np.ndarray:
@@ -108,8 +114,11 @@ class BatchedPolicy(Protocol):
 
     Methods
     -------
-    reset_slot(slot)
+    reset_slot(slot, seed=None)
         A new episode starts in ``slot``: forget that slot's state (action queue, history).
+        ``seed`` is the rollout's seed: a policy that samples draws each slot's noise from a
+        generator of that slot seeded with it, so that a slot's draws depend neither on its
+        batch mates nor on B. A policy that does not sample may leave ``seed`` out.
     select_actions(observations)
         One action per slot of ``observations`` (slot -> observation), as slot -> 1-D array.
         Only slots whose episode is running are passed; each slot's answer must depend on
@@ -128,8 +137,8 @@ class BatchedPolicy(Protocol):
     raises :class:`SlotErrors`; any other exception fails every slot of the call.
     """
 
-    def reset_slot(self, slot: int) -> None:
-        """A new episode starts in ``slot``."""
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """A new episode starts in ``slot`` (``seed``: the rollout's seed)."""
         ...
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
@@ -156,6 +165,23 @@ class SlotErrors(Exception):
         first = next(iter(self.errors.items()), None)
         detail = "" if first is None else f" (slot {first[0]}: {first[1]})"
         super().__init__(f"{len(self.errors)} slot(s) failed{detail}")
+
+
+def accepts_seed(method: Callable[..., object]) -> bool:
+    """Whether ``method`` (a policy's ``reset`` or ``reset_slot``) takes ``seed=``.
+
+    True for a parameter named ``seed`` or ``**kwargs``; a signature that cannot be read (a
+    C function) counts as not taking it, so such a policy is reset as before.
+    """
+    try:
+        parameters = inspect.signature(method).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(
+        p.kind is inspect.Parameter.VAR_KEYWORD
+        or (p.name == "seed" and p.kind is not inspect.Parameter.POSITIONAL_ONLY)
+        for p in parameters
+    )
 
 
 def select_each(

@@ -22,6 +22,7 @@ from pytest_pbs.core.interfaces import (
     Observation,
     Policy,
     SlotErrors,
+    accepts_seed,
     select_each,
 )
 
@@ -37,6 +38,13 @@ __all__ = [
     "as_batched",
     "select_each",
 ]
+
+
+def _reset(policy: Policy, seed: int | None, takes_seed: bool) -> None:
+    if takes_seed:
+        policy.reset(seed=seed)
+    else:
+        policy.reset()  # type: ignore[call-arg]  # a policy that does not sample
 
 
 def _end_episode(policy: object, outcome: EpisodeOutcome) -> None:
@@ -62,13 +70,15 @@ class SerialSlots:
 
     def __init__(self, policy: Policy) -> None:
         self.policy = policy
+        self._takes_seed = accepts_seed(policy.reset)
 
     def __repr__(self) -> str:
         return f"SerialSlots({self.policy!r})"
 
-    def reset_slot(self, slot: int) -> None:
-        """Reset the wrapped policy for the episode starting in ``slot``."""
-        self.policy.reset()
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """Reset the wrapped policy for the episode starting in ``slot`` (with ``seed``
+        where its ``reset`` takes one)."""
+        _reset(self.policy, seed, self._takes_seed)
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
         """The wrapped policy's action for each (in practice: the one) slot."""
@@ -97,6 +107,7 @@ class PolicyPerSlot:
     def __init__(self, factory: Callable[[], Policy], first: Policy | None = None) -> None:
         self.factory = factory
         self.policies: dict[int, Policy] = {} if first is None else {0: first}
+        self._takes_seed: dict[int, bool] = {}
 
     def __repr__(self) -> str:
         return f"PolicyPerSlot({self.factory!r}, {len(self.policies)} made)"
@@ -106,9 +117,13 @@ class PolicyPerSlot:
             self.policies[slot] = self.factory()
         return self.policies[slot]
 
-    def reset_slot(self, slot: int) -> None:
-        """Reset (making it first if needed) the slot's own instance."""
-        self._policy(slot).reset()
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """Reset (making it first if needed) the slot's own instance, with ``seed`` where its
+        ``reset`` takes one."""
+        policy = self._policy(slot)
+        if slot not in self._takes_seed:
+            self._takes_seed[slot] = accepts_seed(policy.reset)
+        _reset(policy, seed, self._takes_seed[slot])
 
     def select_actions(self, observations: Mapping[int, Observation]) -> dict[int, np.ndarray]:
         """Each slot's instance answers its own observation."""

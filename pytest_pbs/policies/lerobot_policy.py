@@ -235,8 +235,9 @@ class LeRobotPolicy:
             )
 
     # ------------------------------------------------------------------ policy interface
-    def reset(self) -> None:
-        """Clear the action queue (and the wrapped policy's state) before an episode."""
+    def reset(self, seed: int | None = None) -> None:
+        """Clear the action queue (and the wrapped policy's state) before an episode (``seed``
+        is not used here: at B = 1 the runner seeds torch's global generator from it)."""
         self._queue.clear()
         self.policy.reset()
 

@@ -4,10 +4,24 @@ B scenes are stepped together, one *slot* each; the policy is asked once per tic
 running slot, and a slot whose rollout ended takes the next job. What the runner may ask of
 the policy and the scenes (:class:`Capabilities`) is looked up once, before the first tick;
 :class:`SlotLoop` then only runs jobs.
+
+The rollout's seed reaches the policy. Each rollout resets its scene with its seed and its
+policy slot with ``reset_slot(slot, seed)`` (a plain policy: ``reset(seed=seed)``) where the
+policy takes one; a policy whose reset takes no seed is reset as before. With one slot
+(B = 1, or a plain policy run one slot at a time) the process's global generators are seeded
+from the rollout's seed too, before the scene's reset (:func:`seed_global_generators`:
+Python's ``random``, numpy's legacy global ``np.random`` and, when torch is imported,
+``torch.manual_seed``), so a policy that samples from them gives the same rollout from the
+same seed in any process, whatever ran before it. With several slots the global generators
+are shared by the slots and cannot be seeded per rollout: a batched policy that samples must
+draw each slot's noise from a generator of its own seeded in ``reset_slot(slot, seed)``, and
+the outcomes of one that samples from the global generators depend on its batch mates.
 """
 
 from __future__ import annotations
 
+import random
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -23,15 +37,37 @@ from pytest_pbs.core.interfaces import (
     Observation,
     Scene,
     SlotErrors,
+    accepts_seed,
 )
 from pytest_pbs.run.deadline import RolloutDeadline, RolloutTimeout, default_timeout
 from pytest_pbs.run.jobs import RolloutJob, RolloutResult, describe_error
 
-__all__ = ["Capabilities", "SlotLoop"]
+__all__ = ["Capabilities", "SlotLoop", "seed_global_generators"]
 
 T = TypeVar("T")
 #: ``step_without_images(action)`` of a scene: the step without rendering its cameras.
 BlindStep = Callable[[np.ndarray], tuple[Observation, bool]]
+
+
+#: Mixed into the rollout seed for the global generators' seeds (not the seed itself, which the
+#: scene and the policy are reset with: their streams stay apart from these).
+_GLOBALS_KEY = 0x676C6F62
+
+
+def seed_global_generators(seed: int) -> None:
+    """Seed Python's, numpy's global and (when imported) torch's generators from ``seed``.
+
+    Each gets its own 32-bit seed derived through :class:`numpy.random.SeedSequence`; torch is
+    never imported here.
+    """
+    python, legacy, torch_seed = (
+        int(v) for v in np.random.SeedSequence([seed % (1 << 64), _GLOBALS_KEY]).generate_state(3)
+    )
+    random.seed(python)
+    np.random.seed(legacy)  # noqa: NPY002 - the global generator a policy may sample from
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.manual_seed(torch_seed)
 
 
 def _positive_int(value: object) -> int | None:
@@ -44,6 +80,8 @@ class Capabilities:
 
     Attributes
     ----------
+    reset_takes_seed : bool
+        ``reset_slot`` takes ``seed=`` (the rollout's seed is passed on).
     end_slot : callable or None
         ``end_slot(slot, outcome)``; a policy with only ``end_episode(outcome)`` is told every
         outcome through it, slot aside.
@@ -60,6 +98,7 @@ class Capabilities:
         Each scene's ``step_without_images`` (None where it has none).
     """
 
+    reset_takes_seed: bool = False
     end_slot: Callable[[int, EpisodeOutcome], None] | None = None
     bind_scene: Callable[[int, Scene], None] | None = None
     sync_period: int = 1
@@ -78,6 +117,7 @@ class Capabilities:
                 end_episode(outcome)
 
         return cls(
+            reset_takes_seed=accepts_seed(policy.reset_slot),
             end_slot=end_slot,
             bind_scene=_callable(policy, "bind_scene"),
             sync_period=_positive_int(getattr(policy, "sync_period", 1)) or 1,
@@ -174,6 +214,8 @@ class SlotLoop:
         self.free = list(range(self.n_slots))
         # --pbs-rollout-timeout: each blocking call gets what is left of its rollouts' time
         self.limit_s = default_timeout()
+        # one slot: nothing else draws from the global generators while a rollout runs
+        self.seeds_globals = self.n_slots == 1
 
     def run(self) -> list[RolloutResult]:
         """Run every job; one result per job, in job order."""
@@ -226,11 +268,16 @@ class SlotLoop:
     def _reset(self, slot: int, episode: _Episode) -> None:
         """Reset the slot's scene and the policy's slot for ``episode``."""
         job = episode.job
+        if self.seeds_globals:
+            seed_global_generators(job.seed)
         t0 = time.perf_counter()
         episode.observation = self.scenes[slot].reset(job.xy, job.seed)
         t1 = time.perf_counter()
         episode.sim_time += t1 - t0
-        self.policy.reset_slot(slot)
+        if self.capabilities.reset_takes_seed:
+            self.policy.reset_slot(slot, seed=job.seed)
+        else:
+            self.policy.reset_slot(slot)
         episode.policy_time += time.perf_counter() - t1
 
     def _tick(self) -> None:

@@ -6,9 +6,11 @@ a rollout that ends frees its slot for the next job. :func:`run_rollout` is the 
 case (one scene, one slot).
 
 Each rollout's outcome depends only on its own position and seed: the scene is reset with
-that seed, the policy's slot is reset, and a batched policy answers each slot from that
-slot's observations alone. Which slot a job runs in, and which jobs share a call, changes
-nothing but floating-point rounding in a batched forward pass.
+that seed, the policy's slot is reset with it (where its reset takes a seed; at B = 1 the
+global generators are seeded from it too: :mod:`pytest_pbs.run.lockstep`), and a batched
+policy answers each slot from that slot's observations alone. Which slot a job runs in, and
+which jobs share a call, changes nothing but floating-point rounding in a batched forward
+pass.
 
 An exception in the policy or the simulator, a non-finite action or state, or a rejected
 placement is an *error* outcome: recorded with its message, excluded from the statistics,

@@ -70,8 +70,8 @@ class TabletopExpert:
         self.scene = scene
         self.reset()
 
-    def reset(self) -> None:
-        """Start again from the first phase."""
+    def reset(self, seed: int | None = None) -> None:
+        """Start again from the first phase (a scripted expert draws nothing: ``seed`` unused)."""
         self._phase = 0
         self._phase_steps = 0
         self._cmd: np.ndarray | None = None

@@ -325,8 +325,8 @@ class LiftExpert:
         self.scene = scene
         self.reset()
 
-    def reset(self) -> None:
-        """Back to the first phase."""
+    def reset(self, seed: int | None = None) -> None:
+        """Back to the first phase (a scripted expert draws nothing: ``seed`` unused)."""
         self._phase = 0
         self._steps = 0
 

@@ -122,8 +122,9 @@ class LiberoExpert:
         self.scene = scene
         self.reset()
 
-    def reset(self) -> None:
-        """Start again from the first phase (the waypoints are read at the first step)."""
+    def reset(self, seed: int | None = None) -> None:
+        """Start again from the first phase (the waypoints are read at the first step; a
+        scripted expert draws nothing: ``seed`` unused)."""
         self._phase = 0
         self._phase_steps = 0
         self._reference: np.ndarray | None = None
