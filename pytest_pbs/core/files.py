@@ -16,6 +16,7 @@ what a schema cannot say (cells inside the grid, no cell twice), and raises
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import json
 import os
@@ -92,14 +93,32 @@ def exclusive_lock(path: str | Path) -> Iterator[None]:
     """Hold an exclusive advisory lock on the file ``path`` (created if missing) for a block.
 
     POSIX ``flock``: it excludes other processes and other threads that lock the same file
-    through their own ``exclusive_lock``. Where ``fcntl`` does not exist it locks nothing.
+    through their own ``exclusive_lock``. Where ``fcntl`` does not exist it locks nothing. A
+    symbolic link at ``path`` is refused, never followed (a link planted there would have the
+    lock file created, or opened for writing, wherever it points).
+
+    Raises
+    ------
+    OSError
+        ``ELOOP`` when ``path`` is a symbolic link, naming it; or the file cannot be opened.
     """
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not POSIX
         yield
         return
-    with open(path, "a") as handle:
+    flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        descriptor = os.open(path, flags, 0o666)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP or Path(path).is_symlink():
+            raise OSError(
+                errno.ELOOP,
+                f"the lock file {path} is a symbolic link: pytest-pbs does not follow links "
+                "where it writes; remove the link",
+            ) from None
+        raise
+    with os.fdopen(descriptor, "a") as handle:
         fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
         try:
             yield

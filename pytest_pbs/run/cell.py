@@ -148,7 +148,7 @@ class PbsCell:
                 self.rejected_by_feasible = True
         if self._journal is not None and not self._planned:
             self._planned = True
-            self._journal.check_scene(self.labels.get("scene"))
+            self._journal.check_labels(self.labels)
             self._journal.plan(self.row, self.col, self._positions)
             self._reused = self._journal.reusable(self.row, self.col, self._positions)
         return self._positions
@@ -229,43 +229,24 @@ class PbsCell:
             error outcome (excluded from the statistics, listed in the report);
             ``steps=n`` the control steps run.
         """
-        x, y = getattr(position, "x", None), getattr(position, "y", None)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (x, y)):
-            raise PbsInputError(
-                f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: position must "
-                f"have finite x and y, got {position!r}"
-            )
-        if not isinstance(failed, bool):
-            if type(failed).__name__ in ("bool_", "bool") or failed in (0, 1):
-                failed = bool(failed)
-            else:
-                raise PbsInputError(
-                    f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: failed must "
-                    f"be a bool, got {failed!r}"
-                )
         where = f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]"
-        if self._closed:
-            raise PbsInputError(
-                f"{where}: called after the test ended (in a fixture teardown?): the cell's "
-                "outcomes were already sent; record inside the test body"
-            )
+        x, y, failed = self._checked_outcome(position, failed, where)
         error = extra.pop("error", None)
         steps = extra.pop("steps", None)
         if steps is not None and (
             isinstance(steps, bool) or not hasattr(steps, "__index__") or int(steps) < 0
         ):
             raise PbsInputError(f"{where}: steps must be an integer >= 0, got {steps!r}")
-        self._check_position(position, float(x), float(y), where)  # type: ignore[arg-type]
+        self._check_position(position, x, y, where)
         try:
             json.dumps(extra, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise PbsInputError(
-                f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: extra fields "
-                f"must be JSON-serialisable ({exc})"
+                f"{where}: extra fields must be JSON-serialisable ({exc})"
             ) from None
         record = RolloutRecord(
-            x=float(x),  # type: ignore[arg-type]
-            y=float(y),  # type: ignore[arg-type]
+            x=x,
+            y=y,
             failed=failed,
             seed=getattr(position, "seed", None),
             cell=(self.row, self.col),
@@ -279,10 +260,35 @@ class PbsCell:
             self._recorded_k.add(record.k)
         self._recorded_xy.add((record.x, record.y))
         if self._journal is not None:
-            scene = self.labels.get("scene")
-            self._journal.check_scene(scene)
-            self._journal.append(record, scene)
+            self._journal.check_labels(self.labels)
+            self._journal.append(record, self.labels)
         return record
+
+    def _checked_outcome(
+        self, position: Position | Any, failed: object, where: str
+    ) -> tuple[float, float, bool]:
+        """``(x, y, failed)`` of a :meth:`record` call, or a usage error saying what is wrong."""
+        x, y = getattr(position, "x", None), getattr(position, "y", None)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (x, y)):
+            raise PbsInputError(f"{where}: position must have finite x and y, got {position!r}")
+        if not isinstance(failed, bool):
+            if type(failed).__name__ in ("bool_", "bool") or failed in (0, 1):
+                failed = bool(failed)
+            else:
+                raise PbsInputError(f"{where}: failed must be a bool, got {failed!r}")
+        if self._closed:
+            raise PbsInputError(
+                f"{where}: called after the test ended (in a fixture teardown?): the cell's "
+                "outcomes were already sent; record inside the test body"
+            )
+        return float(x), float(y), bool(failed)  # type: ignore[arg-type]
+
+    def _record_result(self, position: Position, result: RolloutResult) -> None:
+        """Record one rollout of :meth:`run` (an error outcome with its message)."""
+        if result.error is not None:
+            self.record(position, failed=False, error=result.error, steps=result.steps)
+        else:
+            self.record(position, failed=result.failed, steps=result.steps)
 
     def run(
         self,
@@ -315,9 +321,10 @@ class PbsCell:
         Returns
         -------
         list of RolloutResult
-            One per position, in the order of :attr:`positions`; each is also recorded
-            (an error outcome with its message and steps). In the control arm of
-            ``--pbs-control`` the rollouts run with the distractor removed, same seeds.
+            One per position, in the order of :attr:`positions`; each is recorded (and
+            journaled) as it finishes (an error outcome with its message and steps). In the
+            control arm of ``--pbs-control`` the rollouts run with the distractor removed,
+            same seeds.
 
         Raises
         ------
@@ -325,7 +332,7 @@ class PbsCell:
             If a factory is not a picklable zero-argument callable, or the policy does not
             fit the scene's observations.
         """
-        from pytest_pbs.run.rollout import FactoryCache, rollout_jobs, run_rollouts
+        from pytest_pbs.run.rollout import rollout_jobs, run_rollouts
 
         where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
         scene = self._levelled(scene, where)
@@ -334,33 +341,52 @@ class PbsCell:
             raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
         if self.executor is not None:
             return self._run_on_executor(where, scene, policy, horizon, size)
-        if self.cache is None:
-            self.cache = FactoryCache()
+        base = self._built(where, scene, policy)
         positions = self.positions
+        if not positions:
+            return []
         slots = max(1, min(size, len(positions)))
+        assert self.cache is not None
         try:
-            # The policy first: torch's compiler stack (triton) crashes when it is first
-            # imported after Mesa's software renderer has started in the process.
-            base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
             running = self.cache.policy(policy, slots)
             scenes = self.cache.scenes(scene, slots)
         except PbsInputError as exc:
             raise PbsInputError(f"{where}: {exc}") from None
         self.cache.check(base, scenes[0])
+        jobs = rollout_jobs(positions, distractor=self.distractor_present)
+        first = len(self._records)
+        results = run_rollouts(
+            scenes,
+            running,
+            jobs,
+            horizon,
+            on_result=lambda index, result: self._record_result(positions[index], result),
+        )
+        order: dict[int | None, int] = {
+            p.k: i for i, p in enumerate(positions)
+        }  # any order at B > 1
+        self._records[first:] = sorted(self._records[first:], key=lambda r: order.get(r.k, -1))
+        return results
+
+    def _built(self, where: str, scene: Callable[[], Any], policy: Callable[[], Any]) -> Any:
+        """The policy instance of :meth:`run` (built first) and the labels of its first scene."""
+        from pytest_pbs.run.rollout import FactoryCache
+
+        if self.cache is None:
+            self.cache = FactoryCache()
+        try:
+            # The policy first: torch's compiler stack (triton) crashes when it is first
+            # imported after Mesa's software renderer has started in the process.
+            base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
+            first = self.cache.scenes(scene, 1)[0]
+        except PbsInputError as exc:
+            raise PbsInputError(f"{where}: {exc}") from None
+        self.cache.check(base, first)
         if "scene" not in self.labels:
-            self.label(scene=scenes[0])
+            self.label(scene=first)
         if "policy" not in self.labels:
             self.label(policy=getattr(base, "path", None) or type(base).__name__)
-        if not positions:
-            return []
-        jobs = rollout_jobs(positions, distractor=self.distractor_present)
-        results = run_rollouts(scenes, running, jobs, horizon)
-        for position, result in zip(positions, results, strict=True):
-            if result.error is not None:
-                self.record(position, failed=False, error=result.error, steps=result.steps)
-            else:
-                self.record(position, failed=result.failed, steps=result.steps)
-        return results
+        return base
 
     def _levelled(self, scene: Callable[..., Any], where: str) -> Callable[[], Any]:
         """The scene factory called with this item's factor levels as keyword arguments."""
@@ -396,6 +422,16 @@ class PbsCell:
         jobs = rollout_jobs(self.positions, distractor=self.distractor_present)
         return CellWork(self.test_key, self.row, self.col, self.arm, tuple(jobs))
 
+    def _unjournaled(self, work: CellWork) -> CellWork:
+        """``work`` (another cell item's) without the rollouts ``--pbs-resume`` reuses: that
+        item will not run them again, so neither may the executor."""
+        import dataclasses
+
+        if self._journal is None:
+            return work
+        done = self._journal.journaled_seeds(work.row, work.col, work.arm)
+        return dataclasses.replace(work, jobs=tuple(j for j in work.jobs if j.seed not in done))
+
     def _run_on_executor(
         self,
         where: str,
@@ -414,7 +450,11 @@ class PbsCell:
         except PbsInputError as exc:
             raise PbsInputError(f"{where}: {exc}") from None
         work = self.work()
-        plan = self.plan or (lambda key: [work])
+        planned = self.plan or (lambda key: [work])
+
+        def plan(key: str) -> list[CellWork]:
+            return [self._unjournaled(w) for w in planned(key)]
+
         try:
             outcome = self.executor.run_cell(work, scene, policy, horizon, size, plan)
         except PbsInputError as exc:
@@ -428,12 +468,8 @@ class PbsCell:
             self.labels["policy"] = got["policy"]
         if outcome.top_view is not None:
             self._top_view_json = outcome.top_view  # type: ignore[assignment]
-        positions = self.positions
-        for position, result in zip(positions, outcome.results, strict=True):
-            if result.error is not None:
-                self.record(position, failed=False, error=result.error, steps=result.steps)
-            else:
-                self.record(position, failed=result.failed, steps=result.steps)
+        for position, result in zip(self.positions, outcome.results, strict=True):
+            self._record_result(position, result)
         return outcome.results
 
     def _check_position(self, position: Any, x: float, y: float, where: str) -> None:

@@ -192,6 +192,9 @@ class SlotLoop:
         The rollouts, in result order.
     limits
         Each slot's maximum control steps.
+    on_result
+        Called with ``(job index, result)`` as each rollout ends (the cell journals it then);
+        what it raises ends the run.
     """
 
     def __init__(
@@ -200,8 +203,10 @@ class SlotLoop:
         policy: BatchedPolicy,
         jobs: Sequence[RolloutJob],
         limits: Sequence[int],
+        on_result: Callable[[int, RolloutResult], None] | None = None,
     ) -> None:
         self.policy = policy
+        self.on_result = on_result
         self.capabilities = Capabilities.of(policy, scenes)
         cap = self.capabilities.max_slots or len(jobs)
         self.n_slots = min(len(scenes), len(jobs), cap)
@@ -358,7 +363,7 @@ class SlotLoop:
         if episode.render_before is not None and render_after is not None:
             render_time = render_after - episode.render_before
         xy = episode.job.xy
-        self.results[episode.index] = RolloutResult(
+        result = self.results[episode.index] = RolloutResult(
             failed=error is None and not success,
             success=success and error is None,
             steps=episode.steps,
@@ -371,3 +376,5 @@ class SlotLoop:
             y=None if xy is None else xy[1],
             seed=episode.job.seed,
         )
+        if self.on_result is not None:
+            self.on_result(episode.index, result)

@@ -53,6 +53,8 @@ def run_rollouts(
     policy: Policy | BatchedPolicy,
     jobs: Sequence[RolloutJob],
     horizon: int | None = None,
+    *,
+    on_result: Callable[[int, RolloutResult], None] | None = None,
 ) -> list[RolloutResult]:
     """Run every job, ``len(scenes)`` at a time in lockstep; results in the order of ``jobs``.
 
@@ -71,6 +73,10 @@ def run_rollouts(
         rollout ended takes the next job at once.
     horizon
         Maximum control steps per rollout; default each scene's ``horizon``.
+    on_result
+        Called with ``(index into jobs, result)`` as each rollout ends, before the others
+        finish (``pbs_cell.run`` journals each rollout so); an exception it raises ends the
+        run and reaches the caller.
 
     Returns
     -------
@@ -91,7 +97,7 @@ def run_rollouts(
     for job in jobs:
         if not isinstance(job, RolloutJob):
             raise PbsInputError(f"run_rollouts takes RolloutJob items, got {job!r}")
-    return SlotLoop(scenes, as_batched(policy), jobs, limits).run()
+    return SlotLoop(scenes, as_batched(policy), jobs, limits, on_result).run()
 
 
 def run_rollout(

@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 
 import fault_helpers as fh
+import fault_run_helpers as frh
 
 
 def _check(outcome: fh.FaultOutcome) -> None:
@@ -50,6 +51,14 @@ def test_unwritable_report_directory_is_a_usage_error_before_any_rollout(
 
 def test_full_disk_keeps_the_journal_intact_and_resume_finishes(fault_work: Path) -> None:
     _check(fh.full_disk(fault_work))
+
+
+def test_a_native_crash_mid_cell_keeps_the_rollouts_that_finished(fault_work: Path) -> None:
+    _check(frh.crash_mid_cell(fault_work))
+
+
+def test_resume_continues_only_the_latest_run_and_its_policy(fault_work: Path) -> None:
+    _check(frh.latest_run_resume(fault_work))
 
 
 def _copy_of_baseline(fault_work: Path, name: str) -> Path:
