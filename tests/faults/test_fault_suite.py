@@ -94,3 +94,14 @@ def test_resume_in_another_scene_is_a_usage_error(fault_work: Path) -> None:
     assert result.returncode == 4, result.output
     assert "recorded in scene 'synthetic_field'" in result.output
     assert "another_scene" in result.output
+
+
+def test_a_garbled_journal_header_is_a_usage_error_naming_the_file(fault_work: Path) -> None:
+    report = _copy_of_baseline(fault_work, "garbled-header")
+    (path,) = report.glob("*.journal/*.jsonl")
+    lines = path.read_bytes().splitlines(keepends=True)
+    path.write_bytes(b'{"header": 5}\n' + b"".join(lines[1:]))
+    result = fh.run(fault_work / "project", report, "-p", "no:xdist", "--pbs-resume")
+    assert result.returncode == 4, result.output
+    assert "does not start with a pytest-pbs journal header" in result.output
+    assert path.name in result.output and "Traceback" not in result.output
