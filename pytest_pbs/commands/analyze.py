@@ -9,7 +9,7 @@ from typing import Any
 
 from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.core.analysis import Analysis, analyze
-from pytest_pbs.core.records import LogHeader, RolloutRecord, read_rollout_log
+from pytest_pbs.core.records import LogHeader, RolloutRecord, deduplicated, read_rollout_log
 from pytest_pbs.core.stats.selection import check_permutations
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
@@ -49,6 +49,33 @@ def add_setting_arguments(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(spec.cli_flag, dest=spec.name, metavar=spec.metavar, help=spec.help)
 
 
+def read_log(path: str | Path) -> tuple[LogHeader | None, list[RolloutRecord]]:
+    """The log's header and the records of its distractor arm, each rollout once.
+
+    The rollouts of ``--pbs-control``'s control arm (``"arm": "control"``: its error outcomes,
+    listed in the log) are left out; a rollout repeated in the log (same cell, k and seed) is
+    counted once, with a warning on stderr.
+
+    Raises
+    ------
+    PbsInputError
+        As :func:`~pytest_pbs.core.records.read_rollout_log`, and for a repeated rollout with
+        different outcomes (:func:`~pytest_pbs.core.records.deduplicated`).
+    """
+    header, records = read_rollout_log(path)
+    records = [r for r in records if r.extra.get("arm") != "control"]
+    if not records:
+        raise PbsInputError(f"{path}: the rollout log holds no rollout of the distractor arm")
+    records, dropped = deduplicated(records, str(path))
+    if dropped:
+        print(
+            f"pytest-pbs: warning: {path}: {dropped} repeated rollout(s) (same cell, k and seed "
+            f"as an earlier line) counted once; {len(records)} rollouts analysed",
+            file=sys.stderr,
+        )
+    return header, records
+
+
 def analyze_log(
     args: argparse.Namespace,
 ) -> tuple[dict[str, Any], Analysis, LogHeader | None, list[RolloutRecord]]:
@@ -64,7 +91,7 @@ def analyze_log(
     tuple
         ``(report dict, analysis, header, records)``.
     """
-    header, records = read_rollout_log(args.log)
+    header, records = read_log(args.log)
     header_meta = dict(header.meta) if header is not None else {}
 
     def setting(name: str) -> object:
@@ -121,10 +148,22 @@ def analyze_log(
     meta = {"source": str(args.log), **{k: v for k, v in header_meta.items() if k == "test"}}
     report = report_dict(analysis, meta=meta)
     if header_meta.get("strategy") == "refine" and records:
+        _check_stages(records, args.log)
         k = int(setting("k"))  # type: ignore[call-overload]
         window = int(setting("max_window"))  # type: ignore[call-overload]
         report.update(_leaf_fields(records, grid, k, seed, (window, permutations, alpha)))
     return report, analysis, header, records
+
+
+def _check_stages(records: list[RolloutRecord], source: str) -> None:
+    """Refuse a refine log whose ``stage`` fields are not integers >= 0."""
+    for number, record in enumerate(records, start=1):
+        stage = record.extra.get("stage", 0)
+        if isinstance(stage, bool) or not isinstance(stage, int) or stage < 0:
+            raise PbsInputError(
+                f"{source}: rollout {number} has stage {stage!r}; a refine log's stage must be "
+                "an integer >= 0 (0 for the uniform first stage), as pytest-pbs writes it"
+            )
 
 
 def _leaf_fields(

@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from pytest_pbs.commands import refuse_output_onto_input
-from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log
+from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log, read_log
 from pytest_pbs.core.files import read_text
-from pytest_pbs.core.records import RolloutRecord, read_rollout_log
+from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.report.json_report import read_report
 
@@ -88,7 +88,7 @@ def load_input(
     refuse_output_onto_input([("sibling rollout log", log)], _outputs(args))
     if log is None:
         return report, None, None
-    _, records = read_rollout_log(log)
+    _, records = read_log(log)
     return report, records, log
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -227,6 +227,49 @@ def _parse_header(body: object, where: str) -> LogHeader:
         raise PbsInputError(f"{where}: header seed must be an integer, got {seed!r}")
     meta = {k: v for k, v in body.items() if k not in ("workspace", "grid", "seed")}
     return LogHeader(workspace=workspace, grid=grid, seed=seed, meta=meta)
+
+
+def deduplicated(records: Sequence[RolloutRecord], source: str) -> tuple[list[RolloutRecord], int]:
+    """``records`` with every repeat of one rollout dropped, and how many were dropped.
+
+    Two records are the same rollout when their arm (``extra["arm"]``), stage, cell, ``k``
+    and seed are all equal (records without a cell, ``k`` or seed are never merged). A log
+    concatenated twice, or the same rollout pasted in again, would otherwise count as new
+    rollouts and inflate every statistic.
+
+    Raises
+    ------
+    PbsInputError
+        When two records of one rollout disagree (position, outcome or error): the log mixes
+        runs and cannot be analysed as one; the message names both.
+    """
+    seen: dict[tuple[Any, ...], tuple[int, RolloutRecord]] = {}
+    kept: list[RolloutRecord] = []
+    for number, record in enumerate(records, start=1):
+        if record.cell is None or record.k is None or record.seed is None:
+            kept.append(record)
+            continue
+        key = (
+            record.extra.get("arm"),
+            record.extra.get("stage"),
+            record.cell,
+            record.k,
+            record.seed,
+        )
+        if key not in seen:
+            seen[key] = (number, record)
+            kept.append(record)
+            continue
+        first, earlier = seen[key]
+        outcome = (earlier.x, earlier.y, earlier.failed, earlier.error)
+        if outcome != (record.x, record.y, record.failed, record.error):
+            raise PbsInputError(
+                f"{source}: rollouts {first} and {number} are the same rollout (cell "
+                f"r{record.cell[0]}c{record.cell[1]}, k {record.k}, seed {record.seed}) with "
+                "different outcomes or positions: the log mixes runs; analyse each run's log "
+                "on its own"
+            )
+    return kept, len(records) - len(kept)
 
 
 def write_rollout_log(
