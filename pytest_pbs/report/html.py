@@ -329,11 +329,14 @@ def _cell_name(cell: tuple[int, int] | None) -> str:
 def _errors_section(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord] | None) -> str:
     total = int(report.get("n_errors") or 0)
     if rollouts is not None:
-        errors = [r for r in rollouts if r.is_error]
+        errors = [r for r in rollouts if r.is_error and r.extra.get("arm") != "control"]
         total = max(total, len(errors))
     else:
         errors = []
-    if total == 0:
+    control = report.get("control")
+    control_errors = (control.get("errors") or []) if isinstance(control, Mapping) else []
+    n_control = int(control.get("n_errors") or 0) if isinstance(control, Mapping) else 0
+    if total == 0 and n_control == 0:
         return (
             '<p class="muted" id="errors">No error outcomes (every rollout ran to a verdict).</p>'
         )
@@ -343,31 +346,55 @@ def _errors_section(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord]
         "statistic.</p>"
     ]
     if errors:
-        by_message = Counter((r.error or "").splitlines()[0][:200] for r in errors)
-        parts.append(
-            '<table><thead><tr><th class="l">error</th><th>count</th></tr></thead><tbody>'
-            + "".join(
-                f'<tr><td class="l">{_e(m)}</td><td>{c}</td></tr>'
-                for m, c in by_message.most_common()
-            )
-            + "</tbody></table>"
-        )
-        rows = "".join(
-            f'<tr><td class="l">{_cell_name(r.cell)}</td><td>{r.x:.4f}</td>'
-            f'<td>{r.y:.4f}</td><td>{_num(r.seed)}</td><td class="l">{_e(r.error)}</td></tr>'
-            for r in errors[:200]
-        )
-        parts.append(
-            f"<details><summary>all {len(errors)} error rollouts</summary><table><thead><tr>"
-            '<th class="l">cell</th><th>x</th><th>y</th><th>seed</th><th class="l">error</th>'
-            f"</tr></thead><tbody>{rows}</tbody></table></details>"
-        )
-    else:
+        parts.append(_error_tables(errors))
+    elif total:
         by_cell = [
             f"r{c['row']}c{c['col']}: {c['n_errors']}" for c in report["cells"] if c.get("n_errors")
         ]
         parts.append(f'<p class="muted">per cell: {_e(", ".join(by_cell))}</p>')
+    if n_control:
+        parts.append(
+            f'<p id="control-errors">{n_control} rollout(s) of the <b>control arm</b> '
+            "(distractor removed) ended in an error; they count toward the error limit.</p>"
+        )
+        listed = [
+            RolloutRecord(
+                float(e["x"]),
+                float(e["y"]),
+                False,
+                e.get("seed"),
+                tuple(e["cell"]),
+                e.get("k"),
+                str(e["error"]),
+            )
+            for e in control_errors
+            if isinstance(e, Mapping)
+        ]
+        if listed:
+            parts.append(_error_tables(listed, "control-arm "))
     return "".join(parts)
+
+
+def _error_tables(errors: Sequence[RolloutRecord], kind: str = "") -> str:
+    """The error messages counted, and every error rollout (the first 200) in a fold."""
+    by_message = Counter((r.error or "").splitlines()[0][:200] for r in errors)
+    counts = (
+        '<table><thead><tr><th class="l">error</th><th>count</th></tr></thead><tbody>'
+        + "".join(
+            f'<tr><td class="l">{_e(m)}</td><td>{c}</td></tr>' for m, c in by_message.most_common()
+        )
+        + "</tbody></table>"
+    )
+    rows = "".join(
+        f'<tr><td class="l">{_cell_name(r.cell)}</td><td>{r.x:.4f}</td>'
+        f'<td>{r.y:.4f}</td><td>{_num(r.seed)}</td><td class="l">{_e(r.error)}</td></tr>'
+        for r in errors[:200]
+    )
+    return (
+        f"{counts}<details><summary>all {len(errors)} {kind}error rollouts</summary><table>"
+        '<thead><tr><th class="l">cell</th><th>x</th><th>y</th><th>seed</th>'
+        f'<th class="l">error</th></tr></thead><tbody>{rows}</tbody></table></details>'
+    )
 
 
 def package_versions() -> dict[str, str]:

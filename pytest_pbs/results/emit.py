@@ -106,7 +106,7 @@ def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emit
         write_rollout_log(stage_path, result.stage_records, _header(result, stage=result.stage))
         report["stage_note"] = f"{result.stage_note} (kept in {stage_path})"
         files.append(stage_path)
-    write_rollout_log(log_path, result.records, _header(result))
+    write_rollout_log(log_path, [*result.records, *control_error_records(result)], _header(result))
     files.append(log_path)
     started = time.perf_counter()
     if visual and result.finished:
@@ -127,6 +127,25 @@ def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emit
     }
     write_report(report_path, report)
     return Emitted(tuple(files), tuple(warnings))
+
+
+def control_error_records(result: Evaluation) -> list[RolloutRecord]:
+    """The error outcomes of ``--pbs-control``'s control arm as rollout-log lines, tagged
+    ``"arm": "control"`` (``pytest-pbs analyze`` leaves them out of the analysis)."""
+    errors = (result.control or {}).get("errors", ())
+    return [
+        RolloutRecord(
+            x=float(e["x"]),
+            y=float(e["y"]),
+            failed=False,
+            seed=e.get("seed"),
+            cell=(int(e["cell"][0]), int(e["cell"][1])),
+            k=e.get("k"),
+            error=str(e["error"]),
+            extra={"arm": "control"},
+        )
+        for e in errors
+    ]
 
 
 @dataclass(frozen=True)

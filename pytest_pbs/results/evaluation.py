@@ -233,16 +233,27 @@ def _demo_draws(cells: Mapping[Cell, CellPayload]) -> dict[Cell, list[Position |
 
 
 def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str, Any] | None:
-    """Failure rates of the control arm (distractor removed), overall and per cell."""
+    """Failure rates of the control arm (distractor removed), overall and per cell, and its
+    error outcomes (``errors``: cell, k, seed, position and message of each)."""
     if not control:
         return None
     n = [[0] * grid.n for _ in range(grid.n)]
     failures = [[0] * grid.n for _ in range(grid.n)]
     errors = 0
-    for (row, col), payload in control.items():
+    listed: list[dict[str, Any]] = []
+    for (row, col), payload in sorted(control.items()):
         for obj in payload["records"]:
             if obj.get("error") is not None:
                 errors += 1
+                listed.append(
+                    {
+                        "cell": [row, col],
+                        **{key: obj[key] for key in ("k", "seed") if obj.get(key) is not None},
+                        "x": obj["x"],
+                        "y": obj["y"],
+                        "error": str(obj["error"]),
+                    }
+                )
                 continue
             n[row][col] += 1
             failures[row][col] += int(bool(obj["failed"]))
@@ -255,6 +266,7 @@ def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str
         "fr": total_f / total_n if total_n else None,
         "cells_n": n,
         "cells_failures": failures,
+        "errors": listed,
     }
 
 
