@@ -302,10 +302,11 @@ OPTIONS_BY_NAME: dict[str, OptionSpec] = {spec.name: spec for spec in OPTIONS}
 MARKER_ARGS = ("workspace", "feasible", *[s.name for s in OPTIONS if s.marker], "factors")
 #: The marker's signature, as ``pytest --markers`` shows it (generated, so it cannot drift).
 MARKER_HELP = (
-    "pbs(workspace, feasible=None, "
+    "pbs(workspace=None, feasible=None, "
     + ", ".join(f"{name}=None" for name in MARKER_ARGS[2:])
     + "): search the distractor workspace for positional blind spots; the test runs once per "
-    "grid cell with the pbs_cell fixture"
+    "grid cell with the pbs_cell fixture (workspace and feasible default to the scene's own "
+    "when the test calls pbs_cell.run)"
 )
 
 
@@ -537,8 +538,9 @@ class PbsSettings:
 
     Attributes
     ----------
-    workspace : Workspace
-        Distractor workspace.
+    workspace : Workspace or None
+        Distractor workspace; None until :meth:`PbsCell.run <pytest_pbs.run.cell.PbsCell.run>`
+        takes the scene's (a marker without ``workspace=``).
     grid, k, seed, permutations, max_window : int
         See the options of the same names.
     alpha : float
@@ -561,9 +563,13 @@ class PbsSettings:
     factors : tuple of FactorSpec
         Factor axes crossed with the grid (marker argument ``factors=``; empty: none). In
         :meth:`to_json` only when there are some, so a test without factors is unchanged.
+    from_scene : frozenset of str
+        ``"workspace"`` and / or ``"feasible"``: what the marker left out, which
+        :meth:`PbsCell.run <pytest_pbs.run.cell.PbsCell.run>` takes from the scene it builds
+        (``scene.workspace``, ``scene.is_feasible``). Not in :meth:`to_json`.
     """
 
-    workspace: Workspace
+    workspace: Workspace | None
     grid: int = 7
     k: int = 20
     seed: int = 0
@@ -579,12 +585,31 @@ class PbsSettings:
     early_stop: int = 0
     feasible: Feasibility | None = None
     factors: tuple[FactorSpec, ...] = ()
+    from_scene: frozenset[str] = frozenset()
+
+    def require_workspace(self) -> Workspace:
+        """The workspace, or a usage error saying where it should have come from.
+
+        Raises
+        ------
+        PbsInputError
+            When the marker gave none and no scene has given one yet.
+        """
+        if self.workspace is None:
+            raise PbsInputError(
+                "the pbs marker gives no workspace=: pbs_cell.run(scene=...) takes the scene's "
+                "own workspace; a test that drives its rollouts itself (pbs_cell.positions, "
+                "pbs_cell.record) must give workspace=(xmin, xmax, ymin, ymax)"
+            )
+        return self.workspace
 
     def to_json(self) -> dict[str, Any]:
-        """JSON-serialisable form (without ``feasible``)."""
+        """JSON-serialisable form (without ``feasible``; ``workspace`` None until taken from
+        the scene)."""
         factors = {"factors": [f.to_json() for f in self.factors]} if self.factors else {}
+        workspace = None if self.workspace is None else list(self.workspace.as_tuple())
         return factors | {
-            "workspace": list(self.workspace.as_tuple()),
+            "workspace": workspace,
             "grid": self.grid,
             "k": self.k,
             "seed": self.seed,
@@ -602,8 +627,9 @@ class PbsSettings:
     @classmethod
     def from_json(cls, obj: Mapping[str, Any]) -> PbsSettings:
         """Inverse of :meth:`to_json`."""
+        workspace = obj["workspace"]
         return cls(
-            workspace=Workspace.from_sequence(obj["workspace"]),
+            workspace=None if workspace is None else Workspace.from_sequence(workspace),
             grid=obj["grid"],
             k=obj["k"],
             seed=obj["seed"],
@@ -655,8 +681,8 @@ def resolve_settings(
     Raises
     ------
     PbsInputError
-        For an unknown marker argument, a missing workspace, or an invalid value; the message
-        names where the value came from.
+        For an unknown marker argument, an invalid value (the message names where it came
+        from), or a staged strategy without a workspace.
     """
     unknown = sorted(set(marker_kwargs) - set(MARKER_ARGS))
     if unknown:
@@ -664,23 +690,7 @@ def resolve_settings(
             f"unknown argument(s) {', '.join(unknown)} in @pytest.mark.pbs of {test_name}; "
             f"valid: {', '.join(MARKER_ARGS)}"
         )
-    if "workspace" not in marker_kwargs:
-        raise PbsInputError(
-            f"@pytest.mark.pbs of {test_name} needs workspace=(xmin, xmax, ymin, ymax)"
-        )
-    workspace_value = marker_kwargs["workspace"]
-    workspace_value = getattr(workspace_value, "workspace", workspace_value)
-    workspace = Workspace.from_sequence(
-        workspace_value, where=f"marker argument workspace= of {test_name}"
-    )
-    feasible = marker_kwargs.get("feasible")
-    if feasible is not None and not callable(feasible):
-        feasible = getattr(feasible, "is_feasible", None)
-        if not callable(feasible):
-            raise PbsInputError(
-                f"marker argument feasible= of {test_name} must be a callable (x, y) -> bool "
-                "or an object with is_feasible(x, y)"
-            )
+    workspace, feasible, from_scene = _scene_arguments(marker_kwargs, test_name)
     values: dict[str, Any] = {}
     sources: dict[str, str] = {}
     random_seed = seed_was_random
@@ -731,7 +741,48 @@ def resolve_settings(
             f"{values['k']} x {combos} = {budget:,} rollouts, more than max_rollouts "
             f"{values['max_rollouts']:,}; pass --pbs-max-rollouts={budget} if you mean it"
         )
-    return PbsSettings(workspace=workspace, feasible=feasible, factors=factors, **values)
+    if workspace is None and values["strategy"] != "uniform":
+        raise PbsInputError(
+            f"@pytest.mark.pbs of {test_name} gives no workspace=, but strategy "
+            f"{values['strategy']!r} (from {sources['strategy']}) plans its positions at "
+            "collection, before any scene is built: give workspace=(xmin, xmax, ymin, ymax) "
+            "(and feasible=)"
+        )
+    return PbsSettings(
+        workspace=workspace,
+        feasible=feasible,
+        factors=factors,
+        from_scene=from_scene,
+        **values,
+    )
+
+
+def _scene_arguments(
+    marker_kwargs: Mapping[str, Any], test_name: str
+) -> tuple[Workspace | None, Feasibility | None, frozenset[str]]:
+    """The marker's ``workspace=`` and ``feasible=``, and which of them it left to the scene.
+
+    ``workspace=`` may be a scene (anything with a ``workspace``); ``feasible=`` a callable or
+    an object with ``is_feasible``. An argument left out is the scene's own: ``pbs_cell.run``
+    takes it from the scene it builds.
+    """
+    from_scene = frozenset(name for name in ("workspace", "feasible") if name not in marker_kwargs)
+    workspace = None
+    if "workspace" in marker_kwargs:
+        value = marker_kwargs["workspace"]
+        value = getattr(value, "workspace", value)
+        workspace = Workspace.from_sequence(
+            value, where=f"marker argument workspace= of {test_name}"
+        )
+    feasible = marker_kwargs.get("feasible")
+    if feasible is not None and not callable(feasible):
+        feasible = getattr(feasible, "is_feasible", None)
+        if not callable(feasible):
+            raise PbsInputError(
+                f"marker argument feasible= of {test_name} must be a callable (x, y) -> bool "
+                "or an object with is_feasible(x, y)"
+            )
+    return workspace, feasible, from_scene
 
 
 def _check_combination(

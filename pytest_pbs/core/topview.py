@@ -9,6 +9,7 @@ JSON-safe encoding for the payload (zlib-compressed bytes, base64 text).
 from __future__ import annotations
 
 import base64
+import contextlib
 import zlib
 from dataclasses import dataclass
 from typing import Any, TypedDict
@@ -54,12 +55,18 @@ class TopView:
         object.__setattr__(self, "extent", (x0, x1, y0, y1))
 
     @classmethod
-    def from_scene(cls, scene: Any, size: int = 512) -> TopView:
+    def from_scene(cls, scene: Any, size: int = 512, *, fresh: bool = False) -> TopView:
         """Render ``scene``'s top view (``top_view(size)`` and ``top_view_extent()``).
 
-        A scene that was never reset renders black (its state was never forwarded): it is then
-        reset with the distractor removed (``reset(None, 0)``) and rendered again.
+        With ``fresh`` the scene is first reset with the distractor removed
+        (``reset(None, 0)``), so the picture shows the task's start, not whatever state the
+        last rollout left (its distractor, the cube in the bowl); a scene whose reset raises
+        is drawn as it is. Without it, a scene that was never reset renders black (its state
+        was never forwarded): it is then reset the same way and rendered again.
         """
+        if fresh:
+            with contextlib.suppress(Exception):  # drawn as it is: a picture, not a rollout
+                scene.reset(None, 0)
         image = np.asarray(scene.top_view(size))
         if image.size == 0 or int(image.max()) == 0:
             scene.reset(None, 0)

@@ -72,8 +72,11 @@ class CellPayloads:
 
     @cached_property
     def settings(self) -> PbsSettings:
-        """The test's settings (every cell carries the same; parsed once)."""
-        return PbsSettings.from_json(self.cells[min(self.cells)]["settings"])
+        """The test's settings (every cell carries the same, parsed once; the workspace from
+        a cell that took it from its scene, when the marker gave none)."""
+        cells = [self.cells[cell] for cell in sorted(self.cells)]
+        known = [p for p in cells if p["settings"].get("workspace") is not None]
+        return PbsSettings.from_json((known or cells)[0]["settings"])
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,8 @@ def check_baseline_fits(baseline: Baseline, settings: PbsSettings, test_name: st
             f"baseline {baseline.source} has a {summary.grid}x{summary.grid} grid, {test_name} "
             f"runs {settings.grid}x{settings.grid}: compare runs on the same grid"
         )
+    if settings.workspace is None:  # the scene's: compared once the run has it
+        return
     ours = settings.workspace.as_tuple()
     if any(
         abs(a - b) > 1e-9 * max(1.0, abs(a)) for a, b in zip(summary.workspace, ours, strict=True)
@@ -473,7 +478,7 @@ def evaluate(
     """
     key = payloads.key
     settings = payloads.settings
-    grid = Grid(settings.workspace, settings.grid)
+    grid = Grid(settings.require_workspace(), settings.grid)
     own, infeasible = _records(payloads)
     stage, n_stages = stage_of(payloads)
     stage_note: str | None = None

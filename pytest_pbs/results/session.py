@@ -322,7 +322,7 @@ def _factor_result(
     analysis = analyze_factors(
         runs,
         settings.factors,
-        Grid(settings.workspace, settings.grid),
+        Grid(settings.require_workspace(), settings.grid),
         alpha=settings.alpha,
         permutations=settings.permutations,
         seed=settings.seed,

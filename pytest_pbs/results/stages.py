@@ -95,7 +95,7 @@ def plan_stage(settings: PbsSettings, stem: str, report_dir: Path | None) -> Sta
             f"strategy {settings.strategy!r} runs in {strategy.n_stages} stages, one per pytest "
             "run; give --pbs-report=DIR so the stages' rollouts are kept between runs"
         )
-    grid = Grid(settings.workspace, settings.grid)
+    grid = Grid(settings.require_workspace(), settings.grid)
     previous = completed_stages(report_dir, stem, settings) if report_dir is not None else []
     stages_done = len({r.extra.get("stage", 0) for r in previous}) if previous else 0
     budget = settings.grid * settings.grid * settings.k

@@ -18,6 +18,7 @@ from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
 from pytest_pbs.run.journal import CellJournal
+from pytest_pbs.run.scene_defaults import SCENE_DEFAULTS, completed_from_scene, levelled
 
 if TYPE_CHECKING:
     from pytest_pbs.run.executors import CellWork, Executor
@@ -70,7 +71,9 @@ class PbsCell:
     ) -> None:
         self.row = row
         self.col = col
-        self.settings = settings
+        #: The settings; a marker without ``workspace=`` / ``feasible=`` gets the scene's own
+        #: once :meth:`run` builds it (and every later cell of the test in this process).
+        self.settings = SCENE_DEFAULTS.get(settings, test_key)
         self.test_key = test_key
         self.arm = arm
         self.stage = stage
@@ -82,7 +85,7 @@ class PbsCell:
         #: Set when the test's ``feasible=`` rejected every draw of the cell.
         self.rejected_by_feasible = False
         self._closed = False
-        self.grid = Grid(settings.workspace, settings.grid)
+        self._grid: Grid | None = None
         # A search strategy other than uniform hands the cell its positions for this stage.
         self._positions: list[Position] | None = positions
         self._feasible_cell = feasible_cell
@@ -121,6 +124,40 @@ class PbsCell:
 
     def __repr__(self) -> str:
         return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
+
+    @property
+    def grid(self) -> Grid:
+        """The search grid over the workspace (the scene's, once :meth:`run` took it)."""
+        if self._grid is None:
+            try:
+                workspace = self.settings.require_workspace()
+            except PbsInputError as exc:
+                raise PbsInputError(f"{self.test_key}[r{self.row}c{self.col}]: {exc}") from None
+            self._grid = Grid(workspace, self.settings.grid)
+        return self._grid
+
+    def _take_scene_defaults(self, scene: Any, where: str) -> None:
+        """Fill in what the marker left to the scene (its ``workspace``, ``is_feasible``), for
+        this cell and the test's later cells in this process.
+
+        Raises
+        ------
+        PbsInputError
+            If the scene has no workspace to give, or the positions were drawn before.
+        """
+        if not self.settings.from_scene:
+            return
+        if self._positions is not None:
+            raise PbsInputError(
+                f"{where}: pbs_cell.positions was read before run(), which takes the scene's "
+                "workspace and feasibility; give workspace= and feasible= in the marker, or "
+                "read the positions after run()"
+            )
+        resolved = completed_from_scene(self.settings, scene, where)
+        SCENE_DEFAULTS.put(self.settings, self.test_key, resolved)
+        self.settings, self._grid = resolved, None
+        if self._journal is not None:
+            self._journal.resolve(resolved.to_json())
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
@@ -332,15 +369,26 @@ class PbsCell:
             If a factory is not a picklable zero-argument callable, or the policy does not
             fit the scene's observations.
         """
-        from pytest_pbs.run.rollout import rollout_jobs, run_rollouts
-
         where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
-        scene = self._levelled(scene, where)
+        scene = levelled(scene, self.factors, where)
         size = self.settings.batch if batch is None else batch
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
         if self.executor is not None:
             return self._run_on_executor(where, scene, policy, horizon, size)
+        return self._run_here(where, scene, policy, horizon, size)
+
+    def _run_here(
+        self,
+        where: str,
+        scene: Callable[[], Any],
+        policy: Callable[[], Any],
+        horizon: int | None,
+        size: int,
+    ) -> list[RolloutResult]:
+        """:meth:`run` in this process: ``size`` slots, each rollout recorded as it ends."""
+        from pytest_pbs.run.rollout import rollout_jobs, run_rollouts
+
         base = self._built(where, scene, policy)
         positions = self.positions
         if not positions:
@@ -362,9 +410,8 @@ class PbsCell:
             horizon,
             on_result=lambda index, result: self._record_result(positions[index], result),
         )
-        order: dict[int | None, int] = {
-            p.k: i for i, p in enumerate(positions)
-        }  # any order at B > 1
+        # at B > 1 rollouts end in any order: the records keep the positions' order
+        order: dict[int | None, int] = {p.k: i for i, p in enumerate(positions)}
         self._records[first:] = sorted(self._records[first:], key=lambda r: order.get(r.k, -1))
         return results
 
@@ -381,38 +428,13 @@ class PbsCell:
             first = self.cache.scenes(scene, 1)[0]
         except PbsInputError as exc:
             raise PbsInputError(f"{where}: {exc}") from None
+        self._take_scene_defaults(first, where)
         self.cache.check(base, first)
         if "scene" not in self.labels:
             self.label(scene=first)
         if "policy" not in self.labels:
             self.label(policy=getattr(base, "path", None) or type(base).__name__)
         return base
-
-    def _levelled(self, scene: Callable[..., Any], where: str) -> Callable[[], Any]:
-        """The scene factory called with this item's factor levels as keyword arguments."""
-        if not self.factors:
-            return scene
-        import functools
-        import inspect
-
-        try:
-            signature = inspect.signature(scene)
-        except (TypeError, ValueError):
-            signature = None
-        if signature is not None:
-            params = signature.parameters
-            takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-            missing = [n for n in self.factors if n not in params and not takes_any]
-            if missing:
-                raise PbsInputError(
-                    f"{where}: the scene factory {scene!r} takes no keyword argument "
-                    f"{', '.join(map(repr, missing))}, but the marker's factors= name "
-                    f"{'it' if len(missing) == 1 else 'them'}; make the factory accept each "
-                    "factor (run() calls it with the item's levels, e.g. "
-                    "scene(distractor='green_cylinder')) or loop over pbs_cell.positions and "
-                    "use pbs_cell.factors yourself"
-                )
-        return functools.partial(scene, **self.factors)
 
     def work(self) -> CellWork:
         """This cell's rollouts as an executor takes them (one job per position)."""
@@ -447,6 +469,11 @@ class PbsCell:
         try:
             factory_key(scene, "scene=")
             factory_key(policy, "policy=")
+            if self.settings.from_scene:  # the scene's workspace is needed to plan the cells
+                from pytest_pbs.run.rollout import FactoryCache
+
+                self.cache = self.cache or FactoryCache()
+                self._take_scene_defaults(self.cache.scenes(scene, 1)[0], where)
         except PbsInputError as exc:
             raise PbsInputError(f"{where}: {exc}") from None
         work = self.work()
@@ -516,7 +543,7 @@ class PbsCell:
         top_view: TopViewJson | None = None
         if with_top_view and self._scene is not None:
             try:
-                top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE).to_json()
+                top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE, fresh=True).to_json()
             except Exception:  # a scene that cannot render: the report draws a plain canvas
                 top_view = None
         elif with_top_view:

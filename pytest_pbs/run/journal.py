@@ -262,6 +262,21 @@ class CellJournal:
             and not entry.record.is_error
         }
 
+    def resolve(self, settings: Mapping[str, Any]) -> None:
+        """The cell's settings, completed from its scene: journaled in the header from now on,
+        and checked against the journals a resume reuses (as the plugin checks the rest at
+        collection).
+
+        Raises
+        ------
+        JournalMismatch
+            When a reused journal was written with another workspace.
+        """
+        self.settings = dict(settings)
+        for journal in self.context.previous(self.key):
+            if journal.header is not None and journal.test == self.key:
+                check_settings(journal.path, journal.header, self.settings)
+
     def check_labels(self, labels: Mapping[str, str]) -> None:
         """Refuse to resume a journal recorded in another scene or with another policy.
 
@@ -338,14 +353,27 @@ def crash_payload(
     merged_labels = dict(labels or {})
     if scene is not None:
         merged_labels.setdefault("scene", scene)
+    return _payload(key, row, col, arm, stage, settings, merged_labels, records)
+
+
+def _payload(
+    key: str,
+    row: int,
+    col: int,
+    arm: str,
+    stage: int,
+    settings: Mapping[str, Any],
+    labels: Mapping[str, str],
+    records: Sequence[RolloutRecord],
+) -> dict[str, Any]:
     return {
         "key": key,
         "row": row,
         "col": col,
-        "settings": settings,
+        "settings": dict(settings),
         "arm": arm,
         "stage": stage,
-        "labels": merged_labels,
+        "labels": dict(labels),
         "feasible": True,
         "records": [r.to_json() for r in records],
         "top_view": None,

@@ -257,6 +257,8 @@ def check_settings(path: Path, header: Mapping[str, Any], settings: Mapping[str,
     """
     journaled = header.get("settings", {})
     for name in SETTINGS_CHECKED:
+        if name == "workspace" and settings.get(name) is None:
+            continue  # the scene's: checked when pbs_cell.run takes it (CellJournal.resolve)
         if journaled.get(name) != settings.get(name):
             raise JournalMismatch(
                 f"--pbs-resume: journal {path} was written with {name} = "

@@ -133,6 +133,7 @@ def test_run_calls_the_scene_factory_with_the_levels(pytester: pytest.Pytester) 
         test_run="""
 import functools
 import pytest
+from pytest_pbs.run.scene_defaults import levelled
 from pytest_pbs.sim.tabletop import TabletopScene
 
 def no_factors():
@@ -147,12 +148,11 @@ def test_levels(pbs_cell):
         pass
 
     factory = functools.partial(TabletopScene, cameras=())
-    levelled = pbs_cell._levelled(factory, "here")
-    scene = levelled()
+    scene = levelled(factory, pbs_cell.factors, "here")()
     assert scene.distractor == pbs_cell.factors["distractor"]
     scene.close()
     with pytest.raises(Exception, match="takes no keyword argument 'distractor'"):
-        pbs_cell._levelled(no_factors, "here")
+        levelled(no_factors, pbs_cell.factors, "here")
     for p in pbs_cell.positions:
         pbs_cell.record(p, failed=False)
 """

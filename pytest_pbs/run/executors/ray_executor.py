@@ -128,7 +128,7 @@ class RolloutActor:
         results = run_rollouts(scenes, running, list(jobs), horizon) if jobs else []
         view = None
         if want_view and hasattr(first, "top_view"):
-            view = dict(TopView.from_scene(first, TOP_VIEW_SIZE).to_json())
+            view = dict(TopView.from_scene(first, TOP_VIEW_SIZE, fresh=True).to_json())
         return CellOutcome(results, labels, view)
 
     def close(self) -> None:
@@ -370,28 +370,48 @@ class RayExecutor:
                 raise self._broken
             if signature not in self._submitted:
                 self._submitted.add(signature)
-                others = [w for w in plan(work.test_key) if w.cell_id != work.cell_id]
-                for item in [work, *others]:
-                    key = (item.cell_id, signature)
-                    if key not in self._tasks:
-                        task = task_of(item, item is work)
-                        self._tasks[key] = task
-                        self._queue.append(task)
-            task_or_none = self._tasks.pop((work.cell_id, signature), None)
-            if task_or_none is None or task_or_none.work.jobs != work.jobs:
-                task = task_of(work, True)
-                self._queue.appendleft(task)
-            else:
-                task = task_or_none
-                if task in self._queue:  # not started yet: this item waits for it, so next
-                    self._queue.remove(task)
-                    self._queue.appendleft(task)
+                self._submit_test(work, plan, signature, task_of)
+            task = self._own_task(work, signature, task_of)
             self._cond.notify_all()
         task.done.wait()
         if task.error is not None:
             raise task.error
         assert task.outcome is not None
         return task.outcome
+
+    def _submit_test(
+        self,
+        work: CellWork,
+        plan: Callable[[str], Sequence[CellWork]],
+        signature: tuple[Any, ...],
+        task_of: Callable[[CellWork, bool], _Task],
+    ) -> None:
+        """Queue every cell of ``work``'s test, ``work`` first (the lock is held)."""
+        others = [w for w in plan(work.test_key) if w.cell_id != work.cell_id]
+        for item in [work, *others]:
+            key = (item.cell_id, signature)
+            if key not in self._tasks:
+                task = task_of(item, item is work)
+                self._tasks[key] = task
+                self._queue.append(task)
+
+    def _own_task(
+        self,
+        work: CellWork,
+        signature: tuple[Any, ...],
+        task_of: Callable[[CellWork, bool], _Task],
+    ) -> _Task:
+        """The task of ``work``, moved to the front of the queue if not started (the lock is
+        held); a fresh one when the planned task's jobs are not this item's."""
+        planned = self._tasks.pop((work.cell_id, signature), None)
+        if planned is None or planned.work.jobs != work.jobs:
+            task = task_of(work, True)
+            self._queue.appendleft(task)
+            return task
+        if planned in self._queue:  # not started yet: this item waits for it, so next
+            self._queue.remove(planned)
+            self._queue.appendleft(planned)
+        return planned
 
     # -- the dispatcher thread -------------------------------------------------------------
 
