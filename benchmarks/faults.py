@@ -2,9 +2,14 @@
 
 Run: ``.venv/bin/python benchmarks/faults.py [--only kill-50 worker-abort ...]``
 
-Each scenario (``tests/faults/fault_helpers.py``, shared with the test suite) runs a synthetic,
-numpy-only pbs test (4 x 4 cells, K = 5, 80 rollouts) in pytest subprocesses, injects one fault
-and compares the result with an uninterrupted run of the same command. Printed per fault: the
+Each scenario (``tests/faults/fault_helpers.py`` and ``fault_run_helpers.py``, shared with the
+test suite) runs a synthetic, numpy-only pbs test in pytest subprocesses (a ``record()`` loop,
+4 x 4 cells, K = 5, 80 rollouts; or two tests handing their rollouts to ``pbs_cell.run``,
+2 x 2 cells, K = 6, 48 rollouts), injects one fault and compares the result with an
+uninterrupted run of the same command. The ``pbs_cell.run`` faults: a native crash at rollout
+4 of 6 of a cell (``crash-mid-cell``), a resume after a fresh run with another policy was
+killed (``latest-run-resume``), a Ray run resumed with ``--pbs-resume`` (``ray-resume``, a
+loopback Ray cluster; needs ``ray``). Printed per fault: the
 pytest runs it took, whether it survived (the scenario's own criterion: equal to the
 uninterrupted run where the fault did not touch, the fault's rollouts as errors or redone),
 rollouts lost (in neither the results nor the errors at the end: must be 0), finished journaled
@@ -23,6 +28,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "faults"))
 
 import fault_helpers
+import fault_run_helpers
+
+SCENARIOS = {**fault_helpers.SCENARIOS, **fault_run_helpers.SCENARIOS}
 
 ORDER = [
     "kill-10",
@@ -34,6 +42,9 @@ ORDER = [
     "torn-line",
     "readonly-dir",
     "full-disk",
+    "crash-mid-cell",
+    "latest-run-resume",
+    "ray-resume",
 ]
 
 
@@ -58,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         for name in args.only:
             started, cpu = time.monotonic(), _children_cpu()
-            outcome = fault_helpers.SCENARIOS[name](work)
+            outcome = SCENARIOS[name](work)
             rows.append((outcome, time.monotonic() - started, _children_cpu() - cpu))
             print(f"  done {name}", flush=True)
     header = (
@@ -73,9 +84,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{outcome.lost:>4} {outcome.redone:>6} {wall:>6.1f} {cpu:>6.1f}  {outcome.note}"
         )
     total_lost = sum(o.lost for o, _, _ in rows)
+    total_redone = sum(o.redone for o, _, _ in rows)
     failed = [o.fault for o, _, _ in rows if not o.survived]
-    print(f"\nrollouts lost across the suite: {total_lost}; not survived: {failed or 'none'}")
-    return 0 if total_lost == 0 and not failed else 1
+    print(
+        f"\n{total_lost} rollouts lost, {total_redone} redone across the suite; "
+        f"not survived: {failed or 'none'}"
+    )
+    return 0 if total_lost == 0 and total_redone == 0 and not failed else 1
 
 
 if __name__ == "__main__":
