@@ -18,10 +18,10 @@ from loopback_servers import (  # noqa: E402
 )
 
 from pytest_pbs.policies import EpisodeOutcome, open_policy  # noqa: E402
-from pytest_pbs.policies.codecs import pack_frame, unpack_frame  # noqa: E402
-from pytest_pbs.policies.openpi_io import WireFormatError  # noqa: E402
 from pytest_pbs.policies.remote import RemoteBatchError, RemotePolicy, RemotePolicyError  # noqa: E402
-from pytest_pbs.policies.vla_eval import VlaEvalObservationMapping  # noqa: E402
+from pytest_pbs.policies.remote.codecs import pack_frame, unpack_frame  # noqa: E402
+from pytest_pbs.policies.remote.openpi_wire import WireFormatError  # noqa: E402
+from pytest_pbs.policies.remote.vla_eval import VlaEvalObservationMapping  # noqa: E402
 from pytest_pbs.run.rollout import run_rollout  # noqa: E402
 
 
@@ -139,6 +139,22 @@ def test_a_rollout_is_one_episode_with_one_observation_per_step() -> None:
     assert [a[1] for a in actions] == [0, 1, 2, 3, 4, 5, 6, 7, 0, 1]
     assert [a[2] for a in actions] == [0] * 8 + [8, 8]
     assert all(a.shape == (7,) for a in actions)
+
+
+def test_the_rollout_seed_goes_out_with_episode_start() -> None:
+    with (
+        loopback_vla_eval_server(loopback_counting_model()) as server,
+        RemotePolicy(server.uri) as client,
+    ):
+        client.reset(seed=42)
+        client.select_action(observation())
+        client.reset_slot(3, seed=7)
+        client.select_actions({3: observation(task="other")})
+    starts = [p for k, p in server.frames if k == "episode_start"]
+    assert starts == [
+        {"task": {"name": "pick up the bowl"}, "seed": 42},
+        {"task": {"name": "other"}, "seed": 7},
+    ]
 
 
 def test_an_error_frame_is_an_error_outcome_and_the_connection_stays() -> None:
