@@ -52,7 +52,13 @@ from pytest_pbs.run.journal_files import (
     read_journal_file,
     resumable,
 )
-from pytest_pbs.run.lineage import RunLineage, refuse_link, start_lineage, worker_lineage
+from pytest_pbs.run.lineage import (
+    RunLineage,
+    name_latest,
+    refuse_link,
+    start_lineage,
+    worker_lineage,
+)
 
 __all__ = [
     "SETTINGS_CHECKED",
@@ -144,9 +150,10 @@ class JournalContext:
     resume : bool
         Whether ``--pbs-resume`` was given.
     lineage : RunLineage
-        The earlier runs a resume reuses: named in the report folder by the process that sees
-        every report (``worker == "main"``) when its context is made, read back by the
-        workers (:mod:`pytest_pbs.run.lineage`).
+        The earlier runs a resume reuses: a resume is named the folder's latest run by the
+        process that sees every report (``worker == "main"``) when its context is made, and
+        its workers read it back; a fresh run names itself when it first journals
+        (:mod:`pytest_pbs.run.lineage`).
     """
 
     root: Path
@@ -171,6 +178,8 @@ class JournalContext:
             except OSError as exc:
                 raise JournalError(exc.errno, exc.strerror) from None
             if not self.resume:
+                if not self.writers:  # this fresh run journals: it is the latest run now
+                    name_latest(self.root, RunLineage(self.run, ()))
                 for path in directory.glob("*.jsonl") if directory.is_dir() else ():
                     # a fresh run starts a fresh journal; a file without a header yet may be
                     # another worker's of this run, just created: it is left alone

@@ -1,9 +1,10 @@
 """Which earlier run a ``--pbs-resume`` continues, and the report folder's links refused.
 
-A resume continues the *latest* run only. The process that sees every report (the only
-process, or the xdist controller) names its run in ``<root>/.pbs-journal-run.json`` when it
-starts: ``{"run": ID, "continues": [IDS]}``, where ``continues`` is empty for a fresh run and,
-for a resume, the run the folder named before plus every run that one continued. Journal
+A resume continues the *latest* run only: the one ``<root>/.pbs-journal-run.json`` names,
+``{"run": ID, "continues": [IDS]}``. A fresh run names itself there (``continues`` empty) when
+it journals its first rollout (so ``--collect-only`` or a run that fails before any rollout
+leaves the folder as it was); a resume names itself at once, as it starts (its workers read
+it), continuing the run the folder named before plus every run that one continued. Journal
 files of any other run are never reused, whatever they hold: an older run with another
 policy, a parametrize variant dropped since, a run whose successor was started fresh and
 killed before it journaled anything. A folder without the file (journals of an older
@@ -23,7 +24,15 @@ from pathlib import Path
 
 from pytest_pbs.core.files import atomic_write_text
 
-__all__ = ["MARKER", "RunLineage", "read_lineage", "refuse_link", "start_lineage", "worker_lineage"]
+__all__ = [
+    "MARKER",
+    "RunLineage",
+    "name_latest",
+    "read_lineage",
+    "refuse_link",
+    "start_lineage",
+    "worker_lineage",
+]
 
 #: The file naming the latest run of a report folder.
 MARKER = ".pbs-journal-run.json"
@@ -91,7 +100,8 @@ def read_lineage(root: Path) -> RunLineage | None:
 
 
 def start_lineage(root: Path, run: str, resume: bool) -> RunLineage:
-    """Name ``run`` the latest run of ``root`` (the controller, when it starts).
+    """The lineage of ``run`` (the controller, when it starts); a resume is named the latest
+    run of ``root`` at once (:func:`name_latest`), a fresh run when it first journals.
 
     A resume continues the run the folder named before (and what that one continued); a
     folder without a marker but with journals is resumed from every earlier run.
@@ -108,10 +118,18 @@ def start_lineage(root: Path, run: str, resume: bool) -> RunLineage:
         continues = None if any(root.glob("*.journal/*.jsonl")) else ()
     else:
         continues = (previous.run, *(previous.continues or ()))
-    if continues is not None:  # os.replace: a link planted there is replaced, not followed
-        document = {"run": run, "continues": list(continues)}
+    lineage = RunLineage(run, continues)
+    if resume:
+        name_latest(root, lineage)
+    return lineage
+
+
+def name_latest(root: Path, lineage: RunLineage) -> None:
+    """Write ``root``'s marker naming ``lineage``'s run the latest (nothing for a lineage of
+    every earlier run, which no marker can say)."""
+    if lineage.continues is not None:  # os.replace: a planted link is replaced, not followed
+        document = {"run": lineage.run, "continues": list(lineage.continues)}
         atomic_write_text(root / MARKER, json.dumps(document) + "\n")
-    return RunLineage(run, continues)
 
 
 def worker_lineage(root: Path, run: str) -> RunLineage:

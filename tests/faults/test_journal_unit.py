@@ -70,6 +70,7 @@ def test_resume_yields_only_missing_positions_and_merges_the_journaled(tmp_path:
         interrupted.record(position, failed=_synthetic_outcome(position))
     first.close()
 
+    JournalContext(tmp_path, "run-2", "main", resume=True)  # its controller names the run
     second = JournalContext(tmp_path, "run-2", "gw1", resume=True)
     resumed = _cell(second)
     missing = resumed.positions
@@ -80,6 +81,7 @@ def test_resume_yields_only_missing_positions_and_merges_the_journaled(tmp_path:
     key_of = lambda r: r["k"]  # noqa: E731
     assert sorted(resumed.payload()["records"], key=key_of) == full.payload()["records"]
     # a later resume finds everything journaled: nothing left to run
+    JournalContext(tmp_path, "run-3", "main", resume=True)
     third = JournalContext(tmp_path, "run-3", "gw0", resume=True)
     done = _cell(third)
     assert done.positions == []

@@ -60,6 +60,15 @@ def test_a_fresh_run_leaves_no_older_run_resumable(tmp_path: Path) -> None:
     }
 
 
+def test_a_run_that_journals_nothing_leaves_the_latest_run_resumable(tmp_path: Path) -> None:
+    first = JournalContext(tmp_path, "run-1", "main", resume=False)
+    _record(_cell(first), 2, failed=True)
+    first.close()
+    JournalContext(tmp_path, "run-2", "main", resume=False)  # --collect-only, or -k nothing
+    resumed = JournalContext(tmp_path, "run-3", "main", resume=True)
+    assert [p.k for p in _cell(resumed).positions] == [2, 3]
+
+
 def test_a_resume_of_a_resume_continues_the_whole_chain(tmp_path: Path) -> None:
     first = JournalContext(tmp_path, "run-1", "main", resume=False)
     _record(_cell(first), 1, failed=True)
