@@ -216,7 +216,7 @@ def crash_mid_cell(work: Path) -> fh.FaultOutcome:
         and got.get("test_second") == expected["test_second"]
     )
     return fh.FaultOutcome(
-        "native crash at rollout 4 of 6 in pbs_cell.run (-n 2)",
+        "crash at rollout 4 of 6, pbs_cell.run (-n 2)",
         1,
         survived,
         lost(report),
