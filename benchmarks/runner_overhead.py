@@ -79,9 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for batch in (1, 8):
         block_us(batch, 20)  # warm up
-        per_rollout = statistics.median(
-            block_us(batch, args.rollouts) for _ in range(args.repeats)
-        )
+        per_rollout = statistics.median(block_us(batch, args.rollouts) for _ in range(args.repeats))
         print(
             f"B = {batch}: {per_rollout:7.1f} us CPU per rollout, "
             f"{per_rollout / STEPS:6.2f} us per control step ({STEPS} steps)"
