@@ -186,6 +186,7 @@ def train(
     init: Path | None = None,
     image_key: str = IMAGE_KEY,
     defaults: dict[str, Any] | None = None,
+    deterministic: bool = False,
 ) -> dict[str, Any]:
     """Train ACT from the arrays in ``npz``; write the raw policy to ``out`` (``save_pretrained``).
 
@@ -224,6 +225,9 @@ def train(
         Feature name of the camera image in the policy's inputs.
     defaults
         Settings that ``settings`` overrides (default :data:`DEFAULTS`).
+    deterministic
+        On CUDA, deterministic kernels (cuDNN, cuBLAS workspace, torch's deterministic
+        algorithms): the same weights from the same seed on the same GPU and software.
 
     Returns
     -------
@@ -246,6 +250,11 @@ def train(
     if device.startswith("cuda"):
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
+        if deterministic:
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            torch.backends.cudnn.deterministic = True
+            torch.backends.cudnn.benchmark = False
+            torch.use_deterministic_algorithms(True, warn_only=True)
     rng = np.random.default_rng(seed)
     data = np.load(npz)
     images = torch.as_tensor(data["images"]).to(device)  # N H W 3 uint8
@@ -340,6 +349,9 @@ def train(
         "batch_size": batch_size,
         "seed": seed,
         "device": device,
+        "gpu": torch.cuda.get_device_name() if device.startswith("cuda") else None,
+        "torch": torch.__version__,
+        "deterministic": deterministic,
         "wall_time_s": round(wall, 1),
         "final_loss": float(np.mean(losses[-log_every:])),
         "parameters": params,
@@ -503,6 +515,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--shard", action="store_true", help="fp16 shards (GPU machine)")
+    parser.add_argument(
+        "--train-seed", type=int, default=None, help="seed of training alone (default --seed)"
+    )
+    parser.add_argument(
+        "--deterministic", action="store_true", help="deterministic CUDA kernels (same GPU)"
+    )
     parser.add_argument("--max-seconds", type=float, default=None)
     parser.add_argument("--raw", type=Path, default=None, help="raw training output folder")
     parser.add_argument("--npz", type=Path, default=None)
@@ -525,11 +543,12 @@ def main(argv: list[str] | None = None) -> int:
             npz,
             raw,
             args.device,
-            args.seed,
+            args.seed if args.train_seed is None else args.train_seed,
             settings,
             threads=args.threads,
             shard=args.shard,
             max_seconds=args.max_seconds,
+            deterministic=args.deterministic,
         )
         print(summary)
     if args.stage in ("package", "all"):
