@@ -169,6 +169,7 @@ def train(
     log_every: int = 500,
     deterministic: bool = True,
     max_seconds: float | None = None,
+    stop_at: int | None = None,
 ) -> dict[str, Any]:
     """Train a DiffusionPolicy on ``npz``; write fp16 shards of its EMA weights to ``out``.
 
@@ -190,6 +191,9 @@ def train(
         On CUDA, deterministic kernels (the same weights from the same seed on the same GPU).
     max_seconds
         Safety stop: end training early after this many seconds (the summary says so).
+    stop_at
+        End after this many steps of the schedule planned for ``settings["steps"]`` (replays a
+        run that ``max_seconds`` ended: the shipped checkpoint stopped at step 6273 of 12000).
 
     Returns
     -------
@@ -234,7 +238,8 @@ def train(
     start = time.perf_counter()
     losses: list[float] = []
     step = 0
-    while step < cfg["steps"]:
+    last = cfg["steps"] if stop_at is None else min(stop_at, cfg["steps"])
+    while step < last:
         step += 1
         idx = torch.as_tensor(rng.integers(0, n, cfg["batch_size"])).to(device)
         loss, _ = policy.forward(preprocessor(_batch(data, idx, cfg)))
@@ -360,6 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--settings", type=json.loads, default={}, help="JSON overrides")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--max-seconds", type=float, default=None)
+    parser.add_argument("--stop-at", type=int, default=None, help="end after this step")
     args = parser.parse_args(argv)
     if args.threads:
         import torch
@@ -368,7 +374,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.stage == "train":
         settings = {"steps": args.steps, "batch_size": args.batch_size, **args.settings}
         summary = train(
-            args.npz, args.raw, args.device, args.seed, settings, max_seconds=args.max_seconds
+            args.npz,
+            args.raw,
+            args.device,
+            args.seed,
+            settings,
+            max_seconds=args.max_seconds,
+            stop_at=args.stop_at,
         )
         print(summary)
     else:
