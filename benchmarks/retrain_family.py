@@ -110,7 +110,10 @@ def print_maps(maps: dict[tuple[str, int], MapSummary]) -> None:
     """Table 1: every map, and its region against the bundled checkpoint's (run seed 0)."""
     ref = maps.get(("bundled", 0))
     print("## Every map (7 x 7, K = 20); region against bundled, run seed 0\n")
-    print("| checkpoint | run seed | FR | failures | region cells | region LLR | scan p | added | dropped |")
+    print(
+        "| checkpoint | run seed | FR | failures | region cells | region LLR | scan p "
+        "| added | dropped |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for (name, seed), m in sorted(maps.items(), key=lambda kv: (_order(kv[0][0]), kv[0][1])):
         added = _cells(m.region - ref.region) if ref else "?"
@@ -201,18 +204,19 @@ def print_spread(maps: dict[tuple[str, int], MapSummary]) -> None:
         ratio = float(np.mean([dispersion([a, b]) for a, b in repeats]))
         print(_summary_row(f"run seeds {seeds[0]} vs {seeds[1]}, same checkpoint", pairs, ratio))
     control = [maps.get(("bundled", s)) for s in seeds], [maps.get(("act_s0", s)) for s in seeds]
-    pairs = [pair_stats(a, b) for a, b in zip(*control, strict=True) if a and b]
-    if pairs:
-        ratio = float(np.mean([dispersion([a, b]) for a, b in zip(*control, strict=True) if a and b]))
+    matched = [(a, b) for a, b in zip(*control, strict=True) if a and b]
+    if matched:
+        pairs = [pair_stats(a, b) for a, b in matched]
+        ratio = float(np.mean([dispersion([a, b]) for a, b in matched]))
         print(_summary_row("bundled (CPU) vs act_s0 (GPU), training seed 0", pairs, ratio))
     print()
 
 
 def print_fr_per_seed(maps: dict[tuple[str, int], MapSummary]) -> None:
-    """Table 3: the family's FR and region per checkpoint (mean of the run seeds), the regression."""
+    """Table 3: FR and region per checkpoint (mean of the run seeds), the regression too."""
     seeds = sorted({s for _, s in maps})
     print("## Per checkpoint, mean over the run seeds\n")
-    print("| checkpoint | FR (per run seed) | region cells (per run seed) | region LLR (per run seed) |")
+    print("| checkpoint | FR (per run seed) | region cells (per seed) | region LLR (per seed) |")
     print("|---|---|---|---|")
     for name in FAMILY + REGRESSION:
         ms = [maps[(name, s)] for s in seeds if (name, s) in maps]
@@ -225,8 +229,9 @@ def print_fr_per_seed(maps: dict[tuple[str, int], MapSummary]) -> None:
     family = [maps[(n, s)] for n in FAMILY for s in seeds if (n, s) in maps]
     if family:
         frs = [m.fr for m in family]
+        sd = np.std(frs, ddof=1) if len(frs) > 1 else float("nan")
         print(
-            f"\nFamily FR over all its maps: mean {np.mean(frs):.3f}, SD {np.std(frs, ddof=1):.3f}, "
+            f"\nFamily FR over all its maps: mean {np.mean(frs):.3f}, SD {sd:.3f}, "
             f"range {min(frs):.3f}-{max(frs):.3f}."
         )
     print()
@@ -273,7 +278,8 @@ def run_maps(ckpt_root: Path, names: list[str], seeds: list[int], workers: int) 
         used = os.times()
         cpu_s = used.children_user + used.children_system - cpu.children_user - cpu.children_system
         keep_report(tmp, MAPS / f"{name}_run{seed}")
-        print(f"{name} run seed {seed}: {time.perf_counter() - start:.0f} s wall, {cpu_s:.0f} s CPU")
+        wall = time.perf_counter() - start
+        print(f"{name} run seed {seed}: {wall:.0f} s wall, {cpu_s:.0f} s CPU")
 
 
 def keep_report(source: Path, target: Path) -> None:
