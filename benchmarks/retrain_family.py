@@ -44,7 +44,7 @@ MAPS = DATA / "maps"
 STEM = "test_bundled_policy__test_policy_has_no_blind_spot"
 #: The checkpoints trained on the bundled demonstrations (``bundled``: the shipped CPU run).
 FAMILY = ("bundled", "act_s0", "act_s1", "act_s2", "act_s3", "act_s4")
-REGRESSION = ("act_maxx020_s0",)
+REGRESSION = ("act_maxx020_s0", "act_mtd026_s0", "act_mpd016_s0")
 #: A cell difference counted as large (the issue's measure).
 LARGE = 0.3
 #: Files of a report folder kept in the repository (the figures and the HTML are not).
