@@ -149,10 +149,13 @@ class Analysis:
     note : str or None
         Anything the reader must know (e.g. Kneedle found no knee).
     morans_p : float or None
-        Permutation p-value of Moran's I (esda's ``p_sim`` convention), when computed.
+        esda's folded ``p_sim`` of Moran's I (the smaller tail, so about two-sided), when
+        computed; kept for old readers.
     power : PowerFigures or None
         Smallest detectable rises and the run's status (``ok``, ``underpowered``,
         ``inconclusive``); ``None`` without rollouts.
+    morans_p_clustering : float or None
+        One-sided permutation p-value of clustering, ``(1 + #{I* >= I}) / (R + 1)``.
     """
 
     grid: Grid
@@ -170,6 +173,7 @@ class Analysis:
     note: str | None
     morans_p: float | None = None
     power: PowerFigures | None = None
+    morans_p_clustering: float | None = None
 
     @property
     def scan_p(self) -> float | None:
@@ -340,6 +344,7 @@ def analyze(
         seed=seed,
         note=note,
         morans_p=None if moran is None else moran.p_value,
+        morans_p_clustering=None if moran is None else moran.p_clustering,
         power=power_figures(
             counts_grid, fails_grid, scan.critical_llr if scan is not None else float("inf")
         ),

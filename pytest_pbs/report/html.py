@@ -212,6 +212,7 @@ def _cards(report: Mapping[str, Any]) -> str:
         ("region LLR", _num(report.get("region_llr"), 2)),
         ("scan p-value", _num(report.get("scan_p"), 3)),
         ("Moran's I", _num(report.get("morans_i"), 3)),
+        ("Moran clustering p (one-sided)", _num(report.get("morans_p_clustering"), 3)),
         ("critical LLR", _num(scan.get("critical_llr"), 2)),
         ("selection", _e(report.get("selection", "–"))),
         ("max window", _e(f"{report['max_window']}x{report['max_window']}"))

@@ -54,6 +54,7 @@ def report_dict(
         "fr": _round(analysis.fr),
         "morans_i": _round(analysis.morans_i),
         "morans_p": _round(analysis.morans_p),
+        "morans_p_clustering": _round(analysis.morans_p_clustering),
         "region_llr": float(analysis.region_llr),
         "scan_p": None if scan is None else float(scan.p_value),
         "max_window": scan.max_window if scan is not None else None,

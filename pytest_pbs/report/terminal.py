@@ -74,7 +74,11 @@ def format_summary(
         f"  rollouts {analysis.n_rollouts} (failures {analysis.failures}, errors "
         f"{analysis.n_errors})  FR {_fmt(analysis.fr)}  region LLR {analysis.region_llr:.3f}  "
         f"Moran's I {_fmt(analysis.morans_i)}"
-        + (f" (p {analysis.morans_p:.3g})" if analysis.morans_p is not None else "")
+        + (
+            f" (one-sided clustering p {analysis.morans_p_clustering:.3g})"
+            if analysis.morans_p_clustering is not None
+            else ""
+        )
         + "  scan p "
         f"{'n/a' if scan is None else format(scan.p_value, '.4g')}"
         + (

@@ -150,3 +150,56 @@ def test_moran_test_is_none_when_undefined() -> None:
     rng = np.random.default_rng(0)
     assert moran_test(np.full((3, 3), 2.0), rng=rng) is None
     assert moran_test(np.arange(9.0).reshape(3, 3), permutations=0, rng=rng) is None
+
+
+def test_one_sided_clustering_p_agrees_with_esdas_simulated_tail() -> None:
+    """The named one-sided p against esda's own permuted I's: ``(1 + #{I* >= I}) / (R + 1)``."""
+    from pytest_pbs.core.stats.moran import moran_test
+
+    rng = np.random.default_rng(5)
+    values = rng.gamma(0.5, 2.0, size=(6, 6))
+    values[1:3, 1:3] += 1.0  # mild clustering: the p is in the middle, where the tails differ
+    weights = libpysal.weights.lat2W(6, 6, rook=True)
+    np.random.seed(2)  # noqa: NPY002  (esda draws from numpy's global generator)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reference = esda.Moran(values.ravel(), weights, transformation="B", permutations=4999)
+    esda_one_sided = (1 + int((reference.sim >= reference.I).sum())) / 5000
+    ours = moran_test(values, permutations=4999, rng=np.random.default_rng(9))
+    assert ours is not None
+    se = math.sqrt(esda_one_sided * (1 - esda_one_sided) / 4999)
+    assert abs(ours.p_clustering - esda_one_sided) <= 5 * se + 2 / 5000
+    # the folded value is the smaller tail: never above the one-sided one
+    assert ours.p_value <= ours.p_clustering + 1e-12
+
+
+def test_one_sided_p_is_large_for_dispersion() -> None:
+    from pytest_pbs.core.stats.moran import moran_test
+
+    board = np.indices((6, 6)).sum(axis=0) % 2 * 3.0 + np.arange(36).reshape(6, 6) * 1e-3
+    result = moran_test(board, permutations=199, rng=np.random.default_rng(0))
+    assert result is not None
+    assert result.p_clustering > 0.99  # a checkerboard is the opposite of clustering
+    assert result.p_value < 0.01  # while the folded value calls it extreme
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("shape", "zero_share"), [((7, 7), 0.0), ((7, 7), 0.6), ((4, 9), 0.3)])
+def test_one_sided_p_holds_its_level_under_the_null(
+    shape: tuple[int, int], zero_share: float
+) -> None:
+    """Exchangeable values (many tied zeros, as cell LLRs are): P(p <= 0.05) <= 0.05 + 2 SE."""
+    from pytest_pbs.core.stats.moran import moran_test
+
+    rng = np.random.default_rng([11, shape[0], round(zero_share * 10)])
+    runs, one_sided, folded = 600, 0, 0
+    for _ in range(runs):
+        values = rng.gamma(0.5, 2.0, size=shape) * (rng.random(shape) >= zero_share)
+        result = moran_test(values, permutations=199, rng=rng)
+        if result is None:
+            continue
+        one_sided += result.p_clustering <= 0.05
+        folded += result.p_value <= 0.05
+    se = math.sqrt(0.05 * 0.95 / runs)
+    assert one_sided / runs <= 0.05 + 2 * se
+    assert folded / runs > 0.05 + 2 * se  # why the folded value is not the one printed

@@ -14,6 +14,8 @@ import numpy.typing as npt
 
 #: Permutations per chunk of the permutation test (bounded memory on large grids).
 _CHUNK = 128
+#: Permuted I within this relative distance of the observed one count as ``>=`` (float noise).
+_TIE = 1e-9
 
 
 def rook_pairs(mask: npt.ArrayLike) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
@@ -83,16 +85,21 @@ class MoranTest:
     i : float
         Observed I.
     p_value : float
-        esda's ``p_sim`` convention: ``(larger + 1) / (R + 1)`` with ``larger = #{I_perm >=
-        I}``, replaced by ``R - larger`` when that is smaller (the tail on the observed side);
-        the values are permuted over the included cells.
+        esda's folded ``p_sim``: ``(larger + 1) / (R + 1)`` with ``larger = #{I_perm >= I}``,
+        replaced by ``R - larger`` when that is smaller (the tail on the observed side, so
+        about twice as liberal as either one-sided test); kept for old reports.
     permutations : int
         ``R``.
+    p_clustering : float
+        The one-sided clustering p-value ``(1 + #{I_perm >= I}) / (R + 1)``: an exact Monte
+        Carlo test of "no positive spatial autocorrelation" (values exchangeable over the
+        included cells) against clustering of high (or of low) values.
     """
 
     i: float
     p_value: float
     permutations: int
+    p_clustering: float = float("nan")
 
 
 def moran_test(
@@ -113,7 +120,12 @@ def moran_test(
         size = min(_CHUNK, permutations - start)
         shuffled = rng.permuted(np.tile(z, (size, 1)), axis=1)
         simulated[start : start + size] = _statistic(shuffled, first, second)
-    larger = int((simulated >= observed).sum())
-    if permutations - larger < larger:
-        larger = permutations - larger
-    return MoranTest(observed, (larger + 1.0) / (permutations + 1.0), permutations)
+    larger = int((simulated >= observed - _TIE * max(1.0, abs(observed))).sum())
+    exact = int((simulated >= observed).sum())  # esda's comparison, for the folded value
+    folded = min(exact, permutations - exact)
+    return MoranTest(
+        i=observed,
+        p_value=(folded + 1.0) / (permutations + 1.0),
+        permutations=permutations,
+        p_clustering=(larger + 1.0) / (permutations + 1.0),
+    )
