@@ -346,7 +346,10 @@ def analyze(
         morans_p=None if moran is None else moran.p_value,
         morans_p_clustering=None if moran is None else moran.p_clustering,
         power=power_figures(
-            counts_grid, fails_grid, scan.critical_llr if scan is not None else float("inf")
+            counts_grid,
+            fails_grid,
+            scan.critical_llr if scan is not None else float("inf"),
+            scan.max_window if scan is not None else 3,
         ),
     )
 

@@ -115,3 +115,65 @@ def test_verdict_labels_in_words() -> None:
     stand_in = analyze(_records(np.ones((7, 7)), 5, 0), grid, seed=0)
     assert verdict_label(stand_in, passed).startswith("INCONCLUSIVE (the policy failed in 100.0%")
     assert verdict_label(stand_in, Verdict(False, ("x",))) == "FAIL"
+
+
+def test_cells_detection_probability_matches_simulation_of_four_single_cells() -> None:
+    """W = 1: a 2x2 spot is seen through its four cells' own LLRs; exact sum vs brute force."""
+    from pytest_pbs.core.stats.llr import scan_llr
+    from pytest_pbs.core.stats.power import cells_detection_probability
+
+    rng = np.random.default_rng(4)
+    p, delta, k, n_out, critical = 0.15, 0.3, 10, 450, 5.5
+    inside = rng.binomial(k, p + delta, size=(100_000, 4))
+    outside = rng.binomial(n_out, p, size=100_000)
+    llr = scan_llr(inside, k, (inside.sum(axis=1) + outside)[:, None], 4 * k + n_out)
+    simulated = float((llr.max(axis=1) > critical).mean())
+    exact = cells_detection_probability(delta, p, k, 4, n_out, critical)
+    assert exact == pytest.approx(simulated, abs=4 * np.sqrt(simulated * (1 - simulated) / 1e5))
+    one = cells_detection_probability(delta, p, k, 1, n_out, critical)
+    assert one == pytest.approx(detection_probability(delta, p, k, n_out, critical))
+
+
+def test_single_cell_scan_needs_a_larger_2x2_rise() -> None:
+    counts, failures = np.full((7, 7), 10), np.full((7, 7), 2)
+    windows = power_figures(counts, failures, 6.0, max_window=2)
+    cells = power_figures(counts, failures, 6.0, max_window=1)
+    assert windows is not None and cells is not None
+    assert windows.rise_2x2 is not None and cells.rise_2x2 is not None
+    assert cells.rise_2x2 > windows.rise_2x2 + 0.05
+    assert cells.rise_1cell == windows.rise_1cell
+    assert cells.reason is not None and "single cells" in cells.reason
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("max_window", [1, 2, 3])
+@pytest.mark.parametrize("spot", [1, 2])
+def test_simulated_power_at_the_reported_rise_is_at_least_80_percent(
+    max_window: int, spot: int
+) -> None:
+    """The scan with largest side W, at the reported rise, finds the spot in >= 80% (- 3 SE).
+
+    The figure is exact for the spot's own windows, so the power there is 0.80 or a little
+    more (other windows add detections); before, W = 1 reported a 2x2 rise that the scan found
+    in about 30% of runs."""
+    from pytest_pbs.core.stats.selection import window_llrs
+
+    counts = np.full((7, 7), 10)
+    rng = np.random.default_rng([5, max_window, spot])
+    flat = rng.binomial(counts, 0.15)
+    critical = scan_counts(
+        counts, flat, max_window=max_window, permutations=999, rng=rng
+    ).critical_llr
+    figures = power_figures(counts, flat, critical, max_window)
+    assert figures is not None
+    rise = figures.rise_1cell if spot == 1 else figures.rise_2x2
+    assert rise is not None
+    runs, found = 2000, 0
+    for _ in range(runs):
+        rates = np.full((7, 7), figures.fr)
+        row, col = (int(v) for v in rng.integers(0, 7 - spot + 1, 2))
+        rates[row : row + spot, col : col + spot] = min(1.0, figures.fr + rise)
+        failures = rng.binomial(counts, rates)
+        found += window_llrs(counts, failures, max_window)[1].max() > critical
+    power = found / runs
+    assert power >= 0.8 - 3 * np.sqrt(0.8 * 0.2 / runs)

@@ -7,8 +7,11 @@ The detection probability of that event is computed exactly from the two binomia
 distributions (``C_in ~ Bin(n_in, p + delta)``, ``C_out ~ Bin(n_out, p)``, the rare tails cut
 off at ``1e-12`` and, for very large budgets, neighbouring outside counts pooled), and the
 smallest ``delta`` with probability ``>= power`` is found by 12 bisection steps (to 1/4096 of
-``1 - p``). Other windows can only
-add detections, so the figure is an upper bound of the true smallest detectable rise (a
+``1 - p``). Only windows the scan scores count: a 2x2 blind spot is its own window when the
+largest window side ``W >= 2``; with ``W = 1`` the scan sees it only through its four cells, and
+the detection event is "one of the four cells' own LLR exceeds the critical LLR"
+(:func:`cells_detection_probability`, exact given the binomials). Other windows can only add
+detections, so the figure is an upper bound of the true smallest detectable rise (a
 conservative claim of power).
 """
 
@@ -77,21 +80,84 @@ def detection_probability(
     return float((p_in[:, None] * p_out[None, :] * (llr > critical)).sum())
 
 
+def _none_above(k: int, cells: int) -> npt.NDArray[np.float64]:
+    """``(k + 1, cells k + 1)``: row ``t``, column ``T``: the share of the ways to spread ``T``
+    failures over ``cells`` cells of ``k`` rollouts each with every cell at most ``t``."""
+    from scipy.special import comb  # scipy on use, not at plugin load
+
+    weights = comb(k, np.arange(k + 1))
+    table = np.zeros((k + 1, cells * k + 1))
+    for t in range(k + 1):
+        poly = np.where(np.arange(k + 1) <= t, weights, 0.0)
+        total = np.ones(1)
+        for _ in range(cells):
+            total = np.convolve(total, poly)
+        table[t] = total
+    return table / comb(cells * k, np.arange(cells * k + 1))
+
+
+def cells_detection_probability(
+    delta: float,
+    p: float,
+    k: int,
+    cells: int,
+    n_out: int,
+    critical: float,
+    outside: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None,
+) -> float:
+    """Probability that one of ``cells`` cells of ``k`` rollouts at ``p + delta`` has its own
+    LLR ``> critical``, the other ``n_out`` rollouts at ``p``.
+
+    Given the outside failures ``C_out`` and the spot's total ``T``, the cells' failures are
+    hypergeometric over the equal cells, and a cell's LLR (its totals fixed) grows with its
+    failures, so none fires exactly when every cell holds at most ``t*(C_out + T)`` failures
+    (:func:`_none_above`); summed over the laws of ``C_out`` and ``T ~ Bin(cells k, p + delta)``.
+    """
+    if cells == 1:
+        return detection_probability(delta, p, k, n_out, critical, outside)
+    v_out, p_out = outside if outside is not None else _support(n_out, p)
+    n_spot = cells * k
+    v_in = np.arange(n_spot + 1, dtype=np.float64)
+    p_in = binomial_pmf(v_in.astype(np.int64), n_spot, min(1.0, p + delta))
+    total = v_in[:, None] + v_out[None, :]  # (T, C_out)
+    c = np.arange(k + 1, dtype=np.float64)
+    llr = scan_llr(c[None, None, :], k, total[..., None], n_spot + n_out)
+    fires = (llr > critical) & (c[None, None, :] <= total[..., None])
+    threshold = np.where(fires.any(axis=2), fires.argmax(axis=2) - 1, k)  # largest quiet count
+    none = _none_above(k, cells)[np.clip(threshold, 0, k), v_in.astype(np.int64)[:, None]]
+    none = np.where(threshold < 0, 0.0, none)
+    return float(1.0 - (p_in[:, None] * p_out[None, :] * none).sum())
+
+
 def detectable_rise(
-    p: float, n_in: int, n_out: int, critical: float, power: float = TARGET_POWER
+    p: float,
+    n_in: int,
+    n_out: int,
+    critical: float,
+    power: float = TARGET_POWER,
+    cells: int = 1,
 ) -> float | None:
     """Smallest ``delta`` detected with probability ``>= power``; ``None`` if no
-    ``delta <= 1 - p`` is (or the critical LLR is infinite)."""
+    ``delta <= 1 - p`` is (or the critical LLR is infinite).
+
+    ``cells = 1``: one scored window of ``n_in`` rollouts; ``cells > 1``: the spot is seen only
+    through ``cells`` single cells of ``n_in`` rollouts each (:func:`cells_detection_probability`).
+    """
     if not math.isfinite(critical) or n_in <= 0 or n_out <= 0 or not 0 <= p < 1:
         return None
     top = 1.0 - p
     outside = _support(n_out, p)
-    if detection_probability(top, p, n_in, n_out, critical, outside) < power:
+
+    def detected(delta: float) -> bool:
+        chance = cells_detection_probability(delta, p, n_in, cells, n_out, critical, outside)
+        return chance >= power
+
+    if not detected(top):
         return None
     lo, hi = 0.0, top
     for _ in range(12):
         mid = (lo + hi) / 2
-        if detection_probability(mid, p, n_in, n_out, critical, outside) >= power:
+        if detected(mid):
             hi = mid
         else:
             lo = mid
@@ -114,7 +180,8 @@ class PowerFigures:
         Detection probability the figures are for (0.8).
     rise_1cell, rise_2x2 : float or None
         Smallest rise above ``fr`` of a 1-cell and a 2x2-cell blind spot detected with
-        probability ``power``; ``None`` when even a blind spot failing every rollout is not.
+        probability ``power`` by the windows the scan scores (``max_window``); ``None`` when
+        even a blind spot failing every rollout is not.
     status : str
         ``"ok"``, ``"underpowered"`` (a +0.25 2x2 blind spot could not have been seen with
         80% power) or ``"inconclusive"`` (the policy fails or succeeds almost everywhere).
@@ -130,12 +197,16 @@ class PowerFigures:
     rise_2x2: float | None
     status: str
     reason: str | None
+    max_window: int = 3
 
 
 def power_figures(
-    counts: npt.ArrayLike, failures: npt.ArrayLike, critical: float
+    counts: npt.ArrayLike, failures: npt.ArrayLike, critical: float, max_window: int = 3
 ) -> PowerFigures | None:
-    """:class:`PowerFigures` of a run from its per-cell counts; ``None`` without rollouts."""
+    """:class:`PowerFigures` of a run from its per-cell counts; ``None`` without rollouts.
+
+    ``max_window`` is the scan's largest window side: with 1 a 2x2 blind spot is seen only
+    through its single cells."""
     n_grid = np.asarray(counts, dtype=np.int64)
     n_total = int(n_grid.sum())
     c_total = int(np.asarray(failures, dtype=np.int64).sum())
@@ -147,7 +218,13 @@ def power_figures(
     rises: list[float | None] = []
     for cells in (1, 4):
         n_in = min(round(cells * per_cell), n_total - 1)
-        rises.append(detectable_rise(fr, n_in, n_total - n_in, critical))
+        if cells > 1 and max_window < 2:
+            k_cell = max(1, min(round(per_cell), (n_total - 1) // cells))
+            rises.append(
+                detectable_rise(fr, k_cell, n_total - cells * k_cell, critical, cells=cells)
+            )
+        else:
+            rises.append(detectable_rise(fr, n_in, n_total - n_in, critical))
     status, reason = "ok", None
     if fr >= 1 - ALMOST_EVERYWHERE or fr <= ALMOST_EVERYWHERE:
         status = "inconclusive"
@@ -166,6 +243,8 @@ def power_figures(
             needs = f"no 2x2 blind spot above FR {fr:.2f}, however strong, is seen"
         else:
             needs = f"a 2x2 blind spot needs +{rises[1]:.2f} above FR {fr:.2f} to be seen"
+        if max_window < 2:
+            needs += " through its single cells (max window 1)"
         reason = (
             f"{needs} with 80% power at {per_cell:.0f} rollouts per cell; "
             f"a +{REFERENCE_RISE:.2f} one could have been missed"
@@ -179,4 +258,5 @@ def power_figures(
         rise_2x2=rises[1],
         status=status,
         reason=reason,
+        max_window=max_window,
     )
