@@ -7,7 +7,12 @@ Scenarios:
 * ``null``: the factor does nothing (every level the same field) -> rejection rate ~ alpha;
 * ``local``: the blind spot is gone at the last level (only 4 of 49 cells differ);
 * ``moved``: at the last level the blind spot sits elsewhere (same overall rate);
-* ``shift``: every cell's rate rises by 0.1 at the last level.
+* ``shift``: every cell's rate rises by 0.1 at the last level;
+* ``logit``: every cell's log odds rise by 1 at the last level (a main effect with no
+  interaction: the interaction test's null holds).
+
+The interaction column is the exact conditional test given both margins; ``bootstrap`` is the
+conditional parametric bootstrap it replaced, on the same tables.
 
 For each: the share of runs whose ``any`` / ``main`` / ``interaction`` p-value and the
 factor's p-value ``min(1, 2 min(any, main))`` are at most alpha, next to the chi-square
@@ -22,11 +27,12 @@ from __future__ import annotations
 import argparse
 import os
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
 
-from pytest_pbs.core.stats.factors import factor_test
+from pytest_pbs.core.stats.factors import additive_deviance, conditional_draw, factor_test
 
 N = 7
 BASE, SPOT = 0.15, 0.5
@@ -45,23 +51,47 @@ def synthetic_failure_field(scenario: str, levels: int) -> np.ndarray:
         last[4:6, 4:6] = SPOT
     elif scenario == "shift":
         last += 0.1
+    elif scenario == "logit":
+        last[:] = 1 / (1 + np.exp(-(np.log(last / (1 - last)) + 1.0)))
     elif scenario != "null":
         raise ValueError(scenario)
     p[:, -1] = last.reshape(-1)
     return p
 
 
+def bootstrap_interaction_p(
+    n: np.ndarray, f: np.ndarray, replicates: int, rng: np.random.Generator
+) -> float:
+    """The interaction p-value as computed before: conditional parametric bootstrap at the
+    fitted additive model (informative strata only, as ``factor_test`` drops the rest)."""
+    rows_n, rows_f = n.sum(axis=1), f.sum(axis=1)
+    keep = (rows_f > 0) & (rows_f < rows_n)
+    n_, f_ = n[keep], f[keep]
+    if n_.shape[0] == 0:
+        return 1.0
+    observed, fitted = additive_deviance(n_, f_)
+    totals = f_.sum(axis=1)
+    hits = sum(
+        additive_deviance(n_, conditional_draw(n_, fitted, totals, rng))[0] >= observed - 1e-9
+        for _ in range(replicates)
+    )
+    return (1 + hits) / (replicates + 1)
+
+
 def run(
     scenario: str, levels: int, k: int, sims: int, replicates: int, alpha: float, seed: int
 ) -> dict[str, float]:
-    rng = np.random.default_rng([seed, levels, k, hash(scenario) % 1000])
+    rng = np.random.default_rng([seed, levels, k, zlib.crc32(scenario.encode())])
     p = synthetic_failure_field(scenario, levels)
     n = np.full(p.shape, k)
     hits = dict.fromkeys(
-        ["any", "main", "interaction", "factor", "any_chi2", "main_chi2", "interaction_chi2"], 0
+        ["any", "main", "interaction", "factor", "any_chi2", "main_chi2", "interaction_chi2",
+         "bootstrap"], 0
     )
     for _ in range(sims):
-        result = factor_test(n, rng.binomial(n, p), replicates=replicates, rng=rng)
+        failures = rng.binomial(n, p)
+        result = factor_test(n, failures, replicates=replicates, rng=rng)
+        hits["bootstrap"] += bootstrap_interaction_p(n, failures, replicates, rng) <= alpha
         hits["any"] += result.any_p <= alpha
         hits["main"] += result.main_p <= alpha
         hits["interaction"] += result.interaction_p <= alpha
@@ -88,17 +118,20 @@ def main() -> None:
         f"{args.alpha}; rejection rates (binomial standard error at 0.05 over {args.sims} runs: "
         f"{np.sqrt(0.05 * 0.95 / args.sims):.3f}).",
         "",
-        "| scenario | L | K | any | main | by-position | factor p | any chi2 | main chi2 | "
-        "by-position chi2 |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| scenario | L | K | runs | any | main | by-position (exact, SE) | before: bootstrap "
+        "(SE) | factor p | any chi2 | main chi2 | by-position chi2 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for scenario in ("null", "local", "moved", "shift"):
+    for scenario in ("null", "logit", "local", "moved", "shift"):
         for levels, k in ((2, 4), (3, 6)):
-            sims = args.sims if scenario == "null" else args.power_sims
+            sims = args.sims if scenario in ("null", "logit") else args.power_sims
             r = run(scenario, levels, k, sims, args.replicates, args.alpha, args.seed)
+            se_i = np.sqrt(max(r["interaction"], 1e-9) * (1 - r["interaction"]) / sims)
+            se_b = np.sqrt(max(r["bootstrap"], 1e-9) * (1 - r["bootstrap"]) / sims)
             lines.append(
-                f"| {scenario} | {levels} | {k} | {r['any']:.3f} | {r['main']:.3f} | "
-                f"{r['interaction']:.3f} | {r['factor']:.3f} | {r['any_chi2']:.3f} | "
+                f"| {scenario} | {levels} | {k} | {sims} | {r['any']:.3f} | {r['main']:.3f} | "
+                f"{r['interaction']:.3f} ({se_i:.3f}) | {r['bootstrap']:.3f} ({se_b:.3f}) | "
+                f"{r['factor']:.3f} | {r['any_chi2']:.3f} | "
                 f"{r['main_chi2']:.3f} | {r['interaction_chi2']:.3f} |"
             )
             print(lines[-1], flush=True)

@@ -177,6 +177,75 @@ def test_power_with_a_factor_effect() -> None:
     assert local / sims >= 0.25 and shift / sims >= 0.75, (local, shift)
 
 
+def _tables_with_margins(n: np.ndarray, f: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """Brute force: every table with f's row and column sums, and its exact conditional law
+    ``prod C(n, f)`` (normalised)."""
+    import itertools
+
+    from scipy.special import comb
+
+    rows, cols = f.sum(axis=1), f.sum(axis=0)
+    tables, weights = [], []
+    for values in itertools.product(*[range(int(v) + 1) for v in n.ravel()]):
+        table = np.array(values).reshape(n.shape)
+        if (table.sum(axis=1) == rows).all() and (table.sum(axis=0) == cols).all():
+            tables.append(table)
+            weights.append(float(np.prod(comb(n, table))))
+    return tables, np.array(weights) / sum(weights)
+
+
+def test_margin_tables_follow_the_exact_conditional_law() -> None:
+    from scipy.stats import chisquare
+
+    from pytest_pbs.core.stats.factors import margin_tables
+
+    n = np.array([[3, 2, 2], [2, 4, 1], [4, 3, 2]])
+    f = np.array([[2, 0, 1], [1, 3, 0], [3, 1, 2]])
+    tables, law = _tables_with_margins(n, f)
+    draws = margin_tables(n, f, 20_000, np.random.default_rng(0))
+    assert (draws.sum(axis=2) == f.sum(axis=1)).all() and (draws.sum(axis=1) == f.sum(axis=0)).all()
+    assert (draws >= 0).all() and (draws <= n).all()
+    index = {tuple(t.ravel()): i for i, t in enumerate(tables)}
+    observed = np.bincount([index[tuple(d.ravel())] for d in draws], minlength=len(tables))
+    keep = law * 20_000 >= 5
+    expected = law[keep] * 20_000
+    stat = chisquare(observed[keep], expected * observed[keep].sum() / expected.sum())
+    assert stat.pvalue > 1e-3, (observed, law * 20_000)
+
+
+def test_interaction_p_matches_the_enumerated_conditional_p() -> None:
+    """The Monte Carlo p estimates the exact conditional P(D* >= D | both margins)."""
+    n = np.array([[3, 3], [3, 3], [3, 3], [2, 4]])
+    f = np.array([[3, 0], [0, 2], [2, 1], [1, 2]])
+    tables, law = _tables_with_margins(n, f)
+    observed = additive_deviance(n, f)[0]
+    exact = float(sum(w for t, w in zip(tables, law, strict=True)
+                      if additive_deviance(n, t)[0] >= observed - 1e-9))
+    result = factor_test(n, f, replicates=3999, rng=np.random.default_rng(4))
+    se = np.sqrt(exact * (1 - exact) / 3999)
+    assert abs(result.interaction_p - exact) <= 4 * se + 1 / 4000, (result.interaction_p, exact)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("levels", "k", "logit_shift"), [(2, 4, 0.0), (3, 6, 1.0)])
+def test_interaction_size_holds_on_the_seven_by_seven_grid(
+    levels: int, k: int, logit_shift: float
+) -> None:
+    """No interaction (the field of docs/factors-simulation.md; or a logit-additive shift at the
+    last level): P(interaction p <= 0.05) <= 0.05 + 2 SE."""
+    rng = np.random.default_rng([21, levels, k, round(logit_shift)])
+    field = np.full((7, 7), 0.15)
+    field[1:3, 1:3] = 0.5
+    logit = np.log(field / (1 - field)).reshape(-1, 1).repeat(levels, axis=1)
+    logit[:, -1] += logit_shift
+    p = 1 / (1 + np.exp(-logit))
+    n = np.full(p.shape, k)
+    sims, hits = 200, 0
+    for _ in range(sims):
+        hits += factor_test(n, rng.binomial(n, p), replicates=19, rng=rng).interaction_p <= 0.05
+    assert hits / sims <= 0.05 + 2 * np.sqrt(0.05 * 0.95 / sims), hits
+
+
 # ---------------------------------------------------------------- across level combinations
 def _runs(grid: Grid, rng: np.random.Generator, yaw_levels: tuple[float, ...]) -> list[LevelRun]:
     runs = []

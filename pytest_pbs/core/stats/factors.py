@@ -13,13 +13,14 @@ factor changes the failure rate somewhere), ``main = D(strata) - D(additive)`` a
 ``interaction = D(additive) - D(saturated)``, so ``any = main + interaction``. ``any`` and
 ``main`` get stratified permutation p-values (level labels shuffled among the rollouts of each
 stratum, i.e. the failures of a stratum redrawn multivariate-hypergeometrically over its levels:
-exact under "no effect", whatever the strata's rates). ``interaction`` gets a *conditional*
-parametric bootstrap: given its total failures, a stratum's failures over the levels follow
-Fisher's noncentral hypergeometric law with odds ``exp(b_l)``, free of the stratum's own
-``a_s``; tables are drawn from it at the fitted ``b`` (binomial draws at the fitted rates,
-kept when they sum to the stratum's total), so the ``S`` nuisance intercepts -- poorly
-estimated from a few rollouts each, which makes a plain plug-in bootstrap anti-conservative --
-never enter. The chi-square p-values are given beside them.
+exact under "no effect", whatever the strata's rates). ``interaction`` gets an *exact
+conditional* test: under the additive model the row and the column failure totals are
+sufficient for the nuisance parameters ``a_s`` and ``b_l``, so given both margins a table has
+probability proportional to ``prod_sl C(n_sl, f_sl)``, free of every parameter. Tables with
+those margins are drawn by a Markov chain of Diaconis-Sturmfels basic moves (a random 2 x 2
+sub-table redrawn from its exact conditional law, a heat-bath step), and the p-value is made
+exact by Besag and Clifford's parallel scheme (:func:`margin_tables`). The chi-square p-values
+are given beside them.
 
 Strata with no failure or no success carry no information about the factor (their rows add
 zero to every statistic) and are dropped first.
@@ -38,6 +39,7 @@ __all__ = [
     "additive_deviance",
     "conditional_draw",
     "factor_test",
+    "margin_tables",
     "strata_deviance",
 ]
 
@@ -155,7 +157,7 @@ class FactorTest:
     any_p, main_p : float
         Stratified permutation p-values, ``(1 + #{T* >= T}) / (1 + R)``.
     interaction_p : float
-        Parametric-bootstrap p-value from the fitted additive model.
+        Exact conditional p-value given both margins (:func:`margin_tables`).
     any_p_chi2, main_p_chi2, interaction_p_chi2 : float
         The same tests' chi-square p-values (asymptotic; unreliable for sparse tables).
     strata : int
@@ -190,6 +192,9 @@ def conditional_draw(
 ) -> np.ndarray:
     """Failures per (stratum, level) with each stratum's total fixed, from the additive model.
 
+    The conditional parametric bootstrap the interaction test used before the exact
+    conditional test (:func:`margin_tables`); kept for comparison (``benchmarks``).
+
     Independent binomials at ``rates`` conditioned on their row sum equal ``totals`` (drawn by
     rejection, ``tries`` candidates per stratum and round): given the total, their law is
     Fisher's noncentral hypergeometric one and depends on the levels' odds ratios only.
@@ -219,6 +224,84 @@ def conditional_draw(
         if not len(todo):
             return out
     raise RuntimeError("conditional draw did not converge")  # pragma: no cover - p > 1e-6
+
+
+def _heat_bath_step(
+    tables: np.ndarray, n: np.ndarray, log_choose: np.ndarray, rng: np.random.Generator
+) -> None:
+    """One basic move per chain, in place: rows ``a != b`` and columns ``c != d`` at random, the
+    2 x 2 sub-table redrawn from its law given its own margins (weights ``prod C(n, f)``)."""
+    chains, strata, levels = tables.shape
+    idx = np.arange(chains)
+    a = rng.integers(0, strata, chains)
+    b = (a + rng.integers(1, strata, chains)) % strata
+    c = rng.integers(0, levels, chains)
+    d = (c + rng.integers(1, levels, chains)) % levels
+    row_a = tables[idx, a, c] + tables[idx, a, d]
+    row_b = tables[idx, b, c] + tables[idx, b, d]
+    col_c = tables[idx, a, c] + tables[idx, b, c]
+    t = np.arange(log_choose.shape[1])[None, :]
+    cells = [(a, c, t), (a, d, row_a[:, None] - t), (b, c, col_c[:, None] - t),
+             (b, d, row_b[:, None] - col_c[:, None] + t)]
+    log_w = np.zeros((chains, t.shape[1]))
+    for rows, cols, value in cells:
+        size = n[rows, cols][:, None]
+        ok = (value >= 0) & (value <= size)
+        log_w += np.where(ok, log_choose[size, np.clip(value, 0, log_choose.shape[1] - 1)], -np.inf)
+    pick = np.argmax(log_w + rng.gumbel(size=log_w.shape), axis=1)
+    tables[idx, a, c] = pick
+    tables[idx, a, d] = row_a - pick
+    tables[idx, b, c] = col_c - pick
+    tables[idx, b, d] = row_b - col_c + pick
+
+
+def margin_tables(
+    n: np.ndarray, f: np.ndarray, replicates: int, rng: np.random.Generator, sweeps: int = 5
+) -> np.ndarray:
+    """``replicates`` tables exchangeable with ``f`` under "given both margins, probability
+    proportional to ``prod C(n_sl, f_sl)``" (the additive logit model's conditional law).
+
+    Besag and Clifford's parallel scheme: the chain of :func:`_heat_bath_step` (reversible
+    with that law as its stationary one) runs ``m = sweeps S L`` steps from the observed table
+    to a hub table, then ``replicates`` independent chains run ``m`` steps from the hub. Under
+    the null the observed table and the replicates are exchangeable however well the chain
+    mixes, so ``(1 + #{T* >= T}) / (R + 1)`` is an exact p-value; mixing only buys power.
+
+    Parameters
+    ----------
+    n, f
+        ``S x L`` rollouts and failures.
+    replicates
+        Tables ``R`` returned.
+    rng
+        Source of the moves.
+    sweeps
+        Steps per chain, in units of ``S L``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(R, S, L)`` tables with the row and column sums of ``f``.
+    """
+    from scipy.special import gammaln
+
+    n_, f_ = np.asarray(n, dtype=np.int64), np.asarray(f, dtype=np.int64)
+    strata, levels = n_.shape
+    if strata < 2 or levels < 2 or replicates <= 0:
+        return np.repeat(f_[None], max(replicates, 0), axis=0)
+    top = int(n_.max())
+    k = np.arange(top + 1)
+    log_choose = gammaln(k[:, None] + 1.0) - gammaln(k[None, :] + 1.0)
+    log_choose -= gammaln(np.maximum(k[:, None] - k[None, :], 0) + 1.0)
+    log_choose = np.where(k[None, :] <= k[:, None], log_choose, -np.inf)
+    steps = max(1, sweeps * strata * levels)
+    hub = f_[None].copy()
+    for _ in range(steps):
+        _heat_bath_step(hub, n_, log_choose, rng)
+    chains = np.repeat(hub, replicates, axis=0)
+    for _ in range(steps):
+        _heat_bath_step(chains, n_, log_choose, rng)
+    return chains
 
 
 def _chi2(lr: float, df: int) -> float:
@@ -265,12 +348,14 @@ def factor_test(
     inter_df = max(0, any_df - main_df)
 
     d_strata = strata_deviance(n_, f_)
-    d_add, fitted = additive_deviance(n_, f_)
+    d_add, _ = additive_deviance(n_, f_)
     any_lr, main_lr, inter_lr = d_strata, max(0.0, d_strata - d_add), d_add
 
     any_hits = main_hits = inter_hits = 0
     if replicates > 0:
         totals = f_.sum(axis=1)
+        for table in margin_tables(n_, f_, replicates, rng):
+            inter_hits += additive_deviance(n_, table)[0] >= inter_lr - 1e-9
         for _ in range(replicates):
             perm = np.stack(
                 [rng.multivariate_hypergeometric(n_[s], int(totals[s])) for s in range(strata)]
@@ -279,8 +364,6 @@ def factor_test(
             d_a, _ = additive_deviance(n_, perm)
             any_hits += d_s >= any_lr - 1e-9
             main_hits += d_s - d_a >= main_lr - 1e-9
-            boot = conditional_draw(n_, fitted, totals, rng)
-            inter_hits += additive_deviance(n_, boot)[0] >= inter_lr - 1e-9
     denominator = replicates + 1
     return FactorTest(
         any_lr=any_lr,
