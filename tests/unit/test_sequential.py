@@ -133,7 +133,7 @@ def test_a_policy_that_never_fails_passes_early() -> None:
     stage 2: a +0.25 spot shows no failure in 1% of its paths, above the 0.9% of beta spent
     by stage 1."""
     zeros = [(np.full((7, 7), 4, dtype=np.int64), np.zeros((7, 7), dtype=np.int64))] * 5
-    design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
+    design = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199, acceptance="mixture")
     looks = sequential_looks(zeros, design, seed=0)
     assert [look.decision for look in looks] == ["pass"]
     assert looks[0].accept_statistic == pytest.approx(16 * math.log(0.7))
@@ -145,6 +145,12 @@ def test_a_policy_that_never_fails_passes_early() -> None:
     looks = sequential_looks(zeros, scan, seed=0)
     assert [look.decision for look in looks] == ["continue", "pass"]
     assert looks[1].accept_boundary > 0 == looks[1].statistic
+    # The conditional acceptance (the default) learns nothing from stages without a failure:
+    # given T = 0 every window's count is 0 under any odds ratio, so the run goes on.
+    default = SequentialDesign(stages=5, k=20, alpha=0.05, permutations=199)
+    looks = sequential_looks(zeros, default, seed=0)
+    assert [look.decision for look in looks] == ["continue"] * 4 + ["pass"]
+    assert looks[0].accept_statistic == pytest.approx(0.0, abs=1e-9)
 
 
 def test_a_strong_blind_spot_fails_early() -> None:
@@ -169,13 +175,15 @@ def test_false_alarms_stay_at_alpha_by_simulation() -> None:
 
 
 @pytest.mark.slow
-def test_the_design_alternative_passes_early_at_most_beta_by_simulation() -> None:
+def test_the_plug_in_design_before_passes_early_at_most_beta_on_its_own_case() -> None:
     """Ville's bound with the pooled rate standing in for the background: fields with a 2x2
     +0.3 blind spot at a random position (test double), rejection off (R = 9 allows none at
     alpha 0.05), pass early at most beta + 3 standard errors of the time, while flat fields of
     the same rate pass early far more often."""
     beta, runs, n = 0.1, 300, 5
-    design = SequentialDesign(stages=4, k=12, alpha=0.05, permutations=9, rise=0.3, beta=beta)
+    design = SequentialDesign(
+        stages=4, k=12, alpha=0.05, permutations=9, rise=0.3, beta=beta, acceptance="mixture"
+    )
     rng = np.random.default_rng(11)
     early = {0.0: 0, 0.3: 0}
     for lift in early:
@@ -188,3 +196,103 @@ def test_the_design_alternative_passes_early_at_most_beta_by_simulation() -> Non
             early[lift] += looks[-1].decision == "pass" and looks[-1].stage < 4
     assert early[0.3] / runs <= beta + 3 * math.sqrt(beta * (1 - beta) / runs)
     assert early[0.0] / runs > 0.5
+
+
+def test_conditional_acceptance_equals_the_brute_force_profile() -> None:
+    """``r_w`` against scipy's noncentral hypergeometric pmf, profiled by a bounded optimiser,
+    on unequal counts with an empty cell; the bound is never below the sup, and close."""
+    from scipy.optimize import minimize_scalar
+    from scipy.stats import hypergeom, nchypergeom_fisher
+
+    from pytest_pbs.core.stats.acceptance import _shape_statistic
+
+    rng = np.random.default_rng(1)
+    n, looks = 4, 3
+    counts = rng.integers(1, 4, (looks, n, n))
+    counts[1, 0, 0] = 0
+    failures = rng.binomial(counts, 0.3)
+    failures[:, 1:3, 1:3] = rng.binomial(counts[:, 1:3, 1:3], 0.7)
+    for side, lam0 in ((1, 2.2), (2, 1.24), (3, 0.5)):
+        profiles = []
+        for r in range(n - side + 1):
+            for c in range(n - side + 1):
+
+                def minus_llr(lam: float, r: int = r, c: int = c) -> float:
+                    total = 0.0
+                    for i in range(looks):
+                        w = counts[i, r : r + side, c : c + side].sum()
+                        x = failures[i, r : r + side, c : c + side].sum()
+                        big, t = counts[i].sum(), failures[i].sum()
+                        total += nchypergeom_fisher.logpmf(x, big, w, t, np.exp(lam))
+                        total -= hypergeom.logpmf(x, big, w, t)
+                    return -total
+
+                best = minimize_scalar(minus_llr, bounds=(lam0, lam0 + 40), method="bounded",
+                                       options={"xatol": 1e-10})
+                profiles.append(max(-best.fun, -minus_llr(lam0)))
+        expected = np.log(np.mean(np.exp(profiles)))
+        got = _shape_statistic(counts, failures[None], side, np.array([lam0]))[0]
+        assert expected - 1e-9 <= got <= expected + 0.01
+
+
+def test_least_logit_rise_and_rate_bounds() -> None:
+    from scipy.optimize import brentq
+
+    from pytest_pbs.core.stats.acceptance import least_logit_rise, logit_rise, rate_interval
+
+    grid = np.linspace(1e-4, 0.9999, 200_001)
+    for delta, lo, hi in ((0.3, 0.0, 1.0), (0.3, 0.02, 0.1), (0.5, 0.3, 0.4), (0.3, 0.6, 0.9)):
+        inside = grid[(grid >= lo) & (grid <= hi)]
+        q = np.minimum(inside + delta, 1 - 1e-15)
+        brute = np.min(np.log(q / (1 - q)) - np.log(inside / (1 - inside)))
+        got = least_logit_rise(delta, np.array([lo]), np.array([hi]))[0]
+        assert got <= brute + 1e-6 and (got >= brute - 1e-3 or not np.isfinite(brute))
+    assert least_logit_rise(0.3, np.array([0.0]), np.array([1.0]))[0] == pytest.approx(
+        logit_rise(0.3)
+    )
+    assert least_logit_rise(0.3, np.array([0.75]), np.array([0.9]))[0] == np.inf
+    lo, hi = rate_interval(np.array([200.0]), np.array([30.0]), 0.01)
+
+    def kl(q: float) -> float:
+        p = 0.15
+        return 200 * (p * np.log(p / q) + (1 - p) * np.log((1 - p) / (1 - q))) - np.log(100)
+
+    assert lo[0] == pytest.approx(brentq(kl, 1e-9, 0.15), abs=1e-9)
+    assert hi[0] == pytest.approx(brentq(kl, 0.15, 1 - 1e-9), abs=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("n", "k", "base", "side", "delta"),
+    [(3, 10, 0.65, 1, 0.5), (5, 12, 0.5, 2, 0.3), (5, 20, 0.15, 1, 0.5), (6, 10, 0.02, 3, 0.3)],
+)
+def test_family_blind_spots_pass_early_at_most_beta(
+    n: int, k: int, base: float, side: int, delta: float
+) -> None:
+    """Off the case the plug-in design was made on (other grids, base rates, K, shapes): a
+    blind spot of the family is accepted before the last look at most beta + 2 SE of the time
+    (rejection left out, which can only lower the share)."""
+    from pytest_pbs.core.stats.acceptance import (
+        acceptance_llr,
+        design_shapes,
+        interval_level,
+        ville_beta,
+    )
+
+    beta, runs, stages = 0.1, 400, 5
+    rng = np.random.default_rng([3, n, k, side])
+    bounds = stage_bounds(k, stages)
+    counts = np.stack([np.full((n, n), b - a) for a, b in bounds])
+    rates = np.full((runs, n, n), base)
+    rows, cols = rng.integers(0, n - side + 1, (2, runs))
+    for dr in range(side):
+        for dc in range(side):
+            rates[np.arange(runs), rows + dr, cols + dc] = min(1.0, base + delta)
+    failures = rng.binomial(counts[None], rates[:, None])
+    shapes = design_shapes(n, 3, 0.3, 0.5)
+    level = interval_level(beta, len(bounds))
+    passed = np.zeros(runs, dtype=bool)
+    for j in range(len(bounds) - 1):
+        stat = acceptance_llr(counts[: j + 1], failures[:, : j + 1], shapes, level)
+        passed |= stat < math.log(ville_beta(beta))
+    assert passed.mean() <= beta + 2 * math.sqrt(beta * (1 - beta) / runs)

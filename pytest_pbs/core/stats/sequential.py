@@ -50,6 +50,13 @@ import numpy as np
 import numpy.typing as npt
 from scipy.stats import norm
 
+from pytest_pbs.core.stats.acceptance import (
+    DEFAULT_CELL_RISE,
+    acceptance_llr,
+    design_shapes,
+    interval_level,
+    ville_beta,
+)
 from pytest_pbs.core.stats.llr import scan_llr
 from pytest_pbs.core.stats.selection import (
     block_sums,
@@ -69,11 +76,12 @@ DEFAULT_STAGES = 10
 DEFAULT_RISE = 0.3
 #: Default total probability of early acceptance allowed against the design alternative.
 DEFAULT_BETA = 0.04
-#: Default acceptance statistic (see :func:`mixture_llr`).
-DEFAULT_ACCEPTANCE = "mixture"
+#: Default acceptance statistic (see :mod:`pytest_pbs.core.stats.acceptance`).
+DEFAULT_ACCEPTANCE = "conditional"
 SPENDING = ("pocock", "obf")
-#: ``mixture``: the design alternative's likelihood ratio; ``scan``: the rejection statistic.
-ACCEPTANCE = ("mixture", "scan")
+#: ``conditional``: the family's conditional likelihood ratio (the default);
+#: ``mixture``: the 2x2 design's plug-in likelihood ratio (before); ``scan``: on ``T_j``.
+ACCEPTANCE = ("conditional", "mixture", "scan")
 _TIE = 1e-9
 
 
@@ -123,7 +131,7 @@ class SequentialDesign:
     spending : str
         ``pocock`` or ``obf``.
     rise : float
-        Design rise of the acceptance boundary.
+        Additive rise of the acceptance family's squares of side 2 and more.
     beta : float
         Total early-acceptance probability allowed against the design alternative (0: never
         accept before the last look).
@@ -131,9 +139,13 @@ class SequentialDesign:
         Maps drawn under the design alternative at each look to place the ``scan``
         acceptance boundary (the ``mixture`` boundary needs none).
     acceptance : str
-        ``mixture``: pass when :func:`mixture_llr` ``< ln beta`` (Ville's inequality);
+        ``conditional``: pass when :func:`~pytest_pbs.core.stats.acceptance.acceptance_llr`
+        ``< ln beta`` (Ville's inequality, for every square of the family);
+        ``mixture``: pass when :func:`mixture_llr` ``< ln beta`` (the plug-in design before);
         ``scan``: pass when ``T_j`` is below a beta-spending boundary placed on simulated
         design-alternative paths.
+    cell_rise : float
+        Additive rise of the family's single-cell blind spot (0: no single cell).
     """
 
     stages: int
@@ -146,6 +158,7 @@ class SequentialDesign:
     beta: float = DEFAULT_BETA
     alternatives: int = 200
     acceptance: str = DEFAULT_ACCEPTANCE
+    cell_rise: float = DEFAULT_CELL_RISE
 
     @property
     def bounds(self) -> list[tuple[int, int]]:
@@ -387,11 +400,15 @@ def sequential_looks(
     perm_cum: npt.NDArray[np.int64] | None = None
     rejected = np.zeros(R, dtype=bool)
     alternatives: _Alternatives | None = None
+    history_n: list[npt.NDArray[np.int64]] = []
+    history_c: list[npt.NDArray[np.int64]] = []
     for index, (counts, failures) in enumerate(stage_counts):
         stage = index + 1
         n_s = np.asarray(counts, dtype=np.int64)
         c_s = np.asarray(failures, dtype=np.int64)
         n = n_s.shape[0]
+        history_n.append(n_s)
+        history_c.append(c_s)
         counts_cum = n_s.copy() if counts_cum is None else counts_cum + n_s
         fails_cum = c_s.copy() if fails_cum is None else fails_cum + c_s
         drawn = permuted_cell_failures(n_s, int(c_s.sum()), R, _stage_rng(seed, stage))
@@ -411,7 +428,14 @@ def sequential_looks(
         n_total = int(counts_cum.sum())
         accept_boundary = float("-inf")
         accept_statistic = statistic
-        if design.beta > 0 and not last and n_total > 0 and design.acceptance == "mixture":
+        if design.beta > 0 and not last and n_total > 0 and design.acceptance == "conditional":
+            shapes = design_shapes(n, design.max_window, design.rise, design.cell_rise)
+            level = interval_level(design.beta, n_looks)
+            accept_statistic = float(
+                acceptance_llr(np.stack(history_n), np.stack(history_c)[None], shapes, level)[0]
+            )
+            accept_boundary = math.log(ville_beta(design.beta))
+        elif design.beta > 0 and not last and n_total > 0 and design.acceptance == "mixture":
             side = min(2, design.max_window, n)
             accept_statistic = float(mixture_llr(fails_cum[None], counts_cum, design.rise, side)[0])
             accept_boundary = math.log(design.beta)
