@@ -223,7 +223,8 @@ OPTIONS: tuple[OptionSpec, ...] = (
     ),
     OptionSpec(
         "select",
-        "cell selection: significant (default), mixture, kneedle or top:M",
+        "cell selection: significant (default), mixture, kneedle, top:M, subset (any shape) or "
+        "margin:D (the estimated region {p >= mean + D})",
         _select,
         SelectionRule("significant"),
         metavar="RULE",

@@ -27,6 +27,8 @@ from pytest_pbs.core.workspace import Grid
 PERMUTATION_STREAM = 0x5CA7
 #: Second entropy word of the Moran's I permutation stream.
 MORAN_STREAM = 0x303A
+#: Second entropy word of the subset scan's permutation stream (``--pbs-select subset``).
+SUBSET_STREAM = 0x5B5E
 #: Runs with more rollouts than this carry no per-rollout outcomes in the report (pairing).
 MAX_PAIRED_ROLLOUTS = 200_000
 
@@ -237,7 +239,7 @@ def analyze(
     fails_grid = fails.reshape(n, n)
 
     scan: ScanResult | None = None
-    if permutations > 0 or rule.kind in ("significant", "mixture"):
+    if permutations > 0 or rule.kind in ("significant", "mixture", "subset", "margin"):
         scan = scan_counts(
             counts_grid,
             fails_grid,
@@ -260,6 +262,9 @@ def analyze(
             note = f"selection '{rule}' without permutations selects nothing"
         if rule.kind == "significant":
             selected = scan.selected
+        elif rule.kind in ("subset", "margin"):
+            selected, extra = _shape_selection(rule, counts_grid, fails_grid, scan, seed, alpha)
+            note = note or extra
         else:
             from pytest_pbs.core.search.mixture import mixture_selection
 
@@ -352,6 +357,36 @@ def analyze(
             scan.max_window if scan is not None else 3,
         ),
     )
+
+
+def _shape_selection(
+    rule: SelectionRule,
+    counts: np.ndarray,
+    failures: np.ndarray,
+    scan: ScanResult,
+    seed: int,
+    alpha: float,
+) -> tuple[np.ndarray, str | None]:
+    """``subset``: the subset scan's best subset at ``alpha`` (its own permutations, stream
+    :data:`SUBSET_STREAM`); ``margin:D``: the delta-region rule, gated by the window scan."""
+    if rule.kind == "margin":
+        from pytest_pbs.core.stats.margin import margin_selection
+
+        assert rule.delta is not None
+        gate = scan.permutations > 0 and scan.p_value <= scan.alpha
+        note = None if gate else "the window scan found no blind spot: margin selects nothing"
+        return margin_selection(counts, failures, rule.delta, gate=gate), note
+    from pytest_pbs.core.stats.subsets import subset_scan
+
+    result = subset_scan(
+        counts,
+        failures,
+        permutations=scan.permutations,
+        alpha=alpha,
+        rng=np.random.default_rng(np.random.SeedSequence([seed, SUBSET_STREAM])),
+    )
+    note = f"subset scan: best subset LLR {result.llr:.3f}, p {result.p_value:.4g}"
+    return result.selected, note
 
 
 def _flat_cells(grid: Grid, xs: Sequence[float], ys: Sequence[float]) -> np.ndarray:

@@ -192,3 +192,24 @@ def test_report_carries_power_and_pairable_outcomes(hot_records) -> None:
     assert sum(f for _, f in cell["outcomes"]) == cell["failures"]
     unseeded = report_dict(analyze(hot_records, grid, seed=1))
     assert "outcomes" not in unseeded["cells"][0]
+
+
+def test_subset_and_margin_selections_find_the_hot_spot(hot_records) -> None:
+    result = analyze(hot_records, GRID, select="significant", permutations=199, seed=5)
+    chosen = {(c.row, c.col) for c in result.cells if c.selected}
+    for rule in ("subset", "margin:0.2"):
+        other = analyze(hot_records, GRID, select=rule, permutations=199, seed=5)
+        picked = {(c.row, c.col) for c in other.cells if c.selected}
+        assert picked and len(picked & chosen) >= len(chosen) // 2, rule
+        assert str(other.selection) == rule
+        assert report_dict(other)["selection"] == rule
+    flat = analyze(hot_records, GRID, select="margin:0.2", permutations=0)
+    assert not any(c.selected for c in flat.cells) and flat.note is not None
+
+
+def test_moran_reports_the_one_sided_clustering_p(hot_records) -> None:
+    result = analyze(hot_records, GRID, permutations=199, seed=1)
+    assert result.morans_p_clustering is not None and result.morans_p is not None
+    assert 0 < result.morans_p_clustering <= 1
+    report = report_dict(result)
+    assert report["morans_p_clustering"] == pytest.approx(result.morans_p_clustering, abs=1e-6)

@@ -135,3 +135,14 @@ def test_parse_invalid_rules_name_the_source(text: str) -> None:
     with pytest.raises(PbsInputError, match="from --select") as info:
         SelectionRule.parse(text, where="--select")
     assert "top:M" in str(info.value)
+
+
+def test_subset_and_margin_rules_parse_and_print() -> None:
+    from pytest_pbs.core.stats.selection import SelectionRule
+
+    assert SelectionRule.parse("subset") == SelectionRule("subset")
+    rule = SelectionRule.parse("margin:0.15")
+    assert rule.kind == "margin" and rule.delta == 0.15 and str(rule) == "margin:0.15"
+    for bad in ("margin:0", "margin:1.5", "margin:", "subset:3"):
+        with pytest.raises(PbsInputError, match="margin:D"):
+            SelectionRule.parse(bad)

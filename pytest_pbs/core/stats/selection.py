@@ -27,36 +27,48 @@ class SelectionRule:
     Attributes
     ----------
     kind : str
-        ``"top"``, ``"kneedle"``, ``"significant"`` or ``"mixture"`` (cells whose posterior of
+        ``"top"``, ``"kneedle"``, ``"significant"``, ``"mixture"`` (cells whose posterior of
         the blind-spot class of a two-class binomial mixture exceeds 1/2, inside the windows
         the scan accepted, when the scan is significant and the fit usable; see
-        :mod:`pytest_pbs.core.search.mixture`).
+        :mod:`pytest_pbs.core.search.mixture`), ``"subset"`` (the best subset of cells of any
+        shape, :mod:`pytest_pbs.core.stats.subsets`) or ``"margin"`` (the estimated region
+        ``{p >= mean(p) + delta}``, :mod:`pytest_pbs.core.stats.margin`).
     m : int or None
         Number of cells for ``top``; ``None`` otherwise.
+    delta : float or None
+        The risk margin of ``margin``; ``None`` otherwise.
     """
 
     kind: str
     m: int | None = None
+    delta: float | None = None
 
     @classmethod
     def parse(cls, text: object, where: str = "--select") -> SelectionRule:
-        """Parse ``top:M``, ``kneedle``, ``significant`` or ``mixture``; ``where`` is named in
-        errors."""
+        """Parse ``top:M``, ``kneedle``, ``significant``, ``mixture``, ``subset`` or
+        ``margin:D``; ``where`` is named in errors."""
         if isinstance(text, SelectionRule):
             return text
         value = str(text).strip().lower()
-        if value in ("kneedle", "significant", "mixture"):
+        if value in ("kneedle", "significant", "mixture", "subset"):
             return cls(value)
         match = re.fullmatch(r"top:(\d+)", value)
         if match and int(match.group(1)) >= 1:
             return cls("top", int(match.group(1)))
+        match = re.fullmatch(r"margin:(\d*\.?\d+)", value)
+        if match and 0 < float(match.group(1)) < 1:
+            return cls("margin", delta=float(match.group(1)))
         raise PbsInputError(
             f"invalid selection {text!r} from {where}: expected top:M (M >= 1), kneedle, "
-            "significant or mixture"
+            "significant, mixture, subset or margin:D (0 < D < 1)"
         )
 
     def __str__(self) -> str:
-        return f"top:{self.m}" if self.kind == "top" else self.kind
+        if self.kind == "top":
+            return f"top:{self.m}"
+        if self.kind == "margin":
+            return f"margin:{self.delta:g}"
+        return self.kind
 
 
 def select_top_m(llr: npt.ArrayLike, m: int) -> BoolGrid:
