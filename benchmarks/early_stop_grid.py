@@ -42,7 +42,13 @@ SPOTS = ((1, "cell_rise"), (2, "rise"), (3, "rise"))
 
 
 def synthetic_histories(
-    n: int, k: int, stages: int, base: float, side: int, delta: float, runs: int,
+    n: int,
+    k: int,
+    stages: int,
+    base: float,
+    side: int,
+    delta: float,
+    runs: int,
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Test double: ``(J, n, n)`` stage counts and ``(runs, J, n, n)`` stage failures."""
@@ -84,7 +90,9 @@ def run_case(
     old_side = min(2, args.max_window, n)
     old = np.stack(
         [
-            mixture_llr(failures[:, : j + 1].sum(axis=1), counts[: j + 1].sum(axis=0), 0.3, old_side)
+            mixture_llr(
+                failures[:, : j + 1].sum(axis=1), counts[: j + 1].sum(axis=0), 0.3, old_side
+            )
             for j in range(looks - 1)
         ],
         axis=1,
@@ -168,8 +176,12 @@ def main() -> None:
                         )
                     else:
                         worst = max(worst, r["new_early"])
-                        e_new = math.sqrt(max(r["new_early"], 1e-9) * (1 - r["new_early"]) / args.runs)
-                        e_old = math.sqrt(max(r["old_early"], 1e-9) * (1 - r["old_early"]) / args.runs)
+                        e_new = math.sqrt(
+                            max(r["new_early"], 1e-9) * (1 - r["new_early"]) / args.runs
+                        )
+                        e_old = math.sqrt(
+                            max(r["old_early"], 1e-9) * (1 - r["old_early"]) / args.runs
+                        )
                         row = (
                             f"| {n} | {k} | {base:g} | {side}x{side} +{delta:g} | "
                             f"{r['new_early']:.3f} ({e_new:.3f}) | {r['old_early']:.3f} "
@@ -180,15 +192,20 @@ def main() -> None:
     tail = [f"largest P(passed early) {worst:.3f}; target beta + 2 SE = {args.beta + 2 * se:.3f}"]
     if args.oracle:
         for k in args.ks:
-            bound = oracle_flat_acceptance(7, k, args.stages, 0.15, args.cell_rise, args.beta, 20000, args.seed)
+            bound = oracle_flat_acceptance(
+                7, k, args.stages, 0.15, args.cell_rise, args.beta, 20000, args.seed
+            )
             ends = [b / k for _, b in stage_bounds(k, args.stages)]
             share = ends[0] + sum((1 - a) * (ends[i + 1] - ends[i]) for i, a in enumerate(bound))
             tail.append(
                 f"oracle (7x7, K {k}, base 0.15, 1x1 +{args.cell_rise:g}): most a flat field can "
-                f"pass by each look {[round(a, 3) for a in bound]}; flat budget share >= {share:.3f}"
+                f"pass by each look {[round(a, 3) for a in bound]}; "
+                f"flat budget share >= {share:.3f}"
             )
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    tail.append(f"wall {wall:.0f} s, CPU {cpu:.0f} s, load {tuple(round(v, 1) for v in os.getloadavg())}")
+    tail.append(
+        f"wall {wall:.0f} s, CPU {cpu:.0f} s, load {tuple(round(v, 1) for v in os.getloadavg())}"
+    )
     print("\n".join(tail), flush=True)
     if args.out:
         with open(args.out, "a", encoding="utf-8") as handle:

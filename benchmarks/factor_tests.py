@@ -85,8 +85,17 @@ def run(
     p = synthetic_failure_field(scenario, levels)
     n = np.full(p.shape, k)
     hits = dict.fromkeys(
-        ["any", "main", "interaction", "factor", "any_chi2", "main_chi2", "interaction_chi2",
-         "bootstrap"], 0
+        [
+            "any",
+            "main",
+            "interaction",
+            "factor",
+            "any_chi2",
+            "main_chi2",
+            "interaction_chi2",
+            "bootstrap",
+        ],
+        0,
     )
     for _ in range(sims):
         failures = rng.binomial(n, p)

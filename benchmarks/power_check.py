@@ -25,8 +25,14 @@ from pytest_pbs.core.stats.selection import scan_counts, window_llrs
 
 
 def simulated_power(
-    counts: np.ndarray, base: float, rise: float, spot: int, max_window: int, critical: float,
-    runs: int, rng: np.random.Generator,
+    counts: np.ndarray,
+    base: float,
+    rise: float,
+    spot: int,
+    max_window: int,
+    critical: float,
+    runs: int,
+    rng: np.random.Generator,
 ) -> float:
     """Share of ``runs`` fields with an ``spot x spot`` blind spot ``+rise`` the scan sees."""
     n = counts.shape[0]
@@ -70,15 +76,17 @@ def main() -> None:
             if rise is None:
                 print(f"| {max_window} | {critical:.3f} | {spot}x{spot} | none | | | |")
                 continue
-            power = simulated_power(counts, figures.fr, rise, spot, max_window, critical,
-                                    args.runs, rng)
+            power = simulated_power(
+                counts, figures.fr, rise, spot, max_window, critical, args.runs, rng
+            )
             before = ""
             if spot == 2:
                 n_in = 4 * args.k
                 old = detectable_rise(figures.fr, n_in, int(counts.sum()) - n_in, critical)
                 if old is not None:
-                    old_power = simulated_power(counts, figures.fr, old, 2, max_window, critical,
-                                                args.runs, rng)
+                    old_power = simulated_power(
+                        counts, figures.fr, old, 2, max_window, critical, args.runs, rng
+                    )
                     old_se = math.sqrt(old_power * (1 - old_power) / args.runs)
                     before = f"+{old:.3f} | {old_power:.3f} ({old_se:.3f})"
             p_se = math.sqrt(power * (1 - power) / args.runs)

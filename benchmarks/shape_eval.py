@@ -72,10 +72,12 @@ def map_sets() -> dict[str, dict[str, tuple[np.ndarray, float]]]:
 
 def scans(counts: np.ndarray, failures: np.ndarray, args: argparse.Namespace, rng) -> tuple:
     """The window scan and the subset scan of one map, each on its own permutation stream."""
-    window = scan_counts(counts, failures, max_window=3, permutations=args.permutations,
-                         alpha=args.alpha, rng=rng)
-    subset = subset_scan(counts, failures, permutations=args.permutations, alpha=args.alpha,
-                         rng=rng)
+    window = scan_counts(
+        counts, failures, max_window=3, permutations=args.permutations, alpha=args.alpha, rng=rng
+    )
+    subset = subset_scan(
+        counts, failures, permutations=args.permutations, alpha=args.alpha, rng=rng
+    )
     return window, subset
 
 
@@ -97,8 +99,10 @@ def irregular(args: argparse.Namespace) -> list[str]:
             w, s = scans(n, c, args, repeat_generators(args.seed + 7, r)[3])
             hits[:, r] = (w.p_value <= args.alpha, s.p_value <= args.alpha)
         se = np.sqrt(hits.mean(axis=1) * (1 - hits.mean(axis=1)) / args.flat_repeats)
-        lines.append(f"| flat {base:g} (false alarms) | - | {hits[0].mean():.3f} ({se[0]:.3f}) | "
-                     f"{hits[1].mean():.3f} ({se[1]:.3f}) | | | | |")
+        lines.append(
+            f"| flat {base:g} (false alarms) | - | {hits[0].mean():.3f} ({se[0]:.3f}) | "
+            f"{hits[1].mean():.3f} ({se[1]:.3f}) | | | | |"
+        )
         print(lines[-1], flush=True)
     sets = map_sets()
     chosen = {**sets["committed"], **{k: sets["heldout"][k] for k in IRREGULAR_MAPS}}
@@ -109,20 +113,36 @@ def irregular(args: argparse.Namespace) -> list[str]:
             n, c = simulate_search(truth, uniform, GRID, args.budget, seed=args.seed, repeat=r)
             w, s = scans(n, c, args, repeat_generators(args.seed, r)[3])
             lw, ls = localisation(w.selected, reference), localisation(s.selected, reference)
-            rows[:, r] = (w.p_value <= args.alpha, s.p_value <= args.alpha, lw.f1, ls.f1,
-                          lw.iou, ls.iou)
+            rows[:, r] = (
+                w.p_value <= args.alpha,
+                s.p_value <= args.alpha,
+                lw.f1,
+                ls.f1,
+                lw.iou,
+                ls.iou,
+            )
         m = rows.mean(axis=1)
         se = rows.std(axis=1, ddof=1) / math.sqrt(args.repeats)
         where = "held-out" if name in IRREGULAR_MAPS else "committed"
-        lines.append(f"| {name} | {where} | {m[0]:.3f} ({se[0]:.3f}) | {m[1]:.3f} ({se[1]:.3f}) "
-                     f"| {m[2]:.3f} ({se[2]:.3f}) | {m[3]:.3f} ({se[3]:.3f}) | {m[4]:.3f} | "
-                     f"{m[5]:.3f} |")
+        lines.append(
+            f"| {name} | {where} | {m[0]:.3f} ({se[0]:.3f}) | {m[1]:.3f} ({se[1]:.3f}) "
+            f"| {m[2]:.3f} ({se[2]:.3f}) | {m[3]:.3f} ({se[3]:.3f}) | {m[4]:.3f} | "
+            f"{m[5]:.3f} |"
+        )
         print(lines[-1], flush=True)
     return lines
 
 
-ROWS = ("uniform significant", "uniform top:7", "uniform mixture", "sequential mixture",
-        "refine", "uniform subset", "uniform margin", "refine margin")
+ROWS = (
+    "uniform significant",
+    "uniform top:7",
+    "uniform mixture",
+    "sequential mixture",
+    "refine",
+    "uniform subset",
+    "uniform margin",
+    "refine margin",
+)
 
 
 def _spread_leaves(partition, fine_n: np.ndarray, fine_c: np.ndarray) -> tuple:
@@ -148,23 +168,29 @@ def one_repeat(truth: np.ndarray, r: int, args: argparse.Namespace) -> dict[str,
     window, subset = scans(n, c, args, rng)
     score("uniform significant", [window.selected] * len(DELTAS))
     score("uniform top:7", [uniform.select(n, c, "top:7", rng)] * len(DELTAS))
-    score("uniform mixture", [uniform.select(n, c, "mixture", rng,
-                                             permutations=args.permutations)] * len(DELTAS))
+    score(
+        "uniform mixture",
+        [uniform.select(n, c, "mixture", rng, permutations=args.permutations)] * len(DELTAS),
+    )
     score("uniform subset", [subset.selected] * len(DELTAS))
     gate = window.p_value <= args.alpha
     score("uniform margin", [margin_selection(n, c, d, gate=gate) for d in DELTAS])
     sequential = get_strategy("sequential")
     n2, c2 = simulate_search(truth, sequential, GRID, args.budget, seed=args.seed, repeat=r)
-    score("sequential mixture", [sequential.select(n2, c2, "mixture", rng,
-                                                   permutations=args.permutations)] * len(DELTAS))
+    score(
+        "sequential mixture",
+        [sequential.select(n2, c2, "mixture", rng, permutations=args.permutations)] * len(DELTAS),
+    )
     refine = get_strategy("refine")
-    partition, fine_n, fine_c = simulate_refined_search(truth, refine, GRID, args.budget,
-                                                        seed=args.seed, repeat=r)
+    partition, fine_n, fine_c = simulate_refined_search(
+        truth, refine, GRID, args.budget, seed=args.seed, repeat=r
+    )
     chosen = refine.select_leaves(partition, fine_n, fine_c, rng, permutations=args.permutations)
     score("refine", [chosen.finest_selection()] * len(DELTAS))
     coarse_n, coarse_c = coarse_totals(fine_n, fine_c, partition.depth)
-    coarse = scan_counts(coarse_n, coarse_c, permutations=args.permutations, alpha=args.alpha,
-                         rng=rng)
+    coarse = scan_counts(
+        coarse_n, coarse_c, permutations=args.permutations, alpha=args.alpha, rng=rng
+    )
     spread_n, spread_c = _spread_leaves(partition, fine_n, fine_c)
     gate = coarse.p_value <= args.alpha
     score("refine margin", [margin_selection(spread_n, spread_c, d, gate=gate) for d in DELTAS])
@@ -215,8 +241,9 @@ def main() -> None:
     wall, cpu = time.perf_counter(), time.process_time()
     lines = irregular(args) if args.part == "irregular" else over_delta(args)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    lines.append(f"wall {wall:.0f} s, CPU {cpu:.0f} s, load "
-                 f"{tuple(round(v, 1) for v in os.getloadavg())}")
+    lines.append(
+        f"wall {wall:.0f} s, CPU {cpu:.0f} s, load {tuple(round(v, 1) for v in os.getloadavg())}"
+    )
     print(lines[-1])
     if args.out:
         with open(args.out, "a", encoding="utf-8") as handle:

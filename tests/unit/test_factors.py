@@ -219,8 +219,13 @@ def test_interaction_p_matches_the_enumerated_conditional_p() -> None:
     f = np.array([[3, 0], [0, 2], [2, 1], [1, 2]])
     tables, law = _tables_with_margins(n, f)
     observed = additive_deviance(n, f)[0]
-    exact = float(sum(w for t, w in zip(tables, law, strict=True)
-                      if additive_deviance(n, t)[0] >= observed - 1e-9))
+    exact = float(
+        sum(
+            w
+            for t, w in zip(tables, law, strict=True)
+            if additive_deviance(n, t)[0] >= observed - 1e-9
+        )
+    )
     result = factor_test(n, f, replicates=3999, rng=np.random.default_rng(4))
     se = np.sqrt(exact * (1 - exact) / 3999)
     assert abs(result.interaction_p - exact) <= 4 * se + 1 / 4000, (result.interaction_p, exact)

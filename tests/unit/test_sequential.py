@@ -217,7 +217,7 @@ def test_conditional_acceptance_equals_the_brute_force_profile() -> None:
         for r in range(n - side + 1):
             for c in range(n - side + 1):
 
-                def minus_llr(lam: float, r: int = r, c: int = c) -> float:
+                def minus_llr(lam: float, r: int = r, c: int = c, side: int = side) -> float:
                     total = 0.0
                     for i in range(looks):
                         w = counts[i, r : r + side, c : c + side].sum()
@@ -227,8 +227,9 @@ def test_conditional_acceptance_equals_the_brute_force_profile() -> None:
                         total -= hypergeom.logpmf(x, big, w, t)
                     return -total
 
-                best = minimize_scalar(minus_llr, bounds=(lam0, lam0 + 40), method="bounded",
-                                       options={"xatol": 1e-10})
+                best = minimize_scalar(
+                    minus_llr, bounds=(lam0, lam0 + 40), method="bounded", options={"xatol": 1e-10}
+                )
                 profiles.append(max(-best.fun, -minus_llr(lam0)))
         expected = np.log(np.mean(np.exp(profiles)))
         got = _shape_statistic(counts, failures[None], side, np.array([lam0]))[0]

@@ -20,7 +20,9 @@ def _brute_best(counts: np.ndarray, failures: np.ndarray, hoods: list[tuple[int,
             for subset in itertools.combinations(hood, size):
                 cells = list(subset)
                 value = float(
-                    scan_llr(failures[cells].sum(), counts[cells].sum(), failures.sum(), counts.sum())
+                    scan_llr(
+                        failures[cells].sum(), counts[cells].sum(), failures.sum(), counts.sum()
+                    )
                 )
                 best = max(best, value)
     return best
@@ -58,8 +60,9 @@ def test_an_l_shaped_blind_spot_is_found_whole() -> None:
     rates = np.full((7, 7), 0.1)
     rates[4, 1:5] = rates[1:5, 1] = 0.7  # an L the 3 x 3 windows cannot hold
     failures = np.random.default_rng(2).binomial(counts, rates)
-    result = subset_scan(counts, failures, permutations=199, alpha=0.05,
-                         rng=np.random.default_rng(3))
+    result = subset_scan(
+        counts, failures, permutations=199, alpha=0.05, rng=np.random.default_rng(3)
+    )
     assert result.p_value <= 0.01
     truth = rates > 0.5
     assert (result.selected & truth).sum() >= 6 and (result.selected & ~truth).sum() <= 2
@@ -86,8 +89,12 @@ def test_shrunk_rates_against_a_loop() -> None:
     overall = failures.sum() / counts.sum()
     for r in range(4):
         for c in range(5):
-            near = [(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)
-                    if (dr or dc) and 0 <= r + dr < 4 and 0 <= c + dc < 5]
+            near = [
+                (r + dr, c + dc)
+                for dr in (-1, 0, 1)
+                for dc in (-1, 0, 1)
+                if (dr or dc) and 0 <= r + dr < 4 and 0 <= c + dc < 5
+            ]
             n_near = sum(counts[x] for x in near)
             local = sum(failures[x] for x in near) / n_near if n_near else overall
             if counts[r, c] == 0:

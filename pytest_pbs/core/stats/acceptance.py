@@ -77,7 +77,9 @@ def interval_level(beta: float, looks: int) -> float:
     return beta * INTERVAL_SHARE / (2.0 * max(looks - 1, 1))
 
 
-def design_shapes(n: int, max_window: int, rise: float, cell_rise: float) -> list[tuple[int, float]]:
+def design_shapes(
+    n: int, max_window: int, rise: float, cell_rise: float
+) -> list[tuple[int, float]]:
     """``[(side, delta), ...]``: the squares of the acceptance family on an ``n x n`` grid.
 
     Sides ``1 .. min(W, n - 1)`` (a window covering the whole grid is no positional blind
@@ -148,16 +150,28 @@ def _log_hypergeometric(
     feasible = (x <= n_in) & (x <= total) & (total - x <= n_out)
     with np.errstate(invalid="ignore"):
         log_p = (
-            gammaln(n_in + 1) - gammaln(x + 1) - gammaln(np.maximum(n_in - x, 0) + 1)
-            + gammaln(n_out + 1) - gammaln(np.maximum(total - x, 0) + 1)
+            gammaln(n_in + 1)
+            - gammaln(x + 1)
+            - gammaln(np.maximum(n_in - x, 0) + 1)
+            + gammaln(n_out + 1)
+            - gammaln(np.maximum(total - x, 0) + 1)
             - gammaln(np.maximum(n_out - total + x, 0) + 1)
-            - gammaln(n_in + n_out + 1) + gammaln(total + 1) + gammaln(n_in + n_out - total + 1)
+            - gammaln(n_in + n_out + 1)
+            + gammaln(total + 1)
+            + gammaln(n_in + n_out - total + 1)
         )
     return x, np.where(feasible, log_p, -np.inf)
 
 
+def _take(values: npt.NDArray[np.float64], index: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+    """``values[m, v, index[m, v]]``."""
+    return np.asarray(np.take_along_axis(values, index[..., None], axis=2)[..., 0])
+
+
 def profile_upper_bound(
-    sums: npt.NDArray[np.float64], log_p0: npt.NDArray[np.float64], x: npt.NDArray[np.float64],
+    sums: npt.NDArray[np.float64],
+    log_p0: npt.NDArray[np.float64],
+    x: npt.NDArray[np.float64],
     lam0: npt.NDArray[np.float64] | float,
 ) -> npt.NDArray[np.float64]:
     """An upper bound of ``sup_{lambda >= lam0} lambda S - A(lambda)`` for each ``S``.
@@ -196,8 +210,8 @@ def profile_upper_bound(
     gradient = s - slope[:, None, :]  # f' on the grid, decreasing
     after = np.clip((gradient > 0).sum(axis=2), 1, _POINTS - 1)  # first index with f' <= 0
     lo, hi = after - 1, after
-    take = lambda arr, idx: np.take_along_axis(arr, idx[..., None], axis=2)[..., 0]  # noqa: E731
-    f_a, g_a, f_b, g_b = take(value, lo), take(gradient, lo), take(value, hi), take(gradient, hi)
+    f_a, g_a = _take(value, lo), _take(gradient, lo)
+    f_b, g_b = _take(value, hi), _take(gradient, hi)
     l_a = np.take_along_axis(grid, lo, axis=1)
     l_b = np.take_along_axis(grid, hi, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -224,8 +238,9 @@ def _shape_statistic(
     n_w = np.stack([block_sums(summed_area(c), side, side) for c in stage_counts]).reshape(j, -1)
     totals_n = stage_counts.reshape(j, -1).sum(axis=1).astype(np.float64)
     totals_c = failures.reshape(m, j, -1).sum(axis=2).astype(np.float64)
-    s_w = np.stack([block_sums(summed_area(f), side, side) for f in failures.sum(axis=1)])
-    s_w = s_w.reshape(m, -1).astype(np.float64)
+    window_failures = [block_sums(summed_area(f), side, side) for f in failures.sum(axis=1)]
+    s_w: npt.NDArray[np.float64] = np.asarray(np.stack(window_failures), dtype=np.float64)
+    s_w = s_w.reshape(m, -1)
     signatures, group = np.unique(n_w.T, axis=0, return_inverse=True)
     group = np.asarray(group).reshape(-1)
     profile = np.empty(s_w.shape)

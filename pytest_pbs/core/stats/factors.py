@@ -241,8 +241,12 @@ def _heat_bath_step(
     row_b = tables[idx, b, c] + tables[idx, b, d]
     col_c = tables[idx, a, c] + tables[idx, b, c]
     t = np.arange(log_choose.shape[1])[None, :]
-    cells = [(a, c, t), (a, d, row_a[:, None] - t), (b, c, col_c[:, None] - t),
-             (b, d, row_b[:, None] - col_c[:, None] + t)]
+    cells = [
+        (a, c, t),
+        (a, d, row_a[:, None] - t),
+        (b, c, col_c[:, None] - t),
+        (b, d, row_b[:, None] - col_c[:, None] + t),
+    ]
     log_w = np.zeros((chains, t.shape[1]))
     for rows, cols, value in cells:
         size = n[rows, cols][:, None]

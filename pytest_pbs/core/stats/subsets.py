@@ -71,7 +71,7 @@ def best_subsets(
     m = failures.shape[0]
     n_total = float(counts.sum())
     c_total = failures.sum(axis=1).astype(np.float64)
-    best = np.zeros(m)
+    best: npt.NDArray[np.float64] = np.zeros(m)
     where: list[tuple[int, int, int]] = [(-1, 0, 0)] * m  # (group, neighbourhood, prefix)
     with np.errstate(divide="ignore", invalid="ignore"):
         rates = np.where(counts > 0, failures / np.maximum(counts, 1), -1.0)
@@ -90,8 +90,8 @@ def best_subsets(
         for i in np.flatnonzero(better):
             hood, prefix = divmod(int(top[i]), group.shape[1])
             where[i] = (g, hood, prefix)
-        best = np.where(better, value, best)
-    subsets = []
+        best = np.asarray(np.where(better, value, best), dtype=np.float64)
+    subsets: list[npt.NDArray[np.int64]] = []
     for i, (g, hood, prefix) in enumerate(where):
         if g < 0:
             subsets.append(np.zeros(0, dtype=np.int64))
@@ -142,9 +142,9 @@ def subset_scan(
     groups = neighbourhoods(n, radii)
     flat_n = n_grid.ravel()
     observed, subsets = best_subsets(flat_n, c_grid.reshape(1, -1), groups)
-    cells = np.zeros(n * n, dtype=bool)
-    cells[subsets[0]] = True
-    cells = cells.reshape(n, n)
+    flat_cells = np.zeros(n * n, dtype=bool)
+    flat_cells[subsets[0]] = True
+    cells = flat_cells.reshape(n, n)
     larger = 0
     total = int(c_grid.sum())
     for start in range(0, permutations, _BLOCK):
