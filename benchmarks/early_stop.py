@@ -14,8 +14,10 @@ used, and the stage the runs stopped at. Seeded and reproducible; a script, not 
         [--stages 10] [--spending pocock] [--acceptance mixture] [--rise 0.3] [--beta 0.04]
         [--alternatives 200] [--out FILE]
 
-The defaults are the plugin's (``--pbs-early-stop``); ``--stages 5 --acceptance scan --rise
-0.25 --beta 0.03 --alternatives 200`` is the design before the mixture acceptance.
+The defaults are the plugin's (``--pbs-early-stop``, the ``conditional`` acceptance of
+``core/stats/acceptance.py``); ``--acceptance mixture`` is the plug-in 2x2 design before it and
+``--stages 5 --acceptance scan --rise 0.25 --beta 0.03 --alternatives 200`` the one before that.
+``benchmarks/early_stop_grid.py`` runs the acceptance alone over the whole grid of cases.
 """
 
 from __future__ import annotations
@@ -144,8 +146,9 @@ def main() -> None:
     lines = [
         f"early stop, {args.grid}x{args.grid} grid, K = {args.k}, base FR {args.base:g}, "
         f"{len(design.bounds)} stages {design.bounds}, {args.spending} alpha spending, "
-        f"alpha {args.alpha:g}, R = {args.permutations}, {args.acceptance} acceptance against "
-        f"a 2x2 +{args.rise:g} spot with beta {args.beta:g}"
+        f"alpha {args.alpha:g}, R = {args.permutations}, {args.acceptance} acceptance "
+        f"(squares +{args.rise:g}, single cells +{design.cell_rise:g} for conditional) with beta "
+        f"{args.beta:g}"
         f"{f' (M = {args.alternatives})' if args.acceptance == 'scan' else ''}; "
         f"{args.runs} runs per case",
         "| case | fails (early stop) | fails (full budget) | full - early (paired SE) | "

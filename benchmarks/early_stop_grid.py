@@ -132,6 +132,40 @@ def oracle_flat_acceptance(
     return out
 
 
+def case_row(n: int, k: int, base: float, side: int, delta: float, args) -> tuple[str, float]:
+    """One table row and the case's P(passed early) (0 for a flat field)."""
+    r = run_case(n, k, base, side, delta, args)
+    if side == 0:
+        return (
+            f"| {n} | {k} | {base:g} | flat | - | - | {r['new_share']:.3f} "
+            f"({r['new_share_se']:.3f}) | {r['old_share']:.3f} ({r['old_share_se']:.3f}) |"
+        ), 0.0
+    errors = [
+        math.sqrt(max(v, 1e-9) * (1 - v) / args.runs) for v in (r["new_early"], r["old_early"])
+    ]
+    return (
+        f"| {n} | {k} | {base:g} | {side}x{side} +{delta:g} | {r['new_early']:.3f} "
+        f"({errors[0]:.3f}) | {r['old_early']:.3f} ({errors[1]:.3f}) | | |"
+    ), r["new_early"]
+
+
+def oracle_lines(args: argparse.Namespace) -> list[str]:
+    """The Neyman-Pearson bound on the flat budget, per K."""
+    lines = []
+    for k in args.ks:
+        bound = oracle_flat_acceptance(
+            7, k, args.stages, 0.15, args.cell_rise, args.beta, 20000, args.seed
+        )
+        ends = [b / k for _, b in stage_bounds(k, args.stages)]
+        share = ends[0] + sum((1 - a) * (ends[i + 1] - ends[i]) for i, a in enumerate(bound))
+        lines.append(
+            f"oracle (7x7, K {k}, base 0.15, 1x1 +{args.cell_rise:g}): most a flat field can "
+            f"pass by each look {[round(a, 3) for a in bound]}; "
+            f"flat budget share >= {share:.3f}"
+        )
+    return lines
+
+
 def main() -> None:
     """Print the table over the grid of cases."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -163,49 +197,18 @@ def main() -> None:
     for n in args.grids:
         for k in args.ks:
             for base in args.bases:
-                cases = [(0, 0.0)] + [
-                    (side, getattr(args, attr)) for side, attr in SPOTS if side < n
-                ]
-                for side, delta in cases:
-                    r = run_case(n, k, base, side, delta, args)
-                    if side == 0:
-                        row = (
-                            f"| {n} | {k} | {base:g} | flat | - | - | {r['new_share']:.3f} "
-                            f"({r['new_share_se']:.3f}) | {r['old_share']:.3f} "
-                            f"({r['old_share_se']:.3f}) |"
-                        )
-                    else:
-                        worst = max(worst, r["new_early"])
-                        e_new = math.sqrt(
-                            max(r["new_early"], 1e-9) * (1 - r["new_early"]) / args.runs
-                        )
-                        e_old = math.sqrt(
-                            max(r["old_early"], 1e-9) * (1 - r["old_early"]) / args.runs
-                        )
-                        row = (
-                            f"| {n} | {k} | {base:g} | {side}x{side} +{delta:g} | "
-                            f"{r['new_early']:.3f} ({e_new:.3f}) | {r['old_early']:.3f} "
-                            f"({e_old:.3f}) | | |"
-                        )
+                spots = [(side, getattr(args, attr)) for side, attr in SPOTS if side < n]
+                for side, delta in [(0, 0.0), *spots]:
+                    row, early = case_row(n, k, base, side, delta, args)
+                    worst = max(worst, early)
                     lines.append(row)
                     print(row, flush=True)
     tail = [f"largest P(passed early) {worst:.3f}; target beta + 2 SE = {args.beta + 2 * se:.3f}"]
     if args.oracle:
-        for k in args.ks:
-            bound = oracle_flat_acceptance(
-                7, k, args.stages, 0.15, args.cell_rise, args.beta, 20000, args.seed
-            )
-            ends = [b / k for _, b in stage_bounds(k, args.stages)]
-            share = ends[0] + sum((1 - a) * (ends[i + 1] - ends[i]) for i, a in enumerate(bound))
-            tail.append(
-                f"oracle (7x7, K {k}, base 0.15, 1x1 +{args.cell_rise:g}): most a flat field can "
-                f"pass by each look {[round(a, 3) for a in bound]}; "
-                f"flat budget share >= {share:.3f}"
-            )
+        tail += oracle_lines(args)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    tail.append(
-        f"wall {wall:.0f} s, CPU {cpu:.0f} s, load {tuple(round(v, 1) for v in os.getloadavg())}"
-    )
+    load = tuple(round(v, 1) for v in os.getloadavg())
+    tail.append(f"wall {wall:.0f} s, CPU {cpu:.0f} s, load {load}")
     print("\n".join(tail), flush=True)
     if args.out:
         with open(args.out, "a", encoding="utf-8") as handle:

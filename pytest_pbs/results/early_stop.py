@@ -25,7 +25,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pytest_pbs.core.files import atomic_write_text
-from pytest_pbs.core.stats.sequential import Look, SequentialDesign, sequential_looks
+from pytest_pbs.core.stats.sequential import (
+    Look,
+    SequentialDesign,
+    acceptance_family,
+    sequential_looks,
+)
 from pytest_pbs.options import PbsSettings
 
 if TYPE_CHECKING:
@@ -213,8 +218,10 @@ class EarlyStopTracker:
             "acceptance": {
                 "statistic": design.acceptance,
                 "rise": design.rise,
+                "cell_rise": design.cell_rise,
                 "beta": design.beta,
                 "window": 2,
+                "sides": [side for side, _ in acceptance_family(design)],
                 "alternatives": design.alternatives,
             },
             "looks": [

@@ -52,17 +52,19 @@ def test_both_outcomes_settle_early_in_every_mode(
         assert result.ret == 1, mode
         spot, clean = _report(out, "test_spot"), _report(out, "test_clean")
         assert spot["early_stop"]["stopped_at"] == 1 and spot["early_stop"]["decision"] == "fail"
-        assert clean["early_stop"]["stopped_at"] == 2
+        # A policy that never fails gives the conditional acceptance nothing to go on (given no
+        # failure, no window can look safer than another): it runs every stage, then passes.
+        assert clean["early_stop"]["stopped_at"] == 10
         assert clean["early_stop"]["decision"] == "pass"
         assert not spot["verdict"]["passed"] and clean["verdict"]["passed"]
-        assert spot["n_rollouts"] == 49 * 2 and clean["n_rollouts"] == 49 * 4
+        assert spot["n_rollouts"] == 49 * 2 and clean["n_rollouts"] == 49 * 20
         assert spot["early_stop"]["budget"] == 980
         assert "early-stop scan's max LLR" in " ".join(spot["verdict"]["reasons"])
-        # the spot ran stage 1 and the clean policy stages 1 and 2; the rest was not needed
-        result.assert_outcomes(passed=49 + 98, skipped=441 + 392)
+        # the spot ran stage 1 and the clean policy every stage; the rest was not needed
+        result.assert_outcomes(passed=49 + 490, skipped=441)
         result.stdout.fnmatch_lines(
             [
-                "*early stop: PASS settled: stage 2 of 10, 196 of 980 rollouts (20% of the budget)",
+                "*early stop: PASS decided at the last stage: stage 10 of 10, 980 of 980 rollouts*",
                 "*early stop: FAIL settled: stage 1 of 10, 98 of 980 rollouts (10% of the budget)",
             ],
             consecutive=False,

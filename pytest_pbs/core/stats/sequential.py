@@ -204,6 +204,15 @@ class Look:
     accept_statistic: float = float("nan")
 
 
+def acceptance_family(design: SequentialDesign, n: int | None = None) -> list[tuple[int, float]]:
+    """``(side, rise)`` of the squares the ``conditional`` acceptance covers (all sides up to
+    ``max_window`` when the grid side ``n`` is not given; sides below ``n`` otherwise)."""
+    if design.acceptance != "conditional":
+        return [(min(2, design.max_window), design.rise)]
+    side = n if n is not None else design.max_window + 1
+    return design_shapes(side, design.max_window, design.rise, design.cell_rise)
+
+
 def _stage_rng(seed: int, stage: int, stream: int = EARLY_STOP_STREAM) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, stream, stage]))
 
