@@ -118,6 +118,9 @@ def main() -> None:
     parser.add_argument("--replicates", type=int, default=49)
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--scenarios", nargs="+", default=["null", "logit", "local", "moved", "shift"]
+    )
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     wall, cpu = time.perf_counter(), time.process_time()
@@ -131,7 +134,7 @@ def main() -> None:
         "(SE) | factor p | any chi2 | main chi2 | by-position chi2 |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for scenario in ("null", "logit", "local", "moved", "shift"):
+    for scenario in args.scenarios:
         for levels, k in ((2, 4), (3, 6)):
             sims = args.sims if scenario in ("null", "logit") else args.power_sims
             r = run(scenario, levels, k, sims, args.replicates, args.alpha, args.seed)

@@ -16,7 +16,7 @@ set's SE comes from the per-repeat mean over its maps). ``margin`` is the delta-
 (:mod:`pytest_pbs.core.stats.margin`) on the uniform grid and on ``refine``'s leaves.
 
     python benchmarks/shape_eval.py --part irregular|delta [--repeats 40] [--budget 980]
-        [--permutations 199] [--seed 0] [--out FILE]
+        [--permutations 199] [--seed 0] [--sets committed heldout graded] [--out FILE]
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from maps import DELTA, SYNTHETIC_MAPS
+from maps import DELTA, SYNTHETIC_MAPS, oracle_f1
 from maps_heldout import DELTAS, GRADED_MAPS, HELDOUT_MAPS, IRREGULAR_MAPS
 from maps_unseen import DELTA as UNSEEN_DELTA
 from maps_unseen import UNSEEN_MAPS
@@ -142,6 +142,7 @@ ROWS = (
     "uniform subset",
     "uniform margin",
     "refine margin",
+    "refine & margin",
 )
 
 
@@ -193,7 +194,10 @@ def one_repeat(truth: np.ndarray, r: int, args: argparse.Namespace) -> dict[str,
     )
     spread_n, spread_c = _spread_leaves(partition, fine_n, fine_c)
     gate = coarse.p_value <= args.alpha
-    score("refine margin", [margin_selection(spread_n, spread_c, d, gate=gate) for d in DELTAS])
+    margins = [margin_selection(spread_n, spread_c, d, gate=gate) for d in DELTAS]
+    score("refine margin", margins)
+    # refine's blind spot cut at the margin: the delta-region inside the region refine found
+    score("refine & margin", [chosen.finest_selection() & m for m in margins])
     return out
 
 
@@ -205,7 +209,9 @@ def over_delta(args: argparse.Namespace) -> list[str]:
         "| set | strategy / selection | " + " | ".join(f"delta {d:g}" for d in DELTAS) + " |",
         "|---|---|" + "---|" * len(DELTAS),
     ]
-    for set_name, maps in map_sets().items():
+    sets = map_sets()
+    for set_name in args.sets:
+        maps = sets[set_name]
         f1 = np.zeros((len(ROWS), len(maps), len(DELTAS), args.repeats))
         iou = np.zeros_like(f1)
         for m, (truth, _) in enumerate(maps.values()):
@@ -214,6 +220,15 @@ def over_delta(args: argparse.Namespace) -> list[str]:
                 for i, row in enumerate(ROWS):
                     f1[i, m, :, r] = [v[0] for v in result[row]]
                     iou[i, m, :, r] = [v[1] for v in result[row]]
+        oracle = [
+            np.mean([oracle_f1(reference_region(t, d))[0] for t, _ in maps.values()])
+            for d in DELTAS
+        ]
+        lines.append(
+            f"| {set_name} ({len(maps)} maps) | best 7x7 selection (oracle) | "
+            + " | ".join(f"{v:.3f}" for v in oracle)
+            + " |"
+        )
         per_repeat = f1.mean(axis=1)  # (rows, deltas, repeats)
         for i, row in enumerate(ROWS):
             cells = []
@@ -236,6 +251,7 @@ def main() -> None:
     parser.add_argument("--permutations", type=int, default=199)
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sets", nargs="+", default=["committed", "heldout", "graded"])
     parser.add_argument("--out")
     args = parser.parse_args()
     wall, cpu = time.perf_counter(), time.process_time()
