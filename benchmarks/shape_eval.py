@@ -10,12 +10,16 @@ permutation tests at alpha (R permutations): false alarms on flat fields, power 
 alpha)) and localisation F1 / IoU against ``{p >= mean(p) + delta}`` (delta 0.2 for the
 committed maps of ``maps.py`` and the bundled policy's, 0.1 for the unseen and held-out ones).
 
+``--part walther``: the window scan's power with its plain maximum against Walther's
+size-dependent calibration (the largest ``sqrt(2 LLR) - sqrt(2 ln(e m / a))`` over windows of
+``a`` of the ``m`` cells, calibrated by the same permutations), flat field first.
+
 ``--part delta``: F1 and IoU for delta in 0.1, 0.15, 0.2, 0.3 for every strategy and selection,
 mean over the maps of each set, with standard errors over repeats (repeats are independent; a
 set's SE comes from the per-repeat mean over its maps). ``margin`` is the delta-region rule
 (:mod:`pytest_pbs.core.stats.margin`) on the uniform grid and on ``refine``'s leaves.
 
-    python benchmarks/shape_eval.py --part irregular|delta [--repeats 40] [--budget 980]
+    python benchmarks/shape_eval.py --part irregular|delta|walther [--repeats 40] [--budget 980]
         [--permutations 199] [--seed 0] [--sets committed heldout graded] [--out FILE]
 """
 
@@ -133,6 +137,75 @@ def irregular(args: argparse.Namespace) -> list[str]:
     return lines
 
 
+def penalised_maxima(counts: np.ndarray, failures: np.ndarray, max_window: int = 3) -> np.ndarray:
+    """Walther's size-dependent calibration as one statistic: the largest
+    ``sqrt(2 LLR_w) - sqrt(2 ln(e m / a_w))`` over the windows (``a_w`` cells of ``m``), for each
+    map ``failures[r]`` (``(R, n, n)``)."""
+    from pytest_pbs.core.stats.llr import scan_llr
+    from pytest_pbs.core.stats.selection import block_sums, summed_area, window_shapes
+
+    n = counts.shape[0]
+    n_total = float(counts.sum())
+    c_total = failures.reshape(failures.shape[0], -1).sum(axis=1).astype(np.float64)
+    tn, tc = summed_area(counts), summed_area(failures)
+    best = np.full(failures.shape[0], -np.inf)
+    for h, w in window_shapes(n, max_window):
+        llr = scan_llr(
+            block_sums(tc, h, w),
+            block_sums(tn, h, w)[None].astype(np.float64),
+            c_total[:, None, None],
+            n_total,
+        )
+        score = np.sqrt(2 * np.maximum(llr, 0)) - np.sqrt(2 * np.log(np.e * n * n / (h * w)))
+        best = np.maximum(best, score.reshape(failures.shape[0], -1).max(axis=1))
+    return best
+
+
+def walther(args: argparse.Namespace) -> list[str]:
+    """Power of the window scan with and without Walther's size-dependent calibration."""
+    from pytest_pbs.core.stats.selection import permuted_cell_failures
+
+    uniform = get_strategy("uniform")
+    lines = [
+        f"window scan, plain maximum vs Walther's size-dependent calibration: 7x7, Q = "
+        f"{args.budget}, alpha {args.alpha}, R = {args.permutations}, {args.repeats} repeats",
+        "| map | power plain (SE) | power Walther (SE) |",
+        "|---|---|---|",
+    ]
+    sets = map_sets()
+    chosen = {
+        "flat 0.15": (np.full((14, 14), 0.15), 0.1),
+        **sets["committed"],
+        **{k: sets["heldout"][k] for k in IRREGULAR_MAPS},
+    }
+    for name, (truth, _) in chosen.items():
+        hits = np.zeros((2, args.repeats))
+        for r in range(args.repeats):
+            n, c = simulate_search(truth, uniform, GRID, args.budget, seed=args.seed, repeat=r)
+            rng = repeat_generators(args.seed, r)[3]
+            drawn = permuted_cell_failures(n, int(c.sum()), args.permutations, rng)
+            drawn = drawn.reshape(-1, *n.shape)
+            window = scan_counts(
+                n,
+                c,
+                max_window=3,
+                permutations=args.permutations,
+                alpha=args.alpha,
+                rng=rng,
+                max_steps=1,
+            )
+            observed = penalised_maxima(n, c[None])[0]
+            larger = int((penalised_maxima(n, drawn) >= observed - 1e-9).sum())
+            hits[:, r] = (
+                window.p_value <= args.alpha,
+                (1 + larger) / (args.permutations + 1) <= args.alpha,
+            )
+        m, se = hits.mean(axis=1), hits.std(axis=1, ddof=1) / math.sqrt(args.repeats)
+        lines.append(f"| {name} | {m[0]:.3f} ({se[0]:.3f}) | {m[1]:.3f} ({se[1]:.3f}) |")
+        print(lines[-1], flush=True)
+    return lines
+
+
 ROWS = (
     "uniform significant",
     "uniform top:7",
@@ -244,7 +317,7 @@ def over_delta(args: argparse.Namespace) -> list[str]:
 def main() -> None:
     """Run one part and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("irregular", "delta"), required=True)
+    parser.add_argument("--part", choices=("irregular", "delta", "walther"), required=True)
     parser.add_argument("--repeats", type=int, default=40)
     parser.add_argument("--flat-repeats", type=int, default=200)
     parser.add_argument("--budget", type=int, default=980)
@@ -255,7 +328,8 @@ def main() -> None:
     parser.add_argument("--out")
     args = parser.parse_args()
     wall, cpu = time.perf_counter(), time.process_time()
-    lines = irregular(args) if args.part == "irregular" else over_delta(args)
+    parts = {"irregular": irregular, "delta": over_delta, "walther": walther}
+    lines = parts[args.part](args)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     lines.append(
         f"wall {wall:.0f} s, CPU {cpu:.0f} s, load {tuple(round(v, 1) for v in os.getloadavg())}"
