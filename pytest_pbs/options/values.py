@@ -135,7 +135,8 @@ def early_stop(value: object, where: str, name: str) -> int:
 
 
 def selection(value: object, where: str, name: str) -> SelectionRule:
-    """A cell selection rule (``significant``, ``mixture``, ``kneedle``, ``top:M``)."""
+    """A cell selection rule (``significant``, ``mixture``, ``kneedle``, ``top:M``, ``subset``,
+    ``margin:D``)."""
     return SelectionRule.parse(value, where)
 
 
