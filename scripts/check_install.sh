@@ -2,12 +2,14 @@
 # Checks that pytest-pbs works as an installed plugin, the way a user's project gets it:
 #   1. build the wheel and the sdist from this checkout (no network: --no-isolation, the build
 #      backend of the project's .venv);
-#   2. install the wheel with the [sim] extra, NOT editable, into a fresh throwaway venv, at the
-#      versions pinned by requirements/lock.txt (uv from its cache when .venv has it, else pip);
-#   3. from a temp folder outside the repo, run a user's own PBS test (the bundled tabletop
-#      scene, its scripted expert as the policy) on a 3 x 3 grid under `-n 2`, and check that
-#      the plugin came from the venv and that the report was written.
-# With --lerobot it also follows README "Use it in your project" for the LeRobot stack in a
+#   2. install the wheel with the [sim,report] extras, NOT editable, into a fresh throwaway venv,
+#      at the versions pinned by requirements/lock.txt (uv from its cache when .venv has it,
+#      else pip);
+#   3. from a temp folder outside the repo, run README's first test (the bundled tabletop scene,
+#      its scripted expert as the policy) on a 3 x 3 grid under `-n 2`, and check that the
+#      plugin came from the venv and that the report and its HTML were written; then the worked
+#      example of docs/scenes-and-policies.md (a user's own scene), which must find its band.
+# With --lerobot it also follows docs/installing.md for the LeRobot stack in a
 # second venv, with pip ([sim,lerobot,report], then lerobot 0.4.4 without its deps), fetches
 # examples/ (the main job and the bundled policy) from the sdist, and runs the main job on a
 # 3 x 3 grid from yet another folder.
@@ -49,7 +51,7 @@ t1=$(now)
 echo "[check-install] built in $(secs "$t0" "$t1") s: $(basename "$wheel") $(du -k "$wheel" | cut -f1) KiB," \
   "$(basename "$sdist") $(du -k "$sdist" | cut -f1) KiB"
 
-# uv (in .venv, a dev requirement) installs the [sim] stack in about 3 s from its cache
+# uv (in .venv, a dev requirement) installs the [sim,report] stack in about 3 s from its cache
 # (9 s cold from a local index) where pip takes 25-65 s on this 2-core machine; its cache lives
 # in .venv/, not in the home folder. pip's configured indexes are passed on (uv does not read
 # pip.conf). Without uv, plain venv + pip.
@@ -66,51 +68,35 @@ if [ -x "$UV" ] && [ "${PBS_CHECK_PIP:-0}" != 1 ]; then
     index_args+=(--find-links "$dir")
   done
   "$UV" venv -q -p "$PY" "$work/venv"
-  "$UV" pip install -q -p "$VPY" "${index_args[@]}" -c requirements/lock.txt "$wheel[sim]" pytest-xdist \
-    || fail "uv pip install '$(basename "$wheel")[sim]' pytest-xdist into a fresh venv"
+  "$UV" pip install -q -p "$VPY" "${index_args[@]}" -c requirements/lock.txt "$wheel[sim,report]" pytest-xdist \
+    || fail "uv pip install '$(basename "$wheel")[sim,report]' pytest-xdist into a fresh venv"
 else
   installer=pip
   "$PY" -m venv "$work/venv"
-  "$VPY" -m pip install -q -c requirements/lock.txt "$wheel[sim]" pytest-xdist \
+  "$VPY" -m pip install -q -c requirements/lock.txt "$wheel[sim,report]" pytest-xdist \
     2> >(grep -v "is ignored: it is neither" >&2) \
-    || fail "pip install '$(basename "$wheel")[sim]' pytest-xdist into a fresh venv"
+    || fail "pip install '$(basename "$wheel")[sim,report]' pytest-xdist into a fresh venv"
 fi
 t2=$(now)
-echo "[check-install] fresh venv + $installer install '[sim]' pytest-xdist: $(secs "$t1" "$t2") s" \
+echo "[check-install] fresh venv + $installer install '[sim,report]' pytest-xdist: $(secs "$t1" "$t2") s" \
   "($(du -sm "$work/venv" | cut -f1) MB)"
 
-# The user's project: a folder with one test file, nowhere near this checkout.
-# The test file is README "Use it in your project"'s, at the path it suggests.
+# The user's project: a folder nowhere near this checkout, with README's first test at the path
+# it suggests and docs/scenes-and-policies.md's worked example, both extracted from the pages
+# themselves (so the pages are what is checked).
 project=$work/project
-mkdir -p "$project/tests/pbs"
-cat >"$project/tests/pbs/test_expert_pbs.py" <<'EOF'
-"""A user's own PBS test: the bundled tabletop scene with its scripted expert as the policy."""
+mkdir -p "$project/tests/pbs" "$project/guide"
+"$BUILD_PY" - "$REPO" "$project" <<'EOF'
+import re, sys
+from pathlib import Path
 
-from functools import cache
-
-import pytest
-
-from pytest_pbs import PbsCell, load_scene, run_rollout
-
-
-@cache
-def _scene():
-    return load_scene("tabletop", cameras=())
-
-
-WS = _scene().workspace
-
-
-@pytest.mark.pbs(
-    workspace=(WS.xmin, WS.xmax, WS.ymin, WS.ymax),
-    feasible=lambda x, y: bool(_scene().is_feasible(x, y)),
-)
-def test_expert_has_no_blind_spot(pbs_cell: PbsCell) -> None:
-    scene = _scene()
-    pbs_cell.label(scene=scene, policy="scripted expert")  # the reports draw its top view
-    for position in pbs_cell.positions:
-        result = run_rollout(scene, scene.expert(), position)
-        pbs_cell.record(position, failed=result.failed, error=result.error, steps=result.steps)
+repo, project = Path(sys.argv[1]), Path(sys.argv[2])
+blocks = re.findall(r"```(\w+)\n(.*?)```", (repo / "README.md").read_text(), flags=re.S)
+code = next(b for lang, b in blocks if lang == "python" and "mark.pbs" in b)
+(project / "tests" / "pbs" / "test_expert_pbs.py").write_text(code)
+guide = (repo / "docs" / "scenes-and-policies.md").read_text()
+for m in re.finditer(r"<!-- file: ([\w.]+) -->\n```python\n(.*?)\n```", guide, flags=re.S):
+    (project / "guide" / m.group(1)).write_text(m.group(2) + "\n")
 EOF
 cd "$project"
 where=$("$VPY" -c "import pytest_pbs; print(pytest_pbs.__file__)")
@@ -119,16 +105,28 @@ case $where in
   *) fail "pytest_pbs imported from $where, not from the throwaway venv" ;;
 esac
 "$VPY" -m pytest tests/pbs -n 2 --pbs-grid=3 --pbs-k=2 --pbs-report=pbs-report -p no:cacheprovider -q \
-  >"$work/user.log" 2>&1 || { tail -30 "$work/user.log"; fail "the user's 3x3 PBS test (log above)"; }
-"$VPY" - <<'EOF' || fail "the report of the user's PBS test"
+  >"$work/user.log" 2>&1 || { tail -30 "$work/user.log"; fail "README's first test, 3x3 (log above)"; }
+"$VPY" - <<'EOF' || fail "the report of README's first test"
 import json
 report = json.load(open("pbs-report/test_expert_pbs__test_expert_has_no_blind_spot.report.json"))
 assert report["grid"] == 3, report["grid"]
-assert report["n_rollouts"] == 18, report["n_rollouts"]
+assert report["n_errors"] == 0, report["n_errors"]
+assert report["n_rollouts"] > 0, report["n_rollouts"]
 EOF
+[ -f pbs-report/test_expert_pbs__test_expert_has_no_blind_spot.html ] \
+  || fail "README's first test wrote no HTML report ([report] extra)"
 t3=$(now)
-echo "[check-install] user's 3x3 PBS test from $project under -n 2: passed, report written" \
-  "($(secs "$t2" "$t3") s)"
+echo "[check-install] README's first test from $project under -n 2: passed, report and HTML" \
+  "written ($(secs "$t2" "$t3") s)"
+cd "$project/guide"
+code=0
+"$VPY" -m pytest test_slider_pbs.py --pbs-grid=7 --pbs-k=10 -n 2 -p no:cacheprovider -q \
+  >"$work/guide.log" 2>&1 || code=$?
+{ [ "$code" = 1 ] && grep -q "significant blind spot" "$work/guide.log"; } \
+  || { tail -30 "$work/guide.log"; fail "the scene guide's example (exit $code; it must find the band)"; }
+t3b=$(now)
+echo "[check-install] docs/scenes-and-policies.md's example: the blind band found, exit 1 as the" \
+  "page says ($(secs "$t3" "$t3b") s)"
 cd "$REPO"
 
 if [ "$lerobot" = 1 ]; then
