@@ -18,6 +18,7 @@ from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
 from pytest_pbs.run.journal import CellJournal
+from pytest_pbs.run.scene_defaults import SCENE_DEFAULTS, completed_from_scene, levelled
 
 if TYPE_CHECKING:
     from pytest_pbs.run.executors import CellWork, Executor
@@ -70,7 +71,9 @@ class PbsCell:
     ) -> None:
         self.row = row
         self.col = col
-        self.settings = settings
+        #: The settings; a marker without ``workspace=`` / ``feasible=`` gets the scene's own
+        #: once :meth:`run` builds it (and every later cell of the test in this process).
+        self.settings = SCENE_DEFAULTS.get(settings, test_key)
         self.test_key = test_key
         self.arm = arm
         self.stage = stage
@@ -82,7 +85,7 @@ class PbsCell:
         #: Set when the test's ``feasible=`` rejected every draw of the cell.
         self.rejected_by_feasible = False
         self._closed = False
-        self.grid = Grid(settings.workspace, settings.grid)
+        self._grid: Grid | None = None
         # A search strategy other than uniform hands the cell its positions for this stage.
         self._positions: list[Position] | None = positions
         self._feasible_cell = feasible_cell
@@ -123,6 +126,40 @@ class PbsCell:
         return f"PbsCell(r{self.row}c{self.col} of {self.test_key})"
 
     @property
+    def grid(self) -> Grid:
+        """The search grid over the workspace (the scene's, once :meth:`run` took it)."""
+        if self._grid is None:
+            try:
+                workspace = self.settings.require_workspace()
+            except PbsInputError as exc:
+                raise PbsInputError(f"{self.test_key}[r{self.row}c{self.col}]: {exc}") from None
+            self._grid = Grid(workspace, self.settings.grid)
+        return self._grid
+
+    def _take_scene_defaults(self, scene: Any, where: str) -> None:
+        """Fill in what the marker left to the scene (its ``workspace``, ``is_feasible``), for
+        this cell and the test's later cells in this process.
+
+        Raises
+        ------
+        PbsInputError
+            If the scene has no workspace to give, or the positions were drawn before.
+        """
+        if not self.settings.from_scene:
+            return
+        if self._positions is not None:
+            raise PbsInputError(
+                f"{where}: pbs_cell.positions was read before run(), which takes the scene's "
+                "workspace and feasibility; give workspace= and feasible= in the marker, or "
+                "read the positions after run()"
+            )
+        resolved = completed_from_scene(self.settings, scene, where)
+        SCENE_DEFAULTS.put(self.settings, self.test_key, resolved)
+        self.settings, self._grid = resolved, None
+        if self._journal is not None:
+            self._journal.resolve(resolved.to_json())
+
+    @property
     def bounds(self) -> tuple[float, float, float, float]:
         """World bounds ``(xmin, xmax, ymin, ymax)`` of the cell."""
         return self.grid.cell_bounds(self.row, self.col)
@@ -148,7 +185,7 @@ class PbsCell:
                 self.rejected_by_feasible = True
         if self._journal is not None and not self._planned:
             self._planned = True
-            self._journal.check_scene(self.labels.get("scene"))
+            self._journal.check_labels(self.labels)
             self._journal.plan(self.row, self.col, self._positions)
             self._reused = self._journal.reusable(self.row, self.col, self._positions)
         return self._positions
@@ -229,43 +266,24 @@ class PbsCell:
             error outcome (excluded from the statistics, listed in the report);
             ``steps=n`` the control steps run.
         """
-        x, y = getattr(position, "x", None), getattr(position, "y", None)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (x, y)):
-            raise PbsInputError(
-                f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: position must "
-                f"have finite x and y, got {position!r}"
-            )
-        if not isinstance(failed, bool):
-            if type(failed).__name__ in ("bool_", "bool") or failed in (0, 1):
-                failed = bool(failed)
-            else:
-                raise PbsInputError(
-                    f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: failed must "
-                    f"be a bool, got {failed!r}"
-                )
         where = f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]"
-        if self._closed:
-            raise PbsInputError(
-                f"{where}: called after the test ended (in a fixture teardown?): the cell's "
-                "outcomes were already sent; record inside the test body"
-            )
+        x, y, failed = self._checked_outcome(position, failed, where)
         error = extra.pop("error", None)
         steps = extra.pop("steps", None)
         if steps is not None and (
             isinstance(steps, bool) or not hasattr(steps, "__index__") or int(steps) < 0
         ):
             raise PbsInputError(f"{where}: steps must be an integer >= 0, got {steps!r}")
-        self._check_position(position, float(x), float(y), where)  # type: ignore[arg-type]
+        self._check_position(position, x, y, where)
         try:
             json.dumps(extra, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise PbsInputError(
-                f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]: extra fields "
-                f"must be JSON-serialisable ({exc})"
+                f"{where}: extra fields must be JSON-serialisable ({exc})"
             ) from None
         record = RolloutRecord(
-            x=float(x),  # type: ignore[arg-type]
-            y=float(y),  # type: ignore[arg-type]
+            x=x,
+            y=y,
             failed=failed,
             seed=getattr(position, "seed", None),
             cell=(self.row, self.col),
@@ -279,10 +297,35 @@ class PbsCell:
             self._recorded_k.add(record.k)
         self._recorded_xy.add((record.x, record.y))
         if self._journal is not None:
-            scene = self.labels.get("scene")
-            self._journal.check_scene(scene)
-            self._journal.append(record, scene)
+            self._journal.check_labels(self.labels)
+            self._journal.append(record, self.labels)
         return record
+
+    def _checked_outcome(
+        self, position: Position | Any, failed: object, where: str
+    ) -> tuple[float, float, bool]:
+        """``(x, y, failed)`` of a :meth:`record` call, or a usage error saying what is wrong."""
+        x, y = getattr(position, "x", None), getattr(position, "y", None)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (x, y)):
+            raise PbsInputError(f"{where}: position must have finite x and y, got {position!r}")
+        if not isinstance(failed, bool):
+            if type(failed).__name__ in ("bool_", "bool") or failed in (0, 1):
+                failed = bool(failed)
+            else:
+                raise PbsInputError(f"{where}: failed must be a bool, got {failed!r}")
+        if self._closed:
+            raise PbsInputError(
+                f"{where}: called after the test ended (in a fixture teardown?): the cell's "
+                "outcomes were already sent; record inside the test body"
+            )
+        return float(x), float(y), bool(failed)  # type: ignore[arg-type]
+
+    def _record_result(self, position: Position, result: RolloutResult) -> None:
+        """Record one rollout of :meth:`run` (an error outcome with its message)."""
+        if result.error is not None:
+            self.record(position, failed=False, error=result.error, steps=result.steps)
+        else:
+            self.record(position, failed=result.failed, steps=result.steps)
 
     def run(
         self,
@@ -315,9 +358,10 @@ class PbsCell:
         Returns
         -------
         list of RolloutResult
-            One per position, in the order of :attr:`positions`; each is also recorded
-            (an error outcome with its message and steps). In the control arm of
-            ``--pbs-control`` the rollouts run with the distractor removed, same seeds.
+            One per position, in the order of :attr:`positions`; each is recorded (and
+            journaled) as it finishes (an error outcome with its message and steps). In the
+            control arm of ``--pbs-control`` the rollouts run with the distractor removed,
+            same seeds.
 
         Raises
         ------
@@ -325,68 +369,72 @@ class PbsCell:
             If a factory is not a picklable zero-argument callable, or the policy does not
             fit the scene's observations.
         """
-        from pytest_pbs.run.rollout import FactoryCache, rollout_jobs, run_rollouts
-
         where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
-        scene = self._levelled(scene, where)
+        scene = levelled(scene, self.factors, where)
         size = self.settings.batch if batch is None else batch
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
         if self.executor is not None:
             return self._run_on_executor(where, scene, policy, horizon, size)
-        if self.cache is None:
-            self.cache = FactoryCache()
+        return self._run_here(where, scene, policy, horizon, size)
+
+    def _run_here(
+        self,
+        where: str,
+        scene: Callable[[], Any],
+        policy: Callable[[], Any],
+        horizon: int | None,
+        size: int,
+    ) -> list[RolloutResult]:
+        """:meth:`run` in this process: ``size`` slots, each rollout recorded as it ends."""
+        from pytest_pbs.run.rollout import rollout_jobs, run_rollouts
+
+        base = self._built(where, scene, policy)
         positions = self.positions
+        if not positions:
+            return []
         slots = max(1, min(size, len(positions)))
+        assert self.cache is not None
         try:
-            # The policy first: torch's compiler stack (triton) crashes when it is first
-            # imported after Mesa's software renderer has started in the process.
-            base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
             running = self.cache.policy(policy, slots)
             scenes = self.cache.scenes(scene, slots)
         except PbsInputError as exc:
             raise PbsInputError(f"{where}: {exc}") from None
         self.cache.check(base, scenes[0])
-        if "scene" not in self.labels:
-            self.label(scene=scenes[0])
-        if "policy" not in self.labels:
-            self.label(policy=getattr(base, "path", None) or type(base).__name__)
-        if not positions:
-            return []
         jobs = rollout_jobs(positions, distractor=self.distractor_present)
-        results = run_rollouts(scenes, running, jobs, horizon)
-        for position, result in zip(positions, results, strict=True):
-            if result.error is not None:
-                self.record(position, failed=False, error=result.error, steps=result.steps)
-            else:
-                self.record(position, failed=result.failed, steps=result.steps)
+        first = len(self._records)
+        results = run_rollouts(
+            scenes,
+            running,
+            jobs,
+            horizon,
+            on_result=lambda index, result: self._record_result(positions[index], result),
+        )
+        # at B > 1 rollouts end in any order: the records keep the positions' order
+        order: dict[int | None, int] = {p.k: i for i, p in enumerate(positions)}
+        self._records[first:] = sorted(self._records[first:], key=lambda r: order.get(r.k, -1))
         return results
 
-    def _levelled(self, scene: Callable[..., Any], where: str) -> Callable[[], Any]:
-        """The scene factory called with this item's factor levels as keyword arguments."""
-        if not self.factors:
-            return scene
-        import functools
-        import inspect
+    def _built(self, where: str, scene: Callable[[], Any], policy: Callable[[], Any]) -> Any:
+        """The policy instance of :meth:`run` (built first) and the labels of its first scene."""
+        from pytest_pbs.run.rollout import FactoryCache
 
+        if self.cache is None:
+            self.cache = FactoryCache()
         try:
-            signature = inspect.signature(scene)
-        except (TypeError, ValueError):
-            signature = None
-        if signature is not None:
-            params = signature.parameters
-            takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-            missing = [n for n in self.factors if n not in params and not takes_any]
-            if missing:
-                raise PbsInputError(
-                    f"{where}: the scene factory {scene!r} takes no keyword argument "
-                    f"{', '.join(map(repr, missing))}, but the marker's factors= name "
-                    f"{'it' if len(missing) == 1 else 'them'}; make the factory accept each "
-                    "factor (run() calls it with the item's levels, e.g. "
-                    "scene(distractor='green_cylinder')) or loop over pbs_cell.positions and "
-                    "use pbs_cell.factors yourself"
-                )
-        return functools.partial(scene, **self.factors)
+            # The policy first: torch's compiler stack (triton) crashes when it is first
+            # imported after Mesa's software renderer has started in the process.
+            base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
+            first = self.cache.scenes(scene, 1)[0]
+        except PbsInputError as exc:
+            raise PbsInputError(f"{where}: {exc}") from None
+        self._take_scene_defaults(first, where)
+        self.cache.check(base, first)
+        if "scene" not in self.labels:
+            self.label(scene=first)
+        if "policy" not in self.labels:
+            self.label(policy=getattr(base, "path", None) or type(base).__name__)
+        return base
 
     def work(self) -> CellWork:
         """This cell's rollouts as an executor takes them (one job per position)."""
@@ -395,6 +443,16 @@ class PbsCell:
 
         jobs = rollout_jobs(self.positions, distractor=self.distractor_present)
         return CellWork(self.test_key, self.row, self.col, self.arm, tuple(jobs))
+
+    def _unjournaled(self, work: CellWork) -> CellWork:
+        """``work`` (another cell item's) without the rollouts ``--pbs-resume`` reuses: that
+        item will not run them again, so neither may the executor."""
+        import dataclasses
+
+        if self._journal is None:
+            return work
+        done = self._journal.journaled_seeds(work.row, work.col, work.arm)
+        return dataclasses.replace(work, jobs=tuple(j for j in work.jobs if j.seed not in done))
 
     def _run_on_executor(
         self,
@@ -411,10 +469,19 @@ class PbsCell:
         try:
             factory_key(scene, "scene=")
             factory_key(policy, "policy=")
+            if self.settings.from_scene:  # the scene's workspace is needed to plan the cells
+                from pytest_pbs.run.rollout import FactoryCache
+
+                self.cache = self.cache or FactoryCache()
+                self._take_scene_defaults(self.cache.scenes(scene, 1)[0], where)
         except PbsInputError as exc:
             raise PbsInputError(f"{where}: {exc}") from None
         work = self.work()
-        plan = self.plan or (lambda key: [work])
+        planned = self.plan or (lambda key: [work])
+
+        def plan(key: str) -> list[CellWork]:
+            return [self._unjournaled(w) for w in planned(key)]
+
         try:
             outcome = self.executor.run_cell(work, scene, policy, horizon, size, plan)
         except PbsInputError as exc:
@@ -428,12 +495,8 @@ class PbsCell:
             self.labels["policy"] = got["policy"]
         if outcome.top_view is not None:
             self._top_view_json = outcome.top_view  # type: ignore[assignment]
-        positions = self.positions
-        for position, result in zip(positions, outcome.results, strict=True):
-            if result.error is not None:
-                self.record(position, failed=False, error=result.error, steps=result.steps)
-            else:
-                self.record(position, failed=result.failed, steps=result.steps)
+        for position, result in zip(self.positions, outcome.results, strict=True):
+            self._record_result(position, result)
         return outcome.results
 
     def _check_position(self, position: Any, x: float, y: float, where: str) -> None:
@@ -480,7 +543,7 @@ class PbsCell:
         top_view: TopViewJson | None = None
         if with_top_view and self._scene is not None:
             try:
-                top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE).to_json()
+                top_view = TopView.from_scene(self._scene, TOP_VIEW_SIZE, fresh=True).to_json()
             except Exception:  # a scene that cannot render: the report draws a plain canvas
                 top_view = None
         elif with_top_view:

@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 
 import fault_helpers as fh
+import fault_run_helpers as frh
 
 
 def _check(outcome: fh.FaultOutcome) -> None:
@@ -52,6 +53,14 @@ def test_full_disk_keeps_the_journal_intact_and_resume_finishes(fault_work: Path
     _check(fh.full_disk(fault_work))
 
 
+def test_a_native_crash_mid_cell_keeps_the_rollouts_that_finished(fault_work: Path) -> None:
+    _check(frh.crash_mid_cell(fault_work))
+
+
+def test_resume_continues_only_the_latest_run_and_its_policy(fault_work: Path) -> None:
+    _check(frh.latest_run_resume(fault_work))
+
+
 def _copy_of_baseline(fault_work: Path, name: str) -> Path:
     report = fault_work / name
     shutil.copytree(fh.baseline(fault_work), report)
@@ -85,3 +94,14 @@ def test_resume_in_another_scene_is_a_usage_error(fault_work: Path) -> None:
     assert result.returncode == 4, result.output
     assert "recorded in scene 'synthetic_field'" in result.output
     assert "another_scene" in result.output
+
+
+def test_a_garbled_journal_header_is_a_usage_error_naming_the_file(fault_work: Path) -> None:
+    report = _copy_of_baseline(fault_work, "garbled-header")
+    (path,) = report.glob("*.journal/*.jsonl")
+    lines = path.read_bytes().splitlines(keepends=True)
+    path.write_bytes(b'{"header": 5}\n' + b"".join(lines[1:]))
+    result = fh.run(fault_work / "project", report, "-p", "no:xdist", "--pbs-resume")
+    assert result.returncode == 4, result.output
+    assert "does not start with a pytest-pbs journal header" in result.output
+    assert path.name in result.output and "Traceback" not in result.output
