@@ -28,6 +28,7 @@ __all__ = [
     "FACTOR_TAG",
     "FactorSpec",
     "Levels",
+    "escaped_id",
     "level_combinations",
     "level_id",
     "level_seed",
@@ -210,6 +211,23 @@ def _level_text(value: Any) -> str:
 def level_id(levels: Levels) -> str:
     """The item-id part of a level combination: ``distractor=red_mug-camera_yaw=-15``."""
     return "-".join(f"{name}={_level_text(value)}" for name, value in levels.items())
+
+
+#: Control characters as pytest writes them in ids (``\\t``, ``\\x1b``, ...).
+_NON_PRINTABLE = {i: f"\\x{i:02x}" for i in range(128) if i not in range(32, 127)}
+_NON_PRINTABLE.update({ord("\t"): "\\t", ord("\r"): "\\r", ord("\n"): "\\n"})
+
+
+def escaped_id(text: str) -> str:
+    """``text`` as pytest writes it in an item id by default: ``tasse_ü`` -> ``tasse_\\xfc``.
+
+    pytest escapes every parametrize id (unless its ini option
+    ``disable_test_id_escaping_and_forfeit_all_rights_to_community_support`` is set): non-ASCII
+    characters become ``\\x..``, ``\\u....`` or ``\\U........``, a backslash is doubled and
+    control characters are escaped. A level id compared with an item's id must be compared in
+    this form, or a level with such characters never matches its own item.
+    """
+    return text.encode("unicode_escape").decode("ascii").translate(_NON_PRINTABLE)
 
 
 def level_indices(specs: Sequence[FactorSpec], levels: Levels) -> tuple[int, ...]:

@@ -8,7 +8,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
-from pytest_pbs.core.factors import level_id, level_indices, level_seed
+from pytest_pbs.core.factors import escaped_id, level_id, level_indices, level_seed
 from pytest_pbs.core.payload import CellPayload, control_ignored_warning
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.seeding import Position, cell_positions
@@ -112,11 +112,13 @@ class PbsCell:
         """The test key without this item's level part (the key itself without factors)."""
         if not self.factors:
             return self.test_key
-        part = level_id(self.factors)
+        raw = level_id(self.factors)
         key = self.test_key
-        for inner, outer in ((f"[{part}]", ""), (f"-{part}]", "]")):
-            if key.endswith(inner):
-                return key[: -len(inner)] + outer
+        # pytest escapes the id (non-ASCII, backslashes) unless told not to: try both forms
+        for part in dict.fromkeys((escaped_id(raw), raw)):
+            for inner, outer in ((f"[{part}]", ""), (f"-{part}]", "]")):
+                if key.endswith(inner):
+                    return key[: -len(inner)] + outer
         return key
 
     def __repr__(self) -> str:

@@ -158,3 +158,54 @@ def test_levels(pbs_cell):
 """
     )
     pytester.runpytest("-p", "no:xdist", "--pbs-permutations=99").assert_outcomes(passed=2)
+
+
+# Levels pytest escapes in item ids (non-ASCII, a backslash) and one it leaves alone: the blind
+# spot exists for the non-ASCII level only.
+ESCAPED_LEVELS_TEST = r"""
+import numpy as np
+import pytest
+
+@pytest.mark.pbs(workspace=(0, 1, 0, 1), grid=3, k=8, factors={"d": ["tasse_ü", "a\\b", "plain"]})
+def test_x(pbs_cell):
+    for p in pbs_cell.positions:
+        rng = np.random.default_rng(p.seed)
+        spot = pbs_cell.factors["d"] == "tasse_ü" and p.x < 1 / 3 and p.y < 1 / 3
+        pbs_cell.record(p, failed=bool(rng.random() < (0.9 if spot else 0.05)))
+"""
+
+
+#: pytest's ini option that keeps ids unescaped (the raw level is then the id).
+NO_ESCAPING = ["-o", "disable_test_id_escaping_and_forfeit_all_rights_to_community_support=true"]
+
+
+@pytest.mark.parametrize(
+    "args", [*MODES.values(), MODES["no-xdist"] + NO_ESCAPING], ids=[*MODES, "unescaped-ids"]
+)
+def test_levels_pytest_escapes_in_item_ids_are_compared(
+    pytester: pytest.Pytester, args: list[str]
+) -> None:
+    """A non-ASCII level and one with a backslash are compared with the others, in every mode.
+
+    pytest escapes both in the item id (``tasse_\\xfc``, ``a\\\\b``); the levels group by the id
+    pytest made, so the three combinations form one factor group, not three lone ones.
+    """
+    pytester.makepyfile(test_f=ESCAPED_LEVELS_TEST)
+    out = pytester.path / "rep"
+    result = pytester.runpytest_subprocess(
+        *args, "--pbs-seed=4", f"--pbs-report={out}", "--pbs-permutations=99"
+    )
+    result.assert_outcomes(passed=27)  # 3 levels x 9 cells
+    assert result.ret == pytest.ExitCode.TESTS_FAILED  # the blind spot of level "tasse_ü"
+    result.stdout.fnmatch_lines(
+        ["*factors of test_f.py::test_x:*", "*d: CHANGES the failure rate*", "*depend on: d*"]
+    )
+    assert "depend on none" not in result.stdout.str()
+    doc = json.loads((out / "test_f__test_x.factors.json").read_text(encoding="utf-8"))
+    assert doc["test"] == "test_f.py::test_x"
+    assert [c["levels"] for c in doc["combinations"]] == [
+        {"d": "tasse_ü"},
+        {"d": "a\\b"},
+        {"d": "plain"},
+    ]
+    assert doc["depends_on"] == ["d"]

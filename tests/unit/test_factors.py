@@ -8,6 +8,7 @@ import pytest
 from pytest_pbs.core.analysis import analyze
 from pytest_pbs.core.factor_analysis import LevelRun, analyze_factors
 from pytest_pbs.core.factors import (
+    escaped_id,
     level_combinations,
     level_id,
     level_indices,
@@ -229,3 +230,13 @@ def test_map_over_two_continuous_factors() -> None:
     assert cell.n == 20 and cell.failures >= 10
     assert fmap.analysis.scan_p is not None and fmap.analysis.scan_p <= 0.05
     assert {r.cells[0] for r in fmap.analysis.regions} >= {(2, 2)}
+
+
+@pytest.mark.parametrize(
+    "text", ["plain", "tasse_ü", "a\\b", "tab\there", "new\nline", "\x1b\x7f", "日本", "\U0001f600"]
+)
+def test_escaped_id_is_pytests_own_escaping(text: str) -> None:
+    """Reference: pytest's own id escaping (a private helper, read here only as the oracle)."""
+    from _pytest.compat import ascii_escaped
+
+    assert escaped_id(text) == ascii_escaped(text)
