@@ -10,6 +10,7 @@ from typing import Any
 
 from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log
+from pytest_pbs.core.confined import confined_file
 from pytest_pbs.core.files import read_text
 from pytest_pbs.core.records import RolloutRecord, read_rollout_log
 from pytest_pbs.errors import PbsInputError
@@ -65,11 +66,22 @@ def _is_log(path: Path) -> bool:
 
 
 def sibling_log(report_path: Path) -> Path | None:
-    """``<stem>.rollouts.jsonl`` next to ``<stem>.report.json``, if it exists."""
+    """``<stem>.rollouts.jsonl`` next to ``<stem>.report.json``, if it exists.
+
+    Raises
+    ------
+    PbsInputError
+        If it is a link leading out of the report's folder.
+    """
     name = report_path.name
     stem = name.removesuffix(".report.json") if name.endswith(".report.json") else report_path.stem
     log = report_path.with_name(f"{stem}.rollouts.jsonl")
-    return log if log.is_file() else None
+    if not log.is_file():
+        return None
+    confined_file(
+        report_path.parent, log.name, where=str(report_path), field="rollout log", noun="sibling"
+    )
+    return log
 
 
 def load_input(

@@ -9,7 +9,8 @@ failed write removes its temporary file and leaves the target as it was.
 
 :func:`read_json_document` reads one report, demo-collection manifest or stored run, checks it
 against its JSON Schema (``pytest_pbs/schemas/<kind>.schema.json``, draft 2020-12) and against
-what a schema cannot say (cells inside the grid, no cell twice), and raises
+what a schema cannot say (cells inside the grid, no cell twice, file names that stay in the
+document's folder: :mod:`pytest_pbs.core.confined`), and raises
 :class:`~pytest_pbs.errors.PbsInputError` naming the file, the field and what was wrong.
 """
 
@@ -25,6 +26,7 @@ from importlib import resources
 from pathlib import Path
 from typing import IO, Any, Literal
 
+from pytest_pbs.core.confined import check_named_files
 from pytest_pbs.errors import PbsInputError
 
 #: Kinds of document with a schema in ``pytest_pbs/schemas/``.
@@ -232,6 +234,8 @@ def validate_document(data: object, kind: DocumentKind, where: str) -> None:
     PbsInputError
         Naming ``where``, the first offending field and what was wrong with it.
     """
+    # first: a file name that could leave the folder is refused in words, not by a pattern
+    check_named_files(data, kind, where)
     errors = sorted(
         _validator(kind).iter_errors(data),
         key=lambda e: (list(map(str, e.absolute_path)), e.message),

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from pytest_pbs.core.confined import check_named_files
 from pytest_pbs.core.factor_analysis import FactorAnalysis, FactorEffect
 from pytest_pbs.core.factors import level_id
 from pytest_pbs.core.files import atomic_write_text
@@ -283,6 +284,7 @@ def render_factors_html(doc: Mapping[str, Any]) -> str:
     """The self-contained factors page of one test (see the module docstring)."""
     from pytest_pbs.report.html import _CSS
 
+    check_named_files(doc, "factors", f"factors JSON of {doc.get('test')}")  # links stay beside
     depends = doc["depends_on"]
     headline = (
         f"The blind spots depend on <b>{html.escape(', '.join(depends))}</b>"

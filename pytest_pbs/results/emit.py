@@ -14,10 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.confined import read_confined_bytes
 from pytest_pbs.core.files import atomic_write_bytes, exclusive_lock
 from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
 from pytest_pbs.core.topview import TopView
-from pytest_pbs.errors import PbsMissingExtraError
+from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.report.json_report import write_report
 from pytest_pbs.results.evaluation import Evaluation
 from pytest_pbs.results.stages import stage_log_path
@@ -208,12 +209,22 @@ def write_visuals(
 
 
 def read_top_view(report: dict[str, Any], report_path: Path) -> TopView | None:
-    """The top view :func:`emit` stored beside ``report_path`` (None when there is none)."""
+    """The top view :func:`emit` stored beside ``report_path`` (None when there is none).
+
+    Raises
+    ------
+    PbsInputError
+        If ``top_view.file`` names a file outside the report's folder (an absolute path, a
+        ``..`` step, a link leading out), or the file is not an image.
+    """
     entry = report.get("top_view")
     if not isinstance(entry, dict) or not entry.get("file"):
         return None
-    path = report_path.parent / str(entry["file"])
-    if not path.is_file():
+    where = str(report_path)
+    data = read_confined_bytes(
+        report_path.parent, entry["file"], where=where, field="top_view.file"
+    )
+    if data is None:
         return None
     from pytest_pbs.report import heatmaps
 
@@ -221,7 +232,13 @@ def read_top_view(report: dict[str, Any], report_path: Path) -> TopView | None:
     import matplotlib.image
     import numpy as np
 
-    image = matplotlib.image.imread(path)
+    try:
+        image = matplotlib.image.imread(io.BytesIO(data), format="png")
+    except Exception as exc:  # PIL and matplotlib raise several kinds on a file that is no PNG
+        raise PbsInputError(
+            f"{where}: field top_view.file: {entry['file']!r} is not a readable PNG image "
+            f"({type(exc).__name__}: {exc}); remove the field or re-run the test"
+        ) from None
     if image.dtype != np.uint8:
         image = np.clip(np.round(image * 255), 0, 255).astype(np.uint8)
     x0, x1, y0, y1 = (float(v) for v in entry["extent"])
