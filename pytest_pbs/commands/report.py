@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -123,56 +124,70 @@ def _outputs(args: argparse.Namespace) -> list[tuple[str, str | None]]:
     ]
 
 
-def run(args: argparse.Namespace) -> int:
-    """Render what was asked; 0 on success."""
+def _manifest(args: argparse.Namespace, report: dict[str, Any], scene: Any) -> dict[str, Any]:
+    """The demo-collection manifest ``--manifest`` or ``--placement`` asks for."""
     from pytest_pbs.core.defaults import DEFAULT_DEMOS
-    from pytest_pbs.core.topview import TopView
     from pytest_pbs.report.manifest import build_manifest
-    from pytest_pbs.results.emit import VisualInputs, read_top_view, write_visuals
+
+    if scene is None:
+        print(
+            "pytest-pbs report: demo positions are not checked for feasibility "
+            "(pass --scene NAME to check them in that scene)",
+            file=sys.stderr,
+        )
+    return build_manifest(
+        report,
+        scene_name=getattr(scene, "name", None) or report.get("scene"),
+        instruction=getattr(scene, "instruction", None) or report.get("instruction"),
+        policy=args.policy or report.get("policy"),
+        feasible=scene.is_feasible if scene is not None else None,
+        n_demos=DEFAULT_DEMOS if args.demos is None else args.demos,
+    )
+
+
+def _top_view(args: argparse.Namespace, report: dict[str, Any], scene: Any) -> Any:
+    """The top view under the pictures: the scene's, the stored one, or None (a plain canvas)."""
+    from pytest_pbs.core.topview import TopView
+    from pytest_pbs.results.emit import read_top_view
+
+    if scene is not None:
+        return TopView.from_scene(scene)
+    if args.scene is None and not str(args.input).endswith(".jsonl"):
+        return read_top_view(report, Path(args.input))
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Render what was asked; 0 on success.
+
+    The manifest (pure data) is written first, so that it is there even where the pictures
+    cannot be drawn (no matplotlib).
+    """
+    from pytest_pbs.results.emit import VisualInputs, write_visuals
 
     if not (args.html or args.manifest or args.placement):
         raise PbsInputError("nothing to write: pass --html OUT.html, --manifest or --placement")
     refuse_output_onto_input([("ROLLOUTS.jsonl|REPORT.json", args.input)], _outputs(args))
     report, records, log = load_input(args)
     scene = _scene(args.scene)
+    written: list[Path] = []
     try:
-        if scene is not None:
-            view: TopView | None = TopView.from_scene(scene)
-        elif args.scene is None and not str(args.input).endswith(".jsonl"):
-            view = read_top_view(report, Path(args.input))
-        else:
-            view = None
-        manifest = None
-        if args.manifest or args.placement:
-            if scene is None:
-                print(
-                    "pytest-pbs report: demo positions are not checked for feasibility "
-                    "(pass --scene NAME to check them in that scene)",
-                    file=sys.stderr,
-                )
-            manifest = build_manifest(
-                report,
-                scene_name=getattr(scene, "name", None) or report.get("scene"),
-                instruction=getattr(scene, "instruction", None) or report.get("instruction"),
-                policy=args.policy or report.get("policy"),
-                feasible=scene.is_feasible if scene is not None else None,
-                n_demos=DEFAULT_DEMOS if args.demos is None else args.demos,
+        manifest = _manifest(args, report, scene) if args.manifest or args.placement else None
+        inputs = VisualInputs(report, records, None, manifest, str(log) if log else None)
+        written += write_visuals(inputs, manifest=Path(args.manifest) if args.manifest else None)
+        if args.html or args.placement:
+            inputs = dataclasses.replace(inputs, top_view=_top_view(args, report, scene))
+            written += write_visuals(
+                inputs,
+                html=Path(args.html) if args.html else None,
+                placement=Path(args.placement) if args.placement else None,
+                title_meta={"policy": args.policy} if args.policy else None,
             )
-        inputs = VisualInputs(
-            report, records, view, manifest, str(log) if log is not None else None
-        )
-        written = write_visuals(
-            inputs,
-            html=Path(args.html) if args.html else None,
-            manifest=Path(args.manifest) if args.manifest else None,
-            placement=Path(args.placement) if args.placement else None,
-            title_meta={"policy": args.policy} if args.policy else None,
-        )
     except OSError as exc:
         raise PbsInputError(f"cannot write the output ({exc})") from None
     finally:
         if scene is not None:
             scene.close()
-    for item in written:
-        print(f"pytest-pbs report: wrote {item}")
+        for item in written:
+            print(f"pytest-pbs report: wrote {item}")
     return 0

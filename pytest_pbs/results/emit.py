@@ -112,9 +112,7 @@ def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emit
     started = time.perf_counter()
     if visual and result.finished:
         try:
-            files.extend(_visual(result, report, report_dir, stem, log_path))
-        except PbsMissingExtraError as exc:
-            warnings.append(f"pytest-pbs: no HTML report or manifest: {exc}")
+            _visual(result, report, report_dir, stem, log_path, files, warnings)
         except OSError:
             raise
         except Exception as exc:  # a drawing failure must not cost the report JSON
@@ -178,16 +176,10 @@ def write_visuals(
 
     report = inputs.report
     written: list[Path] = []
+    if inputs.manifest is not None and manifest is not None:  # pure data: needs no matplotlib
+        written.append(write_manifest(inputs.manifest, manifest))
     if top_view is not None and inputs.top_view is not None:
-        from pytest_pbs.report import heatmaps
-
-        heatmaps.matplotlib_module()
-        import matplotlib.image
-
-        png = io.BytesIO()
-        matplotlib.image.imsave(png, inputs.top_view.image, format="png")
-        atomic_write_bytes(top_view, png.getvalue())
-        written.append(top_view)
+        written.append(_write_top_view_png(inputs.top_view, top_view))
     if html is not None:
         meta = {"policy": report.get("policy"), "scene": report.get("scene")}
         meta.update(title_meta or {})
@@ -201,11 +193,20 @@ def write_visuals(
                 log_name=inputs.log_name,
             )
         )
-    if inputs.manifest is not None and manifest is not None:
-        written.append(write_manifest(inputs.manifest, manifest))
     if inputs.manifest is not None and placement is not None:
         written.append(write_placement_guide(inputs.manifest, inputs.top_view, placement))
     return written
+
+
+def _write_top_view_png(view: TopView, path: Path) -> Path:
+    from pytest_pbs.report import heatmaps
+
+    heatmaps.matplotlib_module()
+    import matplotlib.image
+
+    png = io.BytesIO()
+    matplotlib.image.imsave(png, view.image, format="png")
+    return atomic_write_bytes(path, png.getvalue())
 
 
 def read_top_view(report: dict[str, Any], report_path: Path) -> TopView | None:
@@ -246,18 +247,37 @@ def read_top_view(report: dict[str, Any], report_path: Path) -> TopView | None:
 
 
 def _visual(
-    result: Evaluation, report: dict[str, Any], report_dir: Path, stem: str, log_path: Path
-) -> list[Path]:
-    view_path = report_dir / f"{stem}.topview.png"
-    if result.top_view is not None:
-        report["top_view"] = {"file": view_path.name, "extent": list(result.top_view.extent)}
+    result: Evaluation,
+    report: dict[str, Any],
+    report_dir: Path,
+    stem: str,
+    log_path: Path,
+    files: list[Path],
+    warnings: list[str],
+) -> None:
+    """Append the demo manifest JSON, then the pictures, to ``files``.
+
+    The manifest is pure data and written in every environment; without matplotlib (the
+    ``report`` extra) the pictures are left out with a warning that says so.
+    """
     inputs = VisualInputs(
         report, list(result.records), result.top_view, result.manifest, log_path.name
     )
-    return write_visuals(
-        inputs,
-        html=report_dir / f"{stem}.html",
-        manifest=report_dir / f"{stem}.manifest.json",
-        placement=report_dir / f"{stem}.placement.png",
-        top_view=view_path,
+    files += write_visuals(inputs, manifest=report_dir / f"{stem}.manifest.json")
+    from pytest_pbs.report import heatmaps
+
+    try:
+        heatmaps.matplotlib_module()
+    except PbsMissingExtraError as exc:
+        warnings.append(
+            f"pytest-pbs: no HTML report, placement guide or top view for {result.key} ({exc}); "
+            "the report JSON, the rollout log and the demo manifest are written"
+        )
+        return
+    view_path = report_dir / f"{stem}.topview.png"
+    if result.top_view is not None:
+        files += write_visuals(inputs, top_view=view_path)
+        report["top_view"] = {"file": view_path.name, "extent": list(result.top_view.extent)}
+    files += write_visuals(
+        inputs, html=report_dir / f"{stem}.html", placement=report_dir / f"{stem}.placement.png"
     )

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -373,3 +374,28 @@ def test_exclusive_creation_never_replaces_an_existing_file(tmp_path: Path) -> N
         create_text_exclusively(path, "second")
     assert path.read_text() == "first"
     assert [p.name for p in tmp_path.iterdir()] == ["0001_a.json"]
+
+
+def test_report_writes_the_manifest_without_matplotlib(
+    report_file: Path, tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A lean machine (no ``report`` extra): ``--manifest`` works; a picture asked says the extra.
+
+    The report names a stored top view, which only the pictures need.
+    """
+    report = json.loads(report_file.read_text())
+    report["top_view"] = {"file": "R.topview.png", "extent": [0.0, 1.0, 0.0, 1.0]}
+    report_file.write_text(json.dumps(report))
+    (tmp_path / "R.topview.png").write_bytes(b"\x89PNG\r\n\x1a\n")  # never decoded here
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    manifest = tmp_path / "m.manifest.json"
+    code, _, err = run_cli(capsys, "report", str(report_file), "--manifest", str(manifest))
+    assert code == 0, err
+    assert read_json_document(manifest, "manifest")["kind"] == "pytest-pbs demo-collection manifest"
+    manifest.unlink()
+    page = tmp_path / "p.html"
+    code, _, err = run_cli(
+        capsys, "report", str(report_file), "--manifest", str(manifest), "--html", str(page)
+    )
+    assert code == 2 and "pip install 'pytest-pbs[report]'" in err
+    assert manifest.is_file() and not page.exists()  # the data first, then the picture

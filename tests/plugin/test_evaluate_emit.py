@@ -4,6 +4,7 @@ draw the scene the test used, never one rebuilt from its label."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -153,3 +154,59 @@ def test_concurrent_emits_into_one_folder_leave_one_consistent_set(tmp_path: Pat
     ]
     assert report["settings"]["seed"] == header["seed"]
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_without_matplotlib_the_report_json_and_manifest_are_still_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A lean job (no ``report`` extra): the data files, and one note naming the extra."""
+    from pytest_pbs.report.manifest import read_manifest
+
+    result = evaluate(_payloads(SyntheticScene((0.0, 1.0, 0.0, 1.0))), n_demos=8)
+    assert result.manifest is not None and result.top_view is not None
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if it were not installed
+    emitted = emit(result, tmp_path)
+    names = sorted(p.name for p in emitted.files)
+    assert names == ["t__test_x.manifest.json", "t__test_x.report.json", "t__test_x.rollouts.jsonl"]
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == names
+    assert read_manifest(tmp_path / "t__test_x.manifest.json")["n_demos"] == len(
+        result.manifest["positions"]
+    )
+    report = json.loads((tmp_path / "t__test_x.report.json").read_text())
+    assert "top_view" not in report  # it names no picture that was never drawn
+    (warning,) = emitted.warnings
+    assert "pip install 'pytest-pbs[report]'" in warning
+    assert "the report JSON, the rollout log and the demo manifest are written" in warning
+
+
+LEAN_TEST = """
+import numpy as np
+import pytest
+
+@pytest.mark.pbs(workspace=(0, 1, 0, 1), grid=2, k=4)
+def test_x(pbs_cell):
+    for p in pbs_cell.positions:
+        pbs_cell.record(p, failed=bool(np.random.default_rng(p.seed).random() < 0.2))
+"""
+
+
+def test_a_lean_ci_job_without_matplotlib_gets_the_manifest_and_a_note(
+    pytester: pytest.Pytester,
+) -> None:
+    """Through the plugin, matplotlib made unimportable by the job's conftest."""
+    pytester.makeconftest("import sys\nsys.modules['matplotlib'] = None\n")
+    pytester.makepyfile(test_lean=LEAN_TEST)
+    out = pytester.path / "rep"
+    result = pytester.runpytest_subprocess(
+        "-p", "no:xdist", f"--pbs-report={out}", "--pbs-permutations=99"
+    )
+    result.assert_outcomes(passed=4)
+    said = result.stdout.str() + result.stderr.str()
+    assert "no HTML report, placement guide or top view for test_lean.py::test_x" in said
+    assert "pip install 'pytest-pbs[report]'" in said
+    written = sorted(p.name for p in out.iterdir() if p.is_file() and p.name[0] != ".")
+    assert written == [
+        "test_lean__test_x.manifest.json",
+        "test_lean__test_x.report.json",
+        "test_lean__test_x.rollouts.jsonl",
+    ]
