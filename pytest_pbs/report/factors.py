@@ -216,16 +216,20 @@ def small_multiples_png(
         ax.set_xlim(xs[0], xs[-1])
         ax.set_ylim(ys[0], ys[-1])
         ax.tick_params(labelsize=7, length=2)
-        ax.set_xlabel(axis_labels[0], fontsize=8)
+        ax.set_xlabel(axis_labels[0], fontsize=8, **heatmaps.LITERAL)
         if i == 0:
-            ax.set_ylabel(axis_labels[1], fontsize=8)
+            ax.set_ylabel(axis_labels[1], fontsize=8, **heatmaps.LITERAL)
         fr_all = report.get("fr")
         scan_p = report.get("scan_p")
-        ax.set_title(f"{title}\nFR {_pct(fr_all)}, scan p {_fmt_opt(scan_p)}", fontsize=8.5)
+        ax.set_title(
+            f"{title}\nFR {_pct(fr_all)}, scan p {_fmt_opt(scan_p)}",
+            fontsize=8.5,
+            **heatmaps.LITERAL,
+        )
     if mesh is not None:
         cax = fig.add_axes(((width_in - right + 0.2) / width_in, 0.15, 0.12 / width_in, 0.64))
         fig.colorbar(mesh, cax=cax, label="failure rate")
-    fig.suptitle(heading, fontsize=10.5, fontweight="bold", y=0.985)
+    fig.suptitle(heading, fontsize=10.5, fontweight="bold", y=0.985, **heatmaps.LITERAL)
     figure = heatmaps._finish(fig, None, None, heading)
     return figure.png
 

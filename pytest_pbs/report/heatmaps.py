@@ -43,6 +43,10 @@ OUTCOME_COLORS = {"failure": "#d7191c", "success": "#1a9641", "error": "#222222"
 EMPTY_COLOR = "#d9d9d9"
 
 DPI = 100
+#: Keyword arguments of a matplotlib text that draw it exactly as given: a label holding
+#: ``$...$`` is not math text (an unbalanced one would stop the whole figure), and no LaTeX run
+#: is asked for whatever the user's ``text.usetex``. Every text from a user goes through them.
+LITERAL: dict[str, Any] = {"parse_math": False, "usetex": False}
 
 
 @dataclass(frozen=True)
@@ -197,6 +201,7 @@ def draw_regions(
                 va="top",
                 zorder=6,
                 bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
+                **LITERAL,
             )
 
 
@@ -264,6 +269,7 @@ def _draw_leaf_regions(
                 va="top",
                 zorder=6,
                 bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
+                **LITERAL,
             )
 
 
@@ -415,7 +421,7 @@ def _value_map(
     colorbar_ax = fig.add_axes((0.85, 0.12, 0.03, 0.74))
     fig.colorbar(mesh, cax=colorbar_ax, label=label)
     fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
-    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444")
+    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444", **LITERAL)
     return _finish(fig, ax, report, heading)
 
 
@@ -613,7 +619,7 @@ def top_view_figure(
     )
     heading = "Where the policy fails: the table from above"
     fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
-    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444")
+    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444", **LITERAL)
     return _finish(fig, ax, report, heading)
 
 

@@ -469,6 +469,7 @@ def write_placement_guide(
         "\n".join([*textwrap.wrap(who, 105), *textwrap.wrap(how, 105)]),
         fontsize=8.5,
         color="#333333",
+        **heatmaps.LITERAL,
     )
     listing = fig.add_axes((0.71, 0.04, 0.28, 0.90))
     listing.axis("off")

@@ -46,14 +46,16 @@ class SyntheticScene:
         return self.extent
 
 
-def _payloads(scene: SyntheticScene | None = None, grid: int = 3, k: int = 6) -> CellPayloads:
+def _payloads(
+    scene: SyntheticScene | None = None, grid: int = 3, k: int = 6, policy: str = "synthetic"
+) -> CellPayloads:
     settings = PbsSettings(Workspace(0.0, 1.0, 0.0, 1.0), grid=grid, k=k, seed=3, permutations=99)
     cells = {}
     for row in range(grid):
         for col in range(grid):
             cell = PbsCell(row, col, settings, "t.py::test_x")
             if scene is not None:
-                cell.label(scene=scene, policy="synthetic")
+                cell.label(scene=scene, policy=policy)
             for position in cell.positions:
                 cell.record(
                     position, failed=synthetic_failure(position.x, position.y, position.seed)
@@ -210,3 +212,14 @@ def test_a_lean_ci_job_without_matplotlib_gets_the_manifest_and_a_note(
         "test_lean__test_x.report.json",
         "test_lean__test_x.rollouts.jsonl",
     ]
+
+
+def test_a_label_with_dollars_costs_no_report_file(tmp_path: Path) -> None:
+    """``$x^$`` is no math text to matplotlib here: every file is written, with no warning."""
+    scene = SyntheticScene((0.0, 1.0, 0.0, 1.0))
+    scene.instruction = "put the $5 cup on $x^$"
+    result = evaluate(_payloads(scene, policy="ckpt $\\frac$"), n_demos=8)
+    emitted = emit(result, tmp_path)
+    assert emitted.warnings == ()
+    names = {p.name for p in emitted.files}
+    assert {"t__test_x.html", "t__test_x.manifest.json", "t__test_x.placement.png"} <= names
