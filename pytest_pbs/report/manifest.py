@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import textwrap
 from collections.abc import Callable, Collection, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -138,59 +139,139 @@ def build_manifest(
         Workspace.from_sequence(report["workspace"], where="report workspace"), int(report["grid"])
     )
     run_seed = int(seed if seed is not None else (report.get("seed") or 0))
-    candidates = _region_cells(report)
+    labels = {"scene": scene_name, "instruction": instruction, "policy": policy}
+    return _manifest(report, labels, _Draws(grid, run_seed, feasible, draws), n_demos)
+
+
+def _manifest(
+    report: Mapping[str, Any], labels: Mapping[str, str | None], draw: _Draws, n_demos: int
+) -> dict[str, Any]:
+    """:func:`build_manifest` once its arguments are checked."""
     leaf_regions = _leaf_regions(report)
-    boxes = _leaf_boxes(leaf_regions, grid) if leaf_regions is not None else {}
-    # a cell whose first draws find no feasible point is left out and its share moves on
-    usable = [
-        (region, row, col)
-        for region, row, col in candidates
-        if _draw(grid, row, col, 0, run_seed, feasible, draws) is not None
-    ]
+    boxes = _leaf_boxes(leaf_regions, draw.grid) if leaf_regions is not None else {}
+    usable, infeasible = _usable_cells(_region_cells(report), draw)
+    positions, cells = _draw_demos(draw, usable, _quotas(usable, n_demos), boxes)
+    manifest: dict[str, Any] = {
+        "kind": "pytest-pbs demo-collection manifest",
+        "version": MANIFEST_VERSION,
+        **labels,
+        "test": report.get("test"),
+        "seed": draw.run_seed,
+        "sub_run": DEMO_SUB_RUN,
+        "n_demos": len(positions),
+        "n_demos_requested": n_demos,
+        "workspace": list(draw.grid.workspace.as_tuple()),
+        "grid": draw.grid.n,
+        "regions": _manifest_regions(report, leaf_regions),
+        "cells": cells,
+        "positions": positions,
+        "infeasible_cells": infeasible,
+        "missing": len(positions),
+    }
+    if not manifest["regions"]:
+        manifest["note"] = "the report selected no region: no demonstrations are needed"
+    return manifest
+
+
+@dataclass(frozen=True)
+class _Draws:
+    """Where one manifest's demo draws come from: ``at(row, col, k)`` is draw ``k`` of a cell."""
+
+    grid: Grid
+    run_seed: int
+    feasible: Callable[[float, float], bool] | None
+    draws: Mapping[tuple[int, int], Sequence[Position | None]] | None
+
+    def at(self, row: int, col: int, k: int) -> Position | None:
+        return _draw(self.grid, row, col, k, self.run_seed, self.feasible, self.draws)
+
+
+def _usable_cells(
+    candidates: Sequence[tuple[int, int, int]], draw: _Draws
+) -> tuple[list[tuple[int, int, int]], list[list[int]]]:
+    """The region cells whose first draw is feasible, and ``[row, col]`` of the others.
+
+    A cell whose first draws find no feasible point is left out and its share moves on.
+    """
+    usable = [c for c in candidates if draw.at(c[1], c[2], 0) is not None]
     infeasible = [[row, col] for region, row, col in candidates if (region, row, col) not in usable]
+    return usable, infeasible
+
+
+def _quotas(usable: Sequence[tuple[int, int, int]], n_demos: int) -> dict[tuple[int, int], int]:
+    """Demos per usable cell: split evenly, the first cells in canonical order take the rest."""
     quotas = {(row, col): 0 for _, row, col in usable}
     for index in range(n_demos if usable else 0):
         _, row, col = usable[index % len(usable)]
         quotas[(row, col)] += 1
+    return quotas
+
+
+def _draw_demos(
+    draw: _Draws,
+    usable: Sequence[tuple[int, int, int]],
+    quotas: Mapping[tuple[int, int], int],
+    boxes: Mapping[tuple[int, int], list[tuple[float, float, float, float]]],
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The manifest's ``positions`` (numbered from 1) and ``cells``, cell by cell."""
     positions: list[dict[str, Any]] = []
     cells: list[dict[str, Any]] = []
     for region, row, col in usable:
-        quota = quotas[(row, col)]
-        drawn = 0
-        k = 0
-        cell_boxes = boxes.get((row, col))
-        limit = quota + _SPARE_DRAWS if cell_boxes is None else 4 * quota + _SPARE_DRAWS
-        while drawn < quota and k < limit:
-            position = _draw(grid, row, col, k, run_seed, feasible, draws)
-            if position is not None and (
-                cell_boxes is None or _inside(position.x, position.y, cell_boxes)
-            ):
-                positions.append(
-                    {
-                        "id": len(positions) + 1,
-                        "x": position.x,
-                        "y": position.y,
-                        "seed": position.seed,
-                        "cell": [row, col],
-                        "region": region,
-                        "k": k,
-                        "collected": False,
-                    }
-                )
-                drawn += 1
-            k += 1
+        found = _cell_demos(draw, (region, row, col), quotas[(row, col)], boxes.get((row, col)))
+        for position in found:
+            position["id"] = len(positions) + 1
+            positions.append(position)
         entry: dict[str, Any] = {
             "row": row,
             "col": col,
             "region": region,
-            "bounds": list(grid.cell_bounds(row, col)),
-            "quota": drawn,
+            "bounds": list(draw.grid.cell_bounds(row, col)),
+            "quota": len(found),
             "collected": 0,
-            "missing": drawn,
+            "missing": len(found),
         }
-        if cell_boxes is not None:
-            entry["leaf_bounds"] = [list(b) for b in cell_boxes]
+        if (row, col) in boxes:
+            entry["leaf_bounds"] = [list(b) for b in boxes[(row, col)]]
         cells.append(entry)
+    return positions, cells
+
+
+def _cell_demos(
+    draw: _Draws,
+    cell: tuple[int, int, int],
+    quota: int,
+    leaf_boxes: Sequence[tuple[float, float, float, float]] | None,
+) -> list[dict[str, Any]]:
+    """Up to ``quota`` demo positions of ``(region, row, col)``, inside its leaves if given."""
+    region, row, col = cell
+    found: list[dict[str, Any]] = []
+    limit = quota + _SPARE_DRAWS if leaf_boxes is None else 4 * quota + _SPARE_DRAWS
+    k = 0
+    while len(found) < quota and k < limit:
+        position = draw.at(row, col, k)
+        if position is not None and (
+            leaf_boxes is None or _inside(position.x, position.y, leaf_boxes)
+        ):
+            found.append(
+                {
+                    "id": 0,  # numbered over the whole manifest by the caller
+                    "x": position.x,
+                    "y": position.y,
+                    "seed": position.seed,
+                    "cell": [row, col],
+                    "region": region,
+                    "k": k,
+                    "collected": False,
+                }
+            )
+        k += 1
+    return found
+
+
+def _manifest_regions(
+    report: Mapping[str, Any], leaf_regions: list[dict[str, Any]] | None
+) -> list[dict[str, Any]]:
+    """The manifest's ``regions``: the report's (or, mixed-resolution, its leaf regions)."""
     regions = [
         {
             "id": int(r["id"]),
@@ -205,28 +286,7 @@ def build_manifest(
     if leaf_regions is not None:
         for entry, r in zip(regions, leaf_regions, strict=True):
             entry["leaves"] = [list(leaf) for leaf in r["leaves"]]
-    manifest: dict[str, Any] = {
-        "kind": "pytest-pbs demo-collection manifest",
-        "version": MANIFEST_VERSION,
-        "scene": scene_name,
-        "instruction": instruction,
-        "policy": policy,
-        "test": report.get("test"),
-        "seed": run_seed,
-        "sub_run": DEMO_SUB_RUN,
-        "n_demos": len(positions),
-        "n_demos_requested": n_demos,
-        "workspace": list(grid.workspace.as_tuple()),
-        "grid": grid.n,
-        "regions": regions,
-        "cells": cells,
-        "positions": positions,
-        "infeasible_cells": infeasible,
-        "missing": len(positions),
-    }
-    if not regions:
-        manifest["note"] = "the report selected no region: no demonstrations are needed"
-    return manifest
+    return regions
 
 
 def _draw(
@@ -398,8 +458,26 @@ def write_placement_guide(
     from pytest_pbs.report import heatmaps
 
     heatmaps.matplotlib_module()
-    from matplotlib import patheffects
+    report_like = _guide_report(manifest)
+    top_view = extent = None
+    if scene is not None:
+        top_view, extent = heatmaps.scene_top_view(scene, size)
+    positions = list(manifest["positions"])
+    fig = heatmaps.new_figure(11.0, 8.0)
+    ax = fig.add_axes((0.06, 0.08, 0.62, 0.78))  # room above for a title of up to 4 lines
+    heatmaps.draw_top_view(ax, report_like, top_view, extent)
+    heatmaps.draw_regions(ax, report_like, fill=True)
+    _zoom_to_regions(ax, manifest, extent)
+    _draw_numbered_positions(ax, positions)
+    _guide_titles(fig, ax, manifest)
+    _position_listing(fig, positions)
+    with atomic_writer(path, "wb") as stream:
+        fig.savefig(stream, format="png", dpi=heatmaps.DPI * 1.5)
+    return Path(path)
 
+
+def _guide_report(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """The report fields the figures draw a manifest's grid and regions from."""
     report_like: dict[str, Any] = {
         "grid": manifest["grid"],
         "workspace": manifest["workspace"],
@@ -419,15 +497,13 @@ def write_placement_guide(
             for a, b, c in leaves
         ]
         report_like["leaf_regions"] = manifest["regions"]
-    top_view = extent = None
-    if scene is not None:
-        top_view, extent = heatmaps.scene_top_view(scene, size)
-    positions = list(manifest["positions"])
-    fig = heatmaps.new_figure(11.0, 8.0)
-    ax = fig.add_axes((0.06, 0.08, 0.62, 0.78))  # room above for a title of up to 4 lines
-    heatmaps.draw_top_view(ax, report_like, top_view, extent)
-    heatmaps.draw_regions(ax, report_like, fill=True)
-    _zoom_to_regions(ax, manifest, extent)
+    return report_like
+
+
+def _draw_numbered_positions(ax: Any, positions: Sequence[Mapping[str, Any]]) -> None:
+    """Every position as a yellow dot with its number beside it."""
+    from matplotlib import patheffects
+
     halo = [patheffects.withStroke(linewidth=2.5, foreground="white")]
     if positions:  # one collection for every marker: 40 one-point scatters took 0.1 s to draw
         ax.scatter(
@@ -451,6 +527,12 @@ def write_placement_guide(
             zorder=8,
             path_effects=halo,
         )
+
+
+def _guide_titles(fig: Any, ax: Any, manifest: Mapping[str, Any]) -> None:
+    """The guide's title, and under it the scene, policy, seed and what to do."""
+    from pytest_pbs.report import heatmaps
+
     title = "Distractor placement guide"
     policy = manifest.get("policy")
     if policy and ("/" in str(policy) or os.sep in str(policy)):
@@ -471,6 +553,10 @@ def write_placement_guide(
         color="#333333",
         **heatmaps.LITERAL,
     )
+
+
+def _position_listing(fig: Any, positions: Sequence[Mapping[str, Any]]) -> None:
+    """The list of numbers with their world coordinates, cells and seeds, right of the view."""
     listing = fig.add_axes((0.71, 0.04, 0.28, 0.90))
     listing.axis("off")
     lines = ["  #      x (m)     y (m)   cell   seed"]
@@ -491,6 +577,3 @@ def write_placement_guide(
         ha="left",
         transform=listing.transAxes,
     )
-    with atomic_writer(path, "wb") as stream:
-        fig.savefig(stream, format="png", dpi=heatmaps.DPI * 1.5)
-    return Path(path)
