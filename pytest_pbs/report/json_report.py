@@ -6,12 +6,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from pytest_pbs.core.analysis import Analysis
+from pytest_pbs.core.analysis import Analysis, CellStats, Region
 from pytest_pbs.core.files import read_json_document, write_json_document
 from pytest_pbs.core.verdict import Verdict, verdict_label
 from pytest_pbs.errors import PbsInputError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.core.stats.power import PowerFigures
+    from pytest_pbs.core.stats.selection import ScanResult
 
 REPORT_VERSION = 1
 
@@ -60,79 +64,86 @@ def report_dict(
         "selection": str(analysis.selection),
         "seed": analysis.seed,
         "note": analysis.note,
-        "scan": None
-        if scan is None
-        else {
-            "p_value": scan.p_value,
-            "max_llr": scan.max_llr,
-            "critical_llr": _round(scan.critical_llr),
-            "alpha": scan.alpha,
-            "permutations": scan.permutations,
-            "max_window": scan.max_window,
-            "windows": [
-                {
-                    "row": w.row,
-                    "col": w.col,
-                    "height": w.height,
-                    "width": w.width,
-                    "llr": w.llr,
-                    "p_value": w.p_value,
-                }
-                for w in scan.accepted
-            ],
-        },
-        "cells": [
-            {
-                "row": c.row,
-                "col": c.col,
-                "bounds": list(c.bounds),
-                "n": c.n,
-                "failures": c.failures,
-                "n_errors": c.n_errors,
-                "fr": c.fr,
-                "wilson": None if c.wilson is None else list(c.wilson),
-                "llr": c.llr,
-                "selected": c.selected,
-                "region": c.region,
-                "feasible": c.feasible,
-                **({"outcomes": [[seed, int(f)] for seed, f in c.outcomes]} if c.outcomes else {}),
-            }
-            for c in analysis.cells
-        ],
-        "regions": [
-            {
-                "id": r.id,
-                "cells": [[row, col] for row, col in r.cells],
-                "bounds": list(r.bounds),
-                "llr": r.llr,
-                "p_in": r.p_in,
-                "p_out": r.p_out,
-                "n_in": r.n_in,
-                "failures_in": r.failures_in,
-            }
-            for r in analysis.regions
-        ],
+        "scan": None if scan is None else _scan_json(scan),
+        "cells": [_cell_json(c) for c in analysis.cells],
+        "regions": [_region_json(r) for r in analysis.regions],
+        "power": None if analysis.power is None else _power_json(analysis.power),
     }
-    power = analysis.power
-    report["power"] = (
-        None
-        if power is None
-        else {
-            "fr": power.fr,
-            "rollouts_per_cell": power.rollouts_per_cell,
-            "power": power.power,
-            "critical_llr": _round(power.critical_llr),
-            "detectable_rise_1cell": power.rise_1cell,
-            "detectable_rise_2x2": power.rise_2x2,
-            "status": power.status,
-            "reason": power.reason,
-        }
-    )
     if verdict is not None:
         report["verdict"] = verdict_json(analysis, verdict)
     if meta:
         report.update(meta)
     return report
+
+
+def _scan_json(scan: ScanResult) -> dict[str, Any]:
+    """The report's ``scan``: the scan's p-value, critical LLR and accepted windows."""
+    return {
+        "p_value": scan.p_value,
+        "max_llr": scan.max_llr,
+        "critical_llr": _round(scan.critical_llr),
+        "alpha": scan.alpha,
+        "permutations": scan.permutations,
+        "max_window": scan.max_window,
+        "windows": [
+            {
+                "row": w.row,
+                "col": w.col,
+                "height": w.height,
+                "width": w.width,
+                "llr": w.llr,
+                "p_value": w.p_value,
+            }
+            for w in scan.accepted
+        ],
+    }
+
+
+def _cell_json(c: CellStats) -> dict[str, Any]:
+    """One entry of the report's ``cells``."""
+    return {
+        "row": c.row,
+        "col": c.col,
+        "bounds": list(c.bounds),
+        "n": c.n,
+        "failures": c.failures,
+        "n_errors": c.n_errors,
+        "fr": c.fr,
+        "wilson": None if c.wilson is None else list(c.wilson),
+        "llr": c.llr,
+        "selected": c.selected,
+        "region": c.region,
+        "feasible": c.feasible,
+        **({"outcomes": [[seed, int(f)] for seed, f in c.outcomes]} if c.outcomes else {}),
+    }
+
+
+def _region_json(r: Region) -> dict[str, Any]:
+    """One entry of the report's ``regions``."""
+    return {
+        "id": r.id,
+        "cells": [[row, col] for row, col in r.cells],
+        "bounds": list(r.bounds),
+        "llr": r.llr,
+        "p_in": r.p_in,
+        "p_out": r.p_out,
+        "n_in": r.n_in,
+        "failures_in": r.failures_in,
+    }
+
+
+def _power_json(power: PowerFigures) -> dict[str, Any]:
+    """The report's ``power``: what the run could have seen, and whether it is conclusive."""
+    return {
+        "fr": power.fr,
+        "rollouts_per_cell": power.rollouts_per_cell,
+        "power": power.power,
+        "critical_llr": _round(power.critical_llr),
+        "detectable_rise_1cell": power.rise_1cell,
+        "detectable_rise_2x2": power.rise_2x2,
+        "status": power.status,
+        "reason": power.reason,
+    }
 
 
 def verdict_json(analysis: Analysis, verdict: Verdict) -> dict[str, Any]:
