@@ -1,8 +1,9 @@
 """Heatmaps of a report as PNG images (matplotlib, Agg backend, imported lazily).
 
-Three figures share one set of colour conventions (:data:`FR_CMAP` with a fixed 0..1 scale for
-failure rates, :data:`LLR_CMAP` for LLRs, :data:`REGION_COLOR` for the outline of every selected
-region, :data:`OUTCOME_COLORS` for rollout outcomes):
+Three figures share one set of colour conventions (:mod:`pytest_pbs.report.style`, named here
+too: :data:`FR_CMAP` with a fixed 0..1 scale for failure rates, :data:`LLR_CMAP` for LLRs,
+:data:`REGION_COLOR` for the outline of every selected region (drawn by
+:mod:`pytest_pbs.report.regions_drawing`), :data:`OUTCOME_COLORS` for rollout outcomes):
 
 - :func:`failure_rate_heatmap`: cell failure rate, regions outlined;
 - :func:`llr_heatmap`: cell LLR, regions outlined;
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -26,27 +27,44 @@ import numpy as np
 
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.errors import PbsMissingExtraError
+from pytest_pbs.report.regions_drawing import draw_leaf_rates, draw_regions, refined
+from pytest_pbs.report.style import (
+    DPI,
+    EMPTY_COLOR,
+    FR_CMAP,
+    LITERAL,
+    LLR_CMAP,
+    OUTCOME_COLORS,
+    REGION_COLOR,
+    ink_on,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure as MplFigure
 
-#: Colormap of failure rates, always on the fixed scale 0..1.
-FR_CMAP = "YlOrRd"
-#: Colormap of cell LLRs, from 0 to the largest LLR (at least the scan's critical value).
-LLR_CMAP = "viridis"
-#: Outline colour of selected regions (drawn with a dark halo so it shows on any background).
-REGION_COLOR = "#00e5ff"
-#: Marker face colours of rollout outcomes.
-OUTCOME_COLORS = {"failure": "#d7191c", "success": "#1a9641", "error": "#222222"}
-#: Colour of cells with no rollout (infeasible, missing, or only errors).
-EMPTY_COLOR = "#d9d9d9"
-
-DPI = 100
-#: Keyword arguments of a matplotlib text that draw it exactly as given: a label holding
-#: ``$...$`` is not math text (an unbalanced one would stop the whole figure), and no LaTeX run
-#: is asked for whatever the user's ``text.usetex``. Every text from a user goes through them.
-LITERAL: dict[str, Any] = {"parse_math": False, "usetex": False}
+__all__ = [  # the conventions of report.style and report.regions_drawing are named here too
+    "DPI",
+    "EMPTY_COLOR",
+    "FR_CMAP",
+    "LITERAL",
+    "LLR_CMAP",
+    "OUTCOME_COLORS",
+    "REGION_COLOR",
+    "CellArea",
+    "Figure",
+    "cmap_hex",
+    "draw_regions",
+    "draw_top_view",
+    "failure_rate_heatmap",
+    "llr_heatmap",
+    "llr_scale",
+    "matplotlib_module",
+    "new_figure",
+    "scene_top_view",
+    "title_line",
+    "top_view_figure",
+]
 
 
 @dataclass(frozen=True)
@@ -159,156 +177,6 @@ def _cell_edges(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return np.linspace(xmin, xmax, n_side + 1), np.linspace(ymin, ymax, n_side + 1)
 
 
-def draw_regions(
-    ax: Axes, report: Mapping[str, Any], *, label: bool = True, fill: bool = False
-) -> None:
-    """Outline every region of ``report`` (world bounds) and label it ``R<id>``."""
-    from matplotlib import patheffects
-    from matplotlib.patches import Rectangle
-
-    halo: list[patheffects.AbstractPathEffect] = [
-        patheffects.withStroke(linewidth=5.5, foreground="#111111")
-    ]
-    if _refined(report):
-        _draw_leaf_regions(ax, report, label=label, fill=fill)
-        return
-    for region in report.get("regions") or []:
-        x0, x1, y0, y1 = (float(v) for v in region["bounds"])
-        rect = Rectangle(
-            (x0, y0),
-            x1 - x0,
-            y1 - y0,
-            fill=False,
-            edgecolor=REGION_COLOR,
-            linewidth=3.0,
-            zorder=5,
-        )
-        rect.set_path_effects(halo)
-        ax.add_patch(rect)
-        if fill:
-            ax.add_patch(
-                Rectangle((x0, y0), x1 - x0, y1 - y0, color=REGION_COLOR, alpha=0.18, zorder=3)
-            )
-        if label:
-            ax.text(
-                x0,
-                y1,
-                f"R{region['id']}",
-                color="#111111",
-                fontsize=9,
-                fontweight="bold",
-                ha="left",
-                va="top",
-                zorder=6,
-                bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
-                **LITERAL,
-            )
-
-
-def _refined(report: Mapping[str, Any]) -> bool:
-    """Whether the report holds a mixed-resolution selection (leaves below the grid)."""
-    return bool(report.get("leaves")) and any(int(e["level"]) > 0 for e in report["leaves"])
-
-
-def _draw_leaf_regions(
-    ax: Axes,
-    report: Mapping[str, Any],
-    *,
-    label: bool,
-    fill: bool,
-) -> None:
-    """Outline each leaf region along its leaves' outer edges, at the finest level sampled."""
-    from matplotlib.collections import LineCollection
-    from matplotlib.patches import Rectangle
-
-    xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
-    size = int(report["resolution"]["finest_grid"])
-    depth = int(report["resolution"]["depth"])
-    dx, dy = (xmax - xmin) / size, (ymax - ymin) / size
-    for region in report.get("leaf_regions") or []:
-        inside = np.zeros((size, size), dtype=bool)
-        for level, row, col in region["leaves"]:
-            span = 1 << (depth - int(level))
-            inside[row * span : (row + 1) * span, col * span : (col + 1) * span] = True
-            if fill:
-                x0, y0 = xmin + col * span * dx, ymin + row * span * dy
-                ax.add_patch(
-                    Rectangle(
-                        (x0, y0), span * dx, span * dy, color=REGION_COLOR, alpha=0.18, zorder=3
-                    )
-                )
-        padded = np.pad(inside, 1)
-        segments = []
-        for r, c in zip(*np.nonzero(inside), strict=True):
-            x0, y0 = xmin + c * dx, ymin + r * dy
-            if not padded[r, c + 1]:  # row below (smaller y)
-                segments.append([(x0, y0), (x0 + dx, y0)])
-            if not padded[r + 2, c + 1]:
-                segments.append([(x0, y0 + dy), (x0 + dx, y0 + dy)])
-            if not padded[r + 1, c]:
-                segments.append([(x0, y0), (x0, y0 + dy)])
-            if not padded[r + 1, c + 2]:
-                segments.append([(x0 + dx, y0), (x0 + dx, y0 + dy)])
-        # the dark halo under the whole outline, then the colour: joints stay clean
-        for colour, width, z in (("#111111", 5.5, 5.0), (REGION_COLOR, 3.0, 5.1)):
-            ax.add_collection(
-                LineCollection(
-                    segments, colors=colour, linewidths=width, zorder=z, capstyle="projecting"
-                )
-            )
-        if label:
-            x0, _, _, y1 = (float(v) for v in region["bounds"])
-            ax.text(
-                x0,
-                y1,
-                f"R{region['id']}",
-                color="#111111",
-                fontsize=9,
-                fontweight="bold",
-                ha="left",
-                va="top",
-                zorder=6,
-                bbox={"facecolor": REGION_COLOR, "edgecolor": "#111111", "pad": 1.5},
-                **LITERAL,
-            )
-
-
-def _draw_leaf_rates(ax: Axes, report: Mapping[str, Any], colormap: Any, norm: Any) -> None:
-    """Paint the leaves below the grid with their own failure rate, over the coarse cells."""
-    from matplotlib.patches import Rectangle
-
-    for leaf in report["leaves"]:
-        if int(leaf["level"]) == 0:
-            continue
-        x0, x1, y0, y1 = (float(v) for v in leaf["bounds"])
-        fr = leaf.get("fr")
-        face = EMPTY_COLOR if fr is None else colormap(norm(float(fr)))
-        ax.add_patch(
-            Rectangle(
-                (x0, y0),
-                x1 - x0,
-                y1 - y0,
-                facecolor=face,
-                edgecolor="white",
-                linewidth=0.3,
-                zorder=2,
-            )
-        )
-        if fr is not None:
-            r, g, b, _ = colormap(norm(float(fr)))
-            dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
-            ax.text(
-                (x0 + x1) / 2,
-                (y0 + y1) / 2,
-                f"{100 * float(fr):.0f}%\n{int(leaf['n'])}",
-                ha="center",
-                va="center",
-                fontsize=5,
-                color="white" if dark else "#111111",
-                zorder=2.5,
-            )
-
-
 def _finish(fig: MplFigure, ax: Axes | None, report: Mapping[str, Any] | None, alt: str) -> Figure:
     """Render to PNG and compute every cell's pixel rectangle."""
     fig.canvas.draw()
@@ -371,6 +239,7 @@ def _value_map(
     text: Any,
     leaf_rates: bool = False,
 ) -> Figure:
+    """One map of per-cell ``values`` on ``cmap`` from 0 to ``vmax``, each cell labelled."""
     mpl = matplotlib_module()
     xs, ys = _cell_edges(report)
     fig = new_figure(5.6, 5.0)
@@ -386,36 +255,17 @@ def _value_map(
         edgecolors="white",
         linewidth=0.6,
     )
-    norm = mesh.norm
-    n_side = int(report["grid"])
     refined_cells: set[tuple[int, int]] = set()
-    if leaf_rates and _refined(report):
-        _draw_leaf_rates(ax, report, colormap, norm)
+    if leaf_rates and refined(report):
+        draw_leaf_rates(ax, report, colormap, mesh.norm)
         refined_cells = {
             (int(e["row"]) >> int(e["level"]), int(e["col"]) >> int(e["level"]))
             for e in report["leaves"]
             if int(e["level"]) > 0
         }
-    for row in range(n_side):
-        for col in range(n_side):
-            if (row, col) in refined_cells:
-                continue
-            value = values[row, col]
-            cx, cy = (xs[col] + xs[col + 1]) / 2, (ys[row] + ys[row + 1]) / 2
-            if math.isnan(value):
-                ax.text(cx, cy, "–", ha="center", va="center", fontsize=9, color="#666666")
-                continue
-            r, g, b, _ = colormap(norm(value))
-            dark = 0.299 * r + 0.587 * g + 0.114 * b < 0.5
-            ax.text(
-                cx,
-                cy,
-                text(value, counts[row, col]),
-                ha="center",
-                va="center",
-                fontsize=8 if n_side <= 9 else 6,
-                color="white" if dark else "#111111",
-            )
+    _label_cells(
+        ax, report, (values, counts), lambda v: colormap(mesh.norm(v)), text, refined_cells
+    )
     draw_regions(ax, report)
     _cell_axes(ax, report)
     colorbar_ax = fig.add_axes((0.85, 0.12, 0.03, 0.74))
@@ -423,6 +273,38 @@ def _value_map(
     fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
     ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444", **LITERAL)
     return _finish(fig, ax, report, heading)
+
+
+def _label_cells(
+    ax: Axes,
+    report: Mapping[str, Any],
+    grids: tuple[np.ndarray, np.ndarray],
+    colour_of: Callable[[Any], Any],
+    text: Callable[[float, int], str],
+    skip: Collection[tuple[int, int]],
+) -> None:
+    """Write ``text(value, n)`` in every cell but ``skip``, in ink that reads on its colour."""
+    xs, ys = _cell_edges(report)
+    values, counts = grids
+    n_side = int(report["grid"])
+    for row in range(n_side):
+        for col in range(n_side):
+            if (row, col) in skip:
+                continue
+            value = values[row, col]
+            cx, cy = (xs[col] + xs[col + 1]) / 2, (ys[row] + ys[row + 1]) / 2
+            if math.isnan(value):
+                ax.text(cx, cy, "–", ha="center", va="center", fontsize=9, color="#666666")
+                continue
+            ax.text(
+                cx,
+                cy,
+                text(value, counts[row, col]),
+                ha="center",
+                va="center",
+                fontsize=8 if n_side <= 9 else 6,
+                color=ink_on(colour_of(value)),
+            )
 
 
 def failure_rate_heatmap(
@@ -552,28 +434,41 @@ def top_view_figure(
         As for :func:`failure_rate_heatmap`.
     """
     matplotlib_module()
-    from matplotlib.lines import Line2D
-
     fig = new_figure(6.4, 6.2)
     ax = fig.add_axes((0.11, 0.17, 0.84, 0.72))
     draw_top_view(ax, report, top_view, extent)
+    groups = _outcome_groups(rollouts)
+    _scatter_outcomes(ax, groups)
+    draw_regions(ax, report, fill=True)
+    _outcome_legend(fig, groups)
+    heading = "Where the policy fails: the table from above"
+    fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
+    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444", **LITERAL)
+    return _finish(fig, ax, report, heading)
+
+
+def _outcome_groups(
+    rollouts: Sequence[RolloutRecord] | None,
+) -> dict[str, list[RolloutRecord]]:
+    """The rollouts by outcome: ``success``, ``failure``, ``error`` (in that order)."""
     records = list(rollouts or [])
-    groups = {
+    return {
         "success": [r for r in records if not r.is_error and not r.failed],
         "failure": [r for r in records if not r.is_error and r.failed],
         "error": [r for r in records if r.is_error],
     }
-    styles = {
-        "success": {"marker": "o", "s": 14, "alpha": 0.8, "edgecolors": "white", "linewidths": 0.4},
-        "failure": {
-            "marker": "o",
-            "s": 22,
-            "alpha": 0.95,
-            "edgecolors": "black",
-            "linewidths": 0.5,
-        },
-        "error": {"marker": "x", "s": 26, "alpha": 1.0, "linewidths": 1.4},
-    }
+
+
+#: Marker style of each outcome in the top view.
+_OUTCOME_STYLES: dict[str, dict[str, Any]] = {
+    "success": {"marker": "o", "s": 14, "alpha": 0.8, "edgecolors": "white", "linewidths": 0.4},
+    "failure": {"marker": "o", "s": 22, "alpha": 0.95, "edgecolors": "black", "linewidths": 0.5},
+    "error": {"marker": "x", "s": 26, "alpha": 1.0, "linewidths": 1.4},
+}
+
+
+def _scatter_outcomes(ax: Axes, groups: Mapping[str, Sequence[RolloutRecord]]) -> None:
+    """Every rollout position, coloured by outcome (failures and errors above successes)."""
     for name, group in groups.items():
         if group:
             ax.scatter(
@@ -581,9 +476,14 @@ def top_view_figure(
                 [r.y for r in group],
                 c=OUTCOME_COLORS[name],
                 zorder=4 if name != "success" else 3.5,
-                **styles[name],  # type: ignore[arg-type]
+                **_OUTCOME_STYLES[name],
             )
-    draw_regions(ax, report, fill=True)
+
+
+def _outcome_legend(fig: MplFigure, groups: Mapping[str, Sequence[RolloutRecord]]) -> None:
+    """The legend under the top view: each outcome with its count, and the region outline."""
+    from matplotlib.lines import Line2D
+
     handles = [
         Line2D(
             [],
@@ -617,10 +517,6 @@ def top_view_figure(
         frameon=False,
         bbox_to_anchor=(0.5, 0.01),
     )
-    heading = "Where the policy fails: the table from above"
-    fig.suptitle(heading, fontsize=12, fontweight="bold", y=0.975)
-    ax.set_title(title_line(report, title_meta), fontsize=8.5, color="#444444", **LITERAL)
-    return _finish(fig, ax, report, heading)
 
 
 def scene_top_view(
