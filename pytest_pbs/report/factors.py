@@ -185,8 +185,8 @@ def small_multiples_png(
     from pytest_pbs.report import heatmaps
 
     mpl = heatmaps.matplotlib_module()
-    grids = [_fr_grid(report) for _, report in panels]
-    finite = [g[0][np.isfinite(g[0])] for g in grids]
+    grids = [_fr_grid(report)[0] for _, report in panels]
+    finite = [g[np.isfinite(g)] for g in grids]
     top = max((float(v.max()) for v in finite if v.size), default=0.0)
     vmax = max(0.05, math.ceil(top * 20) / 20)  # one scale for every panel (5 % steps)
     count = len(panels)
@@ -196,33 +196,15 @@ def small_multiples_png(
     fig = heatmaps.new_figure(width_in, 3.4)
     colormap = mpl.colormaps[heatmaps.FR_CMAP].with_extremes(bad=heatmaps.EMPTY_COLOR)
     mesh = None
-    for i, ((title, report), (fr, _counts)) in enumerate(zip(panels, grids, strict=True)):
+    for i, ((title, report), fr) in enumerate(zip(panels, grids, strict=True)):
         x0 = (left + i * (panel + gap)) / width_in
         ax = fig.add_axes((x0, 0.15, panel / width_in, 0.64))
-        xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
-        side = int(report["grid"])
-        xs, ys = np.linspace(xmin, xmax, side + 1), np.linspace(ymin, ymax, side + 1)
-        mesh = ax.pcolormesh(
-            xs,
-            ys,
-            np.ma.masked_invalid(fr),  # type: ignore[no-untyped-call]
-            cmap=colormap,
-            vmin=0.0,
-            vmax=vmax,
-            edgecolors="white",
-            linewidth=0.4,
-        )
-        heatmaps.draw_regions(ax, report, label=False)
-        ax.set_xlim(xs[0], xs[-1])
-        ax.set_ylim(ys[0], ys[-1])
-        ax.tick_params(labelsize=7, length=2)
+        mesh = _fr_panel(ax, report, fr, colormap, vmax)
         ax.set_xlabel(axis_labels[0], fontsize=8, **heatmaps.LITERAL)
         if i == 0:
             ax.set_ylabel(axis_labels[1], fontsize=8, **heatmaps.LITERAL)
-        fr_all = report.get("fr")
-        scan_p = report.get("scan_p")
         ax.set_title(
-            f"{title}\nFR {_pct(fr_all)}, scan p {_fmt_opt(scan_p)}",
+            f"{title}\nFR {_pct(report.get('fr'))}, scan p {_fmt_opt(report.get('scan_p'))}",
             fontsize=8.5,
             **heatmaps.LITERAL,
         )
@@ -232,6 +214,32 @@ def small_multiples_png(
     fig.suptitle(heading, fontsize=10.5, fontweight="bold", y=0.985, **heatmaps.LITERAL)
     figure = heatmaps._finish(fig, None, None, heading)
     return figure.png
+
+
+def _fr_panel(
+    ax: Any, report: Mapping[str, Any], fr: np.ndarray, colormap: Any, vmax: float
+) -> Any:
+    """One level's failure-rate map on ``ax`` (regions outlined); the colour mesh it drew."""
+    from pytest_pbs.report import heatmaps
+
+    xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
+    side = int(report["grid"])
+    xs, ys = np.linspace(xmin, xmax, side + 1), np.linspace(ymin, ymax, side + 1)
+    mesh = ax.pcolormesh(
+        xs,
+        ys,
+        np.ma.masked_invalid(fr),  # type: ignore[no-untyped-call]
+        cmap=colormap,
+        vmin=0.0,
+        vmax=vmax,
+        edgecolors="white",
+        linewidth=0.4,
+    )
+    heatmaps.draw_regions(ax, report, label=False)
+    ax.set_xlim(xs[0], xs[-1])
+    ax.set_ylim(ys[0], ys[-1])
+    ax.tick_params(labelsize=7, length=2)
+    return mesh
 
 
 def _img(png: bytes, alt: str) -> str:
