@@ -68,9 +68,34 @@ def format_summary(
     control
         The report's ``control`` section (the arm with the distractor removed).
     """
-    scan = analysis.scan
-    lines = [f"{title}"]
+    lines = [f"{title}", _numbers_line(analysis)]
     lines.append(
+        f"  selection {analysis.selection}: {sum(c.selected for c in analysis.cells)} cells"
+    )
+    if analysis.note:
+        lines.append(f"  note: {analysis.note}")
+    power = power_line(analysis)
+    if power is not None:
+        lines.append(f"  {power}")
+    lines.extend(_region_lines(analysis))
+    lines.extend(ascii_heatmap(analysis))
+    if control is not None and control.get("fr") is not None:
+        lines.append(
+            f"  control arm (distractor removed, same seeds): FR {control['fr']:.3f} over "
+            f"{control['n_rollouts']} rollouts vs FR {_fmt(analysis.fr)} with the distractor"
+        )
+    if gate is not None:
+        lines.extend(_gate_lines(gate))
+    if verdict is not None:
+        lines.extend(_verdict_lines(analysis, verdict))
+    lines.append(f"  seed {analysis.seed}" + (f"; reproduce: {reproduce}" if reproduce else ""))
+    return "\n".join(lines)
+
+
+def _numbers_line(analysis: Analysis) -> str:
+    """Rollouts, failures, errors, FR, region LLR, Moran's I and the scan's p on one line."""
+    scan = analysis.scan
+    return (
         f"  rollouts {analysis.n_rollouts} (failures {analysis.failures}, errors "
         f"{analysis.n_errors})  FR {_fmt(analysis.fr)}  region LLR {analysis.region_llr:.3f}  "
         f"Moran's I {_fmt(analysis.morans_i)}"
@@ -87,14 +112,11 @@ def format_summary(
             else ""
         )
     )
-    lines.append(
-        f"  selection {analysis.selection}: {sum(c.selected for c in analysis.cells)} cells"
-    )
-    if analysis.note:
-        lines.append(f"  note: {analysis.note}")
-    power = power_line(analysis)
-    if power is not None:
-        lines.append(f"  {power}")
+
+
+def _region_lines(analysis: Analysis) -> list[str]:
+    """One line per selected region (cells, world bounds, LLR, rates), or that there is none."""
+    lines = []
     for region in analysis.regions:
         cells = " ".join(f"r{r}c{c}" for r, c in region.cells)
         x0, x1, y0, y1 = region.bounds
@@ -104,38 +126,39 @@ def format_summary(
         )
     if not analysis.regions:
         lines.append("  no region selected")
-    lines.extend(ascii_heatmap(analysis))
-    if control is not None and control.get("fr") is not None:
-        lines.append(
-            f"  control arm (distractor removed, same seeds): FR {control['fr']:.3f} over "
-            f"{control['n_rollouts']} rollouts vs FR {_fmt(analysis.fr)} with the distractor"
-        )
-    if gate is not None:
-        lines.append(f"  compared with {gate['source']}:")
-        for region in gate["regions"]:
-            cells = " ".join(f"r{r}c{c}" for r, c in region["cells"])
-            x0, x1, y0, y1 = region["bounds"]
-            where = f"x [{x0:.3f}, {x1:.3f}] y [{y0:.3f}, {y1:.3f}]"
-            label = {
-                "new": "new blind spot",
-                "known": "known blind spot, still there",
-                "rise": "known blind spot, failure ROSE",
-                "gone": "known blind spot, not found this time",
-            }[region["status"]]
-            lines.append(f"    {label}: cells {cells}  {where}")
-        if not gate["regions"]:
-            lines.append("    no region in either run")
-    if verdict is not None:
-        if verdict.passed:
-            label = verdict_label(analysis, verdict)
-            if label == "PASS":
-                label = "PASS (no blind spot above the thresholds)"
-            lines.append(f"  verdict: {label}")
-        else:
-            lines.append("  verdict: FAIL")
-            lines.extend(f"    - {reason}" for reason in verdict.reasons)
-    lines.append(f"  seed {analysis.seed}" + (f"; reproduce: {reproduce}" if reproduce else ""))
-    return "\n".join(lines)
+    return lines
+
+
+#: How the comparison with a baseline names each region's status.
+_GATE_LABELS = {
+    "new": "new blind spot",
+    "known": "known blind spot, still there",
+    "rise": "known blind spot, failure ROSE",
+    "gone": "known blind spot, not found this time",
+}
+
+
+def _gate_lines(gate: Mapping[str, Any]) -> list[str]:
+    """The regions of the comparison with the baseline, each with its status."""
+    lines = [f"  compared with {gate['source']}:"]
+    for region in gate["regions"]:
+        cells = " ".join(f"r{r}c{c}" for r, c in region["cells"])
+        x0, x1, y0, y1 = region["bounds"]
+        where = f"x [{x0:.3f}, {x1:.3f}] y [{y0:.3f}, {y1:.3f}]"
+        lines.append(f"    {_GATE_LABELS[region['status']]}: cells {cells}  {where}")
+    if not gate["regions"]:
+        lines.append("    no region in either run")
+    return lines
+
+
+def _verdict_lines(analysis: Analysis, verdict: Verdict) -> list[str]:
+    """The verdict, with the reasons of a FAIL."""
+    if verdict.passed:
+        label = verdict_label(analysis, verdict)
+        if label == "PASS":
+            label = "PASS (no blind spot above the thresholds)"
+        return [f"  verdict: {label}"]
+    return ["  verdict: FAIL", *(f"    - {reason}" for reason in verdict.reasons)]
 
 
 def early_stop_line(section: Mapping[str, Any]) -> str:
