@@ -294,7 +294,7 @@ def _combinations_table(doc: Mapping[str, Any]) -> str:
 
 def render_factors_html(doc: Mapping[str, Any]) -> str:
     """The self-contained factors page of one test (see the module docstring)."""
-    from pytest_pbs.report.html import _CSS
+    from pytest_pbs.report.html_base import CSS as _CSS
 
     check_named_files(doc, "factors", f"factors JSON of {doc.get('test')}")  # links stay beside
     depends = doc["depends_on"]

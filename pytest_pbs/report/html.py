@@ -12,9 +12,7 @@ blind spot is); the summary numbers; the regions table; the heatmaps; the per-ce
 from __future__ import annotations
 
 import base64
-import html
 import importlib.metadata
-import math
 import platform
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
@@ -25,6 +23,14 @@ from typing import TYPE_CHECKING, Any
 from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.report import heatmaps
+
+# the page's shared pieces, by the short names the page code uses
+from pytest_pbs.report.html_base import CSS as _CSS
+from pytest_pbs.report.html_base import SCRIPT as _SCRIPT
+from pytest_pbs.report.html_base import bounds_text as _bounds
+from pytest_pbs.report.html_base import escape as _e
+from pytest_pbs.report.html_base import number as _num
+from pytest_pbs.report.html_base import percent as _pct
 
 if TYPE_CHECKING:  # pragma: no cover
     from pytest_pbs.core.topview import TopView
@@ -45,91 +51,6 @@ VERSIONED = (
     "peft",
     "pytest-xdist",
 )
-
-_CSS = """
-:root { --fail: #b2182b; --pass: #1a7f37; --ink: #1f2328; --muted: #59636e; --line: #d1d9e0; }
-* { box-sizing: border-box; }
-body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--ink);
-  margin: 0; background: #f6f8fa; }
-main { max-width: 1280px; margin: 0 auto; padding: 18px 24px 40px; }
-h1 { font-size: 20px; margin: 0 0 2px; word-break: break-all; }
-h2 { font-size: 16px; margin: 26px 0 8px; border-bottom: 1px solid var(--line);
-  padding-bottom: 4px; }
-.sub { color: var(--muted); margin: 0 0 14px; }
-.hero { display: flex; gap: 22px; align-items: flex-start; flex-wrap: wrap; }
-.hero .text { flex: 1 1 420px; min-width: 340px; }
-.hero .where { flex: 0 1 640px; }
-.verdict { border-radius: 8px; padding: 14px 18px; color: white; }
-.verdict.fail { background: var(--fail); }
-.verdict.pass { background: var(--pass); }
-.verdict.inconclusive { background: #6b6b6b; }
-.verdict .word { font-size: 26px; font-weight: 800; letter-spacing: .5px; }
-.verdict ul { margin: 6px 0 0 18px; padding: 0; }
-.headline { font-size: 16px; margin: 12px 0 4px; padding: 10px 14px; background: white;
-  border-left: 6px solid #00b8cc; border-radius: 4px; }
-.cards { display: flex; flex-wrap: wrap; gap: 8px; margin: 12px 0; }
-.card { background: white; border: 1px solid var(--line); border-radius: 6px; padding: 6px 12px;
-  min-width: 92px; }
-.card .v { font-size: 18px; font-weight: 700; }
-.card .k { color: var(--muted); font-size: 12px; }
-table { border-collapse: collapse; background: white; font-variant-numeric: tabular-nums; }
-th, td { border: 1px solid var(--line); padding: 3px 8px; text-align: right; }
-th { background: #eef1f4; }
-td.l, th.l { text-align: left; }
-tr.sel td { font-weight: 700; }
-.figs { display: flex; flex-wrap: wrap; gap: 16px; }
-.fig { position: relative; display: inline-block; max-width: 100%; line-height: 0; margin: 0;
-  background: white; border: 1px solid var(--line); border-radius: 6px; }
-.fig img { display: block; max-width: 100%; height: auto; }
-.fig svg { position: absolute; left: 0; top: 0; width: 100%; height: 100%; }
-.fig svg rect { fill: transparent; }
-.fig svg rect:hover { fill: rgba(0, 0, 0, .12); stroke: #111; stroke-width: 1.5; }
-.swatch { display: inline-block; width: 12px; height: 12px; vertical-align: -1px;
-  border: 1px solid #0003; margin-right: 4px; }
-.muted { color: var(--muted); }
-pre { background: #0d1117; color: #e6edf3; padding: 10px 12px; border-radius: 6px; overflow-x: auto;
-  line-height: 1.4; }
-details > summary { cursor: pointer; color: var(--muted); }
-"""
-
-# Sets data-images-ok on <body> once every image decoded (checked by the browser test).
-_SCRIPT = """
-window.addEventListener("load", function () {
-  var imgs = Array.prototype.slice.call(document.images);
-  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); });
-  document.body.dataset.images = String(imgs.length);
-  document.body.dataset.imagesOk = bad.length === 0 ? "true" : "false";
-});
-"""
-
-
-def _e(value: object) -> str:
-    return html.escape(str(value), quote=True)
-
-
-def _num(value: object, digits: int = 3) -> str:
-    if value is None:
-        return "–"
-    if isinstance(value, bool):
-        return str(value)
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return "–"
-        return f"{value:.{digits}f}"
-    return _e(value)
-
-
-def _pct(value: object, digits: int = 1) -> str:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        return "–"
-    return f"{100 * value:.{digits}f}%"
-
-
-def _bounds(bounds: Sequence[float]) -> str:
-    x0, x1, y0, y1 = (float(v) for v in bounds)
-    return f"x [{x0:.3f}, {x1:.3f}] · y [{y0:.3f}, {y1:.3f}] m"
 
 
 def _wilson_text(cell: Mapping[str, Any]) -> str:
@@ -449,70 +370,32 @@ def render_html_report(
 ) -> str:
     """The HTML report of one pbs test, as a string (see :func:`write_html_report`)."""
     meta = _meta(report, title_meta)
-    top_view = extent = None
-    if scene is not None:
-        top_view, extent = heatmaps.scene_top_view(scene, top_view_size)
-    where = heatmaps.top_view_figure(
-        report, rollouts, top_view=top_view, extent=extent, title_meta=meta
-    )
-    fr_map = heatmaps.failure_rate_heatmap(report, meta)
-    llr_map = heatmaps.llr_heatmap(report, meta)
-    verdict = report.get("verdict")
-    if isinstance(verdict, Mapping):
-        passed = bool(verdict.get("passed"))
-        reasons = list(verdict.get("reasons") or [])
-    else:
-        passed = not report.get("regions")
-        reasons = ["no gate was applied (a report from pytest-pbs analyze); shown: regions found"]
-    word, css, caveat = _verdict_word(report, passed)
-    if caveat:
-        reasons = [caveat, *reasons]
-    reasons_html = "".join(f"<li>{_e(r)}</li>" for r in reasons) or (
-        "<li>no threshold exceeded</li>"
-    )
+    where, fr_map, llr_map = _figures(report, rollouts, scene, meta, top_view_size)
+    word, css, reasons_html = _verdict_parts(report)
     name = meta.get("test") or report.get("source") or "pbs report"
     sub = heatmaps.title_line(report, meta)
     if report.get("instruction"):
         sub += f" · task “{report['instruction']}”"
-    missing = report.get("missing_cells") or []
-    notes = []
-    if missing:
-        notes.append(
-            f"{len(missing)} cell(s) did not report: " + " ".join(f"r{r}c{c}" for r, c in missing)
-        )
-    if report.get("note"):
-        notes.append(str(report["note"]))
-    if isinstance(report.get("early_stop"), Mapping):
-        from pytest_pbs.report.terminal import early_stop_line
-
-        notes.append(early_stop_line(report["early_stop"]))
-    if rollouts is None:
-        notes.append("rollout positions not available (no rollout log next to the report)")
-    notes_html = "".join(f'<p class="muted">{_e(n)}</p>' for n in notes)
-    fr_ticks = " ".join(
-        f'<span class="swatch" style="background:{heatmaps.cmap_hex(heatmaps.FR_CMAP, v)}"></span>'
-        f"{int(100 * v)}%"
-        for v in (0.0, 0.25, 0.5, 0.75, 1.0)
-    )
     generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
-    body = f"""
-<main>
-<h1>{_e(name)}</h1>
-<p class="sub">{_e(sub)} · generated {generated}</p>
-<section class="hero" id="verdict-section">
+    hero = f"""<section class="hero" id="verdict-section">
  <div class="text">
   <div class="verdict {css}" id="verdict"><div class="word">{_e(word)}</div>
    <ul>{reasons_html}</ul></div>
   <div class="headline" id="headline">{_headline(report)}</div>
-  {notes_html}
+  {_notes_html(report, rollouts)}
   <h2>Summary</h2>{_cards(report)}
   <h2>Regions</h2>{_regions_table(report)}
   {_leaf_regions_table(report)}
  </div>
  <div class="where">{figure_html(where, report)}</div>
-</section>
+</section>"""
+    body = f"""
+<main>
+<h1>{_e(name)}</h1>
+<p class="sub">{_e(sub)} · generated {generated}</p>
+{hero}
 <h2>Heatmaps</h2>
-<p class="muted">Failure rate on a fixed 0–100% scale ({fr_ticks}); LLR from 0 to the
+<p class="muted">Failure rate on a fixed 0–100% scale ({_fr_ticks()}); LLR from 0 to the
 largest cell LLR or the scan's critical LLR. Selected regions are outlined in
 <span class="swatch" style="background:{heatmaps.REGION_COLOR}"></span>cyan everywhere.
 Hover a cell for its counts and Wilson 95% interval.</p>
@@ -529,6 +412,69 @@ Hover a cell for its counts and Wilson 95% interval.</p>
         '<meta name="viewport" content="width=device-width, initial-scale=1">'
         f"<title>{word} · {_e(name)} · pytest-pbs</title><style>{_CSS}</style></head>"
         f"<body>{body}<script>{_SCRIPT}</script></body></html>\n"
+    )
+
+
+def _figures(
+    report: Mapping[str, Any],
+    rollouts: Sequence[RolloutRecord] | None,
+    scene: Scene | TopView | None,
+    meta: Mapping[str, Any],
+    top_view_size: int,
+) -> tuple[heatmaps.Figure, heatmaps.Figure, heatmaps.Figure]:
+    """The page's three figures: the table from above, the failure-rate and the LLR map."""
+    top_view = extent = None
+    if scene is not None:
+        top_view, extent = heatmaps.scene_top_view(scene, top_view_size)
+    where = heatmaps.top_view_figure(
+        report, rollouts, top_view=top_view, extent=extent, title_meta=meta
+    )
+    return where, heatmaps.failure_rate_heatmap(report, meta), heatmaps.llr_heatmap(report, meta)
+
+
+def _verdict_parts(report: Mapping[str, Any]) -> tuple[str, str, str]:
+    """``(word, css class, reasons as <li> items)`` of the verdict box."""
+    verdict = report.get("verdict")
+    if isinstance(verdict, Mapping):
+        passed = bool(verdict.get("passed"))
+        reasons = list(verdict.get("reasons") or [])
+    else:
+        passed = not report.get("regions")
+        reasons = ["no gate was applied (a report from pytest-pbs analyze); shown: regions found"]
+    word, css, caveat = _verdict_word(report, passed)
+    if caveat:
+        reasons = [caveat, *reasons]
+    reasons_html = "".join(f"<li>{_e(r)}</li>" for r in reasons) or (
+        "<li>no threshold exceeded</li>"
+    )
+    return word, css, reasons_html
+
+
+def _notes_html(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord] | None) -> str:
+    """The muted notes under the headline: missing cells, the analysis note, early stop."""
+    missing = report.get("missing_cells") or []
+    notes = []
+    if missing:
+        notes.append(
+            f"{len(missing)} cell(s) did not report: " + " ".join(f"r{r}c{c}" for r, c in missing)
+        )
+    if report.get("note"):
+        notes.append(str(report["note"]))
+    if isinstance(report.get("early_stop"), Mapping):
+        from pytest_pbs.report.terminal import early_stop_line
+
+        notes.append(early_stop_line(report["early_stop"]))
+    if rollouts is None:
+        notes.append("rollout positions not available (no rollout log next to the report)")
+    return "".join(f'<p class="muted">{_e(n)}</p>' for n in notes)
+
+
+def _fr_ticks() -> str:
+    """Swatches of the failure-rate scale at 0, 25, 50, 75 and 100 %."""
+    return " ".join(
+        f'<span class="swatch" style="background:{heatmaps.cmap_hex(heatmaps.FR_CMAP, v)}"></span>'
+        f"{int(100 * v)}%"
+        for v in (0.0, 0.25, 0.5, 0.75, 1.0)
     )
 
 
