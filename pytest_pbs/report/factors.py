@@ -127,6 +127,12 @@ def factor_summary_lines(doc: Mapping[str, Any]) -> list[str]:
             f"p={_fmt_p(effect['main']['p'])}, by-position p={_fmt_p(effect['interaction']['p'])})"
         )
         lines.append(f"    FR by level: {frs}")
+    expected = math.prod(len(effect["levels"]) for effect in doc["effects"])
+    if len(doc["combinations"]) < expected:  # e.g. -k chose some: a level with no rollouts
+        lines.append(
+            f"  only {len(doc['combinations'])} of {expected} level combinations ran: a level "
+            "without rollouts is compared with nothing"
+        )
     depends = doc["depends_on"]
     if depends:
         where = [n for n in depends if n in doc["interacts_with_position"]]
