@@ -72,8 +72,11 @@ class CellPayloads:
 
     @cached_property
     def settings(self) -> PbsSettings:
-        """The test's settings (every cell carries the same; parsed once)."""
-        return PbsSettings.from_json(self.cells[min(self.cells)]["settings"])
+        """The test's settings (every cell carries the same, parsed once; the workspace from
+        a cell that took it from its scene, when the marker gave none)."""
+        cells = [self.cells[cell] for cell in sorted(self.cells)]
+        known = [p for p in cells if p["settings"].get("workspace") is not None]
+        return PbsSettings.from_json((known or cells)[0]["settings"])
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,8 @@ def check_baseline_fits(baseline: Baseline, settings: PbsSettings, test_name: st
             f"baseline {baseline.source} has a {summary.grid}x{summary.grid} grid, {test_name} "
             f"runs {settings.grid}x{settings.grid}: compare runs on the same grid"
         )
+    if settings.workspace is None:  # the scene's: compared once the run has it
+        return
     ours = settings.workspace.as_tuple()
     if any(
         abs(a - b) > 1e-9 * max(1.0, abs(a)) for a, b in zip(summary.workspace, ours, strict=True)
@@ -233,16 +238,27 @@ def _demo_draws(cells: Mapping[Cell, CellPayload]) -> dict[Cell, list[Position |
 
 
 def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str, Any] | None:
-    """Failure rates of the control arm (distractor removed), overall and per cell."""
+    """Failure rates of the control arm (distractor removed), overall and per cell, and its
+    error outcomes (``errors``: cell, k, seed, position and message of each)."""
     if not control:
         return None
     n = [[0] * grid.n for _ in range(grid.n)]
     failures = [[0] * grid.n for _ in range(grid.n)]
     errors = 0
-    for (row, col), payload in control.items():
+    listed: list[dict[str, Any]] = []
+    for (row, col), payload in sorted(control.items()):
         for obj in payload["records"]:
             if obj.get("error") is not None:
                 errors += 1
+                listed.append(
+                    {
+                        "cell": [row, col],
+                        **{key: obj[key] for key in ("k", "seed") if obj.get(key) is not None},
+                        "x": obj["x"],
+                        "y": obj["y"],
+                        "error": str(obj["error"]),
+                    }
+                )
                 continue
             n[row][col] += 1
             failures[row][col] += int(bool(obj["failed"]))
@@ -255,6 +271,7 @@ def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str
         "fr": total_f / total_n if total_n else None,
         "cells_n": n,
         "cells_failures": failures,
+        "errors": listed,
     }
 
 
@@ -461,7 +478,7 @@ def evaluate(
     """
     key = payloads.key
     settings = payloads.settings
-    grid = Grid(settings.workspace, settings.grid)
+    grid = Grid(settings.require_workspace(), settings.grid)
     own, infeasible = _records(payloads)
     stage, n_stages = stage_of(payloads)
     stage_note: str | None = None
