@@ -1,4 +1,5 @@
-"""The HTML report of one pbs test, and an index page over several.
+"""The HTML report of one pbs test (the index page over several is in
+:mod:`pytest_pbs.report.index_page`).
 
 One self-contained file per test (``<stem>.html``): no external CSS, JavaScript or images; the
 figures of :mod:`pytest_pbs.report.heatmaps` are embedded as base64 PNG data URIs, with an SVG
@@ -15,7 +16,7 @@ import base64
 import importlib.metadata
 import platform
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,6 +32,7 @@ from pytest_pbs.report.html_base import bounds_text as _bounds
 from pytest_pbs.report.html_base import escape as _e
 from pytest_pbs.report.html_base import number as _num
 from pytest_pbs.report.html_base import percent as _pct
+from pytest_pbs.report.html_base import verdict_word as _verdict_word
 
 if TYPE_CHECKING:  # pragma: no cover
     from pytest_pbs.core.topview import TopView
@@ -370,21 +372,6 @@ def _meta(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None) -> di
     return meta
 
 
-def _verdict_word(report: Mapping[str, Any], passed: bool) -> tuple[str, str, str | None]:
-    """``(word, css class, caveat)``: FAIL, PASS, PASS (underpowered) or INCONCLUSIVE, from the
-    verdict and the report's ``power`` section (the caveat says why)."""
-    if not passed:
-        return "FAIL", "fail", None
-    power = report.get("power")
-    status = power.get("status") if isinstance(power, Mapping) else None
-    reason = power.get("reason") if isinstance(power, Mapping) else None
-    if status == "inconclusive":
-        return "INCONCLUSIVE", "inconclusive", f"inconclusive: {reason}"
-    if status == "underpowered":
-        return "PASS (underpowered)", "pass", f"underpowered: {reason}"
-    return "PASS", "pass", None
-
-
 def render_html_report(
     report: Mapping[str, Any],
     *,
@@ -556,57 +543,3 @@ def write_html_report(
         side_panel=side_panel,
     )
     return atomic_write_text(Path(path), text)
-
-
-def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: str | Path) -> Path:
-    """Write an index page linking the HTML reports of a session's pbs tests.
-
-    Parameters
-    ----------
-    entries
-        ``(report dict, html path)`` per pbs test; links are made relative to ``path``'s folder.
-    path
-        Output file, e.g. ``<report dir>/index.html``.
-
-    Returns
-    -------
-    Path
-        ``path``.
-    """
-    target = Path(path)
-    rows = []
-    n_fail = 0
-    items = list(entries)
-    for report, page in items:
-        verdict = report.get("verdict")
-        passed = bool(verdict.get("passed")) if isinstance(verdict, Mapping) else None
-        n_fail += passed is False
-        word = "–" if passed is None else _verdict_word(report, passed)[0]
-        colour = "var(--pass)" if passed else ("var(--fail)" if passed is False else "inherit")
-        try:
-            href = Path(page).resolve().relative_to(target.parent.resolve()).as_posix()
-        except ValueError:
-            href = Path(page).resolve().as_uri()
-        regions = report.get("regions") or []
-        where = "; ".join(f"R{r['id']} {_bounds(r['bounds'])}" for r in regions) or "none"
-        name = report.get("test") or Path(page).stem
-        rows.append(
-            f'<tr><td class="l"><a href="{_e(href)}">{_e(name)}</a></td>'
-            f'<td style="color:{colour};font-weight:700">{word}</td>'
-            f"<td>{_num(report.get('n_rollouts'))}</td><td>{_pct(report.get('fr'))}</td>"
-            f"<td>{_num(report.get('region_llr'), 2)}</td><td>{_num(report.get('scan_p'))}</td>"
-            f'<td class="l">{_e(where)}</td></tr>'
-        )
-    body = (
-        f'<main><h1>pytest-pbs session</h1><p class="sub">{len(items)} pbs test(s), '
-        f"{n_fail} failed the gate</p>"
-        '<table id="index"><thead><tr><th class="l">test</th><th>verdict</th><th>rollouts</th>'
-        '<th>FR</th><th>region LLR</th><th>scan p</th><th class="l">blind-spot regions</th>'
-        "</tr></thead><tbody>" + "".join(rows) + "</tbody></table></main>"
-    )
-    text = (
-        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-        f"<title>pytest-pbs session</title><style>{_CSS}</style></head>"
-        f"<body>{body}<script>{_SCRIPT}</script></body></html>\n"
-    )
-    return atomic_write_text(target, text)

@@ -1,13 +1,14 @@
-"""What every HTML page of pytest-pbs shares: its style sheet, its image check, and how values
-are written into it (escaped text, numbers, rates, world bounds)."""
+"""What every HTML page of pytest-pbs shares: its style sheet, its image check, how values are
+written into it (escaped text, numbers, rates, world bounds) and the verdict's word."""
 
 from __future__ import annotations
 
 import html
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
-__all__ = ["CSS", "SCRIPT", "bounds_text", "escape", "number", "percent"]
+__all__ = ["CSS", "SCRIPT", "bounds_text", "escape", "number", "percent", "verdict_word"]
 
 CSS = """
 :root { --fail: #b2182b; --pass: #1a7f37; --ink: #1f2328; --muted: #59636e; --line: #d1d9e0; }
@@ -97,3 +98,18 @@ def bounds_text(bounds: Sequence[float]) -> str:
     """World bounds ``[x0, x1, y0, y1]`` as ``x [.., ..] · y [.., ..] m``."""
     x0, x1, y0, y1 = (float(v) for v in bounds)
     return f"x [{x0:.3f}, {x1:.3f}] · y [{y0:.3f}, {y1:.3f}] m"
+
+
+def verdict_word(report: Mapping[str, Any], passed: bool) -> tuple[str, str, str | None]:
+    """``(word, css class, caveat)``: FAIL, PASS, PASS (underpowered) or INCONCLUSIVE, from the
+    verdict and the report's ``power`` section (the caveat says why)."""
+    if not passed:
+        return "FAIL", "fail", None
+    power = report.get("power")
+    status = power.get("status") if isinstance(power, Mapping) else None
+    reason = power.get("reason") if isinstance(power, Mapping) else None
+    if status == "inconclusive":
+        return "INCONCLUSIVE", "inconclusive", f"inconclusive: {reason}"
+    if status == "underpowered":
+        return "PASS (underpowered)", "pass", f"underpowered: {reason}"
+    return "PASS", "pass", None

@@ -266,7 +266,7 @@ class PbsSession:
                 )
         if len(pages) < 2:
             return None
-        from pytest_pbs.report.html import write_index
+        from pytest_pbs.report.index_page import write_index
 
         return write_index(pages, report_dir / "index.html")
 

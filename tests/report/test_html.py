@@ -9,7 +9,8 @@ from pathlib import Path
 
 from pytest_pbs.cli import main
 from pytest_pbs.core.records import read_rollout_log
-from pytest_pbs.report.html import write_html_report, write_index
+from pytest_pbs.report.html import write_html_report
+from pytest_pbs.report.index_page import write_index
 
 SECTIONS = [
     'id="verdict"',
