@@ -543,3 +543,13 @@ def write_html_report(
         side_panel=side_panel,
     )
     return atomic_write_text(Path(path), text)
+
+
+def __getattr__(name: str) -> object:
+    """``write_index`` moved to :mod:`pytest_pbs.report.index_page` (importing it here at the top
+    would be a cycle); the old name resolves for one release."""
+    if name == "write_index":
+        from pytest_pbs.report.index_page import write_index
+
+        return write_index
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
