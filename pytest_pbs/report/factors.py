@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from pytest_pbs.core.confined import check_named_files
 from pytest_pbs.core.factor_analysis import FactorAnalysis, FactorEffect
 from pytest_pbs.core.factors import level_id
 from pytest_pbs.core.files import atomic_write_text
@@ -126,6 +127,12 @@ def factor_summary_lines(doc: Mapping[str, Any]) -> list[str]:
             f"p={_fmt_p(effect['main']['p'])}, by-position p={_fmt_p(effect['interaction']['p'])})"
         )
         lines.append(f"    FR by level: {frs}")
+    expected = math.prod(len(effect["levels"]) for effect in doc["effects"])
+    if len(doc["combinations"]) < expected:  # e.g. -k chose some: a level with no rollouts
+        lines.append(
+            f"  only {len(doc['combinations'])} of {expected} level combinations ran: a level "
+            "without rollouts is compared with nothing"
+        )
     depends = doc["depends_on"]
     if depends:
         where = [n for n in depends if n in doc["interacts_with_position"]]
@@ -184,8 +191,8 @@ def small_multiples_png(
     from pytest_pbs.report import heatmaps
 
     mpl = heatmaps.matplotlib_module()
-    grids = [_fr_grid(report) for _, report in panels]
-    finite = [g[0][np.isfinite(g[0])] for g in grids]
+    grids = [_fr_grid(report)[0] for _, report in panels]
+    finite = [g[np.isfinite(g)] for g in grids]
     top = max((float(v.max()) for v in finite if v.size), default=0.0)
     vmax = max(0.05, math.ceil(top * 20) / 20)  # one scale for every panel (5 % steps)
     count = len(panels)
@@ -195,38 +202,50 @@ def small_multiples_png(
     fig = heatmaps.new_figure(width_in, 3.4)
     colormap = mpl.colormaps[heatmaps.FR_CMAP].with_extremes(bad=heatmaps.EMPTY_COLOR)
     mesh = None
-    for i, ((title, report), (fr, _counts)) in enumerate(zip(panels, grids, strict=True)):
+    for i, ((title, report), fr) in enumerate(zip(panels, grids, strict=True)):
         x0 = (left + i * (panel + gap)) / width_in
         ax = fig.add_axes((x0, 0.15, panel / width_in, 0.64))
-        xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
-        side = int(report["grid"])
-        xs, ys = np.linspace(xmin, xmax, side + 1), np.linspace(ymin, ymax, side + 1)
-        mesh = ax.pcolormesh(
-            xs,
-            ys,
-            np.ma.masked_invalid(fr),  # type: ignore[no-untyped-call]
-            cmap=colormap,
-            vmin=0.0,
-            vmax=vmax,
-            edgecolors="white",
-            linewidth=0.4,
-        )
-        heatmaps.draw_regions(ax, report, label=False)
-        ax.set_xlim(xs[0], xs[-1])
-        ax.set_ylim(ys[0], ys[-1])
-        ax.tick_params(labelsize=7, length=2)
-        ax.set_xlabel(axis_labels[0], fontsize=8)
+        mesh = _fr_panel(ax, report, fr, colormap, vmax)
+        ax.set_xlabel(axis_labels[0], fontsize=8, **heatmaps.LITERAL)
         if i == 0:
-            ax.set_ylabel(axis_labels[1], fontsize=8)
-        fr_all = report.get("fr")
-        scan_p = report.get("scan_p")
-        ax.set_title(f"{title}\nFR {_pct(fr_all)}, scan p {_fmt_opt(scan_p)}", fontsize=8.5)
+            ax.set_ylabel(axis_labels[1], fontsize=8, **heatmaps.LITERAL)
+        ax.set_title(
+            f"{title}\nFR {_pct(report.get('fr'))}, scan p {_fmt_opt(report.get('scan_p'))}",
+            fontsize=8.5,
+            **heatmaps.LITERAL,
+        )
     if mesh is not None:
         cax = fig.add_axes(((width_in - right + 0.2) / width_in, 0.15, 0.12 / width_in, 0.64))
         fig.colorbar(mesh, cax=cax, label="failure rate")
-    fig.suptitle(heading, fontsize=10.5, fontweight="bold", y=0.985)
+    fig.suptitle(heading, fontsize=10.5, fontweight="bold", y=0.985, **heatmaps.LITERAL)
     figure = heatmaps._finish(fig, None, None, heading)
     return figure.png
+
+
+def _fr_panel(
+    ax: Any, report: Mapping[str, Any], fr: np.ndarray, colormap: Any, vmax: float
+) -> Any:
+    """One level's failure-rate map on ``ax`` (regions outlined); the colour mesh it drew."""
+    from pytest_pbs.report import heatmaps
+
+    xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
+    side = int(report["grid"])
+    xs, ys = np.linspace(xmin, xmax, side + 1), np.linspace(ymin, ymax, side + 1)
+    mesh = ax.pcolormesh(
+        xs,
+        ys,
+        np.ma.masked_invalid(fr),  # type: ignore[no-untyped-call]
+        cmap=colormap,
+        vmin=0.0,
+        vmax=vmax,
+        edgecolors="white",
+        linewidth=0.4,
+    )
+    heatmaps.draw_regions(ax, report, label=False)
+    ax.set_xlim(xs[0], xs[-1])
+    ax.set_ylim(ys[0], ys[-1])
+    ax.tick_params(labelsize=7, length=2)
+    return mesh
 
 
 def _img(png: bytes, alt: str) -> str:
@@ -281,8 +300,9 @@ def _combinations_table(doc: Mapping[str, Any]) -> str:
 
 def render_factors_html(doc: Mapping[str, Any]) -> str:
     """The self-contained factors page of one test (see the module docstring)."""
-    from pytest_pbs.report.html import _CSS
+    from pytest_pbs.report.html_base import CSS as _CSS
 
+    check_named_files(doc, "factors", f"factors JSON of {doc.get('test')}")  # links stay beside
     depends = doc["depends_on"]
     headline = (
         f"The blind spots depend on <b>{html.escape(', '.join(depends))}</b>"

@@ -1,4 +1,5 @@
-"""The HTML report of one pbs test, and an index page over several.
+"""The HTML report of one pbs test (the index page over several is in
+:mod:`pytest_pbs.report.index_page`).
 
 One self-contained file per test (``<stem>.html``): no external CSS, JavaScript or images; the
 figures of :mod:`pytest_pbs.report.heatmaps` are embedded as base64 PNG data URIs, with an SVG
@@ -12,12 +13,10 @@ blind spot is); the summary numbers; the regions table; the heatmaps; the per-ce
 from __future__ import annotations
 
 import base64
-import html
 import importlib.metadata
-import math
 import platform
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +24,15 @@ from typing import TYPE_CHECKING, Any
 from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.report import heatmaps
+
+# the page's shared pieces, by the short names the page code uses
+from pytest_pbs.report.html_base import CSS as _CSS
+from pytest_pbs.report.html_base import SCRIPT as _SCRIPT
+from pytest_pbs.report.html_base import bounds_text as _bounds
+from pytest_pbs.report.html_base import escape as _e
+from pytest_pbs.report.html_base import number as _num
+from pytest_pbs.report.html_base import percent as _pct
+from pytest_pbs.report.html_base import verdict_word as _verdict_word
 
 if TYPE_CHECKING:  # pragma: no cover
     from pytest_pbs.core.topview import TopView
@@ -45,91 +53,6 @@ VERSIONED = (
     "peft",
     "pytest-xdist",
 )
-
-_CSS = """
-:root { --fail: #b2182b; --pass: #1a7f37; --ink: #1f2328; --muted: #59636e; --line: #d1d9e0; }
-* { box-sizing: border-box; }
-body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; color: var(--ink);
-  margin: 0; background: #f6f8fa; }
-main { max-width: 1280px; margin: 0 auto; padding: 18px 24px 40px; }
-h1 { font-size: 20px; margin: 0 0 2px; word-break: break-all; }
-h2 { font-size: 16px; margin: 26px 0 8px; border-bottom: 1px solid var(--line);
-  padding-bottom: 4px; }
-.sub { color: var(--muted); margin: 0 0 14px; }
-.hero { display: flex; gap: 22px; align-items: flex-start; flex-wrap: wrap; }
-.hero .text { flex: 1 1 420px; min-width: 340px; }
-.hero .where { flex: 0 1 640px; }
-.verdict { border-radius: 8px; padding: 14px 18px; color: white; }
-.verdict.fail { background: var(--fail); }
-.verdict.pass { background: var(--pass); }
-.verdict.inconclusive { background: #6b6b6b; }
-.verdict .word { font-size: 26px; font-weight: 800; letter-spacing: .5px; }
-.verdict ul { margin: 6px 0 0 18px; padding: 0; }
-.headline { font-size: 16px; margin: 12px 0 4px; padding: 10px 14px; background: white;
-  border-left: 6px solid #00b8cc; border-radius: 4px; }
-.cards { display: flex; flex-wrap: wrap; gap: 8px; margin: 12px 0; }
-.card { background: white; border: 1px solid var(--line); border-radius: 6px; padding: 6px 12px;
-  min-width: 92px; }
-.card .v { font-size: 18px; font-weight: 700; }
-.card .k { color: var(--muted); font-size: 12px; }
-table { border-collapse: collapse; background: white; font-variant-numeric: tabular-nums; }
-th, td { border: 1px solid var(--line); padding: 3px 8px; text-align: right; }
-th { background: #eef1f4; }
-td.l, th.l { text-align: left; }
-tr.sel td { font-weight: 700; }
-.figs { display: flex; flex-wrap: wrap; gap: 16px; }
-.fig { position: relative; display: inline-block; max-width: 100%; line-height: 0; margin: 0;
-  background: white; border: 1px solid var(--line); border-radius: 6px; }
-.fig img { display: block; max-width: 100%; height: auto; }
-.fig svg { position: absolute; left: 0; top: 0; width: 100%; height: 100%; }
-.fig svg rect { fill: transparent; }
-.fig svg rect:hover { fill: rgba(0, 0, 0, .12); stroke: #111; stroke-width: 1.5; }
-.swatch { display: inline-block; width: 12px; height: 12px; vertical-align: -1px;
-  border: 1px solid #0003; margin-right: 4px; }
-.muted { color: var(--muted); }
-pre { background: #0d1117; color: #e6edf3; padding: 10px 12px; border-radius: 6px; overflow-x: auto;
-  line-height: 1.4; }
-details > summary { cursor: pointer; color: var(--muted); }
-"""
-
-# Sets data-images-ok on <body> once every image decoded (checked by the browser test).
-_SCRIPT = """
-window.addEventListener("load", function () {
-  var imgs = Array.prototype.slice.call(document.images);
-  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); });
-  document.body.dataset.images = String(imgs.length);
-  document.body.dataset.imagesOk = bad.length === 0 ? "true" : "false";
-});
-"""
-
-
-def _e(value: object) -> str:
-    return html.escape(str(value), quote=True)
-
-
-def _num(value: object, digits: int = 3) -> str:
-    if value is None:
-        return "–"
-    if isinstance(value, bool):
-        return str(value)
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return "–"
-        return f"{value:.{digits}f}"
-    return _e(value)
-
-
-def _pct(value: object, digits: int = 1) -> str:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        return "–"
-    return f"{100 * value:.{digits}f}%"
-
-
-def _bounds(bounds: Sequence[float]) -> str:
-    x0, x1, y0, y1 = (float(v) for v in bounds)
-    return f"x [{x0:.3f}, {x1:.3f}] · y [{y0:.3f}, {y1:.3f}] m"
 
 
 def _wilson_text(cell: Mapping[str, Any]) -> str:
@@ -449,21 +372,6 @@ def _meta(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None) -> di
     return meta
 
 
-def _verdict_word(report: Mapping[str, Any], passed: bool) -> tuple[str, str, str | None]:
-    """``(word, css class, caveat)``: FAIL, PASS, PASS (underpowered) or INCONCLUSIVE, from the
-    verdict and the report's ``power`` section (the caveat says why)."""
-    if not passed:
-        return "FAIL", "fail", None
-    power = report.get("power")
-    status = power.get("status") if isinstance(power, Mapping) else None
-    reason = power.get("reason") if isinstance(power, Mapping) else None
-    if status == "inconclusive":
-        return "INCONCLUSIVE", "inconclusive", f"inconclusive: {reason}"
-    if status == "underpowered":
-        return "PASS (underpowered)", "pass", f"underpowered: {reason}"
-    return "PASS", "pass", None
-
-
 def render_html_report(
     report: Mapping[str, Any],
     *,
@@ -476,70 +384,32 @@ def render_html_report(
 ) -> str:
     """The HTML report of one pbs test, as a string (see :func:`write_html_report`)."""
     meta = _meta(report, title_meta)
-    top_view = extent = None
-    if scene is not None:
-        top_view, extent = heatmaps.scene_top_view(scene, top_view_size)
-    where = heatmaps.top_view_figure(
-        report, rollouts, top_view=top_view, extent=extent, title_meta=meta
-    )
-    fr_map = heatmaps.failure_rate_heatmap(report, meta)
-    llr_map = heatmaps.llr_heatmap(report, meta)
-    verdict = report.get("verdict")
-    if isinstance(verdict, Mapping):
-        passed = bool(verdict.get("passed"))
-        reasons = list(verdict.get("reasons") or [])
-    else:
-        passed = not report.get("regions")
-        reasons = ["no gate was applied (a report from pytest-pbs analyze); shown: regions found"]
-    word, css, caveat = _verdict_word(report, passed)
-    if caveat:
-        reasons = [caveat, *reasons]
-    reasons_html = "".join(f"<li>{_e(r)}</li>" for r in reasons) or (
-        "<li>no threshold exceeded</li>"
-    )
+    where, fr_map, llr_map = _figures(report, rollouts, scene, meta, top_view_size)
+    word, css, reasons_html = _verdict_parts(report)
     name = meta.get("test") or report.get("source") or "pbs report"
     sub = heatmaps.title_line(report, meta)
     if report.get("instruction"):
         sub += f" · task “{report['instruction']}”"
-    missing = report.get("missing_cells") or []
-    notes = []
-    if missing:
-        notes.append(
-            f"{len(missing)} cell(s) did not report: " + " ".join(f"r{r}c{c}" for r, c in missing)
-        )
-    if report.get("note"):
-        notes.append(str(report["note"]))
-    if isinstance(report.get("early_stop"), Mapping):
-        from pytest_pbs.report.terminal import early_stop_line
-
-        notes.append(early_stop_line(report["early_stop"]))
-    if rollouts is None:
-        notes.append("rollout positions not available (no rollout log next to the report)")
-    notes_html = "".join(f'<p class="muted">{_e(n)}</p>' for n in notes)
-    fr_ticks = " ".join(
-        f'<span class="swatch" style="background:{heatmaps.cmap_hex(heatmaps.FR_CMAP, v)}"></span>'
-        f"{int(100 * v)}%"
-        for v in (0.0, 0.25, 0.5, 0.75, 1.0)
-    )
     generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
-    body = f"""
-<main>
-<h1>{_e(name)}</h1>
-<p class="sub">{_e(sub)} · generated {generated}</p>
-<section class="hero" id="verdict-section">
+    hero = f"""<section class="hero" id="verdict-section">
  <div class="text">
   <div class="verdict {css}" id="verdict"><div class="word">{_e(word)}</div>
    <ul>{reasons_html}</ul></div>
   <div class="headline" id="headline">{_headline(report)}</div>
-  {notes_html}
+  {_notes_html(report, rollouts)}
   <h2>Summary</h2>{_cards(report)}
   <h2>Regions</h2>{_regions_table(report)}
   {_leaf_regions_table(report)}
  </div>
  <div class="where">{figure_html(where, report)}</div>
-</section>
+</section>"""
+    body = f"""
+<main>
+<h1>{_e(name)}</h1>
+<p class="sub">{_e(sub)} · generated {generated}</p>
+{hero}
 <h2>Heatmaps</h2>
-<p class="muted">Failure rate on a fixed 0–100% scale ({fr_ticks}); LLR from 0 to the
+<p class="muted">Failure rate on a fixed 0–100% scale ({_fr_ticks()}); LLR from 0 to the
 largest cell LLR or the scan's critical LLR. Selected regions are outlined in
 <span class="swatch" style="background:{heatmaps.REGION_COLOR}"></span>cyan everywhere.
 Hover a cell for its counts and Wilson 95% interval.</p>
@@ -556,6 +426,69 @@ Hover a cell for its counts and Wilson 95% interval.</p>
         '<meta name="viewport" content="width=device-width, initial-scale=1">'
         f"<title>{word} · {_e(name)} · pytest-pbs</title><style>{_CSS}</style></head>"
         f"<body>{body}<script>{_SCRIPT}</script></body></html>\n"
+    )
+
+
+def _figures(
+    report: Mapping[str, Any],
+    rollouts: Sequence[RolloutRecord] | None,
+    scene: Scene | TopView | None,
+    meta: Mapping[str, Any],
+    top_view_size: int,
+) -> tuple[heatmaps.Figure, heatmaps.Figure, heatmaps.Figure]:
+    """The page's three figures: the table from above, the failure-rate and the LLR map."""
+    top_view = extent = None
+    if scene is not None:
+        top_view, extent = heatmaps.scene_top_view(scene, top_view_size)
+    where = heatmaps.top_view_figure(
+        report, rollouts, top_view=top_view, extent=extent, title_meta=meta
+    )
+    return where, heatmaps.failure_rate_heatmap(report, meta), heatmaps.llr_heatmap(report, meta)
+
+
+def _verdict_parts(report: Mapping[str, Any]) -> tuple[str, str, str]:
+    """``(word, css class, reasons as <li> items)`` of the verdict box."""
+    verdict = report.get("verdict")
+    if isinstance(verdict, Mapping):
+        passed = bool(verdict.get("passed"))
+        reasons = list(verdict.get("reasons") or [])
+    else:
+        passed = not report.get("regions")
+        reasons = ["no gate was applied (a report from pytest-pbs analyze); shown: regions found"]
+    word, css, caveat = _verdict_word(report, passed)
+    if caveat:
+        reasons = [caveat, *reasons]
+    reasons_html = "".join(f"<li>{_e(r)}</li>" for r in reasons) or (
+        "<li>no threshold exceeded</li>"
+    )
+    return word, css, reasons_html
+
+
+def _notes_html(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord] | None) -> str:
+    """The muted notes under the headline: missing cells, the analysis note, early stop."""
+    missing = report.get("missing_cells") or []
+    notes = []
+    if missing:
+        notes.append(
+            f"{len(missing)} cell(s) did not report: " + " ".join(f"r{r}c{c}" for r, c in missing)
+        )
+    if report.get("note"):
+        notes.append(str(report["note"]))
+    if isinstance(report.get("early_stop"), Mapping):
+        from pytest_pbs.report.terminal import early_stop_line
+
+        notes.append(early_stop_line(report["early_stop"]))
+    if rollouts is None:
+        notes.append("rollout positions not available (no rollout log next to the report)")
+    return "".join(f'<p class="muted">{_e(n)}</p>' for n in notes)
+
+
+def _fr_ticks() -> str:
+    """Swatches of the failure-rate scale at 0, 25, 50, 75 and 100 %."""
+    return " ".join(
+        f'<span class="swatch" style="background:{heatmaps.cmap_hex(heatmaps.FR_CMAP, v)}"></span>'
+        f"{int(100 * v)}%"
+        for v in (0.0, 0.25, 0.5, 0.75, 1.0)
     )
 
 
@@ -612,55 +545,11 @@ def write_html_report(
     return atomic_write_text(Path(path), text)
 
 
-def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: str | Path) -> Path:
-    """Write an index page linking the HTML reports of a session's pbs tests.
+def __getattr__(name: str) -> object:
+    """``write_index`` moved to :mod:`pytest_pbs.report.index_page` (importing it here at the top
+    would be a cycle); the old name resolves for one release."""
+    if name == "write_index":
+        from pytest_pbs.report.index_page import write_index
 
-    Parameters
-    ----------
-    entries
-        ``(report dict, html path)`` per pbs test; links are made relative to ``path``'s folder.
-    path
-        Output file, e.g. ``<report dir>/index.html``.
-
-    Returns
-    -------
-    Path
-        ``path``.
-    """
-    target = Path(path)
-    rows = []
-    n_fail = 0
-    items = list(entries)
-    for report, page in items:
-        verdict = report.get("verdict")
-        passed = bool(verdict.get("passed")) if isinstance(verdict, Mapping) else None
-        n_fail += passed is False
-        word = "–" if passed is None else _verdict_word(report, passed)[0]
-        colour = "var(--pass)" if passed else ("var(--fail)" if passed is False else "inherit")
-        try:
-            href = Path(page).resolve().relative_to(target.parent.resolve()).as_posix()
-        except ValueError:
-            href = Path(page).resolve().as_uri()
-        regions = report.get("regions") or []
-        where = "; ".join(f"R{r['id']} {_bounds(r['bounds'])}" for r in regions) or "none"
-        name = report.get("test") or Path(page).stem
-        rows.append(
-            f'<tr><td class="l"><a href="{_e(href)}">{_e(name)}</a></td>'
-            f'<td style="color:{colour};font-weight:700">{word}</td>'
-            f"<td>{_num(report.get('n_rollouts'))}</td><td>{_pct(report.get('fr'))}</td>"
-            f"<td>{_num(report.get('region_llr'), 2)}</td><td>{_num(report.get('scan_p'))}</td>"
-            f'<td class="l">{_e(where)}</td></tr>'
-        )
-    body = (
-        f'<main><h1>pytest-pbs session</h1><p class="sub">{len(items)} pbs test(s), '
-        f"{n_fail} failed the gate</p>"
-        '<table id="index"><thead><tr><th class="l">test</th><th>verdict</th><th>rollouts</th>'
-        '<th>FR</th><th>region LLR</th><th>scan p</th><th class="l">blind-spot regions</th>'
-        "</tr></thead><tbody>" + "".join(rows) + "</tbody></table></main>"
-    )
-    text = (
-        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-        f"<title>pytest-pbs session</title><style>{_CSS}</style></head>"
-        f"<body>{body}<script>{_SCRIPT}</script></body></html>\n"
-    )
-    return atomic_write_text(target, text)
+        return write_index
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
