@@ -243,7 +243,7 @@ def deduplicated(records: Sequence[RolloutRecord], source: str) -> tuple[list[Ro
         When two records of one rollout disagree (position, outcome or error): the log mixes
         runs and cannot be analysed as one; the message names both.
     """
-    seen: dict[tuple[Any, ...], tuple[int, RolloutRecord]] = {}
+    seen: dict[tuple[object, ...], tuple[int, RolloutRecord]] = {}
     kept: list[RolloutRecord] = []
     for number, record in enumerate(records, start=1):
         if record.cell is None or record.k is None or record.seed is None:
