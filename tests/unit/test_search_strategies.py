@@ -216,3 +216,30 @@ def test_spread_helpers() -> None:
     out = spread_proportional(10, np.array([[1.0, 1.0], [2.0, 0.0]]))
     assert out.tolist() == [[3, 2], [5, 0]]
     assert spread_proportional(5, np.zeros((2, 2))).sum() == 0
+
+
+@pytest.mark.parametrize("rule", ["subset", "margin:0.2"])
+def test_every_selection_rule_reaches_the_strategies_as_analyze_applies_it(rule: str) -> None:
+    """A strategy's selection (simulate's) is the rule asked for, not a silent `significant`:
+    the same counts give analyze's cells."""
+    from pytest_pbs.core.search.base import apply_rule
+    from pytest_pbs.core.stats.margin import margin_selection
+    from pytest_pbs.core.stats.subsets import subset_scan
+
+    rng = np.random.default_rng(3)
+    counts = np.full((7, 7), 20)
+    p = np.full((7, 7), 0.1)
+    p[1:3, 1:3] = 0.6
+    p[2:5, 2] = 0.6  # an L: not a window
+    failures = rng.binomial(counts, p)
+    selected = apply_rule(counts, failures, rule, np.random.default_rng(5), permutations=99)
+    if rule == "subset":
+        expected = subset_scan(
+            counts, failures, permutations=99, alpha=0.05, rng=np.random.default_rng(5)
+        ).selected
+    else:
+        expected = margin_selection(counts, failures, 0.2, gate=True)
+    assert selected.any()
+    assert (selected == expected).all()
+    significant = apply_rule(counts, failures, "significant", np.random.default_rng(5))
+    assert not (selected == significant).all()

@@ -216,7 +216,9 @@ def apply_rule(
     permutations: int = 999,
     alpha: float = 0.05,
 ) -> BoolGrid:
-    """Apply a standard rule (``top:M``, ``kneedle``, ``significant``) to per-cell counts.
+    """Apply a selection rule (``top:M``, ``kneedle``, ``significant``, ``mixture``,
+    ``subset``, ``margin:D``) to per-cell counts, as :func:`~pytest_pbs.core.analysis.analyze`
+    applies it to a run.
 
     ``significant`` runs the window scan (:func:`~pytest_pbs.core.stats.selection.scan_counts`)
     with ``max_window``, ``permutations`` and ``alpha``; ``rng`` seeds its permutations
@@ -241,6 +243,22 @@ def apply_rule(
         from pytest_pbs.core.search.mixture import mixture_selection
 
         return mixture_selection(counts, failures, scan)[0]
+    if parsed.kind == "margin":
+        from pytest_pbs.core.stats.margin import margin_selection
+
+        assert parsed.delta is not None
+        gate = scan.permutations > 0 and scan.p_value <= scan.alpha
+        return margin_selection(counts, failures, parsed.delta, gate=gate)
+    if parsed.kind == "subset":
+        from pytest_pbs.core.stats.subsets import subset_scan
+
+        return subset_scan(
+            counts,
+            failures,
+            permutations=permutations,
+            alpha=alpha,
+            rng=rng if rng is not None else np.random.default_rng(1),
+        ).selected
     return scan.selected
 
 
