@@ -25,3 +25,9 @@ repos:
         language: system
         types: [python]
         pass_filenames: false
+      - id: options-page
+        name: docs/options.md matches the option tables (regenerate with python -m pytest_pbs.options.page docs/options.md)
+        entry: .venv/bin/python -m pytest -q -p no:cacheprovider -p no:randomly tests/unit/test_options_page.py
+        language: system
+        files: ^(pytest_pbs/options/|docs/options\.md$)
+        pass_filenames: false

@@ -72,7 +72,8 @@ check-install: setup
 check-install-lerobot: setup
 	bash scripts/check_install.sh --lerobot
 
-# Pure and plugin tests only, no simulator or slow ones (about 2 min on 2 cores).
+# Pure tests only: no simulator, no slow ones, no test that runs pytest itself (under a minute
+# on 2 cores).
 test-fast: setup $(BYTECODE)
 	$(PY) -m pytest -n 2 -q -m "not sim and not slow"
 

@@ -11,12 +11,13 @@ alarms on a flat field, power on a blind spot) early and full, the mean share of
 used, and the stage the runs stopped at. Seeded and reproducible; a script, not a test.
 
     python benchmarks/early_stop.py [--runs 1000] [--grid 7] [--k 20] [--base 0.15]
-        [--stages 10] [--spending pocock] [--acceptance mixture] [--rise 0.3] [--beta 0.04]
-        [--alternatives 200] [--out FILE]
+        [--stages 10] [--spending pocock] [--acceptance calibrated] [--rise 0.3] [--beta 0.04]
+        [--alternatives 399] [--out FILE]
 
-The defaults are the plugin's (``--pbs-early-stop``, the ``conditional`` acceptance of
-``core/stats/acceptance.py``); ``--acceptance mixture`` is the plug-in 2x2 design before it and
-``--stages 5 --acceptance scan --rise 0.25 --beta 0.03 --alternatives 200`` the one before that.
+The defaults are the plugin's (``--pbs-early-stop``, the ``calibrated`` acceptance of
+``core/stats/calibrated.py``); ``--acceptance conditional`` is the Ville-bound acceptance
+before it, ``--acceptance mixture`` the plug-in 2x2 design before that and
+``--stages 5 --acceptance scan --rise 0.25 --beta 0.03 --alternatives 200`` the first one.
 ``benchmarks/early_stop_grid.py`` runs the acceptance alone over the whole grid of cases.
 """
 
@@ -35,6 +36,7 @@ from pytest_pbs.core.stats.sequential import (
     ACCEPTANCE,
     DEFAULT_ACCEPTANCE,
     DEFAULT_BETA,
+    DEFAULT_PATHS,
     DEFAULT_RISE,
     DEFAULT_STAGES,
     SequentialDesign,
@@ -120,7 +122,9 @@ def main() -> None:
     parser.add_argument("--acceptance", choices=ACCEPTANCE, default=DEFAULT_ACCEPTANCE)
     parser.add_argument("--rise", type=float, default=DEFAULT_RISE)
     parser.add_argument("--beta", type=float, default=DEFAULT_BETA)
-    parser.add_argument("--alternatives", type=int, default=200, help="M, for --acceptance scan")
+    parser.add_argument(
+        "--alternatives", type=int, default=DEFAULT_PATHS, help="M (calibrated and scan)"
+    )
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--permutations", type=int, default=999)
     parser.add_argument("--max-window", type=int, default=3)
@@ -147,9 +151,9 @@ def main() -> None:
         f"early stop, {args.grid}x{args.grid} grid, K = {args.k}, base FR {args.base:g}, "
         f"{len(design.bounds)} stages {design.bounds}, {args.spending} alpha spending, "
         f"alpha {args.alpha:g}, R = {args.permutations}, {args.acceptance} acceptance "
-        f"(squares +{args.rise:g}, single cells +{design.cell_rise:g} for conditional) with beta "
-        f"{args.beta:g}"
-        f"{f' (M = {args.alternatives})' if args.acceptance == 'scan' else ''}; "
+        f"(squares +{args.rise:g}, single cells +{design.cell_rise:g} for calibrated and "
+        f"conditional) with beta {args.beta:g}"
+        f"{f' (M = {args.alternatives})' if args.acceptance in ('scan', 'calibrated') else ''}; "
         f"{args.runs} runs per case",
         "| case | fails (early stop) | fails (full budget) | full - early (paired SE) | "
         "passed before the last stage | mean share of budget used | "

@@ -8,17 +8,24 @@ computed (batched over runs) and the first look below ``ln beta`` is where the r
 The rejection boundary is left out: a run that fails early cannot pass early, so
 "accepted before the last look" bounds P(passed early) from above, and the flat-field budget
 share from above too (``benchmarks/early_stop.py`` runs the whole procedure, rejection
-included). Printed per case: that share with its Monte Carlo SE, for the acceptance as
-implemented (``conditional``) and the plug-in design before (``mixture``, 2x2 +0.3); for a
-flat field, the mean share of the budget a run uses, with its SE.
+included). Printed per case: that share with its Monte Carlo SE for the acceptance as
+implemented (``calibrated``, :mod:`pytest_pbs.core.stats.calibrated`, ``--paths`` histories
+per shape) and, with ``--compare``, the Ville-bound acceptance before it (``conditional``) on
+the same histories (the same seeds give the same histories as the committed output before,
+``benchmarks/data/early_stop_grid_before.txt``, whose runs also hold the plug-in ``mixture``);
+for a flat field, the mean share of the budget a run uses, with its SE.
 
     python benchmarks/early_stop_grid.py [--runs 800] [--grids 3 7 14] [--ks 10 20]
         [--bases 0.02 0.15 0.5 0.65] [--stages 10] [--beta 0.04] [--cell-rise 0.5]
-        [--rise 0.3] [--max-window 3] [--out FILE]
+        [--rise 0.3] [--max-window 3] [--paths 399] [--compare] [--out FILE]
 
-With ``--oracle`` it also prints, for a single-cell +cell-rise spot, the most any test could
-pass a flat field by each look with the spot passed at most beta (Neyman-Pearson at a known
-base rate): a lower bound of the flat budget of any acceptance that covers single cells.
+With ``--oracle`` it prints, for a single-cell +cell-rise spot on 7 x 7 at base 0.15, two
+references at a known base rate. The Neyman-Pearson bound: the most any test could pass a
+flat field by each look with the spot passed at most beta then, estimated twice (from spot
+fields, and by importance sampling from flat fields alone), a lower bound of the flat budget
+of any acceptance that covers single cells. And a sequential test that reaches it as far as
+a constant boundary can: pass at the first look whose known-rate likelihood ratio is below the
+constant that spot fields cross with probability beta (simulated), with its flat budget.
 """
 
 from __future__ import annotations
@@ -36,7 +43,8 @@ from pytest_pbs.core.stats.acceptance import (
     interval_level,
     ville_beta,
 )
-from pytest_pbs.core.stats.sequential import mixture_llr, stage_bounds
+from pytest_pbs.core.stats.calibrated import calibrated_acceptance, is_below
+from pytest_pbs.core.stats.sequential import DEFAULT_PATHS, stage_bounds
 
 SPOTS = ((1, "cell_rise"), (2, "rise"), (3, "rise"))
 
@@ -71,97 +79,149 @@ def first_pass(statistics: np.ndarray, beta: float) -> np.ndarray:
     return np.where(below.any(axis=1), below.argmax(axis=1), statistics.shape[1])
 
 
+def calibrated_statistics(counts: np.ndarray, failures: np.ndarray, shapes, args) -> np.ndarray:
+    """``(runs, looks - 1)`` margins ``V - boundary`` of the calibrated acceptance (below 0:
+    passes), each run with its own seed (its simulated histories)."""
+    looks = counts.shape[0]
+    planned = list(counts[: looks - 1])
+    out = np.empty((failures.shape[0], looks - 1))
+    for run in range(failures.shape[0]):
+        values, bounds = calibrated_acceptance(
+            list(counts[: looks - 1]),
+            list(failures[run, : looks - 1]),
+            shapes,
+            args.beta,
+            args.paths,
+            run,
+            planned,
+        )
+        out[run] = [-1.0 if is_below(v, b) else 1.0 for v, b in zip(values, bounds, strict=True)]
+    return out
+
+
 def run_case(
     n: int, k: int, base: float, side: int, delta: float, args: argparse.Namespace
 ) -> dict[str, float]:
-    """P(accepted early) (or budget share, flat) for both acceptances on one case."""
+    """P(accepted early) (or budget share, flat) for the acceptances on one case."""
     rng = np.random.default_rng([args.seed, n, k, round(base * 1000), side])
     counts, failures = synthetic_histories(n, k, args.stages, base, side, delta, args.runs, rng)
     looks = counts.shape[0]
     shapes = design_shapes(n, args.max_window, args.rise, args.cell_rise)
-    level = interval_level(args.beta, looks)
-    new = np.stack(
-        [
+    rows = {"new": (calibrated_statistics(counts, failures, shapes, args), 0.0)}
+    if args.compare:
+        level = interval_level(args.beta, looks)
+        old = [
             acceptance_llr(counts[: j + 1], failures[:, : j + 1], shapes, level)
             for j in range(looks - 1)
-        ],
-        axis=1,
-    )
-    old_side = min(2, args.max_window, n)
-    old = np.stack(
-        [
-            mixture_llr(
-                failures[:, : j + 1].sum(axis=1), counts[: j + 1].sum(axis=0), 0.3, old_side
-            )
-            for j in range(looks - 1)
-        ],
-        axis=1,
-    )
+        ]
+        rows["old"] = (np.stack(old, axis=1), math.log(ville_beta(args.beta)))
     ends = np.array([b for _, b in stage_bounds(k, args.stages)], dtype=np.float64) / k
     out: dict[str, float] = {}
-    for name, stats, beta in (("new", new, ville_beta(args.beta)), ("old", old, args.beta)):
-        stop = first_pass(stats, beta)
-        early = stop < looks - 1
-        out[f"{name}_early"] = float(early.mean())
+    for name, (stats, cut) in rows.items():
+        below = stats < cut
+        stop = np.where(below.any(axis=1), below.argmax(axis=1), looks - 1)
+        out[f"{name}_early"] = float((stop < looks - 1).mean())
         share = ends[np.minimum(stop, looks - 1)]
         out[f"{name}_share"] = float(share.mean())
         out[f"{name}_share_se"] = float(share.std(ddof=1) / math.sqrt(args.runs))
     return out
 
 
+def _mixture(c: np.ndarray, end: int, base: float, q: float) -> np.ndarray:
+    """Log likelihood ratio, known base rate, of a uniformly placed single cell at ``q``."""
+    terms = c * math.log(q / base) + (end - c) * math.log((1 - q) / (1 - base))
+    top = terms.max(axis=1, keepdims=True)
+    return top[:, 0] + np.log(np.exp(terms - top).mean(axis=1))
+
+
 def oracle_flat_acceptance(
     n: int, k: int, stages: int, base: float, delta: float, beta: float, runs: int, seed: int
-) -> list[float]:
+) -> tuple[list[float], list[float]]:
     """Per look: the largest P(flat field passed by it) of any test passing a uniformly placed
-    single-cell ``+delta`` spot at most ``beta`` then (Neyman-Pearson, base rate known)."""
+    single-cell ``+delta`` spot at most ``beta`` then (Neyman-Pearson, base rate known), from
+    spot fields (the likelihood ratio's beta-quantile) and by importance sampling from flat
+    fields alone (``P_spot(LR <= t) = E_flat[LR 1{LR <= t}]``)."""
     rng = np.random.default_rng([seed, 0x0AC1E])
     q = min(1.0 - 1e-12, base + delta)
-    out = []
+    direct, weighted = [], []
     for _, end in stage_bounds(k, stages)[:-1]:
         flat = rng.binomial(end, base, (runs, n * n))
         spot = flat.copy()
         spot[np.arange(runs), rng.integers(0, n * n, runs)] = rng.binomial(end, q, runs)
+        cut = np.quantile(_mixture(spot, end, base, q), beta)
+        direct.append(float((_mixture(flat, end, base, q) < cut).mean()))
+        fresh = rng.binomial(end, base, (runs * 10, n * n))
+        ratio = np.sort(np.exp(_mixture(fresh, end, base, q)))
+        weighted.append(float(np.searchsorted(np.cumsum(ratio) / ratio.size, beta) / ratio.size))
+    return direct, weighted
 
-        def mixture(c: np.ndarray, end: int = end) -> np.ndarray:
-            terms = c * math.log(q / base) + (end - c) * math.log((1 - q) / (1 - base))
-            top = terms.max(axis=1, keepdims=True)
-            return top[:, 0] + np.log(np.exp(terms - top).mean(axis=1))
 
-        cut = np.quantile(mixture(spot), beta)
-        out.append(float((mixture(flat) < cut).mean()))
-    return out
+def known_rate_sequential(
+    n: int, k: int, stages: int, base: float, delta: float, beta: float, runs: int, seed: int
+) -> float:
+    """Flat budget of the known-rate sequential test with a constant boundary: pass at the
+    first look whose likelihood ratio is below the constant spot histories cross with
+    probability ``beta``."""
+    rng = np.random.default_rng([seed, 0x5E0])
+    q = min(1.0 - 1e-12, base + delta)
+    bounds = stage_bounds(k, stages)
+    sizes = [b - a for a, b in bounds[:-1]]
+
+    def path(spot: bool) -> np.ndarray:
+        rates = np.full((runs, n * n), base)
+        if spot:
+            rates[np.arange(runs), rng.integers(0, n * n, runs)] = q
+        cum = np.cumsum([rng.binomial(size, rates) for size in sizes], axis=0)
+        return np.stack(
+            [_mixture(c, b, base, q) for c, (_, b) in zip(cum, bounds[:-1], strict=True)],
+            axis=1,
+        )
+
+    cut = np.quantile(path(True).min(axis=1), beta)
+    below = path(False) < cut
+    ends = np.array([b for _, b in bounds], dtype=np.float64) / k
+    stop = np.where(below.any(axis=1), below.argmax(axis=1), len(bounds) - 1)
+    return float(ends[stop].mean())
 
 
 def case_row(n: int, k: int, base: float, side: int, delta: float, args) -> tuple[str, float]:
     """One table row and the case's P(passed early) (0 for a flat field)."""
     r = run_case(n, k, base, side, delta, args)
+    names = ["new", "old"] if args.compare else ["new"]
     if side == 0:
-        return (
-            f"| {n} | {k} | {base:g} | flat | - | - | {r['new_share']:.3f} "
-            f"({r['new_share_se']:.3f}) | {r['old_share']:.3f} ({r['old_share_se']:.3f}) |"
-        ), 0.0
-    errors = [
-        math.sqrt(max(v, 1e-9) * (1 - v) / args.runs) for v in (r["new_early"], r["old_early"])
-    ]
-    return (
-        f"| {n} | {k} | {base:g} | {side}x{side} +{delta:g} | {r['new_early']:.3f} "
-        f"({errors[0]:.3f}) | {r['old_early']:.3f} ({errors[1]:.3f}) | | |"
-    ), r["new_early"]
+        cells = [f"{r[f'{m}_share']:.3f} ({r[f'{m}_share_se']:.3f})" for m in names]
+        blanks = ["-"] * len(names)
+        return f"| {n} | {k} | {base:g} | flat | {' | '.join(blanks + cells)} |", 0.0
+    cells = []
+    for m in names:
+        v = r[f"{m}_early"]
+        cells.append(f"{v:.3f} ({math.sqrt(max(v, 1e-9) * (1 - v) / args.runs):.3f})")
+    blanks = [""] * len(names)
+    row = f"| {n} | {k} | {base:g} | {side}x{side} +{delta:g} | {' | '.join(cells + blanks)} |"
+    return row, r["new_early"]
 
 
 def oracle_lines(args: argparse.Namespace) -> list[str]:
-    """The Neyman-Pearson bound on the flat budget, per K."""
+    """The Neyman-Pearson bound on the flat budget, per K, and the known-rate sequential test."""
     lines = []
     for k in args.ks:
-        bound = oracle_flat_acceptance(
+        ends = [b / k for _, b in stage_bounds(k, args.stages)]
+        direct, weighted = oracle_flat_acceptance(
             7, k, args.stages, 0.15, args.cell_rise, args.beta, 20000, args.seed
         )
-        ends = [b / k for _, b in stage_bounds(k, args.stages)]
-        share = ends[0] + sum((1 - a) * (ends[i + 1] - ends[i]) for i, a in enumerate(bound))
+        shares = [
+            ends[0] + sum((1 - a) * (ends[i + 1] - ends[i]) for i, a in enumerate(bound))
+            for bound in (direct, weighted)
+        ]
+        sequential = known_rate_sequential(
+            7, k, args.stages, 0.15, args.cell_rise, args.beta, 20000, args.seed
+        )
         lines.append(
-            f"oracle (7x7, K {k}, base 0.15, 1x1 +{args.cell_rise:g}): most a flat field can "
-            f"pass by each look {[round(a, 3) for a in bound]}; "
-            f"flat budget share >= {share:.3f}"
+            f"oracle (7x7, K {k}, base 0.15 known, 1x1 +{args.cell_rise:g}): most a flat field "
+            f"can pass by each look {[round(a, 3) for a in direct]} (importance sampling: "
+            f"{[round(a, 3) for a in weighted]}); flat budget share >= {shares[0]:.3f} "
+            f"({shares[1]:.3f}); the known-rate sequential test with a constant boundary uses "
+            f"{sequential:.3f}"
         )
     return lines
 
@@ -179,18 +239,23 @@ def main() -> None:
     parser.add_argument("--cell-rise", type=float, default=0.5)
     parser.add_argument("--max-window", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--paths", type=int, default=DEFAULT_PATHS)
+    parser.add_argument("--compare", action="store_true", help="also the Ville bound before")
     parser.add_argument("--oracle", action="store_true")
     parser.add_argument("--out")
     args = parser.parse_args()
     wall, cpu = time.perf_counter(), time.process_time()
     se = math.sqrt(args.beta * (1 - args.beta) / args.runs)
+    names = ["calibrated", "before: conditional"] if args.compare else ["calibrated"]
+    head = [f"P(passed early) {m} (SE)" for m in names]
+    head += [f"flat budget share {m} (SE)" for m in names]
     lines = [
         f"early acceptance, {args.stages} stages, beta {args.beta:g}, family: squares 1x1 "
         f"+{args.cell_rise:g} (0: none), 2x2 .. {args.max_window}x{args.max_window} "
-        f"+{args.rise:g} (sides < N); {args.runs} runs per case; SE at beta {se:.4f}",
-        "| N | K | base | spot | P(passed early) conditional (SE) | before: mixture (SE) | "
-        "flat budget share conditional (SE) | before (SE) |",
-        "|---|---|---|---|---|---|---|---|",
+        f"+{args.rise:g} (sides < N); {args.runs} runs per case, M = {args.paths}; "
+        f"SE at beta {se:.4f}",
+        "| N | K | base | spot | " + " | ".join(head) + " |",
+        "|---|---|---|---|" + "---|" * len(head),
     ]
     print("\n".join(lines), flush=True)
     worst = 0.0

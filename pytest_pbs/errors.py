@@ -18,3 +18,9 @@ class PbsMissingExtraError(ImportError):
         super().__init__(f"{module} is not installed; install it with: {how}")
         self.module = module
         self.extra = extra
+
+
+class PbsUsageError(PbsInputError):
+    """A pbs test uses pytest-pbs wrongly in a way each of its cells repeats (``pbs_cell.run``
+    given a built policy instead of a factory, say): the plugin says it once for the session
+    and exits with code 4, each cell item fails with one line pointing there."""

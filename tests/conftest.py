@@ -157,6 +157,15 @@ def pytest_make_collect_report(
     _fail_skip(outcome.get_result())
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A test that runs pytest itself (the ``pytester`` fixture) is ``slow``: each run starts a
+    pytest session with the plugin, seconds apiece, so ``make test-fast`` leaves them to
+    ``make test``."""
+    for item in items:
+        if "pytester" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)
+
+
 # --- JSON Schemas of the files pytest-pbs writes -------------------------------------------
 
 

@@ -3,7 +3,12 @@
 #
 # Copy to .github/workflows/pbs.yml in your project. It assumes:
 #   - your PBS tests live in tests/pbs/ and use @pytest.mark.pbs;
-#   - a baseline report is committed at pbs-baseline/ (from `pytest tests/pbs --pbs-report=pbs-baseline`);
+#   - the baseline is committed at pbs-baseline/: the <stem>.report.json file of each pbs test from
+#     one run (`pytest tests/pbs --pbs-report=pbs-report`, then copy pbs-report/*.report.json into
+#     pbs-baseline/). Commit only those files: the report folder also holds the rollout journals
+#     (<stem>.journal/, one file per worker process) and lock files, which are not part of it;
+#   - a pbs test missing from the baseline is reported "not gated: no baseline entry"
+#     (add --pbs-baseline-strict to fail it instead);
 #   - the policy checkpoint is available to the runner (a path in the repo, or a cache/artifact);
 #     pytest-pbs's own bundled policy comes with its sdist (README "Use it in your project").
 # Only the LeRobot part needs the `lerobot` extra; a remote policy (openpi server) needs `remote`.

@@ -4,9 +4,11 @@ As with the tabletop collector (``examples/collect_demos.py``), the distractor -
 task's own non-target objects -- is on the table in every demonstration, but whoever set the
 scene up kept it *out of the way*: at least ``--min-object-distance`` from the object to pick
 and from where it goes, and ``--min-path-distance`` from the gripper's two straight paths
-(start -> object, object -> target). Nothing else differs between episodes (every episode
-starts from the task's init state 0, as the PBS test does), and no code makes the trained
-policy fail anywhere: whatever blind spots it has come from what the data never showed.
+(start -> object, object -> target), both measured from the object's usual place. Every
+episode starts from the task's init state 0 with the object to pick moved by the scene's
+seeded ``pick_jitter`` (as the PBS test does: the same scene, the same settings), so that a
+policy has to find the object in the image. No code makes the trained policy fail anywhere:
+whatever blind spots it has come from what the data never showed.
 
 Images: the one camera the policy reads (``agentview``, :data:`IMAGE_SIZE` px), upright.
 
@@ -44,6 +46,9 @@ import numpy as np
 from pytest_pbs.sim import load_scene
 from pytest_pbs.sim.libero import ensure_libero_config
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from libero_example import PICK_JITTER  # type: ignore[import-not-found]
+
 #: The policy's camera and its image side (pixels).
 CAMERA = "agentview"
 IMAGE_SIZE = 64
@@ -70,10 +75,11 @@ def _segment_distance(
 
 
 def task_points(scene: Any) -> dict[str, tuple[float, float]]:
-    """Gripper start, object to pick and its target (xy, metres) in the scene's init state."""
+    """Gripper start, object to pick (its usual place, jitter aside) and its target (xy,
+    metres) in the scene's init state."""
     obs = scene.reset(None, 0)
     start = np.asarray(obs["observation.state"][:2], dtype=float)
-    pick = scene.object_position(scene.pick_object)
+    pick = scene.object_position(scene.pick_object)[:2] - np.asarray(scene.pick_offset)
     target = scene.object_position(scene.place_target)
     return {
         "start": (float(start[0]), float(start[1])),
@@ -156,6 +162,7 @@ def collect(
     min_path_distance: float = MIN_PATH_DISTANCE,
     resume: bool = False,
     repo_id: str = REPO_ID,
+    pick_jitter: tuple[float, float] = PICK_JITTER,
 ) -> dict[str, Any]:
     """Record ``episodes`` successful expert demonstrations into a LeRobotDataset at ``root``.
 
@@ -177,6 +184,8 @@ def collect(
         Continue the collection at ``root`` (same seed and rule) instead of refusing it.
     repo_id
         Local dataset name.
+    pick_jitter
+        The scene's jitter of the object to pick (``LiberoScene(pick_jitter=...)``).
 
     Returns
     -------
@@ -190,8 +199,9 @@ def collect(
     previous: dict[str, Any] = {}
     if resume and meta_path.is_file():
         previous = json.loads(meta_path.read_text())
-        for key, value in (("seed", seed), ("suite", suite), ("task_id", task_id)):
-            if previous.get(key) != value:
+        checks = (("seed", seed), ("suite", suite), ("task_id", task_id))
+        for key, value in (*checks, ("pick_jitter", list(pick_jitter))):
+            if previous.get(key, [0.0, 0.0] if key == "pick_jitter" else None) != value:
                 raise SystemExit(f"{meta_path}: {key} is {previous.get(key)!r}, not {value!r}")
     used = int(previous.get("draws_used", 0))
     kept0 = int(previous.get("episodes", 0))
@@ -201,7 +211,12 @@ def collect(
         "rejected": int(previous.get("rejected", 0)),
     }
     scene = load_scene(
-        "libero", suite=suite, task_id=task_id, cameras=(CAMERA,), image_size=image_size
+        "libero",
+        suite=suite,
+        task_id=task_id,
+        cameras=(CAMERA,),
+        image_size=image_size,
+        pick_jitter=pick_jitter,
     )
     start = time.perf_counter()
     record: dict[str, Any] = {}
@@ -215,6 +230,7 @@ def collect(
             camera=CAMERA,
             image_size=image_size,
             seed=seed,
+            pick_jitter=list(pick_jitter),
             min_object_distance=min_object_distance,
             min_path_distance=min_path_distance,
             episodes=kept0 + kept,
@@ -268,7 +284,12 @@ def collect(
     return record
 
 
-def measure_expert(n: int, suite: str = SUITE, task_id: int = TASK_ID) -> dict[str, Any]:
+def measure_expert(
+    n: int,
+    suite: str = SUITE,
+    task_id: int = TASK_ID,
+    pick_jitter: tuple[float, float] = (0.0, 0.0),
+) -> dict[str, Any]:
     """Success of the scripted expert with the distractor removed, over init states ``0..n-1``.
 
     Parameters
@@ -277,10 +298,19 @@ def measure_expert(n: int, suite: str = SUITE, task_id: int = TASK_ID) -> dict[s
         Episodes (init state ``i % n_states`` and seed ``i`` for episode ``i``).
     suite, task_id
         The LIBERO task.
+    pick_jitter
+        The scene's jitter of the object to pick.
     """
     from pytest_pbs.run.rollout import run_rollout
 
-    scene = load_scene("libero", suite=suite, task_id=task_id, cameras=(), init_state=None)
+    scene = load_scene(
+        "libero",
+        suite=suite,
+        task_id=task_id,
+        cameras=(),
+        init_state=None,
+        pick_jitter=pick_jitter,
+    )
     expert = scene.expert()
     start = time.perf_counter()
     cpu = time.process_time()
@@ -294,6 +324,7 @@ def measure_expert(n: int, suite: str = SUITE, task_id: int = TASK_ID) -> dict[s
     return {
         "suite": suite,
         "task_id": task_id,
+        "pick_jitter": list(pick_jitter),
         "episodes": n,
         "successes": successes,
         "success_rate": successes / n,
@@ -315,6 +346,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=IMAGE_SIZE)
     parser.add_argument("--min-object-distance", type=float, default=MIN_OBJECT_DISTANCE)
     parser.add_argument("--min-path-distance", type=float, default=MIN_PATH_DISTANCE)
+    parser.add_argument(
+        "--pick-jitter",
+        type=lambda text: tuple(float(v) for v in text.split(",")),
+        default=PICK_JITTER,
+        metavar="JX,JY",
+        help="the scene's jitter of the object to pick (metres)",
+    )
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--measure-expert", type=int, default=0, metavar="N")
     args = parser.parse_args(argv)
@@ -323,7 +361,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     ensure_libero_config()
     if args.measure_expert:
-        print(json.dumps(measure_expert(args.measure_expert, args.suite, args.task)), flush=True)
+        measured = measure_expert(args.measure_expert, args.suite, args.task, args.pick_jitter)
+        print(json.dumps(measured), flush=True)
         return 0
     record = collect(
         args.root,
@@ -335,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         args.min_object_distance,
         args.min_path_distance,
         resume=args.resume,
+        pick_jitter=args.pick_jitter,
     )
     print(
         f"kept {record['episodes']} episodes ({record['frames']} frames), {record['failed']} "

@@ -33,7 +33,11 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
-from libero_example import ReachDownPolicy, settings  # type: ignore[import-not-found]
+from libero_example import (  # type: ignore[import-not-found]
+    ReachDownPolicy,
+    open_exact,
+    settings,
+)
 
 #: The policy trained by ``train_libero_policy.py`` and shipped with the repository.
 BUNDLED_POLICY = Path(__file__).resolve().parent / "checkpoints" / "act_libero_spatial0"
@@ -58,24 +62,24 @@ def policy_factory(request: pytest.FixtureRequest) -> Iterator[Any]:
     """A picklable factory of the policy: the bundled checkpoint, ``--pbs-policy``, or for
     ``reach-down`` an openpi client to a loopback stand-in server started here
     (``pbs_cell.run`` builds the policy once per worker)."""
-    from pytest_pbs.policies import open_policy
     from pytest_pbs.policies.remote import LiberoObservationMapping
 
     spec = request.config.getoption("--pbs-policy")
     replan = int(os.environ.get("PBS_LIBERO_REPLAN", "5"))
     server = None
-    if spec is None:
-        if not (BUNDLED_POLICY / "config.json").is_file():
-            raise pytest.UsageError(
-                f"the bundled LIBERO policy is missing ({BUNDLED_POLICY}); train it with "
-                "examples/libero/train_libero_policy.py all, or pass --pbs-policy"
-            )
+    if spec is None and not (BUNDLED_POLICY / "config.json").is_file():
+        raise pytest.UsageError(
+            f"the bundled LIBERO policy is missing ({BUNDLED_POLICY}); train it with "
+            "examples/libero/train_libero_policy.py all, or pass --pbs-policy"
+        )
+    if spec is None or (Path(spec) / "config.json").is_file():
         from pytest_pbs.sim import load_scene
 
         # open_policy checks the checkpoint against one observation of the example's scene;
         # one torch thread per process: pytest-xdist runs one worker per core.
         scene = partial(load_scene, "libero", **settings())
-        yield partial(open_policy, str(BUNDLED_POLICY), scene=scene, num_threads=1)
+        path = str(BUNDLED_POLICY if spec is None else spec)
+        yield partial(open_exact, path, scene=scene, num_threads=1)
         return
     if spec == STAND_IN:
         from pytest_pbs.policies.serve import OpenpiPolicyServer
@@ -89,6 +93,6 @@ def policy_factory(request: pytest.FixtureRequest) -> Iterator[Any]:
         # what open_policy(scene=...) picks for LIBERO's agentview camera and 8-d state
         options["mapping"] = LiberoObservationMapping(state_dim=8)
         options["action_dim"] = 7
-    yield partial(open_policy, str(spec), **options)
+    yield partial(open_exact, str(spec), **options)
     if server is not None:
         server.stop()

@@ -1,4 +1,5 @@
-"""Settings of the LIBERO example, and a LIBERO-shaped stand-in policy for CPU runs.
+"""Settings of the LIBERO example, how it opens a checkpoint, and a LIBERO-shaped stand-in
+policy for CPU runs.
 
 The stand-in has openpi's interface, no learning, no GPU.
 
@@ -15,6 +16,10 @@ import os
 from typing import Any
 
 import numpy as np
+
+#: How far (metres, along x and y) each episode moves the bowl to pick from its usual place:
+#: the bundled policy's demonstrations and its PBS test use the same (``PBS_LIBERO_PICK_JITTER``).
+PICK_JITTER = (0.03, 0.06)
 
 #: Where the gripper is driven (world frame, metres): 10 cm above the table centre.
 TARGET = np.array([0.0, 0.1, 1.0])
@@ -45,4 +50,20 @@ def settings() -> dict[str, Any]:
         "horizon": int(env.get("PBS_LIBERO_HORIZON", "220")),
         "image_size": int(env.get("PBS_LIBERO_IMAGE_SIZE", "64")),
         "cameras": cameras,
+        "pick_jitter": tuple(float(v) for v in env.get("PBS_LIBERO_PICK_JITTER", "0,0").split(",")),
     }
+
+
+def open_exact(spec: str, **kwargs: Any) -> Any:
+    """``open_policy(spec, **kwargs)``, with one forward pass per rollout for a checkpoint.
+
+    A batched forward pass (``--pbs-batch``) differs from single ones in the last bits, and
+    LIBERO's contact physics turns that into another rollout; with ``exact_batches`` a
+    rollout's outcome and step count are the same whichever rollouts share a call.
+    """
+    from pytest_pbs.policies import open_policy
+
+    policy = open_policy(spec, **kwargs)
+    if hasattr(policy, "exact_batches"):
+        policy.exact_batches = True
+    return policy

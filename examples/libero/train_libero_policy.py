@@ -47,6 +47,7 @@ sys.path.insert(0, str(HERE.parent))
 from collect_libero_demos import (  # type: ignore[import-not-found]  # noqa: E402
     CAMERA,
     IMAGE_SIZE,
+    PICK_JITTER,
     REPO_ID,
     SUITE,
     TASK_ID,
@@ -255,45 +256,152 @@ def train(
     )
 
 
-def evaluate(checkpoint: Path, episodes: int = 10, seed: int = 12345) -> dict[str, Any]:
-    """Held-out success: the distractor out of the way (fresh draws of the demos' rule) and removed.
+def train_in_segments(
+    npz: Path,
+    work: Path,
+    segments: int,
+    seed: int = 0,
+    settings: dict[str, Any] | None = None,
+    threads: int | None = 1,
+    init: Path | None = None,
+) -> dict[str, Any]:
+    """:func:`train` as ``segments`` runs of ``steps / segments`` steps, each continuing from the
+    last (``work/raw-seg<i>``), so that a stopped CPU run resumes at the last finished segment.
+
+    Segment ``i`` starts from the learning rate of a cosine schedule over the whole run at its
+    first step (and decays to that at its last within the segment); each restarts AdamW's
+    moment estimates. The final segment's folder is copied to ``work/raw``.
+
+    Parameters
+    ----------
+    npz, seed, settings, threads
+        As for :func:`train` (``settings["steps"]`` is the whole run's).
+    work
+        Working folder.
+    segments
+        Number of segments.
+    init
+        A raw output or checkpoint folder to start the first segment from.
+    """
+    import math
+    import shutil
+
+    cfg = dict(DEFAULTS, **(settings or {}))
+    total, lr = int(cfg["steps"]), float(cfg["lr"])
+    per = -(-total // segments)
+    previous = init
+    summary: dict[str, Any] = {}
+    for i in range(segments):
+        out = work / f"raw-seg{i}"
+        if (out / "train_summary.json").is_file():
+            previous = out
+            summary = json.loads((out / "train_summary.json").read_text())
+            print(f"segment {i}: done already ({out})", flush=True)
+            continue
+        start_lr = 0.1 * lr + 0.9 * lr * 0.5 * (1 + math.cos(math.pi * i / segments))
+        part = dict(cfg, steps=per, lr=start_lr)
+        print(f"segment {i}: {per} steps from lr {start_lr:.2e}", flush=True)
+        summary = train(npz, out, seed + i, part, threads=threads, init=previous)
+        previous = out
+    final = work / "raw"
+    if final.exists():
+        shutil.rmtree(final)
+    assert previous is not None
+    shutil.copytree(previous, final)
+    summary = dict(summary, segments=segments, total_steps=per * segments)
+    (final / "train_summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def clopper_pearson(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) interval of a success rate, from scipy's binomial test."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(successes, n).proportion_ci(confidence_level=level, method="exact")
+    return (round(float(ci.low), 4), round(float(ci.high), 4))
+
+
+def _rate(results: list[Any]) -> dict[str, Any]:
+    wins = sum(bool(r.success) for r in results)
+    errors = sum(r.error is not None for r in results)
+    n = len(results) - errors
+    return {
+        "successes": wins,
+        "episodes": n,
+        "errors": errors,
+        "success_rate": round(wins / n, 4) if n else None,
+        "ci95": clopper_pearson(wins, n) if n else None,
+    }
+
+
+def evaluate(
+    checkpoint: Path,
+    episodes: int = 30,
+    seed: int = 12345,
+    removed: int = 10,
+    other_init_states: int = 0,
+    pick_jitter: tuple[float, float] = PICK_JITTER,
+) -> dict[str, Any]:
+    """Held-out success: the distractor out of the way (fresh draws of the demos' rule),
+    removed, and (optionally) on the task's other init states, with Clopper-Pearson intervals.
 
     Parameters
     ----------
     checkpoint
         The packaged checkpoint folder.
     episodes
-        Rollouts with the distractor out of the way. With it removed, two rollouts: every
-        episode then starts from the same state (init state 0) and the policy is
-        deterministic, so more would repeat the first.
+        Rollouts with the distractor out of the way (placements and seeds the demos never used).
     seed
-        Seed of the held-out placement stream (the demos used 0).
+        Seed of the held-out placement stream (the demos used 0 and 1).
+    removed
+        Rollouts with the distractor removed (seeds ``seed .. seed + removed - 1``: the object
+        to pick is jittered differently in each).
+    other_init_states
+        Rollouts with the distractor removed from init states ``seed % 50``, ``...`` of the
+        task (its other official layouts; the policy saw init state 0 only).
+    pick_jitter
+        The scene's jitter of the object to pick (the training data's).
     """
-    from pytest_pbs.policies.lerobot_policy import load_policy
+    from pytest_pbs.policies.lerobot import load_policy
     from pytest_pbs.run.rollout import run_rollout
     from pytest_pbs.sim import load_scene
 
-    scene = load_scene(
-        "libero", suite=SUITE, task_id=TASK_ID, cameras=(CAMERA,), image_size=IMAGE_SIZE
+    settings = dict(
+        suite=SUITE,
+        task_id=TASK_ID,
+        cameras=(CAMERA,),
+        image_size=IMAGE_SIZE,
+        pick_jitter=pick_jitter,
     )
+    scene = load_scene("libero", **settings)
     policy = load_policy(checkpoint, scene=scene, num_threads=1)
     start, cpu0 = time.perf_counter(), time.process_time()
     try:
         draws = demo_placements(scene, seed)
         far = [run_rollout(scene, policy, next(draws)[:2], seed=seed + i) for i in range(episodes)]
-        removed = [run_rollout(scene, policy, None, seed=seed + i) for i in range(2)]
+        gone = [run_rollout(scene, policy, None, seed=seed + i) for i in range(removed)]
     finally:
         scene.close()
-    return {
-        "success_distractor_out_of_the_way": sum(r.success for r in far) / len(far),
-        "out_of_the_way_episodes": len(far),
-        "success_distractor_removed": sum(r.success for r in removed) / len(removed),
-        "removed_episodes": len(removed),
-        "errors": [r.error for r in far + removed if r.error is not None],
-        "placements": [[r.x, r.y, bool(r.success)] for r in far],
-        "wall_s": round(time.perf_counter() - start, 1),
-        "cpu_s": round(time.process_time() - cpu0, 1),
+    result: dict[str, Any] = {
+        "checkpoint": str(checkpoint),
+        "pick_jitter": list(pick_jitter),
+        "seed": seed,
+        "out_of_the_way": _rate(far),
+        "removed": _rate(gone),
+        "placements": [[r.x, r.y, bool(r.success), r.steps] for r in far],
     }
+    if other_init_states:
+        scene = load_scene("libero", **settings, init_state=None)
+        try:
+            others = [
+                run_rollout(scene, policy, None, seed=seed + i) for i in range(other_init_states)
+            ]
+        finally:
+            scene.close()
+        result["other_init_states"] = _rate(others)
+    result["wall_s"] = round(time.perf_counter() - start, 1)
+    result["cpu_s"] = round(time.process_time() - cpu0, 1)
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -319,7 +427,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--max-seconds", type=float, default=None)
     parser.add_argument("--init", type=Path, default=None, help="continue from this raw output")
-    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument(
+        "--segments",
+        type=int,
+        default=1,
+        help="train on CPU in this many resumable segments (work/raw-seg<i>)",
+    )
+    parser.add_argument("--eval-episodes", type=int, default=30)
+    parser.add_argument("--eval-removed", type=int, default=10)
+    parser.add_argument("--eval-other-init-states", type=int, default=0)
+    parser.add_argument("--eval-seed", type=int, default=12345)
     parser.add_argument("--out", type=Path, default=HERE / "checkpoints" / "act_libero_spatial0")
     args = parser.parse_args(argv)
     if args.stage in ("collect", "evaluate", "all"):
@@ -347,23 +464,34 @@ def main(argv: list[str] | None = None) -> int:
             "lr": args.lr,
             "shift": args.shift,
         }
-        summary = train(
-            npz,
-            raw,
-            args.seed,
-            settings,
-            device=args.device,
-            threads=args.threads,
-            time_budget=args.time_budget,
-            max_seconds=args.max_seconds,
-            init=args.init,
-            shard=args.shard,
-        )
+        if args.segments > 1:
+            summary = train_in_segments(
+                npz, args.work, args.segments, args.seed, settings, args.threads, args.init
+            )
+        else:
+            summary = train(
+                npz,
+                raw,
+                args.seed,
+                settings,
+                device=args.device,
+                threads=args.threads,
+                time_budget=args.time_budget,
+                max_seconds=args.max_seconds,
+                init=args.init,
+                shard=args.shard,
+            )
         print(summary)
     if args.stage in ("package", "all"):
         print(package(raw, npz, args.out))
     if args.stage in ("evaluate", "all"):
-        result = evaluate(args.out, args.eval_episodes)
+        result = evaluate(
+            args.out,
+            args.eval_episodes,
+            args.eval_seed,
+            args.eval_removed,
+            args.eval_other_init_states,
+        )
         (args.out / "eval_summary.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result))
     return 0

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
 from pytest_pbs.commands import refuse_output_onto_input, write_json_option
 from pytest_pbs.core.analysis import Analysis, analyze
-from pytest_pbs.core.documents import LeafFieldsJson
+from pytest_pbs.core.documents import LeafFieldsJson, ReportJson, ReportMetaJson
 from pytest_pbs.core.records import LogHeader, RolloutRecord, deduplicated, read_rollout_log
 from pytest_pbs.core.stats.selection import check_permutations
 from pytest_pbs.core.workspace import Grid, Workspace
@@ -79,7 +78,7 @@ def read_log(path: str | Path) -> tuple[LogHeader | None, list[RolloutRecord]]:
 
 def analyze_log(
     args: argparse.Namespace,
-) -> tuple[dict[str, Any], Analysis, LogHeader | None, list[RolloutRecord]]:
+) -> tuple[ReportJson, Analysis, LogHeader | None, list[RolloutRecord]]:
     """Analyse the rollout log ``args.log`` with the settings of ``args`` or the log's header.
 
     Parameters
@@ -108,6 +107,40 @@ def analyze_log(
         spec = next(s for s in OPTIONS if s.name == name)
         return spec.default
 
+    workspace = _workspace(args, header, records)
+    grid = Grid(workspace, int(setting("grid")))  # type: ignore[call-overload]
+    seed = int(setting("seed"))  # type: ignore[call-overload]
+    permutations = int(setting("permutations"))  # type: ignore[call-overload]
+    alpha = float(setting("alpha"))  # type: ignore[arg-type]
+    refused = check_permutations(permutations, alpha)
+    if refused is not None:
+        raise PbsInputError(f"--permutations / --alpha (or the log header): {refused}")
+    analysis = analyze(
+        records,
+        grid,
+        select=setting("select"),  # type: ignore[arg-type]
+        max_window=int(setting("max_window")),  # type: ignore[call-overload]
+        alpha=alpha,
+        permutations=permutations,
+        seed=seed,
+    )
+    meta: ReportMetaJson = {"source": str(args.log)}
+    if "test" in header_meta:
+        meta["test"] = header_meta["test"]
+    report = report_dict(analysis, meta=meta)
+    if header_meta.get("strategy") == "refine" and records:
+        _check_stages(records, args.log)
+        k = int(setting("k"))  # type: ignore[call-overload]
+        window = int(setting("max_window"))  # type: ignore[call-overload]
+        report = {**report, **_leaf_fields(records, grid, k, seed, (window, permutations, alpha))}
+    return report, analysis, header, records
+
+
+def _workspace(
+    args: argparse.Namespace, header: LogHeader | None, records: list[RolloutRecord]
+) -> Workspace:
+    """``--workspace``, else the log header's, else the points' bounding box; warns about
+    rollouts outside it."""
     if args.workspace is not None:
         workspace = Workspace.from_sequence(args.workspace, where="--workspace")
     elif header is not None and header.workspace is not None:
@@ -130,30 +163,7 @@ def analyze_log(
             f"({record.x}, {record.y})); they are counted in the nearest edge cell",
             file=sys.stderr,
         )
-    grid = Grid(workspace, int(setting("grid")))  # type: ignore[call-overload]
-    seed = int(setting("seed"))  # type: ignore[call-overload]
-    permutations = int(setting("permutations"))  # type: ignore[call-overload]
-    alpha = float(setting("alpha"))  # type: ignore[arg-type]
-    refused = check_permutations(permutations, alpha)
-    if refused is not None:
-        raise PbsInputError(f"--permutations / --alpha (or the log header): {refused}")
-    analysis = analyze(
-        records,
-        grid,
-        select=setting("select"),  # type: ignore[arg-type]
-        max_window=int(setting("max_window")),  # type: ignore[call-overload]
-        alpha=alpha,
-        permutations=permutations,
-        seed=seed,
-    )
-    meta = {"source": str(args.log), **{k: v for k, v in header_meta.items() if k == "test"}}
-    report = report_dict(analysis, meta=meta)
-    if header_meta.get("strategy") == "refine" and records:
-        _check_stages(records, args.log)
-        k = int(setting("k"))  # type: ignore[call-overload]
-        window = int(setting("max_window"))  # type: ignore[call-overload]
-        report.update(_leaf_fields(records, grid, k, seed, (window, permutations, alpha)))
-    return report, analysis, header, records
+    return workspace
 
 
 def _check_stages(records: list[RolloutRecord], source: str) -> None:

@@ -4,19 +4,15 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 from pytest_pbs.core.defaults import DEFAULT_STORE
-from pytest_pbs.core.regression import (
-    CORRECTIONS,
-    FailExpression,
-    RunSummary,
-    compare_cells,
-    gate_against_baseline,
-)
+from pytest_pbs.core.documents import ReportJson
+from pytest_pbs.core.gate import FailExpression, RunSummary, compare_cells, gate_against_baseline
+from pytest_pbs.core.stats.multiple_testing import CORRECTIONS
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import parse_option
 from pytest_pbs.report.json_report import read_reports
+from pytest_pbs.report.terminal import GATE_LABELS
 from pytest_pbs.results.store import RunStore
 
 #: Cells with a raw rise p-value above this are summarised, not listed.
@@ -50,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _load(spec: str, store: Path) -> tuple[dict[str, dict[str, Any]], str]:
+def _load(spec: str, store: Path) -> tuple[dict[str, ReportJson], str]:
     path = Path(spec)
     if path.exists() and not (path.is_file() and path.parent.parent == store):
         return read_reports(path), spec
@@ -84,54 +80,8 @@ def run(args: argparse.Namespace) -> int:
             raise PbsInputError(f"test {key!r} is missing from {before_name} or {after_name}")
         a = RunSummary.from_report(before[key], before_name)
         b = RunSummary.from_report(after[key], after_name)
-        changes = compare_cells(a, b, alpha, args.correction)
-        gate = gate_against_baseline(b, a, alpha)
-        correction = "Holm" if args.correction == "holm" else "BH"
         print(f"{key}: {before_name} -> {after_name}")
-        print(
-            f"  FR {_fr(a.fr)} -> {_fr(b.fr)}   region LLR {a.region_llr:.3f} -> {b.region_llr:.3f}"
-        )
-        pairing = (
-            "paired (same run seed, rollouts matched by seed)"
-            if gate.paired
-            else "independent samples (different run seeds or no per-rollout outcomes)"
-        )
-        print(f"  runs compared as {pairing}")
-        testable = sum(c.testable for c in changes)
-        shown = [c for c in changes if c.regression or c.p_value <= _SHOW_P]
-        test_name = changes[0].test if changes else ""
-        print(
-            f"  cells whose failure rate rose ({test_name}, p <= {_SHOW_P}; {testable} of "
-            f"{len(changes)} cells testable, {correction} over those; "
-            f"{len(changes) - len(shown)} others not shown):"
-        )
-        if shown:
-            print(f"  cell    FR before  FR after   p (rise)  p ({correction})")
-        for change in shown:
-            mark = "  REGRESSION" if change.regression else ""
-            adjusted = f"{change.p_adjusted:>8.4g}" if change.testable else "untestable"
-            print(
-                f"  r{change.row}c{change.col}   {_fr(change.fr_before):>9}  "
-                f"{_fr(change.fr_after):>8}   {change.p_value:>8.4g}  {adjusted}{mark}"
-            )
-        for region in gate.regions:
-            cells = " ".join(f"r{r}c{c}" for r, c in region.cells)
-            print(f"  region {region.status}: {cells}")
-        if gate.global_change is not None:
-            change_all = gate.global_change
-            print(
-                f"  outside the known blind spots: FR {_fr(change_all.fr_before)} -> "
-                f"{_fr(change_all.fr_after)} ({change_all.test}, Holm p = "
-                f"{change_all.p_adjusted:.3g})"
-            )
-        print(f"  gate tests: {'; '.join(gate.tests)}")
-        reasons = list(gate.reasons)
-        reasons += [
-            f"cell r{c.row}c{c.col}: failure rose {_fr(c.fr_before)} -> {_fr(c.fr_after)} "
-            f"({c.test}, {'Holm' if c.correction == 'holm' else 'BH'} p = {c.p_adjusted:.3g})"
-            for c in changes
-            if c.regression
-        ]
+        reasons = _compare_test(a, b, alpha, args.correction)
         reasons += [m for e in expressions if (m := e.fails(before[key], after[key]))]
         if reasons:
             regressed = True
@@ -141,3 +91,53 @@ def run(args: argparse.Namespace) -> int:
         else:
             print("  no regression")
     return 1 if regressed else 0
+
+
+def _compare_test(a: RunSummary, b: RunSummary, alpha: float, correction_name: str) -> list[str]:
+    """Print one test's cell changes and gate; return the gate's and the cells' reasons."""
+    changes = compare_cells(a, b, alpha, correction_name)
+    gate = gate_against_baseline(b, a, alpha)
+    correction = "Holm" if correction_name == "holm" else "BH"
+    print(f"  FR {_fr(a.fr)} -> {_fr(b.fr)}   region LLR {a.region_llr:.3f} -> {b.region_llr:.3f}")
+    pairing = (
+        "paired (same run seed, rollouts matched by seed)"
+        if gate.paired
+        else "independent samples (different run seeds or no per-rollout outcomes)"
+    )
+    print(f"  runs compared as {pairing}")
+    testable = sum(c.testable for c in changes)
+    shown = [c for c in changes if c.regression or c.p_value <= _SHOW_P]
+    test_name = changes[0].test if changes else ""
+    print(
+        f"  cells whose failure rate rose ({test_name}, p <= {_SHOW_P}; {testable} of "
+        f"{len(changes)} cells testable, {correction} over those; "
+        f"{len(changes) - len(shown)} others not shown):"
+    )
+    if shown:
+        print(f"  cell    FR before  FR after   p (rise)  p ({correction})")
+    for change in shown:
+        mark = "  REGRESSION" if change.regression else ""
+        adjusted = f"{change.p_adjusted:>8.4g}" if change.testable else "untestable"
+        print(
+            f"  r{change.row}c{change.col}   {_fr(change.fr_before):>9}  "
+            f"{_fr(change.fr_after):>8}   {change.p_value:>8.4g}  {adjusted}{mark}"
+        )
+    for region in gate.regions:
+        cells = " ".join(f"r{r}c{c}" for r, c in region.cells)
+        print(f"  {GATE_LABELS.get(region.status, region.status)}: {cells}")
+    for note in gate.notes:
+        print(f"  note: {note}")
+    if gate.global_change is not None:
+        change_all = gate.global_change
+        print(
+            f"  outside the blind spots: FR {_fr(change_all.fr_before)} -> "
+            f"{_fr(change_all.fr_after)} ({change_all.test}, Holm p = "
+            f"{change_all.p_adjusted:.3g})"
+        )
+    print(f"  gate tests: {'; '.join(gate.tests)}")
+    return list(gate.reasons) + [
+        f"cell r{c.row}c{c.col}: failure rose {_fr(c.fr_before)} -> {_fr(c.fr_after)} "
+        f"({c.test}, {'Holm' if c.correction == 'holm' else 'BH'} p = {c.p_adjusted:.3g})"
+        for c in changes
+        if c.regression
+    ]

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from pytest_pbs.commands import refuse_output_onto_input
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.errors import PbsInputError
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.real_analysis import RealAnalysis
 
 HELP = "read filled real-trial outcomes; report PPI-corrected and real-only rates, the verdict"
 
@@ -63,7 +67,9 @@ def _plan_path(csv_path: Path, given: str | None) -> Path:
     return path
 
 
-def _analyse(report_path: Path, csv_path: Path, plan_arg: str | None, alpha: float | None) -> Any:
+def _analyse(
+    report_path: Path, csv_path: Path, plan_arg: str | None, alpha: float | None
+) -> tuple[ReportJson, RealAnalysis]:
     from pytest_pbs.core.real_analysis import analyse
     from pytest_pbs.core.real_trials import check_plan_matches, read_outcomes, read_plan
     from pytest_pbs.report.json_report import read_report
@@ -80,7 +86,7 @@ def _analyse(report_path: Path, csv_path: Path, plan_arg: str | None, alpha: flo
     return report, analyse(plan, outcomes, report, alpha)
 
 
-def _write_html(out: Path, report_path: Path, report: dict[str, Any], analysis: Any) -> Path:
+def _write_html(out: Path, report_path: Path, report: ReportJson, analysis: RealAnalysis) -> Path:
     from pytest_pbs.commands.report import sibling_log
     from pytest_pbs.core.records import read_rollout_log
     from pytest_pbs.report.html import write_html_report
@@ -114,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
     print(text_summary(analysis))
     document = analysis.to_json()
     if len(results) > 1:
-        agreement = across([float(r["fr"]) for r, _ in results], [a for _, a in results])
+        # a report without rollouts (fr null) raises TypeError here, as it always has
+        rates = [float(r["fr"]) for r, _ in results]  # type: ignore[arg-type]
+        agreement = across(rates, [a for _, a in results])
         document["across"] = agreement
         print(
             f"  across {agreement['n']} reports: Pearson r = {agreement['pearson_r']}, "

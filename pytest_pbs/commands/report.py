@@ -7,15 +7,20 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.commands import refuse_output_onto_input
 from pytest_pbs.commands.analyze import add_setting_arguments, analyze_log, read_log
 from pytest_pbs.core.confined import confined_file
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.core.files import read_text
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.report.json_report import read_report
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.interfaces import Scene
+    from pytest_pbs.core.topview import TopView
 
 HELP = "re-render a report (HTML, demo manifest, placement guide) from a rollout log or report JSON"
 
@@ -87,7 +92,7 @@ def sibling_log(report_path: Path) -> Path | None:
 
 def load_input(
     args: argparse.Namespace,
-) -> tuple[dict[str, Any], list[RolloutRecord] | None, Path | None]:
+) -> tuple[ReportJson, list[RolloutRecord] | None, Path | None]:
     """``(report, rollouts or None, rollout log path or None)`` from ``args.input``."""
     path = Path(args.input)
     if not path.exists():
@@ -124,7 +129,9 @@ def _outputs(args: argparse.Namespace) -> list[tuple[str, str | None]]:
     ]
 
 
-def _manifest(args: argparse.Namespace, report: dict[str, Any], scene: Any) -> dict[str, Any]:
+def _manifest(
+    args: argparse.Namespace, report: ReportJson, scene: Scene | None
+) -> dict[str, object]:
     """The demo-collection manifest ``--manifest`` or ``--placement`` asks for."""
     from pytest_pbs.core.defaults import DEFAULT_DEMOS
     from pytest_pbs.report.manifest import build_manifest
@@ -145,7 +152,7 @@ def _manifest(args: argparse.Namespace, report: dict[str, Any], scene: Any) -> d
     )
 
 
-def _top_view(args: argparse.Namespace, report: dict[str, Any], scene: Any) -> Any:
+def _top_view(args: argparse.Namespace, report: ReportJson, scene: Scene | None) -> TopView | None:
     """The top view under the pictures: the scene's, the stored one, or None (a plain canvas)."""
     from pytest_pbs.core.topview import TopView
     from pytest_pbs.results.emit import read_top_view

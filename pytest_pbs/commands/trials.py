@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 from pytest_pbs.commands import refuse_output_onto_input
+from pytest_pbs.core.documents import ReportJson
+from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.errors import PbsInputError
 
 HELP = "choose real-robot trials in and outside a report's blind spot; write a sheet and a CSV"
@@ -73,7 +74,7 @@ def _has_outcomes(csv_path: Path) -> bool:
     return any(len(line.split(",")) > 2 and line.split(",")[2].strip() for line in lines)
 
 
-def _load(report_path: Path) -> tuple[dict[str, Any], list[Any]]:
+def _load(report_path: Path) -> tuple[ReportJson, list[RolloutRecord]]:
     from pytest_pbs.commands.report import sibling_log
     from pytest_pbs.core.records import read_rollout_log
     from pytest_pbs.report.json_report import read_report

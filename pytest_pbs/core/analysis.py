@@ -10,7 +10,7 @@ import numpy as np
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.stats.intervals import wilson_interval
 from pytest_pbs.core.stats.llr import cell_llr, set_llr
-from pytest_pbs.core.stats.moran import moran_test, morans_i
+from pytest_pbs.core.stats.moran import MoranTest, moran_test, morans_i
 from pytest_pbs.core.stats.power import PowerFigures, power_figures
 from pytest_pbs.core.stats.regions import connected_regions
 from pytest_pbs.core.stats.selection import (
@@ -229,55 +229,168 @@ def analyze(
     # Per-cell counts are all the statistics need, so record order cannot matter.
     flat_index = _flat_cells(grid, [r.x for r in valid], [r.y for r in valid])
     labels = np.fromiter((r.failed for r in valid), dtype=bool, count=len(valid))
-    counts = np.bincount(flat_index, minlength=n * n).astype(np.int64)
-    fails = np.bincount(flat_index[labels], minlength=n * n).astype(np.int64)
+    counts_grid = np.bincount(flat_index, minlength=n * n).astype(np.int64).reshape(n, n)
+    fails_grid = np.bincount(flat_index[labels], minlength=n * n).astype(np.int64).reshape(n, n)
     error_counts = np.bincount(
         _flat_cells(grid, [r.x for r in errors], [r.y for r in errors]), minlength=n * n
-    )
-    llr = cell_llr(fails, counts).reshape(n, n)
-    counts_grid = counts.reshape(n, n)
-    fails_grid = fails.reshape(n, n)
+    ).reshape(n, n)
+    llr = cell_llr(fails_grid.ravel(), counts_grid.ravel()).reshape(n, n)
 
-    scan: ScanResult | None = None
-    if permutations > 0 or rule.kind in ("significant", "mixture", "subset", "margin"):
-        scan = scan_counts(
+    scan = _scan(rule, counts_grid, fails_grid, max_window, permutations, alpha, seed)
+    selected, note = _select(rule, llr, counts_grid, fails_grid, scan, seed, alpha)
+    regions = _regions(grid, selected, counts_grid, fails_grid)
+    outcomes = _outcomes_by_cell(valid, flat_index, n)
+    tables = (counts_grid, fails_grid, error_counts, llr, selected)
+    cell_stats = _cell_table(grid, *tables, regions, set(infeasible_cells), outcomes)
+    moran, moran_i = _moran(llr, counts_grid > 0, infeasible_cells, permutations, seed)
+    total_n, total_c = int(counts_grid.sum()), int(fails_grid.sum())
+    return Analysis(
+        grid=grid,
+        n_rollouts=total_n,
+        failures=total_c,
+        n_errors=len(errors),
+        fr=total_c / total_n if total_n else None,
+        morans_i=moran_i,
+        region_llr=set_llr(selected, fails_grid, counts_grid),
+        selection=rule,
+        scan=scan,
+        cells=cell_stats,
+        regions=regions,
+        seed=seed,
+        note=note,
+        morans_p=None if moran is None else moran.p_value,
+        morans_p_clustering=None if moran is None else moran.p_clustering,
+        power=power_figures(
             counts_grid,
             fails_grid,
-            max_window=max_window,
-            permutations=max(permutations, 0),
-            alpha=alpha,
-            rng=permutation_rng(seed),
-        )
+            scan.critical_llr if scan is not None else float("inf"),
+            scan.max_window if scan is not None else 3,
+        ),
+    )
 
-    note: str | None = None
+
+def _moran(
+    llr: np.ndarray,
+    used: np.ndarray,
+    infeasible: Sequence[tuple[int, int]],
+    permutations: int,
+    seed: int,
+) -> tuple[MoranTest | None, float | None]:
+    """Moran's I of the cell LLRs over the used, feasible cells, with its permutation test
+    when ``permutations > 0``."""
+    n = llr.shape[0]
+    used = used.copy()
+    for r, c in infeasible:
+        if 0 <= r < n and 0 <= c < n:
+            used[r, c] = False
+    moran = moran_test(
+        llr,
+        used,
+        permutations=permutations,
+        rng=np.random.default_rng(np.random.SeedSequence([seed, MORAN_STREAM])),
+    )
+    return moran, moran.i if moran is not None else morans_i(llr, used)
+
+
+def _cell_table(
+    grid: Grid,
+    counts: np.ndarray,
+    failures: np.ndarray,
+    errors: np.ndarray,
+    llr: np.ndarray,
+    selected: np.ndarray,
+    regions: tuple[Region, ...],
+    infeasible: set[tuple[int, int]],
+    outcomes: dict[int, tuple[tuple[int, bool], ...]],
+) -> tuple[CellStats, ...]:
+    """One :class:`CellStats` per cell, row-major."""
+    region_of = {cell: region.id for region in regions for cell in region.cells}
+    n = grid.n
+    return tuple(
+        CellStats(
+            row=r,
+            col=c,
+            bounds=grid.cell_bounds(r, c),
+            n=int(counts[r, c]),
+            failures=int(failures[r, c]),
+            n_errors=int(errors[r, c]),
+            fr=float(failures[r, c] / counts[r, c]) if counts[r, c] else None,
+            wilson=wilson_interval(int(failures[r, c]), int(counts[r, c])),
+            llr=float(llr[r, c]),
+            selected=bool(selected[r, c]),
+            region=region_of.get((r, c)),
+            feasible=(r, c) not in infeasible,
+            outcomes=outcomes.get(r * n + c, ()),
+        )
+        for r, c in grid.cells()
+    )
+
+
+def _scan(
+    rule: SelectionRule,
+    counts: np.ndarray,
+    failures: np.ndarray,
+    max_window: int,
+    permutations: int,
+    alpha: float,
+    seed: int,
+) -> ScanResult | None:
+    """The window scan, when asked for (``permutations > 0``) or when the rule needs it."""
+    if permutations <= 0 and rule.kind not in ("significant", "mixture", "subset", "margin"):
+        return None
+    return scan_counts(
+        counts,
+        failures,
+        max_window=max_window,
+        permutations=max(permutations, 0),
+        alpha=alpha,
+        rng=permutation_rng(seed),
+    )
+
+
+def _select(
+    rule: SelectionRule,
+    llr: np.ndarray,
+    counts: np.ndarray,
+    failures: np.ndarray,
+    scan: ScanResult | None,
+    seed: int,
+    alpha: float,
+) -> tuple[np.ndarray, str | None]:
+    """The cells ``rule`` selects (an ``N x N`` bool mask) and a note for the reader."""
     if rule.kind == "top":
         assert rule.m is not None
-        selected = select_top_m(llr, rule.m)
-    elif rule.kind == "kneedle":
+        return select_top_m(llr, rule.m), None
+    if rule.kind == "kneedle":
         kneedle = select_kneedle(llr)
-        selected, note = kneedle.selected, kneedle.note
-    else:
-        assert scan is not None
-        if scan.permutations == 0:
-            note = f"selection '{rule}' without permutations selects nothing"
-        if rule.kind == "significant":
-            selected = scan.selected
-        elif rule.kind in ("subset", "margin"):
-            selected, extra = _shape_selection(rule, counts_grid, fails_grid, scan, seed, alpha)
-            note = note or extra
-        else:
-            from pytest_pbs.core.search.mixture import mixture_selection
+        return kneedle.selected, kneedle.note
+    assert scan is not None
+    note = None
+    if scan.permutations == 0:
+        note = f"selection '{rule}' without permutations selects nothing"
+    if rule.kind == "significant":
+        return scan.selected, note
+    if rule.kind in ("subset", "margin"):
+        selected, extra = _shape_selection(rule, counts, failures, scan, seed, alpha)
+        return selected, note or extra
+    from pytest_pbs.core.search.mixture import mixture_selection
 
-            selected, mixture_note = mixture_selection(counts_grid, fails_grid, scan)
-            note = note or mixture_note
+    selected, mixture_note = mixture_selection(counts, failures, scan)
+    return selected, note or mixture_note
 
-    total_n, total_c = int(counts.sum()), int(fails.sum())
+
+def _regions(
+    grid: Grid, selected: np.ndarray, counts: np.ndarray, failures: np.ndarray
+) -> tuple[Region, ...]:
+    """The connected regions of ``selected``, numbered from 1 by decreasing LLR."""
+    n = grid.n
+    total_n, total_c = int(counts.sum()), int(failures.sum())
     regions: list[Region] = []
     for cells in connected_regions(selected):
         mask = np.zeros((n, n), dtype=bool)
         for r, c in cells:
             mask[r, c] = True
-        n_in, c_in = int(counts_grid[mask].sum()), int(fails_grid[mask].sum())
+        n_in, c_in = int(counts[mask].sum()), int(failures[mask].sum())
         n_out, c_out = total_n - n_in, total_c - c_in
         bounds = [grid.cell_bounds(r, c) for r, c in cells]
         regions.append(
@@ -290,7 +403,7 @@ def analyze(
                     min(b[2] for b in bounds),
                     max(b[3] for b in bounds),
                 ),
-                llr=set_llr(mask, fails_grid, counts_grid),
+                llr=set_llr(mask, failures, counts),
                 p_in=c_in / n_in if n_in else 0.0,
                 p_out=c_out / n_out if n_out else 0.0,
                 n_in=n_in,
@@ -298,64 +411,9 @@ def analyze(
             )
         )
     regions.sort(key=lambda region: (-region.llr, region.cells[0]))
-    regions = [
+    return tuple(
         Region(i + 1, g.cells, g.bounds, g.llr, g.p_in, g.p_out, g.n_in, g.failures_in)
         for i, g in enumerate(regions)
-    ]
-    region_of = {cell: region.id for region in regions for cell in region.cells}
-
-    infeasible = set(infeasible_cells)
-    outcomes = _outcomes_by_cell(valid, flat_index, n)
-    cell_stats = tuple(
-        CellStats(
-            row=r,
-            col=c,
-            bounds=grid.cell_bounds(r, c),
-            n=int(counts_grid[r, c]),
-            failures=int(fails_grid[r, c]),
-            n_errors=int(error_counts[r * n + c]),
-            fr=float(fails_grid[r, c] / counts_grid[r, c]) if counts_grid[r, c] else None,
-            wilson=wilson_interval(int(fails_grid[r, c]), int(counts_grid[r, c])),
-            llr=float(llr[r, c]),
-            selected=bool(selected[r, c]),
-            region=region_of.get((r, c)),
-            feasible=(r, c) not in infeasible,
-            outcomes=outcomes.get(r * n + c, ()),
-        )
-        for r, c in grid.cells()
-    )
-    used = counts_grid > 0
-    for r, c in infeasible:
-        if 0 <= r < n and 0 <= c < n:
-            used[r, c] = False
-    moran = moran_test(
-        llr,
-        used,
-        permutations=permutations,
-        rng=np.random.default_rng(np.random.SeedSequence([seed, MORAN_STREAM])),
-    )
-    return Analysis(
-        grid=grid,
-        n_rollouts=total_n,
-        failures=total_c,
-        n_errors=len(errors),
-        fr=total_c / total_n if total_n else None,
-        morans_i=moran.i if moran is not None else morans_i(llr, used),
-        region_llr=set_llr(selected, fails_grid, counts_grid),
-        selection=rule,
-        scan=scan,
-        cells=cell_stats,
-        regions=tuple(regions),
-        seed=seed,
-        note=note,
-        morans_p=None if moran is None else moran.p_value,
-        morans_p_clustering=None if moran is None else moran.p_clustering,
-        power=power_figures(
-            counts_grid,
-            fails_grid,
-            scan.critical_llr if scan is not None else float("inf"),
-            scan.max_window if scan is not None else 3,
-        ),
     )
 
 

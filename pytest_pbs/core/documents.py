@@ -2,10 +2,11 @@
 
 The report (``report.schema.json``, ``<stem>.report.json``): the map fields of one run
 (:class:`MapFieldsJson`), its cells and regions on the search grid, and the mixed-resolution
-fields of a refining search (:class:`LeafFieldsJson`). The demo-collection manifest
-(``manifest.schema.json``): one position to collect (:class:`ManifestPositionJson`). Keys a
-schema does not require are ``NotRequired``; where a schema allows further keys, these types
-leave them out.
+fields of a refining search (:class:`LeafFieldsJson`); the whole document, with the fields a
+run adds beside its map (:class:`ReportMetaJson`), is :class:`ReportJson`. The demo-collection
+manifest (``manifest.schema.json``): one position to collect (:class:`ManifestPositionJson`).
+Keys a schema does not require are ``NotRequired``; where a schema allows further keys, these
+types leave them out.
 """
 
 from __future__ import annotations
@@ -14,13 +15,17 @@ from typing import NotRequired, TypedDict
 
 __all__ = [
     "CellJson",
+    "ControlJson",
     "LeafFieldsJson",
     "LeafJson",
     "LeafRegionJson",
     "ManifestPositionJson",
     "MapFieldsJson",
     "RegionJson",
+    "ReportJson",
+    "ReportMetaJson",
     "ResolutionJson",
+    "TopViewFileJson",
 ]
 
 
@@ -115,6 +120,70 @@ class LeafFieldsJson(TypedDict):
     resolution: ResolutionJson
     leaves: list[LeafJson]
     leaf_regions: list[LeafRegionJson]
+
+
+class ControlJson(TypedDict):
+    """``control``: the control arm's rollouts (distractor removed), overall and per cell."""
+
+    n_rollouts: int
+    failures: int
+    n_errors: int
+    fr: float | None
+    cells_n: list[list[int]]
+    cells_failures: list[list[int]]
+    #: each error outcome's cell, ``k``, seed, position and message
+    errors: list[dict[str, object]]
+
+
+class TopViewFileJson(TypedDict):
+    """``top_view``: the scene's top view written beside the report, and the world rectangle
+    it covers."""
+
+    file: str
+    extent: list[float]
+
+
+class ReportMetaJson(TypedDict, total=False):
+    """The fields beside the map that the plugin and ``analyze`` give a report: where it came
+    from, the test's settings and labels, the cells it lacks, its control arm."""
+
+    test: str | None
+    source: str
+    reproduce: str | None
+    settings: dict[str, object]
+    scene: str | None
+    policy: str | None
+    instruction: str | None
+    missing_cells: list[list[int]]
+    empty_cells: list[list[int]]
+    levels: dict[str, str | int | float | bool]
+    control: ControlJson
+
+
+class ReportJson(MapFieldsJson, ReportMetaJson):
+    """A whole report (``<stem>.report.json``): its map fields, its meta fields, and the
+    sections a run adds (each an object whose keys the schema names; read with ``.get``)."""
+
+    version: NotRequired[int]
+    morans_p: NotRequired[float | None]
+    morans_p_clustering: NotRequired[float | None]
+    seed: NotRequired[int | None]
+    note: NotRequired[str | None]
+    scan: NotRequired[dict[str, object] | None]
+    power: NotRequired[dict[str, object] | None]
+    verdict: NotRequired[dict[str, object]]
+    early_stop: NotRequired[dict[str, object]]
+    baseline: NotRequired[dict[str, object]]
+    stage_note: NotRequired[str]
+    timings: NotRequired[dict[str, object]]
+    top_view: NotRequired[TopViewFileJson]
+    resolution: NotRequired[ResolutionJson]
+    leaves: NotRequired[list[LeafJson]]
+    leaf_regions: NotRequired[list[LeafRegionJson]]
+    strategies: NotRequired[list[dict[str, object]]]
+    paired_differences: NotRequired[dict[str, object]]
+    #: set by the session where ``--pbs-baseline`` has no entry for the test
+    not_gated: NotRequired[str]
 
 
 class ManifestPositionJson(TypedDict):

@@ -23,8 +23,8 @@ import numpy as np
 from pytest_pbs.core.analysis import Analysis, analyze
 from pytest_pbs.core.factors import FACTOR_TAG, FactorSpec, Level, Levels
 from pytest_pbs.core.records import RolloutRecord
-from pytest_pbs.core.regression import holm
 from pytest_pbs.core.stats.factors import FactorTest, factor_test
+from pytest_pbs.core.stats.multiple_testing import holm
 from pytest_pbs.core.stats.selection import SelectionRule
 from pytest_pbs.core.workspace import Grid, Workspace
 

@@ -103,7 +103,7 @@ def _number(value: object) -> TypeGuard[int | float | np.integer | np.floating]:
     return (
         isinstance(value, (int, float, np.integer, np.floating))
         and not isinstance(value, (bool, np.bool_))
-        and math.isfinite(float(value))  # type: ignore[arg-type]
+        and math.isfinite(float(value))
     )
 
 

@@ -19,8 +19,10 @@ from __future__ import annotations
 import contextlib
 import errno
 import functools
+import hashlib
 import json
 import os
+import re
 import tempfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from importlib import resources
@@ -44,6 +46,29 @@ DocumentKind = Literal[
     "trial-plan",
     "real-results",
 ]
+
+
+#: The longest file stem of a test's outputs: ``<stem>.stage12.rollouts.jsonl`` and the atomic
+#: writers' temporary names stay well inside the 255 bytes a file name may have.
+MAX_STEM = 160
+
+
+def report_stem(key: str) -> str:
+    """File stem for a test id: ``dir/test_mod.py::test_fn[x]`` -> ``test_mod__test_fn_x``.
+
+    The stem of the report files, the rollout journal and the stage logs of one pbs test.
+    Characters a file name cannot safely hold become ``_``; a stem longer than
+    :data:`MAX_STEM` (a long parametrize id or factor level) keeps its first characters and
+    ends with a hash of the whole id, so that it stays a valid, distinct file name.
+    """
+    path, _, name = key.partition("::")
+    module = Path(path).name.removesuffix(".py")
+    stem = f"{module}__{name.replace('::', '__')}" if name else module
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("_")
+    if len(stem) > MAX_STEM:
+        digest = hashlib.sha1(key.encode("utf-8", "surrogatepass")).hexdigest()[:16]
+        stem = f"{stem[: MAX_STEM - len(digest) - 1]}_{digest}"
+    return stem
 
 
 def _read_umask() -> int:
@@ -307,6 +332,24 @@ def _field(path: Iterable[str | int]) -> str:
     return text or "(top level)"
 
 
+#: The newest layout version of each versioned document this pytest-pbs reads and writes.
+VERSIONS: dict[str, int] = {"report": 1, "manifest": 1, "factors": 1}
+
+
+def _check_version(data: object, kind: str, where: str) -> None:
+    """Refuse a document written in a newer layout than this pytest-pbs knows."""
+    newest = VERSIONS.get(kind)
+    version = data.get("version") if isinstance(data, Mapping) else None
+    if newest is None or not isinstance(version, int) or isinstance(version, bool):
+        return
+    if version > newest:
+        raise PbsInputError(
+            f"{where}: a pytest-pbs {_NOUN[kind]} of layout version {version}, newer than "
+            f"this pytest-pbs reads (version {newest} and older): it was written by a later "
+            "release; upgrade pytest-pbs (pip install -U pytest-pbs) to read it"
+        )
+
+
 def validate_document(data: object, kind: DocumentKind, where: str) -> None:
     """Check one parsed document against its schema and the grid.
 
@@ -324,6 +367,10 @@ def validate_document(data: object, kind: DocumentKind, where: str) -> None:
     PbsInputError
         Naming ``where``, the first offending field and what was wrong with it.
     """
+    _check_version(data, kind, where)
+    if kind == "stored-run" and isinstance(data, Mapping) and isinstance(data.get("tests"), dict):
+        for key, report in data["tests"].items():
+            _check_version(report, "report", f"{where}: test {key!r}")
     # first: a file name that could leave the folder is refused in words, not by a pattern
     check_named_files(data, kind, where)
     errors = sorted(

@@ -6,9 +6,12 @@ import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 
@@ -127,12 +130,14 @@ class ChunkSampler:
         self.chunk_pad = raw > ends[:, None]
         self.probabilities = None if weights is None else weights / weights.sum()
 
-    def batch(self, size: int, rng: np.random.Generator, device: str = "cpu") -> dict[str, Any]:
+    def batch(
+        self, size: int, rng: np.random.Generator, device: str = "cpu"
+    ) -> dict[str, torch.Tensor]:
         """One batch of ``size`` frames as torch tensors (images float CHW in [0, 1])."""
         import torch
 
         index = rng.choice(self.frames.n, size=size, p=self.probabilities)
-        batch: dict[str, Any] = {
+        batch: dict[str, torch.Tensor] = {
             key: torch.as_tensor(images[index]).permute(0, 3, 1, 2).float().div(255.0).to(device)
             for key, images in self.frames.images.items()
         }

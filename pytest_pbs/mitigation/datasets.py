@@ -75,7 +75,7 @@ def _require_lerobot() -> None:
             raise PbsMissingExtraError(module, extra="lerobot")
 
 
-def dataset_features(scene: Scene, observation: Observation) -> dict[str, dict[str, Any]]:
+def dataset_features(scene: Scene, observation: Observation) -> dict[str, dict[str, object]]:
     """LeRobotDataset ``features`` for ``scene``'s observations and actions.
 
     Parameters
@@ -91,7 +91,7 @@ def dataset_features(scene: Scene, observation: Observation) -> dict[str, dict[s
         ``{"observation.images.<camera>": image, "observation.state": float32,
         "action": float32}`` in lerobot's feature format.
     """
-    features: dict[str, dict[str, Any]] = {}
+    features: dict[str, dict[str, object]] = {}
     for camera in scene.camera_names:
         key = image_key(camera)
         shape = tuple(int(s) for s in np.asarray(observation[key]).shape)
@@ -120,8 +120,8 @@ def _resolve_placement(item: Placement, index: int) -> tuple[tuple[float, float]
     if item is None:
         return None, index
     try:
-        if len(item) == 3:  # type: ignore[arg-type]
-            x, y, seed = item  # type: ignore[misc]
+        if len(item) == 3:
+            x, y, seed = item
             if x is None:
                 return None, int(seed)
             return (float(x), float(y)), int(seed)
@@ -217,7 +217,7 @@ def _demonstrator(scene: Scene, policy: Policy | Callable[[], Policy] | None) ->
     if policy is None:
         return scene.expert()
     if callable(policy) and not hasattr(policy, "select_action"):
-        return policy()  # type: ignore[no-any-return]
+        return policy()
     return policy  # type: ignore[return-value]
 
 
@@ -227,19 +227,19 @@ def _play_episode(
     xy: tuple[float, float] | None,
     seed: int,
     limit: int,
-) -> list[dict[str, Any]] | None:
+) -> list[dict[str, np.ndarray | str]] | None:
     """One episode's frames, or None when it did not succeed (a rejected placement or an
     unstable simulation raises)."""
     from pytest_pbs.sim.base import SimulationError
 
-    episode: list[dict[str, Any]] = []
+    episode: list[dict[str, np.ndarray | str]] = []
     observation = scene.reset(xy, seed)
     demonstrator.reset()
     for _ in range(limit):
         action = np.asarray(demonstrator.select_action(observation), dtype=np.float32)
         if not np.all(np.isfinite(action)):
             raise SimulationError(f"non-finite action {action.tolist()}")
-        frame: dict[str, Any] = {
+        frame: dict[str, np.ndarray | str] = {
             image_key(c): np.asarray(observation[image_key(c)], dtype=np.uint8)
             for c in scene.camera_names
         }
@@ -274,7 +274,10 @@ class _Recorder:
         self.placements: list[tuple[float | None, float | None, int]] = []
 
     def add(
-        self, episode: list[dict[str, Any]] | None, xy: tuple[float, float] | None, seed: int
+        self,
+        episode: list[dict[str, np.ndarray | str]] | None,
+        xy: tuple[float, float] | None,
+        seed: int,
     ) -> None:
         """Keep a successful episode (count a failed one)."""
         if episode is None:

@@ -14,12 +14,15 @@ import importlib.util
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.mitigation.data import ChunkSampler, FrameArrays, read_frames
@@ -105,7 +108,7 @@ class FinetuneSummary:
     first_loss: float
     final_loss: float
     wall_time: float
-    settings: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, object] = field(default_factory=dict)
 
 
 def _require() -> None:
@@ -133,7 +136,7 @@ def finetune(
     out: str | os.PathLike[str],
     settings: FinetuneSettings | None = None,
     original: Sequence[str | os.PathLike[str]] = (),
-    log: Any = print,
+    log: Callable[[str], object] = print,
 ) -> FinetuneSummary:
     """LoRA-fine-tune a LeRobot policy on demonstration datasets.
 
@@ -153,16 +156,9 @@ def finetune(
         Called with one progress line at a time.
     """
     settings = settings or FinetuneSettings()
-    if not datasets:
-        raise PbsInputError("finetune needs at least one --dataset")
-    if not 0.0 <= settings.mix < 1.0:
-        raise PbsInputError(f"invalid --mix {settings.mix}: must lie in [0, 1)")
-    if settings.mix > 0 and not original:
-        raise PbsInputError(f"--mix {settings.mix} needs --original DATASET (the training data)")
     base = Path(policy_path).resolve()
     out_dir = Path(out)
-    if (out_dir / "adapter_config.json").exists():
-        raise PbsInputError(f"{out_dir} already holds an adapter; choose a new --out")
+    _check_request(settings, datasets, original, out_dir)
     policy, preprocessor, postprocessor = load_base_for_training(base, settings.device)
 
     import torch
@@ -186,12 +182,7 @@ def finetune(
     losses = _train(policy, preprocessor, sampler, trainable, settings, rng, log)
     wall = time.perf_counter() - start
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    peft_model.save_pretrained(str(out_dir))
-    policy.config.use_peft = True
-    policy.config.save_pretrained(out_dir)
-    preprocessor.save_pretrained(out_dir)
-    postprocessor.save_pretrained(out_dir)
+    _save_adapter(out_dir, peft_model, policy, preprocessor, postprocessor)
     summary = FinetuneSummary(
         out=str(out_dir),
         base=str(base),
@@ -206,6 +197,36 @@ def finetune(
     )
     (out_dir / "finetune_summary.json").write_text(json.dumps(asdict(summary), indent=1) + "\n")
     return summary
+
+
+def _check_request(
+    settings: FinetuneSettings,
+    datasets: Sequence[str | os.PathLike[str]],
+    original: Sequence[str | os.PathLike[str]],
+    out_dir: Path,
+) -> None:
+    """Refuse a fine-tune that cannot run as asked, before the checkpoint is loaded."""
+    if not datasets:
+        raise PbsInputError("finetune needs at least one --dataset")
+    if not 0.0 <= settings.mix < 1.0:
+        raise PbsInputError(f"invalid --mix {settings.mix}: must lie in [0, 1)")
+    if settings.mix > 0 and not original:
+        raise PbsInputError(f"--mix {settings.mix} needs --original DATASET (the training data)")
+    if (out_dir / "adapter_config.json").exists():
+        raise PbsInputError(f"{out_dir} already holds an adapter; choose a new --out")
+
+
+def _save_adapter(
+    out_dir: Path, peft_model: Any, policy: Any, preprocessor: Any, postprocessor: Any
+) -> None:
+    """The adapter, the policy's config (``use_peft``) and its processors, as lerobot loads
+    them."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    peft_model.save_pretrained(str(out_dir))
+    policy.config.use_peft = True
+    policy.config.save_pretrained(out_dir)
+    preprocessor.save_pretrained(out_dir)
+    postprocessor.save_pretrained(out_dir)
 
 
 def _training_frames(
@@ -268,10 +289,10 @@ def _train(
     policy: Any,
     preprocessor: Any,
     sampler: ChunkSampler,
-    trainable: list[Any],
+    trainable: list[torch.nn.Parameter],
     settings: FinetuneSettings,
     rng: np.random.Generator,
-    log: Any,
+    log: Callable[[str], object],
 ) -> list[float]:
     """AdamW on the policy's own training loss; the loss of every step."""
     import torch

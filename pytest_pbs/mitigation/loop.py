@@ -21,10 +21,18 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
 
-from pytest_pbs.core.files import atomic_write_text, read_json_document
+from pytest_pbs.core.documents import ReportJson
+from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.errors import PbsInputError
+
+if TYPE_CHECKING:
+    from pytest_pbs.mitigation.collect import CollectSummary
+    from pytest_pbs.mitigation.finetune import FinetuneSummary
+
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
 
 __all__ = ["LOOP_TARGET_MODULES", "LoopSettings", "run_loop"]
 
@@ -72,7 +80,8 @@ class LoopSettings:
     rounds : int
         Mitigation rounds.
     reuse : bool
-        Keep the finished stages of an earlier run into ``out`` and run only the rest.
+        Keep the finished stages of an earlier run into ``out`` and run only the rest (a PBS
+        run interrupted before its report is finished with ``--pbs-resume``).
     finetune : dict
         :class:`~pytest_pbs.mitigation.finetune.FinetuneSettings` fields (rank, steps, lr...).
     """
@@ -98,16 +107,19 @@ class LoopSettings:
 Log = Callable[[str], None]
 
 
-def _report_in(folder: Path) -> dict[str, Any] | None:
+def _report_in(folder: Path) -> ReportJson | None:
+    from pytest_pbs.report.json_report import read_report
+
     found = sorted(folder.glob("*.report.json"))
-    if not found:
-        return None
-    report = dict(read_json_document(found[0], "report"))
-    report["_stem"] = found[0].name[: -len(".report.json")]
-    return report
+    return read_report(found[0]) if found else None
 
 
-def pbs_run(settings: LoopSettings, out: Path, policy: Path, seed: int, log: Log) -> dict[str, Any]:
+def _stem_in(folder: Path) -> str:
+    """The stem of the report :func:`_report_in` read from ``folder``."""
+    return sorted(folder.glob("*.report.json"))[0].name[: -len(".report.json")]
+
+
+def pbs_run(settings: LoopSettings, out: Path, policy: Path, seed: int, log: Log) -> ReportJson:
     """One PBS run of the test into ``out`` (exit 0 or 1 both fine); its report."""
     if settings.reuse and (done := _report_in(out)) is not None:
         log(f"mitigate: reusing {out}")
@@ -123,6 +135,7 @@ def pbs_run(settings: LoopSettings, out: Path, policy: Path, seed: int, log: Log
         f"--pbs-report={out}",
         f"--pbs-demos={settings.demos}",
         f"{settings.policy_option}={policy}",
+        *(["--pbs-resume"] if settings.reuse and out.is_dir() else []),
         "-n",
         str(settings.workers),
         "-q",
@@ -141,7 +154,7 @@ def pbs_run(settings: LoopSettings, out: Path, policy: Path, seed: int, log: Log
     return report
 
 
-def _collect(settings: LoopSettings, manifest: Path, out: Path) -> Any:
+def _collect(settings: LoopSettings, manifest: Path, out: Path) -> CollectSummary:
     from pytest_pbs.mitigation.collect import collect_from_manifest
     from pytest_pbs.report.manifest import read_manifest
 
@@ -157,7 +170,9 @@ def _collect(settings: LoopSettings, manifest: Path, out: Path) -> Any:
         scene.close()
 
 
-def _finetune(settings: LoopSettings, policy: Path, demos: Path, adapter: Path, number: int) -> Any:
+def _finetune(
+    settings: LoopSettings, policy: Path, demos: Path, adapter: Path, number: int
+) -> FinetuneSummary:
     from pytest_pbs.mitigation.finetune import FinetuneSettings, FinetuneSummary, finetune
 
     if settings.reuse and (adapter / "finetune_summary.json").is_file():
@@ -173,9 +188,11 @@ class _Timer:
         self.log = log
         self.seconds: dict[str, float] = {}
 
-    def __call__(self, name: str, func: Callable[..., Any], *args: Any) -> Any:
+    def __call__(
+        self, name: str, func: Callable[_P, _T], *args: _P.args, **kwargs: _P.kwargs
+    ) -> _T:
         start = time.perf_counter()
-        value = func(*args)
+        value = func(*args, **kwargs)
         self.seconds[name] = round(time.perf_counter() - start, 1)
         self.log(f"mitigate: {name} took {self.seconds[name]:.1f} s")
         return value
@@ -185,16 +202,16 @@ def _round(
     settings: LoopSettings,
     number: int,
     policy: Path,
-    before: dict[str, Any],
+    before: ReportJson,
     before_dir: Path,
     timer: _Timer,
-) -> tuple[dict[str, Any], dict[str, Any], Path]:
+) -> tuple[dict[str, object], ReportJson, Path]:
     """One round: its summary, the after run's report and folder."""
     from pytest_pbs.mitigation.summary import mitigation_summary
     from pytest_pbs.report.mitigation_html import write_mitigation_html
 
     directory = settings.out / "mitigation" / f"round{number}"
-    manifest = before_dir / f"{before['_stem']}.manifest.json"
+    manifest = before_dir / f"{_stem_in(before_dir)}.manifest.json"
     collected = timer(
         f"collect demos round {number}", _collect, settings, manifest, directory / "demos"
     )
@@ -249,7 +266,7 @@ def _next_base(settings: LoopSettings, number: int) -> Path:
     return save_merged(directory / "adapter", merged)
 
 
-def run_loop(settings: LoopSettings, log: Log = print) -> dict[str, Any]:
+def run_loop(settings: LoopSettings, log: Log = print) -> dict[str, object]:
     """Run the loop; the ``mitigation.json`` document it wrote (``out/mitigation.json``)."""
     if settings.rounds < 1:
         raise PbsInputError(f"invalid rounds {settings.rounds}: must be >= 1")
@@ -257,7 +274,7 @@ def run_loop(settings: LoopSettings, log: Log = print) -> dict[str, Any]:
     policy = settings.policy
     before_dir = settings.out / "mitigation" / "round1" / "before"
     before = timer("uncover round 1", pbs_run, settings, before_dir, policy, settings.seed, log)
-    rounds: list[dict[str, Any]] = []
+    rounds: list[dict[str, object]] = []
     for number in range(1, settings.rounds + 1):
         if not before.get("regions"):
             log("mitigate: no blind spot found: nothing to mitigate")
@@ -270,19 +287,11 @@ def run_loop(settings: LoopSettings, log: Log = print) -> dict[str, Any]:
     return _write_result(settings, rounds, timer.seconds, log)
 
 
-def _without_stems(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _without_stems(v) for k, v in value.items() if k != "_stem"}
-    if isinstance(value, list):
-        return [_without_stems(v) for v in value]
-    return value
-
-
 def _write_result(
-    settings: LoopSettings, rounds: Sequence[dict[str, Any]], seconds: dict[str, float], log: Log
-) -> dict[str, Any]:
-    result = _without_stems(dict(rounds[0]))
-    result["rounds"] = _without_stems(list(rounds)) if len(rounds) > 1 else None
+    settings: LoopSettings, rounds: Sequence[dict[str, object]], seconds: dict[str, float], log: Log
+) -> dict[str, object]:
+    result = dict(rounds[0])
+    result["rounds"] = list(rounds) if len(rounds) > 1 else None
     result["stage_seconds"] = seconds
     out = settings.out
     atomic_write_text(out / "mitigation.json", json.dumps(result, indent=1, default=str) + "\n")

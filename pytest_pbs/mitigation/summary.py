@@ -3,11 +3,26 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import TypedDict
+
+from pytest_pbs.core.documents import ReportJson
+
+
+class RoundNumbers(TypedDict):
+    """One run's numbers in ``mitigation.json`` (``before`` / ``after``)."""
+
+    fr: float | None
+    region_llr: float | None
+    morans_i: float | None
+    fr_in_region: float | None
+    fr_out_region: float | None
+    n_rollouts: int | None
+    scan_p: float | None
+    regions: list[list[list[int]]]
 
 
 def split_failure_rate(
-    report: Mapping[str, Any], region: Iterable[tuple[int, int]]
+    report: ReportJson, region: Iterable[tuple[int, int]]
 ) -> tuple[float | None, float | None]:
     """Failure rate inside and outside a set of cells (error outcomes excluded)."""
     cells = {(int(r), int(c)) for r, c in region}
@@ -22,7 +37,7 @@ def split_failure_rate(
     return (f_in / n_in if n_in else None, f_out / n_out if n_out else None)
 
 
-def round_numbers(report: Mapping[str, Any], region: Iterable[tuple[int, int]]) -> dict[str, Any]:
+def round_numbers(report: ReportJson, region: Iterable[tuple[int, int]]) -> RoundNumbers:
     """``fr``, ``region_llr``, ``morans_i``, ``fr_in_region``, ``fr_out_region``, ``n_rollouts``,
     ``scan_p`` of one run, the in/out split taken over the mitigated region's cells."""
     inside, outside = split_failure_rate(report, region)
@@ -45,13 +60,13 @@ def _change(before: float | None, after: float | None) -> float | None:
 
 
 def mitigation_summary(
-    before: Mapping[str, Any],
-    after: Mapping[str, Any],
+    before: ReportJson,
+    after: ReportJson,
     *,
     n_demos: int,
     adapter: str,
-    extra: Mapping[str, Any] | None = None,
-) -> dict[str, Any]:
+    extra: Mapping[str, object] | None = None,
+) -> dict[str, object]:
     """The ``mitigation.json`` of one round: before, after, region, n_demos, adapter, changes.
 
     The region is the union of the *before* run's regions (the cells the demonstrations were
@@ -62,7 +77,7 @@ def mitigation_summary(
     )
     b = round_numbers(before, region)
     a = round_numbers(after, region)
-    summary: dict[str, Any] = {
+    summary: dict[str, object] = {
         "before": b,
         "after": a,
         "region": [list(c) for c in region],

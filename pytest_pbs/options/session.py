@@ -52,10 +52,10 @@ class SessionOptionSpec:
     name: str
     help: str
     kind: str = "value"
-    default: Any = None
+    default: object = None
     metavar: str = "VALUE"
     ini: bool = False
-    parse: Callable[[object, str, str], Any] | None = None
+    parse: Callable[[object, str, str], object] | None = None
 
     @property
     def flag(self) -> str:
@@ -71,15 +71,28 @@ class SessionOptionSpec:
 SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
     SessionOptionSpec(
         "report",
-        "write <stem>.report.json, <stem>.rollouts.jsonl, HTML and manifest per pbs test into DIR",
+        "write <stem>.report.json, <stem>.rollouts.jsonl, HTML and manifest per pbs test into "
+        "DIR; <stem>.report.json is the baseline file --pbs-baseline reads (commit those, not "
+        "the folder: it also holds the rollout journals and lock files)",
         metavar="DIR",
         ini=True,
     ),
     SessionOptionSpec(
         "baseline",
-        "gate against an earlier report (a .report.json, or a directory of them): fail only on "
-        "a new blind spot or a significant rise inside a known one",
+        "gate against an earlier run's <stem>.report.json (a file, a directory of them, or a "
+        "stored run id): "
+        "fail only on a new or grown blind spot or a significant rise; given 2 or more times, "
+        "the runs are a family of retrained checkpoints and the gate passes what is within "
+        "their variation",
+        kind="append",
+        default=[],
         metavar="REPORT",
+    ),
+    SessionOptionSpec(
+        "baseline_strict",
+        "fail a pbs test the baseline (--pbs-baseline / --pbs-compare) has no entry for; "
+        "without it such a test runs ungated, reported as 'not gated: no baseline entry'",
+        kind="flag",
     ),
     SessionOptionSpec(
         "save",
@@ -90,7 +103,8 @@ SESSION_OPTIONS: tuple[SessionOptionSpec, ...] = (
     SessionOptionSpec("autosave", f"save every run into the store ({DEFAULT_STORE}/)", kind="flag"),
     SessionOptionSpec(
         "compare",
-        "gate against a stored run (the latest by default), like --pbs-baseline",
+        "gate against a stored run of this machine (the latest by default; "
+        "<machine>/<stem> names another machine's), like --pbs-baseline",
         kind="optional",
         metavar="ID",
     ),
@@ -196,8 +210,12 @@ class SessionOptions:
 
     Attributes
     ----------
-    report, baseline, store : str or None
-        ``--pbs-report`` (None: no reports), ``--pbs-baseline``, ``--pbs-store``.
+    report, store : str or None
+        ``--pbs-report`` (None: no reports), ``--pbs-store``.
+    baseline : tuple of str
+        Every ``--pbs-baseline`` given (several: a family of checkpoints).
+    baseline_strict : bool
+        ``--pbs-baseline-strict``: a test the baseline has no entry for fails.
     save, compare : str or None
         ``--pbs-save`` / ``--pbs-compare``: None when absent, ``""`` when given bare.
     autosave, control, resume, allow_pickle : bool
@@ -220,7 +238,8 @@ class SessionOptions:
     """
 
     report: str | None = None
-    baseline: str | None = None
+    baseline: tuple[str, ...] = ()
+    baseline_strict: bool = False
     save: str | None = None
     autosave: bool = False
     compare: str | None = None
@@ -236,7 +255,7 @@ class SessionOptions:
     test_command_line: dict[str, object] = field(default_factory=dict)
     test_ini: dict[str, object] = field(default_factory=dict)
 
-    def test_value(self, name: str) -> Any:
+    def test_value(self, name: str) -> object:
         """The parsed run-wide value of per-test option ``name`` (None when set nowhere)."""
         from pytest_pbs.options.settings import OPTIONS_BY_NAME
 
@@ -249,10 +268,11 @@ class SessionOptions:
                 return spec.parse(source[name], where, name)
         return None
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         """A plain form (lists, dicts, strings and numbers) for xdist's ``workerinput``."""
         data = dict(self.__dict__)
         data["compare_fail"] = list(self.compare_fail)
+        data["baseline"] = list(self.baseline)
         data["executor"] = {name: list(pair) for name, pair in self.executor.items()}
         return data
 
@@ -261,6 +281,7 @@ class SessionOptions:
         """Inverse of :meth:`to_json`."""
         fields = dict(data)
         fields["compare_fail"] = tuple(fields.get("compare_fail", ()))
+        fields["baseline"] = tuple(fields.get("baseline", ()))
         fields["executor"] = {k: (v[0], str(v[1])) for k, v in fields.get("executor", {}).items()}
         return cls(**fields)
 
@@ -341,7 +362,7 @@ def parse_session_float(value: object, where: str, name: str, *, rate: bool) -> 
 
 
 def register_options(
-    addoption: Callable[..., Any], addini: Callable[..., Any], *, typed_ini: bool = False
+    addoption: Callable[..., object], addini: Callable[..., object], *, typed_ini: bool = False
 ) -> None:
     """Declare every ``--pbs-*`` flag and ini key, per-test and session-wide, in one place.
 
@@ -356,7 +377,7 @@ def register_options(
         ``pbs_grid = 3`` as a number; the value is then validated as from the command line.
     """
     for spec in OPTIONS:
-        extra: dict[str, Any] = {} if spec.const is None else {"nargs": "?", "const": spec.const}
+        extra: dict[str, str] = {} if spec.const is None else {"nargs": "?", "const": spec.const}
         addoption(
             spec.flag,
             dest=f"pbs_{spec.name}",
@@ -375,7 +396,7 @@ def register_options(
             addini(session_spec.ini_key, help=session_spec.help, default=None)
 
 
-def _register_session_option(addoption: Callable[..., Any], spec: SessionOptionSpec) -> None:
+def _register_session_option(addoption: Callable[..., object], spec: SessionOptionSpec) -> None:
     dest = f"pbs_{spec.name}"
     if spec.kind == "flag":
         addoption(spec.flag, dest=dest, action="store_true", help=spec.help)

@@ -285,7 +285,7 @@ class PbsSettings:
             )
         return self.workspace
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, object]:
         """JSON-serialisable form (without ``feasible``; ``workspace`` None until taken from
         the scene)."""
         factors = {"factors": [f.to_json() for f in self.factors]} if self.factors else {}
@@ -329,9 +329,9 @@ class PbsSettings:
 
 
 def resolve_settings(
-    marker_kwargs: Mapping[str, Any],
-    command_line: Mapping[str, Any],
-    ini: Mapping[str, Any],
+    marker_kwargs: Mapping[str, object],
+    command_line: Mapping[str, object],
+    ini: Mapping[str, object],
     test_name: str,
     *,
     session_random_seed: int | None = None,
@@ -369,9 +369,36 @@ def resolve_settings(
             f"valid: {', '.join(MARKER_ARGS)}"
         )
     workspace, feasible, from_scene = _scene_arguments(marker_kwargs, test_name)
+    values, sources, random_seed = _option_values(
+        marker_kwargs, command_line, ini, test_name, session_random_seed
+    )
+    _leave_own_stages_alone(values, sources, bool(marker_kwargs.get("factors")))
+    _check_combination(values, sources, test_name, random_seed or seed_was_random)
+    factors = parse_factors(
+        marker_kwargs.get("factors"), f"marker argument factors= of {test_name}"
+    )
+    _check_factors_and_staging(values, sources, factors, workspace is not None, test_name)
+    return PbsSettings(
+        workspace=workspace,
+        feasible=feasible,
+        factors=factors,
+        from_scene=from_scene,
+        **values,
+    )
+
+
+def _option_values(
+    marker_kwargs: Mapping[str, object],
+    command_line: Mapping[str, object],
+    ini: Mapping[str, object],
+    test_name: str,
+    session_random_seed: int | None,
+) -> tuple[dict[str, Any], dict[str, str], bool]:
+    """Every option's parsed value and where it came from (marker > command line > ini >
+    default), and whether the seed was drawn for ``random``."""
     values: dict[str, Any] = {}
     sources: dict[str, str] = {}
-    random_seed = seed_was_random
+    random_seed = False
     for spec in OPTIONS:
         if spec.marker and marker_kwargs.get(spec.name) is not None:
             raw, where = marker_kwargs[spec.name], f"marker argument {spec.name}= of {test_name}"
@@ -394,17 +421,31 @@ def resolve_settings(
             random_seed = True
             continue
         values[spec.name] = spec.parse(raw, where, spec.name)
-    if values["early_stop"] and not sources["early_stop"].startswith("marker"):
-        # A run-wide --pbs-early-stop (or ini) leaves a test with stages of its own (its
-        # marker's strategy) or with factor axes at its full budget instead of failing it.
-        own_stages = sources["strategy"].startswith("marker") and values["strategy"] != "uniform"
-        if own_stages or marker_kwargs.get("factors"):
-            values["early_stop"] = 0
-            sources["early_stop"] = "the default"
-    _check_combination(values, sources, test_name, random_seed)
-    factors = parse_factors(
-        marker_kwargs.get("factors"), f"marker argument factors= of {test_name}"
-    )
+    return values, sources, random_seed
+
+
+def _leave_own_stages_alone(
+    values: dict[str, Any], sources: dict[str, str], has_factors: bool
+) -> None:
+    """A run-wide ``--pbs-early-stop`` (or ini) leaves a test with stages of its own (its
+    marker's strategy) or with factor axes at its full budget instead of failing it."""
+    if not values["early_stop"] or sources["early_stop"].startswith("marker"):
+        return
+    own_stages = sources["strategy"].startswith("marker") and values["strategy"] != "uniform"
+    if own_stages or has_factors:
+        values["early_stop"] = 0
+        sources["early_stop"] = "the default"
+
+
+def _check_factors_and_staging(
+    values: Mapping[str, Any],
+    sources: Mapping[str, str],
+    factors: tuple[FactorSpec, ...],
+    has_workspace: bool,
+    test_name: str,
+) -> None:
+    """Refuse factor axes with a staged strategy or past the rollout budget, and a staged
+    strategy without a workspace."""
     if factors and values["strategy"] != "uniform":
         raise PbsInputError(
             f"marker argument factors= of {test_name} needs strategy 'uniform' (got "
@@ -419,24 +460,17 @@ def resolve_settings(
             f"{values['k']} x {combos} = {budget:,} rollouts, more than max_rollouts "
             f"{values['max_rollouts']:,}; pass --pbs-max-rollouts={budget} if you mean it"
         )
-    if workspace is None and values["strategy"] != "uniform":
+    if not has_workspace and values["strategy"] != "uniform":
         raise PbsInputError(
             f"@pytest.mark.pbs of {test_name} gives no workspace=, but strategy "
             f"{values['strategy']!r} (from {sources['strategy']}) plans its positions at "
             "collection, before any scene is built: give workspace=(xmin, xmax, ymin, ymax) "
             "(and feasible=)"
         )
-    return PbsSettings(
-        workspace=workspace,
-        feasible=feasible,
-        factors=factors,
-        from_scene=from_scene,
-        **values,
-    )
 
 
 def _scene_arguments(
-    marker_kwargs: Mapping[str, Any], test_name: str
+    marker_kwargs: Mapping[str, object], test_name: str
 ) -> tuple[Workspace | None, Feasibility | None, frozenset[str]]:
     """The marker's ``workspace=`` and ``feasible=``, and which of them it left to the scene.
 
@@ -517,6 +551,26 @@ def _check_combination(
                 f"a 'random' seed (from {sources['seed']}) would restart it at stage 1 every run; "
                 "give a fixed --pbs-seed"
             )
+    if values["strategy"] != "uniform":
+        _check_strategy_budget(values, sources, test_name)
+
+
+def _check_strategy_budget(
+    values: Mapping[str, Any], sources: Mapping[str, str], test_name: str
+) -> None:
+    """Refuse a budget grid^2 x K the strategy cannot spend (checked per stage otherwise, in
+    every cell item of the test)."""
+    from pytest_pbs.core.search import get_strategy
+
+    grid, k = values["grid"], values["k"]
+    try:
+        get_strategy(values["strategy"]).check_budget(grid * grid, grid * grid * k)
+    except PbsInputError as exc:
+        raise PbsInputError(
+            f"{exc}: {test_name} has grid^2 x K = {grid}^2 x {k} (grid from {sources['grid']}, "
+            f"K from {sources['k']}, strategy from {sources['strategy']}); raise K or choose "
+            "another strategy"
+        ) from None
 
 
 def parse_positive_int(value: object, where: str, name: str) -> int:

@@ -148,5 +148,5 @@ def strategy(value: object, where: str, name: str) -> str:
 
 
 def text(value: object, where: str, name: str) -> str:
-    """Any value, as text (a path, a name, an address)."""
+    """The value as text (a path, a name, an address)."""
     return str(value)

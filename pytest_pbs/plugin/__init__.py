@@ -22,7 +22,7 @@ Only this package imports pytest; the statistics run in :mod:`pytest_pbs.core` t
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Generator
 
 import pytest
 
@@ -31,7 +31,6 @@ from pytest_pbs.options import MARKER_HELP, register_options
 from pytest_pbs.plugin.config import ERROR_PREFIX, PbsConfig
 from pytest_pbs.plugin.fixture import pbs_cell, pbs_levels
 from pytest_pbs.plugin.state import STATE, PbsState, open_state, state_of
-from pytest_pbs.run.journal import JournalError, JournalMismatch
 
 __all__ = ["PbsConfig", "PbsState", "pbs_cell", "pbs_levels"]
 
@@ -76,6 +75,27 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         parametrize_cells(metafunc, marker, state_of(metafunc.config))
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_make_collect_report(
+    collector: pytest.Collector,
+) -> Generator[None, pytest.CollectReport, pytest.CollectReport]:
+    from pytest_pbs.plugin.collection import refuse_shared_stems
+
+    report = yield
+    refuse_shared_stems(report, state_of(collector.config))
+    return report
+
+
+# the outermost wrapper: whatever reordered the items (pytest-randomly, say) did so before
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> Generator[None, object, object]:
+    from pytest_pbs.plugin.items import order_stages
+
+    result = yield
+    order_stages(items)
+    return result
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtestloop(session: pytest.Session) -> None:
     """Wait for the executor of ``--pbs-executor`` before the first item."""
@@ -85,19 +105,29 @@ def pytest_runtestloop(session: pytest.Session) -> None:
 
 
 @pytest.hookimpl(wrapper=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Any:
-    from pytest_pbs.plugin.fixture import attach_payload
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+    from pytest_pbs.plugin.fixture import attach_payload, mark_usage_error
 
     report = yield
-    excinfo = call.excinfo if report.when == "call" else None
-    if excinfo is not None and excinfo.errisinstance((JournalMismatch, JournalError)):
-        # the controller makes these a usage error of the session (exit code 4)
-        report.pbs_usage_error = f"{ERROR_PREFIX} {excinfo.value}"
     if report.when == "call":
+        mark_usage_error(call, report)
         attach_payload(item, report)
     elif report.when == "teardown":  # a cell whose call never ran sends nothing
         state_of(item.config).cells.pop(item.nodeid, None)
     return report
+
+
+# tryfirst wrapper: outside the terminal reporter's, so that the gate's verdict comes after
+# pytest's own "49 passed" line, as the last line of the run
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_sessionfinish(session: pytest.Session) -> Generator[None, object, object]:
+    result = yield
+    controller = session.config.pluginmanager.get_plugin("pbs-controller")
+    if controller is not None:
+        controller.write_gate_line()
+    return result
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:

@@ -4,7 +4,6 @@ made before a rollout runs (a refused test is a collection error: exit code 4)."
 from __future__ import annotations
 
 import warnings
-from typing import Any
 
 import pytest
 
@@ -12,10 +11,10 @@ from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings, resolve_settings
 from pytest_pbs.plugin.baselines import check_baselines
 from pytest_pbs.plugin.config import ERROR_PREFIX
-from pytest_pbs.plugin.items import ARMS, cell_params
+from pytest_pbs.plugin.items import ARMS, cell_param, cell_params, stem_clash, test_key
 from pytest_pbs.plugin.state import PbsState
 
-__all__ = ["LEVELS_FIXTURE", "parametrize_cells"]
+__all__ = ["LEVELS_FIXTURE", "parametrize_cells", "refuse_shared_stems"]
 
 #: The internal fixture a test with ``factors=`` is parametrised over (its level combinations).
 LEVELS_FIXTURE = "_pbs_levels"
@@ -64,7 +63,7 @@ def parametrize_cells(metafunc: pytest.Metafunc, marker: pytest.Mark, state: Pbs
 
 def _resolve(state: PbsState, marker: pytest.Mark, name: str) -> PbsSettings:
     """The test's settings: marker > command line > ini > default."""
-    kwargs: dict[str, Any] = dict(marker.kwargs)
+    kwargs: dict[str, object] = dict(marker.kwargs)
     if marker.args:
         if len(marker.args) > 1 or "workspace" in kwargs:
             raise PbsInputError(
@@ -113,8 +112,6 @@ def _check_early_stop(state: PbsState, name: str) -> None:
     clash = None
     if config.options.control:
         clash = "--pbs-control (the control arm is not staged)"
-    elif config.gated:
-        clash = "--pbs-baseline / --pbs-compare (the baseline gate is not a sequential test)"
     elif config.executor.name != "process":
         clash = "--pbs-executor=ray (its first item submits every cell of the test at once)"
     elif config.options.resume:
@@ -123,3 +120,17 @@ def _check_early_stop(state: PbsState, name: str) -> None:
         raise PbsInputError(
             f"early stop of {name} cannot be combined with {clash}: drop one of them"
         )
+
+
+def refuse_shared_stems(report: pytest.CollectReport, state: PbsState) -> None:
+    """Fail the collection of a module whose pbs test would share its report stem with
+    another test's (``"x y"`` and ``"x_y"``; ``a/test_m.py`` and ``b/test_m.py``): the two
+    would share one journal, one stage plan and one set of report files."""
+    from pytest_pbs.core.files import report_stem
+
+    items = [i for i in report.result if isinstance(i, pytest.Item) and cell_param(i)]
+    message = stem_clash(dict.fromkeys(test_key(i) for i in items), state.stems, report_stem)
+    if message is not None:
+        report.outcome = "failed"
+        report.longrepr = f"{ERROR_PREFIX} {message}"
+        report.result = []

@@ -96,14 +96,14 @@ class PbsConfig:
     @property
     def gated(self) -> bool:
         """Whether a baseline gates the run (``--pbs-baseline`` or ``--pbs-compare``)."""
-        return self.options.baseline is not None or self.options.compare is not None
+        return bool(self.options.baseline) or self.options.compare is not None
 
     @property
     def early_stop_run_wide(self) -> bool:
         """Whether ``--pbs-early-stop`` / ini ``pbs_early_stop`` asks it of every test."""
         return bool(self.options.test_value("early_stop"))
 
-    def to_workerinput(self) -> dict[str, Any]:
+    def to_workerinput(self) -> dict[str, object]:
         """The plain form that travels in ``workerinput``."""
         data = asdict(self)
         data["options"] = self.options.to_json()
@@ -165,10 +165,14 @@ def _check_combinations(
     options: SessionOptions, executor: ExecutorSettings, workers: object
 ) -> None:
     """Refuse options that are valid alone but not together, before any rollout runs."""
-    if options.baseline is not None and options.compare is not None:
+    if options.baseline and options.compare is not None:
         raise PbsInputError("--pbs-baseline and --pbs-compare are exclusive: give one")
-    if options.compare_fail and options.baseline is None and options.compare is None:
-        raise PbsInputError("--pbs-compare-fail needs --pbs-baseline or --pbs-compare")
+    for flag, given in (
+        ("--pbs-compare-fail", bool(options.compare_fail)),
+        ("--pbs-baseline-strict", options.baseline_strict),
+    ):
+        if given and not options.baseline and options.compare is None:
+            raise PbsInputError(f"{flag} needs --pbs-baseline or --pbs-compare")
     if options.resume and not options.report:
         raise PbsInputError(
             "--pbs-resume needs --pbs-report=DIR: the journal of the interrupted run lives "

@@ -7,18 +7,17 @@ from __future__ import annotations
 import shlex
 import threading
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from pytest_pbs.core.payload import CellPayload
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.plugin.config import ERROR_PREFIX
-from pytest_pbs.plugin.items import cell_items, parse_item_id
+from pytest_pbs.plugin.items import cell_items, early_stop_cells, parse_item_id
 from pytest_pbs.plugin.state import PbsState
 from pytest_pbs.plugin.xdist import release_xdist_workers, warm_up_session_end
 from pytest_pbs.report.progress import Progress
-from pytest_pbs.results.session import PbsSession, SessionSettings
+from pytest_pbs.results.session import PbsSession, PbsTestResult, SessionSettings
 
 __all__ = ["Controller"]
 
@@ -34,6 +33,10 @@ class Controller:
         self.exit_code = 0
         self.progress = Progress()
         self._warm_up: threading.Thread | None = None
+        #: Usage errors said once (by the cell-independent form of their message).
+        self._said: set[str] = set()
+        #: Collection errors of pytest-pbs: pytest prints them; they make the exit code 4.
+        self.collection_errors: list[str] = []
         options = state.config.options
         if options.resume and state.config.report_dir is not None:
             from pytest_pbs.plugin.resume import resume_note
@@ -43,7 +46,8 @@ class Controller:
     @pytest.hookimpl
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         error = getattr(report, "pbs_usage_error", None)
-        if error and error not in self.session.usage_errors:
+        if error and getattr(report, "pbs_usage_key", error) not in self._said:
+            self._said.add(getattr(report, "pbs_usage_key", error))
             self.session.usage_errors.append(error)
         payload = getattr(report, "pbs_cell", None)
         if payload is None or report.when != "call":
@@ -95,7 +99,7 @@ class Controller:
             board.publish(key, len(tracker.looks), tracker.stopped_at)
 
     @pytest.hookimpl(optionalhook=True)
-    def pytest_handlecrashitem(self, crashitem: str, report: Any, sched: Any) -> None:
+    def pytest_handlecrashitem(self, crashitem: str, report: object, sched: object) -> None:
         """xdist lost a worker while it ran ``crashitem``: that cell's unfinished rollouts
         become "worker crashed" error outcomes, its finished ones come from the journal."""
         from pytest_pbs.plugin.crash import crashed_cell
@@ -118,21 +122,26 @@ class Controller:
 
     @pytest.hookimpl
     def pytest_collection_finish(self, session: pytest.Session) -> None:
-        self.progress.total_cells = cell_items(item.nodeid for item in session.items)
+        self._collected([item.nodeid for item in session.items])
 
     @pytest.hookimpl(optionalhook=True)
-    def pytest_xdist_node_collection_finished(self, node: Any, ids: list[str]) -> None:
+    def pytest_xdist_node_collection_finished(self, node: object, ids: list[str]) -> None:
         # every worker collects the same items; count them once
-        self.progress.total_cells = cell_items(ids)
+        self._collected(ids)
         if self.progress.total_cells and self._warm_up is None:
             # the workers run the rollouts: meanwhile the idle controller imports what its
             # session end (the one part of the run no worker shares) would import first
             self._warm_up = warm_up_session_end(self.state.config.report_dir is not None)
 
+    def _collected(self, nodeids: list[str]) -> None:
+        """What the run will report: the cells to count, the early-stop cells to expect."""
+        self.progress.total_cells = cell_items(nodeids)
+        self.session.collected_early(early_stop_cells(nodeids))
+
     @pytest.hookimpl
     def pytest_collectreport(self, report: pytest.CollectReport) -> None:
         if report.failed and ERROR_PREFIX in str(report.longrepr):
-            self.session.usage_errors.append(str(report.longrepr))
+            self.collection_errors.append(str(report.longrepr))
 
     # tryfirst: the verdicts must reach JUnit's test-suite properties before it writes the file
     @pytest.hookimpl(tryfirst=True)
@@ -142,7 +151,7 @@ class Controller:
         results = self._finish()
         self._save(results)
         add_junit_properties(self.config, results)
-        if self.session.usage_errors:
+        if self.session.usage_errors or self.collection_errors:
             session.exitstatus = pytest.ExitCode.USAGE_ERROR
         elif session.exitstatus == 0 and (
             self.session.write_errors or any(not r.evaluation.verdict.passed for r in results)
@@ -150,7 +159,7 @@ class Controller:
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
         self.exit_code = int(session.exitstatus)
 
-    def _finish(self) -> list[Any]:
+    def _finish(self) -> list[PbsTestResult]:
         """Evaluate and write every pbs test while xdist's workers exit."""
         # every worker is done: they exit while the reports below are written
         releasing = release_xdist_workers(self.config) if self.progress.total_cells else None
@@ -164,7 +173,7 @@ class Controller:
             if releasing is not None:  # before xdist's own teardown runs
                 releasing.join()
 
-    def _save(self, results: list[Any]) -> None:
+    def _save(self, results: list[PbsTestResult]) -> None:
         """``--pbs-save`` / ``--pbs-autosave``: this run's reports into the store."""
         options = self.state.config.options
         if not results or (options.save is None and not options.autosave):
@@ -180,10 +189,21 @@ class Controller:
             self.saved_id = saved.id
 
     @pytest.hookimpl
-    def pytest_terminal_summary(self, terminalreporter: Any) -> None:
+    def pytest_terminal_summary(self, terminalreporter: pytest.TerminalReporter) -> None:
         from pytest_pbs.plugin.output import write_summary
 
-        write_summary(terminalreporter, self.config, self.session, self.saved_id, self.exit_code)
+        write_summary(terminalreporter, self.config, self.session, self.saved_id)
+
+    def write_gate_line(self) -> None:
+        """The session's gate verdict, as the last line of the terminal output."""
+        from pytest_pbs.plugin.output import gate_line
+
+        reporter = self.config.pluginmanager.get_plugin("terminalreporter")
+        gate = gate_line(self.session, self.exit_code)
+        if reporter is not None and gate is not None:
+            text, failed = gate
+            markup = {"red": True, "bold": True} if failed else {"green": True}
+            reporter.write_sep("=", text, **markup)
 
 
 def _session_settings(state: PbsState) -> SessionSettings:
@@ -199,4 +219,6 @@ def _session_settings(state: PbsState) -> SessionSettings:
         )
     except PbsInputError as exc:
         raise pytest.UsageError(f"{ERROR_PREFIX} {exc}") from None
-    return SessionSettings(baselines, compare_fail, options.demos, options.max_error_rate)
+    return SessionSettings(
+        baselines, compare_fail, options.demos, options.max_error_rate, options.baseline_strict
+    )

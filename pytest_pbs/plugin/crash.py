@@ -5,7 +5,7 @@ crashed" error outcomes."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, cast
+from typing import cast
 
 from pytest_pbs.core.payload import CellPayload
 from pytest_pbs.plugin.items import CellItem
@@ -21,7 +21,7 @@ def crashed_cell(
     session: PbsSession,
     item: CellItem,
     nodeid: str,
-    report: Any,
+    report: object,
 ) -> tuple[CellPayload | None, str | None]:
     """The payload of the crashed cell item (or None) and a warning to print.
 

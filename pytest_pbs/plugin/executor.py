@@ -11,13 +11,16 @@ from __future__ import annotations
 import os
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import pytest
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.plugin.config import ERROR_PREFIX
 from pytest_pbs.run.executors import ExecutorSettings
+
+if TYPE_CHECKING:
+    from pytest_pbs.run.executors.ray_executor import RayExecutor
 
 __all__ = ["ExecutorStart", "start_executor"]
 
@@ -27,7 +30,7 @@ class ExecutorStart:
     actors come up while pytest collects."""
 
     def __init__(self, config: pytest.Config, settings: ExecutorSettings) -> None:
-        self.executor: Any = None
+        self.executor: RayExecutor | None = None
         self.error: BaseException | None = None
         temp = os.environ.get("RAY_TMPDIR") or str(config.rootpath / ".pbs" / "ray")
         self._args = (settings, Path(temp), [config.rootpath])
@@ -61,7 +64,7 @@ class ExecutorStart:
             self._closed.set()
             self._thread.join(timeout=30)
 
-    def result(self) -> Any:
+    def result(self) -> RayExecutor | None:
         """The started executor; a usage error if it could not start."""
         self._ready.wait()
         if isinstance(self.error, (PbsInputError, PbsMissingExtraError)):

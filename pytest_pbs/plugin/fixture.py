@@ -4,28 +4,37 @@ it sends to the controller when the item's call ends."""
 from __future__ import annotations
 
 import functools
-from typing import Any
+import re
 
 import pytest
 
+from pytest_pbs.core.factors import Level
+from pytest_pbs.errors import PbsUsageError
 from pytest_pbs.plugin.collection import LEVELS_FIXTURE
 from pytest_pbs.plugin.config import ERROR_PREFIX
-from pytest_pbs.plugin.items import CellParam, cell_param, definition_of, test_key
+from pytest_pbs.plugin.items import (
+    CellParam,
+    cell_param,
+    definition_of,
+    early_stop_cells,
+    test_key,
+)
 from pytest_pbs.plugin.state import PbsState, state_of
 from pytest_pbs.run.cell import PbsCell
 from pytest_pbs.run.executors import CellWork
+from pytest_pbs.run.journal import JournalError, JournalMismatch
 
-__all__ = ["attach_payload", "pbs_cell", "pbs_levels"]
+__all__ = ["attach_payload", "mark_usage_error", "pbs_cell", "pbs_levels"]
 
 
 @pytest.fixture(name=LEVELS_FIXTURE)
-def pbs_levels(request: pytest.FixtureRequest) -> dict[str, Any]:
+def pbs_levels(request: pytest.FixtureRequest) -> dict[str, Level]:
     """The item's factor levels (``{}`` for a test without ``factors=``)."""
     return dict(getattr(request, "param", {}))
 
 
 @pytest.fixture
-def pbs_cell(request: pytest.FixtureRequest, _pbs_levels: dict[str, Any]) -> PbsCell:
+def pbs_cell(request: pytest.FixtureRequest, _pbs_levels: dict[str, Level]) -> PbsCell:
     """The grid cell this item of a pbs-marked test covers (see :class:`pytest_pbs.PbsCell`)."""
     item = request.node
     param = getattr(request, "param", None)
@@ -35,7 +44,7 @@ def pbs_cell(request: pytest.FixtureRequest, _pbs_levels: dict[str, Any]) -> Pbs
         )
     state = state_of(request.config)
     if param.stage > 1:
-        _skip_if_settled(state, test_key(item), param.stage)
+        _skip_if_settled(state, request.session, test_key(item), param.stage)
     cell = make_cell(state, item, param)
     if state.journal is not None:
         journal = state.journal.cell(cell.test_key, cell.settings.to_json(), cell.arm, cell.stage)
@@ -48,19 +57,23 @@ def pbs_cell(request: pytest.FixtureRequest, _pbs_levels: dict[str, Any]) -> Pbs
     return cell
 
 
-def _skip_if_settled(state: PbsState, key: str, stage: int) -> None:
+def _skip_if_settled(state: PbsState, session: pytest.Session, key: str, stage: int) -> None:
     """Skip an early-stop item whose test's verdict an earlier stage settled.
 
     Under xdist the item first waits (at most ``WAIT_SECONDS``) for the previous stage's
     decision, so that what runs does not depend on ``-n``; in one process that decision is
-    already made when the item starts.
+    already made when the item starts. No item waits for a stage this run did not collect
+    any item of (deselected): that decision never comes.
     """
     from pathlib import Path
 
     from pytest_pbs.results.early_stop import WAIT_SECONDS, DecisionBoard
 
-    board = DecisionBoard(Path(state.config.early_dir))
-    stopped = board.wait(key, stage, WAIT_SECONDS if state.is_worker else 0.0)
+    if state.early_items is None:
+        state.early_items = early_stop_cells(i.nodeid for i in session.items)
+    collected = stage - 1 in state.early_items.get(key, {})
+    wait = WAIT_SECONDS if state.is_worker and collected else 0.0
+    stopped = DecisionBoard(Path(state.config.early_dir)).wait(key, stage, wait)
     if stopped is not None:
         pytest.skip(f"not needed: the early-stop verdict was settled at stage {stopped}")
 
@@ -132,3 +145,26 @@ def attach_payload(item: pytest.Item, report: pytest.TestReport) -> None:
             ("pbs_errors", len(payload["records"]) - len(valid)),
         ]
     )
+
+
+def mark_usage_error(call: pytest.CallInfo[None], report: pytest.TestReport) -> None:
+    """Mark a call report whose failure is a usage error of the session (exit code 4).
+
+    A :class:`~pytest_pbs.errors.PbsUsageError` repeats in every cell of the test: the
+    controller prints it once (by its message without the cell) and the item's own failure
+    shrinks to one line pointing there. A journal that cannot be resumed or written is a
+    usage error too, its traceback kept.
+    """
+    excinfo = call.excinfo
+    if excinfo is None or not excinfo.errisinstance((PbsUsageError, JournalMismatch, JournalError)):
+        return
+    message = f"{ERROR_PREFIX} {excinfo.value}"
+    report.pbs_usage_error = message  # type: ignore[attr-defined]
+    if excinfo.errisinstance(PbsUsageError):
+        key = _CELL_IN_MESSAGE.sub("", message)
+        report.pbs_usage_key = key  # type: ignore[attr-defined]
+        report.longrepr = f"{ERROR_PREFIX} usage error, said once under 'positional blind spots'"
+
+
+#: The cell a message names (``test_x[r0c3]: ...``), left out where a message is said once.
+_CELL_IN_MESSAGE = re.compile(r"\[r[0-9]+c[0-9]+\]")

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import shlex
 from collections.abc import Sequence
-from typing import Any
 
 import pytest
 
@@ -63,7 +62,9 @@ def add_junit_properties(config: pytest.Config, results: Sequence[PbsTestResult]
             )
 
 
-def _write_test(reporter: Any, config: pytest.Config, done: PbsTestResult) -> None:
+def _write_test(
+    reporter: pytest.TerminalReporter, config: pytest.Config, done: PbsTestResult
+) -> None:
     """One pbs test's table, leaf regions, notes and files."""
     from pytest_pbs.report.terminal import early_stop_line, format_summary, leaf_region_lines
 
@@ -88,9 +89,13 @@ def _write_test(reporter: Any, config: pytest.Config, done: PbsTestResult) -> No
 
 
 def write_summary(
-    reporter: Any, config: pytest.Config, session: PbsSession, saved_id: str | None, exit_code: int
+    reporter: pytest.TerminalReporter,
+    config: pytest.Config,
+    session: PbsSession,
+    saved_id: str | None,
 ) -> None:
-    """The "positional blind spots" section of the terminal summary."""
+    """The "positional blind spots" section of the terminal summary (its gate verdict comes
+    last, after pytest's own summary line: :func:`gate_line`)."""
     if not session.results and not session.usage_errors and not session.write_errors:
         return
     reporter.write_sep("=", "positional blind spots")
@@ -114,10 +119,6 @@ def write_summary(
         reporter.write_line(f"  wrote {session.index}")
     if saved_id:
         reporter.write_line(f"pytest-pbs: saved this run as {saved_id}")
-    gate = gate_line(session, exit_code)
-    if gate is not None:
-        text, failed = gate
-        reporter.write_line(text, **({"red": True, "bold": True} if failed else {"green": True}))
 
 
 def gate_line(session: PbsSession, exit_code: int) -> tuple[str, bool] | None:

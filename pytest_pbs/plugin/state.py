@@ -54,6 +54,11 @@ class PbsState:
         This process's rollout journal (None: not journaling).
     cells : dict
         ``node id -> PbsCell`` of the cell item running in this process.
+    stems : dict
+        ``report stem -> test key`` of the pbs tests collected so far (two tests must not
+        share one).
+    early_items : dict or None
+        ``test key -> {stage: cells}`` of the early-stop items collected (made on first use).
     executor_start, executor
         The ``--pbs-executor`` starting in the background, and once started the executor.
     """
@@ -66,6 +71,8 @@ class PbsState:
     top_views_sent: set[str] = field(default_factory=set)
     journal: JournalContext | None = None
     cells: dict[str, PbsCell] = field(default_factory=dict)
+    stems: dict[str, str] = field(default_factory=dict)
+    early_items: dict[str, dict[int, set[tuple[int, int]]]] | None = None
     executor_start: ExecutorStart | None = None
     executor: Executor | None = None
     _factories: FactoryCache | None = None

@@ -101,7 +101,7 @@ def release_xdist_workers(config: pytest.Config) -> threading.Thread | None:
     return thread
 
 
-def exit_reason(node: Any) -> str:
+def exit_reason(node: object) -> str:
     """ "worker gw1 crashed (signal SIGSEGV)": the worker process's fate, as far as known."""
     name = getattr(getattr(node, "gateway", None), "id", "?")
     popen = getattr(getattr(getattr(node, "gateway", None), "_io", None), "popen", None)

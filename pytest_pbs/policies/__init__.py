@@ -10,7 +10,11 @@ stays light.
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.interfaces import BatchedPolicy, Policy, Scene
+    from pytest_pbs.policies.remote import RemotePolicy
 
 from pytest_pbs.policies.base import EpisodeHooks, EpisodeOutcome, Observation, Policy
 
@@ -41,7 +45,7 @@ def open_policy(
     device: str = "cpu",
     num_threads: int | None = None,
     **remote: Any,
-) -> Any:
+) -> Policy | BatchedPolicy:
     """The policy ``spec`` names, ready for rollouts in ``scene``.
 
     Parameters
@@ -93,7 +97,7 @@ def open_policy(
     return load_policy(text, device=device, scene=scene, num_threads=num_threads)
 
 
-def _open_remote(address: str, scene: Any, remote: dict[str, Any]) -> Any:
+def _open_remote(address: str, scene: Scene | None, remote: dict[str, Any]) -> RemotePolicy:
     """A :class:`RemotePolicy` for ``address``, its mapping and action length from ``scene``."""
     from pytest_pbs.policies.remote import LiberoObservationMapping, RemotePolicy
 

@@ -1,6 +1,6 @@
 """The policy interfaces every rollout talks to: one episode at a time, or many in lockstep.
 
-Any LeRobot ``PreTrainedPolicy`` fits through a thin adapter (``reset()`` and
+Every LeRobot ``PreTrainedPolicy`` fits through a thin adapter (``reset()`` and
 ``select_action(batch)`` already exist there; the adapter only converts numpy <-> torch).
 
 :class:`Policy` answers one observation at a time. :class:`BatchedPolicy` answers the
@@ -44,7 +44,7 @@ def _reset(policy: Policy, seed: int | None, takes_seed: bool) -> None:
     if takes_seed:
         policy.reset(seed=seed)
     else:
-        policy.reset()  # type: ignore[call-arg]  # a policy that does not sample
+        policy.reset()  # a policy that does not sample
 
 
 def _end_episode(policy: object, outcome: EpisodeOutcome) -> None:

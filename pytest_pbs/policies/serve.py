@@ -38,9 +38,9 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Future
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -58,6 +58,10 @@ from pytest_pbs.policies.served import (
     load_served_policy,
 )
 
+if TYPE_CHECKING:  # pragma: no cover
+    from websockets.http11 import Request, Response
+    from websockets.sync.server import ServerConnection
+
 __all__ = [
     "InferPolicy",
     "LeRobotChunkInfer",
@@ -74,9 +78,9 @@ _log = logging.getLogger(__name__)
 class _Request:
     __slots__ = ("future", "obs")
 
-    def __init__(self, obs: dict[str, Any]) -> None:
+    def __init__(self, obs: dict[str, object]) -> None:
         self.obs = obs
-        self.future: Future[dict[str, Any]] = Future()
+        self.future: Future[dict[str, object]] = Future()
 
 
 class _Batcher:
@@ -95,7 +99,7 @@ class _Batcher:
         self._thread = threading.Thread(target=self._run, name="pbs-serve-batcher", daemon=True)
         self._thread.start()
 
-    def submit(self, observations: list[dict[str, Any]]) -> list[Future[dict[str, Any]]]:
+    def submit(self, observations: list[dict[str, object]]) -> list[Future[dict[str, object]]]:
         requests = [_Request(o) for o in observations]
         if self.max_batch == 1:
             # Nothing to gather: run in the caller's thread (one thread hand-off less per
@@ -169,14 +173,14 @@ def _as_infer_policy(policy: InferPolicy | Policy, chunk_size: int) -> InferPoli
 
 def _metadata(
     policy: InferPolicy,
-    extra: Mapping[str, Any] | None,
-    shapes: Mapping[str, Any] | None,
+    extra: Mapping[str, object] | None,
+    shapes: Mapping[str, Sequence[int]] | None,
     max_batch: int,
     max_wait_ms: float,
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """The first frame: the policy's own metadata, ``extra``, what this server adds."""
     own = getattr(policy, "metadata", None)
-    metadata: dict[str, Any] = dict(own) if isinstance(own, Mapping) else {}
+    metadata: dict[str, object] = dict(own) if isinstance(own, Mapping) else {}
     metadata.update(extra or {})
     if shapes is not None:
         metadata.setdefault(
@@ -192,7 +196,7 @@ def _metadata(
     return metadata
 
 
-def _float32_answer(answer: dict[str, Any]) -> dict[str, Any]:
+def _float32_answer(answer: Mapping[str, object]) -> dict[str, object]:
     out = dict(answer)
     if "actions" in out:
         out["actions"] = np.asarray(out["actions"], dtype=np.float32)
@@ -233,7 +237,7 @@ class OpenpiPolicyServer:
         policy: InferPolicy | Policy,
         host: str = "127.0.0.1",
         port: int = 0,
-        metadata: Mapping[str, Any] | None = None,
+        metadata: Mapping[str, object] | None = None,
         chunk_size: int = 1,
         max_batch: int = 1,
         max_wait_ms: float = 0.0,
@@ -286,17 +290,17 @@ class OpenpiPolicyServer:
         return self._batcher.batches
 
     @staticmethod
-    def _health(connection: Any, request: Any) -> Any:
+    def _health(connection: ServerConnection, request: Request) -> Response | None:
         if request.path == "/healthz":
             from http import HTTPStatus
 
             return connection.respond(HTTPStatus.OK, "OK\n")
         return None
 
-    def _answer(self, observations: list[dict[str, Any]]) -> list[dict[str, Any] | Exception]:
+    def _answer(self, observations: list[dict[str, object]]) -> list[dict[str, object] | Exception]:
         t0 = time.perf_counter()
         futures = self._batcher.submit(observations)
-        out: list[dict[str, Any] | Exception] = []
+        out: list[dict[str, object] | Exception] = []
         for future in futures:
             exc = future.exception()
             out.append(exc if isinstance(exc, Exception) else _float32_answer(future.result()))
@@ -309,7 +313,7 @@ class OpenpiPolicyServer:
                 answer["server_timing"] = {"infer_ms": infer_s * 1000.0}
         return out
 
-    def _reply(self, message: bytes | str, prev_total_ms: float | None) -> dict[str, Any]:
+    def _reply(self, message: bytes | str, prev_total_ms: float | None) -> dict[str, object]:
         """The answer to one client frame (raises for a request out of protocol or failed)."""
         if isinstance(message, str):
             raise PbsInputError(
@@ -337,7 +341,9 @@ class OpenpiPolicyServer:
         if isinstance(answer, Exception):
             raise answer
         if prev_total_ms is not None:
-            answer["server_timing"]["prev_total_ms"] = prev_total_ms
+            timing = answer["server_timing"]
+            assert isinstance(timing, dict)  # set by _answer
+            timing["prev_total_ms"] = prev_total_ms
         return answer
 
     @staticmethod
@@ -346,7 +352,7 @@ class OpenpiPolicyServer:
         _log.warning("policy server: inference failed", exc_info=exc)
         return client_error(exc)
 
-    def _handle(self, conn: Any) -> None:
+    def _handle(self, conn: ServerConnection) -> None:
         from websockets.exceptions import ConnectionClosed
 
         try:

@@ -12,7 +12,7 @@ import importlib
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from pytest_pbs.errors import PbsInputError
 from pytest_pbs.policies.base import Observation, Policy
 from pytest_pbs.policies.remote.openpi import SEED_KEY
 from pytest_pbs.policies.remote.transport import resize_bilinear
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pytest_pbs.policies.lerobot.adapter import LeRobotPolicy
 
 __all__ = [
     "InferPolicy",
@@ -39,7 +42,7 @@ _LIBERO_IMAGES = ("observation.images.image", "observation.images.wrist_image")
 class InferPolicy(Protocol):
     """openpi's policy interface: one observation in, a dict with ``"actions"`` out."""
 
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def infer(self, obs: dict[str, object]) -> dict[str, object]:
         """Answer one observation (server format) with ``{"actions": H x action_dim, ...}``."""
         ...
 
@@ -66,7 +69,7 @@ def from_openpi_observation(obs: Mapping[str, Any]) -> Observation:
     return out
 
 
-def _shape_of(value: Any) -> tuple[int, ...]:
+def _shape_of(value: object) -> tuple[int, ...]:
     return tuple(np.asarray(value).shape)
 
 
@@ -138,7 +141,7 @@ class LocalPolicyInfer:
         policy: Policy,
         chunk_size: int = 1,
         reset_each_request: bool = False,
-        convert: Callable[[Mapping[str, Any]], Observation] | None = None,
+        convert: Callable[[Mapping[str, object]], Observation] | None = None,
     ) -> None:
         if chunk_size < 1:
             raise PbsInputError(f"chunk_size must be >= 1, got {chunk_size}")
@@ -147,13 +150,13 @@ class LocalPolicyInfer:
         self.reset_each_request = bool(reset_each_request)
         self.convert = convert or _default_convert(policy)
         own = getattr(policy, "metadata", None)
-        self.metadata: dict[str, Any] = dict(own) if isinstance(own, Mapping) else {}
+        self.metadata: dict[str, object] = dict(own) if isinstance(own, Mapping) else {}
 
     def reset(self) -> None:
         """A new connection (episode stream) starts."""
         self.policy.reset()
 
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def infer(self, obs: dict[str, object]) -> dict[str, object]:
         """``{"actions": chunk_size x action_dim}`` from the wrapped policy."""
         observation = self.convert(obs)
         if self.reset_each_request:
@@ -165,7 +168,7 @@ class LocalPolicyInfer:
         return {"actions": np.stack(actions)}
 
 
-def _default_convert(policy: Any) -> Callable[[Mapping[str, Any]], Observation]:
+def _default_convert(policy: object) -> Callable[[Mapping[str, object]], Observation]:
     shapes = getattr(policy, "input_shapes", None)
     if not isinstance(shapes, Mapping):
         return from_openpi_observation
@@ -188,7 +191,7 @@ class LeRobotChunkInfer:
     #: Observations may carry ``__pbs_seed__`` (the server advertises ``capabilities.seed``).
     takes_seed = True
 
-    def __init__(self, policy: Any, chunk_size: int | None = None) -> None:
+    def __init__(self, policy: LeRobotPolicy, chunk_size: int | None = None) -> None:
         self.policy = policy
         config = policy.policy.config
         steps = int(getattr(config, "n_action_steps", 1) or 1)
@@ -201,13 +204,13 @@ class LeRobotChunkInfer:
                 "observation history) and answers one action at a time; serve it with "
                 "chunk_size=1"
             )
-        self.metadata: dict[str, Any] = {
+        self.metadata: dict[str, object] = {
             "policy_type": str(getattr(config, "type", "")),
             "action_dim": int(policy.action_dim),
             "action_horizon": self.chunk_size,
         }
 
-    def infer_batch(self, observations: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    def infer_batch(self, observations: list[dict[str, object]]) -> list[dict[str, object]]:
         """One forward pass for all ``observations`` (server format); an observation's
         ``__pbs_seed__`` (``[seed, chunk index]``) fixes what its chunk samples."""
         streams = [_stream(o) for o in observations]
@@ -219,17 +222,19 @@ class LeRobotChunkInfer:
         chunks = self.policy.predict_chunks(converted, streams, steps=self.chunk_size)
         return [{"actions": np.asarray(chunk, dtype=np.float32)} for chunk in chunks]
 
-    def _one_step(self, observation: Observation, stream: tuple[int, int] | None) -> dict[str, Any]:
+    def _one_step(
+        self, observation: Observation, stream: tuple[int, int] | None
+    ) -> dict[str, object]:
         self.policy.reset(None if stream is None else stream[0])
         action = np.asarray(self.policy.select_action(observation), dtype=np.float32)
         return {"actions": action[None]}
 
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def infer(self, obs: dict[str, object]) -> dict[str, object]:
         """One observation (a batch of one)."""
         return self.infer_batch([obs])[0]
 
 
-def _stream(obs: dict[str, Any]) -> tuple[int, int] | None:
+def _stream(obs: dict[str, object]) -> tuple[int, int] | None:
     """An observation's ``__pbs_seed__`` (taken out of it), checked.
 
     Raises
@@ -265,9 +270,11 @@ def load_served_policy(
     """
     if os.path.isdir(spec) or spec.startswith("lerobot:"):
         from pytest_pbs.policies.lerobot import load_policy
+        from pytest_pbs.policies.lerobot.adapter import LeRobotPolicy
 
         with long_lived_allocations():  # kept until the server stops
             loaded = load_policy(spec, device=device, num_threads=num_threads)
+        assert isinstance(loaded, LeRobotPolicy)  # what load_policy builds from a checkpoint
         return LeRobotChunkInfer(loaded, chunk_size)
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
@@ -287,4 +294,4 @@ def load_served_policy(
         and not isinstance(policy, InferPolicy)
     ):
         return LocalPolicyInfer(policy, chunk_size=chunk_size)
-    return policy  # type: ignore[no-any-return]
+    return policy

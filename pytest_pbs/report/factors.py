@@ -15,15 +15,21 @@ import html
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
 from pytest_pbs.core.confined import check_named_files
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.core.factor_analysis import FactorAnalysis, FactorEffect
-from pytest_pbs.core.factors import level_id
-from pytest_pbs.core.files import atomic_write_text
+from pytest_pbs.core.factors import Level, level_id
+from pytest_pbs.core.files import VERSIONS, atomic_write_text
 from pytest_pbs.report.json_report import report_dict
+
+if TYPE_CHECKING:  # pragma: no cover
+    from matplotlib.axes import Axes
+    from matplotlib.collections import QuadMesh
+    from matplotlib.colors import Colormap
 
 __all__ = [
     "FACTORS_VERSION",
@@ -34,14 +40,47 @@ __all__ = [
 ]
 
 #: Version of the factors JSON (bumped on incompatible changes).
-FACTORS_VERSION = 1
+FACTORS_VERSION = VERSIONS["factors"]
 
 
 def _p(value: float) -> float:
     return float(f"{value:.6g}")
 
 
-def _effect_json(effect: FactorEffect, alpha: float) -> dict[str, Any]:
+class _FactorTestJson(TypedDict):
+    """One test of a factor (``any``, ``main``, ``interaction``): LR, its df and two p-values."""
+
+    lr: float
+    df: int
+    p: float
+    p_chi2: float
+
+
+class _LevelReportJson(TypedDict):
+    """One level of a factor with the report of its pooled rollouts."""
+
+    level: Level
+    report: ReportJson
+
+
+class FactorEffectJson(TypedDict):
+    """One entry of the factors JSON's ``effects`` (``schemas/factors.schema.json``)."""
+
+    name: str
+    kind: str
+    levels: list[Level]
+    any: _FactorTestJson
+    main: _FactorTestJson
+    interaction: _FactorTestJson
+    p: float
+    holm_p: float
+    depends: bool
+    strata: int
+    replicates: int
+    per_level: list[_LevelReportJson]
+
+
+def _effect_json(effect: FactorEffect, alpha: float) -> FactorEffectJson:
     t = effect.test
     return {
         "name": effect.spec.name,
@@ -75,9 +114,9 @@ def factors_dict(
     analysis: FactorAnalysis,
     *,
     test: str,
-    combinations: Sequence[Mapping[str, Any]],
-    settings: Mapping[str, Any],
-) -> dict[str, Any]:
+    combinations: Sequence[Mapping[str, object]],
+    settings: Mapping[str, object],
+) -> dict[str, object]:
     """The factors JSON of one test.
 
     Parameters
@@ -145,7 +184,7 @@ def factor_summary_lines(doc: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def _level_text(value: Any) -> str:
+def _level_text(value: Level) -> str:
     return level_id({"": value})[1:]
 
 
@@ -158,20 +197,21 @@ def _fmt_opt(value: object) -> str:
 
 
 # ---------------------------------------------------------------- HTML
-def _fr_grid(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def _fr_grid(report: ReportJson) -> tuple[np.ndarray, np.ndarray]:
     side = int(report["grid"])
     fr = np.full((side, side), np.nan)
     counts = np.zeros((side, side), dtype=int)
     for cell in report["cells"]:
         row, col = int(cell["row"]), int(cell["col"])
         counts[row, col] = int(cell.get("n") or 0)
-        if cell.get("n") and cell.get("fr") is not None:
-            fr[row, col] = float(cell["fr"])
+        rate = cell.get("fr")
+        if cell.get("n") and rate is not None:
+            fr[row, col] = float(rate)
     return fr, counts
 
 
 def small_multiples_png(
-    panels: Sequence[tuple[str, Mapping[str, Any]]],
+    panels: Sequence[tuple[str, ReportJson]],
     *,
     heading: str,
     axis_labels: tuple[str, str] = ("x (m)", "y (m)"),
@@ -190,7 +230,9 @@ def small_multiples_png(
     """
     from pytest_pbs.report import heatmaps
 
-    mpl = heatmaps.matplotlib_module()
+    heatmaps.matplotlib_module()
+    from matplotlib import colormaps
+
     grids = [_fr_grid(report)[0] for _, report in panels]
     finite = [g[np.isfinite(g)] for g in grids]
     top = max((float(v.max()) for v in finite if v.size), default=0.0)
@@ -200,7 +242,7 @@ def small_multiples_png(
     panel, gap, left, right = 2.4, 0.35, 0.75, 0.9
     width_in = left + count * panel + (count - 1) * gap + right
     fig = heatmaps.new_figure(width_in, 3.4)
-    colormap = mpl.colormaps[heatmaps.FR_CMAP].with_extremes(bad=heatmaps.EMPTY_COLOR)
+    colormap = colormaps[heatmaps.FR_CMAP].with_extremes(bad=heatmaps.EMPTY_COLOR)
     mesh = None
     for i, ((title, report), fr) in enumerate(zip(panels, grids, strict=True)):
         x0 = (left + i * (panel + gap)) / width_in
@@ -223,8 +265,8 @@ def small_multiples_png(
 
 
 def _fr_panel(
-    ax: Any, report: Mapping[str, Any], fr: np.ndarray, colormap: Any, vmax: float
-) -> Any:
+    ax: Axes, report: ReportJson, fr: np.ndarray, colormap: Colormap, vmax: float
+) -> QuadMesh:
     """One level's failure-rate map on ``ax`` (regions outlined); the colour mesh it drew."""
     from pytest_pbs.report import heatmaps
 

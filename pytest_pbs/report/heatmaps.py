@@ -21,10 +21,12 @@ import io
 import math
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from types import ModuleType
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.errors import PbsMissingExtraError
 from pytest_pbs.report.regions_drawing import draw_leaf_rates, draw_regions, refined
@@ -42,6 +44,8 @@ from pytest_pbs.report.style import (
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure as MplFigure
+
+    from pytest_pbs.core.topview import TopView, TopViewSource
 
 __all__ = [  # the conventions of report.style and report.regions_drawing are named here too
     "DPI",
@@ -110,7 +114,7 @@ class Figure:
     alt: str = ""
 
 
-def matplotlib_module() -> Any:
+def matplotlib_module() -> ModuleType:
     """Import matplotlib with the Agg backend, or raise :class:`PbsMissingExtraError`."""
     try:
         import matplotlib
@@ -133,14 +137,15 @@ def new_figure(width_in: float, height_in: float) -> MplFigure:
 
 def cmap_hex(name: str, value: float) -> str:
     """The colour of ``value`` in ``[0, 1]`` on colormap ``name`` as ``#rrggbb``."""
-    mpl = matplotlib_module()
+    matplotlib_module()
+    from matplotlib import colormaps
     from matplotlib.colors import to_hex
 
-    cmap = mpl.colormaps[name]
+    cmap = colormaps[name]
     return str(to_hex(cmap(min(max(float(value), 0.0), 1.0))))
 
 
-def title_line(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None = None) -> str:
+def title_line(report: Mapping[str, object], title_meta: Mapping[str, object] | None = None) -> str:
     """``policy · scene · seed · grid`` for figure titles (unknown parts are left out)."""
     meta = {**report, **(title_meta or {})}
     parts = []
@@ -156,7 +161,7 @@ def title_line(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None =
     return " · ".join(parts)
 
 
-def _grid_arrays(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _grid_arrays(report: ReportJson) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(fr, llr, n)`` as ``N x N`` arrays (row 0 = smallest y); NaN where a cell has no data."""
     n_side = int(report["grid"])
     fr = np.full((n_side, n_side), np.nan)
@@ -166,18 +171,25 @@ def _grid_arrays(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.
         row, col = int(cell["row"]), int(cell["col"])
         counts[row, col] = int(cell.get("n") or 0)
         if cell.get("n"):
-            fr[row, col] = float(cell["fr"]) if cell.get("fr") is not None else np.nan
+            rate = cell.get("fr")
+            fr[row, col] = float(rate) if rate is not None else np.nan
             llr[row, col] = float(cell["llr"]) if cell.get("llr") is not None else np.nan
     return fr, llr, counts
 
 
-def _cell_edges(report: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    xmin, xmax, ymin, ymax = (float(v) for v in report["workspace"])
-    n_side = int(report["grid"])
+def _cell_edges(report: Mapping[str, object]) -> tuple[np.ndarray, np.ndarray]:
+    """The cells' edges in x and y from a report's (or a manifest's) grid and workspace."""
+    workspace, grid = report["workspace"], report["grid"]
+    if not isinstance(workspace, (list, tuple)) or not isinstance(grid, (int, float, str)):
+        raise TypeError(
+            f"a map needs a workspace list and a grid size, got {workspace!r}, {grid!r}"
+        )
+    xmin, xmax, ymin, ymax = (float(v) for v in workspace)
+    n_side = int(grid)
     return np.linspace(xmin, xmax, n_side + 1), np.linspace(ymin, ymax, n_side + 1)
 
 
-def _finish(fig: MplFigure, ax: Axes | None, report: Mapping[str, Any] | None, alt: str) -> Figure:
+def _finish(fig: MplFigure, ax: Axes | None, report: ReportJson | None, alt: str) -> Figure:
     """Render to PNG and compute every cell's pixel rectangle."""
     fig.canvas.draw()
     width, height = (round(v) for v in fig.canvas.get_width_height())
@@ -212,7 +224,7 @@ def _finish(fig: MplFigure, ax: Axes | None, report: Mapping[str, Any] | None, a
     return Figure(buffer.getvalue(), width, height, tuple(areas), alt)
 
 
-def _cell_axes(ax: Axes, report: Mapping[str, Any]) -> None:
+def _cell_axes(ax: Axes, report: ReportJson) -> None:
     """Ticks at cell centres labelled ``c0..``/``r0..``, world extent in the axis labels."""
     xs, ys = _cell_edges(report)
     n_side = int(report["grid"])
@@ -227,7 +239,7 @@ def _cell_axes(ax: Axes, report: Mapping[str, Any]) -> None:
 
 
 def _value_map(
-    report: Mapping[str, Any],
+    report: ReportJson,
     values: np.ndarray,
     counts: np.ndarray,
     *,
@@ -235,16 +247,19 @@ def _value_map(
     vmax: float,
     label: str,
     heading: str,
-    title_meta: Mapping[str, Any] | None,
-    text: Any,
+    title_meta: Mapping[str, object] | None,
+    text: Callable[[float, int], str],
     leaf_rates: bool = False,
 ) -> Figure:
     """One map of per-cell ``values`` on ``cmap`` from 0 to ``vmax``, each cell labelled."""
-    mpl = matplotlib_module()
+    matplotlib_module()
+    from matplotlib import colormaps
+    from matplotlib.colors import Normalize
+
     xs, ys = _cell_edges(report)
     fig = new_figure(5.6, 5.0)
     ax = fig.add_axes((0.14, 0.12, 0.68, 0.74))
-    colormap = mpl.colormaps[cmap].with_extremes(bad=EMPTY_COLOR)
+    colormap = colormaps[cmap].with_extremes(bad=EMPTY_COLOR)
     mesh = ax.pcolormesh(
         xs,
         ys,
@@ -255,17 +270,17 @@ def _value_map(
         edgecolors="white",
         linewidth=0.6,
     )
+    norm = mesh.norm
+    assert isinstance(norm, Normalize)  # vmin and vmax given: a linear Normalize
     refined_cells: set[tuple[int, int]] = set()
     if leaf_rates and refined(report):
-        draw_leaf_rates(ax, report, colormap, mesh.norm)
+        draw_leaf_rates(ax, report, colormap, norm)
         refined_cells = {
             (int(e["row"]) >> int(e["level"]), int(e["col"]) >> int(e["level"]))
             for e in report["leaves"]
             if int(e["level"]) > 0
         }
-    _label_cells(
-        ax, report, (values, counts), lambda v: colormap(mesh.norm(v)), text, refined_cells
-    )
+    _label_cells(ax, report, (values, counts), lambda v: colormap(norm(v)), text, refined_cells)
     draw_regions(ax, report)
     _cell_axes(ax, report)
     colorbar_ax = fig.add_axes((0.85, 0.12, 0.03, 0.74))
@@ -277,9 +292,9 @@ def _value_map(
 
 def _label_cells(
     ax: Axes,
-    report: Mapping[str, Any],
+    report: ReportJson,
     grids: tuple[np.ndarray, np.ndarray],
-    colour_of: Callable[[Any], Any],
+    colour_of: Callable[[float], Sequence[float]],
     text: Callable[[float, int], str],
     skip: Collection[tuple[int, int]],
 ) -> None:
@@ -308,7 +323,7 @@ def _label_cells(
 
 
 def failure_rate_heatmap(
-    report: Mapping[str, Any], title_meta: Mapping[str, Any] | None = None
+    report: ReportJson, title_meta: Mapping[str, object] | None = None
 ) -> Figure:
     """Cell failure rate (fixed 0..1 scale of :data:`FR_CMAP`), selected regions outlined.
 
@@ -334,19 +349,19 @@ def failure_rate_heatmap(
     )
 
 
-def llr_scale(report: Mapping[str, Any]) -> float:
+def llr_scale(report: ReportJson) -> float:
     """Upper end of the LLR colour scale: the largest cell LLR or the scan's critical LLR."""
     _, llr, _ = _grid_arrays(report)
     finite = llr[np.isfinite(llr)]
     top = float(finite.max()) if finite.size else 0.0
     scan = report.get("scan") or {}
     critical = scan.get("critical_llr")
-    if critical is not None:
+    if isinstance(critical, (int, float)):  # the scan section writes a number or null
         top = max(top, float(critical))
     return top if top > 0 else 1.0
 
 
-def llr_heatmap(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None = None) -> Figure:
+def llr_heatmap(report: ReportJson, title_meta: Mapping[str, object] | None = None) -> Figure:
     """Cell LLR (:data:`LLR_CMAP`, 0 to :func:`llr_scale`), selected regions outlined.
 
     Parameters
@@ -372,7 +387,7 @@ def llr_heatmap(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None 
 
 def draw_top_view(
     ax: Axes,
-    report: Mapping[str, Any],
+    report: Mapping[str, object],
     top_view: np.ndarray | None,
     extent: Sequence[float] | None,
 ) -> None:
@@ -411,12 +426,12 @@ def draw_top_view(
 
 
 def top_view_figure(
-    report: Mapping[str, Any],
+    report: ReportJson,
     rollouts: Sequence[RolloutRecord] | None = None,
     *,
     top_view: np.ndarray | None = None,
     extent: Sequence[float] | None = None,
-    title_meta: Mapping[str, Any] | None = None,
+    title_meta: Mapping[str, object] | None = None,
 ) -> Figure:
     """The table from above: workspace grid, rollouts by outcome, regions in world coordinates.
 
@@ -459,8 +474,18 @@ def _outcome_groups(
     }
 
 
+class _MarkerStyle(TypedDict, total=False):
+    """The scatter keywords of one outcome's markers."""
+
+    marker: str
+    s: float
+    alpha: float
+    edgecolors: str
+    linewidths: float
+
+
 #: Marker style of each outcome in the top view.
-_OUTCOME_STYLES: dict[str, dict[str, Any]] = {
+_OUTCOME_STYLES: dict[str, _MarkerStyle] = {
     "success": {"marker": "o", "s": 14, "alpha": 0.8, "edgecolors": "white", "linewidths": 0.4},
     "failure": {"marker": "o", "s": 22, "alpha": 0.95, "edgecolors": "black", "linewidths": 0.5},
     "error": {"marker": "x", "s": 26, "alpha": 1.0, "linewidths": 1.4},
@@ -520,7 +545,7 @@ def _outcome_legend(fig: MplFigure, groups: Mapping[str, Sequence[RolloutRecord]
 
 
 def scene_top_view(
-    scene: Any, size: int = 512
+    scene: TopViewSource | TopView, size: int = 512
 ) -> tuple[np.ndarray, tuple[float, float, float, float]]:
     """``(image, extent)`` of a scene's top view of the table (or of a shipped :class:`TopView`).
 

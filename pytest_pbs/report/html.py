@@ -21,6 +21,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pytest_pbs.core.documents import CellJson, ReportJson
 from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.report import heatmaps
@@ -55,7 +56,7 @@ VERSIONED = (
 )
 
 
-def _wilson_text(cell: Mapping[str, Any]) -> str:
+def _wilson_text(cell: CellJson) -> str:
     n = int(cell.get("n") or 0)
     name = f"r{cell['row']}c{cell['col']}"
     if n == 0:
@@ -72,7 +73,7 @@ def _wilson_text(cell: Mapping[str, Any]) -> str:
     return text
 
 
-def figure_html(figure: heatmaps.Figure, report: Mapping[str, Any] | None = None) -> str:
+def figure_html(figure: heatmaps.Figure, report: ReportJson | None = None) -> str:
     """An ``<img>`` with the PNG as a data URI, plus a hover overlay of the cells' Wilson intervals.
 
     Parameters
@@ -107,7 +108,7 @@ def figure_html(figure: heatmaps.Figure, report: Mapping[str, Any] | None = None
     return "".join(parts)
 
 
-def _headline(report: Mapping[str, Any]) -> str:
+def _headline(report: ReportJson) -> str:
     regions = report.get("regions") or []
     if not regions:
         return (
@@ -125,8 +126,9 @@ def _headline(report: Mapping[str, Any]) -> str:
     return "<br>".join(lines)
 
 
-def _cards(report: Mapping[str, Any]) -> str:
-    scan = report.get("scan") or {}
+def _cards(report: Mapping[str, object]) -> str:
+    scan = report.get("scan")
+    critical = scan.get("critical_llr") if isinstance(scan, Mapping) else None
     items = [
         ("rollouts", _num(report.get("n_rollouts"))),
         ("failures", _num(report.get("failures"))),
@@ -136,7 +138,7 @@ def _cards(report: Mapping[str, Any]) -> str:
         ("scan p-value", _num(report.get("scan_p"), 3)),
         ("Moran's I", _num(report.get("morans_i"), 3)),
         ("Moran clustering p (one-sided)", _num(report.get("morans_p_clustering"), 3)),
-        ("critical LLR", _num(scan.get("critical_llr"), 2)),
+        ("critical LLR", _num(critical, 2)),
         ("selection", _e(report.get("selection", "–"))),
         ("max window", _e(f"{report['max_window']}x{report['max_window']}"))
         if report.get("max_window")
@@ -155,7 +157,7 @@ def _cards(report: Mapping[str, Any]) -> str:
     )
 
 
-def _regions_table(report: Mapping[str, Any]) -> str:
+def _regions_table(report: ReportJson) -> str:
     regions = report.get("regions") or []
     if not regions:
         return '<p class="muted" id="regions">No region selected.</p>'
@@ -179,12 +181,13 @@ def _regions_table(report: Mapping[str, Any]) -> str:
     )
 
 
-def _leaf_regions_table(report: Mapping[str, Any]) -> str:
+def _leaf_regions_table(report: ReportJson) -> str:
     """The regions below the grid (strategy ``refine``): the ones the figures outline."""
     if "leaf_regions" not in report:
         return ""
     regions = report.get("leaf_regions") or []
-    finest = (report.get("resolution") or {}).get("finest_grid")
+    resolution = report.get("resolution")
+    finest = resolution.get("finest_grid") if resolution else None
     heading = (
         f'<h2>Regions below the grid</h2><p class="muted">Leaves down to a {_e(finest)} x '
         f"{_e(finest)} grid; the figures outline these. Leaves are L&lt;level&gt;:r&lt;row&gt;"
@@ -215,7 +218,7 @@ def _leaf_regions_table(report: Mapping[str, Any]) -> str:
     )
 
 
-def _cells_table(report: Mapping[str, Any]) -> str:
+def _cells_table(report: ReportJson) -> str:
     rows = []
     cells = sorted(
         report["cells"], key=lambda c: (-(c.get("llr") or 0.0), -(c.get("fr") or 0.0), c["row"])
@@ -250,7 +253,7 @@ def _cell_name(cell: tuple[int, int] | None) -> str:
     return f"r{cell[0]}c{cell[1]}" if cell is not None else "–"
 
 
-def _errors_section(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord] | None) -> str:
+def _errors_section(report: ReportJson, rollouts: Sequence[RolloutRecord] | None) -> str:
     total = int(report.get("n_errors") or 0)
     if rollouts is not None:
         errors = [r for r in rollouts if r.is_error and r.extra.get("arm") != "control"]
@@ -258,7 +261,10 @@ def _errors_section(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord]
     else:
         errors = []
     control = report.get("control")
-    control_errors = (control.get("errors") or []) if isinstance(control, Mapping) else []
+    # the control arm's error lines, as control_summary built them from the rollout records
+    control_errors: Sequence[Mapping[str, Any]] = (
+        (control.get("errors") or []) if isinstance(control, Mapping) else []
+    )
     n_control = int(control.get("n_errors") or 0) if isinstance(control, Mapping) else 0
     if total == 0 and n_control == 0:
         return (
@@ -332,7 +338,7 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def _reproduce(report: Mapping[str, Any], log_name: str | None) -> str:
+def _reproduce(report: ReportJson, log_name: str | None) -> str:
     settings = report.get("settings") or {}
     lines = []
     command = report.get("reproduce")
@@ -366,18 +372,22 @@ def _reproduce(report: Mapping[str, Any], log_name: str | None) -> str:
     return "".join(parts)
 
 
-def _meta(report: Mapping[str, Any], title_meta: Mapping[str, Any] | None) -> dict[str, Any]:
-    meta: dict[str, Any] = {k: report.get(k) for k in ("policy", "scene", "seed", "grid", "test")}
+def _meta(
+    report: Mapping[str, object], title_meta: Mapping[str, object] | None
+) -> dict[str, object]:
+    meta: dict[str, object] = {
+        k: report.get(k) for k in ("policy", "scene", "seed", "grid", "test")
+    }
     meta.update({k: v for k, v in (title_meta or {}).items() if v is not None})
     return meta
 
 
 def render_html_report(
-    report: Mapping[str, Any],
+    report: ReportJson,
     *,
     rollouts: Sequence[RolloutRecord] | None = None,
     scene: Scene | TopView | None = None,
-    title_meta: Mapping[str, Any] | None = None,
+    title_meta: Mapping[str, object] | None = None,
     log_name: str | None = None,
     top_view_size: int = 512,
     side_panel: str | None = None,
@@ -430,10 +440,10 @@ Hover a cell for its counts and Wilson 95% interval.</p>
 
 
 def _figures(
-    report: Mapping[str, Any],
+    report: ReportJson,
     rollouts: Sequence[RolloutRecord] | None,
     scene: Scene | TopView | None,
-    meta: Mapping[str, Any],
+    meta: Mapping[str, object],
     top_view_size: int,
 ) -> tuple[heatmaps.Figure, heatmaps.Figure, heatmaps.Figure]:
     """The page's three figures: the table from above, the failure-rate and the LLR map."""
@@ -446,7 +456,7 @@ def _figures(
     return where, heatmaps.failure_rate_heatmap(report, meta), heatmaps.llr_heatmap(report, meta)
 
 
-def _verdict_parts(report: Mapping[str, Any]) -> tuple[str, str, str]:
+def _verdict_parts(report: Mapping[str, object]) -> tuple[str, str, str]:
     """``(word, css class, reasons as <li> items)`` of the verdict box."""
     verdict = report.get("verdict")
     if isinstance(verdict, Mapping):
@@ -464,7 +474,7 @@ def _verdict_parts(report: Mapping[str, Any]) -> tuple[str, str, str]:
     return word, css, reasons_html
 
 
-def _notes_html(report: Mapping[str, Any], rollouts: Sequence[RolloutRecord] | None) -> str:
+def _notes_html(report: ReportJson, rollouts: Sequence[RolloutRecord] | None) -> str:
     """The muted notes under the headline: missing cells, the analysis note, early stop."""
     missing = report.get("missing_cells") or []
     notes = []
@@ -493,12 +503,12 @@ def _fr_ticks() -> str:
 
 
 def write_html_report(
-    report: Mapping[str, Any],
+    report: ReportJson,
     path: str | Path,
     *,
     rollouts: Sequence[RolloutRecord] | None = None,
     scene: Scene | TopView | None = None,
-    title_meta: Mapping[str, Any] | None = None,
+    title_meta: Mapping[str, object] | None = None,
     log_name: str | None = None,
     side_panel: str | None = None,
 ) -> Path:

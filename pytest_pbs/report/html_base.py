@@ -6,7 +6,6 @@ from __future__ import annotations
 import html
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 __all__ = ["CSS", "SCRIPT", "bounds_text", "escape", "number", "percent", "verdict_word"]
 
@@ -100,7 +99,7 @@ def bounds_text(bounds: Sequence[float]) -> str:
     return f"x [{x0:.3f}, {x1:.3f}] · y [{y0:.3f}, {y1:.3f}] m"
 
 
-def verdict_word(report: Mapping[str, Any], passed: bool) -> tuple[str, str, str | None]:
+def verdict_word(report: Mapping[str, object], passed: bool) -> tuple[str, str, str | None]:
     """``(word, css class, caveat)``: FAIL, PASS, PASS (underpowered) or INCONCLUSIVE, from the
     verdict and the report's ``power`` section (the caveat says why)."""
     if not passed:

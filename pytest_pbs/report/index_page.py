@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
 
 from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.report.html_base import (
@@ -21,7 +20,9 @@ from pytest_pbs.report.html_base import (
 __all__ = ["write_index"]
 
 
-def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: str | Path) -> Path:
+def write_index(
+    entries: Iterable[tuple[Mapping[str, object], str | Path]], path: str | Path
+) -> Path:
     """Write an index page linking the HTML reports of a session's pbs tests.
 
     Parameters
@@ -50,9 +51,10 @@ def write_index(entries: Iterable[tuple[Mapping[str, Any], str | Path]], path: s
             href = Path(page).resolve().relative_to(target.parent.resolve()).as_posix()
         except ValueError:
             href = Path(page).resolve().as_uri()
-        regions = report.get("regions") or []
+        listed = report.get("regions")
+        regions = listed if isinstance(listed, list) else []
         where = "; ".join(f"R{r['id']} {bounds_text(r['bounds'])}" for r in regions) or "none"
-        name = report.get("test") or Path(page).stem
+        name = str(report.get("test") or Path(page).stem)
         rows.append(
             f'<tr><td class="l"><a href="{escape(href)}">{escape(name)}</a></td>'
             f'<td style="color:{colour};font-weight:700">{word}</td>'

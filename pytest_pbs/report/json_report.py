@@ -6,10 +6,11 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, cast
 
 from pytest_pbs.core.analysis import Analysis, CellStats, Region
-from pytest_pbs.core.files import read_json_document, write_json_document
+from pytest_pbs.core.documents import CellJson, RegionJson, ReportJson, ReportMetaJson
+from pytest_pbs.core.files import VERSIONS, read_json_document, write_json_document
 from pytest_pbs.core.verdict import Verdict, verdict_label
 from pytest_pbs.errors import PbsInputError
 
@@ -17,7 +18,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from pytest_pbs.core.stats.power import PowerFigures
     from pytest_pbs.core.stats.selection import ScanResult
 
-REPORT_VERSION = 1
+REPORT_VERSION = VERSIONS["report"]
 
 
 def _round(value: float | None) -> float | None:
@@ -30,8 +31,8 @@ def report_dict(
     analysis: Analysis,
     *,
     verdict: Verdict | None = None,
-    meta: Mapping[str, Any] | None = None,
-) -> dict[str, Any]:
+    meta: ReportMetaJson | None = None,
+) -> ReportJson:
     """The report of one run as a JSON-serialisable dict.
 
     Top-level keys ``grid``, ``workspace``, ``n_rollouts``, ``fr``, ``morans_i``,
@@ -48,7 +49,7 @@ def report_dict(
         Extra top-level fields (test id, settings, scene, policy, ...).
     """
     scan = analysis.scan
-    report: dict[str, Any] = {
+    report: ReportJson = {
         "version": REPORT_VERSION,
         "grid": analysis.grid.n,
         "workspace": list(analysis.grid.workspace.as_tuple()),
@@ -73,11 +74,11 @@ def report_dict(
     if verdict is not None:
         report["verdict"] = verdict_json(analysis, verdict)
     if meta:
-        report.update(meta)
+        report = {**report, **meta}
     return report
 
 
-def _scan_json(scan: ScanResult) -> dict[str, Any]:
+def _scan_json(scan: ScanResult) -> dict[str, object]:
     """The report's ``scan``: the scan's p-value, critical LLR and accepted windows."""
     return {
         "p_value": scan.p_value,
@@ -100,9 +101,9 @@ def _scan_json(scan: ScanResult) -> dict[str, Any]:
     }
 
 
-def _cell_json(c: CellStats) -> dict[str, Any]:
+def _cell_json(c: CellStats) -> CellJson:
     """One entry of the report's ``cells``."""
-    return {
+    cell: CellJson = {
         "row": c.row,
         "col": c.col,
         "bounds": list(c.bounds),
@@ -115,11 +116,13 @@ def _cell_json(c: CellStats) -> dict[str, Any]:
         "selected": c.selected,
         "region": c.region,
         "feasible": c.feasible,
-        **({"outcomes": [[seed, int(f)] for seed, f in c.outcomes]} if c.outcomes else {}),
     }
+    if c.outcomes:
+        cell["outcomes"] = [[seed, int(f)] for seed, f in c.outcomes]
+    return cell
 
 
-def _region_json(r: Region) -> dict[str, Any]:
+def _region_json(r: Region) -> RegionJson:
     """One entry of the report's ``regions``."""
     return {
         "id": r.id,
@@ -133,7 +136,7 @@ def _region_json(r: Region) -> dict[str, Any]:
     }
 
 
-def _power_json(power: PowerFigures) -> dict[str, Any]:
+def _power_json(power: PowerFigures) -> dict[str, object]:
     """The report's ``power``: what the run could have seen, and whether it is conclusive."""
     return {
         "fr": power.fr,
@@ -147,7 +150,7 @@ def _power_json(power: PowerFigures) -> dict[str, Any]:
     }
 
 
-def verdict_json(analysis: Analysis, verdict: Verdict) -> dict[str, Any]:
+def verdict_json(analysis: Analysis, verdict: Verdict) -> dict[str, object]:
     """The report's ``verdict``: ``passed``, ``reasons`` and ``label`` (``PASS``, ``FAIL``,
     ``PASS (underpowered: ...)`` or ``INCONCLUSIVE (...)``, see
     :func:`pytest_pbs.core.verdict.verdict_label`)."""
@@ -158,7 +161,7 @@ def verdict_json(analysis: Analysis, verdict: Verdict) -> dict[str, Any]:
     }
 
 
-def write_report(path: str | Path, report: Mapping[str, Any]) -> None:
+def write_report(path: str | Path, report: Mapping[str, object]) -> None:
     """Write a report dict as indented JSON, atomically.
 
     Raises
@@ -171,7 +174,7 @@ def write_report(path: str | Path, report: Mapping[str, Any]) -> None:
     write_json_document(path, report)
 
 
-def read_report(path: str | Path) -> dict[str, Any]:
+def read_report(path: str | Path) -> ReportJson:
     """Read and validate one report JSON.
 
     Raises
@@ -181,16 +184,17 @@ def read_report(path: str | Path) -> dict[str, Any]:
         grid, a bound that is not a number, a cell without ``n``); the message names the file
         and the field.
     """
-    return read_json_document(path, "report")
+    # validated against report.schema.json, whose keys and types ReportJson restates
+    return cast(ReportJson, read_json_document(path, "report"))
 
 
-def read_reports(path: str | Path) -> dict[str, dict[str, Any]]:
+def read_reports(path: str | Path) -> dict[str, ReportJson]:
     """Reports by test key from one ``.report.json`` or a directory of them."""
     target = Path(path)
     files = sorted(target.glob("*.report.json")) if target.is_dir() else [target]
     if not files:
         raise PbsInputError(f"{target}: directory holds no *.report.json")
-    reports: dict[str, dict[str, Any]] = {}
+    reports: dict[str, ReportJson] = {}
     for file in files:
         report = read_report(file)
         reports[str(report.get("test") or file.name)] = report

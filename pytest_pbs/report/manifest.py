@@ -14,30 +14,71 @@ table's top view with the numbered positions, for a person placing the distracto
 from __future__ import annotations
 
 import os
-import textwrap
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, NotRequired, TypedDict
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
-from pytest_pbs.core.files import atomic_writer, read_json_document, write_json_document
+from pytest_pbs.core.documents import ManifestPositionJson, ReportJson
+from pytest_pbs.core.files import VERSIONS, read_json_document, write_json_document
 from pytest_pbs.core.seeding import Position, sample_position
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 
-if TYPE_CHECKING:  # pragma: no cover
-    from pytest_pbs.core.topview import TopView
-    from pytest_pbs.sim.base import Scene
+# the printable guide lives in its own module; callers import it from here as before
+from pytest_pbs.report.placement_guide import write_placement_guide
+
+__all__ = [
+    "DEMO_SUB_RUN",
+    "MANIFEST_VERSION",
+    "ManifestCellJson",
+    "ManifestRegionJson",
+    "build_manifest",
+    "demo_draws",
+    "mark_collected",
+    "portable_policy",
+    "read_manifest",
+    "write_manifest",
+    "write_placement_guide",
+]
+
 
 #: ``sub_run`` of :func:`sample_position` reserved for demo positions ("DEMO" in ASCII).
 DEMO_SUB_RUN = 0x44454D4F
 #: Extra draw indices a cell may use when a draw finds no feasible point.
 _SPARE_DRAWS = 20
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = VERSIONS["manifest"]
 
 
-def _leaf_regions(report: Mapping[str, Any]) -> list[dict[str, Any]] | None:
+class ManifestCellJson(TypedDict):
+    """One region cell of a manifest (``cells[i]``): its demo quota and how many are done."""
+
+    row: int
+    col: int
+    region: int
+    bounds: NotRequired[list[float]]
+    quota: int
+    collected: int
+    missing: int
+    #: world bounds of the region's leaves in this cell (a mixed-resolution report)
+    leaf_bounds: NotRequired[list[list[float]]]
+
+
+class ManifestRegionJson(TypedDict):
+    """One region of a manifest (``regions[i]``), as the report selected it."""
+
+    id: int
+    cells: list[list[int]]
+    bounds: list[float]
+    llr: NotRequired[float | None]
+    p_in: NotRequired[float | None]
+    p_out: NotRequired[float | None]
+    #: ``[level, row, col]`` of the region's leaves (a mixed-resolution report)
+    leaves: NotRequired[list[list[int]]]
+
+
+def _leaf_regions(report: ReportJson) -> list[dict[str, Any]] | None:
     """A mixed-resolution report's regions with the coarse ``cells`` they touch, else None.
 
     Each region keeps its ``leaves`` (``[[level, row, col], ...]``); its ``cells`` are the
@@ -70,13 +111,14 @@ def _inside(x: float, y: float, boxes: Sequence[tuple[float, float, float, float
     return any(x0 <= x < x1 and y0 <= y < y1 for x0, x1, y0, y1 in boxes)
 
 
-def _region_cells(report: Mapping[str, Any]) -> list[tuple[int, int, int]]:
+def _region_cells(report: ReportJson) -> list[tuple[int, int, int]]:
     """``(region id, row, col)`` of every region cell, in canonical order, each cell once."""
     seen: set[tuple[int, int]] = set()
     cells: list[tuple[int, int, int]] = []
-    regions = _leaf_regions(report)
-    if regions is None:
-        regions = list(report.get("regions") or [])
+    leaf_regions = _leaf_regions(report)
+    regions: Sequence[Mapping[str, Any]] = (
+        leaf_regions if leaf_regions is not None else list(report.get("regions") or [])
+    )
     for region in sorted(regions, key=lambda r: int(r["id"])):
         for row, col in sorted((int(r), int(c)) for r, c in region["cells"]):
             if (row, col) not in seen:
@@ -86,7 +128,7 @@ def _region_cells(report: Mapping[str, Any]) -> list[tuple[int, int, int]]:
 
 
 def build_manifest(
-    report: Mapping[str, Any],
+    report: ReportJson,
     *,
     scene_name: str | None,
     instruction: str | None,
@@ -95,7 +137,7 @@ def build_manifest(
     n_demos: int = DEFAULT_DEMOS,
     seed: int | None = None,
     draws: Mapping[tuple[int, int], Sequence[Position | None]] | None = None,
-) -> dict[str, Any]:
+) -> dict[str, object]:
     """The demo-collection manifest of a report's selected regions.
 
     Parameters
@@ -144,14 +186,15 @@ def build_manifest(
 
 
 def _manifest(
-    report: Mapping[str, Any], labels: Mapping[str, str | None], draw: _Draws, n_demos: int
-) -> dict[str, Any]:
+    report: ReportJson, labels: Mapping[str, str | None], draw: _Draws, n_demos: int
+) -> dict[str, object]:
     """:func:`build_manifest` once its arguments are checked."""
     leaf_regions = _leaf_regions(report)
     boxes = _leaf_boxes(leaf_regions, draw.grid) if leaf_regions is not None else {}
     usable, infeasible = _usable_cells(_region_cells(report), draw)
     positions, cells = _draw_demos(draw, usable, _quotas(usable, n_demos), boxes)
-    manifest: dict[str, Any] = {
+    regions = _manifest_regions(report, leaf_regions)
+    manifest: dict[str, object] = {
         "kind": "pytest-pbs demo-collection manifest",
         "version": MANIFEST_VERSION,
         **labels,
@@ -162,13 +205,13 @@ def _manifest(
         "n_demos_requested": n_demos,
         "workspace": list(draw.grid.workspace.as_tuple()),
         "grid": draw.grid.n,
-        "regions": _manifest_regions(report, leaf_regions),
+        "regions": regions,
         "cells": cells,
         "positions": positions,
         "infeasible_cells": infeasible,
         "missing": len(positions),
     }
-    if not manifest["regions"]:
+    if not regions:
         manifest["note"] = "the report selected no region: no demonstrations are needed"
     return manifest
 
@@ -212,16 +255,16 @@ def _draw_demos(
     usable: Sequence[tuple[int, int, int]],
     quotas: Mapping[tuple[int, int], int],
     boxes: Mapping[tuple[int, int], list[tuple[float, float, float, float]]],
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+) -> tuple[list[ManifestPositionJson], list[ManifestCellJson]]:
     """The manifest's ``positions`` (numbered from 1) and ``cells``, cell by cell."""
-    positions: list[dict[str, Any]] = []
-    cells: list[dict[str, Any]] = []
+    positions: list[ManifestPositionJson] = []
+    cells: list[ManifestCellJson] = []
     for region, row, col in usable:
         found = _cell_demos(draw, (region, row, col), quotas[(row, col)], boxes.get((row, col)))
         for position in found:
             position["id"] = len(positions) + 1
             positions.append(position)
-        entry: dict[str, Any] = {
+        entry: ManifestCellJson = {
             "row": row,
             "col": col,
             "region": region,
@@ -241,10 +284,10 @@ def _cell_demos(
     cell: tuple[int, int, int],
     quota: int,
     leaf_boxes: Sequence[tuple[float, float, float, float]] | None,
-) -> list[dict[str, Any]]:
+) -> list[ManifestPositionJson]:
     """Up to ``quota`` demo positions of ``(region, row, col)``, inside its leaves if given."""
     region, row, col = cell
-    found: list[dict[str, Any]] = []
+    found: list[ManifestPositionJson] = []
     limit = quota + _SPARE_DRAWS if leaf_boxes is None else 4 * quota + _SPARE_DRAWS
     k = 0
     while len(found) < quota and k < limit:
@@ -269,10 +312,10 @@ def _cell_demos(
 
 
 def _manifest_regions(
-    report: Mapping[str, Any], leaf_regions: list[dict[str, Any]] | None
-) -> list[dict[str, Any]]:
+    report: ReportJson, leaf_regions: list[dict[str, Any]] | None
+) -> list[ManifestRegionJson]:
     """The manifest's ``regions``: the report's (or, mixed-resolution, its leaf regions)."""
-    regions = [
+    regions: list[ManifestRegionJson] = [
         {
             "id": int(r["id"]),
             "cells": [[int(a), int(b)] for a, b in r["cells"]],
@@ -337,7 +380,7 @@ def demo_draws(
     ]
 
 
-def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -> dict[str, Any]:
+def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -> dict[str, object]:
     """A copy of ``manifest`` with positions ``position_ids`` collected and the counts updated.
 
     Parameters
@@ -348,17 +391,19 @@ def mark_collected(manifest: Mapping[str, Any], position_ids: Collection[int]) -
         ``id`` of every position whose successful demo is now stored (earlier ones are kept).
     """
     done = set(position_ids)
-    positions = [
-        {**p, "collected": bool(p.get("collected")) or int(p["id"]) in done}
-        for p in manifest["positions"]
+    # the manifest's lists as build_manifest wrote them (read_manifest checked the schema)
+    stored: list[ManifestPositionJson] = manifest["positions"]
+    stored_cells: list[ManifestCellJson] = manifest["cells"]
+    positions: list[ManifestPositionJson] = [
+        {**p, "collected": bool(p.get("collected")) or int(p["id"]) in done} for p in stored
     ]
     per_cell: dict[tuple[int, int], int] = {}
     for p in positions:
         if p["collected"]:
             key = (int(p["cell"][0]), int(p["cell"][1]))
             per_cell[key] = per_cell.get(key, 0) + 1
-    cells = []
-    for cell in manifest["cells"]:
+    cells: list[ManifestCellJson] = []
+    for cell in stored_cells:
         collected = per_cell.get((int(cell["row"]), int(cell["col"])), 0)
         cells.append(
             {**cell, "collected": collected, "missing": max(int(cell["quota"]) - collected, 0)}
@@ -409,171 +454,3 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
         file and the field.
     """
     return read_json_document(path, "manifest")
-
-
-def _zoom_to_regions(ax: Any, manifest: Mapping[str, Any], extent: Any) -> None:
-    """Limit the view to the regions, padded by one cell (at least 5 cm) on every side."""
-    regions = manifest.get("regions") or []
-    if not regions:
-        return
-    x0 = min(float(r["bounds"][0]) for r in regions)
-    x1 = max(float(r["bounds"][1]) for r in regions)
-    y0 = min(float(r["bounds"][2]) for r in regions)
-    y1 = max(float(r["bounds"][3]) for r in regions)
-    xmin, xmax, ymin, ymax = (float(v) for v in manifest["workspace"])
-    n = int(manifest["grid"])
-    pad = max(0.05, (xmax - xmin) / n, (ymax - ymin) / n)
-    half = max(x1 - x0, y1 - y0) / 2 + pad
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    ax.set_xlim(cx - half, cx + half)
-    ax.set_ylim(cy - half, cy + half)
-    ax.grid(True, color="#00000030", linewidth=0.5)
-
-
-def write_placement_guide(
-    manifest: Mapping[str, Any], scene: Scene | TopView | None, path: str | Path, *, size: int = 768
-) -> Path:
-    """Draw the printable placement guide (``<stem>.placement.png``).
-
-    The table's top view (``scene.top_view``; a plain canvas when ``scene`` is ``None``) with
-    the workspace grid, the regions, and every manifest position as a numbered marker, beside a
-    list of the numbers with their world coordinates and seeds.
-
-    Parameters
-    ----------
-    manifest
-        A manifest from :func:`build_manifest`.
-    scene
-        The scene the demos are collected in, for its top view.
-    path
-        Output PNG file.
-    size
-        Pixel side of the top view rendered from the scene.
-
-    Raises
-    ------
-    PbsMissingExtraError
-        If matplotlib (extra ``report``) is not installed.
-    """
-    from pytest_pbs.report import heatmaps
-
-    heatmaps.matplotlib_module()
-    report_like = _guide_report(manifest)
-    top_view = extent = None
-    if scene is not None:
-        top_view, extent = heatmaps.scene_top_view(scene, size)
-    positions = list(manifest["positions"])
-    fig = heatmaps.new_figure(11.0, 8.0)
-    ax = fig.add_axes((0.06, 0.08, 0.62, 0.78))  # room above for a title of up to 4 lines
-    heatmaps.draw_top_view(ax, report_like, top_view, extent)
-    heatmaps.draw_regions(ax, report_like, fill=True)
-    _zoom_to_regions(ax, manifest, extent)
-    _draw_numbered_positions(ax, positions)
-    _guide_titles(fig, ax, manifest)
-    _position_listing(fig, positions)
-    with atomic_writer(path, "wb") as stream:
-        fig.savefig(stream, format="png", dpi=heatmaps.DPI * 1.5)
-    return Path(path)
-
-
-def _guide_report(manifest: Mapping[str, Any]) -> dict[str, Any]:
-    """The report fields the figures draw a manifest's grid and regions from."""
-    report_like: dict[str, Any] = {
-        "grid": manifest["grid"],
-        "workspace": manifest["workspace"],
-        "regions": manifest["regions"],
-    }
-    leaf_lists = [r["leaves"] for r in manifest["regions"] if r.get("leaves")]
-    if leaf_lists:  # a mixed-resolution manifest: outline the regions' own leaves
-        depth = max(int(leaf[0]) for leaves in leaf_lists for leaf in leaves)
-        report_like["resolution"] = {
-            "depth": depth,
-            "finest_grid": int(manifest["grid"]) << depth,
-            "max_level": depth,
-        }
-        report_like["leaves"] = [
-            {"level": int(a), "row": int(b), "col": int(c)}
-            for leaves in leaf_lists
-            for a, b, c in leaves
-        ]
-        report_like["leaf_regions"] = manifest["regions"]
-    return report_like
-
-
-def _draw_numbered_positions(ax: Any, positions: Sequence[Mapping[str, Any]]) -> None:
-    """Every position as a yellow dot with its number beside it."""
-    from matplotlib import patheffects
-
-    halo = [patheffects.withStroke(linewidth=2.5, foreground="white")]
-    if positions:  # one collection for every marker: 40 one-point scatters took 0.1 s to draw
-        ax.scatter(
-            [p["x"] for p in positions],
-            [p["y"] for p in positions],
-            s=36,
-            marker="o",
-            c="#ffdd00",
-            edgecolors="black",
-            zorder=7,
-        )
-    for p in positions:
-        ax.annotate(
-            str(p["id"]),
-            (p["x"], p["y"]),
-            xytext=(4, 4),
-            textcoords="offset points",
-            fontsize=8,
-            fontweight="bold",
-            color="black",
-            zorder=8,
-            path_effects=halo,
-        )
-
-
-def _guide_titles(fig: Any, ax: Any, manifest: Mapping[str, Any]) -> None:
-    """The guide's title, and under it the scene, policy, seed and what to do."""
-    from pytest_pbs.report import heatmaps
-
-    title = "Distractor placement guide"
-    policy = manifest.get("policy")
-    if policy and ("/" in str(policy) or os.sep in str(policy)):
-        policy = Path(str(policy)).name  # a checkpoint folder: its name, not a machine path
-    who = " · ".join(
-        str(v) for v in (manifest.get("scene"), policy, f"seed {manifest.get('seed')}") if v
-    )
-    how = (
-        f"“{manifest.get('instruction') or ''}” — place the distractor's centre on the "
-        "numbered dot, then record one successful demo (view zoomed on the regions)"
-    )
-    fig.suptitle(title, fontsize=14, fontweight="bold", x=0.37, y=0.97)
-    # Wrapped to the axes' width (about 105 characters of 8.5 pt on its 6.8 in): a centred
-    # one-line title wider than the axes was clipped at the figure's left edge.
-    ax.set_title(
-        "\n".join([*textwrap.wrap(who, 105), *textwrap.wrap(how, 105)]),
-        fontsize=8.5,
-        color="#333333",
-        **heatmaps.LITERAL,
-    )
-
-
-def _position_listing(fig: Any, positions: Sequence[Mapping[str, Any]]) -> None:
-    """The list of numbers with their world coordinates, cells and seeds, right of the view."""
-    listing = fig.add_axes((0.71, 0.04, 0.28, 0.90))
-    listing.axis("off")
-    lines = ["  #      x (m)     y (m)   cell   seed"]
-    lines += [
-        f"{p['id']:>3}  {p['x']:+.4f}  {p['y']:+.4f}  r{p['cell'][0]}c{p['cell'][1]}  {p['seed']}"
-        for p in positions
-    ]
-    if not positions:
-        lines.append("(no positions: no region selected)")
-    per_column = 58
-    listing.text(
-        0.0,
-        1.0,
-        "\n".join(lines[:per_column]) + ("\n…" if len(lines) > per_column else ""),
-        family="monospace",
-        fontsize=7.5 if len(lines) <= 45 else 6.2,
-        va="top",
-        ha="left",
-        transform=listing.transAxes,
-    )

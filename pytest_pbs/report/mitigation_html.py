@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.report.heatmaps import failure_rate_heatmap
 
@@ -22,8 +23,8 @@ def _num(value: float | None, spec: str = ".2f") -> str:
 
 def write_mitigation_html(
     summary: Mapping[str, Any],
-    before_report: Mapping[str, Any],
-    after_report: Mapping[str, Any],
+    before_report: ReportJson,
+    after_report: ReportJson,
     path: str | Path,
 ) -> Path:
     """Write a self-contained HTML page comparing the runs before and after fine-tuning."""

@@ -12,10 +12,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.report.style import EMPTY_COLOR, LITERAL, REGION_COLOR, ink_on
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes
+    from matplotlib.colors import Colormap, Normalize
+
+    from pytest_pbs.core.documents import LeafRegionJson, RegionJson
 
 __all__ = ["draw_leaf_rates", "draw_regions", "refined"]
 
@@ -54,7 +58,7 @@ def draw_regions(
             _region_label(ax, region)
 
 
-def _region_label(ax: Axes, region: Mapping[str, Any]) -> None:
+def _region_label(ax: Axes, region: RegionJson | LeafRegionJson) -> None:
     """``R<id>`` in the top-left corner of a region's world bounds."""
     x0, _, _, y1 = (float(v) for v in region["bounds"])
     ax.text(
@@ -136,7 +140,7 @@ def _outline(
     return segments
 
 
-def draw_leaf_rates(ax: Axes, report: Mapping[str, Any], colormap: Any, norm: Any) -> None:
+def draw_leaf_rates(ax: Axes, report: ReportJson, colormap: Colormap, norm: Normalize) -> None:
     """Paint the leaves below the grid with their own failure rate, over the coarse cells."""
     from matplotlib.patches import Rectangle
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Final, TypedDict
 
 __all__ = [
     "DPI",
@@ -27,12 +27,20 @@ OUTCOME_COLORS = {"failure": "#d7191c", "success": "#1a9641", "error": "#222222"
 #: Colour of cells with no rollout (infeasible, missing, or only errors).
 EMPTY_COLOR = "#d9d9d9"
 
+
+class _LiteralText(TypedDict):
+    """The two text properties of :data:`LITERAL` (so that ``**LITERAL`` is checked key by key)."""
+
+    parse_math: bool
+    usetex: bool
+
+
 #: Dots per inch of every figure (the placement guide prints at 1.5 times this).
 DPI = 100
 #: Keyword arguments of a matplotlib text that draw it exactly as given: a label holding
 #: ``$...$`` is not math text (an unbalanced one would stop the whole figure), and no LaTeX run
 #: is asked for whatever the user's ``text.usetex``. Every text from a user goes through them.
-LITERAL: dict[str, Any] = {"parse_math": False, "usetex": False}
+LITERAL: Final[_LiteralText] = {"parse_math": False, "usetex": False}
 
 
 def ink_on(rgba: Sequence[float]) -> str:

@@ -6,7 +6,20 @@ from collections.abc import Mapping
 from typing import Any
 
 from pytest_pbs.core.analysis import Analysis
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.core.verdict import Verdict, power_line, verdict_label
+
+#: What each status of the baseline section says (``core/gate/baseline.py``'s RegionStatus).
+GATE_LABELS = {
+    "new": "new blind spot",
+    "grew": "blind spot GREW",
+    "moved to": "blind spot MOVED here",
+    "known": "known blind spot, no significant change",
+    "rise": "known blind spot, failure ROSE",
+    "moved": "known blind spot, moved away",
+    "shrank": "known blind spot, shrank",
+    "gone": "known blind spot, gone",
+}
 
 
 def _fmt(value: float | None, spec: str = ".3f") -> str:
@@ -49,7 +62,7 @@ def format_summary(
     verdict: Verdict | None = None,
     reproduce: str | None = None,
     gate: Mapping[str, Any] | None = None,
-    control: Mapping[str, Any] | None = None,
+    control: Mapping[str, object] | None = None,
 ) -> str:
     """Human-readable summary of one run.
 
@@ -129,15 +142,6 @@ def _region_lines(analysis: Analysis) -> list[str]:
     return lines
 
 
-#: How the comparison with a baseline names each region's status.
-_GATE_LABELS = {
-    "new": "new blind spot",
-    "known": "known blind spot, still there",
-    "rise": "known blind spot, failure ROSE",
-    "gone": "known blind spot, not found this time",
-}
-
-
 def _gate_lines(gate: Mapping[str, Any]) -> list[str]:
     """The regions of the comparison with the baseline, each with its status."""
     lines = [f"  compared with {gate['source']}:"]
@@ -145,9 +149,11 @@ def _gate_lines(gate: Mapping[str, Any]) -> list[str]:
         cells = " ".join(f"r{r}c{c}" for r, c in region["cells"])
         x0, x1, y0, y1 = region["bounds"]
         where = f"x [{x0:.3f}, {x1:.3f}] y [{y0:.3f}, {y1:.3f}]"
-        lines.append(f"    {_GATE_LABELS[region['status']]}: cells {cells}  {where}")
+        label = GATE_LABELS.get(region["status"], region["status"])
+        lines.append(f"    {label}: cells {cells}  {where}")
     if not gate["regions"]:
         lines.append("    no region in either run")
+    lines.extend(f"    note: {note}" for note in gate.get("notes", []))
     return lines
 
 
@@ -182,11 +188,12 @@ def early_stop_line(section: Mapping[str, Any]) -> str:
     return text
 
 
-def leaf_region_lines(report: Mapping[str, Any]) -> list[str]:
+def leaf_region_lines(report: ReportJson) -> list[str]:
     """Lines for the regions below the grid of a mixed-resolution report (else none)."""
     if "leaf_regions" not in report:
         return []
-    finest = (report.get("resolution") or {}).get("finest_grid")
+    resolution = report.get("resolution")
+    finest = resolution.get("finest_grid") if resolution else None
     regions = report.get("leaf_regions") or []
     lines = [f"  below the grid (leaves down to {finest} x {finest}): {len(regions)} region(s)"]
     for region in regions:

@@ -25,7 +25,6 @@ import io
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 from pytest_pbs.core.files import (
     atomic_write_bytes,
@@ -78,7 +77,10 @@ def placement_png(plan: TrialPlan, top_view: TopView | None) -> bytes:
     heatmaps.matplotlib_module()
     from matplotlib import patheffects
 
-    report_like: dict[str, Any] = {"grid": plan.meta["grid"], "workspace": plan.meta["workspace"]}
+    report_like: dict[str, object] = {
+        "grid": plan.meta["grid"],
+        "workspace": plan.meta["workspace"],
+    }
     fig = heatmaps.new_figure(8.0, 8.6)
     ax = fig.add_axes((0.09, 0.07, 0.88, 0.84))
     image = extent = None
@@ -124,7 +126,7 @@ def _rows(plan: TrialPlan) -> str:
 
 def sheet_html(plan: TrialPlan, png: bytes) -> str:
     """The printable sheet as one self-contained HTML page."""
-    meta: Mapping[str, Any] = plan.meta
+    meta: Mapping[str, object] = plan.meta
     e = html.escape
     policy = meta.get("policy")
     if policy and ("/" in str(policy) or "\\" in str(policy)):

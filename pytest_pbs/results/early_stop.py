@@ -1,8 +1,9 @@
 """``--pbs-early-stop``: the stages of one pytest run, the controller's decisions and the board
 that tells every process whether a later stage is still needed.
 
-A test with early stop has one item per (stage, cell), stage-major (``s1-r0c0`` ...
-``s1-r6c6``, ``s2-r0c0`` ...): stage ``j`` runs every cell's rollouts ``k_{j-1} .. k_j - 1``
+A test with early stop has one item per (stage, cell), stage-major (``s1_r0c0`` ...
+``s1_r6c6``, ``s2_r0c0`` ...; the plugin restores that order after any reordering): stage
+``j`` runs every cell's rollouts ``k_{j-1} .. k_j - 1``
 (:func:`pytest_pbs.core.stats.sequential.stage_bounds`). The controller gathers each stage's
 payloads (:class:`EarlyStopTracker`); once every cell of a stage has reported it runs the
 group-sequential test (:func:`~pytest_pbs.core.stats.sequential.sequential_looks`) and
@@ -20,11 +21,17 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pytest_pbs.core.files import atomic_write_text
+from pytest_pbs.core.stats.baseline_sequential import (
+    BaselineDesign,
+    StagePairs,
+    baseline_looks,
+    strongest_window,
+)
 from pytest_pbs.core.stats.sequential import (
     Look,
     SequentialDesign,
@@ -34,6 +41,7 @@ from pytest_pbs.core.stats.sequential import (
 from pytest_pbs.options import PbsSettings
 
 if TYPE_CHECKING:
+    from pytest_pbs.core.documents import ReportJson
     from pytest_pbs.core.payload import CellPayload
 
 Cell = tuple[int, int]
@@ -45,6 +53,17 @@ _POLL_SECONDS = 0.05
 def design_of(settings: PbsSettings) -> SequentialDesign:
     """The group-sequential design of a test's settings (``early_stop`` stages)."""
     return SequentialDesign(
+        stages=settings.early_stop,
+        k=settings.k,
+        alpha=settings.alpha,
+        permutations=settings.permutations,
+        max_window=settings.max_window,
+    )
+
+
+def baseline_design(settings: PbsSettings) -> BaselineDesign:
+    """The early decision against a baseline of a test's settings."""
+    return BaselineDesign(
         stages=settings.early_stop,
         k=settings.k,
         alpha=settings.alpha,
@@ -112,6 +131,9 @@ class EarlyStopTracker:
         ``stage -> cells`` whose item finished (with or without a payload).
     looks : list of Look
         The decided stages.
+    baseline : dict or None
+        ``{(row, col): {rollout seed: failed}}`` of the baseline the early decision is against
+        (``--pbs-baseline``; None: the single-run scan decides), and ``source`` its name.
     """
 
     key: str
@@ -119,6 +141,15 @@ class EarlyStopTracker:
     payloads: dict[int, dict[Cell, CellPayload]] = field(default_factory=dict)
     reported: dict[int, set[Cell]] = field(default_factory=dict)
     looks: list[Look] = field(default_factory=list)
+    baseline: dict[Cell, dict[int, bool]] | None = None
+    source: str = ""
+
+    def against(self, report: ReportJson, source: str) -> None:
+        """Decide against a baseline run (same run seed: its outcomes pair with this run's)."""
+        from pytest_pbs.core.gate import RunSummary
+
+        self.baseline = RunSummary.from_report(dict(report), source).outcomes or {}
+        self.source = source
 
     @property
     def stopped_at(self) -> int | None:
@@ -147,9 +178,45 @@ class EarlyStopTracker:
             stage = len(self.looks) + 1
             if stage > len(design.bounds) or len(self.reported.get(stage, ())) < n_cells:
                 break
-            counts = [self._counts(s) for s in range(1, stage + 1)]
-            self.looks = sequential_looks(counts, design, self.settings.seed)
+            if self.baseline is not None:
+                pairs = [self._pairs(s) for s in range(1, stage + 1)]
+                self.looks = baseline_looks(
+                    pairs, baseline_design(self.settings), self.settings.seed
+                )
+            else:
+                counts = [self._counts(s) for s in range(1, stage + 1)]
+                self.looks = sequential_looks(counts, design, self.settings.seed)
         return len(self.looks) > before
+
+    def _pairs(self, stage: int) -> StagePairs:
+        """The stage's rollouts against the baseline's of the same cell and seed."""
+        n = self.settings.grid
+        worse, better, successes = (np.zeros((n, n), dtype=np.int64) for _ in range(3))
+        rollouts = 0
+        partners = self.baseline or {}
+        for (row, col), payload in self.payloads.get(stage, {}).items():
+            outcomes = partners.get((row, col), {})
+            for record in payload["records"]:
+                seed = record.get("seed")
+                if record.get("error") is not None or not isinstance(seed, int):
+                    continue
+                if seed not in outcomes:
+                    continue
+                rollouts += 1
+                now, before = bool(record["failed"]), outcomes[seed]
+                worse[row, col] += now and not before
+                better[row, col] += before and not now
+                successes[row, col] += not before
+        return StagePairs(worse, better, successes, rollouts)
+
+    def strongest(self) -> list[Cell]:
+        """The cells of the window whose rise against the baseline is largest (used stages)."""
+        if self.baseline is None:
+            return []
+        pairs = [self._pairs(s) for s in range(1, self.used_stages() + 1)]
+        worse = sum((p.worse for p in pairs), np.zeros((self.settings.grid,) * 2, np.int64))
+        better = sum((p.better for p in pairs), np.zeros((self.settings.grid,) * 2, np.int64))
+        return strongest_window(worse, better, self.settings.max_window)
 
     def _counts(self, stage: int) -> tuple[np.ndarray, np.ndarray]:
         n = self.settings.grid
@@ -193,7 +260,26 @@ class EarlyStopTracker:
             for p in cells.values()
         )
 
-    def summary(self) -> dict[str, Any]:
+    def _acceptance(self, design: SequentialDesign) -> dict[str, object]:
+        if self.baseline is not None:
+            paired = baseline_design(self.settings)
+            return {
+                "statistic": "paired mixture (a 2x2 window failing rise more than the baseline)",
+                "rise": paired.rise,
+                "beta": paired.beta,
+                "window": 2,
+            }
+        return {
+            "statistic": design.acceptance,
+            "rise": design.rise,
+            "cell_rise": design.cell_rise,
+            "beta": design.beta,
+            "window": 2,
+            "sides": [side for side, _ in acceptance_family(design)],
+            "alternatives": design.alternatives,
+        }
+
+    def summary(self) -> dict[str, object]:
         """The report's ``early_stop`` section."""
         design = design_of(self.settings)
         budget = self.settings.grid**2 * self.settings.k
@@ -210,15 +296,15 @@ class EarlyStopTracker:
             "ignored_rollouts": self.ignored_rollouts(),
             "alpha": design.alpha,
             "spending": design.spending,
-            "acceptance": {
-                "statistic": design.acceptance,
-                "rise": design.rise,
-                "cell_rise": design.cell_rise,
-                "beta": design.beta,
-                "window": 2,
-                "sides": [side for side, _ in acceptance_family(design)],
-                "alternatives": design.alternatives,
-            },
+            "acceptance": self._acceptance(design),
+            **(
+                {
+                    "against": self.source,
+                    "strongest": {"cells": [list(c) for c in self.strongest()]},
+                }
+                if self.baseline is not None
+                else {}
+            ),
             "looks": [
                 {
                     "stage": look.stage,

@@ -8,14 +8,15 @@ same way.
 from __future__ import annotations
 
 import io
-import re
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pytest_pbs.core.confined import read_confined_bytes
-from pytest_pbs.core.files import atomic_write_bytes, exclusive_lock
+from pytest_pbs.core.documents import ReportJson
+from pytest_pbs.core.files import atomic_write_bytes, exclusive_lock, report_stem
 from pytest_pbs.core.records import LogHeader, RolloutRecord, write_rollout_log
 from pytest_pbs.core.topview import TopView
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
@@ -24,14 +25,6 @@ from pytest_pbs.results.evaluation import Evaluation
 from pytest_pbs.results.stages import stage_log_path
 
 __all__ = ["Emitted", "VisualInputs", "emit", "read_top_view", "report_stem", "write_visuals"]
-
-
-def report_stem(key: str) -> str:
-    """File stem for a test id: ``dir/test_mod.py::test_fn[x]`` -> ``test_mod__test_fn_x``."""
-    path, _, name = key.partition("::")
-    module = Path(path).name.removesuffix(".py")
-    stem = f"{module}__{name.replace('::', '__')}" if name else module
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("_")
 
 
 @dataclass(frozen=True)
@@ -50,7 +43,7 @@ class Emitted:
     warnings: tuple[str, ...] = ()
 
 
-def _header(result: Evaluation, **extra: Any) -> LogHeader:
+def _header(result: Evaluation, **extra: object) -> LogHeader:
     settings = result.settings
     meta = {k: v for k, v in settings.to_json().items() if k not in ("workspace", "grid", "seed")}
     return LogHeader(
@@ -99,7 +92,7 @@ def emit(
 def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emitted:
     report_path = report_dir / f"{stem}.report.json"
     log_path = report_dir / f"{stem}.rollouts.jsonl"
-    report = dict(result.report)
+    report = result.report.copy()
     files: list[Path] = [report_path]
     warnings: list[str] = []
     if not result.finished:
@@ -131,7 +124,8 @@ def _emit(result: Evaluation, report_dir: Path, stem: str, visual: bool) -> Emit
 def control_error_records(result: Evaluation) -> list[RolloutRecord]:
     """The error outcomes of ``--pbs-control``'s control arm as rollout-log lines, tagged
     ``"arm": "control"`` (``pytest-pbs analyze`` leaves them out of the analysis)."""
-    errors = (result.control or {}).get("errors", ())
+    # the control arm's error lines, as control_summary built them from the rollout records
+    errors: Sequence[Mapping[str, Any]] = result.control["errors"] if result.control else ()
     return [
         RolloutRecord(
             x=float(e["x"]),
@@ -165,10 +159,10 @@ class VisualInputs:
         Name of the rollout log, shown in the reproduce commands.
     """
 
-    report: dict[str, Any]
+    report: ReportJson
     records: list[RolloutRecord] | None
     top_view: TopView | None
-    manifest: dict[str, Any] | None
+    manifest: dict[str, object] | None
     log_name: str | None = None
 
 
@@ -179,7 +173,7 @@ def write_visuals(
     manifest: Path | None = None,
     placement: Path | None = None,
     top_view: Path | None = None,
-    title_meta: dict[str, Any] | None = None,
+    title_meta: Mapping[str, object] | None = None,
 ) -> list[Path]:
     """Write whichever of the HTML report, manifest, placement guide and top-view PNG is asked.
 
@@ -200,7 +194,7 @@ def write_visuals(
     if top_view is not None and inputs.top_view is not None:
         written.append(_write_top_view_png(inputs.top_view, top_view))
     if html is not None:
-        meta = {"policy": report.get("policy"), "scene": report.get("scene")}
+        meta: dict[str, object] = {"policy": report.get("policy"), "scene": report.get("scene")}
         meta.update(title_meta or {})
         written.append(
             write_html_report(
@@ -228,7 +222,7 @@ def _write_top_view_png(view: TopView, path: Path) -> Path:
     return atomic_write_bytes(path, png.getvalue())
 
 
-def read_top_view(report: dict[str, Any], report_path: Path) -> TopView | None:
+def read_top_view(report: ReportJson, report_path: Path) -> TopView | None:
     """The top view :func:`emit` stored beside ``report_path`` (None when there is none).
 
     Raises
@@ -267,7 +261,7 @@ def read_top_view(report: dict[str, Any], report_path: Path) -> TopView | None:
 
 def _visual(
     result: Evaluation,
-    report: dict[str, Any],
+    report: ReportJson,
     report_dir: Path,
     stem: str,
     log_path: Path,

@@ -11,45 +11,30 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Literal
 
 from pytest_pbs.core.analysis import Analysis, analyze
+from pytest_pbs.core.documents import ControlJson, LeafFieldsJson, ReportJson, ReportMetaJson
+from pytest_pbs.core.factors import Level
+from pytest_pbs.core.gate import BaselineGate, FailExpression, FamilyGate
 from pytest_pbs.core.payload import CellPayload
 from pytest_pbs.core.records import RolloutRecord
-from pytest_pbs.core.regression import (
-    BaselineGate,
-    FailExpression,
-    RunSummary,
-    gate_against_baseline,
-)
 from pytest_pbs.core.search import get_strategy
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.core.topview import TopView
 from pytest_pbs.core.verdict import (
-    Thresholds,
     Verdict,
     check_error_rate,
-    check_fr,
-    check_region_llr,
-    check_scan,
 )
 from pytest_pbs.core.workspace import Grid
-from pytest_pbs.errors import PbsInputError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.json_report import report_dict, verdict_json
 from pytest_pbs.report.manifest import build_manifest
+from pytest_pbs.results.gating import Baseline, check_baseline_fits, gate_reasons
 
 __all__ = ["Baseline", "CellPayloads", "Evaluation", "check_baseline_fits", "evaluate", "stage_of"]
 
 Cell = tuple[int, int]
-
-
-@dataclass(frozen=True)
-class Baseline:
-    """A report to gate against and where it came from (named in messages)."""
-
-    report: Mapping[str, Any]
-    source: str
 
 
 @dataclass(frozen=True)
@@ -101,8 +86,9 @@ class Evaluation:
         Every rollout analysed, in canonical order (the rollout log's body).
     stage_records : tuple of RolloutRecord
         This run's rollouts only (what a multi-stage strategy keeps for its next stage).
-    gate : BaselineGate or None
-        The comparison with a baseline or stored run, when one was given.
+    gate : BaselineGate, FamilyGate or None
+        The comparison with a baseline or stored run (or a family of them), when one was given
+        (not for an early decision against a baseline: its section is ``early_stop``).
     control : dict or None
         Summary of the control arm (distractor removed), when it ran.
     manifest : dict or None
@@ -124,12 +110,12 @@ class Evaluation:
     analysis: Analysis
     verdict: Verdict
     missing_cells: tuple[Cell, ...]
-    report: dict[str, Any]
+    report: ReportJson
     records: tuple[RolloutRecord, ...]
     stage_records: tuple[RolloutRecord, ...] = ()
-    gate: BaselineGate | None = None
-    control: dict[str, Any] | None = None
-    manifest: dict[str, Any] | None = None
+    gate: BaselineGate | FamilyGate | None = None
+    control: ControlJson | None = None
+    manifest: dict[str, object] | None = None
     top_view: TopView | None = None
     stage: int = 0
     stage_note: str | None = None
@@ -140,33 +126,6 @@ class Evaluation:
     def finished(self) -> bool:
         """False while a multi-stage strategy has stages left."""
         return self.stage_note is None
-
-
-def check_baseline_fits(baseline: Baseline, settings: PbsSettings, test_name: str) -> None:
-    """Refuse, before any rollout runs, a baseline that is malformed or from another grid or
-    workspace than the test's settings (the message names the baseline's source).
-
-    Raises
-    ------
-    PbsInputError
-        If the baseline cannot gate this test.
-    """
-    summary = RunSummary.from_report(dict(baseline.report), baseline.source)
-    if summary.grid != settings.grid:
-        raise PbsInputError(
-            f"baseline {baseline.source} has a {summary.grid}x{summary.grid} grid, {test_name} "
-            f"runs {settings.grid}x{settings.grid}: compare runs on the same grid"
-        )
-    if settings.workspace is None:  # the scene's: compared once the run has it
-        return
-    ours = settings.workspace.as_tuple()
-    if any(
-        abs(a - b) > 1e-9 * max(1.0, abs(a)) for a, b in zip(summary.workspace, ours, strict=True)
-    ):
-        raise PbsInputError(
-            f"baseline {baseline.source} covers workspace {list(summary.workspace)}, {test_name} "
-            f"{list(ours)}: compare runs on the same workspace"
-        )
 
 
 def stage_of(payloads: CellPayloads) -> tuple[int, int]:
@@ -205,11 +164,14 @@ def _records(payloads: CellPayloads) -> tuple[list[RolloutRecord], list[Cell]]:
     return records, infeasible
 
 
-def _scene_meta(cells: Mapping[Cell, CellPayload]) -> dict[str, Any]:
+_LABELS: tuple[Literal["scene", "policy", "instruction"], ...] = ("scene", "policy", "instruction")
+
+
+def _scene_meta(cells: Mapping[Cell, CellPayload]) -> ReportMetaJson:
     """``scene`` / ``policy`` / ``instruction`` labels that the test attached to its cells."""
-    meta: dict[str, Any] = {}
+    meta: ReportMetaJson = {}
     for payload in cells.values():
-        for name in ("scene", "policy", "instruction"):
+        for name in _LABELS:
             value = payload.get("labels", {}).get(name)
             if value is not None and name not in meta:
                 meta[name] = value
@@ -237,7 +199,7 @@ def _demo_draws(cells: Mapping[Cell, CellPayload]) -> dict[Cell, list[Position |
     return draws
 
 
-def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str, Any] | None:
+def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> ControlJson | None:
     """Failure rates of the control arm (distractor removed), overall and per cell, and its
     error outcomes (``errors``: cell, k, seed, position and message of each)."""
     if not control:
@@ -245,7 +207,7 @@ def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str
     n = [[0] * grid.n for _ in range(grid.n)]
     failures = [[0] * grid.n for _ in range(grid.n)]
     errors = 0
-    listed: list[dict[str, Any]] = []
+    listed: list[dict[str, object]] = []
     for (row, col), payload in sorted(control.items()):
         for obj in payload["records"]:
             if obj.get("error") is not None:
@@ -272,23 +234,6 @@ def control_summary(control: Mapping[Cell, CellPayload], grid: Grid) -> dict[str
         "cells_n": n,
         "cells_failures": failures,
         "errors": listed,
-    }
-
-
-def _gate_json(gate: BaselineGate, source: str) -> dict[str, Any]:
-    """The report's ``baseline`` section: each region marked new / known / rise / gone."""
-    return {
-        "source": source,
-        "passed": gate.passed,
-        "regions": [
-            {
-                "cells": [list(c) for c in r.cells],
-                "bounds": list(r.bounds),
-                "status": r.status,
-                "p_value": r.p_value,
-            }
-            for r in gate.regions
-        ],
     }
 
 
@@ -332,7 +277,7 @@ def _coverage_reasons(coverage: _Coverage, grid: Grid, any_records: bool) -> lis
         names = ", ".join(f"r{r}c{c}" for r, c in empty[:8]) + (" ..." if len(empty) > 8 else "")
         reasons.append(
             f"{len(empty)} of {grid.n_cells} cells recorded no rollout ({names}: the test "
-            "returned early, was skipped or feasible= raised): the map is incomplete"
+            "failed, returned early, was skipped or feasible= raised): the map is incomplete"
         )
     if coverage.all_rejected:
         reasons.append(
@@ -340,61 +285,15 @@ def _coverage_reasons(coverage: _Coverage, grid: Grid, any_records: bool) -> lis
             "feasibility test (nothing could be placed)"
         )
     elif not any_records:
-        reasons.append("no rollout was recorded: call pbs_cell.record() in the test")
+        reasons.append(
+            "no rollout was recorded: run them with pbs_cell.run(scene, policy) or record "
+            "each with pbs_cell.record(position, failed=...) in the test"
+        )
     return reasons
 
 
-def _gate(
-    analysis: Analysis,
-    settings: PbsSettings,
-    current: dict[str, Any],
-    baseline: Baseline | None,
-    compare_fail: Sequence[FailExpression],
-    early_stop: Mapping[str, Any] | None = None,
-) -> tuple[list[str], BaselineGate | None, list[str]]:
-    """``(reasons, gate, usage errors)``: the thresholds, then the scan or the baseline gate."""
-    thresholds = Thresholds(settings.alpha, settings.max_fr, settings.max_llr)
-    reasons = [
-        m
-        for m in (
-            check_fr(analysis, thresholds.max_fr),
-            check_region_llr(analysis, thresholds.max_llr),
-        )
-        if m
-    ]
-    if baseline is None and early_stop is not None and early_stop.get("stopped_at"):
-        return [r for r in [early_stop_reason(early_stop)] if r] + reasons, None, []
-    if baseline is None:
-        scan_reason = check_scan(analysis, thresholds.alpha)
-        return ([scan_reason] if scan_reason else []) + reasons, None, []
-    try:
-        gate = gate_against_baseline(
-            RunSummary.from_report(current, "this run"),
-            RunSummary.from_report(dict(baseline.report), baseline.source),
-            settings.alpha,
-        )
-    except PbsInputError as exc:
-        return [*reasons, str(exc)], None, [f"pytest-pbs: {exc}"]
-    reasons.extend(gate.reasons)
-    reasons.extend(m for e in compare_fail if (m := e.fails(dict(baseline.report), current)))
-    current["baseline"] = _gate_json(gate, baseline.source)
-    return reasons, gate, []
-
-
-def early_stop_reason(section: Mapping[str, Any]) -> str | None:
-    """The FAIL reason of a group-sequential scan that crossed its rejection boundary."""
-    if section.get("decision") != "fail" or not section.get("looks"):
-        return None
-    look = section["looks"][-1]
-    return (
-        f"significant blind spot: the early-stop scan's max LLR {look['statistic']:.3f} > "
-        f"{look['reject_boundary']:.3f} at stage {look['stage']} of {section['stages']} "
-        f"(alpha spent {look['alpha_spent']:.4g} of {section['alpha']:g})"
-    )
-
-
 def _error_rate_reason(
-    analysis: Analysis, control: Mapping[str, Any] | None, max_error_rate: float | None
+    analysis: Analysis, control: ControlJson | None, max_error_rate: float | None
 ) -> str | None:
     n_errors, n_rollouts = analysis.n_errors, analysis.n_rollouts
     if control is not None:
@@ -405,8 +304,8 @@ def _error_rate_reason(
 
 def _leaf_fields(
     records: Sequence[RolloutRecord], settings: PbsSettings, grid: Grid
-) -> Mapping[str, object]:
-    """The mixed-resolution report fields of a finished refining search (else none)."""
+) -> LeafFieldsJson | None:
+    """The mixed-resolution report fields of a finished refining search (else None)."""
     from pytest_pbs.core.analysis import permutation_rng
     from pytest_pbs.core.leaves import leaves_report
     from pytest_pbs.core.search.base import feasible_cells
@@ -414,7 +313,7 @@ def _leaf_fields(
 
     strategy = get_strategy(settings.strategy)
     if not isinstance(strategy, RefineStrategy):
-        return {}
+        return None
     selection = strategy.select_records(
         grid,
         settings.grid * settings.grid * settings.k,
@@ -429,7 +328,7 @@ def _leaf_fields(
     return leaves_report(selection, grid)
 
 
-def _level_seed(settings: PbsSettings, levels: Mapping[str, Any]) -> int:
+def _level_seed(settings: PbsSettings, levels: Mapping[str, Level]) -> int:
     """The seed a level combination drew its positions (and demo positions) from."""
     from pytest_pbs.core.factors import level_indices, level_seed
 
@@ -445,7 +344,7 @@ def evaluate(
     n_demos: int = 40,
     command: str | None = None,
     max_error_rate: float | None = None,
-    early_stop: Mapping[str, Any] | None = None,
+    early_stop: Mapping[str, object] | None = None,
 ) -> Evaluation:
     """Analyse one pbs test, gate it and build its report and manifest (no I/O).
 
@@ -480,18 +379,56 @@ def evaluate(
     settings = payloads.settings
     grid = Grid(settings.require_workspace(), settings.grid)
     own, infeasible = _records(payloads)
-    stage, n_stages = stage_of(payloads)
-    stage_note: str | None = None
-    if stage < n_stages - 1:
-        stage_note = (
-            f"stage {stage + 1} of {n_stages} of strategy {settings.strategy!r} done "
-            f"({len(own)} rollouts kept); run the same command again for stage {stage + 2}"
-        )
-        records = _canonical(list(own))
-    else:
-        records = _canonical(list(earlier_stages) + own)
+    stage, stage_note, records = _stage(payloads, own, earlier_stages)
     started = time.perf_counter()
-    analysis = analyze(
+    analysis = _analyze(records, grid, settings, infeasible)
+    analysis_s = time.perf_counter() - started
+    coverage = _coverage(payloads, grid)
+    meta, levels, control = _report_meta(payloads, grid, coverage, command)
+    current = report_dict(analysis, meta=meta)
+    if early_stop is not None:
+        current["early_stop"] = dict(early_stop)
+    if stage_note is None and records and (leaf := _leaf_fields(records, settings, grid)):
+        current = {**current, **leaf}
+
+    gate: BaselineGate | FamilyGate | None = None
+    usage_errors: list[str] = []
+    error_reason = _error_rate_reason(analysis, control, max_error_rate)
+    reasons = [error_reason] if error_reason else []
+    if not error_reason:  # a broken set-up gives no blind-spot verdict, so none is said
+        reasons, gate, usage_errors = gate_reasons(
+            analysis, settings, current, baseline, compare_fail, early_stop
+        )
+    reasons += _coverage_reasons(coverage, grid, bool(records))
+    if stage_note is not None:
+        reasons = []  # an unfinished search is not gated
+        current["stage_note"] = stage_note
+    verdict = Verdict(not reasons, tuple(reasons))
+    current["verdict"] = verdict_json(analysis, verdict)
+    return Evaluation(
+        key=key,
+        settings=settings,
+        analysis=analysis,
+        verdict=verdict,
+        missing_cells=coverage.missing,
+        report=current,
+        records=tuple(records),
+        stage_records=tuple(_canonical(list(own))),
+        gate=gate,
+        control=control,
+        manifest=None if stage_note else _manifest(payloads, current, levels, n_demos),
+        top_view=_top_view(payloads.cells),
+        stage=stage,
+        stage_note=stage_note,
+        usage_errors=tuple(usage_errors),
+        analysis_s=analysis_s,
+    )
+
+
+def _analyze(
+    records: Sequence[RolloutRecord], grid: Grid, settings: PbsSettings, infeasible: list[Cell]
+) -> Analysis:
+    return analyze(
         records,
         grid,
         select=settings.select,
@@ -501,14 +438,33 @@ def evaluate(
         seed=settings.seed,
         infeasible_cells=infeasible,
     )
-    analysis_s = time.perf_counter() - started
-    coverage = _coverage(payloads, grid)
-    missing, empty = coverage.missing, coverage.empty
-    meta: dict[str, Any] = {
-        "test": key,
-        "settings": settings.to_json(),
-        "missing_cells": [list(c) for c in missing],
-        "empty_cells": [list(c) for c in empty],
+
+
+def _stage(
+    payloads: CellPayloads, own: list[RolloutRecord], earlier_stages: Sequence[RolloutRecord]
+) -> tuple[int, str | None, list[RolloutRecord]]:
+    """The strategy stage these payloads ran, a note when it is not the last (an unfinished
+    search is reported, not gated), and the records to analyse (every stage's at the last)."""
+    stage, n_stages = stage_of(payloads)
+    if stage < n_stages - 1:
+        note = (
+            f"stage {stage + 1} of {n_stages} of strategy {payloads.settings.strategy!r} done "
+            f"({len(own)} rollouts kept); run the same command again for stage {stage + 2}"
+        )
+        return stage, note, _canonical(list(own))
+    return stage, None, _canonical(list(earlier_stages) + own)
+
+
+def _report_meta(
+    payloads: CellPayloads, grid: Grid, coverage: _Coverage, command: str | None
+) -> tuple[ReportMetaJson, dict[str, Level] | None, ControlJson | None]:
+    """The report's fields beside the analysis, the test's factor levels (None without
+    factors) and the control arm's summary (None without one)."""
+    meta: ReportMetaJson = {
+        "test": payloads.key,
+        "settings": payloads.settings.to_json(),
+        "missing_cells": [list(c) for c in coverage.missing],
+        "empty_cells": [list(c) for c in coverage.empty],
         "reproduce": command,
     }
     meta.update(_scene_meta(payloads.cells))
@@ -518,54 +474,27 @@ def evaluate(
     control = control_summary(payloads.control, grid)
     if control is not None:
         meta["control"] = control
-    current = report_dict(analysis, meta=meta)
-    if early_stop is not None:
-        current["early_stop"] = dict(early_stop)
-    if stage_note is None and records:
-        current.update(_leaf_fields(records, settings, grid))
+    return meta, levels, control
 
-    reasons, gate, usage_errors = _gate(
-        analysis, settings, current, baseline, compare_fail, early_stop
-    )
-    reasons += _coverage_reasons(coverage, grid, bool(records))
-    error_reason = _error_rate_reason(analysis, control, max_error_rate)
-    if error_reason:
-        reasons.insert(0, error_reason)
-    if stage_note is not None:
-        reasons = []  # an unfinished search is not gated
-        current["stage_note"] = stage_note
-    verdict = Verdict(not reasons, tuple(reasons))
-    current["verdict"] = verdict_json(analysis, verdict)
 
-    manifest: dict[str, Any] | None = None
-    if stage_note is None:
-        manifest = build_manifest(
-            current,
-            scene_name=current.get("scene"),
-            instruction=current.get("instruction"),
-            policy=current.get("policy"),
-            feasible=settings.feasible,
-            n_demos=n_demos,
-            seed=settings.seed if levels is None else _level_seed(settings, levels),
-            draws=_demo_draws(payloads.cells),
-        )
-        if levels is not None:
-            manifest["levels"] = levels
-    return Evaluation(
-        key=key,
-        settings=settings,
-        analysis=analysis,
-        verdict=verdict,
-        missing_cells=missing,
-        report=current,
-        records=tuple(records),
-        stage_records=tuple(_canonical(list(own))),
-        gate=gate,
-        control=control,
-        manifest=manifest,
-        top_view=_top_view(payloads.cells),
-        stage=stage,
-        stage_note=stage_note,
-        usage_errors=tuple(usage_errors),
-        analysis_s=analysis_s,
+def _manifest(
+    payloads: CellPayloads,
+    current: ReportJson,
+    levels: dict[str, Level] | None,
+    n_demos: int,
+) -> dict[str, object]:
+    """The demonstration manifest of a finished search."""
+    settings = payloads.settings
+    manifest = build_manifest(
+        current,
+        scene_name=current.get("scene"),
+        instruction=current.get("instruction"),
+        policy=current.get("policy"),
+        feasible=settings.feasible,
+        n_demos=n_demos,
+        seed=settings.seed if levels is None else _level_seed(settings, levels),
+        draws=_demo_draws(payloads.cells),
     )
+    if levels is not None:
+        manifest["levels"] = levels
+    return manifest

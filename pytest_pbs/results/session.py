@@ -14,15 +14,19 @@ and finds (:class:`PbsSession`).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS
+from pytest_pbs.core.documents import ReportJson
+from pytest_pbs.core.factors import Level
 from pytest_pbs.core.payload import CellPayload, control_ignored_warning
 from pytest_pbs.core.regression import FailExpression
+from pytest_pbs.core.verdict import Verdict
 from pytest_pbs.errors import PbsMissingExtraError
 from pytest_pbs.options import DEFAULT_MAX_ERROR_RATE, PbsSettings
+from pytest_pbs.report.json_report import verdict_json
 from pytest_pbs.results.emit import emit, report_stem
 from pytest_pbs.results.evaluation import Baseline, CellPayloads, Evaluation, evaluate, stage_of
 from pytest_pbs.results.stages import completed_stages, stage_log_path
@@ -74,12 +78,16 @@ class SessionSettings:
         Demonstrations the manifest asks for (``--pbs-demos``).
     max_error_rate : float or None
         ``--pbs-max-error-rate``: more errored rollouts than this share fail a test.
+    strict_baseline : bool
+        ``--pbs-baseline-strict``: a test the baselines have no entry for fails (else it is
+        judged by its own scan, and said to be not gated).
     """
 
     baselines: Mapping[str, Baseline] = field(default_factory=dict)
     compare_fail: tuple[FailExpression, ...] = ()
     n_demos: int = DEFAULT_DEMOS
     max_error_rate: float | None = DEFAULT_MAX_ERROR_RATE
+    strict_baseline: bool = False
 
 
 @dataclass
@@ -122,6 +130,8 @@ class PbsSession:
     write_errors: list[str] = field(default_factory=list)
     early: dict[str, EarlyStopTracker] = field(default_factory=dict)
     _early_marks: dict[str, list[tuple[int, Cell]]] = field(default_factory=dict)
+    _early_collected: dict[str, dict[int, set[Cell]]] = field(default_factory=dict)
+    _early_baselines: dict[str, Baseline] = field(default_factory=dict)
     factor_results: list[FactorResult] = field(default_factory=list)
 
     def add(self, payload: CellPayload) -> None:
@@ -133,14 +143,39 @@ class PbsSession:
                 from pytest_pbs.results.early_stop import EarlyStopTracker
 
                 tracker = EarlyStopTracker(key, PbsSettings.from_json(payload["settings"]))
+                baseline = self._baseline_for(key, early=True)
+                if baseline is not None:
+                    tracker.against(baseline.report, baseline.source)
+                    self._early_baselines[key] = baseline
                 for stage, cell in self._early_marks.pop(key, []):
                     tracker.mark(stage, cell)
+                self._mark_not_collected(tracker)
                 self.early[key] = tracker
             self.early[key].add(payload)
             return
         store = self.control_payloads if payload.get("arm") == "control" else self.payloads
         cells = store.setdefault(payload["key"], {})
         cells[(int(payload["row"]), int(payload["col"]))] = payload
+
+    def collected_early(self, items: Mapping[str, Mapping[int, set[Cell]]]) -> None:
+        """The early-stop items this run collected: ``key -> {stage: cells}``.
+
+        A cell left out of a stage (deselected with ``-k``, say) never reports: it counts as
+        reported missing, so that the stage can still be decided.
+        """
+        self._early_collected = {key: dict(stages) for key, stages in items.items()}
+
+    def _mark_not_collected(self, tracker: EarlyStopTracker) -> None:
+        from pytest_pbs.results.early_stop import design_of
+
+        collected = self._early_collected.get(tracker.key)
+        if collected is None:
+            return
+        n = tracker.settings.grid
+        for stage in range(1, len(design_of(tracker.settings).bounds) + 1):
+            for cell in [(r, c) for r in range(n) for c in range(n)]:
+                if cell not in collected.get(stage, ()):
+                    tracker.mark(stage, cell)
 
     def mark_early(self, key: str, stage: int, cell: Cell) -> None:
         """An early-stop stage item of ``key`` ended without a payload (setup error, skip)."""
@@ -149,11 +184,13 @@ class PbsSession:
         else:
             self._early_marks.setdefault(key, []).append((stage, cell))
 
-    def _baseline_for(self, key: str) -> Baseline | None:
+    def _baseline_for(self, key: str, early: bool = False) -> Baseline | None:
         baselines = self.settings.baselines
         if key in baselines:
             return baselines[key]
-        if "*" in baselines and len(self.payloads) == 1:
+        # "*" gates a lone test; an early-stop test's first payload may come before the others
+        tests = set(self.payloads) | set(self.early) | {key}
+        if "*" in baselines and (len(tests) == 1 or early):
             return baselines["*"]
         return None
 
@@ -198,16 +235,19 @@ class PbsSession:
         if report_dir is not None and n_stages > 1 and stage == n_stages - 1:
             earlier = completed_stages(report_dir, stem, payloads.settings)
         tracker = self.early.get(payloads.key)
+        baseline = self._early_baselines.get(payloads.key) or self._baseline_for(payloads.key)
         result = evaluate(
             payloads,
             early_stop=None if tracker is None else tracker.summary(),
-            baseline=self._baseline_for(payloads.key),
+            baseline=baseline,
             compare_fail=self.settings.compare_fail,
             earlier_stages=earlier,
             n_demos=self.settings.n_demos,
             command=command,
             max_error_rate=self.settings.max_error_rate,
         )
+        if baseline is None and self.settings.baselines and result.stage_note is None:
+            result = self._not_gated(result)
         self.usage_errors.extend(result.usage_errors)
         ignored = control_ignored_warning(payloads.key, payloads.cells, payloads.control)
         if ignored:
@@ -222,10 +262,25 @@ class PbsSession:
                     stage_log_path(report_dir, stem, done).unlink(missing_ok=True)
         return result, files
 
+    def _not_gated(self, result: Evaluation) -> Evaluation:
+        """A test the baselines have no entry for: said so in the report and the summary, and
+        failed under ``--pbs-baseline-strict``."""
+        note = "not gated: no baseline entry"
+        report: ReportJson = {**result.report, "not_gated": "no baseline entry"}
+        if not self.settings.strict_baseline:
+            self.warnings.append(
+                f"pytest-pbs: {result.key} is {note} (its verdict is its own scan's); "
+                "--pbs-baseline-strict fails such a test"
+            )
+            return replace(result, report=report)
+        verdict = Verdict(False, (*result.verdict.reasons, f"{note} (--pbs-baseline-strict)"))
+        report["verdict"] = verdict_json(result.analysis, verdict)
+        return replace(result, verdict=verdict, report=report)
+
     def _finish_factors(self, report_dir: Path | None) -> None:
         """Per test with factors: the statistics across its level combinations and their files."""
         self.factor_results = []
-        groups: dict[str, list[tuple[PbsTestResult, dict[str, Any]]]] = {}
+        groups: dict[str, list[tuple[PbsTestResult, dict[str, Level]]]] = {}
         for result in self.results:
             found = _levels_of(self.payloads.get(result.evaluation.key, {}))
             if found is not None:
@@ -244,7 +299,7 @@ class PbsSession:
 
     def write_index(self, report_dir: Path) -> Path | None:
         """``index.html`` linking every pbs test's HTML report, when there are several."""
-        pages = [
+        pages: list[tuple[Mapping[str, object], Path]] = [
             (r.evaluation.report, report_dir / f"{r.stem}.html")
             for r in self.results
             if (report_dir / f"{r.stem}.html").is_file()
@@ -293,7 +348,7 @@ class FactorResult:
     warnings: tuple[str, ...] = ()
 
 
-def _levels_of(cells: Mapping[Cell, CellPayload]) -> tuple[dict[str, Any], str] | None:
+def _levels_of(cells: Mapping[Cell, CellPayload]) -> tuple[dict[str, Level], str] | None:
     """``(levels, factor group)`` of a test's payloads, None for a test without factors."""
     for payload in cells.values():
         if "levels" in payload and "factor_group" in payload:
@@ -303,7 +358,7 @@ def _levels_of(cells: Mapping[Cell, CellPayload]) -> tuple[dict[str, Any], str] 
 
 def _factor_result(
     group: str,
-    members: Sequence[tuple[PbsTestResult, dict[str, Any]]],
+    members: Sequence[tuple[PbsTestResult, dict[str, Level]]],
     report_dir: Path | None,
 ) -> FactorResult:
     """Analyse one test's level combinations together and write its factors files."""
@@ -332,7 +387,7 @@ def _factor_result(
     combinations = []
     for result, levels in members:
         ev = result.evaluation
-        entry: dict[str, Any] = {
+        entry: dict[str, object] = {
             "levels": levels,
             "key": ev.key,
             "n_rollouts": ev.analysis.n_rollouts,

@@ -19,12 +19,12 @@ import platform
 import re
 import subprocess
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from pytest_pbs.core import defaults
+from pytest_pbs.core.documents import ReportJson
 from pytest_pbs.core.files import create_text_exclusively, exclusive_lock, read_json_document
 from pytest_pbs.errors import PbsInputError
 
@@ -87,7 +87,7 @@ class StoredRun:
 
     path: Path
     number: int
-    data: dict[str, Any]
+    data: dict[str, object]
 
     @property
     def id(self) -> str:
@@ -95,9 +95,10 @@ class StoredRun:
         return f"{self.path.parent.name}/{self.path.stem}"
 
     @property
-    def tests(self) -> dict[str, Any]:
+    def tests(self) -> dict[str, ReportJson]:
         """Reports by test key."""
-        return dict(self.data.get("tests", {}))
+        tests = self.data.get("tests", {})  # an object: the stored-run schema says so
+        return dict(tests) if isinstance(tests, dict) else {}
 
 
 class RunStore:
@@ -142,7 +143,7 @@ class RunStore:
         number = int(path.name[:4]) if path.name[:4].isdigit() else 0
         return StoredRun(path, number, data)
 
-    def save(self, tests: dict[str, Any], name: str | None = None) -> StoredRun:
+    def save(self, tests: Mapping[str, ReportJson], name: str | None = None) -> StoredRun:
         """Save one session's reports as the next run of this machine.
 
         Concurrent saves (threads or processes) each get their own number; none overwrites
@@ -162,7 +163,7 @@ class RunStore:
             number = max((int(p.name[:4]) for p in folder.glob(_ENTRY)), default=0) + 1
             while True:
                 path = folder / f"{number:04d}_{commit}{suffix}.json"
-                data = {
+                data: dict[str, object] = {
                     "id": f"{machine}/{path.stem}",
                     "name": name,
                     "machine": machine,
@@ -179,23 +180,25 @@ class RunStore:
                 break
         return StoredRun(path, number, data)
 
-    def find(self, spec: str | None) -> StoredRun:
-        """The run named by ``spec``: None/"" = the latest, a number (``3``, ``0003``), a
-        ``<machine>/<stem>`` id, a file stem prefix, a ``--pbs-save`` name, or a path to a
-        stored run file."""
+    def find(self, spec: str | None, *, machine: str | None = None) -> StoredRun:
+        """The run named by ``spec``, among this machine's runs unless ``spec`` names another's.
+
+        ``spec``: None/"" = the latest, a number (``3``, ``0003``), a file stem prefix, a
+        ``--pbs-save`` name, or a path to a stored run file; these look only at the runs of
+        ``machine`` (default :func:`machine_id`: a shared store holds other machines' runs,
+        whose numbers mean something else). A ``<machine>/<stem>`` id names its machine.
+        """
         if spec and Path(spec).is_file():
             return self._load(Path(spec))
-        runs = self.runs()
+        here = machine or machine_id()
+        if spec and "/" in spec:  # <machine>/<stem>: that machine's folder
+            folder = spec.split("/", 1)[0]
+            named = [run for run in self.runs(folder) if run.id.startswith(spec)]
+            if named:
+                return named[-1]
+        runs = self.runs(here)
         if not runs:
-            if spec:
-                raise PbsInputError(
-                    f"{spec}: file not found, and no stored runs under {self.root}/ to look it "
-                    "up in (save one with --pbs-save or --pbs-autosave)"
-                )
-            raise PbsInputError(
-                f"no stored runs under {self.root}/: save one first with --pbs-save or "
-                "--pbs-autosave"
-            )
+            raise PbsInputError(self._nothing_here(spec, here))
         if not spec:
             return runs[-1]
         matches = [
@@ -217,3 +220,22 @@ class RunStore:
                 f"no stored run matches {spec!r} under {self.root}/ (latest: {known})"
             )
         return matches[-1]
+
+    def _nothing_here(self, spec: str | None, machine: str) -> str:
+        """Why nothing of ``machine`` can be found, and what to do."""
+        others = [run.id for run in self.runs() if run.path.parent.name != machine]
+        start = f"{spec}: file not found, and no" if spec else "no"
+        if others:
+            return (
+                f"{start} stored runs of this machine ({machine}) under {self.root}/; it holds "
+                f"other machines' runs ({', '.join(others[-3:])}), not compared with by "
+                "default: save one here first (--pbs-save), or name one as <machine>/<stem>"
+            )
+        if spec:
+            return (
+                f"{start} stored runs under {self.root}/ to look it up in (save one with "
+                "--pbs-save or --pbs-autosave)"
+            )
+        return (
+            f"no stored runs under {self.root}/: save one first with --pbs-save or --pbs-autosave"
+        )

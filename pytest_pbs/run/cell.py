@@ -8,15 +8,17 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.core.defaults import DEFAULT_DEMOS, TOP_VIEW_SIZE
-from pytest_pbs.core.factors import escaped_id, level_id, level_indices, level_seed
+from pytest_pbs.core.factors import Level, escaped_id, level_id, level_indices, level_seed
+from pytest_pbs.core.interfaces import BatchedPolicy, Policy, Scene
 from pytest_pbs.core.payload import CellPayload, control_ignored_warning
 from pytest_pbs.core.records import RolloutRecord
-from pytest_pbs.core.seeding import Position, cell_positions
+from pytest_pbs.core.seeding import Feasibility, Position, cell_positions
 from pytest_pbs.core.topview import TopView, TopViewJson
 from pytest_pbs.core.workspace import Grid
-from pytest_pbs.errors import PbsInputError
+from pytest_pbs.errors import PbsInputError, PbsUsageError
 from pytest_pbs.options import PbsSettings
 from pytest_pbs.report.manifest import demo_draws
+from pytest_pbs.run.jobs import checked_steps
 from pytest_pbs.run.journal import CellJournal
 from pytest_pbs.run.scene_defaults import SCENE_DEFAULTS, completed_from_scene, levelled
 
@@ -67,7 +69,7 @@ class PbsCell:
         feasible_cell: bool = True,
         early_stage: int = 0,
         k_range: tuple[int, int] | None = None,
-        factors: Mapping[str, Any] | None = None,
+        factors: Mapping[str, Level] | None = None,
     ) -> None:
         self.row = row
         self.col = col
@@ -104,7 +106,7 @@ class PbsCell:
         self.executor: Executor | None = None
         self.plan: Callable[[str], Sequence[CellWork]] | None = None
         self._top_view_json: TopViewJson | None = None
-        self.factors: dict[str, Any] = dict(factors or {})
+        self.factors: dict[str, Level] = dict(factors or {})
         #: Seed of this item's draws: the run seed, or its level combination's level seed.
         self.draw_seed = level_seed(
             settings.seed, level_indices(settings.factors, self.factors) if self.factors else ()
@@ -138,7 +140,7 @@ class PbsCell:
             self._grid = Grid(workspace, self.settings.grid)
         return self._grid
 
-    def _take_scene_defaults(self, scene: Any, where: str) -> None:
+    def _take_scene_defaults(self, scene: Scene, where: str) -> None:
         """Fill in what the marker left to the scene (its ``workspace``, ``is_feasible``), for
         this cell and the test's later cells in this process.
 
@@ -201,7 +203,7 @@ class PbsCell:
         """
         return [p for p in self._drawn() if p.k not in self._reused]
 
-    def _checked(self, feasible: Any) -> Any:
+    def _checked(self, feasible: Callable[[float, float], object]) -> Feasibility:
         """``feasible`` that must answer a bool (``"no"`` or NaN would count as feasible)."""
 
         def check(x: float, y: float) -> bool:
@@ -253,7 +255,7 @@ class PbsCell:
         reused = [r for k, r in sorted(self._reused.items()) if k not in fresh]
         return reused + self._records
 
-    def record(self, position: Position | Any, failed: bool, **extra: Any) -> RolloutRecord:
+    def record(self, position: Position | object, failed: bool, **extra: object) -> RolloutRecord:
         """Record the outcome of the rollout run from ``position``.
 
         Parameters
@@ -271,11 +273,7 @@ class PbsCell:
         where = f"pbs_cell.record() in {self.test_key}[r{self.row}c{self.col}]"
         x, y, failed = self._checked_outcome(position, failed, where)
         error = extra.pop("error", None)
-        steps = extra.pop("steps", None)
-        if steps is not None and (
-            isinstance(steps, bool) or not hasattr(steps, "__index__") or int(steps) < 0
-        ):
-            raise PbsInputError(f"{where}: steps must be an integer >= 0, got {steps!r}")
+        steps = checked_steps(extra.pop("steps", None), where)
         self._check_position(position, x, y, where)
         try:
             json.dumps(extra, allow_nan=False)
@@ -291,7 +289,7 @@ class PbsCell:
             cell=(self.row, self.col),
             k=getattr(position, "k", None),
             error=None if error is None else str(error),
-            steps=None if steps is None else int(steps),
+            steps=steps,
             extra={**extra, "stage": self.stage} if self.stage else extra,
         )
         self._records.append(record)
@@ -304,7 +302,7 @@ class PbsCell:
         return record
 
     def _checked_outcome(
-        self, position: Position | Any, failed: object, where: str
+        self, position: Position | object, failed: object, where: str
     ) -> tuple[float, float, bool]:
         """``(x, y, failed)`` of a :meth:`record` call, or a usage error saying what is wrong."""
         x, y = getattr(position, "x", None), getattr(position, "y", None)
@@ -331,8 +329,8 @@ class PbsCell:
 
     def run(
         self,
-        scene: Callable[[], Any],
-        policy: Callable[[], Any],
+        scene: Callable[[], Scene],
+        policy: Callable[[], Policy | BatchedPolicy],
         *,
         horizon: int | None = None,
         batch: int | None = None,
@@ -367,15 +365,18 @@ class PbsCell:
 
         Raises
         ------
+        PbsUsageError
+            If a factory is not a picklable zero-argument callable (a built scene or policy,
+            a lambda), or ``batch`` is not an integer >= 1: the same in every cell, so the
+            plugin says it once for the session.
         PbsInputError
-            If a factory is not a picklable zero-argument callable, or the policy does not
-            fit the scene's observations.
+            If the policy does not fit the scene's observations.
         """
         where = f"pbs_cell.run() in {self.test_key}[r{self.row}c{self.col}]"
         scene = levelled(scene, self.factors, where)
         size = self.settings.batch if batch is None else batch
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-            raise PbsInputError(f"{where}: batch must be an integer >= 1, got {size!r}")
+            raise PbsUsageError(f"{where}: batch must be an integer >= 1, got {size!r}")
         if self.executor is not None:
             return self._run_on_executor(where, scene, policy, horizon, size)
         return self._run_here(where, scene, policy, horizon, size)
@@ -383,8 +384,8 @@ class PbsCell:
     def _run_here(
         self,
         where: str,
-        scene: Callable[[], Any],
-        policy: Callable[[], Any],
+        scene: Callable[[], Scene],
+        policy: Callable[[], Policy | BatchedPolicy],
         horizon: int | None,
         size: int,
     ) -> list[RolloutResult]:
@@ -401,7 +402,7 @@ class PbsCell:
             running = self.cache.policy(policy, slots)
             scenes = self.cache.scenes(scene, slots)
         except PbsInputError as exc:
-            raise PbsInputError(f"{where}: {exc}") from None
+            raise PbsUsageError(f"{where}: {exc}") from None
         self.cache.check(base, scenes[0])
         jobs = rollout_jobs(positions, distractor=self.distractor_present)
         first = len(self._records)
@@ -417,7 +418,9 @@ class PbsCell:
         self._records[first:] = sorted(self._records[first:], key=lambda r: order.get(r.k, -1))
         return results
 
-    def _built(self, where: str, scene: Callable[[], Any], policy: Callable[[], Any]) -> Any:
+    def _built(
+        self, where: str, scene: Callable[[], Scene], policy: Callable[[], Policy | BatchedPolicy]
+    ) -> Policy | BatchedPolicy:
         """The policy instance of :meth:`run` (built first) and the labels of its first scene."""
         from pytest_pbs.run.rollout import FactoryCache
 
@@ -429,7 +432,7 @@ class PbsCell:
             base = self.cache.policy(policy, 1)  # the instance itself, not a per-slot wrapper
             first = self.cache.scenes(scene, 1)[0]
         except PbsInputError as exc:
-            raise PbsInputError(f"{where}: {exc}") from None
+            raise PbsUsageError(f"{where}: {exc}") from None
         self._take_scene_defaults(first, where)
         self.cache.check(base, first)
         if "scene" not in self.labels:
@@ -459,8 +462,8 @@ class PbsCell:
     def _run_on_executor(
         self,
         where: str,
-        scene: Callable[[], Any],
-        policy: Callable[[], Any],
+        scene: Callable[[], Scene],
+        policy: Callable[[], Policy | BatchedPolicy],
         horizon: int | None,
         size: int,
     ) -> list[RolloutResult]:
@@ -477,7 +480,7 @@ class PbsCell:
                 self.cache = self.cache or FactoryCache()
                 self._take_scene_defaults(self.cache.scenes(scene, 1)[0], where)
         except PbsInputError as exc:
-            raise PbsInputError(f"{where}: {exc}") from None
+            raise PbsUsageError(f"{where}: {exc}") from None
         work = self.work()
         planned = self.plan or (lambda key: [work])
 
@@ -487,7 +490,7 @@ class PbsCell:
         try:
             outcome = self.executor.run_cell(work, scene, policy, horizon, size, plan)
         except PbsInputError as exc:
-            raise PbsInputError(f"{where}: {exc}") from None
+            raise PbsUsageError(f"{where}: {exc}") from None
         got = outcome.labels
         if "scene" not in self.labels and "scene" in got:
             self.labels["scene"] = got["scene"]
@@ -496,12 +499,12 @@ class PbsCell:
         if "policy" not in self.labels and "policy" in got:
             self.labels["policy"] = got["policy"]
         if outcome.top_view is not None:
-            self._top_view_json = outcome.top_view  # type: ignore[assignment]
+            self._top_view_json = outcome.top_view
         for position, result in zip(self.positions, outcome.results, strict=True):
             self._record_result(position, result)
         return outcome.results
 
-    def _check_position(self, position: Any, x: float, y: float, where: str) -> None:
+    def _check_position(self, position: object, x: float, y: float, where: str) -> None:
         """Refuse a position from another cell, outside this one, or recorded twice."""
         row, col = getattr(position, "row", None), getattr(position, "col", None)
         if isinstance(position, Position) and (row, col) != (self.row, self.col):
@@ -567,7 +570,7 @@ class PbsCell:
                 ]
             except Exception:  # feasible= raised: the manifest leaves the cell out
                 draws = [None]
-        levels: dict[str, Any] = (
+        levels: dict[str, object] = (
             {"levels": dict(self.factors), "factor_group": self.factor_group}
             if self.factors
             else {}

@@ -26,10 +26,9 @@ import math
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
-from typing import Any
 
 __all__ = [
     "RolloutDeadline",
@@ -77,7 +76,9 @@ class RolloutDeadline:
     def __init__(self, seconds: float | None = None) -> None:
         self.seconds = default_timeout() if seconds is None else seconds
         self._armed = False
-        self._previous_handler: Any = None
+        self._previous_handler: (
+            Callable[[int, FrameType | None], object] | int | signal.Handlers | None
+        ) = None
         self._previous_left = 0.0
         self._started = 0.0
 

@@ -8,14 +8,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import SupportsIndex
 
 import numpy as np
 
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.errors import PbsInputError
 
-__all__ = ["RolloutJob", "RolloutResult", "describe_error", "rollout_jobs"]
+__all__ = ["RolloutJob", "RolloutResult", "checked_steps", "describe_error", "rollout_jobs"]
 
 
 @dataclass(frozen=True)
@@ -66,9 +66,25 @@ class RolloutResult:
         """Whether this is an error outcome."""
         return self.error is not None
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, object]:
         """The fields as a JSON-ready dictionary."""
         return asdict(self)
+
+
+def checked_steps(steps: object, where: str) -> int | None:
+    """A rollout's ``steps`` as recorded (``pbs_cell.record(..., steps=n)``): ``None``, or an
+    integer >= 0.
+
+    Raises
+    ------
+    PbsInputError
+        For a bool, a non-integer or a negative number, prefixed by ``where``.
+    """
+    if steps is None:
+        return None
+    if not isinstance(steps, bool) and isinstance(steps, SupportsIndex) and int(steps) >= 0:
+        return int(steps)
+    raise PbsInputError(f"{where}: steps must be an integer >= 0, got {steps!r}")
 
 
 def describe_error(exc: BaseException) -> str:

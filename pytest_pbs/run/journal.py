@@ -35,7 +35,6 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.seeding import Position
@@ -45,8 +44,10 @@ from pytest_pbs.run.journal_files import (
     JournalFile,
     JournalMismatch,
     check_settings,
+    header_settings_of,
     journal_dir,
     journal_headers,
+    json_int,
     label_mismatch,
     read_journal,
     read_journal_file,
@@ -69,6 +70,7 @@ __all__ = [
     "JournalWriter",
     "check_settings",
     "crash_payload",
+    "header_settings_of",
     "journal_dir",
     "journal_headers",
     "read_journal",
@@ -84,7 +86,7 @@ class JournalWriter:
     so the journal written so far stays intact, and :class:`JournalError` says what happened.
     """
 
-    def __init__(self, path: Path, header: Mapping[str, Any]) -> None:
+    def __init__(self, path: Path, header: Mapping[str, object]) -> None:
         self.path = path
         flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
         try:
@@ -125,7 +127,7 @@ class JournalWriter:
                 "--pbs-resume",
             ) from None
 
-    def write(self, obj: Mapping[str, Any]) -> None:
+    def write(self, obj: Mapping[str, object]) -> None:
         """Append one JSON line and ``fsync`` it."""
         self._write(json.dumps(obj, allow_nan=False, separators=(",", ":")).encode() + b"\n")
 
@@ -170,7 +172,7 @@ class JournalContext:
         else:
             self.lineage = worker_lineage(self.root, self.run)
 
-    def _writer(self, key: str, settings: Mapping[str, Any]) -> JournalWriter:
+    def _writer(self, key: str, settings: Mapping[str, object]) -> JournalWriter:
         if key not in self.writers:
             directory = journal_dir(self.root, key)
             try:
@@ -206,7 +208,7 @@ class JournalContext:
             self.old[key] = read_journal(directory, lineage=self.lineage)
         return self.old[key]
 
-    def cell(self, key: str, settings: Mapping[str, Any], arm: str, stage: int) -> CellJournal:
+    def cell(self, key: str, settings: Mapping[str, object], arm: str, stage: int) -> CellJournal:
         """The journal hooks of one cell item."""
         return CellJournal(self, key, dict(settings), arm, stage)
 
@@ -223,7 +225,7 @@ class CellJournal:
 
     context: JournalContext
     key: str
-    settings: dict[str, Any]
+    settings: dict[str, object]
     arm: str
     stage: int
     checked: set[tuple[str | None, str | None]] = field(default_factory=set)
@@ -271,7 +273,7 @@ class CellJournal:
             and not entry.record.is_error
         }
 
-    def resolve(self, settings: Mapping[str, Any]) -> None:
+    def resolve(self, settings: Mapping[str, object]) -> None:
         """The cell's settings, completed from its scene: journaled in the header from now on,
         and checked against the journals a resume reuses (as the plugin checks the rest at
         collection).
@@ -319,9 +321,9 @@ def crash_payload(
     run: str,
     worker: str,
     reason: str,
-    settings: Mapping[str, Any] | None = None,
+    settings: Mapping[str, object] | None = None,
     labels: Mapping[str, str] | None = None,
-) -> dict[str, Any] | None:
+) -> dict[str, object] | None:
     """The payload of a cell whose worker died: what it finished, the rest as error outcomes.
 
     Parameters
@@ -345,7 +347,7 @@ def crash_payload(
     """
     files = [f for f in files if f.test == key]
     own = [f for f in files if f.run == run and f.header and f.header.get("worker") == worker]
-    header_settings = next((dict(f.header["settings"]) for f in own if f.header), None)
+    header_settings = next((header_settings_of(f.header) for f in own if f.header), None)
     settings = header_settings or (dict(settings) if settings is not None else None)
     if settings is None:
         return None
@@ -371,10 +373,10 @@ def _payload(
     col: int,
     arm: str,
     stage: int,
-    settings: Mapping[str, Any],
+    settings: Mapping[str, object],
     labels: Mapping[str, str],
     records: Sequence[RolloutRecord],
-) -> dict[str, Any]:
+) -> dict[str, object]:
     return {
         "key": key,
         "row": row,
@@ -432,12 +434,12 @@ def _error_at(position: Position, row: int, col: int, stage: int, reason: str) -
 
 
 def _centre_errors(
-    settings: Mapping[str, Any], row: int, col: int, reason: str
+    settings: Mapping[str, object], row: int, col: int, reason: str
 ) -> list[RolloutRecord]:
     """Crashed before drawing positions: K error outcomes at the cell centre."""
     from pytest_pbs.core.workspace import Grid, Workspace
 
-    grid = Grid(Workspace.from_sequence(settings["workspace"]), int(settings["grid"]))
+    grid = Grid(Workspace.from_sequence(settings["workspace"]), json_int(settings["grid"]))
     xmin, xmax, ymin, ymax = grid.cell_bounds(row, col)
     return [
         RolloutRecord(
@@ -448,5 +450,5 @@ def _centre_errors(
             k=k,
             error=reason,
         )
-        for k in range(int(settings["k"]))
+        for k in range(json_int(settings["k"]))
     ]

@@ -10,12 +10,11 @@ one file (:func:`read_journal_file`: a torn line is dropped), a test's folder
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
+from pytest_pbs.core.files import report_stem
 from pytest_pbs.core.records import RolloutRecord
 from pytest_pbs.core.seeding import Position
 from pytest_pbs.errors import PbsInputError
@@ -29,8 +28,10 @@ __all__ = [
     "JournalFile",
     "JournalMismatch",
     "check_settings",
+    "header_settings_of",
     "journal_dir",
     "journal_headers",
+    "json_int",
     "label_mismatch",
     "read_journal",
     "read_journal_file",
@@ -56,12 +57,8 @@ class JournalError(OSError):
 
 def journal_dir(root: Path, key: str) -> Path:
     """The journal folder of test ``key`` under ``root`` (the report directory): named after
-    the report files' stem (:func:`pytest_pbs.results.emit.report_stem`, which sits above this room,
-    hence the same rule spelled here; a unit test keeps the two equal)."""
-    path, _, name = key.partition("::")
-    module = Path(path).name.removesuffix(".py")
-    stem = f"{module}__{name.replace('::', '__')}" if name else module
-    return root / (re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("_") + SUFFIX)
+    the report files' stem (:func:`pytest_pbs.core.files.report_stem`)."""
+    return root / (report_stem(key) + SUFFIX)
 
 
 @dataclass(frozen=True)
@@ -106,7 +103,7 @@ class JournalFile:
     """
 
     path: Path
-    header: dict[str, Any] | None
+    header: dict[str, object] | None
     plans: dict[tuple[str, int, int, int], list[Position]] = field(default_factory=dict)
     entries: tuple[JournalEntry, ...] = ()
     torn: int = 0
@@ -114,24 +111,43 @@ class JournalFile:
     @property
     def run(self) -> str | None:
         """Id of the pytest run that wrote it."""
-        return None if self.header is None else self.header.get("run")
+        return None if self.header is None else _str_or_none(self.header.get("run"))
 
     @property
     def test(self) -> str | None:
         """Test key the file belongs to."""
-        return None if self.header is None else self.header.get("test")
+        return None if self.header is None else _str_or_none(self.header.get("test"))
 
 
-def _position(obj: Sequence[Any], row: int, col: int) -> Position:
+def _position(obj: Sequence[float], row: int, col: int) -> Position:
     x, y, seed, k = obj
     return Position(float(x), float(y), int(seed), int(k), row, col)
+
+
+def _str_or_none(value: object) -> str | None:
+    """A header's ``test`` / ``run``: :func:`_header` made sure it is text where present."""
+    return value if isinstance(value, str) else None
+
+
+def header_settings_of(header: Mapping[str, object]) -> dict[str, object]:
+    """A copy of a header's ``settings`` (an object wherever :func:`_header` kept it)."""
+    settings = header.get("settings")
+    return dict(settings) if isinstance(settings, Mapping) else {}
+
+
+def json_int(value: object) -> int:
+    """``int(value)`` of a number read back from JSON (a ``TypeError`` for anything else, as
+    ``int`` raises for ``None`` or a list)."""
+    if isinstance(value, (int, float, str)):
+        return int(value)
+    raise TypeError(f"expected a number, got {value!r}")
 
 
 def _text(value: object) -> str | None:
     return None if value is None else str(value)
 
 
-def _header(obj: object, *, complete: bool = False) -> dict[str, Any] | None:
+def _header(obj: object, *, complete: bool = False) -> dict[str, object] | None:
     """The header object of a journal's first line, or None when it is not one pytest-pbs
     writes: an object whose ``test`` and ``run`` are text and ``settings`` an object (each
     required with ``complete``, else where present)."""
@@ -144,9 +160,9 @@ def _header(obj: object, *, complete: bool = False) -> dict[str, Any] | None:
     return dict(obj)
 
 
-def _entry(obj: Mapping[str, Any], where: str) -> JournalEntry:
+def _entry(obj: Mapping[str, object], where: str) -> JournalEntry:
     record = RolloutRecord.from_json(obj["rollout"], where)
-    arm, stage = str(obj.get("arm", "distractor")), int(obj.get("stage", 0))
+    arm, stage = str(obj.get("arm", "distractor")), json_int(obj.get("stage", 0))
     return JournalEntry(record, arm, stage, _text(obj.get("scene")), _text(obj.get("policy")))
 
 
@@ -159,7 +175,7 @@ def read_journal_file(path: Path) -> JournalFile:
         data = path.read_bytes()
     except FileNotFoundError:
         return JournalFile(path, None)
-    header: dict[str, Any] | None = None
+    header: dict[str, object] | None = None
     plans: dict[tuple[str, int, int, int], list[Position]] = {}
     entries: list[JournalEntry] = []
     torn = 0
@@ -211,7 +227,7 @@ def read_journal(
     return [f for f in files if exclude_run is None or f.run != exclude_run]
 
 
-def journal_headers(root: Path, definition: str) -> list[tuple[Path, dict[str, Any]]]:
+def journal_headers(root: Path, definition: str) -> list[tuple[Path, dict[str, object]]]:
     """Headers of the journal files under ``root`` of the test function ``definition`` (its node
     id without parameters, parametrised variants included) that a resume of the latest run
     would reuse (see :mod:`pytest_pbs.run.lineage`).
@@ -222,7 +238,7 @@ def journal_headers(root: Path, definition: str) -> list[tuple[Path, dict[str, A
         For a file whose first line is not a journal header pytest-pbs writes, naming it.
     """
     named = read_lineage(root)
-    found: list[tuple[Path, dict[str, Any]]] = []
+    found: list[tuple[Path, dict[str, object]]] = []
     for path in sorted(root.glob(f"*{SUFFIX}/*.jsonl")):
         if path.is_symlink() or path.parent.is_symlink():
             continue
@@ -239,15 +255,17 @@ def journal_headers(root: Path, definition: str) -> list[tuple[Path, dict[str, A
                 f"(its first line is {first[:80].decode(errors='replace').strip()!r}); it was "
                 "edited or not written by pytest-pbs: delete that file, then resume"
             )
-        if named is not None and not named.reusable(header["run"]):
+        if named is not None and not named.reusable(_str_or_none(header["run"])):
             continue  # an older run's: never resumed
-        test = header["test"]
+        test = str(header["test"])
         if test == definition or test.startswith(definition + "["):
             found.append((path, header))
     return found
 
 
-def check_settings(path: Path, header: Mapping[str, Any], settings: Mapping[str, Any]) -> None:
+def check_settings(
+    path: Path, header: Mapping[str, object], settings: Mapping[str, object]
+) -> None:
     """Refuse a journal whose grid, workspace, K, seed or strategy differ from this run's.
 
     Raises
@@ -255,7 +273,7 @@ def check_settings(path: Path, header: Mapping[str, Any], settings: Mapping[str,
     JournalMismatch
         Naming the file, the field, both values and how to go on.
     """
-    journaled = header.get("settings", {})
+    journaled = header_settings_of(header)
     for name in SETTINGS_CHECKED:
         if name == "workspace" and settings.get(name) is None:
             continue  # the scene's: checked when pbs_cell.run takes it (CellJournal.resolve)

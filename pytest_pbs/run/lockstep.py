@@ -26,7 +26,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, TypeVar, TypeVarTuple
 
 import numpy as np
 
@@ -45,6 +45,7 @@ from pytest_pbs.run.jobs import RolloutJob, RolloutResult, describe_error
 __all__ = ["Capabilities", "SlotLoop", "seed_global_generators"]
 
 T = TypeVar("T")
+Ts = TypeVarTuple("Ts")
 #: ``step_without_images(action)`` of a scene: the step without rendering its cameras.
 BlindStep = Callable[[np.ndarray], tuple[Observation, bool]]
 
@@ -164,7 +165,7 @@ def _render_total(scene: Scene) -> float | None:
 
 
 def _guarded(
-    timer: RolloutDeadline, call: Callable[..., T], *args: Any
+    timer: RolloutDeadline, call: Callable[[*Ts], T], *args: *Ts
 ) -> tuple[T | None, BaseException | None]:
     """``(call(*args), None)`` under ``timer``, or ``(None, exception)``: nothing escapes."""
     try:
@@ -304,7 +305,7 @@ class SlotLoop:
             elif ended is not None:
                 self._end(slot, episode, ended, None)
 
-    def _select(self, slots: list[int]) -> tuple[Mapping[int, Any], dict[int, str]]:
+    def _select(self, slots: list[int]) -> tuple[Mapping[int, np.ndarray], dict[int, str]]:
         """The policy's actions for ``slots`` and the error text of each slot that failed."""
         observations = {slot: self.active[slot].observation for slot in slots}
         timer = self._deadline(*(self.active[slot] for slot in slots))
@@ -316,7 +317,9 @@ class SlotLoop:
         assert actions is not None
         return actions, {}
 
-    def _advance(self, slot: int, episode: _Episode, actions: Mapping[int, Any]) -> bool | None:
+    def _advance(
+        self, slot: int, episode: _Episode, actions: Mapping[int, np.ndarray]
+    ) -> bool | None:
         """Step ``slot`` with its action: its success once the rollout ended, else None.
 
         Raises

@@ -145,8 +145,12 @@ def factory_key(factory: object, what: str = "factory") -> bytes:
     Raises
     ------
     PbsInputError
-        If ``factory`` is not callable or cannot be pickled (a lambda, a local function).
+        If ``factory`` is a built scene or policy, is not callable, or cannot be pickled (a
+        lambda, a local function); the message says what to give instead.
     """
+    built = _built_object_advice(factory, what)
+    if built is not None:
+        raise PbsInputError(built)
     if not callable(factory):
         raise PbsInputError(f"{what} must be a zero-argument callable, got {factory!r}")
     try:
@@ -157,6 +161,29 @@ def factory_key(factory: object, what: str = "factory") -> bytes:
             "module-level function or class, or functools.partial of one, e.g. "
             'functools.partial(load_scene, "tabletop")'
         ) from None
+
+
+def _built_object_advice(factory: object, what: str) -> str | None:
+    """How to fix a scene or policy given built where ``run()`` takes a factory (else None)."""
+    import functools
+    import inspect
+
+    if isinstance(factory, (type, functools.partial)) or inspect.isroutine(factory):
+        return None
+    if any(hasattr(factory, name) for name in ("select_action", "select_actions", "reset_slot")):
+        kind, example = "policy", "functools.partial(load_policy, PATH)"
+    elif all(hasattr(factory, name) for name in ("reset", "step", "success")):
+        kind, example = "scene", 'functools.partial(load_scene, "tabletop")'
+    else:
+        return None
+    name = type(factory).__name__
+    return (
+        f"{what} got a built {kind} (a {name} object), but run() takes a factory: each worker "
+        f"process builds its own {kind} from it once and reuses it for every cell. Give the "
+        f"class ({what}{name}, if it takes no arguments), a functools.partial of what builds "
+        f"it ({what}{example}), or keep your object and run the rollouts yourself: "
+        "for position in pbs_cell.positions: ... pbs_cell.record(position, failed=...)"
+    )
 
 
 class FactoryCache:

@@ -15,16 +15,19 @@ import functools
 import inspect
 import weakref
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING
 
 from pytest_pbs.core.workspace import Workspace
-from pytest_pbs.errors import PbsInputError
+from pytest_pbs.errors import PbsInputError, PbsUsageError
 from pytest_pbs.options import PbsSettings
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.interfaces import Scene
 
 __all__ = ["SCENE_DEFAULTS", "SceneDefaults", "completed_from_scene", "levelled"]
 
 
-def completed_from_scene(settings: PbsSettings, scene: Any, where: str) -> PbsSettings:
+def completed_from_scene(settings: PbsSettings, scene: Scene, where: str) -> PbsSettings:
     """``settings`` with what the marker left out (``settings.from_scene``) from ``scene``.
 
     Raises
@@ -33,7 +36,7 @@ def completed_from_scene(settings: PbsSettings, scene: Any, where: str) -> PbsSe
         If the marker gave no workspace and the scene has none.
     """
     wanted = settings.from_scene
-    updates: dict[str, Any] = {"from_scene": frozenset()}
+    workspace, feasible = settings.workspace, settings.feasible
     if "workspace" in wanted:
         given = getattr(scene, "workspace", None)
         if given is None:
@@ -43,10 +46,12 @@ def completed_from_scene(settings: PbsSettings, scene: Any, where: str) -> PbsSe
                 "workspace=(xmin, xmax, ymin, ymax) in the marker"
             )
         bounds = given.as_tuple() if isinstance(given, Workspace) else given
-        updates["workspace"] = Workspace.from_sequence(bounds, where=f"{where}: scene workspace")
+        workspace = Workspace.from_sequence(bounds, where=f"{where}: scene workspace")
     if "feasible" in wanted and callable(getattr(scene, "is_feasible", None)):
-        updates["feasible"] = scene.is_feasible
-    return dataclasses.replace(settings, **updates)
+        feasible = scene.is_feasible
+    return dataclasses.replace(
+        settings, from_scene=frozenset(), workspace=workspace, feasible=feasible
+    )
 
 
 class SceneDefaults:
@@ -73,14 +78,15 @@ SCENE_DEFAULTS = SceneDefaults()
 
 
 def levelled(
-    scene: Callable[..., Any], factors: Mapping[str, Any], where: str
-) -> Callable[[], Any]:
+    scene: Callable[..., Scene], factors: Mapping[str, object], where: str
+) -> Callable[[], Scene]:
     """The scene factory called with an item's factor levels as keyword arguments.
 
     Raises
     ------
-    PbsInputError
-        If the factory takes none of the factors' names as keyword arguments.
+    PbsUsageError
+        If the factory takes none of the factors' names as keyword arguments (the same in
+        every cell: said once for the session).
     """
     if not factors:
         return scene
@@ -93,7 +99,7 @@ def levelled(
         takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
         missing = [n for n in factors if n not in params and not takes_any]
         if missing:
-            raise PbsInputError(
+            raise PbsUsageError(
                 f"{where}: the scene factory {scene!r} takes no keyword argument "
                 f"{', '.join(map(repr, missing))}, but the marker's factors= name "
                 f"{'it' if len(missing) == 1 else 'them'}; make the factory accept each "

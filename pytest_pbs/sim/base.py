@@ -123,7 +123,7 @@ def orbit_camera(
         check_factor_range(scene, name, value, *CAMERA_LIMITS[name])
     if (yaw, pitch, distance) == (0.0, 0.0, 1.0):
         return
-    m: mujoco.MjModel = model  # type: ignore[assignment]
+    m: mujoco.MjModel = model
     cam = _world_fixed_camera(m, camera, scene)
     pos = np.array(m.cam_pos[cam], dtype=float)
     rot = np.zeros(9)

@@ -29,14 +29,8 @@ from robosuite.models.objects import BoxObject
 from pytest_pbs.core.interfaces import Observation, Policy
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.sim.base import (
-    STATE_KEY,
-    TASK_KEY,
-    PlacementRejected,
-    SimulationError,
-    image_key,
-    top_view_pixels,
-)
+from pytest_pbs.sim.base import STATE_KEY, PlacementRejected, top_view_pixels
+from pytest_pbs.sim.robosuite_base import RobosuiteSceneBase, reset_grippers, seeded_global_rng
 
 __all__ = ["LiftExpert", "RobosuiteLiftScene"]
 
@@ -76,7 +70,7 @@ class _LiftWithDistractor(Lift):  # type: ignore[misc]
         self.model.worldbody.append(top)
 
 
-class RobosuiteLiftScene:
+class RobosuiteLiftScene(RobosuiteSceneBase):
     """robosuite Lift with one distractor cube, behind the :class:`~pytest_pbs.sim.Scene` protocol.
 
     Parameters
@@ -90,10 +84,9 @@ class RobosuiteLiftScene:
     """
 
     name = "robosuite-lift"
+    action_label = "robosuite-lift"
     instruction = "lift the red cube"
     workspace = Workspace(xmin=-0.20, xmax=0.20, ymin=-0.20, ymax=0.20)
-    action_dim = 7
-    control_hz = 20.0
 
     def __init__(
         self,
@@ -105,7 +98,26 @@ class RobosuiteLiftScene:
         self.camera_names = tuple(cameras)
         self.image_size = int(image_size)
         use_camera = bool(self.camera_names)
-        self.env = _LiftWithDistractor(
+        with seeded_global_rng(0):
+            self.env = self._build(use_camera)
+        self._gate_cameras()
+        self._disable_costly_rendering()
+        self._raw: dict[str, Any] = {}
+        self._distractor_present = True
+        self._distractor_joint = self.env.distractor.joints[0]
+        with seeded_global_rng(0), self._no_images():
+            self.env.reset()
+        # Reference state of the feasibility check: cube at its nominal centre, distractor parked.
+        sim = self.env.sim
+        cube_z = TABLE_Z + float(self.env.cube.size[2]) + 0.001
+        sim.data.set_joint_qpos(self.env.cube.joints[0], np.array([0, 0, cube_z, 1, 0, 0, 0]))
+        sim.data.set_joint_qpos(self._distractor_joint, np.array([*PARKING, 1, 0, 0, 0]))
+        sim.forward()
+        self._nominal_qpos = np.asarray(self._data.qpos).copy()
+        self._scratch = mujoco.MjData(self._model)
+
+    def _build(self, use_camera: bool) -> _LiftWithDistractor:
+        return _LiftWithDistractor(
             robots="Panda",
             has_renderer=False,
             has_offscreen_renderer=use_camera,
@@ -119,34 +131,14 @@ class RobosuiteLiftScene:
             hard_reset=False,
             reward_shaping=False,
         )
-        self._disable_costly_rendering()
-        self._raw: dict[str, Any] = {}
-        self._distractor_present = True
-        self._distractor_joint = self.env.distractor.joints[0]
-        self.env.reset()
-        # Reference state of the feasibility check: cube at its nominal centre, distractor parked.
-        sim = self.env.sim
-        cube_z = TABLE_Z + float(self.env.cube.size[2]) + 0.001
-        sim.data.set_joint_qpos(self.env.cube.joints[0], np.array([0, 0, cube_z, 1, 0, 0, 0]))
-        sim.data.set_joint_qpos(self._distractor_joint, np.array([*PARKING, 1, 0, 0, 0]))
-        sim.forward()
-        self._nominal_qpos = np.asarray(self._data.qpos).copy()
-        self._scratch = mujoco.MjData(self._model)
 
     @property
-    def _model(self) -> mujoco.MjModel:
-        return self.env.sim.model._model
+    def _sim(self) -> Any:
+        return self.env.sim
 
     @property
-    def _data(self) -> mujoco.MjData:
-        return self.env.sim.data._data
-
-    def _disable_costly_rendering(self) -> None:
-        m = self.env.sim.model._model
-        m.vis.quality.shadowsize = 0
-        m.vis.quality.offsamples = 0
-        m.mat_reflectance[:] = 0
-        m.light_castshadow[:] = 0
+    def _robosuite_env(self) -> Any:
+        return self.env
 
     # ------------------------------------------------------------------ placement
     def _clear_of_cube(self, x: float, y: float) -> bool:
@@ -189,11 +181,9 @@ class RobosuiteLiftScene:
             If the distractor moved while settling.
         """
         rng = np.random.default_rng(int(seed))
-        saved = np.random.get_state()  # noqa: NPY002 (robosuite samples from the global RNG)
-        try:
+        with seeded_global_rng(seed), self._no_images():
             self.env.reset()
-        finally:
-            np.random.set_state(saved)  # noqa: NPY002
+            reset_grippers(self.env)
         sim = self.env.sim
         cube_xy = rng.uniform(-CUBE_JITTER, CUBE_JITTER, 2)
         cube_z = TABLE_Z + float(self.env.cube.size[2]) + 0.001
@@ -216,8 +206,9 @@ class RobosuiteLiftScene:
         sim.data.set_joint_qpos(self._distractor_joint, place)
         sim.data.set_joint_qvel(self._distractor_joint, np.zeros(6))
         sim.forward()
-        for _ in range(2):  # settle with the arm holding still (0.1 s)
-            self._raw, *_ = self.env.step(np.zeros(self.action_dim))
+        with self._no_images():  # settle with the arm holding still (0.1 s)
+            self.env.step(np.zeros(self.action_dim))
+        self._raw, *_ = self.env.step(np.zeros(self.action_dim))
         if distractor_xy is not None:
             pos = sim.data.get_joint_qpos(self._distractor_joint)[:3]
             problem = self._settle_error(pos, (place[0], place[1]))
@@ -230,46 +221,20 @@ class RobosuiteLiftScene:
             )
         return self._observation()
 
-    def step(self, action: np.ndarray) -> tuple[Observation, bool]:
-        """Apply a 7-d OSC_POSE action for one control step; ``done`` at success."""
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (self.action_dim,):
-            raise PbsInputError(f"robosuite-lift expects a 7-d action, got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise SimulationError(f"non-finite action {a.tolist()}")
-        self._raw, _reward, _done, _info = self.env.step(np.clip(a, -1.0, 1.0))
-        if not np.all(np.isfinite(self._data.qpos)):
-            raise SimulationError("physics became unstable (non-finite state)")
-        return self._observation(), self.success()
-
     def success(self) -> bool:
         """robosuite's Lift success: the cube is more than 4 cm above the table."""
         return bool(self.env._check_success())
 
-    def _observation(self) -> Observation:
-        raw = self._raw
-        state = np.concatenate(
+    def _state(self, raw: dict[str, Any]) -> np.ndarray:
+        return np.concatenate(
             [raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]]
-        ).astype(np.float32)
-        obs: Observation = {STATE_KEY: state, TASK_KEY: self.instruction}
-        for camera in self.camera_names:
-            obs[image_key(camera)] = np.ascontiguousarray(raw[f"{camera}_image"][::-1])
-        return obs
+        )
 
     # ------------------------------------------------------------------ views
     def top_view(self, size: int = 512) -> np.ndarray:
-        """Orthographic view from above, image right = +x, image up = +y.
-
-        Rendered through robosuite's own offscreen context (a second GL context in the same
-        thread would corrupt robosuite's camera observations).
-        """
-        size = int(size)
-        if not 1 <= size <= 2048:
-            raise PbsInputError(f"top view size must be in 1..2048 pixels, got {size}")
-        if self.env.sim._render_context_offscreen is None:
-            raise PbsInputError("robosuite-lift renders a top view only with a camera enabled")
-        image = self.env.sim.render(width=size, height=size, camera_name="pbs_top")
-        return np.ascontiguousarray(np.asarray(image, dtype=np.uint8)[::-1])
+        """Orthographic view from above, image right = +x, image up = +y (the model's
+        ``pbs_top`` camera, drawn by a renderer of its own)."""
+        return self._render_top(size, "pbs_top")
 
     def top_view_extent(self) -> tuple[float, float, float, float]:
         """World rectangle the top view covers."""
@@ -291,17 +256,13 @@ class RobosuiteLiftScene:
             return None
         return np.asarray(self.env.sim.data.get_joint_qpos(self._distractor_joint)[:3]).copy()
 
-    def physics_state(self) -> np.ndarray:
-        """Time, qpos and qvel as one array, for determinism checks."""
-        d = self._data
-        return np.concatenate([d.qpos, d.qvel])
-
     def expert(self) -> Policy:
         """A fresh scripted OSC pick-and-lift expert."""
         return LiftExpert(self)
 
     def close(self) -> None:
         """Close the robosuite environment and top-view renderers."""
+        self._close_top_renderers()
         self.env.close()
 
 

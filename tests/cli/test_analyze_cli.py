@@ -292,6 +292,7 @@ def test_help_explains_negative_bounds(capsys) -> None:
     assert code == 0 and "--workspace=-0.3,0.3,-0.2,0.2" in out
 
 
+@pytest.mark.slow
 def test_console_script_exit_codes(tmp_path: Path, log: Path, assert_schema_valid) -> None:
     script = Path(sys.executable).parent / "pytest-pbs"
     if not script.exists():

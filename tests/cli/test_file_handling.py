@@ -231,6 +231,7 @@ def _check_store(root: Path, count: int) -> None:
     assert not list((root / machine_id()).glob(".*.tmp"))
 
 
+@pytest.mark.slow
 def test_forty_concurrent_saves_in_processes(tmp_path: Path) -> None:
     context = multiprocessing.get_context("fork")
     processes = [context.Process(target=_save, args=(str(tmp_path), i)) for i in range(40)]

@@ -60,6 +60,7 @@ def _assert_escaped(page: str) -> None:
     assert all("alert" not in s for s in re.findall(r"<script>(.*?)</script>", page, re.S))
 
 
+@pytest.mark.slow
 def test_report_and_index_escape_labels_test_ids_instructions_and_errors(tmp_path: Path) -> None:
     session = PbsSession()
     for name in ("one", "two"):

@@ -14,21 +14,20 @@ import pytest
 from scipy.stats import binomtest
 
 from pytest_pbs.core.analysis import analyze
+from pytest_pbs.core.gate import RunSummary, compare_cells, gate_against_baseline, pair_runs
 from pytest_pbs.core.records import RolloutRecord
-from pytest_pbs.core.regression import (
-    INDEPENDENT_CELL_TEST,
-    PAIRED_CELL_TEST,
-    RunSummary,
+from pytest_pbs.core.stats.multiple_testing import (
     benjamini_hochberg,
-    compare_cells,
-    gate_against_baseline,
     holm,
     holm_levels,
+    tarone_family,
+)
+from pytest_pbs.core.stats.two_sample import (
+    INDEPENDENT_CELL_TEST,
+    PAIRED_CELL_TEST,
     independent_contrast_p,
-    pair_runs,
     paired_contrast_p,
     sign_test_p,
-    tarone_family,
 )
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.report.json_report import report_dict
@@ -38,6 +37,7 @@ multitest = pytest.importorskip("statsmodels.stats.multitest")
 GRID = Grid(Workspace(0.0, 1.0, 0.0, 1.0), 7)
 
 
+@pytest.mark.slow
 def test_holm_and_bh_match_statsmodels() -> None:
     rng = np.random.default_rng(0)
     for _ in range(100):

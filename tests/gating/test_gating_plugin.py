@@ -59,7 +59,7 @@ def test_same_policy_against_its_own_earlier_report_passes(project: pytest.Pytes
     baseline = project.path / "before" / "test_policy__test_policy.report.json"
     again = _run(project, True, "--pbs-seed=4", f"--pbs-baseline={baseline}")
     assert again.ret == 0, again.stdout.str()
-    again.stdout.fnmatch_lines(["*known blind spot, still there: cells*"])
+    again.stdout.fnmatch_lines(["*known blind spot, no significant change: cells*"])
 
 
 @pytest.mark.parametrize("content", [None, "{not json", '{"grid": 7}'])
@@ -120,3 +120,63 @@ def test_control_arm_runs_the_same_seeds_without_the_distractor(project: pytest.
         Path(project.path / "rep" / "test_policy__test_policy.report.json").read_text()
     )
     assert report["control"]["n_rollouts"] == report["n_rollouts"] == 9 * 16
+
+
+def _report_of(project: pytest.Pytester, folder: str) -> dict:
+    path = project.path / folder / "test_policy__test_policy.report.json"
+    return json.loads(path.read_text())
+
+
+def _run_mode(pytester: pytest.Pytester, hot: bool, mode: str, *args: str) -> pytest.RunResult:
+    flag = pytester.path / "HOT"
+    if hot:
+        flag.touch()
+    else:
+        flag.unlink(missing_ok=True)
+    if mode == "n2":
+        return pytester.runpytest_subprocess("-n", "2", "--pbs-permutations=299", *args)
+    return pytester.runpytest("-p", "no:xdist", "--pbs-permutations=299", *args)
+
+
+@pytest.mark.parametrize("mode", ["no-xdist", "n2"])
+def test_early_stop_against_a_baseline_decides_early_both_ways(
+    project: pytest.Pytester, mode: str
+) -> None:
+    assert _run(project, False, "--pbs-seed=11", "--pbs-report=base").ret == 0
+    early = ("--pbs-seed=11", "--pbs-baseline=base", "--pbs-early-stop")
+    same = _run_mode(project, False, mode, *early, "--pbs-report=s")
+    assert same.ret == 0, same.stdout.str()
+    section = _report_of(project, "s")["early_stop"]
+    assert section["decision"] == "pass" and section["against"].startswith("base")
+    assert section["n_rollouts"] <= section["budget"] / 2
+    hot = _run_mode(project, True, mode, *early, "--pbs-report=h")
+    assert hot.ret == 1
+    section = _report_of(project, "h")["early_stop"]
+    assert section["decision"] == "fail" and section["stopped_at"] < section["stages"]
+    hot.stdout.fnmatch_lines(["*failure rose against the baseline base*strongest rise in cells*"])
+
+
+def test_early_stop_needs_a_paired_single_baseline(project: pytest.Pytester) -> None:
+    for folder, seed in (("a", 12), ("b", 13)):
+        assert _run(project, False, f"--pbs-seed={seed}", f"--pbs-report={folder}").ret == 0
+    other_seed = _run(project, False, "--pbs-seed=14", "--pbs-baseline=a", "--pbs-early-stop")
+    assert other_seed.ret == pytest.ExitCode.USAGE_ERROR
+    other_seed.stdout.fnmatch_lines(["*pairs each rollout*--pbs-seed=12*"])
+    family = _run(
+        project, False, "--pbs-seed=12", "--pbs-baseline=a", "--pbs-baseline=b", "--pbs-early-stop"
+    )
+    assert family.ret == pytest.ExitCode.USAGE_ERROR
+    family.stdout.fnmatch_lines(["*family gate is a fixed-sample test*"])
+
+
+def test_several_baselines_are_a_family(project: pytest.Pytester) -> None:
+    for folder, seed in (("a", 21), ("b", 22), ("c", 23)):
+        assert _run(project, False, f"--pbs-seed={seed}", f"--pbs-report={folder}").ret == 0
+    family = ["--pbs-baseline=a", "--pbs-baseline=b", "--pbs-baseline=c"]
+    same = _run(project, False, "--pbs-seed=24", *family, "--pbs-report=now")
+    assert same.ret == 0, same.stdout.str()
+    assert _report_of(project, "now")["baseline"]["family"] is True
+    same.stdout.fnmatch_lines(["*note: within retrain variation of a family of 3 checkpoints*"])
+    hot = _run(project, True, "--pbs-seed=25", *family)
+    assert hot.ret == 1
+    hot.stdout.fnmatch_lines(["*beyond retrain variation*"])

@@ -137,6 +137,59 @@ def test_same_seed_same_state(scene) -> None:
     np.testing.assert_array_equal(run(), run())
 
 
+def _expert_run(scene: Any, xy: tuple[float, float], steps: int, blind: bool = False) -> Any:
+    """The expert from ``xy`` for ``steps`` control steps: the state after every step and the
+    frames a chunking policy reads (every tenth); ``blind`` draws only those frames."""
+    obs = scene.reset(xy, seed=3)
+    expert = scene.expert()
+    states, frames = [], []
+    for t in range(steps):
+        if t % 10 == 0:
+            frames.append(obs["observation.images.agentview"])
+        action = expert.select_action(obs)
+        if blind and t % 10 != 9:
+            obs, _done = scene.step_without_images(action)
+            assert "observation.images.agentview" not in obs
+        else:
+            obs, _done = scene.step(action)
+        states.append(scene.physics_state())
+    return np.array(states), np.array(frames)
+
+
+NEAR = (-0.10, 0.36)  # beside the bowl's far rim, where the fingers go down
+
+
+def test_a_rollout_depends_on_its_position_and_seed_only(scene) -> None:
+    """The same episode after another one (that ended with the gripper closed) and in a
+    scene built after numpy's global generator moved on: the same states and frames."""
+    first = _expert_run(scene, NEAR, 60)
+    _expert_run(scene, FREE, 45)  # ends holding the bowl: the gripper's command is "close"
+    again = _expert_run(scene, NEAR, 60)
+    np.random.seed(12345)  # noqa: NPY002 (what robosuite and LIBERO draw from)
+    other = load_scene(
+        "libero", suite="libero_spatial", task_id=0, cameras=("agentview",), image_size=64
+    )
+    try:
+        elsewhere = _expert_run(other, NEAR, 60)
+    finally:
+        other.close()
+    for run in (again, elsewhere):
+        np.testing.assert_array_equal(first[0], run[0])
+        np.testing.assert_array_equal(first[1], run[1])
+
+
+def test_frames_nobody_reads_are_not_drawn_and_change_nothing(scene) -> None:
+    """Skipped frames, and a top view drawn in between, leave the frames that are drawn
+    exactly as they were."""
+    drawn = _expert_run(scene, NEAR, 40)
+    scene.top_view(512)  # robosuite's own context would have grown its framebuffer here
+    before = scene.render_time_total
+    blind = _expert_run(scene, NEAR, 40, blind=True)
+    np.testing.assert_array_equal(drawn[0], blind[0])
+    np.testing.assert_array_equal(drawn[1], blind[1])
+    assert scene.render_time_total > before  # the frames read were drawn
+
+
 def test_rollout_and_removed_distractor(scene) -> None:
     result = run_rollout(scene, _Still(), FREE, seed=1, horizon=5)
     assert result.error is None and result.failed and result.steps == 5

@@ -86,6 +86,7 @@ def test_missing_cells_fail_the_verdict() -> None:
     assert any("did not report" in r for r in result.verdict.reasons)
 
 
+@pytest.mark.slow
 def test_reports_draw_the_labelled_scene_object_not_a_default_one(tmp_path: Path) -> None:
     # a scene built with non-default arguments (here: its own extent): the report must show it
     scene = SyntheticScene((-0.4, 0.9, -0.3, 1.1))

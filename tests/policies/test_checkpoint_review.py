@@ -110,3 +110,25 @@ def test_a_pickle_adapter_beside_a_processors_safetensors_is_refused(tmp_path: P
         check_weight_files(tmp_path, allow_pickle=False)
     (tmp_path / "adapter_model.safetensors").write_bytes(b"")
     check_weight_files(tmp_path, allow_pickle=False)
+
+
+@pytest.mark.parametrize("base", ["lerobot/act_aloha_sim", "https://example.org/ckpt", "missing"])
+def test_an_adapter_whose_base_is_not_a_local_folder_is_refused(tmp_path: Path, base: str) -> None:
+    from pytest_pbs.policies.lerobot.loading import adapter_base_path
+
+    adapter = tmp_path / "adapter"
+    adapter.mkdir()
+    (adapter / "adapter_config.json").write_text(json.dumps({"base_model_name_or_path": base}))
+    with pytest.raises(PbsInputError, match="is not a folder here") as caught:
+        adapter_base_path(adapter)
+    assert base in str(caught.value) and str(adapter) in str(caught.value)
+
+
+def test_an_adapter_names_its_local_base_relative_to_its_folder(tmp_path: Path) -> None:
+    from pytest_pbs.policies.lerobot.loading import adapter_base_path
+
+    (tmp_path / "base").mkdir()
+    adapter = tmp_path / "adapter"
+    adapter.mkdir()
+    (adapter / "adapter_config.json").write_text(json.dumps({"base_model_name_or_path": "../base"}))
+    assert adapter_base_path(adapter).resolve() == (tmp_path / "base").resolve()

@@ -54,6 +54,7 @@ def _within(seconds: float, call: Any) -> tuple[BaseException | None, float]:
     return outcome[0], time.monotonic() - start
 
 
+@pytest.mark.slow
 def test_an_oft_server_trickling_its_answer_runs_out_of_the_deadline() -> None:
     with loopback_trickling_oft_server(every=0.5) as server:
         client = RemotePolicy(server.uri, timeout=2.0, retries=0, connect_timeout=2.0)
@@ -67,6 +68,7 @@ def test_an_oft_server_trickling_its_answer_runs_out_of_the_deadline() -> None:
     assert took < 20.0
 
 
+@pytest.mark.slow
 def test_a_vla_eval_server_flooding_stale_actions_runs_out_of_the_deadline() -> None:
     model = loopback_counting_model()
     with loopback_vla_eval_server(model, stale_every=0.05) as server:

@@ -230,6 +230,7 @@ class _RawServer:
         self._thread.join(timeout=5)
 
 
+@pytest.mark.slow
 def test_a_server_without_first_frame_is_a_remote_policy_error() -> None:
     def silent(conn: Any) -> None:
         time.sleep(2.0)
@@ -307,6 +308,7 @@ def test_a_server_that_keeps_dropping_is_named_after_the_retries() -> None:
     assert client.stats.reconnects == 2
 
 
+@pytest.mark.slow
 def test_a_request_that_times_out_names_the_server() -> None:
     def mute(conn: Any) -> None:
         conn.send(packb({}))

@@ -130,6 +130,26 @@ def test_a_slot_gives_its_unbatched_actions_whatever_its_batch_mates(
     np.testing.assert_allclose(swapped[3], alone[0], atol=1e-5)
 
 
+def test_exact_batches_give_each_slot_its_unbatched_actions_to_the_bit(
+    diffusion: LeRobotPolicy,
+) -> None:
+    """``exact_batches``: one forward pass per slot, so batch mates change no bit (a shared
+    pass only matches to the last bits, which LIBERO's contacts turn into another rollout)."""
+    frames = _observations(6, seed=6)
+    streams = {0: frames[0:2] * 4, 1: frames[2:4] * 4, 2: frames[4:6] * 4}  # 8 steps, 1 chunk
+    seeds = {0: 41, 1: 42, 2: 43}
+    alone = {slot: _alone(diffusion, seeds[slot], streams[slot]) for slot in seeds}
+    diffusion.exact_batches = True
+    try:
+        calls = diffusion.inference_calls
+        together = _lockstep(diffusion, seeds, streams)
+        assert diffusion.inference_calls - calls == 3  # one pass per slot, not one for all
+    finally:
+        diffusion.exact_batches = False
+    for slot in seeds:
+        np.testing.assert_array_equal(together[slot], alone[slot])
+
+
 def test_stateless_chunks_match_an_episodes_chunks(diffusion: LeRobotPolicy) -> None:
     """What ``pytest-pbs serve`` answers for ``[seed, 0]`` is the episode's first chunk."""
     frame = _observations(1, seed=8)[0]

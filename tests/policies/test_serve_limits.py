@@ -165,3 +165,35 @@ def test_serve_names_a_checkpoint_by_its_folder_only() -> None:
         proc.wait(timeout=10)
     assert metadata["policy"] == "act_tabletop"
     assert str(BUNDLED.parent) not in repr(metadata)
+
+
+class synthetic_UnboundServer:  # a test double: it never opens a socket
+    """Stands in for the openpi server so that the non-loopback warning can be checked without
+    binding anything but loopback on this machine."""
+
+    max_frame_bytes = 2**20
+    uri = "ws://0.0.0.0:8000"
+
+    def __init__(self, policy: object, **options: object) -> None:
+        self.options = options
+
+    def serve_forever(self) -> None:
+        raise KeyboardInterrupt
+
+    def stop(self) -> None:
+        pass
+
+
+def test_serving_on_a_non_loopback_host_warns_before_it_serves(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import pytest_pbs.policies.serve as serve_module
+    from pytest_pbs.cli import main
+
+    monkeypatch.setattr(serve_module, "OpenpiPolicyServer", synthetic_UnboundServer)
+    monkeypatch.setattr(serve_module, "load_served_policy", lambda spec, **kwargs: object())
+    assert main(["serve", "some:policy", "--host", "0.0.0.0"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: serving on 0.0.0.0, not loopback" in err and "no authentication" in err
+    assert main(["serve", "some:policy", "--host", "127.0.0.1"]) == 0
+    assert "warning" not in capsys.readouterr().err

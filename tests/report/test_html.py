@@ -7,6 +7,8 @@ import json
 import re
 from pathlib import Path
 
+import pytest
+
 from pytest_pbs.cli import main
 from pytest_pbs.core.records import read_rollout_log
 from pytest_pbs.report.html import write_html_report
@@ -53,6 +55,7 @@ def test_report_page(synthetic: tuple, tmp_path: Path) -> None:
     assert "scene double" in text and "policy synthetic-field" in text
 
 
+@pytest.mark.slow
 def test_index_links_every_report(synthetic: tuple, tmp_path: Path) -> None:
     _, _, report = synthetic
     first = write_html_report(report, tmp_path / "a.html")
@@ -69,6 +72,7 @@ def test_index_links_every_report(synthetic: tuple, tmp_path: Path) -> None:
     assert "1 failed the gate" in text
 
 
+@pytest.mark.slow
 def test_cli_renders_from_report_json_and_from_log(
     synthetic: tuple, tmp_path: Path, capsys: object
 ) -> None:

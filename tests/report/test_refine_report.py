@@ -75,6 +75,7 @@ def test_manifest_positions_lie_in_the_selected_leaves(
     assert guide.read_bytes().startswith(b"\x89PNG")
 
 
+@pytest.mark.slow
 def test_html_lists_the_regions_below_the_grid(refined_report: dict[str, Any]) -> None:
     from pytest_pbs.report.html import render_html_report
 

@@ -16,9 +16,9 @@ from pytest_pbs.core.factors import (
     parse_factors,
 )
 from pytest_pbs.core.records import RolloutRecord
-from pytest_pbs.core.regression import holm
 from pytest_pbs.core.seeding import cell_positions
 from pytest_pbs.core.stats.factors import additive_deviance, factor_test, strata_deviance
+from pytest_pbs.core.stats.multiple_testing import holm
 from pytest_pbs.core.workspace import Grid, Workspace
 from pytest_pbs.errors import PbsInputError
 
@@ -147,6 +147,7 @@ def _simulate(effect: float, local: bool, rng: np.random.Generator) -> np.ndarra
     return np.stack([n, rng.binomial(n, p)])
 
 
+@pytest.mark.slow
 def test_false_alarms_at_alpha_without_a_factor_effect() -> None:
     rng = np.random.default_rng(11)
     sims, alpha = 150, 0.05
@@ -161,6 +162,7 @@ def test_false_alarms_at_alpha_without_a_factor_effect() -> None:
     assert max(hits.values()) / sims <= bound, hits
 
 
+@pytest.mark.slow
 def test_power_with_a_factor_effect() -> None:
     """The blind spot gone at level 1 (local), or every cell +0.25 at level 1 (a shift):
     the factor's p-value min(1, 2 min(any, main)) finds them (benchmarks/factor_tests.py
@@ -195,6 +197,7 @@ def _tables_with_margins(n: np.ndarray, f: np.ndarray) -> tuple[list[np.ndarray]
     return tables, np.array(weights) / sum(weights)
 
 
+@pytest.mark.slow
 def test_margin_tables_follow_the_exact_conditional_law() -> None:
     from scipy.stats import chisquare
 
@@ -214,6 +217,7 @@ def test_margin_tables_follow_the_exact_conditional_law() -> None:
     assert stat.pvalue > 1e-3, (observed, law * 20_000)
 
 
+@pytest.mark.slow
 def test_interaction_p_matches_the_enumerated_conditional_p() -> None:
     """The Monte Carlo p estimates the exact conditional P(D* >= D | both margins)."""
     n = np.array([[3, 3], [3, 3], [3, 3], [2, 4]])

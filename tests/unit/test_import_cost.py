@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -50,6 +52,7 @@ def _modules_after_warm_up(with_reports: bool) -> tuple[list[str], list[str]]:
     return before, after
 
 
+@pytest.mark.slow
 def test_the_warm_up_imports_what_the_session_end_needs() -> None:
     # the xdist controller runs it while the workers roll out: the statistics' scipy modules,
     # and matplotlib's when reports are written, are in place when the last cell comes in
@@ -82,6 +85,7 @@ def _modules_pytest_rewrote(extra_env: dict[str, str]) -> list[str]:
     ]
 
 
+@pytest.mark.slow
 def test_written_bytecode_leaves_a_pytest_process_nothing_to_rewrite() -> None:
     # Where PYTHONDONTWRITEBYTECODE is set pytest caches none of the modules it rewrites (every
     # plugin's, each test module): make writes that bytecode first, or every process re-wrote

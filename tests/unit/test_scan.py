@@ -112,6 +112,7 @@ def brute_p(max_obs: float, maxima: list[float]) -> float:
     return (1 + exceed) / (len(maxima) + 1)
 
 
+@pytest.mark.slow
 @settings(max_examples=120, deadline=None)
 @given(scan_inputs(), st.integers(0, 2**32 - 1))
 def test_scan_matches_brute_force_max_and_permutation_p(
@@ -187,6 +188,7 @@ def brute_force_iterative(
         removed |= block.ravel()
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(scan_inputs(), st.integers(0, 2**32 - 1), st.sampled_from([0.05, 0.1, 0.25, 0.5]))
 def test_secondary_windows_come_from_rescans_without_the_earlier_ones(
@@ -333,6 +335,7 @@ def test_permutations_that_can_never_reach_alpha_are_refused() -> None:
     assert check_permutations(9, 0.1) is None and check_permutations(8, 0.1) is not None
 
 
+@pytest.mark.slow
 def test_same_windows_and_p_values_in_distribution_as_the_old_scan() -> None:
     """The summed-area scan against the kept brute-force implementation (tests/unit)."""
     from reference_scan import reference_window_scan

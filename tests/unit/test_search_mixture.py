@@ -30,6 +30,7 @@ def test_planted_blind_spot_is_selected_with_its_size(cells: list[tuple[int, int
     assert hits >= 16
 
 
+@pytest.mark.slow
 def test_flat_field_rarely_selects_anything() -> None:
     rates = np.full((7, 7), 0.2)
     alarms = 0

@@ -75,6 +75,7 @@ def kneed_reference(llr: np.ndarray) -> set[int] | None:
         ).map(lambda values: np.array(values).reshape(side, side))
     )
 )
+@pytest.mark.slow
 def test_kneedle_matches_kneed(llr: np.ndarray) -> None:
     result = select_kneedle(llr)
     expected = kneed_reference(llr)

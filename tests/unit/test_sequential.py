@@ -198,6 +198,7 @@ def test_the_plug_in_design_before_passes_early_at_most_beta_on_its_own_case() -
     assert early[0.0] / runs > 0.5
 
 
+@pytest.mark.slow
 def test_conditional_acceptance_equals_the_brute_force_profile() -> None:
     """``r_w`` against scipy's noncentral hypergeometric pmf, profiled by a bounded optimiser,
     on unequal counts with an empty cell; the bound is never below the sup, and close."""

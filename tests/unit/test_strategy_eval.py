@@ -148,6 +148,7 @@ def test_row_zero_is_the_smallest_y() -> None:
     assert failures[0].sum() == 20 and failures[1].sum() == 0
 
 
+@pytest.mark.slow
 def test_same_seed_same_result_and_repeats_are_prefix_stable() -> None:
     kwargs = dict(budget=490, delta=0.2, seed=3)
     a = simulate(synthetic_truth(), get_strategy("sequential"), GRID, repeats=6, **kwargs)

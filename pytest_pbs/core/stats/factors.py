@@ -108,18 +108,7 @@ def additive_deviance(
     p = rates(a, b)
     ll = _loglik(n_, f_, p)
     for _ in range(max_iter):
-        resid = f_ - n_ * p
-        w = n_ * p * (1.0 - p) + 1e-12
-        g_a, g_b = resid.sum(axis=1), resid.sum(axis=0)[1:]
-        d_a, d_b = w.sum(axis=1) + 1e-9, w.sum(axis=0)[1:] + 1e-9
-        c = w[:, 1:]  # S x (L-1): cross second derivatives
-        schur = np.diag(d_b) - c.T @ (c / d_a[:, None])
-        rhs = g_b - c.T @ (g_a / d_a)
-        try:
-            step_b = np.linalg.solve(schur + 1e-9 * np.eye(levels - 1), rhs)
-        except np.linalg.LinAlgError:
-            step_b = np.zeros(levels - 1)
-        step_a = (g_a - c @ step_b) / d_a
+        step_a, step_b = _newton_step(n_, f_, p)
         scale = 1.0
         while True:
             a_new = a + scale * step_a
@@ -135,6 +124,24 @@ def additive_deviance(
         if done:
             break
     return max(0.0, 2.0 * (sat - ll)), p
+
+
+def _newton_step(n: np.ndarray, f: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The additive model's Newton step (strata, levels 1..L-1) at fitted rates ``p``, the
+    level block solved through the Schur complement of the diagonal stratum block."""
+    levels = n.shape[1]
+    resid = f - n * p
+    w = n * p * (1.0 - p) + 1e-12
+    g_a, g_b = resid.sum(axis=1), resid.sum(axis=0)[1:]
+    d_a, d_b = w.sum(axis=1) + 1e-9, w.sum(axis=0)[1:] + 1e-9
+    c = w[:, 1:]  # S x (L-1): cross second derivatives
+    schur = np.diag(d_b) - c.T @ (c / d_a[:, None])
+    rhs = g_b - c.T @ (g_a / d_a)
+    try:
+        step_b = np.linalg.solve(schur + 1e-9 * np.eye(levels - 1), rhs)
+    except np.linalg.LinAlgError:
+        step_b = np.zeros(levels - 1)
+    return (g_a - c @ step_b) / d_a, step_b
 
 
 def _informative(n: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

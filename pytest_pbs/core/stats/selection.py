@@ -6,12 +6,16 @@ import math
 import re
 import warnings
 from dataclasses import dataclass
+from typing import TypeVar, overload
 
 import numpy as np
 import numpy.typing as npt
 
 from pytest_pbs.core.stats.llr import scan_llr
 from pytest_pbs.errors import PbsInputError
+
+#: A summed-area table of counts or of float scores.
+_Table = TypeVar("_Table", npt.NDArray[np.int64], npt.NDArray[np.float64])
 
 BoolGrid = npt.NDArray[np.bool_]
 
@@ -153,11 +157,7 @@ class Window:
 
     def cells(self) -> list[tuple[int, int]]:
         """The window's cells in row-major order."""
-        return [
-            (r, c)
-            for r in range(self.row, self.row + self.height)
-            for c in range(self.col, self.col + self.width)
-        ]
+        return window_cells(self.row, self.col, self.height, self.width)
 
 
 @dataclass(frozen=True)
@@ -229,17 +229,23 @@ def window_shapes(n: int, max_window: int) -> list[tuple[int, int]]:
     return [(h, w) for h in range(1, side + 1) for w in range(1, side + 1)]
 
 
-def summed_area(grid: npt.ArrayLike) -> npt.NDArray[np.int64]:
-    """Summed-area table ``S`` of ``(..., n, n)`` integers, ``S[..., i, j] = sum grid[..., :i,
-    :j]``."""
-    values = np.asarray(grid, dtype=np.int64)
+@overload
+def summed_area(grid: npt.ArrayLike) -> npt.NDArray[np.int64]: ...
+@overload
+def summed_area(grid: npt.ArrayLike, dtype: type[np.int64]) -> npt.NDArray[np.int64]: ...
+@overload
+def summed_area(grid: npt.ArrayLike, dtype: type[np.float64]) -> npt.NDArray[np.float64]: ...
+def summed_area(grid: npt.ArrayLike, dtype: type[np.generic] = np.int64) -> np.ndarray:
+    """Summed-area table ``S`` of ``(..., n, n)`` values (integers unless ``dtype`` says
+    otherwise), ``S[..., i, j] = sum grid[..., :i, :j]``."""
+    values = np.asarray(grid, dtype=dtype)
     shape = (*values.shape[:-2], values.shape[-2] + 1, values.shape[-1] + 1)
-    table = np.zeros(shape, dtype=np.int64)
+    table = np.zeros(shape, dtype=dtype)
     table[..., 1:, 1:] = values.cumsum(axis=-1).cumsum(axis=-2)
     return table
 
 
-def block_sums(table: npt.NDArray[np.int64], h: int, w: int) -> npt.NDArray[np.int64]:
+def block_sums(table: _Table, h: int, w: int) -> _Table:
     """Sums of every ``h x w`` window from a summed-area table: ``(..., n-h+1, n-w+1)``,
     indexed by the window's lower-left cell ``[row, col]``."""
     rows = table.shape[-2] - h
@@ -250,6 +256,11 @@ def block_sums(table: npt.NDArray[np.int64], h: int, w: int) -> npt.NDArray[np.i
         - table[..., h:, :cols]
         + table[..., :rows, :cols]
     )
+
+
+def window_cells(row: int, col: int, height: int, width: int) -> list[tuple[int, int]]:
+    """The cells of the ``height x width`` window at ``(row, col)``, row-major."""
+    return [(r, c) for r in range(row, row + height) for c in range(col, col + width)]
 
 
 def window_llrs(

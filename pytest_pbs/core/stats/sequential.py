@@ -22,19 +22,18 @@ window LLR over the rollouts of stages ``1..j``, as in
   (``2 - 2 Phi(z_{1-alpha/2} / sqrt t)``). The rejection boundaries ignore the acceptance
   boundary (*non-binding* futility), so the false-alarm rate stays ``<= alpha`` whatever the
   acceptance rule does.
-- **Accept (PASS) when ``L_j < ln beta``**, against a design alternative: a 2x2 blind spot
-  (one cell if ``W = 1``) ``rise`` above the rest at a uniformly drawn position. ``L_j`` is
-  :func:`mixture_llr`, the log likelihood ratio of that alternative against a flat field on
-  the rollouts of stages ``1..j``. Under the alternative ``exp(-L_j)`` (flat against the
-  alternative) is a nonnegative martingale with mean 1 over the looks, so by Ville's
-  inequality it ever reaches ``1 / beta`` with probability at most ``beta``: a blind spot of
-  the design size passes early with probability ``<= beta`` whatever the number of looks and
-  whichever look stops (exactly for a known background rate; the pooled rate stands in for
-  it, checked by simulation). Acceptance ignores rejection's boundaries and needs no spending.
-  The ``scan`` acceptance (the design before) sets ``b_j`` on ``T_j`` instead, from ``M``
-  paths simulated under the alternative at the look's pooled rate, by the rule of ``a_j``
-  from below with ``floor(beta(t_j) (M + 1))`` of ``M + 1`` paths allowed to pass by look
-  ``j``.
+- **Accept (PASS)** against a family of blind spots: one square of side ``1 .. W`` at a
+  uniformly drawn position, a single cell ``cell_rise`` and a larger square ``rise`` above a
+  common background rate (any rate). The default ``calibrated`` acceptance
+  (:mod:`pytest_pbs.core.stats.calibrated`) compares the family's likelihood ratio given the
+  stage totals with ``M`` histories simulated from the family given the same totals, by the
+  rule of ``a_j`` from below with ``floor(beta(t_j) (M + 1))`` of ``M + 1`` histories allowed
+  to pass by look ``j``: a spot of the family passes early with probability ``<= beta`` for
+  every background rate and rise. ``conditional`` (:mod:`pytest_pbs.core.stats.acceptance`)
+  bounds the same family by Ville's inequality instead (no simulation, more conservative);
+  ``mixture`` (a 2x2 spot, the pooled rate plugged in) and ``scan`` (``b_j`` on ``T_j`` from
+  paths simulated at the pooled rate) are the designs before, kept for comparison; neither
+  holds its bound off the case it was designed on. Acceptance ignores rejection's boundaries.
 
 At the last look ``a_J`` decides alone. Everything is a pure function of the per-stage counts
 and the run seed, so the decision does not depend on ``-n`` or test order.
@@ -44,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -57,6 +56,7 @@ from pytest_pbs.core.stats.acceptance import (
     interval_level,
     ville_beta,
 )
+from pytest_pbs.core.stats.calibrated import calibrated_acceptance
 from pytest_pbs.core.stats.llr import scan_llr
 from pytest_pbs.core.stats.selection import (
     block_sums,
@@ -76,12 +76,16 @@ DEFAULT_STAGES = 10
 DEFAULT_RISE = 0.3
 #: Default total probability of early acceptance allowed against the design alternative.
 DEFAULT_BETA = 0.04
-#: Default acceptance statistic (see :mod:`pytest_pbs.core.stats.acceptance`).
-DEFAULT_ACCEPTANCE = "conditional"
+#: Default acceptance (see :mod:`pytest_pbs.core.stats.calibrated`).
+DEFAULT_ACCEPTANCE = "calibrated"
+#: Default number of histories the ``calibrated`` acceptance simulates per shape.
+DEFAULT_PATHS = 399
 SPENDING = ("pocock", "obf")
-#: ``conditional``: the family's conditional likelihood ratio (the default);
-#: ``mixture``: the 2x2 design's plug-in likelihood ratio (before); ``scan``: on ``T_j``.
-ACCEPTANCE = ("conditional", "mixture", "scan")
+#: ``calibrated``: the family's conditional likelihood ratio against histories simulated from
+#: the family given the stage totals (the default); ``conditional``: the same family by
+#: Ville's inequality (before); ``mixture``: the 2x2 design's plug-in likelihood ratio;
+#: ``scan``: on ``T_j``.
+ACCEPTANCE = ("calibrated", "conditional", "mixture", "scan")
 _TIE = 1e-9
 
 
@@ -136,9 +140,13 @@ class SequentialDesign:
         Total early-acceptance probability allowed against the design alternative (0: never
         accept before the last look).
     alternatives : int
-        Maps drawn under the design alternative at each look to place the ``scan``
-        acceptance boundary (the ``mixture`` boundary needs none).
+        Histories simulated per shape of the family by the ``calibrated`` acceptance
+        (``M``), or maps drawn under the design alternative at each look to place the
+        ``scan`` acceptance boundary (``conditional`` and ``mixture`` need none).
     acceptance : str
+        ``calibrated``: pass when the family's conditional likelihood ratio falls below the
+        boundary placed on histories simulated from the family given the stage totals
+        (:func:`~pytest_pbs.core.stats.calibrated.calibrated_acceptance`);
         ``conditional``: pass when :func:`~pytest_pbs.core.stats.acceptance.acceptance_llr`
         ``< ln beta`` (Ville's inequality, for every square of the family);
         ``mixture``: pass when :func:`mixture_llr` ``< ln beta`` (the plug-in design before);
@@ -156,7 +164,7 @@ class SequentialDesign:
     spending: str = "pocock"
     rise: float = DEFAULT_RISE
     beta: float = DEFAULT_BETA
-    alternatives: int = 200
+    alternatives: int = DEFAULT_PATHS
     acceptance: str = DEFAULT_ACCEPTANCE
     cell_rise: float = DEFAULT_CELL_RISE
 
@@ -205,9 +213,10 @@ class Look:
 
 
 def acceptance_family(design: SequentialDesign, n: int | None = None) -> list[tuple[int, float]]:
-    """``(side, rise)`` of the squares the ``conditional`` acceptance covers (all sides up to
-    ``max_window`` when the grid side ``n`` is not given; sides below ``n`` otherwise)."""
-    if design.acceptance != "conditional":
+    """``(side, rise)`` of the squares the ``calibrated`` and ``conditional`` acceptances cover
+    (all sides up to ``max_window`` when the grid side ``n`` is not given; sides below ``n``
+    otherwise)."""
+    if design.acceptance not in ("calibrated", "conditional"):
         return [(min(2, design.max_window), design.rise)]
     side = n if n is not None else design.max_window + 1
     return design_shapes(side, design.max_window, design.rise, design.cell_rise)
@@ -375,6 +384,99 @@ def _below(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.b
     return np.asarray(values < boundary - _TIE * max(1.0, abs(boundary)))
 
 
+@dataclass
+class _Acceptance:
+    """The acceptance side of :func:`sequential_looks`, look to look (whichever statistic)."""
+
+    design: SequentialDesign
+    seed: int
+    history_n: list[npt.NDArray[np.int64]]
+    history_c: list[npt.NDArray[np.int64]]
+    calibrated: tuple[list[float], list[float]] = field(default_factory=lambda: ([], []))
+    alternatives: _Alternatives | None = None
+
+    @classmethod
+    def start(
+        cls,
+        stage_counts: Sequence[tuple[npt.ArrayLike, npt.ArrayLike]],
+        design: SequentialDesign,
+        seed: int,
+    ) -> _Acceptance:
+        history_n = [np.asarray(c, dtype=np.int64) for c, _ in stage_counts]
+        history_c = [np.asarray(f, dtype=np.int64) for _, f in stage_counts]
+        state = cls(design, seed, history_n, history_c)
+        if design.acceptance == "calibrated" and design.beta > 0 and history_n:
+            n = history_n[0].shape[0]
+            shapes = design_shapes(n, design.max_window, design.rise, design.cell_rise)
+            planned = [np.full((n, n), b - a, dtype=np.int64) for a, b in design.bounds[:-1]]
+            state.calibrated = calibrated_acceptance(
+                history_n, history_c, shapes, design.beta, design.alternatives, seed, planned
+            )
+        return state
+
+    def look(
+        self,
+        index: int,
+        n_s: npt.NDArray[np.int64],
+        counts_cum: npt.NDArray[np.int64],
+        fails_cum: npt.NDArray[np.int64],
+        statistic: float,
+        last: bool,
+    ) -> tuple[float, float]:
+        """``(accept_statistic, accept_boundary)`` of look ``index + 1`` (0-based ``index``);
+        the run may pass when the statistic is below the boundary."""
+        design = self.design
+        n_total = int(counts_cum.sum())
+        if design.beta <= 0 or last or n_total == 0:
+            return statistic, float("-inf")
+        n = n_s.shape[0]
+        if design.acceptance == "calibrated":
+            values, boundaries = self.calibrated
+            return values[index], boundaries[index]
+        if design.acceptance == "conditional":
+            shapes = design_shapes(n, design.max_window, design.rise, design.cell_rise)
+            level = interval_level(design.beta, len(design.bounds))
+            history = np.stack(self.history_c[: index + 1])[None]
+            value = acceptance_llr(np.stack(self.history_n[: index + 1]), history, shapes, level)
+            return float(value[0]), math.log(ville_beta(design.beta))
+        if design.acceptance == "mixture":
+            side = min(2, design.max_window, n)
+            value = mixture_llr(fails_cum[None], counts_cum, design.rise, side)
+            return float(value[0]), math.log(design.beta)
+        return statistic, self._scan(index, n_s, counts_cum, fails_cum)
+
+    def _scan(
+        self,
+        index: int,
+        n_s: npt.NDArray[np.int64],
+        counts_cum: npt.NDArray[np.int64],
+        fails_cum: npt.NDArray[np.int64],
+    ) -> float:
+        """The ``scan`` acceptance's boundary (the design before the martingale ones)."""
+        design, stage = self.design, index + 1
+        if design.alternatives <= 0:
+            return float("-inf")
+        if self.alternatives is None:
+            self.alternatives = _Alternatives.start(n_s.shape[0], design, self.seed)
+        alternatives = self.alternatives
+        pooled = int(fails_cum.sum()) / int(counts_cum.sum())
+        rng = _stage_rng(self.seed, stage, ALTERNATIVE_STREAM)
+        alternatives.add_stage(n_s, pooled, design.rise, rng)
+        paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
+        t = design.bounds[index][1] / design.k
+        beta_spent = alpha_spent(t, design.beta, design.spending)
+        allowed_pass = math.floor(beta_spent * (design.alternatives + 1) + 1e-9)
+        allowed_pass -= 1 + alternatives.accepted
+        if allowed_pass < 0:
+            return float("-inf")
+        boundary, passed_now = _most_extreme(
+            paths, alternatives.running, allowed_pass, largest=False
+        )
+        alternatives.accepted += int(passed_now.sum())
+        alternatives.running &= ~passed_now
+        return boundary
+
+
 def sequential_looks(
     stage_counts: Sequence[tuple[npt.ArrayLike, npt.ArrayLike]],
     design: SequentialDesign,
@@ -408,16 +510,12 @@ def sequential_looks(
     fails_cum: npt.NDArray[np.int64] | None = None
     perm_cum: npt.NDArray[np.int64] | None = None
     rejected = np.zeros(R, dtype=bool)
-    alternatives: _Alternatives | None = None
-    history_n: list[npt.NDArray[np.int64]] = []
-    history_c: list[npt.NDArray[np.int64]] = []
+    acceptance = _Acceptance.start(stage_counts, design, seed)
     for index, (counts, failures) in enumerate(stage_counts):
         stage = index + 1
         n_s = np.asarray(counts, dtype=np.int64)
         c_s = np.asarray(failures, dtype=np.int64)
         n = n_s.shape[0]
-        history_n.append(n_s)
-        history_c.append(c_s)
         counts_cum = n_s.copy() if counts_cum is None else counts_cum + n_s
         fails_cum = c_s.copy() if fails_cum is None else fails_cum + c_s
         drawn = permuted_cell_failures(n_s, int(c_s.sum()), R, _stage_rng(seed, stage))
@@ -435,36 +533,9 @@ def sequential_looks(
             rejected |= newly
         fail = bool(_above(np.array([statistic]), reject_boundary)[0])
         n_total = int(counts_cum.sum())
-        accept_boundary = float("-inf")
-        accept_statistic = statistic
-        if design.beta > 0 and not last and n_total > 0 and design.acceptance == "conditional":
-            shapes = design_shapes(n, design.max_window, design.rise, design.cell_rise)
-            level = interval_level(design.beta, n_looks)
-            accept_statistic = float(
-                acceptance_llr(np.stack(history_n), np.stack(history_c)[None], shapes, level)[0]
-            )
-            accept_boundary = math.log(ville_beta(design.beta))
-        elif design.beta > 0 and not last and n_total > 0 and design.acceptance == "mixture":
-            side = min(2, design.max_window, n)
-            accept_statistic = float(mixture_llr(fails_cum[None], counts_cum, design.rise, side)[0])
-            accept_boundary = math.log(design.beta)
-        elif design.beta > 0 and design.alternatives > 0 and not last:
-            if alternatives is None:
-                alternatives = _Alternatives.start(n, design, seed)
-            pooled = int(fails_cum.sum()) / n_total if n_total else 0.0
-            alternatives.add_stage(
-                n_s, pooled, design.rise, _stage_rng(seed, stage, ALTERNATIVE_STREAM)
-            )
-            paths = batch_maxima(alternatives.failures, counts_cum, design.max_window)
-            beta_spent = alpha_spent(t, design.beta, design.spending)
-            allowed_pass = math.floor(beta_spent * (design.alternatives + 1) + 1e-9)
-            allowed_pass -= 1 + alternatives.accepted
-            if allowed_pass >= 0 and n_total > 0:
-                accept_boundary, passed_now = _most_extreme(
-                    paths, alternatives.running, allowed_pass, largest=False
-                )
-                alternatives.accepted += int(passed_now.sum())
-                alternatives.running &= ~passed_now
+        accept_statistic, accept_boundary = acceptance.look(
+            index, n_s, counts_cum, fails_cum, statistic, last
+        )
         if fail:
             decision = "fail"
         elif last or bool(_below(np.array([accept_statistic]), accept_boundary)[0]):

@@ -23,13 +23,18 @@ import os
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.policies.base import Observation, SlotErrors
-from pytest_pbs.policies.lerobot.sampling import SeededPerSlot, chunk_generator, sampler_for
+from pytest_pbs.policies.lerobot.sampling import Frame, SeededPerSlot, chunk_generator, sampler_for
+
+if TYPE_CHECKING:
+    import torch
+
+    from pytest_pbs.core.interfaces import Scene
 
 __all__ = ["LeRobotPolicy"]
 
@@ -62,6 +67,14 @@ class LeRobotPolicy:
     sync_period : int
         The chunk length ``n_action_steps``: the runner starts episodes on ticks that are
         multiples of it, so that the slots' queues run dry on the same ticks.
+    exact_batches : bool
+        ``False`` (default): the slots that need a chunk share one forward pass, whose
+        results differ from single passes in the last bits (the CPU kernels split a batch
+        differently from one observation). ``True``: each slot's observation is preprocessed
+        and its chunk predicted in a pass of its own inside :meth:`select_actions`, so a
+        slot's actions are bit-identical to an unbatched run's, whichever slots share the
+        call. Contact-rich simulators (LIBERO) turn a last-bit difference into a different
+        rollout; set this where runs must reproduce exactly.
     """
 
     def __init__(
@@ -99,6 +112,7 @@ class LeRobotPolicy:
         # Slots started on the same tick run out of actions together and share a forward pass.
         self.sync_period = self._n_action_steps
         self._slots: dict[int, _SlotState] = {}
+        self.exact_batches = False
 
     def __repr__(self) -> str:
         kind = getattr(self.policy.config, "type", type(self.policy).__name__)
@@ -136,7 +150,7 @@ class LeRobotPolicy:
                 + f"{where} provides {provided} (images as H, W, C)"
             )
 
-    def check_scene(self, scene: Any, seed: int = 0) -> None:
+    def check_scene(self, scene: Scene, seed: int = 0) -> None:
         """Check the policy against one observation of ``scene`` (distractor removed).
 
         Also checks the action length against ``scene.action_dim``.
@@ -283,8 +297,7 @@ class LeRobotPolicy:
         if not frames:
             return
         try:
-            prepared = self.preprocessor(_stack(self._torch, list(frames.values())))
-            rows = self._sampler.frames(prepared, len(frames))
+            rows = self._prepared_rows(list(frames.values()))
         except Exception as exc:
             errors.update(dict.fromkeys(frames, exc))
             return
@@ -296,15 +309,29 @@ class LeRobotPolicy:
                 kept.append(row)
             kept.append(row)
 
+    def _prepared_rows(self, frames: list[dict[str, Any]]) -> list[Frame]:
+        """``frames`` preprocessed as one batch (one batch each with :attr:`exact_batches`),
+        split into the sampler's per-slot rows."""
+        assert self._sampler is not None
+        if self.exact_batches and len(frames) > 1:
+            return [row for frame in frames for row in self._prepared_rows([frame])]
+        prepared = self.preprocessor(_stack(self._torch, frames))
+        return self._sampler.frames(prepared, len(frames))
+
     def _forward(self, slots: list[int]) -> np.ndarray:
         """One forward pass for ``slots`` (their histories, their chunks' generators); the
-        post-processed chunks, ``(len(slots), n_action_steps, action_dim)`` as ``float64``."""
+        post-processed chunks, ``(len(slots), n_action_steps, action_dim)`` as ``float64``
+        (one pass per slot with :attr:`exact_batches`)."""
+        if self.exact_batches and len(slots) > 1:
+            return np.concatenate([self._forward([slot]) for slot in slots])
         states = [self._slots[s] for s in slots]
         histories = [state.history for state in states if state.history is not None]
         generators = [chunk_generator(state.seed, state.chunks) for state in states]
         return self._chunks(histories, generators, self._n_action_steps)
 
-    def _chunks(self, histories: list[deque[Any]], generators: list[Any], steps: int) -> np.ndarray:
+    def _chunks(
+        self, histories: list[deque[Frame]], generators: list[torch.Generator], steps: int
+    ) -> np.ndarray:
         assert self._sampler is not None
         torch = self._torch
         with torch.inference_mode():
@@ -388,7 +415,7 @@ class _SlotState:
     seed: int
     chunks: int = 0
     queue: deque[np.ndarray] = field(default_factory=deque)
-    history: deque[dict[str, Any]] | None = None
+    history: deque[Frame] | None = None
 
 
 def _stack(torch: Any, frames: list[dict[str, Any]]) -> dict[str, Any]:
@@ -400,6 +427,6 @@ def _stack(torch: Any, frames: list[dict[str, Any]]) -> dict[str, Any]:
     return batch
 
 
-def _is_visual(feature: Any) -> bool:
+def _is_visual(feature: object) -> bool:
     kind = getattr(feature, "type", None)
     return getattr(kind, "name", str(kind)).upper() == "VISUAL"

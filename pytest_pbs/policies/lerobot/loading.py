@@ -14,7 +14,7 @@ import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.policies.base import Policy
@@ -32,6 +32,9 @@ from pytest_pbs.policies.lerobot.imports import (
     lean_imports,
 )
 from pytest_pbs.policies.weights import check_weight_files
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.interfaces import Scene
 
 __all__ = [
     "adapter_base_path",
@@ -316,7 +319,7 @@ def load_adapter_for_inference(
 def load_policy(
     path_or_spec: str | os.PathLike[str],
     device: str = "cpu",
-    scene: Any = None,
+    scene: Scene | None = None,
     num_threads: int | None = None,
     allow_pickle: bool | None = None,
 ) -> Policy:

@@ -28,9 +28,12 @@ from __future__ import annotations
 import contextlib
 from collections import deque
 from collections.abc import Iterator, Sequence
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "ChunkSampler",
@@ -50,7 +53,7 @@ Frame = dict[str, Any]
 DETERMINISTIC_TYPES = frozenset({"act"})
 
 
-def chunk_generator(seed: int, chunk: int) -> Any:
+def chunk_generator(seed: int, chunk: int) -> torch.Generator:
     """A CPU ``torch.Generator`` for chunk number ``chunk`` of the episode seeded ``seed``.
 
     Derived through numpy's ``SeedSequence``, so neighbouring seeds and chunks give unrelated
@@ -80,7 +83,9 @@ class ChunkSampler(Protocol):
         """Split a preprocessed batch of ``count`` observations into per-slot frames."""
         ...
 
-    def predict(self, histories: Sequence[deque[Frame]], generators: Sequence[Any]) -> Any:
+    def predict(
+        self, histories: Sequence[deque[Frame]], generators: Sequence[torch.Generator]
+    ) -> torch.Tensor:
         """The normalised chunks ``(B, n_action_steps, action_dim)`` of ``B`` slots."""
         ...
 
@@ -125,7 +130,9 @@ class DirectChunks:
     def frames(self, prepared: dict[str, Any], count: int) -> list[Frame]:
         return _rows(prepared, count)
 
-    def predict(self, histories: Sequence[deque[Frame]], generators: Sequence[Any]) -> Any:
+    def predict(
+        self, histories: Sequence[deque[Frame]], generators: Sequence[torch.Generator]
+    ) -> torch.Tensor:
         return self.policy.predict_action_chunk(_collate([h[-1] for h in histories]))
 
 
@@ -142,7 +149,9 @@ class SeededPerSlot:
     def frames(self, prepared: dict[str, Any], count: int) -> list[Frame]:
         return _rows(prepared, count)
 
-    def predict(self, histories: Sequence[deque[Frame]], generators: Sequence[Any]) -> Any:
+    def predict(
+        self, histories: Sequence[deque[Frame]], generators: Sequence[torch.Generator]
+    ) -> torch.Tensor:
         import torch
 
         chunks = []
@@ -176,7 +185,9 @@ class DiffusionChunks:
             frame[OBS_ENV_STATE] = prepared[OBS_ENV_STATE]
         return _rows(frame, count)
 
-    def predict(self, histories: Sequence[deque[Frame]], generators: Sequence[Any]) -> Any:
+    def predict(
+        self, histories: Sequence[deque[Frame]], generators: Sequence[torch.Generator]
+    ) -> torch.Tensor:
         import torch
 
         batch = _collate(
@@ -191,14 +202,17 @@ class DiffusionChunks:
 
 
 @contextlib.contextmanager
-def _sampling_generators(model: Any, generators: list[Any]) -> Iterator[None]:
+def _sampling_generators(model: Any, generators: list[torch.Generator]) -> Iterator[None]:
     """``model.conditional_sample`` called with ``generator=generators`` while open (lerobot's
     ``generate_actions`` calls it without one)."""
     original = model.conditional_sample
 
     def conditional_sample(
-        batch_size: int, global_cond: Any = None, generator: Any = None, noise: Any = None
-    ) -> Any:
+        batch_size: int,
+        global_cond: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         return original(batch_size, global_cond=global_cond, generator=generators, noise=noise)
 
     model.conditional_sample = conditional_sample  # an instance attribute shadows the method

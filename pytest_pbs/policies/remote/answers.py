@@ -6,7 +6,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from numbers import Real
-from typing import Any
 
 import numpy as np
 
@@ -16,7 +15,7 @@ __all__ = ["action_chunk", "server_seconds"]
 
 
 def action_chunk(
-    response: Mapping[str, Any], server: str, action_dim: int | None, hint: str = ""
+    response: Mapping[str, object], server: str, action_dim: int | None, hint: str = ""
 ) -> np.ndarray:
     """The answer's ``actions`` as a ``float64`` ``H x D`` array (one action: ``1 x D``).
 
@@ -62,7 +61,7 @@ def action_chunk(
     return chunk
 
 
-def server_seconds(response: Mapping[str, Any], server: str) -> float:
+def server_seconds(response: Mapping[str, object], server: str) -> float:
     """The inference time the server reported (openpi's ``server_timing.infer_ms``), in
     seconds; 0 where it reported none.
 

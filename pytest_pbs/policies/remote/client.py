@@ -19,7 +19,7 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar
+from typing import Literal, TypeVar
 
 import numpy as np
 
@@ -46,7 +46,7 @@ __all__ = ["RemoteBatchError", "RemoteChunkWarning", "RemotePolicy", "RemoteStat
 _T = TypeVar("_T")
 _TASK = "task"
 
-ObservationMapping = Callable[[Observation], dict[str, Any]]
+ObservationMapping = Callable[[Observation], dict[str, object]]
 ActionTransform = Callable[[np.ndarray], np.ndarray]
 
 
@@ -214,7 +214,7 @@ class RemotePolicy:
         self._stats_lock = threading.Lock()
         self._slots: dict[int, _Slot] = {}
         self._batch_transport: OpenpiTransport | None = None
-        self._metadata: dict[str, Any] | None = None
+        self._metadata: dict[str, object] | None = None
         self._max_batch = 1
         self._sends_seed = False
         self._pool: ThreadPoolExecutor | None = None
@@ -279,7 +279,7 @@ class RemotePolicy:
                 self._adopt(metadata)
             return
 
-    def _adopt(self, metadata: Mapping[str, Any]) -> None:
+    def _adopt(self, metadata: Mapping[str, object]) -> None:
         """Take the server's capabilities and horizon (checked) from its first metadata."""
         caps = metadata.get("capabilities", {})
         if not isinstance(caps, Mapping):
@@ -297,7 +297,7 @@ class RemotePolicy:
         self._adopt_advertised_horizon(metadata)
         self._metadata = dict(metadata)
 
-    def _adopt_advertised_horizon(self, metadata: Mapping[str, Any]) -> None:
+    def _adopt_advertised_horizon(self, metadata: Mapping[str, object]) -> None:
         """Execute as many actions per chunk as the server says its policy does.
 
         Only when ``replan_steps`` was left to its default: otherwise the protocol's default
@@ -338,7 +338,7 @@ class RemotePolicy:
                 self.stats.reconnects += 1
 
     @property
-    def metadata(self) -> dict[str, Any]:
+    def metadata(self) -> dict[str, object]:
         """The server's metadata (openpi's first frame, vla-eval's ``hello``); connects."""
         if self._metadata is None:
             self._ensure_open(self._slot(0))
@@ -363,7 +363,7 @@ class RemotePolicy:
         self.close()
 
     # ------------------------------------------------------------------ inference
-    def infer(self, request: Mapping[str, Any], slot: int = 0) -> dict[str, Any]:
+    def infer(self, request: Mapping[str, object], slot: int = 0) -> dict[str, object]:
         """One round trip on ``slot``'s connection: an observation in the server's format in,
         its answer out, within ``timeout`` seconds in total.
 
@@ -382,7 +382,7 @@ class RemotePolicy:
         self._count(response, time.perf_counter() - start)
         return response
 
-    def _count(self, response: Mapping[str, Any], elapsed: float) -> None:
+    def _count(self, response: Mapping[str, object], elapsed: float) -> None:
         server = server_seconds(response, self.server)
         with self._stats_lock:  # slots answer from several threads
             self.stats.inferences += 1
@@ -390,7 +390,7 @@ class RemotePolicy:
             self.stats.per_call.append(elapsed)
             self.stats.server += server
 
-    def _chunk(self, response: Mapping[str, Any]) -> np.ndarray:
+    def _chunk(self, response: Mapping[str, object]) -> np.ndarray:
         hint = ""
         if self.deployment is not None:
             hint = f" (OpenVLA-OFT's {self.deployment.name} deployment answers "
@@ -413,7 +413,7 @@ class RemotePolicy:
             )
             self._warned_short = True
 
-    def _seeded(self, state: _Slot, request: Mapping[str, Any]) -> Mapping[str, Any]:
+    def _seeded(self, state: _Slot, request: Mapping[str, object]) -> Mapping[str, object]:
         """``request`` with the slot's ``[seed, chunk index]`` where the server takes one
         (``pytest-pbs serve``'s ``capabilities.seed``)."""
         if not self._sends_seed or state.seed is None:
@@ -493,7 +493,7 @@ class RemotePolicy:
         """
         need = [s for s in observations if not self._slot(s).queue]
         errors: dict[int, BaseException] = {}
-        requests: dict[int, dict[str, Any]] = {}
+        requests: dict[int, dict[str, object]] = {}
         for s in need:
             try:
                 requests[s] = self.mapping(observations[s])
@@ -516,8 +516,8 @@ class RemotePolicy:
         return actions
 
     def _infer_many(
-        self, requests: dict[int, dict[str, Any]], observations: Mapping[int, Observation]
-    ) -> dict[int, dict[str, Any] | Exception]:
+        self, requests: dict[int, dict[str, object]], observations: Mapping[int, Observation]
+    ) -> dict[int, dict[str, object] | Exception]:
         if not requests:
             return {}
         try:
@@ -529,7 +529,7 @@ class RemotePolicy:
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=32, thread_name_prefix="pbs-remote")
 
-        def one(s: int) -> dict[str, Any] | Exception:
+        def one(s: int) -> dict[str, object] | Exception:
             try:
                 self._start_episode(self._slot(s), observations[s])
                 return self.infer(requests[s], slot=s)
@@ -546,15 +546,15 @@ class RemotePolicy:
         return self._max_batch
 
     def _infer_batched(
-        self, requests: dict[int, dict[str, Any]], batch: int
-    ) -> dict[int, dict[str, Any] | Exception]:
+        self, requests: dict[int, dict[str, object]], batch: int
+    ) -> dict[int, dict[str, object] | Exception]:
         if self._batch_transport is None:
             self._batch_transport = OpenpiTransport(
                 self.address, self.api_key, self.max_frame_bytes
             )
         state = _Slot(self._batch_transport)
         slots = sorted(requests)
-        out: dict[int, dict[str, Any] | Exception] = {}
+        out: dict[int, dict[str, object] | Exception] = {}
         for i in range(0, len(slots), batch):
             part = slots[i : i + batch]
             seeded = {s: dict(self._seeded(self._slots[s], requests[s])) for s in part}
@@ -562,8 +562,8 @@ class RemotePolicy:
         return out
 
     def _one_batch(
-        self, state: _Slot, requests: dict[int, dict[str, Any]]
-    ) -> dict[int, dict[str, Any] | Exception]:
+        self, state: _Slot, requests: dict[int, dict[str, object]]
+    ) -> dict[int, dict[str, object] | Exception]:
         assert self._batch_transport is not None
         deadline = Deadline(self.timeout, self.server)
         start = time.perf_counter()
@@ -575,7 +575,7 @@ class RemotePolicy:
         except RemotePolicyError as exc:
             return dict.fromkeys(requests, exc)
         elapsed = time.perf_counter() - start
-        out: dict[int, dict[str, Any] | Exception] = {}
+        out: dict[int, dict[str, object] | Exception] = {}
         for s, answer in zip(requests, answers, strict=True):
             if not isinstance(answer, dict):
                 out[s] = RemotePolicyError(answer)

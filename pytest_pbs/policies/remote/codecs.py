@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import time
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,7 @@ FRAME_TYPES = ("hello", "observation", "action", "episode_start", "episode_end",
 _ALLOWED_KINDS = frozenset("biuf")
 
 
-def _msgpack() -> Any:
+def _msgpack() -> ModuleType:
     try:
         import msgpack
     except ModuleNotFoundError as exc:
@@ -49,7 +50,7 @@ def _msgpack() -> Any:
     return msgpack
 
 
-def _json_numpy() -> Any:
+def _json_numpy() -> ModuleType:
     try:
         import json_numpy  # type: ignore[import-untyped]
     except ModuleNotFoundError as exc:
@@ -85,7 +86,7 @@ def _decode_png(data: bytes, shape: Any) -> np.ndarray:
     return image
 
 
-def _vla_encode(obj: Any) -> Any:
+def _vla_encode(obj: object) -> dict[str, object] | bool | int | float:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind not in _ALLOWED_KINDS:
             raise WireFormatError(f"dtype {obj.dtype} cannot travel in vla-eval frames")
@@ -112,7 +113,7 @@ def _vla_encode(obj: Any) -> Any:
     raise WireFormatError(f"cannot encode {type(obj).__name__} in a vla-eval frame")
 
 
-def _vla_decode(obj: dict[Any, Any]) -> Any:
+def _vla_decode(obj: dict[Any, Any]) -> object:
     if "__image__" in obj:
         if obj.get("format", "raw") == "raw":
             return _array(obj)
@@ -133,7 +134,7 @@ def _array(obj: dict[Any, Any]) -> np.ndarray:
         raise WireFormatError(f"array of shape {shape} and dtype {dtype}: {exc}") from exc
 
 
-def pack_frame(kind: str, payload: dict[str, Any], seq: int) -> bytes:
+def pack_frame(kind: str, payload: dict[str, object], seq: int) -> bytes:
     """One vla-eval frame ``{"type", "payload", "seq", "timestamp"}`` as msgpack bytes.
 
     Raises
@@ -151,7 +152,7 @@ def pack_frame(kind: str, payload: dict[str, Any], seq: int) -> bytes:
     return data
 
 
-def unpack_frame(data: bytes) -> tuple[str, dict[str, Any], int]:
+def unpack_frame(data: bytes) -> tuple[str, dict[str, object], int]:
     """``(type, payload, seq)`` of one vla-eval frame.
 
     Raises
@@ -181,7 +182,7 @@ def unpack_frame(data: bytes) -> tuple[str, dict[str, Any], int]:
 
 
 # ---------------------------------------------------------------------- json-numpy (OFT)
-def _refuse_unsafe(obj: dict[str, Any]) -> dict[str, Any]:
+def _refuse_unsafe(obj: dict[str, object]) -> dict[str, object]:
     if "__numpy__" in obj:
         dtype = obj.get("dtype")
         try:
@@ -193,7 +194,7 @@ def _refuse_unsafe(obj: dict[str, Any]) -> dict[str, Any]:
     return obj
 
 
-def json_dumps(obj: Any) -> str:
+def json_dumps(obj: object) -> str:
     """JSON text with numpy arrays in json-numpy's encoding (what OFT's server reads)."""
     try:
         text: str = _json_numpy().dumps(obj)
@@ -202,7 +203,7 @@ def json_dumps(obj: Any) -> str:
     return text
 
 
-def json_loads(text: str | bytes) -> Any:
+def json_loads(text: str | bytes) -> object:
     """Decode json-numpy JSON (arrays come back read-only).
 
     Raises

@@ -202,11 +202,11 @@ class OftObservationMapping:
             image = image[:, ::-1]
         return resize_with_pad(image, self.size, self.size)
 
-    def __call__(self, observation: Observation) -> dict[str, Any]:
+    def __call__(self, observation: Observation) -> dict[str, object]:
         """The JSON body of one ``/act`` request (arrays still numpy; keys in the order the
         server reads its images)."""
         image, wrists = self._cameras(observation)
-        request: dict[str, Any] = {"full_image": self._image(observation, image)}
+        request: dict[str, object] = {"full_image": self._image(observation, image)}
         keys = deployment(self.deployment).wrist_keys
         for key, camera in zip(keys, wrists, strict=False):
             if f"{_IMAGES}{camera}" in observation:
@@ -222,9 +222,9 @@ class _DeadlineSocket:
     :class:`DeadlineReader`."""
 
     def __init__(self, sock: socket.socket, deadline: Deadline, limit: int) -> None:
-        self._reader: Any = io.BufferedReader(DeadlineReader(sock, deadline, "answer", limit))
+        self._reader = io.BufferedReader(DeadlineReader(sock, deadline, "answer", limit))
 
-    def makefile(self, mode: str) -> Any:
+    def makefile(self, mode: str) -> io.BufferedReader[DeadlineReader]:
         return self._reader
 
 
@@ -238,7 +238,7 @@ class _Connection(http.client.HTTPConnection):
         super().__init__(host, port, **kwargs)
         self.response_class = self._response  # type: ignore[assignment]
 
-    def _response(self, sock: socket.socket, *args: Any, **kwargs: Any) -> Any:
+    def _response(self, sock: socket.socket, *args: Any, **kwargs: Any) -> http.client.HTTPResponse:
         assert self.deadline is not None  # set by OftTransport._post
         timed = _DeadlineSocket(sock, self.deadline, self.limit)
         return http.client.HTTPResponse(timed, *args, **kwargs)  # type: ignore[arg-type]
@@ -274,7 +274,7 @@ class OftTransport:
         """Whether a connection is open."""
         return self._conn is not None
 
-    def open(self, deadline: Deadline) -> dict[str, Any]:
+    def open(self, deadline: Deadline) -> dict[str, object]:
         """Open the TCP connection (HTTP has no handshake or metadata)."""
         cls = _TlsConnection if self._https else _Connection
         conn = cls(self._host, self._port, timeout=deadline.left("connection"))
@@ -311,7 +311,7 @@ class OftTransport:
             self.close()
             raise ConnectionLost(f"{type(exc).__name__}: {exc}") from exc
 
-    def request(self, observation: Mapping[str, Any], deadline: Deadline) -> dict[str, Any]:
+    def request(self, observation: Mapping[str, object], deadline: Deadline) -> dict[str, object]:
         """``POST /act``; the chunk comes back as ``{"actions": H x D}``."""
         body = json_dumps(dict(observation)).encode()
         status, data = receive(lambda d: self._post(body, d), deadline, "answer", lambda r: r)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from pytest_pbs.policies.remote.transport import (
     resize_with_pad,
     scene_image,
 )
+
+if TYPE_CHECKING:  # pragma: no cover
+    from websockets.sync.client import ClientConnection
 
 __all__ = [
     "BATCH_KEY",
@@ -93,7 +96,7 @@ class LiberoObservationMapping:
     state_dim: int | None = 8
 
     @classmethod
-    def for_scene(cls, scene: Any) -> LiberoObservationMapping:
+    def for_scene(cls, scene: object) -> LiberoObservationMapping:
         """The mapping for ``scene``: LIBERO's cameras where it has them, else its first camera
         as the image and its second (if any) as the wrist image; the state as the scene gives
         it (8-d required for LIBERO scenes).
@@ -120,7 +123,7 @@ class LiberoObservationMapping:
             img = img[:, ::-1]
         return resize_with_pad(img, self.size, self.size)
 
-    def __call__(self, observation: Observation) -> dict[str, Any]:
+    def __call__(self, observation: Observation) -> dict[str, object]:
         """The openpi LIBERO observation for one scene observation."""
         state = np.asarray(observation[_STATE], dtype=np.float64).reshape(-1)
         if self.state_dim is not None and state.shape != (self.state_dim,):
@@ -136,14 +139,14 @@ class LiberoObservationMapping:
         }
 
 
-def to_openpi_observation(observation: Observation) -> dict[str, Any]:
+def to_openpi_observation(observation: Observation) -> dict[str, object]:
     """Scene keys -> openpi-style keys, arrays unchanged (the inverse of
     :func:`pytest_pbs.policies.serve.from_openpi_observation`).
 
     ``observation.state`` -> ``observation/state``, ``observation.images.<cam>`` ->
     ``observation/<cam>``, ``task`` -> ``prompt``; other keys are kept.
     """
-    out: dict[str, Any] = {}
+    out: dict[str, object] = {}
     for key, value in observation.items():
         if key == _TASK:
             out["prompt"] = str(value)
@@ -178,15 +181,15 @@ class OpenpiTransport:
         self.address = address
         self.api_key = api_key
         self.max_frame_bytes = int(max_frame_bytes)
-        self._conn: Any = None
-        self.metadata: dict[str, Any] = {}
+        self._conn: ClientConnection | None = None
+        self.metadata: dict[str, object] = {}
 
     @property
     def connected(self) -> bool:
         """Whether a connection is open."""
         return self._conn is not None
 
-    def open(self, deadline: Deadline) -> dict[str, Any]:
+    def open(self, deadline: Deadline) -> dict[str, object]:
         """Connect; the server's first frame is its metadata."""
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
         self._conn = websocket_connect(self.address, deadline, self.max_frame_bytes, headers)
@@ -207,7 +210,7 @@ class OpenpiTransport:
     def _read(self, deadline: Deadline) -> bytes | str:
         return websocket_frame(self._conn, deadline, "answer")
 
-    def _metadata(self, frame: bytes | str) -> dict[str, Any]:
+    def _metadata(self, frame: bytes | str) -> dict[str, object]:
         if isinstance(frame, str):
             raise RemotePolicyError(
                 f"policy server at {self.address} failed on connect:\n{frame[:2000]}"
@@ -225,7 +228,7 @@ class OpenpiTransport:
             )
         return metadata
 
-    def _answer(self, frame: bytes | str) -> dict[str, Any]:
+    def _answer(self, frame: bytes | str) -> dict[str, object]:
         if isinstance(frame, str):
             self.close()  # openpi's server closes after the traceback
             raise RemotePolicyError(
@@ -242,7 +245,7 @@ class OpenpiTransport:
             )
         return response
 
-    def _round_trip(self, message: Mapping[str, Any], deadline: Deadline) -> dict[str, Any]:
+    def _round_trip(self, message: Mapping[str, object], deadline: Deadline) -> dict[str, object]:
         from websockets.exceptions import ConnectionClosed
 
         if self._conn is None:
@@ -258,13 +261,13 @@ class OpenpiTransport:
             self.close()
             raise
 
-    def request(self, observation: Mapping[str, Any], deadline: Deadline) -> dict[str, Any]:
+    def request(self, observation: Mapping[str, object], deadline: Deadline) -> dict[str, object]:
         """One openpi inference."""
         return self._round_trip(observation, deadline)
 
     def request_batch(
-        self, observations: list[Mapping[str, Any]], deadline: Deadline
-    ) -> list[dict[str, Any] | str]:
+        self, observations: list[Mapping[str, object]], deadline: Deadline
+    ) -> list[dict[str, object] | str]:
         """Several inferences in one request (``pytest-pbs serve`` only): an answer map or an
         error message per observation."""
         response = self._round_trip({BATCH_KEY: [dict(o) for o in observations]}, deadline)
@@ -274,7 +277,7 @@ class OpenpiTransport:
                 f"policy server at {self.address} answered a batch of {len(observations)} "
                 f"without {len(observations)} answers"
             )
-        out: list[dict[str, Any] | str] = []
+        out: list[dict[str, object] | str] = []
         for answer in answers:
             if isinstance(answer, dict) and "error" in answer and "actions" not in answer:
                 out.append(f"error in the policy server at {self.address}:\n{answer['error']}")

@@ -10,6 +10,7 @@ Object, void and complex dtypes are refused on both sides: nothing on the wire c
 
 from __future__ import annotations
 
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,7 @@ class WireFormatError(ValueError):
     """A message could not be encoded or decoded in the openpi wire format."""
 
 
-def _msgpack() -> Any:
+def _msgpack() -> ModuleType:
     try:
         import msgpack
     except ModuleNotFoundError as exc:
@@ -33,7 +34,7 @@ def _msgpack() -> Any:
     return msgpack
 
 
-def _encode(obj: Any) -> Any:
+def _encode(obj: object) -> dict[bytes, object]:
     if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
         raise WireFormatError(f"dtype {obj.dtype} cannot travel in the openpi format")
     if isinstance(obj, np.ndarray):
@@ -54,7 +55,7 @@ def _field(obj: dict[Any, Any], name: str) -> Any:
     return obj[key] if key in obj else obj[name]
 
 
-def _decode(obj: dict[Any, Any]) -> Any:
+def _decode(obj: dict[Any, Any]) -> object:
     if b"__ndarray__" in obj or "__ndarray__" in obj:
         dtype = np.dtype(_field(obj, "dtype"))
         if dtype.kind in _REFUSED_KINDS:
@@ -73,7 +74,7 @@ def _decode(obj: dict[Any, Any]) -> Any:
     return obj
 
 
-def packb(obj: Any) -> bytes:
+def packb(obj: object) -> bytes:
     """Encode ``obj`` (dicts, lists, str, numbers, numpy arrays and scalars) as openpi does.
 
     Raises
@@ -89,7 +90,7 @@ def packb(obj: Any) -> bytes:
     return data
 
 
-def unpackb(data: bytes) -> Any:
+def unpackb(data: bytes) -> object:
     """Decode one openpi message (arrays come back read-only, sharing the message's buffer).
 
     Raises

@@ -16,10 +16,14 @@ import io
 import socket
 import time
 from collections.abc import Callable, Mapping
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 from pytest_pbs.errors import PbsMissingExtraError
 from pytest_pbs.policies.remote.transport import ConnectionLost, RemotePolicyError, RemoteTimeout
+
+if TYPE_CHECKING:  # pragma: no cover
+    from _typeshed import WriteableBuffer
+    from websockets.sync.client import ClientConnection
 
 __all__ = [
     "DEFAULT_MAX_FRAME_BYTES",
@@ -130,7 +134,7 @@ class DeadlineReader(io.RawIOBase):
     def readable(self) -> bool:
         return True
 
-    def readinto(self, buffer: Any) -> int:
+    def readinto(self, buffer: WriteableBuffer) -> int:
         if self._left <= 0:
             raise RemotePolicyError(
                 f"{self._deadline.server} sent more than the answer limit; refusing to read on"
@@ -147,7 +151,7 @@ def websocket_connect(
     deadline: Deadline,
     max_size: int | None,
     headers: Mapping[str, str] | None = None,
-) -> Any:
+) -> ClientConnection:
     """An open websocket to ``address`` (a sync ``websockets`` client connection).
 
     Raises
@@ -181,7 +185,7 @@ def websocket_connect(
         raise ConnectionLost(str(exc) or type(exc).__name__) from exc
 
 
-def websocket_frame(conn: Any, deadline: Deadline, what: str) -> bytes | str:
+def websocket_frame(conn: ClientConnection | None, deadline: Deadline, what: str) -> bytes | str:
     """One frame from ``conn``, waiting at most what is left of ``deadline``.
 
     Raises

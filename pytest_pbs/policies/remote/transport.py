@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -69,7 +69,7 @@ class Transport(Protocol):
         """Whether a connection is open (a closed one is reopened before the next request)."""
         ...
 
-    def open(self, deadline: Deadline) -> dict[str, Any]:
+    def open(self, deadline: Deadline) -> dict[str, object]:
         """Connect and shake hands within ``deadline``; return the server's metadata (openpi's
         first frame, vla-eval's ``hello`` reply, ``{}`` over HTTP).
 
@@ -82,7 +82,7 @@ class Transport(Protocol):
         """
         ...
 
-    def request(self, observation: Mapping[str, Any], deadline: Deadline) -> dict[str, Any]:
+    def request(self, observation: Mapping[str, object], deadline: Deadline) -> dict[str, object]:
         """One round trip within ``deadline``: an observation in the server's format ->
         ``{"actions": ...}``.
 
@@ -157,7 +157,9 @@ def resize_bilinear(img: np.ndarray, new_h: int, new_w: int) -> np.ndarray:
     return np.clip(np.rint(top * (1 - wy) + bottom * wy), 0, 255).astype(np.uint8)
 
 
-def scene_image(observation: Mapping[str, Any], camera: str, required: bool) -> np.ndarray | None:
+def scene_image(
+    observation: Mapping[str, object], camera: str, required: bool
+) -> np.ndarray | None:
     """``observation.images.<camera>`` as an array, ``None`` if absent and not ``required``.
 
     Raises

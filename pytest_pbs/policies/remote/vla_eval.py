@@ -29,7 +29,7 @@ from __future__ import annotations
 import importlib.metadata
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
@@ -54,6 +54,9 @@ from pytest_pbs.policies.remote.transport import (
     resize_with_pad,
     scene_image,
 )
+
+if TYPE_CHECKING:  # pragma: no cover
+    from websockets.sync.client import ClientConnection
 
 __all__ = ["ServerErrorFrame", "VlaEvalObservationMapping", "VlaEvalTransport"]
 
@@ -89,9 +92,9 @@ class VlaEvalObservationMapping:
     cameras: Mapping[str, str] | None = None
     mirror: bool | None = None
     size: int | None = None
-    extra: Mapping[str, Any] = field(default_factory=dict)
+    extra: Mapping[str, object] = field(default_factory=dict)
 
-    def __call__(self, observation: Observation) -> dict[str, Any]:
+    def __call__(self, observation: Observation) -> dict[str, object]:
         """The payload of one ``observation`` frame."""
         if self.cameras is None:
             names = sorted(
@@ -112,7 +115,7 @@ class VlaEvalObservationMapping:
             if self.size is not None:
                 image = resize_with_pad(image, self.size, self.size)
             images[name] = np.ascontiguousarray(image, dtype=np.uint8)
-        payload: dict[str, Any] = {
+        payload: dict[str, object] = {
             "images": images,
             "task_description": str(observation.get("task", "")),
             "states": np.asarray(observation["observation.state"], dtype=np.float32).reshape(-1),
@@ -139,16 +142,16 @@ class VlaEvalTransport:
     def __init__(self, address: str, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES) -> None:
         self.address = address
         self.max_frame_bytes = int(max_frame_bytes)
-        self._conn: Any = None
+        self._conn: ClientConnection | None = None
         self._seq = 0
-        self.metadata: dict[str, Any] = {}
+        self.metadata: dict[str, object] = {}
 
     @property
     def connected(self) -> bool:
         """Whether a connection is open."""
         return self._conn is not None
 
-    def _send(self, kind: str, payload: dict[str, Any]) -> int:
+    def _send(self, kind: str, payload: dict[str, object]) -> int:
         from websockets.exceptions import ConnectionClosed
 
         if self._conn is None:
@@ -162,7 +165,7 @@ class VlaEvalTransport:
             raise ConnectionLost(f"connection closed: {exc}") from exc
         return self._seq
 
-    def _frame(self, deadline: Deadline) -> tuple[str, dict[str, Any], int]:
+    def _frame(self, deadline: Deadline) -> tuple[str, dict[str, object], int]:
         """The next frame, decoded (a text or unreadable frame is out of protocol)."""
         data = websocket_frame(self._conn, deadline, "frame")
         if isinstance(data, str):
@@ -179,7 +182,7 @@ class VlaEvalTransport:
         self,
         deadline: Deadline,
         what: str,
-        accept: Callable[[tuple[str, dict[str, Any], int]], _R | None],
+        accept: Callable[[tuple[str, dict[str, object], int]], _R | None],
     ) -> _R:
         """:func:`receive` on this connection; closed after anything but an ``error`` frame
         (the stream's state is unknown then: the next request reconnects)."""
@@ -191,7 +194,7 @@ class VlaEvalTransport:
             self.close()
             raise
 
-    def open(self, deadline: Deadline) -> dict[str, Any]:
+    def open(self, deadline: Deadline) -> dict[str, object]:
         """Connect and exchange ``hello`` frames; the server's reply is the metadata."""
         self._conn = websocket_connect(self.address, deadline, self.max_frame_bytes)
         self._seq = 0
@@ -227,19 +230,19 @@ class VlaEvalTransport:
 
     def start_episode(self, task: str, seed: int | None) -> None:
         """Send ``episode_start`` (with the rollout's seed, where there is one)."""
-        config: dict[str, Any] = {"task": {"name": task}}
+        config: dict[str, object] = {"task": {"name": task}}
         if seed is not None:
             config["seed"] = int(seed)
         self._send("episode_start", config)
 
-    def request(self, observation: Mapping[str, Any], deadline: Deadline) -> dict[str, Any]:
+    def request(self, observation: Mapping[str, object], deadline: Deadline) -> dict[str, object]:
         """Send one ``observation`` frame, return the ``action`` payload of the same seq.
 
         Late answers to earlier observations are skipped, within the same deadline.
         """
         seq = self._send("observation", dict(observation))
 
-        def accept(frame: tuple[str, dict[str, Any], int]) -> dict[str, Any] | None:
+        def accept(frame: tuple[str, dict[str, object], int]) -> dict[str, object] | None:
             kind, payload, answer_seq = frame
             if kind == "error":
                 raise ServerErrorFrame(

@@ -13,14 +13,17 @@ Nothing here imports Ray; :func:`executor_settings` only validates the options.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from pytest_pbs.errors import PbsInputError
 
 if TYPE_CHECKING:
+    from pytest_pbs.core.interfaces import BatchedPolicy, Policy, Scene
+    from pytest_pbs.core.topview import TopViewJson
     from pytest_pbs.run.rollout import RolloutJob, RolloutResult
 
 __all__ = [
@@ -82,7 +85,7 @@ class CellOutcome:
 
     results: list[RolloutResult]
     labels: dict[str, str]
-    top_view: Mapping[str, Any] | None
+    top_view: TopViewJson | None
 
 
 class Executor(Protocol):
@@ -96,8 +99,8 @@ class Executor(Protocol):
     def run_cell(
         self,
         work: CellWork,
-        scene: Callable[[], Any],
-        policy: Callable[[], Any],
+        scene: Callable[[], Scene],
+        policy: Callable[[], Policy | BatchedPolicy],
         horizon: int | None,
         batch: int,
         plan: Callable[[str], Sequence[CellWork]],
@@ -171,8 +174,7 @@ def executor_settings(raw: Mapping[str, tuple[object, str]]) -> ExecutorSettings
         For an unknown executor, an empty address, a negative or non-numeric resource, or a
         non-positive actor count; the message names the source.
     """
-    defaults = ExecutorSettings()
-    values: dict[str, Any] = {}
+    settings = ExecutorSettings()
 
     def get(name: str) -> tuple[object, str] | None:
         value, where = raw.get(name, (None, ""))
@@ -184,18 +186,20 @@ def executor_settings(raw: Mapping[str, tuple[object, str]]) -> ExecutorSettings
             raise PbsInputError(
                 f"invalid executor {got[0]!r} from {got[1]}: choose one of " + ", ".join(EXECUTORS)
             )
-        values["name"] = name
+        settings = dataclasses.replace(settings, name=name)
     if (got := get("ray_address")) is not None:
-        values["ray_address"] = str(got[0]).strip()
+        settings = dataclasses.replace(settings, ray_address=str(got[0]).strip())
     if (got := get("ray_cpus")) is not None:
-        values["ray_cpus"] = _resource(got[0], got[1], "ray_cpus", True)
+        cpus = _resource(got[0], got[1], "ray_cpus", True)
+        settings = dataclasses.replace(settings, ray_cpus=cpus)
     if (got := get("ray_gpus")) is not None:
-        values["ray_gpus"] = _resource(got[0], got[1], "ray_gpus", False)
+        gpus = _resource(got[0], got[1], "ray_gpus", False)
+        settings = dataclasses.replace(settings, ray_gpus=gpus)
     if (got := get("ray_actors")) is not None:
         text = str(got[0]).strip()
         if not text.isdigit() or int(text) < 1:
             raise PbsInputError(
                 f"invalid ray_actors {got[0]!r} from {got[1]}: must be an integer >= 1"
             )
-        values["ray_actors"] = int(text)
-    return ExecutorSettings(**{**defaults.__dict__, **values})
+        settings = dataclasses.replace(settings, ray_actors=int(text))
+    return settings

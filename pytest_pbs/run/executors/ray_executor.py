@@ -31,11 +31,15 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pytest_pbs.errors import PbsInputError, PbsMissingExtraError
 from pytest_pbs.run.executors import CellOutcome, CellWork, ExecutorSettings
 from pytest_pbs.run.rollout import FactoryCache, RolloutJob, RolloutResult, factory_key
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.interfaces import BatchedPolicy, Policy, Scene
+    from pytest_pbs.core.topview import TopViewJson
 
 __all__ = ["LOOPBACK_ENV", "RayExecutor", "RolloutActor", "import_ray"]
 
@@ -126,9 +130,9 @@ class RolloutActor:
             labels["instruction"] = str(instruction)
         labels["policy"] = str(getattr(base, "path", None) or type(base).__name__)
         results = run_rollouts(scenes, running, list(jobs), horizon) if jobs else []
-        view = None
+        view: TopViewJson | None = None
         if want_view and hasattr(first, "top_view"):
-            view = dict(TopView.from_scene(first, TOP_VIEW_SIZE, fresh=True).to_json())
+            view = TopView.from_scene(first, TOP_VIEW_SIZE, fresh=True).to_json()
         return CellOutcome(results, labels, view)
 
     def close(self) -> None:
@@ -232,8 +236,8 @@ class RayExecutor:
         self._idle: deque[Any] = deque(self.actors)
         self._queue: deque[_Task] = deque()
         self._inflight: dict[Any, tuple[_Task, Any]] = {}
-        self._tasks: dict[tuple[Any, ...], _Task] = {}
-        self._submitted: set[tuple[Any, ...]] = set()
+        self._tasks: dict[tuple[object, ...], _Task] = {}
+        self._submitted: set[tuple[object, ...]] = set()
         self._cond = threading.Condition()
         self._stop = False
         self._broken: BaseException | None = None
@@ -326,8 +330,8 @@ class RayExecutor:
     def run_cell(
         self,
         work: CellWork,
-        scene: Callable[[], Any],
-        policy: Callable[[], Any],
+        scene: Callable[[], Scene],
+        policy: Callable[[], Policy | BatchedPolicy],
         horizon: int | None,
         batch: int,
         plan: Callable[[str], Sequence[CellWork]],
@@ -383,7 +387,7 @@ class RayExecutor:
         self,
         work: CellWork,
         plan: Callable[[str], Sequence[CellWork]],
-        signature: tuple[Any, ...],
+        signature: tuple[object, ...],
         task_of: Callable[[CellWork, bool], _Task],
     ) -> None:
         """Queue every cell of ``work``'s test, ``work`` first (the lock is held)."""
@@ -398,7 +402,7 @@ class RayExecutor:
     def _own_task(
         self,
         work: CellWork,
-        signature: tuple[Any, ...],
+        signature: tuple[object, ...],
         task_of: Callable[[CellWork, bool], _Task],
     ) -> _Task:
         """The task of ``work``, moved to the front of the queue if not started (the lock is

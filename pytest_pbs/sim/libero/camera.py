@@ -1,16 +1,16 @@
-"""Images of a LIBERO scene: the top view through robosuite's offscreen context, the state's
-orientation as openpi's LIBERO client computes it."""
+"""Images of a LIBERO scene: the top view's camera, the state's orientation as openpi's LIBERO
+client computes it."""
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
-from pytest_pbs.errors import PbsInputError
-
-__all__ = ["TOP_EXTENT", "quat_to_axis_angle", "render_top_view", "top_view_extent"]
+__all__ = ["TOP_EXTENT", "orthographic", "quat_to_axis_angle", "top_view_camera", "top_view_extent"]
 
 #: Side of the square covered by the top view (metres).
 TOP_EXTENT = 1.3
@@ -37,40 +37,30 @@ def top_view_extent(table_rect: Rect) -> Rect:
     return (cx - half, cx + half, cy - half, cy + half)
 
 
-def render_top_view(sim: Any, extent: Rect, table_top: float, size: int) -> np.ndarray:
-    """Orthographic ``size x size`` view from above of ``extent`` (image right = +x, up = +y).
+def top_view_camera(extent: Rect, table_top: float) -> Any:
+    """A free ``mujoco.MjvCamera`` looking straight down at the middle of ``extent``
+    (image right = +x, image up = +y); render it with the model orthographic and
+    ``fovy`` = the extent's width (:func:`orthographic`)."""
+    import mujoco
 
-    Renders through robosuite's own offscreen context (``sim._render_context_offscreen``) and
-    its free camera, and restores the camera and the model's visual settings afterwards.
-
-    Raises
-    ------
-    PbsInputError
-        If ``size`` is outside 1..2048 or the scene has no offscreen context (no camera).
-    """
-    size = int(size)
-    if not 1 <= size <= 2048:
-        raise PbsInputError(f"top view size must be in 1..2048 pixels, got {size}")
-    context = sim._render_context_offscreen
-    if context is None:
-        raise PbsInputError("the LIBERO scene renders a top view only with a camera enabled")
-    model = sim.model._model
-    cam = context.cam
-    saved = (cam.type, cam.fixedcamid, float(model.vis.global_.fovy))
-    saved_ortho = int(model.vis.global_.orthographic)
     xmin, xmax, ymin, ymax = extent
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = [(xmin + xmax) / 2, (ymin + ymax) / 2, table_top]
     cam.distance = 2.0
     cam.elevation = -90.0
     cam.azimuth = 90.0
-    model.vis.global_.orthographic = 1
-    model.vis.global_.fovy = xmax - xmin
+    return cam
+
+
+@contextlib.contextmanager
+def orthographic(model: Any, fovy: float) -> Iterator[None]:
+    """Within the block the model renders orthographically with ``fovy`` (metres); its
+    visual settings are restored afterwards."""
+    vis = model.vis.global_
+    saved = (int(vis.orthographic), float(vis.fovy))
+    vis.orthographic, vis.fovy = 1, float(fovy)
     try:
-        context.render(width=size, height=size, camera_id=-1)
-        image = context.read_pixels(size, size, depth=False)
+        yield
     finally:
-        model.vis.global_.orthographic = saved_ortho
-        model.vis.global_.fovy = saved[2]
-        cam.type = saved[0]
-        cam.fixedcamid = saved[1]
-    return np.ascontiguousarray(np.asarray(image, dtype=np.uint8)[::-1])
+        vis.orthographic, vis.fovy = saved

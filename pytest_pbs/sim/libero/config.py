@@ -126,7 +126,7 @@ def import_libero() -> Any:
     """
     ensure_libero_config()
     try:
-        import libero.libero as libero_pkg  # type: ignore[import-not-found,import-untyped]
+        import libero.libero as libero_pkg
     except ModuleNotFoundError as exc:
         raise _missing(exc.name or "libero") from exc
     libero_pkg._assets_path_cache = str(_assets_dir())

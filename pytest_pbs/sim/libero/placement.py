@@ -7,12 +7,17 @@ and to reject those that landed on something.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Box", "body_ids", "collision_aabb", "footprint_clear", "touching"]
+__all__ = ["Box", "body_ids", "collision_aabb", "footprint_clear", "settle_problem", "touching"]
+
+#: Placement checks after settling (metres).
+LANDED_ON_TOLERANCE = 0.01
+DRIFT_TOLERANCE = 0.02
+PUSH_TOLERANCE = 0.01
 
 #: World axis-aligned box ``(xmin, xmax, ymin, ymax, zmin, zmax)`` (metres).
 Box = tuple[float, float, float, float, float, float]
@@ -82,3 +87,46 @@ def touching(model: Any, data: Any, mine: set[int], owner: dict[int, str]) -> se
         elif b2 in mine and b1 in owner:
             found.add(owner[b1])
     return found
+
+
+def settle_problem(
+    where: str,
+    position: np.ndarray,
+    xy: tuple[float, float],
+    rest_z: float,
+    moved: Mapping[str, float],
+    touched: Callable[[], set[str]],
+) -> str | None:
+    """What is wrong with a distractor that settled at ``position``, or ``None``.
+
+    Parameters
+    ----------
+    where
+        How the placement is named in the message.
+    position
+        Its root's position after settling (metres).
+    xy
+        Where it was put.
+    rest_z
+        Its root's height when it rests on the table.
+    moved
+        How far every other object moved while it settled (metres, by name).
+    touched
+        The names of what it is in contact with (asked last: it reads the contacts).
+    """
+    rise = float(position[2] - rest_z)
+    if rise > LANDED_ON_TOLERANCE:
+        return f"{where} landed on something: it rests {rise * 1000:.0f} mm above the table"
+    drift = float(np.hypot(position[0] - xy[0], position[1] - xy[1]))
+    if drift > DRIFT_TOLERANCE or rise < -LANDED_ON_TOLERANCE:
+        return (
+            f"{where} did not stay put: moved {drift * 1000:.0f} mm sideways and "
+            f"{rise * 1000:.0f} mm in height while settling"
+        )
+    for name, distance in moved.items():
+        if distance > PUSH_TOLERANCE:
+            return f"{where} pushed {name} by {distance * 1000:.0f} mm while settling"
+    contacts = touched()
+    if contacts:
+        return f"{where} landed on something: it touches {', '.join(sorted(contacts))}"
+    return None

@@ -33,6 +33,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import contextlib
 import math
 from pathlib import Path
 from typing import Any
@@ -42,26 +43,30 @@ import numpy as np
 from pytest_pbs.core.interfaces import Observation, Policy
 from pytest_pbs.core.workspace import Workspace
 from pytest_pbs.errors import PbsInputError
-from pytest_pbs.sim.base import (
-    STATE_KEY,
-    TASK_KEY,
-    PlacementRejected,
-    SimulationError,
-    image_key,
-    orbit_camera,
-    top_view_pixels,
+from pytest_pbs.sim.base import PlacementRejected, orbit_camera, top_view_pixels
+from pytest_pbs.sim.libero.camera import (
+    orthographic,
+    quat_to_axis_angle,
+    top_view_camera,
+    top_view_extent,
 )
-from pytest_pbs.sim.libero.camera import quat_to_axis_angle, render_top_view, top_view_extent
-from pytest_pbs.sim.libero.config import import_libero
-from pytest_pbs.sim.libero.init_states import load_init_states
+from pytest_pbs.sim.libero.jitter import MIN_FREE_SHARE, Offset, PickJitter, shifted
 from pytest_pbs.sim.libero.placement import (
     Box,
     body_ids,
     collision_aabb,
     footprint_clear,
+    settle_problem,
     touching,
 )
-from pytest_pbs.sim.libero.tasks import SUITE_MAX_STEPS, libero_tasks
+from pytest_pbs.sim.libero.tasks import SUITE_MAX_STEPS, resolve_task
+from pytest_pbs.sim.robosuite_base import (
+    RobosuiteSceneBase,
+    make_context_current,
+    reset_grippers,
+    reset_with_retries,
+    seeded_global_rng,
+)
 
 __all__ = ["LiberoScene"]
 
@@ -74,10 +79,6 @@ EDGE_MARGIN = 0.05
 FOOTPRINT_MARGIN = 0.01
 #: Padding of the default workspace around the task's objects (metres).
 WORKSPACE_PAD = 0.10
-#: Placement checks after settling (metres).
-LANDED_ON_TOLERANCE = 0.01
-DRIFT_TOLERANCE = 0.02
-PUSH_TOLERANCE = 0.01
 #: Floor scenes (libero_object): the rectangle treated as the table, centre and half extents
 #: (metres; the robot's base stands at x = -0.66 there).
 FLOOR_CENTRE = (0.0, 0.0)
@@ -85,9 +86,25 @@ FLOOR_HALF = (0.45, 0.45)
 #: Where a removed distractor waits: on the floor, beside the table, out of the cameras' view.
 PARKING_XY = (0.0, -1.5)
 _DROP = 0.005
+#: Draws of LIBERO's placement sampler before a reset gives up.
+RESET_TRIES = 100
+#: Largest accepted ``pick_jitter`` (metres).
+MAX_PICK_JITTER = 0.10
 
 
-class LiberoScene:
+def _jitter_pair(value: float | tuple[float, float]) -> Offset:
+    pair = (value, value) if isinstance(value, (int, float)) else tuple(value)
+    if len(pair) != 2 or not all(
+        math.isfinite(v) and 0.0 <= v <= MAX_PICK_JITTER for v in map(float, pair)
+    ):
+        raise PbsInputError(
+            f"pick_jitter must be one or two numbers in [0, {MAX_PICK_JITTER}] metres, "
+            f"got {value!r}"
+        )
+    return (float(pair[0]), float(pair[1]))
+
+
+class LiberoScene(RobosuiteSceneBase):
     """One LIBERO task with one of its own objects as the distractor (:class:`Scene` protocol).
 
     Parameters
@@ -120,6 +137,16 @@ class LiberoScene:
     camera_yaw, camera_pitch, camera_distance
         The ``agentview`` camera turned (degrees) about the vertical axis through the table
         point it looks at, raised (degrees), and its distance scaled; at 0, 0, 1 LIBERO's own.
+    layout_seed
+        Seed of the fixtures' placement (LIBERO draws the cabinet's, the stove's, ... pose
+        when the model is built); the same in every process, so that every worker, run and
+        host builds the same table.
+    pick_jitter
+        Half sides ``(jx, jy)`` (metres; one number for both) of the rectangle over which
+        each episode moves the object to pick from its init-state place, drawn from the
+        episode's seed and re-drawn while it would touch another object or the distractor
+        (:mod:`~pytest_pbs.sim.libero.jitter`); 0 keeps LIBERO's layout. Pick-and-place
+        tasks only.
 
     Notes
     -----
@@ -130,8 +157,7 @@ class LiberoScene:
     """
 
     name = "libero"
-    action_dim = 7
-    control_hz = 20.0
+    action_label = "LIBERO"
 
     def __init__(
         self,
@@ -148,41 +174,47 @@ class LiberoScene:
         camera_yaw: float = 0.0,
         camera_pitch: float = 0.0,
         camera_distance: float = 1.0,
+        layout_seed: int = 0,
+        pick_jitter: float | tuple[float, float] = 0.0,
     ) -> None:
-        libero_pkg = import_libero()
-        tasks = libero_tasks(suite)
-        if isinstance(task_id, bool) or not isinstance(task_id, int):
-            raise PbsInputError(f"LIBERO task_id must be an integer, got {task_id!r}")
-        if not 0 <= task_id < len(tasks):
-            raise PbsInputError(f"{suite} has tasks 0..{len(tasks) - 1}, got task_id={task_id}")
+        self.suite = suite
+        task = resolve_task(suite, task_id, init_state)
+        self.task_id, self.init_state, self.init_states = task.task_id, task.init_state, task.states
+        self.task_name, self.instruction = task.name, task.instruction
         if settle_steps < 0:
             raise PbsInputError(f"settle_steps must be >= 0, got {settle_steps}")
-        self.suite = suite
-        self.task_id = int(task_id)
-        self.task_name, self.instruction = tasks[self.task_id]
+        self.pick_jitter = _jitter_pair(pick_jitter)
         self.horizon = int(SUITE_MAX_STEPS[suite] if horizon is None else horizon)
         self.camera_names = tuple(cameras)
         self.image_size = int(image_size)
         self.settle_steps = int(settle_steps)
-        self.render_time_total = 0.0
-        bddl_dir = Path(libero_pkg.get_libero_path("bddl_files")) / suite
-        init_dir = Path(libero_pkg.get_libero_path("init_states")) / suite
-        bddl = bddl_dir / f"{self.task_name}.bddl"
-        init_file = init_dir / f"{self.task_name}.pruned_init"
-        self.init_states = load_init_states(init_file)
-        if init_state is not None and not 0 <= int(init_state) < len(self.init_states):
-            raise PbsInputError(
-                f"{suite} task {task_id} has init states 0..{len(self.init_states) - 1}, "
-                f"got init_state={init_state}"
-            )
-        self.init_state = None if init_state is None else int(init_state)
+        self.layout_seed = int(layout_seed)
+        self.env = self._open_env(task.bddl)
+        self._gate_cameras()
+        try:
+            self._set_up(distractor, fast_render, camera_yaw, camera_pitch, camera_distance)
+        except BaseException:
+            self.close()  # its GL context too: collected unclosed, it would free at random
+            raise
+        self.workspace = self._default_workspace() if workspace is None else Workspace(*workspace)
+        self._jitter = (
+            PickJitter(self._sim, str(self.pick_object), self._reference, self.pick_jitter)
+            if any(self.pick_jitter)
+            else None
+        )
+        if self._jitter is not None:
+            self._jitter.measure_room(self._reference_qpos)
 
-        from libero.libero.envs import OffScreenRenderEnv  # type: ignore[import-not-found]
+    def _open_env(self, bddl: Path) -> Any:
+        """LIBERO's ``OffScreenRenderEnv`` for the task, its fixtures laid out by
+        ``layout_seed``."""
+        from libero.libero.envs import OffScreenRenderEnv
 
         use_camera = bool(self.camera_names)
-        saved = np.random.get_state()  # noqa: NPY002 (robosuite samples from the global RNG)
-        try:
-            self.env = OffScreenRenderEnv(
+        # LIBERO places the fixtures (cabinet, stove, ...) when the model is built, from
+        # numpy's global generator: seeded, every process builds the same layout.
+        with seeded_global_rng(self.layout_seed):
+            return OffScreenRenderEnv(
                 bddl_file_name=str(bddl),
                 camera_heights=self.image_size,
                 camera_widths=self.image_size,
@@ -193,13 +225,26 @@ class LiberoScene:
                 ignore_done=True,
                 horizon=100_000,
             )
-        finally:
-            np.random.set_state(saved)  # noqa: NPY002
-        if fast_render:
-            self._disable_costly_rendering()
-        inner = self.env.env
-        targets = set(inner.obj_of_interest)
-        movable = list(inner.objects_dict)
+
+    def _turn_camera(self, yaw: float, pitch: float, distance: float) -> None:
+        """The camera factors: the agentview camera orbits the table point it looks at."""
+        orbit_camera(
+            self._model,
+            AGENTVIEW,
+            float(yaw),
+            float(pitch),
+            float(distance),
+            self._table_top,
+            scene=self.name,
+        )
+        self.camera_pose = (float(yaw), float(pitch), float(distance))
+
+    def _choose_distractor(
+        self, distractor: str | None, targets: set[str], movable: list[str]
+    ) -> tuple[str, list[str]]:
+        """The distractor asked for (default the first movable object that is not an object
+        of interest), checked, and every candidate."""
+        suite, task_id = self.suite, self.task_id
         candidates = [name for name in movable if name not in targets]
         if distractor is None:
             if not candidates:
@@ -218,6 +263,26 @@ class LiberoScene:
                 f"{distractor!r} is not a movable object of {suite} task {task_id}; "
                 f"movable objects: {movable} (objects of interest: {sorted(targets)})"
             )
+        return distractor, candidates
+
+    def _set_up(
+        self,
+        distractor: str | None,
+        fast_render: bool,
+        camera_yaw: float,
+        camera_pitch: float,
+        camera_distance: float,
+    ) -> None:
+        """Everything after the environment exists: the distractor, the task's objects,
+        the camera factors and the reference state."""
+        suite, task_id = self.suite, self.task_id
+        if fast_render:
+            self._disable_costly_rendering()
+        inner = self.env.env
+        movable = list(inner.objects_dict)
+        distractor, candidates = self._choose_distractor(
+            distractor, set(inner.obj_of_interest), movable
+        )
         self.distractor = distractor
         # A pick-and-place task ("pick up the X and place it on/in the Y": libero_spatial,
         # libero_object) names the object to pick first, then where it goes.
@@ -227,6 +292,13 @@ class LiberoScene:
         )
         self.pick_object: str | None = interest[0] if pickable else None
         self.place_target: str | None = interest[1] if pickable else None
+        if any(self.pick_jitter) and self.pick_object is None:
+            raise PbsInputError(
+                f"pick_jitter moves the object to pick; {suite} task {task_id} "
+                f"({self.instruction!r}) is not a pick-and-place task"
+            )
+        #: The offset of the object to pick in the last episode (metres).
+        self.pick_offset: Offset = (0.0, 0.0)
         self.distractor_candidates = tuple(candidates)
         self._distractor_present = True
         model = self._model
@@ -235,17 +307,7 @@ class LiberoScene:
         self._dof_adr = int(model.jnt_dofadr[model.joint(self._joint).id])
         self._others = [name for name in movable if name != distractor]
         half, centre = self._support_surface()
-        # camera factors: the agentview camera orbits the table point it looks at
-        orbit_camera(
-            model,
-            AGENTVIEW,
-            float(camera_yaw),
-            float(camera_pitch),
-            float(camera_distance),
-            self._table_top,
-            scene=self.name,
-        )
-        self.camera_pose = (float(camera_yaw), float(camera_pitch), float(camera_distance))
+        self._turn_camera(camera_yaw, camera_pitch, camera_distance)
         self._table_rect = (
             float(centre[0] - half[0]),
             float(centre[0] + half[0]),
@@ -258,16 +320,15 @@ class LiberoScene:
         self._start_episode(self._state_index(0))
         self._reference = self._footprints()
         self._rest_height, self._half_extent = self._distractor_rest()
-        self.workspace = self._default_workspace() if workspace is None else Workspace(*workspace)
 
     # ------------------------------------------------------------------ model access
     @property
-    def _model(self) -> Any:
-        return self.env.env.sim.model._model
+    def _sim(self) -> Any:
+        return self.env.env.sim
 
     @property
-    def _data(self) -> Any:
-        return self.env.env.sim.data._data
+    def _robosuite_env(self) -> Any:
+        return self.env.env
 
     def _support_surface(self) -> tuple[np.ndarray, np.ndarray]:
         """The surface the objects stand on: the table's top, or the floor of a floor scene.
@@ -286,13 +347,6 @@ class LiberoScene:
         pos = self._data.geom_xpos[table.id]
         self._table_top = float(pos[2] + model.geom_size[table.id][2])
         return np.asarray(model.geom_size[table.id][:2]), np.asarray(pos[:2])
-
-    def _disable_costly_rendering(self) -> None:
-        m = self._model
-        m.vis.quality.shadowsize = 0
-        m.vis.quality.offsamples = 0
-        m.mat_reflectance[:] = 0
-        m.light_castshadow[:] = 0
 
     def _aabb(self, name: str) -> Box:
         """World AABB of the object's collision geoms in the current state."""
@@ -331,7 +385,12 @@ class LiberoScene:
     # ------------------------------------------------------------------ placement
     def is_feasible(self, x: float, y: float) -> bool:
         """Inside the workspace and the table, and the distractor's footprint clear of every
-        other object and fixture as they stand in the init state (deterministic)."""
+        other object and fixture as they stand in the init state (deterministic).
+
+        With ``pick_jitter`` the object to pick is not an obstacle (it is drawn again beside
+        the distractor), but at least :data:`~pytest_pbs.sim.libero.jitter.MIN_FREE_SHARE`
+        of its jitter square must leave room for it.
+        """
         if not (math.isfinite(x) and math.isfinite(y)) or not self.workspace.contains(x, y):
             return False
         hx, hy = self._half_extent
@@ -342,8 +401,13 @@ class LiberoScene:
         ref_y = float(self._reference_qpos[self._qpos_adr + 1])
         box = self._aabb_at_reference
         dx, dy = x - ref_x, y - ref_y
-        mine = (box[0] + dx, box[1] + dx, box[2] + dy, box[3] + dy)
-        return footprint_clear(mine, self._reference.values(), FOOTPRINT_MARGIN)
+        mine = shifted(box[:4], (dx, dy))
+        if self._jitter is None:
+            return footprint_clear(mine, self._reference.values(), FOOTPRINT_MARGIN)
+        others = [b for name, b in self._reference.items() if name != self.pick_object]
+        if not footprint_clear(mine, others, FOOTPRINT_MARGIN):
+            return False
+        return self._jitter is None or self._jitter.room_beside(mine) >= MIN_FREE_SHARE
 
     def _state_index(self, seed: int) -> int:
         if self.init_state is not None:
@@ -351,12 +415,17 @@ class LiberoScene:
         return int(seed) % len(self.init_states)
 
     def _start_episode(self, index: int) -> None:
-        saved = np.random.get_state()  # noqa: NPY002 (robosuite samples from the global RNG)
-        try:
-            self.env.reset()
-        finally:
-            np.random.set_state(saved)  # noqa: NPY002
-        self._raw = self.env.set_init_state(self.init_states[index])
+        """``env.reset()`` and init state ``index``, as in a fresh environment, every time.
+
+        LIBERO's reset re-draws the fixtures' poses (kept in the model, which the init state
+        does not hold) and the objects' and arm's (which it overwrites) from numpy's global
+        generator: seeded with :attr:`layout_seed`, every reset draws the same. The gripper's
+        integrated command is cleared, and no frame is rendered.
+        """
+        with seeded_global_rng(self.layout_seed), self._no_images():
+            reset_with_retries(self._robosuite_env, RESET_TRIES)
+            reset_grippers(self._robosuite_env)
+            self._raw = self.env.set_init_state(self.init_states[index])
         self._reference_qpos = np.asarray(self._data.qpos).copy()
         self._aabb_at_reference = self._aabb(self.distractor)
 
@@ -369,6 +438,7 @@ class LiberoScene:
             If the distractor landed on something, slid or tipped, or pushed another object.
         """
         self._start_episode(self._state_index(seed))
+        self._jitter_pick(distractor_xy, seed)
         data = self._data
         adr, dof = self._qpos_adr, self._dof_adr
         quat = np.asarray(data.qpos[adr + 3 : adr + 7]).copy()
@@ -385,41 +455,49 @@ class LiberoScene:
         data.qpos[adr : adr + 7] = [x, y, z, *quat]
         data.qvel[dof : dof + 6] = 0.0
         self.env.env.sim.forward()
-        before = {name: self._object_xy(name) for name in self._others}
-        for _ in range(self.settle_steps):
-            self._raw, *_ = self.env.step(DUMMY_ACTION)
+        before = {name: self._xy(name) for name in self._others}
+        if self.settle_steps == 0:
+            self._raw = self.env.env._get_observations(force_update=True)
+        for step in range(self.settle_steps):
+            # only the last settle step's frame is the policy's first observation
+            with contextlib.nullcontext() if step == self.settle_steps - 1 else self._no_images():
+                self._raw, *_ = self.env.step(DUMMY_ACTION)
         if distractor_xy is not None:
             problem = self._placement_problem((x, y), before)
             if problem is not None:
                 raise PlacementRejected(problem)
         return self._observation()
 
-    def _object_xy(self, name: str) -> np.ndarray:
-        adr = int(self._model.jnt_qposadr[self._model.joint(f"{name}_joint0").id])
-        return np.asarray(self._data.qpos[adr : adr + 2]).copy()
+    def _jitter_pick(self, distractor_xy: tuple[float, float] | None, seed: int) -> None:
+        """Move the object to pick by a seeded offset that fits (``pick_jitter``)."""
+        self.pick_offset = (0.0, 0.0)
+        if self._jitter is None:
+            return
+        footprint = None
+        if distractor_xy is not None:
+            ref = self._reference_qpos[self._qpos_adr : self._qpos_adr + 2]
+            move = (float(distractor_xy[0]) - ref[0], float(distractor_xy[1]) - ref[1])
+            footprint = shifted(self._aabb_at_reference[:4], move)
+        offset = self._jitter.draw(self._reference_qpos, footprint, seed)
+        if offset is None:
+            raise PlacementRejected(
+                f"no room for {self.pick_object} within {self.pick_jitter} m of its place "
+                f"beside {self.distractor} at {distractor_xy!r}"
+            )
+        self.pick_offset = offset
 
     def _placement_problem(
         self, xy: tuple[float, float], before: dict[str, np.ndarray]
     ) -> str | None:
-        pos = np.asarray(self._data.qpos[self._qpos_adr : self._qpos_adr + 3])
-        where = f"{self.distractor} placed at ({xy[0]:.4f}, {xy[1]:.4f})"
-        rise = float(pos[2] - (self._table_top + self._rest_height))
-        if rise > LANDED_ON_TOLERANCE:
-            return f"{where} landed on something: it rests {rise * 1000:.0f} mm above the table"
-        drift = math.hypot(pos[0] - xy[0], pos[1] - xy[1])
-        if drift > DRIFT_TOLERANCE or rise < -LANDED_ON_TOLERANCE:
-            return (
-                f"{where} did not stay put: moved {drift * 1000:.0f} mm sideways and "
-                f"{rise * 1000:.0f} mm in height while settling"
-            )
-        for name, start in before.items():
-            moved = float(np.linalg.norm(self._object_xy(name) - start))
-            if moved > PUSH_TOLERANCE:
-                return f"{where} pushed {name} by {moved * 1000:.0f} mm while settling"
-        touching = self._touching()
-        if touching:
-            return f"{where} landed on something: it touches {', '.join(sorted(touching))}"
-        return None
+        moved = {n: float(np.linalg.norm(self._xy(n) - p)) for n, p in before.items()}
+        return settle_problem(
+            f"{self.distractor} placed at ({xy[0]:.4f}, {xy[1]:.4f})",
+            np.asarray(self._data.qpos[self._qpos_adr : self._qpos_adr + 3]),
+            xy,
+            self._table_top + self._rest_height,
+            moved,
+            self._touching,
+        )
 
     def _touching(self) -> set[str]:
         """Objects and fixtures the distractor is in contact with (the table does not count)."""
@@ -433,41 +511,26 @@ class LiberoScene:
         return touching(self._model, self._data, self._mine, self._owner)
 
     # ------------------------------------------------------------------ episode
-    def step(self, action: np.ndarray) -> tuple[Observation, bool]:
-        """Apply a 7-d OSC_POSE action for one control step; ``done`` at the task's success."""
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (self.action_dim,):
-            raise PbsInputError(f"LIBERO expects a 7-d action, got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise SimulationError(f"non-finite action {a.tolist()}")
-        self._raw, _reward, _done, _info = self.env.step(np.clip(a, -1.0, 1.0))
-        if not np.all(np.isfinite(self._data.qpos)):
-            raise SimulationError("physics became unstable (non-finite state)")
-        return self._observation(), self.success()
-
     def success(self) -> bool:
         """The task's own BDDL goal check (LIBERO's ``check_success``)."""
         return bool(self.env.check_success())
 
-    def _observation(self) -> Observation:
-        raw = self._raw
-        state = np.concatenate(
+    def _state(self, raw: dict[str, Any]) -> np.ndarray:
+        return np.concatenate(
             [
                 raw["robot0_eef_pos"],
                 quat_to_axis_angle(raw["robot0_eef_quat"]),
                 raw["robot0_gripper_qpos"],
             ]
-        ).astype(np.float32)
-        obs: Observation = {STATE_KEY: state, TASK_KEY: self.instruction}
-        for camera in self.camera_names:
-            obs[image_key(camera)] = np.ascontiguousarray(raw[f"{camera}_image"][::-1])
-        return obs
+        )
 
     # ------------------------------------------------------------------ views
     def top_view(self, size: int = 512) -> np.ndarray:
         """Orthographic view from above (image right = +x, image up = +y), centred on the
-        table, through robosuite's own offscreen context and its free camera."""
-        return render_top_view(self.env.env.sim, self.top_view_extent(), self._table_top, size)
+        table, by a renderer of its own (robosuite's camera frames stay as they are)."""
+        extent = self.top_view_extent()
+        with orthographic(self._model, extent[1] - extent[0]):
+            return self._render_top(size, top_view_camera(extent, self._table_top))
 
     def top_view_extent(self) -> tuple[float, float, float, float]:
         """World rectangle the top view covers (a square around the table's centre)."""
@@ -484,15 +547,13 @@ class LiberoScene:
             return None
         return np.asarray(self._data.qpos[self._qpos_adr : self._qpos_adr + 3]).copy()
 
+    def _xy(self, name: str) -> np.ndarray:
+        return self.object_position(name)[:2]
+
     def object_position(self, name: str) -> np.ndarray:
         """True position of a movable object's root (privileged)."""
         adr = int(self._model.jnt_qposadr[self._model.joint(f"{name}_joint0").id])
         return np.asarray(self._data.qpos[adr : adr + 3]).copy()
-
-    def physics_state(self) -> np.ndarray:
-        """qpos and qvel as one array, for determinism checks."""
-        d = self._data
-        return np.concatenate([d.qpos, d.qvel])
 
     def object_box(self, name: str) -> tuple[float, float, float, float, float, float]:
         """World AABB ``(xmin, xmax, ymin, ymax, zmin, zmax)`` of an object's collision geoms
@@ -524,5 +585,7 @@ class LiberoScene:
         """Close the LIBERO environment and its renderers."""
         env = getattr(self, "env", None)
         if env is not None:
+            self._close_top_renderers()
+            make_context_current(self._sim)  # robosuite frees in the current context
             env.close()
             self.env = None

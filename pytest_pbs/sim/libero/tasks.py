@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import importlib.util
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pytest_pbs.errors import PbsInputError
 from pytest_pbs.sim.libero.config import import_libero
+from pytest_pbs.sim.libero.init_states import load_init_states
 
-__all__ = ["SUITE_MAX_STEPS", "libero_tasks"]
+__all__ = ["SUITE_MAX_STEPS", "LiberoTask", "libero_tasks", "resolve_task"]
 
 #: Episode length LIBERO's evaluations use per suite (openpi's ``examples/libero/main.py``).
 SUITE_MAX_STEPS: dict[str, int] = {
@@ -55,3 +59,43 @@ def libero_tasks(suite: str) -> list[tuple[str, str]]:
         valid = ", ".join(sorted(SUITE_MAX_STEPS))
         raise PbsInputError(f"unknown LIBERO suite {suite!r}; valid suites: {valid}")
     return [(name, _language(name)) for name in tasks[suite]]
+
+
+@dataclass(frozen=True)
+class LiberoTask:
+    """One LIBERO task as a scene opens it: its id, name, instruction, BDDL file, init states
+    and the init state in use (None: a new one per episode)."""
+
+    task_id: int
+    name: str
+    instruction: str
+    bddl: Path
+    states: np.ndarray
+    init_state: int | None
+
+
+def resolve_task(suite: str, task_id: int, init_state: int | None) -> LiberoTask:
+    """The task ``task_id`` of ``suite``, its files found in the installed LIBERO.
+
+    Raises
+    ------
+    PbsInputError
+        For a task id or init state out of range.
+    """
+    libero_pkg = import_libero()
+    tasks = libero_tasks(suite)
+    if isinstance(task_id, bool) or not isinstance(task_id, int):
+        raise PbsInputError(f"LIBERO task_id must be an integer, got {task_id!r}")
+    if not 0 <= task_id < len(tasks):
+        raise PbsInputError(f"{suite} has tasks 0..{len(tasks) - 1}, got task_id={task_id}")
+    name, instruction = tasks[task_id]
+    init_dir = Path(libero_pkg.get_libero_path("init_states")) / suite
+    states = load_init_states(init_dir / f"{name}.pruned_init")
+    if init_state is not None and not 0 <= int(init_state) < len(states):
+        raise PbsInputError(
+            f"{suite} task {task_id} has init states 0..{len(states) - 1}, "
+            f"got init_state={init_state}"
+        )
+    bddl = Path(libero_pkg.get_libero_path("bddl_files")) / suite / f"{name}.bddl"
+    chosen = None if init_state is None else int(init_state)
+    return LiberoTask(int(task_id), name, instruction, bddl, states, chosen)
