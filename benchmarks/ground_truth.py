@@ -12,16 +12,22 @@ the sidecar JSON.
 Usage::
 
     python benchmarks/ground_truth.py --grid 14 --k 12 --workers 2      # ~2,350 rollouts
+    # LIBERO (from its venv): the example test and a LIBERO checkpoint
+    .venv-libero/bin/python benchmarks/ground_truth.py --test examples/libero --grid 14 --k 10 \
+        --policy examples/libero/checkpoints/act_libero_spatial0_far \
+        --out benchmarks/data/libero_far_truth
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -39,14 +45,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--policy", type=Path, default=None, help="default: the bundled one")
     parser.add_argument("--out", type=Path, default=DATA / "tabletop_truth")
+    parser.add_argument(
+        "--test",
+        default="examples/test_bundled_policy.py",
+        help="the PBS test to run (relative to the repo; e.g. examples/libero)",
+    )
     args = parser.parse_args(argv)
+    start = time.perf_counter()
 
     with tempfile.TemporaryDirectory() as tmp:
         command = [
             sys.executable,
             "-m",
             "pytest",
-            str(REPO / "examples" / "test_bundled_policy.py"),
+            str(REPO / args.test),
             f"--pbs-grid={args.grid}",
             f"--pbs-k={args.k}",
             f"--pbs-seed={args.seed}",
@@ -91,10 +103,19 @@ def main(argv: list[str] | None = None) -> int:
             "fr": report["fr"],
             "infeasible_cells": [[int(r), int(c)] for r, c in zip(*np.nonzero(empty), strict=True)],
             "filled_with": float(base),
+            "test": args.test,
+            "wall_s": round(time.perf_counter() - start, 1),
+            "cpu_s_children": round(
+                resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+                + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime,
+                1,
+            ),
         }
         args.out.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
     print(
-        f"ground_truth: FR {meta['fr']:.3f} over {meta['n_rollouts']} rollouts; wrote "
+        f"ground_truth: FR {meta['fr']:.3f} over {meta['n_rollouts']} rollouts in "
+        f"{n * n - len(meta['infeasible_cells'])} of {n * n} cells, {meta['wall_s']:.0f} s wall, "
+        f"{meta['cpu_s_children']:.0f} s CPU (pytest and its workers); wrote "
         f"{args.out.with_suffix('.npy')} (+ .json, .rollouts.jsonl)"
     )
     return 0

@@ -6,25 +6,29 @@
 # are a pure function of (position, seed), so the same command gives the same map. Prints the
 # map's figures (FR, scan p, Moran's I, region, feasible cells) and the wall and CPU time, per
 # rollout too. Exits 0 whenever the run completed, whatever it found.
+# PBS_LIBERO_POLICY: another checkpoint folder (default: the bundled act_libero_spatial0; the
+# blind-spot example is examples/libero/checkpoints/act_libero_spatial0_far); PBS_LIBERO_OUT:
+# the report folder (default pbs-report/libero).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 K=${PBS_LIBERO_K:-4}
 PY=.venv-libero/bin/python
-OUT=pbs-report/libero
-if [ ! -f examples/libero/checkpoints/act_libero_spatial0/config.json ]; then
-  echo "make demo-libero: the bundled LIBERO policy does not exist yet"
-  echo "(examples/libero/checkpoints/act_libero_spatial0; train it with examples/libero/train_libero_policy.py all)."
+OUT=${PBS_LIBERO_OUT:-pbs-report/libero}
+POLICY=${PBS_LIBERO_POLICY:-examples/libero/checkpoints/act_libero_spatial0}
+if [ ! -f "$POLICY/config.json" ]; then
+  echo "make demo-libero: PBS_LIBERO_POLICY=$POLICY is not a LeRobot checkpoint folder (no config.json)"
+  echo "(the bundled ones are in examples/libero/checkpoints; train one with examples/libero/train_libero_policy.py all)."
   exit 1
 fi
 start=$(date +%s)
 times=$(mktemp)
 /usr/bin/time -o "$times" -f "%e %U %S" \
   env PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" "$PY" -m pytest examples/libero -n 2 --pbs-grid=7 \
-  --pbs-k="$K" --pbs-report="$OUT" -p no:cacheprovider "$@"
+  --pbs-k="$K" --pbs-report="$OUT" --pbs-policy="$POLICY" -p no:cacheprovider "$@"
 code=$?
-read -r wall user sys < "$times"
+read -r wall user sys < <(tail -n 1 "$times")  # time -o adds a line when the exit is not 0
 rm -f "$times"
-echo "make demo-libero: 7x7, K = $K, $(( $(date +%s) - start )) s wall; load: $(uptime | sed 's/.*load/load/')"
+echo "make demo-libero: $POLICY, 7x7, K = $K, $(( $(date +%s) - start )) s wall; load: $(uptime | sed 's/.*load/load/')"
 "$PY" - "$OUT" "$wall" "$user" "$sys" <<'EOF'
 import json, pathlib, sys
 

@@ -43,6 +43,8 @@ def settings() -> dict[str, Any]:
     """The scene settings, from the ``PBS_LIBERO_*`` environment variables."""
     env = os.environ
     cameras = tuple(c for c in env.get("PBS_LIBERO_CAMERAS", "agentview").split(",") if c)
+    # The demonstrations' jitter by default: the PBS test runs the scene the policy was trained on.
+    jitter = env.get("PBS_LIBERO_PICK_JITTER", ",".join(map(str, PICK_JITTER)))
     return {
         "suite": env.get("PBS_LIBERO_SUITE", "libero_spatial"),
         "task_id": int(env.get("PBS_LIBERO_TASK", "0")),
@@ -50,7 +52,7 @@ def settings() -> dict[str, Any]:
         "horizon": int(env.get("PBS_LIBERO_HORIZON", "220")),
         "image_size": int(env.get("PBS_LIBERO_IMAGE_SIZE", "64")),
         "cameras": cameras,
-        "pick_jitter": tuple(float(v) for v in env.get("PBS_LIBERO_PICK_JITTER", "0,0").split(",")),
+        "pick_jitter": tuple(float(v) for v in jitter.split(",")),
     }
 
 

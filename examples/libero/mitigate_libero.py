@@ -89,6 +89,8 @@ def held_out(policy: Path, out: Path, args: argparse.Namespace) -> dict[str, Any
         seed=args.eval_seed,
         removed=args.eval_removed,
         other_init_states=args.eval_other_init_states,
+        min_object_distance=args.min_object_distance,
+        min_path_distance=args.min_path_distance,
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
@@ -141,6 +143,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--eval-removed", type=int, default=10)
     parser.add_argument("--eval-other-init-states", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=54321)
+    parser.add_argument(
+        "--min-object-distance",
+        type=float,
+        default=0.15,
+        help="the policy's demo rule, for the held-out 'out of the way' placements (m)",
+    )
+    parser.add_argument(
+        "--min-path-distance",
+        type=float,
+        default=0.10,
+        help="the policy's demo rule: clearance from the gripper's paths (m)",
+    )
     parser.add_argument(
         "--before", type=Path, default=None, help="a finished PBS run of --policy to start from"
     )

@@ -47,6 +47,8 @@ sys.path.insert(0, str(HERE.parent))
 from collect_libero_demos import (  # type: ignore[import-not-found]  # noqa: E402
     CAMERA,
     IMAGE_SIZE,
+    MIN_OBJECT_DISTANCE,
+    MIN_PATH_DISTANCE,
     PICK_JITTER,
     REPO_ID,
     SUITE,
@@ -81,7 +83,14 @@ DEFAULTS: dict[str, Any] = {
 }
 
 
-def collect_shards(work: Path, episodes: int, shards: int, seed: int = 0) -> list[Path]:
+def collect_shards(
+    work: Path,
+    episodes: int,
+    shards: int,
+    seed: int = 0,
+    min_object_distance: float = MIN_OBJECT_DISTANCE,
+    min_path_distance: float = MIN_PATH_DISTANCE,
+) -> list[Path]:
     """Collect ``episodes`` demos as ``shards`` datasets at once (one process each, seeds
     ``seed .. seed + shards - 1``, ``work/demos-<seed>``), each resumable on its own.
 
@@ -95,6 +104,8 @@ def collect_shards(work: Path, episodes: int, shards: int, seed: int = 0) -> lis
         Processes (one per core is the most that helps).
     seed
         Seed of the first shard.
+    min_object_distance, min_path_distance
+        The demonstrations' placement rule (``collect_libero_demos.out_of_the_way``).
     """
     import subprocess
 
@@ -108,6 +119,8 @@ def collect_shards(work: Path, episodes: int, shards: int, seed: int = 0) -> lis
                 str(script),
                 *("--root", str(root), "--seed", str(seed + i)),
                 *("--episodes", str(per_shard), "--resume"),
+                *("--min-object-distance", str(min_object_distance)),
+                *("--min-path-distance", str(min_path_distance)),
             ]
         )
         for i, root in enumerate(roots)
@@ -341,6 +354,8 @@ def evaluate(
     removed: int = 10,
     other_init_states: int = 0,
     pick_jitter: tuple[float, float] = PICK_JITTER,
+    min_object_distance: float = MIN_OBJECT_DISTANCE,
+    min_path_distance: float = MIN_PATH_DISTANCE,
 ) -> dict[str, Any]:
     """Held-out success: the distractor out of the way (fresh draws of the demos' rule),
     removed, and (optionally) on the task's other init states, with Clopper-Pearson intervals.
@@ -361,6 +376,8 @@ def evaluate(
         task (its other official layouts; the policy saw init state 0 only).
     pick_jitter
         The scene's jitter of the object to pick (the training data's).
+    min_object_distance, min_path_distance
+        The demonstrations' placement rule (``collect_libero_demos.out_of_the_way``).
     """
     from pytest_pbs.policies.lerobot import load_policy
     from pytest_pbs.run.rollout import run_rollout
@@ -377,7 +394,7 @@ def evaluate(
     policy = load_policy(checkpoint, scene=scene, num_threads=1)
     start, cpu0 = time.perf_counter(), time.process_time()
     try:
-        draws = demo_placements(scene, seed)
+        draws = demo_placements(scene, seed, min_object_distance, min_path_distance)
         far = [run_rollout(scene, policy, next(draws)[:2], seed=seed + i) for i in range(episodes)]
         gone = [run_rollout(scene, policy, None, seed=seed + i) for i in range(removed)]
     finally:
@@ -386,6 +403,10 @@ def evaluate(
         "checkpoint": str(checkpoint),
         "pick_jitter": list(pick_jitter),
         "seed": seed,
+        "rule": {
+            "min_object_distance": min_object_distance,
+            "min_path_distance": min_path_distance,
+        },
         "out_of_the_way": _rate(far),
         "removed": _rate(gone),
         "placements": [[r.x, r.y, bool(r.success), r.steps] for r in far],
@@ -438,6 +459,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-other-init-states", type=int, default=0)
     parser.add_argument("--eval-seed", type=int, default=12345)
     parser.add_argument("--out", type=Path, default=HERE / "checkpoints" / "act_libero_spatial0")
+    parser.add_argument(
+        "--min-object-distance",
+        type=float,
+        default=MIN_OBJECT_DISTANCE,
+        help="demos (and the held-out evaluation): distractor this far from bowl and plate (m)",
+    )
+    parser.add_argument(
+        "--min-path-distance",
+        type=float,
+        default=MIN_PATH_DISTANCE,
+        help="demos (and the held-out evaluation): this far from the gripper's paths (m)",
+    )
     args = parser.parse_args(argv)
     if args.stage in ("collect", "evaluate", "all"):
         from pytest_pbs.sim.libero import ensure_libero_config
@@ -446,10 +479,24 @@ def main(argv: list[str] | None = None) -> int:
     root, npz, raw = args.work / "demos", args.work / "demos.npz", args.work / "raw"
     if args.stage in ("collect", "all"):
         if args.shards > 1:
-            roots = collect_shards(args.work, args.episodes, args.shards, args.seed)
+            roots = collect_shards(
+                args.work,
+                args.episodes,
+                args.shards,
+                args.seed,
+                args.min_object_distance,
+                args.min_path_distance,
+            )
             merge_shards(roots, root)
         else:
-            collect(root, args.episodes, seed=args.seed, resume=True)
+            collect(
+                root,
+                args.episodes,
+                seed=args.seed,
+                resume=True,
+                min_object_distance=args.min_object_distance,
+                min_path_distance=args.min_path_distance,
+            )
         record = json.loads((root / "pbs_collection.json").read_text())
         print(
             f"collected {record['episodes']} episodes ({record['failed']} failed), "
@@ -491,6 +538,8 @@ def main(argv: list[str] | None = None) -> int:
             args.eval_seed,
             args.eval_removed,
             args.eval_other_init_states,
+            min_object_distance=args.min_object_distance,
+            min_path_distance=args.min_path_distance,
         )
         (args.out / "eval_summary.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result))

@@ -184,8 +184,12 @@ def test_init_exports_maps_names_to_submodules_only_for_import_only_inits(tmp_pa
 @needs_checkpoint
 @pytest.mark.parametrize(
     "folder",
-    [CHECKPOINT, CHECKPOINT.parents[1] / "libero" / "checkpoints" / "act_libero_spatial0"],
-    ids=["tabletop", "libero"],
+    [
+        CHECKPOINT,
+        CHECKPOINT.parents[1] / "libero" / "checkpoints" / "act_libero_spatial0",
+        CHECKPOINT.parents[1] / "libero" / "checkpoints" / "act_libero_spatial0_far",
+    ],
+    ids=["tabletop", "libero", "libero_far"],
 )
 def test_policy_config_is_the_one_from_pretrained_reads(folder: Path) -> None:
     # read_policy_config decodes config.json with draccus directly, skipping the argument
