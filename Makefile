@@ -57,7 +57,8 @@ test-libero: setup-libero $(LIBERO_BYTECODE)
 	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest tests/libero -q
 	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2 -q -p no:cacheprovider
 
-# The 7x7 PBS map of the bundled LIBERO policy (trained here, examples/libero/README.md);
+# The 7x7 PBS map of the bundled LIBERO policy with a blind spot (trained here,
+# examples/libero/README.md; PBS_LIBERO_POLICY picks another);
 # PBS_LIBERO_K rollouts per cell (default 4). Report and manifest in pbs-report/libero/.
 demo-libero: setup-libero $(LIBERO_BYTECODE)
 	bash scripts/demo_libero.sh

@@ -2,19 +2,19 @@
 # make demo-libero: the 7x7 PBS map of the bundled LIBERO policy (LeRobot ACT trained here on
 # scripted-expert demos of libero_spatial task 0; examples/libero/README.md) with LIBERO's own
 # success check, -n 2, report and manifest in pbs-report/libero/. K rollouts per cell:
-# PBS_LIBERO_K (default 4; the committed map in docs/libero-demo/ is PBS_LIBERO_K=20). Rollouts
+# PBS_LIBERO_K (default 4; the committed maps in docs/libero-demo/ are PBS_LIBERO_K=20). Rollouts
 # are a pure function of (position, seed), so the same command gives the same map. Prints the
 # map's figures (FR, scan p, Moran's I, region, feasible cells) and the wall and CPU time, per
 # rollout too. Exits 0 whenever the run completed, whatever it found.
-# PBS_LIBERO_POLICY: another checkpoint folder (default: the bundled act_libero_spatial0; the
-# blind-spot example is examples/libero/checkpoints/act_libero_spatial0_far); PBS_LIBERO_OUT:
-# the report folder (default pbs-report/libero).
+# PBS_LIBERO_POLICY: the checkpoint folder (default: act_libero_spatial0_far, the policy with a
+# blind spot, whose K = 20 map is docs/libero-demo/blind-spot/; act_libero_spatial0 is the one
+# without); PBS_LIBERO_OUT: the report folder (default pbs-report/libero).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 K=${PBS_LIBERO_K:-4}
 PY=.venv-libero/bin/python
 OUT=${PBS_LIBERO_OUT:-pbs-report/libero}
-POLICY=${PBS_LIBERO_POLICY:-examples/libero/checkpoints/act_libero_spatial0}
+POLICY=${PBS_LIBERO_POLICY:-examples/libero/checkpoints/act_libero_spatial0_far}
 if [ ! -f "$POLICY/config.json" ]; then
   echo "make demo-libero: PBS_LIBERO_POLICY=$POLICY is not a LeRobot checkpoint folder (no config.json)"
   echo "(the bundled ones are in examples/libero/checkpoints; train one with examples/libero/train_libero_policy.py all)."
