@@ -145,6 +145,24 @@ def demo_placements(
         yield x, y, int(rng.integers(0, 2**31 - 1))
 
 
+def add_rule_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--min-object-distance`` / ``--min-path-distance``: the demos' placement rule (metres),
+    defined once for the collector, the trainer's ``collect`` / ``evaluate`` and the LIBERO
+    mitigation loop's held-out check (which must use the rule the policy was trained with)."""
+    parser.add_argument(
+        "--min-object-distance",
+        type=float,
+        default=MIN_OBJECT_DISTANCE,
+        help="distractor at least this far from the object to pick and its target (m)",
+    )
+    parser.add_argument(
+        "--min-path-distance",
+        type=float,
+        default=MIN_PATH_DISTANCE,
+        help="distractor at least this far from the gripper's two straight paths (m)",
+    )
+
+
 def _skip(stream: Iterator[Any], n: int) -> Iterator[Any]:
     for _ in range(n):
         next(stream)
@@ -344,8 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--suite", default=SUITE)
     parser.add_argument("--task", type=int, default=TASK_ID)
     parser.add_argument("--image-size", type=int, default=IMAGE_SIZE)
-    parser.add_argument("--min-object-distance", type=float, default=MIN_OBJECT_DISTANCE)
-    parser.add_argument("--min-path-distance", type=float, default=MIN_PATH_DISTANCE)
+    add_rule_arguments(parser)
     parser.add_argument(
         "--pick-jitter",
         type=lambda text: tuple(float(v) for v in text.split(",")),

@@ -122,6 +122,8 @@ def add_forgetting(result: dict[str, Any], args: argparse.Namespace) -> None:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    from collect_libero_demos import add_rule_arguments  # type: ignore[import-not-found]
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=ROOT / ".pbs" / "libero-mitigation")
     parser.add_argument("--policy", type=Path, default=BUNDLED)
@@ -143,18 +145,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--eval-removed", type=int, default=10)
     parser.add_argument("--eval-other-init-states", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=54321)
-    parser.add_argument(
-        "--min-object-distance",
-        type=float,
-        default=0.15,
-        help="the policy's demo rule, for the held-out 'out of the way' placements (m)",
-    )
-    parser.add_argument(
-        "--min-path-distance",
-        type=float,
-        default=0.10,
-        help="the policy's demo rule: clearance from the gripper's paths (m)",
-    )
+    # The policy's demo rule: the held-out "out of the way" placements must be drawn from it.
+    add_rule_arguments(parser)
     parser.add_argument(
         "--before", type=Path, default=None, help="a finished PBS run of --policy to start from"
     )

@@ -53,6 +53,7 @@ from collect_libero_demos import (  # type: ignore[import-not-found]  # noqa: E4
     REPO_ID,
     SUITE,
     TASK_ID,
+    add_rule_arguments,
     collect,
     demo_placements,
 )
@@ -459,18 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-other-init-states", type=int, default=0)
     parser.add_argument("--eval-seed", type=int, default=12345)
     parser.add_argument("--out", type=Path, default=HERE / "checkpoints" / "act_libero_spatial0")
-    parser.add_argument(
-        "--min-object-distance",
-        type=float,
-        default=MIN_OBJECT_DISTANCE,
-        help="demos (and the held-out evaluation): distractor this far from bowl and plate (m)",
-    )
-    parser.add_argument(
-        "--min-path-distance",
-        type=float,
-        default=MIN_PATH_DISTANCE,
-        help="demos (and the held-out evaluation): this far from the gripper's paths (m)",
-    )
+    add_rule_arguments(parser)  # demos and the held-out evaluation
     args = parser.parse_args(argv)
     if args.stage in ("collect", "evaluate", "all"):
         from pytest_pbs.sim.libero import ensure_libero_config
