@@ -50,10 +50,19 @@ def main(argv: list[str] | None = None) -> int:
         default="examples/test_bundled_policy.py",
         help="the PBS test to run (relative to the repo; e.g. examples/libero)",
     )
+    parser.add_argument(
+        "--keep",
+        type=Path,
+        default=None,
+        help="keep the PBS run in this folder (git-ignored .pbs/... is a good place) and resume"
+        " it when it is there: an interrupted hour of LIBERO rollouts is not lost",
+    )
     args = parser.parse_args(argv)
     start = time.perf_counter()
 
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = str(args.keep) if args.keep is not None else scratch
+        resume = args.keep is not None and any(Path(tmp).glob("*.journal"))
         command = [
             sys.executable,
             "-m",
@@ -72,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         ]
         if args.policy is not None:
             command.append(f"--pbs-policy={args.policy}")
+        if resume:
+            command.append("--pbs-resume")
         print("$", " ".join(command), flush=True)
         code = subprocess.call(command, cwd=REPO)
         if code not in (0, 1):

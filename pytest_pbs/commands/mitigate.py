@@ -15,6 +15,19 @@ from pytest_pbs.commands import scene_kwargs
 HELP = "uncover -> collect demos -> LoRA fine-tune -> re-evaluate, on a pbs test"
 
 
+def add_round_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register ``--rounds`` and ``--later-rounds-select`` (also used by the LIBERO example)."""
+    parser.add_argument("--rounds", type=int, default=1, help="mitigation rounds (1)")
+    parser.add_argument(
+        "--later-rounds-select",
+        default=None,
+        metavar="RULE",
+        help="cell selection that picks rounds 2.. targets from the previous re-evaluation "
+        "(e.g. kneedle, the paper's rounds protocol: the top-LLR cells even when nothing is "
+        "significant); default: that run's own regions, so the loop stops once none is left",
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's arguments."""
     parser.add_argument("test", metavar="TEST", help="the pbs test (path or node id)")
@@ -25,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the first uncover run (0)")
     parser.add_argument("--workers", type=int, default=2, help="-n of the runs (2)")
     parser.add_argument("--demos", type=int, default=240, help="demonstrations per round (240)")
-    parser.add_argument("--rounds", type=int, default=1, help="mitigation rounds (1)")
+    add_round_arguments(parser)
     parser.add_argument(
         "--scene",
         help="scene that collects the demos (name or module:Class; default the manifest's)",
@@ -100,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
         policy_option=args.policy_option,
         pytest_args=tuple(args.pytest_arg),
         rounds=args.rounds,
+        later_rounds_select=args.later_rounds_select,
         reuse=args.reuse,
         finetune=finetune,
     )

@@ -79,6 +79,12 @@ class LoopSettings:
         More arguments for every PBS run.
     rounds : int
         Mitigation rounds.
+    later_rounds_select : str or None
+        The cell selection that picks the target of rounds 2, 3, ... from the previous round's
+        re-evaluation (``--pbs-select`` rules; ``"kneedle"`` is the paper's rounds protocol: the
+        cells of highest LLR, even when the scan finds nothing significant there, as after a
+        successful round it usually does). ``None``: that run's own regions, so the loop stops
+        as soon as no significant blind spot is left.
     reuse : bool
         Keep the finished stages of an earlier run into ``out`` and run only the rest (a PBS
         run interrupted before its report is finished with ``--pbs-resume``).
@@ -100,8 +106,15 @@ class LoopSettings:
     policy_option: str = "--pbs-policy"
     pytest_args: tuple[str, ...] = ()
     rounds: int = 1
+    later_rounds_select: str | None = None
     reuse: bool = False
     finetune: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.later_rounds_select is not None:  # a typo is refused now, not after round 1
+            from pytest_pbs.core.stats.selection import SelectionRule
+
+            SelectionRule.parse(self.later_rounds_select, "--later-rounds-select")
 
 
 Log = Callable[[str], None]
@@ -198,20 +211,64 @@ class _Timer:
         return value
 
 
+def _target(
+    settings: LoopSettings, number: int, before: ReportJson, before_dir: Path
+) -> tuple[ReportJson, Path]:
+    """Round ``number``'s target: the report whose regions it mitigates, and their manifest.
+
+    Round 1, or any round without ``later_rounds_select``, mitigates the regions of the PBS
+    run before it. A later round with a rule re-analyses that run's rollout log under the rule
+    (``pytest-pbs analyze``: same seed, same permutations) into ``target/``, and builds the
+    manifest from that report (``pytest-pbs report``, positions checked in the scene).
+    """
+    stem = _stem_in(before_dir)
+    rule = settings.later_rounds_select
+    if number == 1 or rule is None:
+        return before, before_dir / f"{stem}.manifest.json"
+    target = settings.out / "mitigation" / f"round{number}" / "target"
+    report_path = target / f"{stem}.report.json"
+    manifest = target / f"{stem}.manifest.json"
+    if not (settings.reuse and report_path.is_file() and manifest.is_file()):
+        target.mkdir(parents=True, exist_ok=True)
+        log = str(before_dir / f"{stem}.rollouts.jsonl")
+        scene = settings.scene or str(before.get("scene") or "none")
+        for command in (
+            ["analyze", log, "--select", rule, "--quiet", "--json", str(report_path)],
+            [
+                "report",
+                str(report_path),
+                "--scene",
+                scene,
+                "--demos",
+                str(settings.demos),
+                "--manifest",
+                str(manifest),
+            ],
+        ):
+            if (code := subprocess.call([sys.executable, "-m", "pytest_pbs.cli", *command])) != 0:
+                raise PbsInputError(
+                    f"mitigate: round {number}'s target under --later-rounds-select {rule!r} "
+                    f"failed (pytest-pbs {' '.join(command)} exited {code})"
+                )
+    report = _report_in(target)
+    assert report is not None  # written just above
+    return report, manifest
+
+
 def _round(
     settings: LoopSettings,
     number: int,
     policy: Path,
     before: ReportJson,
-    before_dir: Path,
+    manifest: Path,
     timer: _Timer,
 ) -> tuple[dict[str, object], ReportJson, Path]:
-    """One round: its summary, the after run's report and folder."""
+    """One round on its target (``before``'s regions, their ``manifest``): its summary, the
+    after run's report and folder."""
     from pytest_pbs.mitigation.summary import mitigation_summary
     from pytest_pbs.report.mitigation_html import write_mitigation_html
 
     directory = settings.out / "mitigation" / f"round{number}"
-    manifest = before_dir / f"{_stem_in(before_dir)}.manifest.json"
     collected = timer(
         f"collect demos round {number}", _collect, settings, manifest, directory / "demos"
     )
@@ -276,11 +333,12 @@ def run_loop(settings: LoopSettings, log: Log = print) -> dict[str, object]:
     before = timer("uncover round 1", pbs_run, settings, before_dir, policy, settings.seed, log)
     rounds: list[dict[str, object]] = []
     for number in range(1, settings.rounds + 1):
+        before, manifest = _target(settings, number, before, before_dir)
         if not before.get("regions"):
             log("mitigate: no blind spot found: nothing to mitigate")
             rounds.append({"round": number, "note": "no blind spot found", "before": before})
             break
-        summary, before, before_dir = _round(settings, number, policy, before, before_dir, timer)
+        summary, before, before_dir = _round(settings, number, policy, before, manifest, timer)
         rounds.append(summary)
         if number < settings.rounds:
             policy = _next_base(settings, number)

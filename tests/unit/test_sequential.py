@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from functools import partial
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from scipy.stats import binom, norm
 
 from pytest_pbs.core.stats.selection import critical_index, permutation_maxima, window_llrs
 from pytest_pbs.core.stats.sequential import (
+    PermutationSpending,
     SequentialDesign,
     _most_extreme,
     _stage_rng,
@@ -298,3 +300,28 @@ def test_family_blind_spots_pass_early_at_most_beta(
         stat = acceptance_llr(counts[: j + 1], failures[:, : j + 1], shapes, level)
         passed |= stat < math.log(ville_beta(beta))
     assert passed.mean() <= beta + 2 * math.sqrt(beta * (1 - beta) / runs)
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.1, 0.2])
+def test_one_look_of_the_permutation_spending_is_the_plain_permutation_test(alpha: float) -> None:
+    """At a single (last) look the shared rejection side rejects exactly when the permutation
+    p-value ``(1 + #{null >= T}) / (R + 1)`` is at most alpha (brute force, ties included)."""
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        null = np.round(rng.normal(size=19), 1)
+        observed = float(np.round(rng.normal(1.0), 1))
+        spending = PermutationSpending.start(alpha, "pocock", 19)
+        _, boundary = spending.look(1.0, True, partial(np.array, null))
+        p_value = (1 + int((null >= observed).sum())) / 20
+        assert spending.rejects(observed, boundary) == (p_value <= alpha + 1e-12)
+
+
+def test_when_every_running_path_may_stop_the_boundary_rejects_everything() -> None:
+    """More slots to spend than paths left: the boundary is -inf and any statistic rejects
+    (the baseline decision's own comparison used to give NaN there and never reject)."""
+    spending = PermutationSpending.start(1.0, "pocock", 1)
+    spent, boundary = spending.look(1.0, True, lambda: np.array([5.0]))
+    assert spent == 1.0 and boundary == float("-inf")
+    assert spending.rejects(-1e9, boundary)
+    untouched = PermutationSpending.start(0.05, "pocock", 99)
+    assert untouched.look(0.1, False, lambda: pytest.fail("no boundary yet"))[1] == float("inf")

@@ -36,20 +36,20 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import numpy.typing as npt
 
 from pytest_pbs.core.stats.rise_scan import window_contrasts
 from pytest_pbs.core.stats.selection import block_sums, summed_area
-from pytest_pbs.core.stats.sequential import Look, alpha_spent, stage_bounds
+from pytest_pbs.core.stats.sequential import Look, PermutationSpending, stage_bounds
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
 
 #: Second entropy word of the null paths (a stage's stream is ``[seed, stream, stage]``).
 BASELINE_STREAM = 0xB5E
-_TIE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -136,20 +136,6 @@ def acceptance_llr(worse: IntArray, successes: IntArray, rise: float, side: int 
     return top + math.log(float(np.exp(blocks - top).mean()))
 
 
-def _boundary(
-    values: FloatArray, running: npt.NDArray[np.bool_], allowed: int
-) -> tuple[float, npt.NDArray[np.bool_]]:
-    """The ``allowed + 1``-th largest running value and those ``allowed + 1`` paths."""
-    index = np.flatnonzero(running)
-    chosen = np.zeros(values.shape, dtype=bool)
-    if allowed >= index.size:
-        chosen[index] = True
-        return float("-inf"), chosen
-    order = index[np.argsort(-values[index], kind="stable")]
-    chosen[order[: allowed + 1]] = True
-    return float(values[order[allowed]]), chosen
-
-
 def _stage_rng(seed: int, stage: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, BASELINE_STREAM, stage]))
 
@@ -168,7 +154,7 @@ def baseline_looks(stages: Sequence[StagePairs], design: BaselineDesign, seed: i
         raise ValueError(f"{len(stages)} stages given, the design has {len(bounds)}")
     r = design.permutations
     looks: list[Look] = []
-    rejected = np.zeros(r, dtype=bool)
+    rejection = PermutationSpending.start(design.alpha, "pocock", r)
     cum: dict[str, np.ndarray] = {}
     null = None
     n_rollouts = 0
@@ -186,14 +172,9 @@ def baseline_looks(stages: Sequence[StagePairs], design: BaselineDesign, seed: i
             _statistic(cum["worse"].astype(np.float64), discordant, design.max_window)
         )
         last = stage == len(bounds)
-        spent = alpha_spent(1.0 if last else bounds[index][1] / design.k, design.alpha)
-        allowed = math.floor(spent * (r + 1) + 1e-9) - 1 - int(rejected.sum())
-        reject_boundary = float("inf")
-        if r > 0 and allowed >= 0:
-            paths = _statistic(null, discordant, design.max_window)
-            reject_boundary, newly = _boundary(paths, ~rejected, allowed)
-            rejected |= newly
-        fail = statistic > reject_boundary + _TIE * max(1.0, abs(reject_boundary))
+        null_paths = partial(_statistic, null, discordant, design.max_window)
+        spent, reject_boundary = rejection.look(bounds[index][1] / design.k, last, null_paths)
+        fail = rejection.rejects(statistic, reject_boundary)
         accept = acceptance_llr(cum["worse"], cum["baseline_successes"], design.rise)
         accept_boundary = math.log(design.beta) if design.beta > 0 and not last else float("-inf")
         decision = "fail" if fail else ("pass" if last or accept < accept_boundary else "continue")

@@ -42,8 +42,9 @@ and the run seed, so the decision does not depend on ``-n`` or test order.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import numpy.typing as npt
@@ -385,6 +386,50 @@ def _below(values: npt.NDArray[np.float64], boundary: float) -> npt.NDArray[np.b
 
 
 @dataclass
+class PermutationSpending:
+    """The rejection side of a group-sequential permutation test, look to look.
+
+    Alpha is spent over the looks on ``R`` simulated null paths: at each look the ``allowed +
+    1`` most extreme paths still running stop (``allowed`` of them plus the observed path's
+    slot), so that over all looks at most ``spent(1) * (R + 1)`` slots reject. Shared by
+    :func:`sequential_looks` and the early decision against a baseline
+    (:func:`~pytest_pbs.core.stats.baseline_sequential.baseline_looks`).
+    """
+
+    alpha: float
+    spending: str
+    permutations: int
+    rejected: npt.NDArray[np.bool_]
+
+    @classmethod
+    def start(cls, alpha: float, spending: str, permutations: int) -> PermutationSpending:
+        """No path stopped yet."""
+        return cls(alpha, spending, permutations, np.zeros(permutations, dtype=bool))
+
+    def look(
+        self, t: float, last: bool, null_paths: Callable[[], npt.NDArray[np.float64]]
+    ) -> tuple[float, float]:
+        """``(alpha spent, reject boundary)`` at information fraction ``t``.
+
+        ``null_paths()`` gives the simulated paths' statistics at this look; it is called only
+        when a boundary is placed (the boundary is ``inf`` while nothing may be spent yet).
+        """
+        spent = alpha_spent(1.0 if last else t, self.alpha, self.spending)
+        allowed = math.floor(spent * (self.permutations + 1) + 1e-9) - 1
+        allowed -= int(self.rejected.sum())
+        if self.permutations <= 0 or allowed < 0:
+            return spent, float("inf")
+        boundary, newly = _most_extreme(null_paths(), ~self.rejected, allowed, largest=True)
+        self.rejected |= newly
+        return spent, boundary
+
+    @staticmethod
+    def rejects(statistic: float, boundary: float) -> bool:
+        """Whether the observed statistic is above the boundary (ties do not reject)."""
+        return bool(_above(np.array([statistic]), boundary)[0])
+
+
+@dataclass
 class _Acceptance:
     """The acceptance side of :func:`sequential_looks`, look to look (whichever statistic)."""
 
@@ -509,7 +554,7 @@ def sequential_looks(
     counts_cum: npt.NDArray[np.int64] | None = None
     fails_cum: npt.NDArray[np.int64] | None = None
     perm_cum: npt.NDArray[np.int64] | None = None
-    rejected = np.zeros(R, dtype=bool)
+    rejection = PermutationSpending.start(design.alpha, design.spending, R)
     acceptance = _Acceptance.start(stage_counts, design, seed)
     for index, (counts, failures) in enumerate(stage_counts):
         stage = index + 1
@@ -522,16 +567,10 @@ def sequential_looks(
         drawn = drawn.reshape(R, n, n)
         perm_cum = drawn if perm_cum is None else perm_cum + drawn
         statistic = float(window_llrs(counts_cum, fails_cum, design.max_window)[1].max())
-        t = bounds[index][1] / design.k
         last = stage == n_looks
-        spent = alpha_spent(1.0 if last else t, design.alpha, design.spending)
-        allowed = math.floor(spent * (R + 1) + 1e-9) - 1 - int(rejected.sum())
-        reject_boundary = float("inf")
-        if R > 0 and allowed >= 0:
-            maxima = _common_total_maxima(perm_cum, counts_cum, design.max_window)
-            reject_boundary, newly = _most_extreme(maxima, ~rejected, allowed, largest=True)
-            rejected |= newly
-        fail = bool(_above(np.array([statistic]), reject_boundary)[0])
+        null_maxima = partial(_common_total_maxima, perm_cum, counts_cum, design.max_window)
+        spent, reject_boundary = rejection.look(bounds[index][1] / design.k, last, null_maxima)
+        fail = rejection.rejects(statistic, reject_boundary)
         n_total = int(counts_cum.sum())
         accept_statistic, accept_boundary = acceptance.look(
             index, n_s, counts_cum, fails_cum, statistic, last
