@@ -43,7 +43,7 @@ $(STAMP): pyproject.toml requirements/runtime.txt requirements/dev.txt requireme
 # tests/libero runs in its own venv (test-libero); check-install tries the built wheel.
 test: setup setup-libero $(BYTECODE)
 	$(VENV)/bin/lint-imports
-	PBS_REQUIRE_ALL=1 $(PY) -m pytest -n 2 -q --ignore=tests/libero
+	PBS_REQUIRE_ALL=1 $(PY) -m pytest -n 2 -q --ignore=tests/libero --durations=15
 	$(MAKE) check-install
 	$(MAKE) test-libero
 

@@ -5,11 +5,16 @@ Runs every strategy on every map in one process at the same budget (default Q = 
 ``sequential`` strategy at half the budget. The default maps are the synthetic test doubles of
 :mod:`maps` (not policy outcomes); ``--truth PATH`` adds a real exhaustive ground-truth map
 (an ``H x W`` ``.npy`` of failure probabilities, row 0 = smallest y), with ``--truth-delta``.
+``--feasible REPORT.json`` restricts the search to the cells a real run of the scene could place
+the distractor in (those with rollouts in that report: LIBERO's 26 of 49), as the plugin does.
 
 Usage::
 
     .venv/bin/python benchmarks/search_eval.py [--repeats 100] [--budget 980] [--grid 7]
-        [--truth PATH [--truth-delta D]] [--seed 0] [--json OUT]
+        [--truth PATH [--truth-delta D]] [--feasible REPORT.json] [--seed 0] [--json OUT]
+    # LIBERO: its 14 x 14 truth, the 7 x 7 K = 20 map's feasible cells, Q = 20 x 26
+    .venv/bin/python benchmarks/search_eval.py --truth benchmarks/data/libero_far_truth.npy \
+        --feasible docs/libero-demo/blind-spot/<stem>.report.json --budget 520 --only-truth
 """
 
 from __future__ import annotations
@@ -45,6 +50,17 @@ ROWS: tuple[tuple[str, str, str | None, float], ...] = (
 )
 
 
+def feasible_cells(report_path: Path, grid: int) -> np.ndarray:
+    """The ``grid x grid`` cells with rollouts in a report JSON (a real run's feasible cells)."""
+    report = json.loads(report_path.read_text(encoding="utf-8"))
+    if report.get("grid") != grid:
+        raise SystemExit(f"{report_path}: its grid is {report.get('grid')}, not --grid {grid}")
+    mask = np.zeros((grid, grid), dtype=bool)
+    for cell in report["cells"]:
+        mask[cell["row"], cell["col"]] = cell["n"] > 0
+    return mask
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the comparison and print the table; 0 on success."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -66,10 +82,20 @@ def main(argv: list[str] | None = None) -> int:
         metavar="D",
         help=f"delta of the reference region of --truth maps (default {DELTA})",
     )
+    parser.add_argument(
+        "--feasible",
+        type=Path,
+        metavar="REPORT.json",
+        help="search only the cells with rollouts in this report (its grid must be --grid)",
+    )
+    parser.add_argument(
+        "--only-truth", action="store_true", help="leave the synthetic maps out (needs --truth)"
+    )
     parser.add_argument("--json", metavar="OUT", help="also write all results as JSON")
     args = parser.parse_args(argv)
+    feasible = None if args.feasible is None else feasible_cells(args.feasible, args.grid)
 
-    maps = {name: make() for name, make in SYNTHETIC_MAPS.items()}
+    maps = {} if args.only_truth else {name: make() for name, make in SYNTHETIC_MAPS.items()}
     deltas = dict.fromkeys(maps, DELTA)
     for path in args.truth:
         name = Path(path).stem
@@ -86,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"search comparison: {args.grid}x{args.grid} grid, {args.repeats} repeats, seed "
         f"{args.seed}; synthetic maps are test doubles (benchmarks/maps.py)"
+        + ("" if feasible is None else f"; {int(feasible.sum())} feasible cells ({args.feasible})")
     )
     print(header)
     print("-" * len(header))
@@ -105,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
                 repeats=args.repeats,
                 seed=args.seed,
                 select=select,
+                feasible=feasible,
             )
             summary = result.summary()
             f1_by_row[label].append(summary["f1"]["mean"])
