@@ -10,6 +10,15 @@ inside round 1's region (the blind spot the loop started from), so a region that
 
     python benchmarks/mitigation_rounds.py [--rounds 3] [--k 6] [--demos 50] [--steps 200]
     python benchmarks/mitigation_rounds.py --tabulate-only   # re-read a finished run
+    # the LIBERO loop's rounds (examples/libero/mitigate_libero.py --rounds 2 ...)
+    python benchmarks/mitigation_rounds.py --tabulate-only --rounds 2 --name libero \
+        --out .pbs/libero-mitigation-far
+
+A round run with ``--later-rounds-select`` mitigated the cells of its ``roundR/target/``
+re-analysis (not the previous run's significant regions); those are its "region mitigated".
+Every row also gives Moran's I and the LLR of the Kneedle region of that evaluation (the
+paper's rounds table reports this LLR: it stays defined when nothing is significant), computed
+from the rollout log with the run's own seed.
 
 Writes ``benchmarks/data/mitigation_rounds.json``, ``benchmarks/data/mitigation_rounds_output.txt``
 and ``docs/figures/mitigation_rounds.png``. CPU-heavy (about 14 minutes per round at the
@@ -29,7 +38,12 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from pytest_pbs.core.documents import ReportJson
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "benchmarks" / "data"
@@ -45,6 +59,36 @@ def _region(report: dict[str, Any]) -> list[tuple[int, int]]:
     return sorted({(int(r), int(c)) for reg in report.get("regions", []) for r, c in reg["cells"]})
 
 
+def cells_llr(report: dict[str, Any], cells: list[tuple[int, int]]) -> float:
+    """LLR of the set ``cells`` in a report's map (0 when they fail less than the rest)."""
+    from pytest_pbs.core.gate.runs import RunSummary
+    from pytest_pbs.core.stats.llr import set_llr
+
+    run = RunSummary.from_report(report, "a round's report")
+    mask = np.zeros(run.n.shape, dtype=bool)
+    for row, col in cells:
+        mask[row, col] = True
+    return set_llr(mask, run.failures, run.n)
+
+
+def kneedle_llr(folder: Path) -> float | None:
+    """LLR of the Kneedle region of the run in ``folder`` (its rollout log, its own settings);
+    ``None`` when Kneedle finds no knee (as on a map whose region dominates every other cell)."""
+    from pytest_pbs.core.analysis import analyze
+    from pytest_pbs.core.records import read_rollout_log
+    from pytest_pbs.core.workspace import Grid
+
+    logs = sorted(folder.glob("*.rollouts.jsonl"))
+    if not logs:
+        return None
+    header, records = read_rollout_log(logs[0])
+    if header is None or header.workspace is None or header.grid is None:
+        return None
+    grid = Grid(header.workspace, header.grid)
+    found = analyze(records, grid, select="kneedle", permutations=0, seed=header.seed or 0)
+    return found.region_llr if found.regions else None
+
+
 def tabulate(work: Path, rounds: int) -> list[dict[str, Any]]:
     """One row per evaluation (round 0 = the uncover run, round r = after r fine-tunes)."""
     from pytest_pbs.mitigation.summary import split_failure_rate
@@ -54,16 +98,19 @@ def tabulate(work: Path, rounds: int) -> list[dict[str, Any]]:
         raise SystemExit(f"mitigation_rounds: no uncover report under {work / 'round1'}")
     first_region = _region(first)
     rows: list[dict[str, Any]] = []
-    evaluations = [(0, first, first_region)]
+    evaluations = [(0, first, first_region, work / "round1" / "before")]
     for number in range(1, rounds + 1):
         before = _report(work / f"round{number}" / "before") if number == 1 else evaluations[-1][1]
-        after = _report(work / f"round{number}" / "after")
+        target = _report(work / f"round{number}" / "target")  # --later-rounds-select
+        after_dir = work / f"round{number}" / "after"
+        after = _report(after_dir)
         if after is None or before is None:
             break
-        evaluations.append((number, after, _region(before)))
-    for number, report, mitigated in evaluations:
-        inside, _ = split_failure_rate(report, mitigated)
-        inside_first, outside_first = split_failure_rate(report, first_region)
+        evaluations.append((number, after, _region(target or before), after_dir))
+    for number, report, mitigated, folder in evaluations:
+        document = cast("ReportJson", report)
+        inside, _ = split_failure_rate(document, mitigated)
+        inside_first, outside_first = split_failure_rate(document, first_region)
         rows.append(
             {
                 "round": number,
@@ -73,6 +120,10 @@ def tabulate(work: Path, rounds: int) -> list[dict[str, Any]]:
                 "fr_in_round1_region": inside_first,
                 "fr_outside_round1_region": outside_first,
                 "region_llr": report.get("region_llr"),
+                "round1_region_llr": cells_llr(report, first_region),
+                "kneedle_llr": kneedle_llr(folder),
+                "morans_i": report.get("morans_i"),
+                "morans_p": report.get("morans_p_clustering"),
                 "scan_p": report.get("scan_p"),
                 "verdict": (report.get("verdict") or {}).get("label"),
                 "regions_found": [len(r["cells"]) for r in report.get("regions", [])],
@@ -94,20 +145,25 @@ def table(rows: list[dict[str, Any]]) -> str:
     """The markdown table of ``rows``."""
     lines = [
         "| round | FR | in-region FR (region mitigated, cells) | FR in round-1 region | "
-        "FR outside round-1 region | region LLR | scan p | regions found (cells) |",
-        "|---|---|---|---|---|---|---|---|",
+        "FR outside round-1 region | region LLR | round-1 region LLR | Kneedle-region LLR | "
+        "Moran's I (p) | scan p | regions found (cells) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         lines.append(
             f"| {row['round']} | {_fmt(row['fr'])} | {_fmt(row['fr_in_mitigated_region'])} "
             f"({row['mitigated_region_cells']}) | {_fmt(row['fr_in_round1_region'])} | "
             f"{_fmt(row['fr_outside_round1_region'])} | {_fmt(row['region_llr'], 1)} | "
-            f"{_fmt(row['scan_p'])} | {row['regions_found'] or 'none'} |"
+            f"{_fmt(row['round1_region_llr'], 1)} | "
+            f"{_fmt(row['kneedle_llr'], 1) if row['kneedle_llr'] is not None else 'no knee'} | "
+            f"{_fmt(row['morans_i'], 2)} "
+            f"({_fmt(row['morans_p'])}) | {_fmt(row['scan_p'])} | "
+            f"{row['regions_found'] or 'none'} |"
         )
     return "\n".join(lines)
 
 
-def plot(rows: list[dict[str, Any]], path: Path) -> None:
+def plot(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     """FR, in-region FR (left axis) and region LLR (right axis) against the round."""
     import matplotlib
 
@@ -137,7 +193,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     twin.bar(rounds, [row["region_llr"] or 0.0 for row in rows], width=0.25, alpha=0.25, color="k")
     twin.set_ylabel("region LLR (bars)")
     ax.legend(loc="upper right", fontsize=8)
-    ax.set_title("Mitigation rounds on the bundled policy")
+    ax.set_title(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -155,6 +211,11 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / ".pbs" / "mitigation_rounds")
     parser.add_argument("--tabulate-only", action="store_true")
+    parser.add_argument(
+        "--name",
+        default="",
+        help="suffix of the output files (libero: mitigation_rounds_libero.*), for another run",
+    )
     parser.add_argument(
         "--reuse",
         action="store_true",
@@ -189,8 +250,11 @@ def main() -> int:
         "lora_steps_per_round": args.steps,
         "rounds": args.rounds,
     }
+    if args.tabulate_only:  # the run's own settings are in its mitigation.json, not these flags
+        settings = {"rounds": args.rounds, "settings": str(args.out / "mitigation.json")}
     text = table(rows)
-    header = f"mitigation rounds, bundled ACT policy on the tabletop scene, {settings}\n" + (
+    what = f"{args.out}" if args.name else "bundled ACT policy on the tabletop scene"
+    header = f"mitigation rounds, {what}, {settings}\n" + (
         ""
         if args.tabulate_only
         else f"wall {wall:.0f} s, CPU of the child processes "
@@ -202,11 +266,18 @@ def main() -> int:
     stage_file = args.out / "mitigation.json"
     if stage_file.is_file():
         payload["stage_seconds"] = json.loads(stage_file.read_text()).get("stage_seconds")
-    (DATA / "mitigation_rounds.json").write_text(json.dumps(payload, indent=1) + "\n")
-    if not args.tabulate_only:
-        (DATA / "mitigation_rounds_output.txt").write_text(header + text + "\n")
-    plot(rows, FIGURE)
-    print(f"mitigation_rounds: wrote {FIGURE.relative_to(ROOT)}")
+    suffix = f"_{args.name}" if args.name else ""
+    (DATA / f"mitigation_rounds{suffix}.json").write_text(json.dumps(payload, indent=1) + "\n")
+    if not args.tabulate_only or args.name:
+        (DATA / f"mitigation_rounds{suffix}_output.txt").write_text(header + text + "\n")
+    figure = FIGURE.with_name(f"mitigation_rounds{suffix}.png")
+    title = (
+        f"Mitigation rounds ({args.name})"
+        if args.name
+        else "Mitigation rounds on the bundled policy"
+    )
+    plot(rows, figure, title)
+    print(f"mitigation_rounds: wrote {figure.relative_to(ROOT)}")
     return 0
 
 

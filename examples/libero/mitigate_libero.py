@@ -66,6 +66,7 @@ def loop_settings(args: argparse.Namespace) -> Any:
         scene_kwargs=settings(),
         original=(args.original,),
         rounds=args.rounds,
+        later_rounds_select=args.later_rounds_select,
         reuse=True,
         finetune={
             "steps": args.steps,
@@ -124,6 +125,8 @@ def add_forgetting(result: dict[str, Any], args: argparse.Namespace) -> None:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     from collect_libero_demos import add_rule_arguments  # type: ignore[import-not-found]
 
+    from pytest_pbs.commands.mitigate import add_round_arguments
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=ROOT / ".pbs" / "libero-mitigation")
     parser.add_argument("--policy", type=Path, default=BUNDLED)
@@ -139,7 +142,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--lr", type=float, default=5e-4)
     parser.add_argument("--rank", type=int, default=16)
     parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--rounds", type=int, default=1)
+    add_round_arguments(parser)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--eval-episodes", type=int, default=30)
     parser.add_argument("--eval-removed", type=int, default=10)
