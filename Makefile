@@ -54,7 +54,7 @@ $(LIBERO_STAMP): pyproject.toml requirements/libero.txt scripts/setup_libero.sh
 	bash scripts/setup_libero.sh
 
 test-libero: setup-libero $(LIBERO_BYTECODE)
-	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest tests/libero -q
+	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest tests/libero -n 2 -q --durations=10
 	PBS_REQUIRE_ALL=1 .venv-libero/bin/python -m pytest examples/libero -n 2 --pbs-grid=3 --pbs-k=2 -q -p no:cacheprovider
 
 # The 7x7 PBS map of the bundled LIBERO policy with a blind spot (trained here,
