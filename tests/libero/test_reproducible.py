@@ -1,9 +1,9 @@
 """A LIBERO map is reproducible: the same rollouts, outcomes and step counts however it is run.
 
 The example (the bundled policy, LIBERO's own success check) runs on a 2 x 2 grid, K = 2, four
-ways: twice in one process each, over two xdist workers, and with two rollouts stepped in
-lockstep (``--pbs-batch=2``). Every rollout's position, seed, outcome and step count must be the
-same in all four rollout logs.
+ways at once: twice in one process each, over two xdist workers, and with two rollouts stepped
+in lockstep (``--pbs-batch=2``). Every rollout's position, seed, outcome and step count must be
+the same in all four rollout logs.
 """
 
 from __future__ import annotations
@@ -40,32 +40,40 @@ MODES = {
 }
 
 
-def _run(mode: str, report: Path) -> list[tuple[object, ...]]:
+def _start(mode: str, report: Path) -> subprocess.Popen[bytes]:
+    """Start one mode's run; its output goes to ``report``/output.txt."""
     env = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pytest",
-            "examples/libero",
-            *MODES[mode],
-            "-p",
-            "no:cacheprovider",
-            "-p",
-            "no:randomly",
-            "--pbs-grid=2",
-            "--pbs-k=2",
-            "--pbs-permutations=0",
-            f"--pbs-report={report}",
-            "-q",
-        ],
-        env=env,
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=1800,
-    )
-    assert done.returncode in (0, 1), f"{mode}: {done.stdout[-3000:]}{done.stderr[-3000:]}"
+    report.mkdir(parents=True)
+    with (report / "output.txt").open("wb") as output:
+        return subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "pytest",
+                "examples/libero",
+                *MODES[mode],
+                "-p",
+                "no:cacheprovider",
+                "-p",
+                "no:randomly",
+                "--pbs-grid=2",
+                "--pbs-k=2",
+                "--pbs-permutations=0",
+                f"--pbs-report={report}",
+                "-q",
+            ],
+            env=env,
+            cwd=REPO,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def _rollouts(mode: str, run: subprocess.Popen[bytes], report: Path) -> list[tuple[object, ...]]:
+    """Wait for one mode's run and read its rollout log, sorted by cell and index."""
+    code = run.wait(timeout=1800)
+    output = (report / "output.txt").read_text(errors="replace")
+    assert code in (0, 1), f"{mode} exited {code}: {output[-6000:]}"
     (log,) = report.glob("*.rollouts.jsonl")
     rows = [json.loads(line) for line in log.read_text().splitlines()[1:]]
     keys = ("k", "seed", "x", "y", "failed", "steps")
@@ -73,7 +81,14 @@ def _run(mode: str, report: Path) -> list[tuple[object, ...]]:
 
 
 def test_the_same_rollouts_in_every_mode(tmp_path: Path) -> None:
-    runs = {mode: _run(mode, tmp_path / mode) for mode in MODES}
+    # The four runs go at once: the same rollouts must come out under each other's load too,
+    # and the test takes the time of its slowest run, not of all four in turn.
+    started = {mode: _start(mode, tmp_path / mode) for mode in MODES}
+    try:
+        runs = {mode: _rollouts(mode, run, tmp_path / mode) for mode, run in started.items()}
+    finally:
+        for run in started.values():
+            run.kill()  # a no-op for the runs that ended; stops the rest after a failure
     reference = runs["plain"]
     assert len(reference) == 8 and all(row[-1] is None for row in reference)
     for mode, rows in runs.items():
