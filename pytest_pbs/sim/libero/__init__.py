@@ -3,7 +3,8 @@
 Needs the LIBERO environment (``make setup-libero`` builds ``.venv-libero/``); nothing here
 imports LIBERO until a scene is built. Importing this package points ``LIBERO_CONFIG_PATH`` at
 the venv's own ``libero-config/`` (unless it is set), so that LIBERO, imported later by anyone,
-never reads or writes ``~/.libero``.
+never reads or writes ``~/.libero``, and pins torch's CPU kernels to AVX2
+(``ATEN_CPU_CAPABILITY``, unless it is set), so that a rollout is the same on every x86-64 host.
 
 Modules: :mod:`~pytest_pbs.sim.libero.config` (config file and assets, the import of LIBERO),
 :mod:`~pytest_pbs.sim.libero.tasks` (suites, tasks, instructions),
@@ -16,7 +17,11 @@ Modules: :mod:`~pytest_pbs.sim.libero.config` (config file and assets, the impor
 from __future__ import annotations
 
 from pytest_pbs.sim.libero.camera import quat_to_axis_angle
-from pytest_pbs.sim.libero.config import ensure_libero_config, point_libero_at_venv
+from pytest_pbs.sim.libero.config import (
+    ensure_libero_config,
+    pin_torch_cpu_kernels,
+    point_libero_at_venv,
+)
 from pytest_pbs.sim.libero.init_states import load_init_states
 from pytest_pbs.sim.libero.scene import LiberoScene
 from pytest_pbs.sim.libero.tasks import SUITE_MAX_STEPS, libero_tasks
@@ -27,8 +32,10 @@ __all__ = [
     "ensure_libero_config",
     "libero_tasks",
     "load_init_states",
+    "pin_torch_cpu_kernels",
     "point_libero_at_venv",
     "quat_to_axis_angle",
 ]
 
 point_libero_at_venv()
+pin_torch_cpu_kernels()

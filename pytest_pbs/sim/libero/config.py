@@ -6,12 +6,18 @@ whichever installation wrote it first (and prompts on stdin when it is missing).
 :mod:`pytest_pbs.sim.libero` points ``LIBERO_CONFIG_PATH`` at ``<venv>/libero-config`` (unless
 it is set); :func:`ensure_libero_config` writes the file there from the installed package's
 own location, and :func:`import_libero` imports LIBERO only after that.
+
+Importing it also pins torch's CPU kernels to AVX2 (:func:`pin_torch_cpu_kernels`): the last
+bits of a policy's arithmetic then no longer depend on whether the CPU has AVX-512, and
+LIBERO's contact physics, which turns a last bit into another rollout, gives the same rollouts
+on every x86-64 host.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import os
+import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,10 +25,24 @@ from typing import Any
 from pytest_pbs.core.files import atomic_write_text
 from pytest_pbs.errors import PbsMissingExtraError
 
-__all__ = ["CONFIG_ENV", "ensure_libero_config", "import_libero", "point_libero_at_venv"]
+__all__ = [
+    "CONFIG_ENV",
+    "TORCH_KERNELS_ENV",
+    "ensure_libero_config",
+    "import_libero",
+    "pin_torch_cpu_kernels",
+    "point_libero_at_venv",
+]
 
 #: The environment variable LIBERO reads its config folder from.
 CONFIG_ENV = "LIBERO_CONFIG_PATH"
+
+#: The environment variable ATen (torch's CPU backend) reads its kernels' vector width from, once,
+#: at the first operation that dispatches on it.
+TORCH_KERNELS_ENV = "ATEN_CPU_CAPABILITY"
+#: What LIBERO rollouts pin it to: every x86-64 CPU since 2013 (Haswell, Zen 1) has AVX2, and
+#: with it a LeRobot policy gives the same actions on AVX-512 and AVX2 hosts.
+TORCH_KERNELS = "avx2"
 
 #: LIBERO pins robosuite 1.4.0 (the [robosuite] extra has 1.5.1), so there is no pip extra
 #: for it: its own venv, made by the repository's set-up (requirements/libero.txt).
@@ -54,6 +74,27 @@ def point_libero_at_venv() -> Path:
         The config folder LIBERO will read.
     """
     return Path(os.environ.setdefault(CONFIG_ENV, str(_venv_config_dir())))
+
+
+def pin_torch_cpu_kernels() -> str | None:
+    """Set ``$ATEN_CPU_CAPABILITY`` to ``avx2`` on an x86-64 host unless it is set; no I/O.
+
+    torch picks AVX-512 kernels where the CPU has them, and AVX-512 and AVX2 kernels round
+    differently in the last bits; LIBERO's contacts turn that into another rollout (on one
+    AMD EPYC host, 2 of 3 rollouts of the committed map took other step counts under AVX-512,
+    and all 26 first rollouts per cell took the committed ones under AVX2). Called when
+    :mod:`pytest_pbs.sim.libero` is imported; it takes effect only if torch has not run an
+    operation yet in this process (subprocesses and xdist workers inherit it). Set the variable
+    yourself (``default``, ``avx512``) to choose other kernels.
+
+    Returns
+    -------
+    str or None
+        The value now set, or ``None`` on a CPU that is not x86-64 (nothing is set there).
+    """
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    return os.environ.setdefault(TORCH_KERNELS_ENV, TORCH_KERNELS)
 
 
 def ensure_libero_config() -> Path:
