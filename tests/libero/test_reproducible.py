@@ -5,7 +5,7 @@ ways at once: twice in one process each, over two xdist workers, and with two ro
 in lockstep (``--pbs-batch=2``). Every rollout's position, seed, outcome and step count must be
 the same in all four rollout logs. And across hosts: rollouts of the committed K = 20 map, made
 on another machine, must come out the same here (torch's kernels pinned to AVX2 on import of
-``pytest_pbs.sim.libero``).
+``pytest_pbs.sim.libero``; verified between AMD hosts, an expected failure on others).
 """
 
 from __future__ import annotations

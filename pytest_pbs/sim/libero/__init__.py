@@ -4,7 +4,8 @@ Needs the LIBERO environment (``make setup-libero`` builds ``.venv-libero/``); n
 imports LIBERO until a scene is built. Importing this package points ``LIBERO_CONFIG_PATH`` at
 the venv's own ``libero-config/`` (unless it is set), so that LIBERO, imported later by anyone,
 never reads or writes ``~/.libero``, and pins torch's CPU kernels to AVX2
-(``ATEN_CPU_CAPABILITY``, unless it is set), so that a rollout is the same on every x86-64 host.
+(``ATEN_CPU_CAPABILITY``, unless it is set), so that a rollout is the same on AVX-512 and AVX2
+hosts.
 
 Modules: :mod:`~pytest_pbs.sim.libero.config` (config file and assets, the import of LIBERO),
 :mod:`~pytest_pbs.sim.libero.tasks` (suites, tasks, instructions),

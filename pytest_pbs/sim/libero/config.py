@@ -8,9 +8,9 @@ it is set); :func:`ensure_libero_config` writes the file there from the installe
 own location, and :func:`import_libero` imports LIBERO only after that.
 
 Importing it also pins torch's CPU kernels to AVX2 (:func:`pin_torch_cpu_kernels`): the last
-bits of a policy's arithmetic then no longer depend on whether the CPU has AVX-512, and
-LIBERO's contact physics, which turns a last bit into another rollout, gives the same rollouts
-on every x86-64 host.
+bits of a policy's elementwise arithmetic then no longer depend on whether the CPU has AVX-512,
+which LIBERO's contact physics would turn into another rollout. (MKL's matrix kernels are still
+chosen per CPU: ``docs/libero.md``, "Where it stops".)
 """
 
 from __future__ import annotations
@@ -80,9 +80,9 @@ def pin_torch_cpu_kernels() -> str | None:
     """Set ``$ATEN_CPU_CAPABILITY`` to ``avx2`` on an x86-64 host unless it is set; no I/O.
 
     torch picks AVX-512 kernels where the CPU has them, and AVX-512 and AVX2 kernels round
-    differently in the last bits; LIBERO's contacts turn that into another rollout (on one
-    AMD EPYC host, 2 of 3 rollouts of the committed map took other step counts under AVX-512,
-    and all 26 first rollouts per cell took the committed ones under AVX2). Called when
+    differently in the last bits; LIBERO's contacts turn that into another rollout (on an AMD
+    EPYC with AVX-512, 8 of the 26 first rollouts per cell of the committed LIBERO map took
+    other step counts under AVX-512 kernels, none under AVX2). Called when
     :mod:`pytest_pbs.sim.libero` is imported; it takes effect only if torch has not run an
     operation yet in this process (subprocesses and xdist workers inherit it). Set the variable
     yourself (``default``, ``avx512``) to choose other kernels.
