@@ -23,7 +23,7 @@ import pytest
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
 from pytest_pbs.errors import PbsMissingExtraError  # noqa: E402
-from pytest_pbs.sim.libero import ensure_libero_config  # noqa: E402
+from pytest_pbs.sim.libero import ensure_libero_config, pin_torch_cpu_kernels  # noqa: E402
 
 try:
     ensure_libero_config()
@@ -130,7 +130,7 @@ def test_the_committed_map_reproduces_on_this_host(monkeypatch: pytest.MonkeyPat
     # cell order, 5 of 520) must take the same outcome and step count here.
     import torch
 
-    if not _x86():
+    if pin_torch_cpu_kernels() is None:  # not x86-64: nothing is pinned
         pytest.skip(f"the committed map was made on x86-64; this is {platform.machine()}")
     assert torch.backends.cpu.get_cpu_capability() == "AVX2", (
         f"torch runs {torch.backends.cpu.get_cpu_capability()} kernels here, not AVX2: "
@@ -160,14 +160,10 @@ def test_the_committed_map_reproduces_on_this_host(monkeypatch: pytest.MonkeyPat
     assert here == committed, "the committed map's rollouts differ on this host"
 
 
-def _x86() -> bool:
-    return platform.machine().lower() in ("x86_64", "amd64")
-
-
 @pytest.mark.parametrize("preset", [None, "default"])
 def test_importing_the_libero_backend_pins_torch_kernels(preset: str | None) -> None:
     # AVX2 unless the user chose other kernels; torch reads the variable at its first operation.
-    if not _x86():
+    if pin_torch_cpu_kernels() is None:
         pytest.skip(f"the pin is for x86-64 hosts; this is {platform.machine()}")
     env = {k: v for k, v in os.environ.items() if k != "ATEN_CPU_CAPABILITY"}
     if preset is not None:
